@@ -1,0 +1,425 @@
+"""Rig descriptions: what a robot is made of, read from TOML files.
+
+A rig file (``data/rigs/NAME.toml`` for the built-in rigs, or any path a user gives) declares the
+robot's geometry, its sensor channels with their conversions, the ground-truth channels of its
+tracker, its actuators with their limits and its serial settings. Loading validates the file
+strictly: an unknown key, a missing field or a wrong type is a :class:`~softlab.errors.RigError`
+naming the file, the key and what was expected. The format is specified in ``docs/rigs.md``.
+
+Everything inside is SI. Free-form numeric tables (``geometry``, actuator ``limits`` and
+``parameters``) must say their unit in the key's suffix (``length_m``, ``pressure_pa``,
+``counts_per_rev``), so a reader of the file never has to guess.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from softlab.errors import RigError
+
+#: Where the built-in rigs live: ``data/rigs`` at the project's root, or ``$SOFTLAB_DATA/rigs``.
+DATA_DIR = Path(os.environ.get("SOFTLAB_DATA", Path(__file__).resolve().parent.parent / "data"))
+RIGS_DIR = DATA_DIR / "rigs"
+
+CHANNEL_KINDS = (
+    "resistance", "voltage", "adc", "count", "length", "angle", "pressure", "position",
+    "force", "acceleration", "angular-velocity", "light", "temperature", "time", "other",
+)
+UNITS = ("ohm", "V", "A", "count", "m", "rad", "Pa", "N", "m/s^2", "rad/s", "s", "K", "1")
+ACTUATOR_KINDS = ("tendon-motor", "pressure", "length-motor", "cable-motor", "other")
+
+#: Unit suffixes accepted on the keys of free-form numeric tables.
+UNIT_SUFFIXES = (
+    "_m", "_rad", "_s", "_pa", "_ohm", "_v", "_a", "_hz", "_kg", "_n", "_nm", "_k",
+    "_per_s", "_per_m", "_per_rev", "_per_pa", "_count", "_counts", "_bits", "_fraction",
+    "_ratio", "_pa_per_m", "_v_per_m", "_m_per_s", "_rad_per_s", "_n_per_m",
+)
+
+_NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
+_RIG_NAME_RE = re.compile(r"^[a-z][a-z0-9-]*$")
+
+# --- a small declarative schema ------------------------------------------------------------
+# A field spec is (type, required, default); types are the Python types below, a tuple of
+# allowed strings, a dict (a nested table spec), or a list holding one dict (array of tables).
+_ANY_NUMBERS = "numbers"  # a free table of unit-suffixed numbers or lists of numbers
+
+CONVERSION_TYPES: dict[str, dict[str, tuple]] = {
+    # Sensor in a voltage divider read by an ADC. "high": the sensor sits between the supply and
+    # the measured node, the fixed resistor to ground (a pull-down), so V = v_in·R_f/(R_s + R_f).
+    "divider": {
+        "r_fixed_ohm": (float, True, None),
+        "v_in_v": (float, True, None),
+        "adc_bits": (int, True, None),
+        "sensor_position": (("high", "low"), False, "high"),
+    },
+    # String potentiometer: V = v_offset_v + sensitivity_v_per_m · length.
+    "string-pot": {
+        "sensitivity_v_per_m": (float, True, None),
+        "v_supply_v": (float, True, None),
+        "v_offset_v": (float, False, 0.0),
+        "adc_bits": (int, False, None),
+    },
+    # Linear: SI value = gain · raw + offset.
+    "linear": {
+        "gain": (float, True, None),
+        "offset": (float, False, 0.0),
+        "raw_unit": (str, False, None),
+    },
+    # Analog pressure transducer, linear between (v_min_v, p_min_pa) and (v_max_v, p_max_pa).
+    "pressure-sensor": {
+        "v_min_v": (float, True, None),
+        "v_max_v": (float, True, None),
+        "p_min_pa": (float, True, None),
+        "p_max_pa": (float, True, None),
+    },
+    # Photocell (LDR) in a divider: R = r_ref_ohm · (lux / lux_ref)^(-gamma_ratio).
+    "photocell": {
+        "r_fixed_ohm": (float, True, None),
+        "v_in_v": (float, True, None),
+        "adc_bits": (int, False, None),
+        "r_ref_ohm": (float, False, None),
+        "gamma_ratio": (float, False, None),
+    },
+    # Quadrature or Hall encoder on a spool: tendon travel = count · 2π·spool_radius_m / counts_per_rev.
+    "encoder": {
+        "counts_per_rev": (float, True, None),
+        "spool_radius_m": (float, True, None),
+    },
+}
+
+_CHANNEL_SPEC: dict[str, tuple] = {
+    "name": (str, True, None),
+    "kind": (CHANNEL_KINDS, True, None),
+    "unit": (UNITS, True, None),
+    "description": (str, False, ""),
+    "angle_rad": (float, False, None),
+    "radius_m": (float, False, None),
+    "position_m": (float, False, None),
+    "noise": (float, False, None),
+    "conversion": ("conversion", False, None),
+}
+
+_ACTUATOR_SPEC: dict[str, tuple] = {
+    "name": (str, True, None),
+    "kind": (ACTUATOR_KINDS, True, None),
+    "description": (str, False, ""),
+    "angle_rad": (float, False, None),
+    "radius_m": (float, False, None),
+    "limits": ("limits", True, None),
+    "parameters": (_ANY_NUMBERS, False, None),
+}
+
+_SERIAL_SPEC: dict[str, tuple] = {
+    "baudrate": (int, True, None),
+    "board": (str, True, None),
+    "reset_on_open": (bool, False, True),
+    "banner_timeout_s": (float, False, 3.0),
+    "reply_timeout_s": (float, False, 0.5),
+    "watchdog_s": (float, False, 1.0),
+}
+
+_RIG_SPEC: dict[str, tuple] = {
+    "name": (str, True, None),
+    "title": (str, True, None),
+    "source": (str, True, None),
+    "description": (str, False, ""),
+    "simulator": (str, False, None),
+    "geometry": (_ANY_NUMBERS, True, None),
+    "serial": (_SERIAL_SPEC, True, None),
+    "channels": ([_CHANNEL_SPEC], True, None),
+    "truth": ([_CHANNEL_SPEC], False, ()),
+    "actuators": ([_ACTUATOR_SPEC], False, ()),
+}
+
+_TYPE_WORDS = {str: "a string", float: "a number", int: "an integer", bool: "true or false"}
+
+
+def _type_name(value: Any) -> str:
+    return {
+        str: "a string", bool: "a boolean", int: "an integer", float: "a number",
+        dict: "a table", list: "an array",
+    }.get(type(value), type(value).__name__)
+
+
+class _Validator:
+    """Checks one parsed TOML document against the schema; errors name file and key."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, expected: str, got: Any = None) -> None:
+        tail = "" if got is None else f", got {_type_name(got)}"
+        if isinstance(got, str | int | float) and not isinstance(got, bool) and got is not None:
+            tail = f", got {got!r}"
+        raise RigError(f"{self.source}: key '{key}': expected {expected}{tail}")
+
+    def table(self, data: Any, spec: dict[str, tuple], where: str) -> dict[str, Any]:
+        if not isinstance(data, dict):
+            self.fail(where or "(top level)", "a table", data)
+        out: dict[str, Any] = {}
+        for key in data:
+            if key not in spec:
+                allowed = ", ".join(spec)
+                raise RigError(f"{self.source}: unknown key '{_join(where, key)}' "
+                               f"(allowed here: {allowed})")
+        for key, (kind, required, default) in spec.items():
+            path = _join(where, key)
+            if key not in data:
+                if required:
+                    self.fail(path, f"{self.describe(kind)} (this field is required)")
+                out[key] = default
+                continue
+            out[key] = self.value(data[key], kind, path)
+        return out
+
+    def describe(self, kind: Any) -> str:
+        if isinstance(kind, tuple):
+            return "one of " + ", ".join(repr(k) for k in kind)
+        if isinstance(kind, dict):
+            return "a table"
+        if isinstance(kind, list):
+            return "an array of tables"
+        if kind == _ANY_NUMBERS:
+            return "a table of numbers"
+        if kind == "limits":
+            return "a table of [min, max] pairs"
+        if kind == "conversion":
+            return "a conversion table"
+        return _TYPE_WORDS[kind]
+
+    def value(self, value: Any, kind: Any, path: str) -> Any:
+        if kind is float:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                self.fail(path, "a number", value)
+            if not math.isfinite(value):
+                self.fail(path, "a finite number", value)
+            return float(value)
+        if kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                self.fail(path, "an integer", value)
+            return value
+        if kind is bool:
+            if not isinstance(value, bool):
+                self.fail(path, "true or false", value)
+            return value
+        if kind is str:
+            if not isinstance(value, str):
+                self.fail(path, "a string", value)
+            return value
+        if isinstance(kind, tuple):
+            if value not in kind:
+                self.fail(path, self.describe(kind), value)
+            return value
+        if isinstance(kind, dict):
+            return self.table(value, kind, path)
+        if isinstance(kind, list):
+            if not isinstance(value, list):
+                self.fail(path, "an array of tables ([[...]])", value)
+            return tuple(self.table(item, kind[0], f"{path}[{i}]") for i, item in enumerate(value))
+        if kind == _ANY_NUMBERS:
+            return self.numbers(value, path)
+        if kind == "limits":
+            return self.limits(value, path)
+        if kind == "conversion":
+            return self.conversion(value, path)
+        raise AssertionError(kind)  # pragma: no cover - schema bug
+
+    def numbers(self, value: Any, path: str) -> dict[str, float | tuple[float, ...]]:
+        if not isinstance(value, dict):
+            self.fail(path, "a table of numbers", value)
+        out: dict[str, float | tuple[float, ...]] = {}
+        for key, item in value.items():
+            sub = _join(path, key)
+            if not _NAME_RE.match(key) or not key.endswith(UNIT_SUFFIXES):
+                self.fail(sub, "a snake_case name ending in its unit (e.g. length_m, "
+                          "pressure_pa, counts_per_rev)")
+            if isinstance(item, list):
+                out[key] = tuple(self.value(x, float, f"{sub}[{i}]") for i, x in enumerate(item))
+            else:
+                out[key] = self.value(item, float, sub)
+        return out
+
+    def limits(self, value: Any, path: str) -> dict[str, tuple[float, float]]:
+        numbers = self.numbers(value, path)
+        out = {}
+        for key, pair in numbers.items():
+            if not isinstance(pair, tuple) or len(pair) != 2 or pair[0] > pair[1]:
+                self.fail(_join(path, key), "a [min, max] pair with min <= max", pair)
+            out[key] = (float(pair[0]), float(pair[1]))
+        return out
+
+    def conversion(self, value: Any, path: str) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            self.fail(path, "a conversion table", value)
+        kind = value.get("type")
+        if kind not in CONVERSION_TYPES:
+            self.fail(_join(path, "type"), "one of " + ", ".join(map(repr, CONVERSION_TYPES)),
+                      kind)
+        rest = {k: v for k, v in value.items() if k != "type"}
+        return {"type": kind, **self.table(rest, CONVERSION_TYPES[kind], path)}
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+# --- the rig model -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Channel:
+    """One sensor (or ground-truth) channel as the board reports it."""
+
+    name: str
+    kind: str
+    unit: str
+    description: str = ""
+    angle_rad: float | None = None
+    radius_m: float | None = None
+    position_m: float | None = None
+    noise: float | None = None
+    conversion: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """One actuator with its limits (``{key_with_unit: (min, max)}``) and parameters."""
+
+    name: str
+    kind: str
+    limits: dict[str, tuple[float, float]]
+    description: str = ""
+    angle_rad: float | None = None
+    radius_m: float | None = None
+    parameters: dict[str, Any] | None = None
+
+    def parameter(self, key: str) -> Any:
+        if not self.parameters or key not in self.parameters:
+            raise RigError(f"actuator '{self.name}' has no parameter '{key}'")
+        return self.parameters[key]
+
+
+@dataclass(frozen=True)
+class SerialSettings:
+    baudrate: int
+    board: str
+    reset_on_open: bool = True
+    banner_timeout_s: float = 3.0
+    reply_timeout_s: float = 0.5
+    watchdog_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class Rig:
+    """A validated rig description. ``text`` is the TOML it came from, kept verbatim."""
+
+    name: str
+    title: str
+    source: str
+    geometry: dict[str, Any]
+    serial: SerialSettings
+    channels: tuple[Channel, ...]
+    truth: tuple[Channel, ...] = ()
+    actuators: tuple[Actuator, ...] = ()
+    description: str = ""
+    simulator: str | None = None
+    path: Path | None = None
+    text: str = field(default="", repr=False)
+
+    @property
+    def channel_names(self) -> list[str]:
+        return [c.name for c in self.channels]
+
+    @property
+    def truth_names(self) -> list[str]:
+        return [c.name for c in self.truth]
+
+    def channel(self, name: str) -> Channel:
+        for c in (*self.channels, *self.truth):
+            if c.name == name:
+                return c
+        raise RigError(f"rig '{self.name}' has no channel '{name}' "
+                       f"(channels: {', '.join(self.channel_names)})")
+
+    def actuator(self, name: str) -> Actuator:
+        for a in self.actuators:
+            if a.name == name:
+                return a
+        raise RigError(f"rig '{self.name}' has no actuator '{name}'")
+
+    def geometry_value(self, key: str) -> Any:
+        """A geometry entry, or a RigError naming the rig and the missing key."""
+        if key not in self.geometry:
+            raise RigError(f"rig '{self.name}' ({self.path or 'no file'}) has no geometry key "
+                           f"'{key}'")
+        return self.geometry[key]
+
+
+def parse_rig(text: str, source: str = "<rig>", path: Path | None = None) -> Rig:
+    """Parse and validate rig TOML text; ``source`` names it in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigError(f"{source}: not valid TOML: {exc}") from None
+    v = _Validator(source)
+    doc = v.table(data, _RIG_SPEC, "")
+    if not _RIG_NAME_RE.match(doc["name"]):
+        v.fail("name", "a lower-case name of letters, digits and '-'", doc["name"])
+    channels = tuple(Channel(**c) for c in doc["channels"])
+    truth = tuple(Channel(**c) for c in doc["truth"])
+    names = [c.name for c in (*channels, *truth)]
+    for i, name in enumerate(names):
+        if not _NAME_RE.match(name):
+            v.fail(f"channels[{i}].name" if i < len(channels) else
+                   f"truth[{i - len(channels)}].name",
+                   "a snake_case name (lower-case letters, digits, '_')", name)
+        if name in names[:i]:
+            v.fail("channels", f"unique channel names ('{name}' appears twice)")
+    actuators = tuple(Actuator(**a) for a in doc["actuators"])
+    act_names = [a.name for a in actuators]
+    if len(set(act_names)) != len(act_names):
+        v.fail("actuators", "unique actuator names")
+    return Rig(
+        name=doc["name"], title=doc["title"], source=doc["source"],
+        description=doc["description"].strip(), simulator=doc["simulator"],
+        geometry=doc["geometry"], serial=SerialSettings(**doc["serial"]),
+        channels=channels, truth=truth, actuators=actuators, path=path, text=text,
+    )
+
+
+def builtin_rig_names() -> list[str]:
+    """Names of the rigs shipped in ``data/rigs``."""
+    return sorted(p.stem for p in RIGS_DIR.glob("*.toml"))
+
+
+def _looks_like_path(spec: str) -> bool:
+    return spec.endswith(".toml") or os.sep in spec or "/" in spec
+
+
+def load_rig(spec: str | os.PathLike) -> Rig:
+    """Load a rig by built-in name (``sperling-arm``) or from a TOML file path."""
+    spec_str = os.fspath(spec)
+    if _looks_like_path(spec_str):
+        path = Path(spec_str)
+        if not path.is_file():
+            raise RigError(f"rig file '{path}' does not exist")
+    else:
+        path = RIGS_DIR / f"{spec_str}.toml"
+        if not path.is_file():
+            known = ", ".join(builtin_rig_names()) or "none installed"
+            raise RigError(f"unknown rig '{spec_str}' (built-in rigs: {known}; "
+                           f"or give the path of a .toml rig file)")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RigError(f"cannot read rig file '{path}': {exc}") from None
+    return parse_rig(text, source=str(path), path=path)
+
+
+def rig_from_text(text: str, source: str = "<session>") -> Rig:
+    """Rebuild a rig from the TOML text stored in a session file."""
+    return parse_rig(text, source=source)
