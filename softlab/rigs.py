@@ -39,6 +39,7 @@ UNIT_SUFFIXES = (
     "_m", "_rad", "_s", "_pa", "_ohm", "_v", "_a", "_hz", "_kg", "_n", "_nm", "_k",
     "_per_s", "_per_m", "_per_rev", "_per_pa", "_count", "_counts", "_bits", "_fraction",
     "_ratio", "_pa_per_m", "_v_per_m", "_m_per_s", "_rad_per_s", "_n_per_m",
+    "_per_pa2", "_per_m2",  # quadratic coefficients of empirical fits (squishy, growing-robot)
 )
 
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")

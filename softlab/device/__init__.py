@@ -1,0 +1,119 @@
+"""Devices: one interface, a URL picks the backend.
+
+===================================  ==========================================================
+``sim://RIG?seed=N&clock=virtual``   the embedded simulated board of a rig (the default device)
+``replay://FILE.h5?clock=virtual``   a recording played back (``level=wire`` replays the bytes)
+``/dev/ttyACM0``, ``COM3``           a real serial port
+``loop://``, ``socket://h:p``, ...   any pyserial URL
+===================================  ==========================================================
+
+``sim://`` options: ``seed`` (int), ``clock`` (real|virtual, default real), ``noise`` (scale of
+the sensor noise, default 1), ``unit`` (which physical arm: fixes the sensors' constants),
+``corrupt`` and ``drop`` (fraction of lines garbled / lost on the wire), ``disconnect_after``
+(s). ``replay://`` options: ``clock`` (real|virtual), ``speed`` (> 0), ``level``
+(samples|wire).
+"""
+
+from __future__ import annotations
+
+import os
+from urllib.parse import parse_qs, unquote, urlsplit
+
+from softlab.device.base import Device, SampleBatch, WireDevice
+from softlab.errors import BadInput
+from softlab.rigs import Rig, load_rig
+
+DEFAULT_DEVICE = "sim://sperling-arm"
+_SERIAL_SCHEMES = {"loop", "socket", "rfc2217", "spy", "hwgrep", "alt", "cp2110"}
+
+
+def _options(url: str, query: str, allowed: dict[str, type], ranges: dict) -> dict:
+    out = {}
+    for key, values in parse_qs(query, keep_blank_values=True).items():
+        if key not in allowed:
+            raise BadInput(f"device URL '{url}': unknown option '{key}' "
+                           f"(options: {', '.join(allowed)})")
+        raw = values[-1]
+        kind = allowed[key]
+        try:
+            value = kind(raw)
+        except ValueError:
+            raise BadInput(f"device URL '{url}': option '{key}' must be "
+                           f"{'an integer' if kind is int else 'a number' if kind is float else 'text'}"
+                           f", got '{raw}'") from None
+        if key in ranges:
+            check, words = ranges[key]
+            if not check(value):
+                raise BadInput(f"device URL '{url}': option '{key}' must be {words}, got '{raw}'")
+        out[key] = value
+    return out
+
+
+_CLOCK = (lambda v: v in ("real", "virtual"), "'real' or 'virtual'")
+_FRACTION = (lambda v: 0.0 <= v <= 1.0, "between 0 and 1")
+
+
+def open_device(url: str | None = None, rig: str | Rig | None = None,
+                wire_log: bool = True) -> Device:
+    """Open the device a URL names, identify it, and check it against ``rig``."""
+    url = url or DEFAULT_DEVICE
+    rig_obj = load_rig(rig) if isinstance(rig, str | os.PathLike) else rig
+    parts = urlsplit(url)
+    scheme = parts.scheme.lower()
+    if scheme == "sim":
+        from softlab.device.sim import Faults, SimTransport, make_board
+
+        opts = _options(url, parts.query, {
+            "seed": int, "clock": str, "noise": float, "unit": int, "corrupt": float,
+            "drop": float, "disconnect_after": float,
+        }, {"clock": _CLOCK, "corrupt": _FRACTION, "drop": _FRACTION,
+            "noise": (lambda v: v >= 0, "0 or more"),
+            "disconnect_after": (lambda v: v > 0, "more than 0 s")})
+        name = (parts.netloc + parts.path).strip("/")
+        if not name:
+            raise BadInput(f"device URL '{url}' names no rig (e.g. sim://sperling-arm)")
+        sim_rig = load_rig(name)
+        if rig_obj is not None and rig_obj.name != sim_rig.name:
+            raise BadInput(f"--rig '{rig_obj.name}' does not match the simulated rig '{name}'")
+        board = make_board(rig_obj or sim_rig, seed=opts.get("seed", 0),
+                           noise=opts.get("noise", 1.0), unit=opts.get("unit", 0),
+                           faults=Faults(opts.get("corrupt", 0.0), opts.get("drop", 0.0),
+                                         opts.get("disconnect_after")))
+        transport = SimTransport(board, clock=opts.get("clock", "real"))
+        return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim").open()
+    if scheme == "replay":
+        from softlab.device.replay import ReplayDevice, ReplayTransport
+
+        opts = _options(url, parts.query, {"clock": str, "speed": float, "level": str}, {
+            "clock": _CLOCK, "speed": (lambda v: v > 0, "more than 0"),
+            "level": (lambda v: v in ("samples", "wire"), "'samples' or 'wire'")})
+        path = unquote(parts.netloc + parts.path)
+        if not path:
+            raise BadInput(f"device URL '{url}' names no file (e.g. replay://run1.h5)")
+        if opts.get("level", "samples") == "wire":
+            transport = ReplayTransport(path, opts.get("clock", "virtual"), opts.get("speed", 1.0))
+            from softlab.store import SessionReader
+
+            with SessionReader(path) as reader:
+                stored = reader.rig()
+            return WireDevice(url, transport, rig_obj or stored, wire_log, kind="replay").open()
+        device = ReplayDevice(url, path, opts.get("clock", "real"), opts.get("speed", 1.0))
+        if rig_obj is not None and rig_obj.name != device.rig.name:
+            raise BadInput(f"--rig '{rig_obj.name}' does not match the recording's rig "
+                           f"'{device.rig.name}'")
+        return device.open()
+    if scheme and (scheme in _SERIAL_SCHEMES):
+        from softlab.device.serial import SerialTransport
+
+        transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else 115200)
+        return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open()
+    if scheme and len(scheme) > 1:
+        raise BadInput(f"unknown device URL scheme '{scheme}://' in '{url}' (use sim://RIG, "
+                       "replay://FILE.h5, a serial port path or a pyserial URL)")
+    from softlab.device.serial import SerialTransport
+
+    transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else 115200)
+    return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open()
+
+
+__all__ = ["Device", "SampleBatch", "WireDevice", "open_device", "DEFAULT_DEVICE"]

@@ -1,0 +1,295 @@
+"""The wire codec: lines, integrity checks, commands and replies (``docs/protocol.md``).
+
+Every line is ASCII, ``\\n``-terminated, and may end in ``*hhhh``: the CRC-16/CCITT-FALSE
+(polynomial 0x1021, initial value 0xFFFF) of the bytes before the ``*``, as four upper-case hex
+digits. Boards of protocol 1 check every line both ways; plain lines without a check still parse
+(the thesis's firmware, protocol 0).
+
+The command table below is the single description of what the host may send: letter, arguments,
+their types and ranges. The simulated boards and the firmware implement the same table.
+"""
+
+from __future__ import annotations
+
+import binascii
+from dataclasses import dataclass
+
+import numpy as np
+
+from softlab.errors import ProtocolError
+
+PROTOCOL_VERSION = 1
+CRC_INIT = 0xFFFF
+
+
+def crc16(payload: bytes) -> int:
+    """CRC-16/CCITT-FALSE of ``payload`` (``crc16(b"123456789") == 0x29B1``)."""
+    return binascii.crc_hqx(payload, CRC_INIT)
+
+
+def encode_line(payload: str | bytes, check: bool = True) -> bytes:
+    """One wire line: ``payload*hhhh\\n`` (or ``payload\\n`` without a check)."""
+    data = payload.encode("ascii") if isinstance(payload, str) else payload
+    if b"*" in data or b"\n" in data:
+        raise ValueError(f"payload may not contain '*' or a newline: {data!r}")
+    if not check:
+        return data + b"\n"
+    return b"%s*%04X\n" % (data, crc16(data))
+
+
+class CorruptLine(ValueError):
+    """A line failed its integrity check or is malformed."""
+
+
+def decode_line(line: bytes, require_check: bool = False) -> bytes:
+    """The payload of one line (without terminator); raises :class:`CorruptLine`.
+
+    ``line`` may still end in ``\\r`` or ``\\n``. A line without ``*hhhh`` is accepted only when
+    ``require_check`` is false.
+    """
+    line = line.rstrip(b"\r\n")
+    star = line.rfind(b"*")
+    if star < 0:
+        if require_check or not _printable(line):
+            raise CorruptLine("line without integrity check")
+        return line
+    payload, check = line[:star], line[star + 1 :]
+    if len(check) != 4:
+        raise CorruptLine("malformed check")
+    try:
+        expected = int(check, 16)
+    except ValueError:
+        raise CorruptLine("malformed check") from None
+    if crc16(payload) != expected:
+        raise CorruptLine("check mismatch")
+    return payload
+
+
+def _printable(data: bytes) -> bool:
+    return all(32 <= b < 127 for b in data)
+
+
+# --- host -> board commands -----------------------------------------------------------------
+@dataclass(frozen=True)
+class Command:
+    """One command of the wire protocol.
+
+    ``args``: "none", "int", "float-list" (one value per actuator) or "int-list".
+    ``low``/``high``: the range every argument must lie in (inclusive), or None.
+    ``reply``: the letter that starts the board's reply (``K`` = acknowledgement).
+    """
+
+    letter: str
+    name: str
+    args: str
+    reply: str
+    low: float | None = None
+    high: float | None = None
+    doc: str = ""
+
+
+COMMANDS: dict[str, Command] = {c.letter: c for c in (
+    Command("i", "identify", "none", "I", doc="identification line: board, firmware, channels"),
+    Command("r", "read", "none", "R", doc="one reading of every channel"),
+    Command("s", "speeds", "float-list", "K", -1.0, 1.0, "motor speeds / efforts in [-1, 1]"),
+    Command("t", "targets", "int-list", "K", -(2**31), 2**31 - 1, "target counters"),
+    Command("c", "calibrate-counters", "int", "K", -(2**31), 2**31 - 1,
+            "pull every tendon to its stop, then set all counters to the value"),
+    Command("a", "set-counters", "int", "K", -(2**31), 2**31 - 1, "set all counters"),
+    Command("g", "stream", "int", "K", 0, 2000, "stream samples at N Hz; 0 stops streaming"),
+    Command("w", "watchdog", "int", "K", 0, 60000,
+            "stop the actuators after N ms without a command; 0 disables"),
+    Command("x", "stop-all", "none", "K", doc="stop every actuator and streaming"),
+    Command("k", "keepalive", "none", "K", doc="no-op that resets the watchdog"),
+)}
+
+
+def _fmt(value: float) -> str:
+    text = f"{value:.4f}".rstrip("0").rstrip(".")
+    return "0" if text in ("-0", "") else text
+
+
+def encode_command(letter: str, *args: float, check: bool = True) -> bytes:
+    """Validate ``args`` against the command table and encode the command line."""
+    try:
+        cmd = COMMANDS[letter]
+    except KeyError:
+        raise ValueError(f"unknown command {letter!r}") from None
+    if cmd.args == "none":
+        if args:
+            raise ValueError(f"command {letter!r} takes no argument")
+        text = letter
+    else:
+        if cmd.args in ("int", ) and len(args) != 1:
+            raise ValueError(f"command {letter!r} takes one argument")
+        if not args:
+            raise ValueError(f"command {letter!r} needs arguments")
+        for value in args:
+            if not np.isfinite(value) or (cmd.low is not None and value < cmd.low) or (
+                    cmd.high is not None and value > cmd.high):
+                raise ValueError(f"command {letter!r}: argument {value} outside "
+                                 f"[{cmd.low}, {cmd.high}]")
+        if cmd.args in ("int", "int-list"):
+            text = letter + ",".join(str(int(round(v))) for v in args)
+        else:
+            text = letter + ",".join(_fmt(float(v)) for v in args)
+    return encode_line(text, check=check)
+
+
+def parse_command(payload: bytes) -> tuple[Command, list[float]]:
+    """Board side: the command and its arguments from a decoded payload; raises ValueError."""
+    if not payload:
+        raise ValueError("empty command")
+    letter = chr(payload[0])
+    cmd = COMMANDS.get(letter)
+    if cmd is None:
+        raise ValueError(f"unknown command '{letter}'")
+    rest = payload[1:]
+    if cmd.args == "none":
+        if rest:
+            raise ValueError(f"'{letter}' takes no argument")
+        return cmd, []
+    try:
+        values = [float(x) for x in rest.split(b",")] if rest else []
+    except ValueError:
+        raise ValueError(f"'{letter}': bad argument") from None
+    if not values or (cmd.args == "int" and len(values) != 1):
+        raise ValueError(f"'{letter}': wrong number of arguments")
+    for v in values:
+        if not np.isfinite(v) or (cmd.low is not None and v < cmd.low) or (
+                cmd.high is not None and v > cmd.high):
+            raise ValueError(f"'{letter}': argument out of range")
+    return cmd, values
+
+
+# --- board -> host replies ------------------------------------------------------------------
+@dataclass(frozen=True)
+class Identification:
+    """What an ``I`` line says: ``I<board>,<firmware>,<protocol>,<name>:<unit>,...``."""
+
+    board: str
+    firmware: str
+    protocol: int
+    channels: tuple[tuple[str, str], ...]
+
+    def encode(self) -> str:
+        chans = ",".join(f"{n}:{u}" for n, u in self.channels)
+        return f"I{self.board},{self.firmware},{self.protocol},{chans}"
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Identification:
+        try:
+            text = payload.decode("ascii")
+            if not text.startswith("I"):
+                raise ValueError
+            board, firmware, protocol, *chans = text[1:].split(",")
+            channels = tuple(tuple(c.split(":", 1)) for c in chans)
+            if any(len(c) != 2 or not c[0] for c in channels):
+                raise ValueError
+            return cls(board, firmware, int(protocol), channels)  # type: ignore[arg-type]
+        except ValueError:
+            raise ProtocolError(f"malformed identification line {payload[:80]!r}") from None
+
+
+def encode_error(code: int, message: str) -> str:
+    return f"E{code},{message}"
+
+
+ERROR_CODES = {
+    1: "unknown command",
+    2: "bad argument",
+    3: "out of range",
+    4: "check mismatch",
+    5: "watchdog: actuators stopped",
+    6: "receive buffer overrun",
+}
+
+
+@dataclass
+class DecodedStream:
+    """Sample lines decoded in bulk. ``values`` has shape (n, n_channels)."""
+
+    seq: np.ndarray
+    board_us: np.ndarray
+    values: np.ndarray
+    corrupt: int
+    others: list[bytes]
+
+
+def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> DecodedStream:
+    """Check and split raw lines: ``D`` samples parsed in bulk, other payloads returned as is.
+
+    A line that fails its check, a sample with the wrong number of fields or a non-numeric
+    field is counted in ``corrupt`` and dropped: no value of it reaches the caller.
+    """
+    n_fields = n_channels + 2
+    n_commas = n_fields - 1
+    samples: list[bytes] = []
+    others: list[bytes] = []
+    corrupt = 0
+    crc = binascii.crc_hqx
+    for line in lines:
+        if line.endswith(b"\r"):
+            line = line[:-1]
+        star = len(line) - 5
+        if star >= 0 and line[star : star + 1] == b"*":
+            payload = line[:star]
+            try:
+                ok = crc(payload, CRC_INIT) == int(line[star + 1 :], 16)
+            except ValueError:
+                ok = False
+            if not ok:
+                corrupt += 1
+                continue
+        elif require_check or b"*" in line or not _printable(line):
+            corrupt += 1
+            continue
+        else:
+            payload = line
+        if payload[:1] == b"D":
+            if payload.count(b",") != n_commas:
+                corrupt += 1
+                continue
+            samples.append(payload[1:])
+        elif payload:
+            others.append(payload)
+    if not samples:
+        empty = np.empty(0)
+        return DecodedStream(empty.astype(np.int64), empty, np.empty((0, n_channels)),
+                             corrupt, others)
+    try:
+        table = _parse_numbers(samples, n_fields)
+    except ValueError:
+        good = []
+        for s in samples:
+            try:
+                good.append(_parse_numbers([s], n_fields)[0])
+            except ValueError:
+                corrupt += 1
+        table = np.array(good).reshape(-1, n_fields)
+    return DecodedStream(table[:, 0].astype(np.int64), table[:, 1], table[:, 2:], corrupt, others)
+
+
+def _parse_numbers(samples: list[bytes], n_fields: int) -> np.ndarray:
+    fields = b",".join(samples).split(b",")
+    table = np.array(fields).astype(np.float64).reshape(-1, n_fields)
+    seq_and_time = table[:, :2]
+    if np.any(seq_and_time < 0) or np.any(seq_and_time != np.floor(seq_and_time)):
+        raise ValueError("sequence and time must be non-negative integers")
+    return table
+
+
+def encode_samples(seq: np.ndarray, board_us: np.ndarray, values: np.ndarray,
+                   formats: list[str], check: bool = True) -> list[bytes]:
+    """Board side: the ``D`` lines of many samples at once (used by the simulators).
+
+    ``formats`` gives one printf-style format per channel (``"%.1f"``, ``"%d"``).
+    """
+    fmt = "D%d,%d," + ",".join(formats)
+    rows = np.column_stack([seq, board_us, values]).tolist()
+    crc = binascii.crc_hqx
+    out = []
+    for row in rows:
+        payload = (fmt % tuple(row)).encode("ascii")
+        out.append(b"%s*%04X\n" % (payload, crc(payload, CRC_INIT)) if check else payload + b"\n")
+    return out

@@ -1,0 +1,198 @@
+"""The byte link between host and board: clocks, transports, line splitting, wire log.
+
+A :class:`Transport` moves bytes (a serial port, an in-process simulated board, a recorded byte
+stream). A :class:`Link` sits on top: it splits lines itself (``readline()`` returns partial lines
+on timeout), keeps every byte in and out in a :class:`WireLog`, and routes sample lines to the
+sample queue and everything else to the reply queue, so a command can be answered while the board
+streams.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from softlab.device.codec import CorruptLine, decode_line, decode_lines, encode_command
+from softlab.errors import DeviceLost, ProtocolError
+
+
+class Clock(Protocol):
+    """Seconds on a monotonic clock; ``virtual`` clocks advance only when a device waits."""
+
+    virtual: bool
+
+    def now(self) -> float: ...
+
+    def sleep(self, seconds: float) -> None: ...
+
+
+class RealClock:
+    virtual = False
+
+    def __init__(self) -> None:
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+class Transport(Protocol):
+    """Moves bytes. ``read`` returns what is available, waiting at most ``timeout`` seconds."""
+
+    clock: Clock
+
+    def write(self, data: bytes) -> None: ...
+
+    def read(self, timeout: float) -> bytes: ...
+
+    def discard_input(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class WireLog:
+    """Timestamped raw bytes in both directions, drained by the session writer in batches."""
+
+    enabled: bool = True
+    rx: list[tuple[float, bytes]] = field(default_factory=list)
+    tx: list[tuple[float, bytes]] = field(default_factory=list)
+
+    def add(self, direction: str, t: float, data: bytes) -> None:
+        if self.enabled and data:
+            (self.rx if direction == "rx" else self.tx).append((t, data))
+
+    def drain(self) -> tuple[list[tuple[float, bytes]], list[tuple[float, bytes]]]:
+        rx, tx = self.rx, self.tx
+        self.rx, self.tx = [], []
+        return rx, tx
+
+
+class Link:
+    """Lines over a transport, with routing of samples and replies."""
+
+    def __init__(self, transport: Transport, wire_log: WireLog | None = None):
+        self.transport = transport
+        self.clock = transport.clock
+        self.wire = wire_log if wire_log is not None else WireLog()
+        self.require_check = False
+        self.n_channels = 0
+        self._buffer = bytearray()
+        self._sample_lines: list[bytes] = []
+        self._replies: collections.deque[bytes] = collections.deque()
+        self.corrupt = 0
+        self.alerts: list[tuple[float, str]] = []  # unsolicited board errors (watchdog)
+        self.skip_partial = True  # the first line after opening is stale: drop it
+
+    # --- bytes ------------------------------------------------------------------------------
+    def send_raw(self, data: bytes) -> None:
+        self.wire.add("tx", self.clock.now(), data)
+        try:
+            self.transport.write(data)
+        except (OSError, DeviceLost) as exc:
+            raise DeviceLost(f"lost the device while writing: {exc}") from None
+
+    def send(self, letter: str, *args: float) -> None:
+        self.send_raw(encode_command(letter, *args, check=self.require_check))
+
+    def pump(self, timeout: float) -> int:
+        """Read what arrives within ``timeout`` and route complete lines; returns bytes read."""
+        try:
+            data = self.transport.read(timeout)
+        except (OSError, DeviceLost) as exc:
+            raise DeviceLost(f"lost the device: {exc}") from None
+        if not data:
+            return 0
+        self.wire.add("rx", self.clock.now(), data)
+        self._buffer += data
+        if b"\n" not in data:
+            return len(data)
+        *lines, rest = self._buffer.split(b"\n")
+        self._buffer = bytearray(rest)
+        if self.skip_partial:
+            self.skip_partial = False
+            lines = lines[1:]
+        self._route(lines)
+        return len(data)
+
+    def _route(self, lines: list[bytes]) -> None:
+        samples = self._sample_lines
+        for line in lines:
+            # Sample lines are decoded later in bulk; replies are decoded now.
+            if line[:1] == b"D":
+                samples.append(line)
+            elif line.strip():
+                try:
+                    payload = decode_line(line, self.require_check)
+                except CorruptLine:
+                    self.corrupt += 1
+                    continue
+                if payload[:1] == b"#":  # board comment/log line
+                    continue
+                if payload.startswith(b"E5,"):  # the watchdog: not an answer to a command
+                    self.alerts.append((self.clock.now(), payload.decode(errors="replace")))
+                    continue
+                self._replies.append(payload)
+
+    def take_samples(self):
+        """Decode and return every complete sample line received so far."""
+        lines, self._sample_lines = self._sample_lines, []
+        decoded = decode_lines(lines, self.n_channels, self.require_check)
+        self.corrupt += decoded.corrupt
+        for payload in decoded.others:  # a reply that looked like a sample? keep it
+            self._replies.append(payload)
+        return decoded
+
+    def discard(self) -> None:
+        """Drop everything buffered and pending (stale input after a reset)."""
+        self.transport.discard_input()
+        self._buffer.clear()
+        self._sample_lines.clear()
+        self._replies.clear()
+        self.skip_partial = True
+
+    # --- replies ----------------------------------------------------------------------------
+    def wait_reply(self, prefixes: tuple[bytes, ...], timeout: float) -> bytes | None:
+        """The next reply starting with one of ``prefixes`` (or an ``E`` error); None on timeout.
+
+        Replies of other kinds arriving meanwhile are dropped (they answer nothing pending).
+        """
+        deadline = self.clock.now() + timeout
+        while True:
+            while self._replies:
+                payload = self._replies.popleft()
+                head = payload[:1]
+                if head == b"E":
+                    code, _, text = payload[1:].partition(b",")
+                    raise ProtocolError(f"board error {code.decode(errors='replace')}: "
+                                        f"{text.decode(errors='replace')}")
+                if payload.startswith(prefixes):
+                    return payload
+            left = deadline - self.clock.now()
+            if left <= 0:
+                return None
+            self.pump(min(left, 0.05))
+
+    def request(self, letter: str, *args: float, reply: bytes | None = None,
+                timeout: float = 0.5, retries: int = 1) -> bytes:
+        """Send one command and wait for its reply; retry on silence; DeviceLost if none.
+
+        The reply is ``K<letter>`` (an acknowledgement) unless ``reply`` names another prefix.
+        """
+        prefixes = (reply if reply is not None else b"K" + letter.encode(),)
+        for _attempt in range(retries + 1):
+            self.send(letter, *args)
+            payload = self.wait_reply(prefixes, timeout)
+            if payload is not None:
+                return payload
+        raise DeviceLost(f"no reply to '{letter}' within {timeout:g} s "
+                         f"({retries + 1} tries): the board stopped answering")
+
+    def close(self) -> None:
+        self.transport.close()

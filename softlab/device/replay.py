@@ -1,0 +1,184 @@
+"""Replay of a recorded session as if the rig were plugged in.
+
+``replay://FILE.h5`` (the default ``level=samples``) plays back the decoded samples: the same
+sequence numbers, board times and values, paced by the recorded host times (``clock=real``,
+scaled by ``speed``) or as fast as they are read (``clock=virtual``). Actuator commands are
+accepted and ignored, so a protocol runs unchanged on a replay.
+
+``replay://FILE.h5?level=wire`` plays back the raw received bytes through the real codec and
+link instead: the host sends its commands as usual, and the board's recorded answers arrive in
+their recorded order and timing.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from softlab.device.base import Device, LinkStats, SampleBatch
+from softlab.device.codec import Identification
+from softlab.device.link import WireLog
+from softlab.errors import DeviceLost, SessionFileError
+from softlab.store import SessionReader
+
+
+class ReplayClock:
+    """The replay's clock: recorded host time. Virtual: moves when read; real: wall × speed."""
+
+    def __init__(self, virtual: bool, speed: float, start: float = 0.0):
+        self.virtual = virtual
+        self.speed = speed
+        self._t = start
+        self._wall0 = time.monotonic()
+        self._start = start
+
+    def now(self) -> float:
+        if self.virtual:
+            return self._t
+        return self._start + (time.monotonic() - self._wall0) * self.speed
+
+    def sleep(self, seconds: float) -> None:
+        if seconds <= 0:
+            return
+        if self.virtual:
+            self._t += seconds
+        else:
+            time.sleep(seconds / self.speed)
+
+
+def _stored_identification(reader: SessionReader) -> Identification:
+    device = reader.json_attr("device", {})
+    channels = [*reader.channel_names("samples"), *reader.channel_names("truth")]
+    units = reader.units("samples")
+    if reader.has_stream("truth"):
+        units.update(reader.units("truth"))
+    return Identification(device.get("board", reader.attr("rig_name", "unknown")),
+                          device.get("firmware", "unknown"), int(device.get("protocol", 1)),
+                          tuple((c, units.get(c, "")) for c in channels))
+
+
+class ReplayDevice(Device):
+    """Decoded samples of a session file, replayed."""
+
+    kind = "replay"
+
+    def __init__(self, url: str, path: str, clock: str = "real", speed: float = 1.0):
+        self.url = url
+        self.path = path
+        with SessionReader(path) as reader:
+            self.rig = reader.rig()
+            self.info = _stored_identification(reader)
+            samples = reader.stream("samples")
+            n = len(samples["seq"])
+            truth = reader.stream("truth", stop=n) if reader.has_stream("truth") else {}
+            self.source_summary = reader.summary()
+        if n == 0:
+            raise SessionFileError(f"'{path}' has no samples to replay")
+        names = self.channel_names
+        columns = [samples[c] if c in samples else truth[c] for c in names]
+        m = min(len(c) for c in columns) if columns else n
+        self._seq = samples["seq"][:m]
+        self._board_time = samples["board_time"][:m]
+        self._host_time = samples["host_time"][:m]
+        self._values = np.column_stack(columns)[:m] if columns else np.empty((m, 0))
+        self._pos = 0
+        self.clock = ReplayClock(clock == "virtual", speed, start=0.0)
+        self.stats = LinkStats()
+        self.wire = WireLog(enabled=False)
+        self.ignored_commands = 0
+        self.streaming = False
+
+    def open(self) -> ReplayDevice:
+        return self
+
+    @property
+    def exhausted(self) -> bool:  # type: ignore[override]
+        return self._pos >= len(self._seq)
+
+    def start_stream(self, rate_hz: float) -> None:
+        self.streaming = True
+        # The recording's first sample arrives at its recorded host time.
+        if self.clock.virtual and self._pos == 0:
+            self.clock._t = min(self.clock._t, float(self._host_time[0]))
+
+    def stop_stream(self) -> None:
+        self.streaming = False
+
+    def read_batch(self, wait_s: float) -> SampleBatch:
+        if self.exhausted:
+            return SampleBatch.empty(self._values.shape[1])
+        end_t = self.clock.now() + wait_s
+        if self.clock.virtual:
+            self.clock._t = end_t
+        else:
+            next_t = float(self._host_time[self._pos])
+            self.clock.sleep(min(wait_s, max(0.0, next_t - self.clock.now())))
+            end_t = self.clock.now()
+        stop = int(np.searchsorted(self._host_time, end_t, side="right"))
+        stop = max(stop, self._pos)
+        sl = slice(self._pos, stop)
+        self._pos = stop
+        batch = SampleBatch(self._seq[sl].astype(np.int64), self._board_time[sl],
+                            self._host_time[sl], self._values[sl])
+        self.stats.samples += len(batch)
+        if len(batch) and sl.start:
+            prev = int(self._seq[sl.start - 1])
+            self.stats.lost += int(batch.seq[-1]) - prev - len(batch)
+        elif len(batch):
+            self.stats.lost += int(batch.seq[-1] - batch.seq[0]) + 1 - len(batch)
+        return batch
+
+    def read_now(self) -> dict[str, float]:
+        i = min(self._pos, len(self._seq) - 1)
+        return dict(zip(self.channel_names, self._values[i].tolist(), strict=True))
+
+    def _ignore(self, *args) -> None:
+        self.ignored_commands += 1
+
+    set_speeds = set_targets = set_counters = calibrate_counters = _ignore
+
+    def keepalive(self) -> None:
+        pass
+
+    def stop_all(self) -> None:
+        self.streaming = False
+
+    def close(self) -> None:
+        pass
+
+
+class ReplayTransport:
+    """Recorded received bytes fed back through the link, by their recorded times."""
+
+    def __init__(self, path: str, clock: str = "virtual", speed: float = 1.0):
+        with SessionReader(path) as reader:
+            self.chunks = reader.wire_chunks("rx")
+        if not self.chunks:
+            raise SessionFileError(f"'{path}' holds no wire traffic to replay "
+                                   "(recorded with --no-wire?)")
+        t0 = self.chunks[0][0]
+        self.clock = ReplayClock(clock == "virtual", speed, start=min(0.0, t0))
+        self._pos = 0
+
+    def write(self, data: bytes) -> None:
+        pass  # the recorded board already answered
+
+    def read(self, timeout: float) -> bytes:
+        if self._pos >= len(self.chunks):
+            raise DeviceLost("end of the recorded wire traffic")
+        t_next = self.chunks[self._pos][0]
+        now = self.clock.now()
+        if t_next > now + timeout:
+            self.clock.sleep(timeout)
+            return b""
+        self.clock.sleep(max(0.0, t_next - now))
+        data = self.chunks[self._pos][1]
+        self._pos += 1
+        return data
+
+    def discard_input(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass

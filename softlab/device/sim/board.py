@@ -1,0 +1,371 @@
+"""A virtual board: the wire protocol of ``docs/protocol.md`` around a rig's physics.
+
+:class:`SimBoard` is the firmware: it parses commands, acknowledges them, streams samples with
+sequence numbers and checks, runs the watchdog, and injects faults on its output (garbled lines,
+lost lines, a disconnect). A :class:`Plant` is one rig's physics: actuators -> shape -> channel
+values. :class:`SimTransport` connects a board to a host :class:`~softlab.device.link.Link`
+through an in-process byte pipe, in real or virtual time.
+
+Virtual time advances only when the host waits (a read that finds nothing, or a clock sleep), so
+a simulation is deterministic for a given seed and runs as fast as the host can read.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from softlab.device.codec import (
+    ERROR_CODES,
+    PROTOCOL_VERSION,
+    CorruptLine,
+    Identification,
+    decode_line,
+    encode_error,
+    encode_line,
+    encode_samples,
+    parse_command,
+)
+from softlab.errors import DeviceLost
+from softlab.rigs import Rig
+
+US_WRAP = 2**32
+SEQ_WRAP = 2**32
+
+
+@dataclass(frozen=True)
+class WireChannel:
+    name: str
+    unit: str
+    fmt: str  # printf format of the value on the wire
+
+
+class Plant:
+    """One rig's physics. Subclasses implement the actuator commands and :meth:`outputs`."""
+
+    firmware = "sim-1.0.0"
+
+    def __init__(self, rig: Rig, rng: np.random.Generator, noise: float = 1.0):
+        self.rig = rig
+        self.rng = rng
+        self.noise = noise
+        self.t = 0.0
+
+    @property
+    def wire_channels(self) -> tuple[WireChannel, ...]:
+        raise NotImplementedError
+
+    def outputs(self, times: np.ndarray) -> np.ndarray:
+        """Advance to ``times[-1]`` and return channel values at each time, shape (n, C)."""
+        raise NotImplementedError
+
+    def advance(self, t: float) -> None:
+        if t > self.t:
+            self.outputs(np.array([t]))
+
+    # actuator commands; each returns None or an error code
+    def speeds(self, values: list[float]) -> int | None:
+        return 1
+
+    def targets(self, values: list[float]) -> int | None:
+        return 1
+
+    def set_counters(self, value: float) -> int | None:
+        return 1
+
+    def calibrate_counters(self, value: float) -> int | None:
+        return 1
+
+    def stop(self) -> None:
+        """Stop every actuator at once (stop-all, watchdog)."""
+
+    @property
+    def moving(self) -> bool:
+        return False
+
+
+@dataclass
+class Faults:
+    """Fault injection on the board's output: fractions of lines garbled / lost, a disconnect."""
+
+    corrupt: float = 0.0
+    drop: float = 0.0
+    disconnect_after: float | None = None
+
+
+@dataclass
+class FaultCounts:
+    garbled_lines: int = 0
+    garbled_samples: int = 0
+    dropped_lines: int = 0
+    dropped_samples: int = 0
+
+
+class SimBoard:
+    """The simulated firmware around a :class:`Plant`."""
+
+    boot_s = 0.5
+
+    def __init__(self, plant: Plant, faults: Faults | None = None, seed: int = 0,
+                 watchdog_s: float = 1.0):
+        self.plant = plant
+        self.faults = faults or Faults()
+        self.fault_rng = np.random.default_rng([seed, 0xFA17])
+        self.counts = FaultCounts()
+        self.t = 0.0
+        self.outbox = bytearray()
+        self.inbox = bytearray()
+        self.watchdog_s = watchdog_s
+        self.last_command_t = 0.0
+        self.watchdog_tripped = False
+        self.stream_hz = 0
+        self.stream_t0 = 0.0
+        self.stream_k = 0
+        self.seq = 0
+        self.booted = False
+        self.checked_host = False  # replies carry checks once the host sends checked lines
+        self.formats = [c.fmt for c in plant.wire_channels]
+        self.ident = Identification(
+            plant.rig.name, plant.firmware, PROTOCOL_VERSION,
+            tuple((c.name, c.unit) for c in plant.wire_channels))
+
+    # --- time -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """What a DTR reset does: stale bytes, then the banner after the boot delay."""
+        self.outbox += b"7.0,1023,5*1F2\n"  # the tail of a line from before the reset
+        self.booted = False
+
+    def next_event(self) -> float:
+        if not self.booted:
+            return self.boot_s
+        if self.stream_hz:
+            return self.stream_t0 + self.stream_k / self.stream_hz
+        return math.inf
+
+    def advance_to(self, t_end: float) -> None:
+        """Run the board until ``t_end`` (s): boot, stream samples, watchdog."""
+        if t_end <= self.t:
+            return
+        if not self.booted and t_end >= self.boot_s:
+            self.t = max(self.t, self.boot_s)
+            self.booted = True
+            self._emit([encode_line(self.ident.encode())])
+        self._check_watchdog(t_end)
+        if self.booted and self.stream_hz:
+            # Samples strictly before t_end: a window [t, t + w) holds w * rate samples.
+            k_end = math.ceil((t_end - self.stream_t0) * self.stream_hz - 1e-9) - 1
+            if k_end >= self.stream_k:
+                ks = np.arange(self.stream_k, k_end + 1)
+                times = self.stream_t0 + ks / self.stream_hz
+                self.stream_k = k_end + 1
+                self._stream(times)
+        self.plant.advance(t_end)
+        self.t = t_end
+
+    def _check_watchdog(self, t_end: float) -> None:
+        if self.watchdog_s and self.plant.moving and not self.watchdog_tripped:
+            deadline = self.last_command_t + self.watchdog_s
+            if deadline <= t_end:
+                self.plant.advance(deadline)
+                self.plant.stop()
+                self.watchdog_tripped = True
+                self._reply(encode_error(5, ERROR_CODES[5]))
+
+    def _stream(self, times: np.ndarray) -> None:
+        values = self.plant.outputs(times)
+        n = len(times)
+        seq = (self.seq + np.arange(n)) % SEQ_WRAP
+        self.seq = (self.seq + n) % SEQ_WRAP
+        board_us = np.round(times * 1e6).astype(np.int64) % US_WRAP
+        lines = encode_samples(seq, board_us, values, self.formats, check=True)
+        self._emit(lines, samples=True)
+
+    def _emit(self, lines: list[bytes], samples: bool = False) -> None:
+        f = self.faults
+        if f.corrupt or f.drop:
+            u = self.fault_rng.random(len(lines))
+            out = []
+            for line, x in zip(lines, u, strict=True):
+                if x < f.drop:
+                    self.counts.dropped_lines += 1
+                    self.counts.dropped_samples += samples
+                    continue
+                if x < f.drop + f.corrupt:
+                    self.counts.garbled_lines += 1
+                    self.counts.garbled_samples += samples
+                    line = self._garble(line)
+                out.append(line)
+            lines = out
+        self.outbox += b"".join(lines)
+
+    def _garble(self, line: bytes) -> bytes:
+        """Replace 1-3 bytes of the line (never its newline) with different printable bytes."""
+        data = bytearray(line)
+        k = int(self.fault_rng.integers(1, 4))
+        for i in self.fault_rng.choice(len(data) - 1, size=min(k, len(data) - 1), replace=False):
+            old = data[i]
+            new = old
+            while new == old:
+                new = int(self.fault_rng.integers(33, 127))
+            data[i] = new
+        return bytes(data)
+
+    # --- commands ---------------------------------------------------------------------------
+    def receive(self, data: bytes) -> None:
+        """Bytes from the host at the board's current time; complete lines are executed."""
+        if not self.booted:
+            return  # a booting board hears nothing
+        self.inbox += data
+        while b"\n" in self.inbox:
+            line, _, rest = bytes(self.inbox).partition(b"\n")
+            self.inbox = bytearray(rest)
+            self._execute(line)
+
+    def _execute(self, line: bytes) -> None:
+        line = line.rstrip(b"\r")
+        if not line:
+            return
+        try:
+            payload = decode_line(line, require_check=False)
+        except CorruptLine:
+            self._reply(encode_error(4, ERROR_CODES[4]))
+            return
+        try:
+            cmd, values = parse_command(payload)
+        except ValueError as exc:
+            code = 1 if "unknown" in str(exc) else (3 if "range" in str(exc) else 2)
+            self._reply(encode_error(code, str(exc).replace(",", ";")))
+            return
+        self.last_command_t = self.t
+        self.watchdog_tripped = False
+        plant = self.plant
+        error: int | None = None
+        if cmd.letter == "i":
+            self._reply(self.ident.encode())
+            return
+        if cmd.letter == "r":
+            values_now = plant.outputs(np.array([max(self.t, plant.t)]))[0]
+            row = ",".join(fmt % v for fmt, v in zip(self.formats, values_now, strict=True))
+            self._reply("R" + row)
+            return
+        if cmd.letter == "s":
+            error = plant.speeds(values)
+        elif cmd.letter == "t":
+            error = plant.targets(values)
+        elif cmd.letter == "a":
+            error = plant.set_counters(values[0])
+        elif cmd.letter == "c":
+            error = plant.calibrate_counters(values[0])
+        elif cmd.letter == "g":
+            self.stream_hz = int(values[0])
+            self.stream_t0 = self.t
+            self.stream_k = 0
+        elif cmd.letter == "w":
+            self.watchdog_s = values[0] / 1000.0
+        elif cmd.letter == "x":
+            plant.stop()
+            self.stream_hz = 0
+        if error:
+            self._reply(encode_error(error, ERROR_CODES[error]))
+        else:
+            self._reply("K" + cmd.letter)
+
+    def _reply(self, payload: str) -> None:
+        self._emit([encode_line(payload)])
+
+
+class VirtualClock:
+    """The simulated board's clock: ``sleep`` runs the board forward."""
+
+    virtual = True
+
+    def __init__(self, board: SimBoard):
+        self.board = board
+
+    def now(self) -> float:
+        return self.board.t
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self.board.advance_to(self.board.t + seconds)
+
+
+class _SimRealClock:
+    """Wall-clock time for a simulated board; the board catches up on every access."""
+
+    virtual = False
+
+    def __init__(self, board: SimBoard, speed: float = 1.0):
+        self.board = board
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+        self.board.advance_to(self.now())
+
+
+class SimTransport:
+    """An in-process byte pipe to a :class:`SimBoard`, in real or virtual time."""
+
+    max_read = 1 << 16
+
+    def __init__(self, board: SimBoard, clock: str = "real"):
+        self.board = board
+        self.clock = VirtualClock(board) if clock == "virtual" else _SimRealClock(board)
+        self.closed = False
+        board.reset()
+
+    def _check_connected(self) -> None:
+        if self.closed:
+            raise DeviceLost("the simulated board was closed")
+        limit = self.board.faults.disconnect_after
+        if limit is not None and self.board.t >= limit:
+            raise DeviceLost(f"simulated disconnect after {limit:g} s")
+
+    def _sync(self) -> None:
+        if not self.clock.virtual:
+            self.board.advance_to(self.clock.now())
+
+    def write(self, data: bytes) -> None:
+        self._sync()
+        self._check_connected()
+        self.board.receive(data)
+
+    def read(self, timeout: float) -> bytes:
+        self._sync()
+        self._check_connected()
+        board = self.board
+        if not board.outbox:
+            if self.clock.virtual:
+                end = board.t + timeout
+                limit = board.faults.disconnect_after
+                if limit is not None:
+                    end = min(end, max(limit, board.t))
+                board.advance_to(end)
+            else:
+                deadline = self.clock.now() + timeout
+                while not board.outbox:
+                    now = self.clock.now()
+                    if now >= deadline:
+                        break
+                    wake = min(deadline, max(board.next_event(), now + 0.0005))
+                    time.sleep(max(0.0, wake - now))
+                    board.advance_to(self.clock.now())
+            self._check_connected()
+        data = bytes(board.outbox[: self.max_read])
+        del board.outbox[: self.max_read]
+        return data
+
+    def discard_input(self) -> None:
+        self._sync()
+        self.board.outbox.clear()
+
+    def close(self) -> None:
+        self.closed = True

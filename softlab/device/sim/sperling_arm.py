@@ -1,0 +1,304 @@
+"""Physics of the simulated ``sperling-arm`` (seed 003): tendons, shape, stretch sensors.
+
+Chain, per sample (vectorized over the samples of a batch):
+
+1. **Motors.** Speed mode: ``dω/dt = (u·ω_max − ω)/τ``, integrated exactly over each interval.
+   Target mode (``t``) runs the board's on-board P loop ``u = clip(k·(target − count), ±1)`` at
+   1 kHz. Counters: ``floor(θ·counts_per_rev/2π) + offset``. A motor stalls when its tendon
+   reaches the arm's full compression.
+2. **Shape.** Tendon i, pulled in by ``d_i = spool_radius·θ_i`` (slack below zero), has length
+   ``ℓ0 − d_i``; constant curvature (thesis ch. 4) gives ``(κ, φ, ℓ)`` from the three tendon
+   lengths, then the tip and the stretch sensors' lengths ``s_j = ℓ(1 − κ r_s cos(α_j − φ))``.
+3. **Stretch sensors** (conductive rubber, thesis ch. 5-6). Strain ``ε = s/L_rest − 1`` (slack
+   below 0). The resistance follows a nonlinear curve ``R0(1 + g1 ε + g2 ε²)`` of an *effective*
+   strain that carries rate-independent hysteresis (a play operator) and viscoelastic relaxation
+   (a first-order lag), scaled by a Mullins factor (softer below the largest strain seen so far,
+   and softening with the accumulated strain travel, mostly within the first cycle) and a slow
+   upward drift of the base resistance (aging).
+4. **Readout.** Divider with the rig's pull-down at ``v_in``, 10-bit ADC with Gaussian noise
+   (``noise`` × 0.5 LSB rms), and the board's eq 4.1 back to ohms.
+5. **Ground truth.** Tip position and the true sensor lengths, exact, in m.
+
+The constitutive constants of each sensor are fixed by the unit number (``unit``), not by the
+noise seed, so a calibration made with one seed applies to a run with another — as for a real
+arm, whose sensors stay the same between runs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.signal import lfilter
+
+from softlab.device.sim.board import Plant, WireChannel
+from softlab.models import cc
+from softlab.rigs import Rig
+
+PLAY_WIDTH = 0.004       # play-operator half width, strain
+PLAY_SHARE = 0.5         # share of the effective strain that goes through the play operator
+RELAX_TIME_S = 0.8       # viscoelastic lag time constant
+RELAX_SHARE = 0.15       # overshoot share relaxing with that lag
+MULLINS_MAX = 0.12       # sensitivity loss below the largest strain seen (Ogden-Roxburgh-like)
+MULLINS_TRAVEL = 0.08    # loss of sensitivity with accumulated strain travel ...
+MULLINS_TRAVEL_SCALE = 0.25  # ... approached over about this much strain travel (one cycle)
+DRIFT_FRACTION = 0.02    # base resistance rise (aging) ...
+DRIFT_TIME_S = 1800.0    # ... with this time constant
+ADC_NOISE_LSB = 0.5      # rms at noise=1
+TARGET_GAIN_PER_COUNT = 1.0 / 15.0  # on-board P loop of the ``t`` command
+TARGET_DEADBAND_COUNTS = 1.0
+STEP_S = 0.001           # integration step of the on-board loop and stall checks
+STALL_TRAVEL_M = 0.040   # tendon travel at which the arm is fully compressed on that side
+
+
+class SperlingArm(Plant):
+    firmware = "sim-sperling-1.0.0"
+
+    def __init__(self, rig: Rig, rng: np.random.Generator, noise: float = 1.0, unit: int = 0):
+        super().__init__(rig, rng, noise)
+        g = rig.geometry
+        self.length0 = float(g["length_m"])
+        self.sensor_rest = float(g["sensor_rest_length_m"])
+        tendons = [a for a in rig.actuators if a.kind == "tendon-motor"]
+        stretch = [c for c in rig.channels if c.kind == "resistance"]
+        counts = [c for c in rig.channels if c.kind == "count"]
+        if len(tendons) != 3 or len(stretch) != 3 or len(counts) != 3:
+            raise ValueError("the sperling-arm simulator needs 3 tendons, 3 stretch sensors and "
+                             "3 counters")
+        self.tendon_angles = np.array([a.angle_rad for a in tendons])
+        self.tendon_radius = np.array([a.radius_m for a in tendons])
+        self.sensor_angles = np.array([c.angle_rad for c in stretch])
+        self.sensor_radius = np.array([c.radius_m for c in stretch])
+        p = [a.parameters for a in tendons]
+        self.counts_per_rev = np.array([x["counts_per_rev"] for x in p])
+        self.spool_radius = np.array([x["spool_radius_m"] for x in p])
+        self.max_speed = np.array([x["max_speed_rad_per_s"] for x in p])
+        self.tau = np.array([x["time_constant_s"] for x in p])
+        div = [c.conversion for c in stretch]
+        self.r_fixed = np.array([d["r_fixed_ohm"] for d in div])
+        self.v_in = np.array([d["v_in_v"] for d in div])
+        self.adc_max = np.array([2 ** d["adc_bits"] - 1 for d in div], dtype=float)
+        # Sensor constants fixed by the unit (the physical arm), not by the noise seed.
+        unit_rng = np.random.default_rng([unit, 0x5E45])
+        ohm_per_m = 350.0 / 0.0254  # conductive rubber cord, about 350 ohm per inch
+        self.r0 = ohm_per_m * self.sensor_rest * unit_rng.uniform(0.85, 1.15, 3)
+        self.g1 = 2.4 * unit_rng.uniform(0.9, 1.1, 3)
+        self.g2 = 3.0 * unit_rng.uniform(0.8, 1.2, 3)
+        self.drift = DRIFT_FRACTION * unit_rng.uniform(0.5, 1.5, 3)
+        # Motor state.
+        self.theta = np.zeros(3)          # spool angle from the straight, untensioned arm, rad
+        self.omega = np.zeros(3)          # rad/s
+        self.u = np.zeros(3)              # speed command in [-1, 1]
+        self.mode = "speed"               # speed | target | calibrate
+        self.target = np.zeros(3)
+        self.count_offset = np.zeros(3)
+        self.calibrate_value = 0.0
+        self.calibrate_hold = 0.0
+        # Sensor state (carried across batches).
+        self.play = None                  # play-operator output, strain
+        self.lag = None                   # viscoelastic lag state, strain
+        self.strain_max = np.zeros(3)
+        self.travel = np.zeros(3)
+        self.last_strain = None
+        formats = ["%.1f"] * 3 + ["%d"] * 3 + ["%.6f"] * 6
+        names = [*rig.channel_names, *rig.truth_names]
+        units = [rig.channel(n).unit for n in names]
+        self._channels = tuple(WireChannel(n, u, f) for n, u, f in zip(names, units, formats,
+                                                                         strict=True))
+
+    @property
+    def wire_channels(self) -> tuple[WireChannel, ...]:
+        return self._channels
+
+    # --- commands ---------------------------------------------------------------------------
+    def speeds(self, values):
+        if len(values) != 3:
+            return 2
+        self.mode = "speed"
+        self.u = np.clip(np.asarray(values, dtype=float), -1.0, 1.0)
+        return None
+
+    def targets(self, values):
+        if len(values) != 3:
+            return 2
+        self.mode = "target"
+        self.target = np.asarray(values, dtype=float)
+        return None
+
+    def set_counters(self, value):
+        self.count_offset += value - self.counts()
+        return None
+
+    def calibrate_counters(self, value):
+        self.mode = "calibrate"
+        self.calibrate_value = float(value)
+        self.calibrate_hold = 0.0
+        self.u = np.ones(3)
+        return None
+
+    def stop(self):
+        self.mode = "speed"
+        self.u = np.zeros(3)
+        self.omega = np.zeros(3)
+
+    @property
+    def moving(self) -> bool:
+        return self.mode != "speed" or bool(np.any(self.u)) or bool(np.any(self.omega))
+
+    def counts(self, theta=None):
+        theta = self.theta if theta is None else theta
+        return np.floor(theta * self.counts_per_rev / (2 * math.pi)) + self.count_offset
+
+    # --- motors -----------------------------------------------------------------------------
+    def _step(self, h: float) -> None:
+        """Advance the motors by ``h`` seconds with the current command (exact for speed)."""
+        if self.mode == "target":
+            err = self.target - self.counts()
+            u = np.clip(err * TARGET_GAIN_PER_COUNT, -1.0, 1.0)
+            self.u = np.where(np.abs(err) <= TARGET_DEADBAND_COUNTS, 0.0, u)
+        omega_inf = self.u * self.max_speed
+        decay = np.exp(-h / self.tau)
+        self.theta = self.theta + omega_inf * h + (self.omega - omega_inf) * self.tau * (1 - decay)
+        self.omega = omega_inf + (self.omega - omega_inf) * decay
+        stall = self.spool_radius * self.theta >= STALL_TRAVEL_M
+        if np.any(stall):
+            self.theta = np.where(stall, STALL_TRAVEL_M / self.spool_radius, self.theta)
+            self.omega = np.where(stall & (self.omega > 0), 0.0, self.omega)
+        if self.mode == "calibrate" and np.all(stall):
+            self.calibrate_hold += h
+            if self.calibrate_hold >= 0.2:
+                self.count_offset += self.calibrate_value - self.counts()
+                self.stop()
+
+    def _motor_travel(self, times: np.ndarray) -> np.ndarray:
+        """Tendon travel (m, pulled in positive) at each time, shape (n, 3)."""
+        n = len(times)
+        out = np.empty((n, 3))
+        idle = not self.moving
+        if idle:
+            out[:] = self.spool_radius * self.theta
+            self.t = max(self.t, float(times[-1]))
+            return out
+        fine = self.mode != "speed"
+        for k in range(n):
+            target_t = times[k]
+            while self.t < target_t - 1e-12:
+                h = target_t - self.t
+                if fine or bool(np.any(self.omega > 0)) or bool(np.any(self.u > 0)):
+                    h = min(h, STEP_S)
+                self._step(h)
+                self.t += h
+            out[k] = self.spool_radius * self.theta
+        return out
+
+    # --- shape and sensors ------------------------------------------------------------------
+    def shape(self, travel: np.ndarray):
+        """(kappa, phi, ell) from tendon travel (n, 3); slack tendons do not push."""
+        lengths = self.length0 - np.maximum(travel, 0.0)
+        return cc.config_from_lengths(lengths, self.tendon_radius, self.tendon_angles)
+
+    def _effective_strain(self, strain: np.ndarray, dt: np.ndarray) -> np.ndarray:
+        """Hysteresis (play operator + lag) and Mullins factor applied to strain (n, 3)."""
+        if self.play is None:
+            self.play = strain[0].copy()
+            self.lag = strain[0].copy()
+            self.last_strain = strain[0].copy()
+        play = _play_operator(strain, self.play, PLAY_WIDTH)
+        self.play = play[-1].copy()
+        lag = _first_order_lag(strain, self.lag, dt, RELAX_TIME_S)
+        self.lag = lag[-1].copy()
+        eff = (1 - PLAY_SHARE) * strain + PLAY_SHARE * play + RELAX_SHARE * (strain - lag)
+        prev = np.vstack([self.last_strain, strain[:-1]])
+        travel = self.travel + np.cumsum(np.abs(strain - prev), axis=0)
+        smax = np.maximum(self.strain_max, np.maximum.accumulate(strain, axis=0))
+        self.travel, self.strain_max, self.last_strain = travel[-1], smax[-1], strain[-1].copy()
+        below = np.where(smax > 0, 1.0 - strain / np.where(smax > 0, smax, 1.0), 0.0)
+        factor = (1 - MULLINS_MAX * np.clip(below, 0.0, 1.0)) * (
+            1 - MULLINS_TRAVEL * (1 - np.exp(-travel / MULLINS_TRAVEL_SCALE)))
+        return np.maximum(eff, 0.0) * factor
+
+    def advance(self, t: float) -> None:
+        if t > self.t:
+            self.outputs(np.array([t]), readout=False)
+
+    def outputs(self, times: np.ndarray, readout: bool = True) -> np.ndarray:
+        times = np.asarray(times, dtype=float)
+        t_prev = self.t
+        travel = self._motor_travel(times)
+        kappa, phi, ell = self.shape(travel)
+        tip = cc.tip(kappa, phi, ell)
+        lengths = cc.lengths_from_config(kappa, phi, ell,
+                                         self.sensor_radius, self.sensor_angles)
+        strain = np.maximum(lengths / self.sensor_rest - 1.0, 0.0)
+        dt = np.diff(times, prepend=t_prev)[:, None]
+        eff = self._effective_strain(strain, dt)
+        if not readout:
+            return np.empty((len(times), 0))
+        base = self.r0 * (1 + self.drift * (1 - np.exp(-times[:, None] / DRIFT_TIME_S)))
+        resistance = base * (1 + self.g1 * eff + self.g2 * eff**2)
+        v = self.v_in * self.r_fixed / (resistance + self.r_fixed)
+        adc = v / self.v_in * self.adc_max
+        if self.noise:
+            adc = adc + self.rng.normal(0.0, ADC_NOISE_LSB * self.noise, adc.shape)
+        adc = np.clip(np.round(adc), 1.0, self.adc_max)
+        reported = self.r_fixed * (self.adc_max / adc - 1.0)  # the board's eq 4.1
+        counts = self.counts_at(travel)
+        return np.column_stack([reported, counts, tip, lengths])
+
+    def counts_at(self, travel: np.ndarray) -> np.ndarray:
+        theta = travel / self.spool_radius
+        return np.floor(theta * self.counts_per_rev / (2 * math.pi) + 1e-9) + self.count_offset
+
+
+def _play_operator(x: np.ndarray, y0: np.ndarray, width: float) -> np.ndarray:
+    """Backlash (play) operator y_k = clip(y_{k-1}, x_k − w, x_k + w) along axis 0.
+
+    Vectorized over monotone runs of the input: within a rising run y = max(y0, cummax(x − w)),
+    within a falling run y = min(y0, cummin(x + w)). ``x`` shape (n, m), ``y0`` shape (m,).
+    """
+    n, m = x.shape
+    out = np.empty_like(x)
+    for j in range(m):
+        col = x[:, j]
+        y = float(y0[j])
+        d = np.sign(np.diff(col, prepend=col[0]))
+        # Run boundaries where the direction changes (zeros continue the current run).
+        nz = np.flatnonzero(d)
+        starts = [0]
+        if len(nz):
+            change = nz[1:][d[nz[1:]] != d[nz[:-1]]]
+            starts += change.tolist()
+        starts.append(n)
+        for a, b in zip(starts[:-1], starts[1:], strict=True):
+            seg = col[a:b]
+            lo = np.maximum.accumulate(seg - width)
+            hi = np.minimum.accumulate(seg + width)
+            # Exact for a monotone run: the clamp sequence reduces to one running max or min.
+            rising = seg[-1] >= seg[0]
+            ys = np.maximum(y, lo) if rising else np.minimum(y, hi)
+            ys = np.clip(ys, seg - width, seg + width)
+            out[a:b, j] = ys
+            y = float(ys[-1])
+    return out
+
+
+def _first_order_lag(x: np.ndarray, y0: np.ndarray, dt: np.ndarray, tau: float) -> np.ndarray:
+    """y' = (x − y)/τ with x held over each step; exact discrete solution along axis 0.
+
+    ``x`` shape (n, m), ``y0`` (m,), ``dt`` (n, 1): the step ending at each sample. The first
+    step may differ from the others (the gap since the previous batch); the rest run through
+    ``scipy.signal.lfilter`` when uniform, as a stream's are.
+    """
+    a = np.exp(-dt[:, 0] / tau)
+    out = np.empty_like(x)
+    out[0] = a[0] * y0 + (1 - a[0]) * x[0]
+    if len(x) == 1:
+        return out
+    rest = a[1:]
+    if np.allclose(rest, rest[0], rtol=1e-9, atol=0):
+        ak = float(rest[0])
+        out[1:], _ = lfilter([1 - ak], [1, -ak], x[1:], axis=0, zi=(ak * out[0])[None, :])
+        return out
+    for k in range(1, len(x)):
+        out[k] = a[k] * out[k - 1] + (1 - a[k]) * x[k]
+    return out

@@ -1,0 +1,315 @@
+"""Length-varying piecewise constant curvature (LVPCC): two arcs with a movable transition.
+
+After Sorensen & Killpack, "Soft robot shape estimation: a load-agnostic geometric method"
+(seed 000). A planar joint of undeformed centre-line length ``h`` is two tangent circular arcs:
+arc 1 accumulates the angle ``alpha1`` over the arc length ``[0, Pt]`` and arc 2 the angle
+``alpha2`` over ``[Pt, h]``; the tip angle (from a tip IMU) is ``alpha = alpha1 + alpha2``.
+Two length sensors run at the offset ``r`` from the centre line, on the same side:
+
+* M1 from the base over the centre-line interval ``[0, P1 h]`` (straight length ``P1 h``);
+* M2 from the tip back over ``[(1 - P2) h, h]`` (straight length ``P2 h``).
+
+They overlap when ``P1 + P2 > 1``.
+
+Convention
+----------
+* Planar frame: base at the origin, ``x`` along the undeformed axis, ``y`` lateral.
+* The heading ``psi(s)`` (rad) at arc length ``s`` is measured from +x toward +y; a positive
+  angle bends toward +y, and the sensors lie on the +y side (at ``y = +r`` when straight), so
+  both sensors shorten when the joint bends toward them by a positive angle.
+* The offset curve at ``r`` of a centre-line piece whose heading changes by ``d_psi`` over the
+  arc length ``ds`` has the length ``ds - r d_psi`` (exact for circular arcs, and so for the
+  piecewise-circular shape).
+* ``Pt`` is an arc length in metres from the base (the paper uses a fraction of ``h``).
+
+Inverse (derived here)
+----------------------
+Each sensor gives the heading at its inner end: with ``s1 = P1 h`` and ``s2 = (1 - P2) h``::
+
+    psi(s1) = (s1 - M1) / r                 psi(s2) = alpha - (P2 h - M2) / r
+
+``psi`` is continuous and piecewise linear in ``s`` with one kink at ``Pt``, ``psi(0) = 0`` and
+``psi(h) = alpha``. Let ``(s_lo, psi_lo)`` and ``(s_hi, psi_hi)`` be the two sensor ends sorted
+by arc length. If ``s_lo <= Pt <= s_hi`` the first arc is the line through the origin and
+``(s_lo, psi_lo)`` and the second the line through ``(s_hi, psi_hi)`` and ``(h, alpha)``::
+
+    k1 = psi_lo / s_lo                      k2 = (alpha - psi_hi) / (h - s_hi)
+    Pt = s_lo + (psi_hi - psi_lo - k2 (s_hi - s_lo)) / (k1 - k2)
+    alpha1 = k1 Pt                          alpha2 = alpha - alpha1
+
+(kept in this factored form; the paper's expanded polynomials lose about three digits). Only a
+transition inside ``[s_lo, s_hi]`` (the sensors' overlap, or the gap between them when they do
+not overlap) is observable. If the true transition lies outside, the exact data put the kink at
+the nearer end of that interval: the estimate is clipped there and flagged ``BOUNDARY`` (the
+shape is then still the best two-arc shape the data allow). When ``k1 == k2`` the joint is one
+arc (straight included) and ``Pt`` is undetermined: this is flagged ``SINGULAR`` and the
+single-arc fallback (``FALLBACK``) is returned.
+
+Notes on the source
+-------------------
+The paper's printed eqs (1)-(3) are exact for this geometry only if its ``P2`` is read as M2's
+attachment point measured from the base (M2's straight length ``(1 - P2) h``), which contradicts
+its sentence that M2 equals ``P2 h`` undeformed; this module follows the sentence (``P2`` is
+M2's straight-length fraction). The paper's ``Pt`` is a fraction of ``h``; here it is in metres.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "SINGULAR",
+    "BOUNDARY",
+    "FALLBACK",
+    "INVALID",
+    "LVPCCEstimate",
+    "sensor_lengths",
+    "estimate",
+    "heading",
+    "backbone",
+]
+
+#: Flag bit: the two curvatures are equal within ``singular_tol`` (one arc, straight included);
+#: the transition is unobservable.
+SINGULAR = 1
+#: Flag bit: the transition estimate was at or beyond an end of the observable interval
+#: ``[min(s1, s2), max(s1, s2)]`` (the overlap) and was clipped to it.
+BOUNDARY = 2
+#: Flag bit: single-arc values were returned (``alpha1 = alpha * Pt / h``); set for every
+#: ``SINGULAR`` sample.
+FALLBACK = 4
+#: Flag bit: a measurement was not finite; that sample's outputs are NaN.
+INVALID = 8
+
+
+class LVPCCEstimate(NamedTuple):
+    """Result of :func:`estimate`, each field of the broadcast sample shape ``(...)``.
+
+    Pt : ndarray, metres        transition point, arc length from the base
+    alpha1 : ndarray, rad       angle accumulated by arc 1 over ``[0, Pt]``
+    alpha2 : ndarray, rad       angle accumulated by arc 2 over ``[Pt, h]``
+    flags : ndarray of int      bitmask of ``SINGULAR``, ``BOUNDARY``, ``FALLBACK``, ``INVALID``
+    """
+
+    Pt: np.ndarray
+    alpha1: np.ndarray
+    alpha2: np.ndarray
+    flags: np.ndarray
+
+
+def _check_fractions(P1, P2):
+    P1 = np.asarray(P1, dtype=float)
+    P2 = np.asarray(P2, dtype=float)
+    if np.any(~((P1 > 0) & (P1 < 1))) or np.any(~((P2 > 0) & (P2 < 1))):
+        raise ValueError(
+            f"sensor fractions P1 and P2 must lie in (0, 1), got P1={P1.tolist()}, "
+            f"P2={P2.tolist()}"
+        )
+    return P1, P2
+
+
+def heading(Pt, alpha1, alpha2, h, s):
+    """Heading of the two-arc centre line at arc length ``s``.
+
+    Parameters
+    ----------
+    Pt : ndarray, shape (...), metres
+        Transition point (arc length from the base), in [0, h].
+    alpha1, alpha2 : ndarray, shape (...), rad
+        Angles of arc 1 (over ``[0, Pt]``) and arc 2 (over ``[Pt, h]``).
+    h : float or ndarray, shape (...), metres
+        Centre-line length of the joint.
+    s : ndarray, broadcastable with the above, metres
+        Arc lengths in [0, h].
+
+    Returns
+    -------
+    ndarray, broadcast shape, rad
+        ``psi(s)``, from +x toward +y.
+    """
+    Pt, alpha1, alpha2, h, s = np.broadcast_arrays(
+        *(np.asarray(a, dtype=float) for a in (Pt, alpha1, alpha2, h, s))
+    )
+    # Fraction of each arc lying in [0, s], with no division by a zero arc length.
+    part1 = np.ones_like(s)
+    np.divide(s, Pt, out=part1, where=s < Pt)
+    part2 = np.zeros_like(s)
+    np.divide(s - Pt, h - Pt, out=part2, where=s > Pt)
+    return alpha1 * part1 + alpha2 * part2
+
+
+def sensor_lengths(Pt, alpha1, alpha2, h, r, P1, P2):
+    """Forward model: sensor lengths and tip angle of a two-arc joint.
+
+    Parameters
+    ----------
+    Pt : ndarray, shape (...), metres
+        Transition point (arc length from the base), in [0, h].
+    alpha1, alpha2 : ndarray, shape (...), rad
+        Angles of arc 1 (over ``[0, Pt]``) and arc 2 (over ``[Pt, h]``); positive bends toward
+        the sensors (+y).
+    h : float, metres
+        Centre-line length of the joint.
+    r : float, metres
+        Offset of the sensed surface from the centre line (sensors' side is +y).
+    P1, P2 : float
+        Straight-length fractions of M1 (from the base) and M2 (from the tip), in (0, 1).
+
+    Returns
+    -------
+    M1, M2 : ndarray, shape (...), metres
+        Sensor lengths; ``P1 h`` and ``P2 h`` when straight.
+    alpha : ndarray, shape (...), rad
+        Tip angle ``alpha1 + alpha2``.
+    """
+    P1, P2 = _check_fractions(P1, P2)
+    h = np.asarray(h, dtype=float)
+    s1 = P1 * h
+    s2 = (1.0 - P2) * h
+    alpha = np.asarray(alpha1, dtype=float) + np.asarray(alpha2, dtype=float)
+    psi1 = heading(Pt, alpha1, alpha2, h, s1)
+    psi2 = heading(Pt, alpha1, alpha2, h, s2)
+    M1 = s1 - r * psi1
+    M2 = P2 * h - r * (alpha - psi2)
+    return np.broadcast_arrays(M1, M2, alpha + 0.0 * M1)
+
+
+def estimate(M1, M2, alpha, h, r, P1, P2, singular_tol=1e-9, boundary_tol=1e-9):
+    """Inverse model: transition point and arc angles from two sensor lengths and a tip angle.
+
+    See the module docstring for the derivation and the meaning of the flags.
+
+    Parameters
+    ----------
+    M1, M2 : ndarray, shape (...), metres
+        Sensor lengths (M1 from the base, M2 from the tip).
+    alpha : ndarray, shape (...), rad
+        Tip angle relative to the base (tip IMU), positive toward the sensors.
+    h : float, metres
+        Centre-line length of the joint.
+    r : float, metres
+        Offset of the sensed surface from the centre line, > 0.
+    P1, P2 : float
+        Straight-length fractions of M1 (from the base) and M2 (from the tip), in (0, 1).
+    singular_tol : float, rad
+        The sample is ``SINGULAR`` when the kink ``|k1 - k2| h`` between the two fitted
+        curvatures is at most this. The default sits well above rounding; raise it to the
+        sensors' noise level (about ``noise / r``) for measured data.
+    boundary_tol : float, fraction of ``h``
+        The sample is ``BOUNDARY`` when the two-arc transition lies within
+        ``boundary_tol * h`` of an end of the observable interval, or beyond it (exact data
+        from a transition outside the interval land on its end up to rounding).
+
+    Returns
+    -------
+    LVPCCEstimate
+        ``(Pt, alpha1, alpha2, flags)``, each of shape ``(...)``. Finite for every finite
+        input; ``alpha1 + alpha2 == alpha`` up to rounding, always.
+    """
+    P1, P2 = _check_fractions(P1, P2)
+    h = np.asarray(h, dtype=float)
+    r = np.asarray(r, dtype=float)
+    if np.any(~(h > 0)) or np.any(~(r > 0)):
+        raise ValueError(f"h and r must be positive, got h={h.tolist()}, r={r.tolist()}")
+    M1, M2, alpha = np.broadcast_arrays(
+        *(np.asarray(a, dtype=float) for a in (M1, M2, alpha))
+    )
+    # Heading at the inner end of each sensor.
+    s1 = P1 * h
+    s2 = (1.0 - P2) * h
+    psi1 = (s1 - M1) / r
+    psi2 = alpha - (P2 * h - M2) / r
+    m1_first = s1 <= s2
+    s_lo = np.where(m1_first, s1, s2)
+    s_hi = np.where(m1_first, s2, s1)
+    psi_lo = np.where(m1_first, psi1, psi2)
+    psi_hi = np.where(m1_first, psi2, psi1)
+
+    k1 = psi_lo / s_lo
+    k2 = (alpha - psi_hi) / (h - s_hi)
+    kink = k1 - k2
+    finite = np.isfinite(kink) & np.isfinite(alpha)
+    singular = finite & (np.abs(kink) * h <= singular_tol)
+    regular = finite & ~singular
+
+    offset = np.zeros_like(kink)
+    np.divide(psi_hi - psi_lo - k2 * (s_hi - s_lo), kink, out=offset, where=regular)
+    pt_two_arc = s_lo + offset
+    pt_clipped = np.clip(pt_two_arc, s_lo, s_hi)
+    margin = boundary_tol * h
+    boundary = regular & ((pt_two_arc <= s_lo + margin) | (pt_two_arc >= s_hi - margin))
+
+    pt_single = 0.5 * (s_lo + s_hi) + np.zeros_like(kink)
+    Pt = np.where(regular, pt_clipped, pt_single)
+    alpha1 = np.where(regular, k1 * Pt, alpha * (Pt / h))
+    alpha2 = alpha - alpha1
+
+    flags = np.zeros(kink.shape, dtype=np.int64)
+    flags |= np.where(singular, SINGULAR | FALLBACK, 0)
+    flags |= np.where(boundary, BOUNDARY, 0)
+    flags |= np.where(finite, 0, INVALID)
+    nan = np.where(finite, 0.0, np.nan)
+    return LVPCCEstimate(Pt + nan, alpha1 + nan, alpha2 + nan, flags)
+
+
+def backbone(Pt, alpha1, alpha2, h, fractions):
+    """Planar points along the two-arc centre line.
+
+    Each point is the chord of the arc piece that contains it, added to the end of arc 1 when
+    it lies on arc 2. A piece of length ``L`` turning by ``theta`` from the heading ``psi0`` has
+    the chord ``L sinc(theta / 2) (cos(psi0 + theta / 2), sin(psi0 + theta / 2))``: exact for
+    any angle and free of any division by the curvature.
+
+    Parameters
+    ----------
+    Pt : ndarray, shape (...), metres
+        Transition point (arc length from the base), in [0, h].
+    alpha1, alpha2 : ndarray, shape (...), rad
+        Angles of arc 1 and arc 2; positive bends toward +y.
+    h : float or ndarray, shape (...), metres
+        Centre-line length of the joint.
+    fractions : ndarray, shape (F,), 1
+        Arc-length fractions ``s / h`` of the wanted points, in [0, 1].
+
+    Returns
+    -------
+    ndarray, shape (..., F, 2), metres
+        ``(x, y)``: ``x`` along the undeformed axis, ``y`` toward the sensors' side.
+    """
+    fractions = np.asarray(fractions, dtype=float)
+    if fractions.ndim != 1:
+        raise ValueError(f"fractions must have shape (F,), got shape {fractions.shape}")
+    Pt, alpha1, alpha2, h = np.broadcast_arrays(
+        *(np.asarray(a, dtype=float) for a in (Pt, alpha1, alpha2, h))
+    )
+    # End of arc 1, per sample.
+    half1 = 0.5 * alpha1
+    chord1 = Pt * _sinc(half1)
+    end1_x = chord1 * np.cos(half1)
+    end1_y = chord1 * np.sin(half1)
+
+    s = h[..., None] * fractions
+    Pt_ = Pt[..., None]
+    on_arc2 = s > Pt_
+    # Length and turn of the piece containing each point, from its start.
+    piece = np.where(on_arc2, s - Pt_, s)
+    span = np.where(on_arc2, (h - Pt)[..., None], Pt_)
+    turn = np.where(on_arc2, alpha2[..., None], alpha1[..., None])
+    part = np.zeros_like(piece)
+    np.divide(piece, span, out=part, where=span > 0)
+    half = 0.5 * turn * part
+    mid_heading = half + np.where(on_arc2, alpha1[..., None], 0.0)
+    chord = piece * _sinc(half)
+    out = np.empty(s.shape + (2,))
+    out[..., 0] = chord * np.cos(mid_heading) + np.where(on_arc2, end1_x[..., None], 0.0)
+    out[..., 1] = chord * np.sin(mid_heading) + np.where(on_arc2, end1_y[..., None], 0.0)
+    return out
+
+
+def _sinc(x):
+    """sin(x) / x, equal to 1 at x = 0, without a division by zero."""
+    out = np.ones_like(x)
+    np.divide(np.sin(x), x, out=out, where=x != 0)
+    return out

@@ -1,0 +1,48 @@
+"""``softlab record``: stream a rig's channels into a session file."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Iterator
+
+from softlab.device.base import Device
+from softlab.errors import BadInput
+from softlab.protocols.runner import (
+    Msg,
+    Runner,
+    RunResult,
+    Subscriber,
+    acquire,
+    phase,
+    stop_stream,
+    stream,
+)
+from softlab.protocols.session import create_session
+
+MAX_RATE_HZ = 2000.0
+
+
+def plan(duration_s: float, rate_hz: float) -> Iterator[Msg]:
+    """Stream at ``rate_hz`` for ``duration_s`` seconds."""
+    yield phase("record", duration_s=duration_s, rate_hz=rate_hz)
+    yield stream(rate_hz)
+    yield acquire(duration_s)
+    yield stop_stream()
+
+
+def check_parameters(duration_s: float, rate_hz: float) -> None:
+    if not duration_s > 0:
+        raise BadInput(f"--duration must be more than 0 s, got {duration_s:g}")
+    if not 0 < rate_hz <= MAX_RATE_HZ:
+        raise BadInput(f"--rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
+
+
+def record(device: Device, output: str | os.PathLike, duration_s: float, rate_hz: float,
+           force: bool = False, wire: bool = True,
+           subscribers: Iterable[Subscriber] = ()) -> RunResult:
+    """Record ``duration_s`` seconds at ``rate_hz`` from ``device`` into ``output``."""
+    check_parameters(duration_s, rate_hz)
+    params = {"duration_s": duration_s, "rate_hz": rate_hz}
+    session = create_session(device, output, "record", params, force=force, wire=wire)
+    runner = Runner(device, session, subscribers)
+    return runner.run(plan(duration_s, rate_hz))

@@ -1,0 +1,46 @@
+"""Creating the session file of a protocol run from its device."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from softlab.device.base import Device
+from softlab.errors import BadInput
+from softlab.store import ColumnSpec, SessionWriter
+
+
+def _columns(device: Device, names: list[str]) -> list[ColumnSpec]:
+    units = dict(device.channels)
+    specs = []
+    for name in names:
+        ch = device.rig.channel(name)
+        specs.append(ColumnSpec(name, units.get(name, ch.unit), ch.kind, ch.description))
+    return specs
+
+
+def create_session(device: Device, path: str | os.PathLike, protocol: str,
+                   params: dict[str, Any], force: bool = False, wire: bool = True,
+                   calibration: str = "") -> SessionWriter:
+    """A SessionWriter with the device's channels: sensors in ``samples``, tracker in ``truth``."""
+    source = getattr(device, "path", None)
+    if source is not None and Path(source).resolve() == Path(path).resolve():
+        raise BadInput(f"the output '{path}' is the file being replayed: choose another name")
+    truth = set(device.rig.truth_names)
+    names = device.channel_names
+    streams = {"samples": _columns(device, [n for n in names if n not in truth])}
+    truth_names = [n for n in names if n in truth]
+    if truth_names:
+        streams["truth"] = _columns(device, truth_names)
+    info = {
+        "kind": device.kind, "board": device.info.board, "firmware": device.info.firmware,
+        "protocol": device.info.protocol,
+    }
+    writer = SessionWriter(
+        path, rig_text=device.rig.text, rig_name=device.rig.name, device_url=device.url,
+        device_info=info, protocol=protocol, params=params, streams=streams, force=force,
+        wire=wire and device.wire.enabled, calibration=calibration)
+    writer.set_attrs("/", channel_units=json.dumps(dict(device.channels)))
+    return writer
