@@ -102,7 +102,7 @@ def main():
         data, vectorized, loop = make(rng, args.samples)
         rate = args.samples / best_time(vectorized)
         subset = data[: args.loop_samples]
-        loop_rate = subset.shape[0] / best_time(lambda subset=subset: loop(subset), repeats=3)
+        loop_rate = subset.shape[0] / best_time(lambda s=subset, f=loop: f(s), repeats=3)
         ratio = rate / loop_rate
         met = rate >= rate_target and (ratio_target is None or ratio >= ratio_target)
         all_met &= met

@@ -42,6 +42,10 @@ class DeviceLost(DeviceError):
     """The device stopped answering or the link closed mid-run."""
 
 
+class EndOfReplay(DeviceLost):
+    """A recorded byte stream has no more data: the replay ended (not a failure)."""
+
+
 class ProtocolError(DeviceError):
     """The board replied something the protocol does not allow, or an error reply."""
 

@@ -87,7 +87,8 @@ CONVERSION_TYPES: dict[str, dict[str, tuple]] = {
         "r_ref_ohm": (float, False, None),
         "gamma_ratio": (float, False, None),
     },
-    # Quadrature or Hall encoder on a spool: tendon travel = count · 2π·spool_radius_m / counts_per_rev.
+    # Quadrature or Hall encoder on a spool:
+    # tendon travel = count · 2π·spool_radius_m / counts_per_rev.
     "encoder": {
         "counts_per_rev": (float, True, None),
         "spool_radius_m": (float, True, None),

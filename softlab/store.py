@@ -32,12 +32,13 @@ FORMAT_VERSION = 1
 EXIT_STATUSES = ("ok", "interrupted", "failed")
 #: Columns every stream group has besides its channels.
 STREAM_INDEX = {
-    "t": ("s", "time since the session started: board clock aligned to the host at the first sample"),
+    "t": ("s", "time since the session started: the board's clock, aligned to the host's at "
+               "the first batch"),
     "seq": ("1", "sequence number from the board (unwrapped); gaps are lost samples"),
     "board_time": ("s", "the board's clock (unwrapped)"),
     "host_time": ("s", "host clock when the sample arrived, since the session started"),
 }
-STREAM_CHUNK = 8192
+STREAM_CHUNK = 4096
 BYTES_CHUNK = 1 << 16
 WRITE_INTERVAL_S = 0.1   # buffered rows reach HDF5 at least this often (wall clock) ...
 WRITE_ROWS = 16384       # ... or as soon as this many rows are waiting
@@ -86,9 +87,14 @@ class SessionWriter:
     def __init__(self, path: str | os.PathLike, *, rig_text: str, rig_name: str,
                  device_url: str, device_info: dict[str, Any], protocol: str,
                  params: dict[str, Any], streams: dict[str, list[ColumnSpec]],
-                 force: bool = False, wire: bool = True, calibration: str = ""):
+                 force: bool = False, wire: bool = True, calibration: str = "",
+                 chunk_rows: int = STREAM_CHUNK):
         self.path = check_output(path, force)
+        self.chunk_rows = chunk_rows
         try:
+            # The default (earliest) file format on purpose: with libver="latest" the superblock
+            # carries consistency flags, and a file whose writer crashed then refuses plain
+            # opens (h5py, pandas, HDFView) until `h5clear`. This one opens anywhere.
             self.file = h5py.File(self.path, "w" if force else "w-")
         except OSError as exc:
             raise SessionFileError(f"cannot create '{self.path}': {exc}") from None
@@ -117,9 +123,9 @@ class SessionWriter:
         ev = f.create_group("events")
         ev.attrs["description"] = "commands sent, phases, warnings and errors"
         str_dt = h5py.string_dtype()
-        self._dataset(ev, "t", "f8", "s", STREAM_CHUNK)
-        self._dataset(ev, "kind", str_dt, "", 1024)
-        self._dataset(ev, "detail", str_dt, "", 1024)
+        self._dataset(ev, "t", "f8", "s", 256)
+        self._dataset(ev, "kind", str_dt, "", 256)
+        self._dataset(ev, "detail", str_dt, "", 256)
         self.wire = wire
         if wire:
             w = f.create_group("wire")
@@ -127,9 +133,10 @@ class SessionWriter:
                                       "in order, '<dir>_t'/'<dir>_end' time and end offset of "
                                       "each chunk as it was read or written")
             for d in ("rx", "tx"):
-                self._dataset(w, f"{d}_bytes", "u1", "byte", BYTES_CHUNK)
-                self._dataset(w, f"{d}_t", "f8", "s", 4096)
-                self._dataset(w, f"{d}_end", "i8", "byte", 4096)
+                self._dataset(w, f"{d}_bytes", "u1", "byte", max(BYTES_CHUNK * chunk_rows
+                                                                  // STREAM_CHUNK, 1024))
+                self._dataset(w, f"{d}_t", "f8", "s", min(4096, chunk_rows))
+                self._dataset(w, f"{d}_end", "i8", "byte", min(4096, chunk_rows))
         self.samples = 0
         self._wire_pending: dict[str, list[tuple[float, bytes]]] = {"rx": [], "tx": []}
         self._last_write = time.monotonic()
@@ -152,11 +159,11 @@ class SessionWriter:
         g = self.file.create_group(group)
         g.attrs["kind"] = "stream"
         for name, (unit, desc) in STREAM_INDEX.items():
-            self._dataset(g, name, "i8" if name == "seq" else "f8", unit, STREAM_CHUNK, desc)
+            self._dataset(g, name, "i8" if name == "seq" else "f8", unit, self.chunk_rows, desc)
         for spec in specs:
             if spec.name in STREAM_INDEX:
                 raise ValueError(f"channel name '{spec.name}' is reserved")
-            ds = self._dataset(g, spec.name, spec.dtype, spec.unit, STREAM_CHUNK,
+            ds = self._dataset(g, spec.name, spec.dtype, spec.unit, self.chunk_rows,
                                spec.description)
             ds.attrs["kind"] = spec.kind
         g.attrs["channels"] = json.dumps([s.name for s in specs])

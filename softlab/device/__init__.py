@@ -38,9 +38,9 @@ def _options(url: str, query: str, allowed: dict[str, type], ranges: dict) -> di
         try:
             value = kind(raw)
         except ValueError:
-            raise BadInput(f"device URL '{url}': option '{key}' must be "
-                           f"{'an integer' if kind is int else 'a number' if kind is float else 'text'}"
-                           f", got '{raw}'") from None
+            word = "an integer" if kind is int else "a number"
+            raise BadInput(f"device URL '{url}': option '{key}' must be {word}, "
+                           f"got '{raw}'") from None
         if key in ranges:
             check, words = ranges[key]
             if not check(value):

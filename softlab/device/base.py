@@ -2,8 +2,9 @@
 
 A protocol sees a :class:`Device`: identify, stream or poll samples in batches, command the
 actuators, stop. :class:`WireDevice` implements it over a :class:`~softlab.device.link.Link`
-(serial ports, simulated boards, recorded byte streams); :class:`~softlab.device.replay.ReplayDevice`
-implements it over the decoded samples of a session file.
+(serial ports, simulated boards, recorded byte streams);
+:class:`~softlab.device.replay.ReplayDevice` implements it over the decoded samples of a
+session file.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 
 from softlab.device.codec import Identification
 from softlab.device.link import Clock, Link, WireLog
-from softlab.errors import DeviceError, DeviceLost, LimitError, ProtocolError
+from softlab.errors import DeviceError, DeviceLost, EndOfReplay, LimitError, ProtocolError
 from softlab.rigs import Rig
 
 SEQ_WRAP = 2**32
@@ -225,10 +226,13 @@ class WireDevice(Device):
             return self._poll_batch(wait_s)
         link = self.link
         deadline = self.clock.now() + wait_s
-        while True:
-            link.pump(max(0.0, min(wait_s, deadline - self.clock.now())))
-            if self.clock.now() >= deadline:
-                break
+        try:
+            while True:
+                link.pump(max(0.0, min(wait_s, deadline - self.clock.now())))
+                if self.clock.now() >= deadline:
+                    break
+        except EndOfReplay:
+            self.exhausted = True
         decoded = link.take_samples()
         self.stats.corrupt = link.corrupt
         self.stats.alerts = link.alerts
@@ -314,7 +318,8 @@ class WireDevice(Device):
         for act, s in zip(self.rig.actuators, speeds, strict=False):
             lo, hi = act.limits.get("speed_fraction", (-1.0, 1.0))
             if not lo <= s <= hi:
-                raise LimitError(f"speed {s:g} for '{act.name}' outside its limits [{lo:g}, {hi:g}]")
+                raise LimitError(f"speed {s:g} for '{act.name}' outside its limits "
+                                 f"[{lo:g}, {hi:g}]")
         self._moved = True
         self.link.request("s", *speeds, timeout=self.reply_timeout)
 

@@ -54,13 +54,7 @@ def decode_line(line: bytes, require_check: bool = False) -> bytes:
             raise CorruptLine("line without integrity check")
         return line
     payload, check = line[:star], line[star + 1 :]
-    if len(check) != 4:
-        raise CorruptLine("malformed check")
-    try:
-        expected = int(check, 16)
-    except ValueError:
-        raise CorruptLine("malformed check") from None
-    if crc16(payload) != expected:
+    if check != b"%04X" % crc16(payload):  # exactly four upper-case hex digits
         raise CorruptLine("check mismatch")
     return payload
 
@@ -234,11 +228,7 @@ def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> De
         star = len(line) - 5
         if star >= 0 and line[star : star + 1] == b"*":
             payload = line[:star]
-            try:
-                ok = crc(payload, CRC_INIT) == int(line[star + 1 :], 16)
-            except ValueError:
-                ok = False
-            if not ok:
+            if line[star + 1 :] != b"%04X" % crc(payload, CRC_INIT):
                 corrupt += 1
                 continue
         elif require_check or b"*" in line or not _printable(line):

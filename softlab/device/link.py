@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from softlab.device.codec import CorruptLine, decode_line, decode_lines, encode_command
-from softlab.errors import DeviceLost, ProtocolError
+from softlab.errors import DeviceLost, EndOfReplay, ProtocolError
 
 
 class Clock(Protocol):
@@ -105,6 +105,8 @@ class Link:
         """Read what arrives within ``timeout`` and route complete lines; returns bytes read."""
         try:
             data = self.transport.read(timeout)
+        except EndOfReplay:
+            raise
         except (OSError, DeviceLost) as exc:
             raise DeviceLost(f"lost the device: {exc}") from None
         if not data:
@@ -115,9 +117,14 @@ class Link:
             return len(data)
         *lines, rest = self._buffer.split(b"\n")
         self._buffer = bytearray(rest)
-        if self.skip_partial:
+        if self.skip_partial and lines:
+            # The first line after opening may be the tail of one sent before we listened:
+            # drop it unless it is a whole, valid line (a board that reset cleanly).
             self.skip_partial = False
-            lines = lines[1:]
+            try:
+                decode_line(lines[0], require_check=False)
+            except CorruptLine:
+                lines = lines[1:]
         self._route(lines)
         return len(data)
 

@@ -19,7 +19,7 @@ import numpy as np
 from softlab.device.base import Device, LinkStats, SampleBatch
 from softlab.device.codec import Identification
 from softlab.device.link import WireLog
-from softlab.errors import DeviceLost, SessionFileError
+from softlab.errors import EndOfReplay, SessionFileError
 from softlab.store import SessionReader
 
 
@@ -166,7 +166,7 @@ class ReplayTransport:
 
     def read(self, timeout: float) -> bytes:
         if self._pos >= len(self.chunks):
-            raise DeviceLost("end of the recorded wire traffic")
+            raise EndOfReplay("end of the recorded wire traffic")
         t_next = self.chunks[self._pos][0]
         now = self.clock.now()
         if t_next > now + timeout:

@@ -69,10 +69,22 @@ __all__ = [
 _MAX_CONDITION = 1e10
 
 
-def _sinc(x):
-    """sin(x) / x, equal to 1 at x = 0, without a division by zero."""
+def _cos_sin(x):
+    """(cos x, sin x) from t = tan(x / 2) (numpy's SIMD tan is ~7x faster than sin and cos).
+
+    cos x = (1 - t^2) / (1 + t^2) and sin x = 2 t / (1 + t^2) are accurate to a few ulp for
+    every finite x (|t| stays below ~1e17, so t^2 cannot overflow).
+    """
+    t = np.tan(0.5 * x)
+    t2 = t * t
+    inv = 1.0 / (1.0 + t2)
+    return (1.0 - t2) * inv, 2.0 * t * inv
+
+
+def _sinc(x, sin_x):
+    """sin(x) / x given sin(x), equal to 1 at x = 0, without a division by zero."""
     out = np.ones_like(x)
-    np.divide(np.sin(x), x, out=out, where=x != 0)
+    np.divide(sin_x, x, out=out, where=x != 0)
     return out
 
 
@@ -119,9 +131,7 @@ def length_fit_matrix(radius, angles):
     n = angles.shape[0]
     if n < 3:
         raise ValueError(f"constant-curvature fit needs at least 3 sensors, got {n}")
-    design = np.column_stack(
-        [np.ones(n), -radius * np.cos(angles), -radius * np.sin(angles)]
-    )
+    design = np.column_stack([np.ones(n), -radius * np.cos(angles), -radius * np.sin(angles)])
     singular_values = np.linalg.svd(design, compute_uv=False)
     if singular_values[-1] <= singular_values[0] / _MAX_CONDITION:
         raise ValueError(
@@ -169,24 +179,22 @@ def config_from_lengths(lengths, radius, angles):
             f"lengths must have shape (..., {pinv.shape[1]}) to match angles, "
             f"got shape {lengths.shape}"
         )
-    # Rows 1 and 2 of pinv annihilate constant vectors, so work on the differences to the first
-    # sensor (exactly zero for a straight arm, whatever the rounding of pinv) and let column 0
-    # carry the first length itself: one matrix product for all samples.
-    reduced = pinv.copy()
-    reduced[:, 0] = (1.0, 0.0, 0.0)
-    relative = lengths - lengths[..., :1]
-    relative[..., 0] = lengths[..., 0]
-    params = relative @ reduced.T
-    ell = params[..., 0]
-    u = params[..., 1]
-    v = params[..., 2]
-    bend = np.hypot(u, v)
-    straight = bend == 0
+    # Rows 1 and 2 of pinv annihilate constant vectors, so apply them to the differences to the
+    # first sensor: exactly zero for a straight arm, whatever the rounding of pinv.
+    # (The differences are formed one sensor at a time into a sensor-major buffer: a loop over
+    # the N sensors, far faster than a broadcast over a short last axis.)
+    ell = lengths @ pinv[0]
+    sample_shape = lengths.shape[:-1]
+    relative = np.empty((lengths.shape[-1] - 1,) + sample_shape)
+    for j in range(1, lengths.shape[-1]):
+        np.subtract(lengths[..., j], lengths[..., 0], out=relative[j - 1, ...])
+    u, v = (pinv[1:, 1:] @ relative.reshape(relative.shape[0], -1)).reshape((2,) + sample_shape)
+    bend = np.sqrt(u * u + v * v)  # u, v are angles (rad): cannot overflow; hypot is 6x slower
     kappa = np.zeros_like(bend)
     with np.errstate(divide="ignore"):
-        np.divide(bend, ell, out=kappa, where=~straight)
-    # atan2(+-0, -0) would give +-pi: pin phi to 0 for the straight configuration.
-    phi = np.where(straight, 0.0, np.arctan2(v, u))
+        np.divide(bend, ell, out=kappa, where=bend != 0)
+    # u + 0.0 turns -0.0 into +0.0, so a straight arm gets atan2(+-0, +0) = +-0, never +-pi.
+    phi = np.arctan2(v, u + 0.0)
     return kappa, phi, ell
 
 
@@ -214,17 +222,20 @@ def lengths_from_config(kappa, phi, ell, radius, angles):
         Sensor lengths.
     """
     radius, angles = _sensor_geometry(radius, angles)
-    kappa, phi, ell = (np.asarray(a, dtype=float)[..., None] for a in (kappa, phi, ell))
-    return ell * (1.0 - kappa * radius * np.cos(angles - phi))
+    kappa, phi, ell = (np.asarray(a, dtype=float) for a in (kappa, phi, ell))
+    cos_phi, sin_phi = _cos_sin(phi)
+    # cos(a - phi) = cos a cos phi + sin a sin phi: trigonometry per sample, not per sensor.
+    u = (ell * kappa * cos_phi)[..., None]
+    v = (ell * kappa * sin_phi)[..., None]
+    return ell[..., None] - u * (radius * np.cos(angles)) - v * (radius * np.sin(angles))
 
 
 def _arc_in_plane(kappa, ell):
     """In-plane tip offsets of an arc: (radial, axial) = ((1-cos t)/k, sin t/k), t = k ell."""
     half = 0.5 * kappa * ell
-    sinc_half = _sinc(half)
-    radial = ell * np.sin(half) * sinc_half
-    axial = ell * np.cos(half) * sinc_half
-    return radial, axial
+    cos_half, sin_half = _cos_sin(half)
+    sinc_half = _sinc(half, sin_half)
+    return ell * sin_half * sinc_half, ell * cos_half * sinc_half
 
 
 def tip(kappa, phi, ell):
@@ -244,13 +255,12 @@ def tip(kappa, phi, ell):
     ndarray, shape (..., 3), metres
         ``(x, y, z)`` of the tip in the base frame.
     """
-    kappa, phi, ell = np.broadcast_arrays(
-        *(np.asarray(a, dtype=float) for a in (kappa, phi, ell))
-    )
+    kappa, phi, ell = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (kappa, phi, ell)))
     radial, axial = _arc_in_plane(kappa, ell)
+    cos_phi, sin_phi = _cos_sin(phi)
     out = np.empty(kappa.shape + (3,))
-    out[..., 0] = radial * np.cos(phi)
-    out[..., 1] = radial * np.sin(phi)
+    out[..., 0] = radial * cos_phi
+    out[..., 1] = radial * sin_phi
     out[..., 2] = axial
     return out
 
@@ -277,9 +287,7 @@ def backbone(kappa, phi, ell, fractions):
     fractions = np.asarray(fractions, dtype=float)
     if fractions.ndim != 1:
         raise ValueError(f"fractions must have shape (F,), got shape {fractions.shape}")
-    kappa, phi, ell = np.broadcast_arrays(
-        *(np.asarray(a, dtype=float) for a in (kappa, phi, ell))
-    )
+    kappa, phi, ell = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (kappa, phi, ell)))
     return tip(kappa[..., None], phi[..., None], ell[..., None] * fractions)
 
 
@@ -305,13 +313,12 @@ def frame(kappa, phi, ell):
     ndarray, shape (..., 4, 4)
         ``[[R, p], [0, 1]]`` with ``R`` the tip orientation and ``p`` (m) the tip position.
     """
-    kappa, phi, ell = np.broadcast_arrays(
-        *(np.asarray(a, dtype=float) for a in (kappa, phi, ell))
-    )
-    theta = kappa * ell
-    c_b, s_b = np.cos(theta), np.sin(theta)
-    v_b = 1.0 - c_b
-    c_p, s_p = np.cos(phi), np.sin(phi)
+    kappa, phi, ell = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (kappa, phi, ell)))
+    # cos, sin and versine 1 - cos (accurate at small angles) of the bending angle
+    t = np.tan(0.5 * kappa * ell)
+    inv = 1.0 / (1.0 + t * t)
+    c_b, s_b, v_b = (1.0 - t * t) * inv, 2.0 * t * inv, 2.0 * t * t * inv
+    c_p, s_p = _cos_sin(phi)
     out = np.zeros(kappa.shape + (4, 4))
     out[..., 0, 0] = c_b + v_b * s_p * s_p
     out[..., 0, 1] = -v_b * s_p * c_p

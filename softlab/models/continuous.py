@@ -49,6 +49,8 @@ import numpy as np
 from numpy.polynomial.legendre import leggauss
 from scipy.special import fresnel
 
+from softlab.models.cc import _cos_sin, _sinc
+
 __all__ = [
     "tip_angle",
     "sharpness",
@@ -152,9 +154,9 @@ def _unit_tip_quadrature(n, theta, nodes=None):
     sin_part = np.empty_like(flat)
     block = max(1, _BLOCK_ELEMENTS // t.size)
     for start in range(0, flat.size, block):  # blocks of samples, not samples
-        phase = flat[start : start + block, None] * power
-        cos_part[start : start + block] = np.cos(phase) @ w
-        sin_part[start : start + block] = np.sin(phase) @ w
+        cos_phase, sin_phase = _cos_sin(flat[start : start + block, None] * power)
+        cos_part[start : start + block] = cos_phase @ w
+        sin_part[start : start + block] = sin_phase @ w
     return cos_part.reshape(theta.shape), sin_part.reshape(theta.shape)
 
 
@@ -173,9 +175,9 @@ def _unit_tip_fresnel(theta):
 def _unit_tip_arc(theta):
     """The n = 1 unit tip: chord sinc(theta/2) at the heading theta/2."""
     half = 0.5 * theta
-    chord = np.ones_like(half)
-    np.divide(np.sin(half), half, out=chord, where=half != 0)
-    return chord * np.cos(half), chord * np.sin(half)
+    cos_half, sin_half = _cos_sin(half)
+    chord = _sinc(half, sin_half)
+    return chord * cos_half, chord * sin_half
 
 
 def tip(n, c, length, *, method="auto", nodes=None):
@@ -213,7 +215,7 @@ def tip(n, c, length, *, method="auto", nodes=None):
     elif n == 1:
         unit_x, unit_y = _unit_tip_arc(theta)
     else:
-        unit_x, unit_y = np.cos(theta), np.sin(theta)
+        unit_x, unit_y = _cos_sin(theta)
     out = np.empty(theta.shape + (3,))
     out[..., 0] = length * unit_x
     out[..., 1] = length * unit_y

@@ -37,13 +37,15 @@ by arc length. If ``s_lo <= Pt <= s_hi`` the first arc is the line through the o
     Pt = s_lo + (psi_hi - psi_lo - k2 (s_hi - s_lo)) / (k1 - k2)
     alpha1 = k1 Pt                          alpha2 = alpha - alpha1
 
-(kept in this factored form; the paper's expanded polynomials lose about three digits). Only a
+(kept in this factored form: on random joints the paper's expanded polynomials give 50-100x
+larger errors in ``alpha1``, ``alpha2``, i.e. lose about two digits). Only a
 transition inside ``[s_lo, s_hi]`` (the sensors' overlap, or the gap between them when they do
 not overlap) is observable. If the true transition lies outside, the exact data put the kink at
 the nearer end of that interval: the estimate is clipped there and flagged ``BOUNDARY`` (the
 shape is then still the best two-arc shape the data allow). When ``k1 == k2`` the joint is one
 arc (straight included) and ``Pt`` is undetermined: this is flagged ``SINGULAR`` and the
-single-arc fallback (``FALLBACK``) is returned.
+single-arc fallback (``FALLBACK``) is returned. (With ``P1 + P2 = 1`` the observable interval
+is a single point and every regular sample is ``BOUNDARY``.)
 
 Notes on the source
 -------------------
@@ -58,6 +60,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+
+from softlab.models.cc import _cos_sin, _sinc
 
 __all__ = [
     "SINGULAR",
@@ -83,14 +87,24 @@ FALLBACK = 4
 #: Flag bit: a measurement was not finite; that sample's outputs are NaN.
 INVALID = 8
 
+# Points per work block of backbone (samples x markers), sized to stay in cache.
+_BLOCK_POINTS = 1 << 15
+
 
 class LVPCCEstimate(NamedTuple):
-    """Result of :func:`estimate`, each field of the broadcast sample shape ``(...)``.
+    """Result of :func:`estimate`; every field has the broadcast sample shape ``(...)``.
 
-    Pt : ndarray, metres        transition point, arc length from the base
-    alpha1 : ndarray, rad       angle accumulated by arc 1 over ``[0, Pt]``
-    alpha2 : ndarray, rad       angle accumulated by arc 2 over ``[Pt, h]``
-    flags : ndarray of int      bitmask of ``SINGULAR``, ``BOUNDARY``, ``FALLBACK``, ``INVALID``
+    Attributes
+    ----------
+    Pt : ndarray, metres
+        Transition point, arc length from the base.
+    alpha1 : ndarray, rad
+        Angle accumulated by arc 1 over ``[0, Pt]``.
+    alpha2 : ndarray, rad
+        Angle accumulated by arc 2 over ``[Pt, h]``.
+    flags : ndarray of int64
+        Bitmask of ``SINGULAR``, ``BOUNDARY``, ``FALLBACK`` and ``INVALID``; 0 for a regular
+        two-arc solution inside the observable interval.
     """
 
     Pt: np.ndarray
@@ -104,8 +118,7 @@ def _check_fractions(P1, P2):
     P2 = np.asarray(P2, dtype=float)
     if np.any(~((P1 > 0) & (P1 < 1))) or np.any(~((P2 > 0) & (P2 < 1))):
         raise ValueError(
-            f"sensor fractions P1 and P2 must lie in (0, 1), got P1={P1.tolist()}, "
-            f"P2={P2.tolist()}"
+            f"sensor fractions P1 and P2 must lie in (0, 1), got P1={P1.tolist()}, P2={P2.tolist()}"
         )
     return P1, P2
 
@@ -206,16 +219,16 @@ def estimate(M1, M2, alpha, h, r, P1, P2, singular_tol=1e-9, boundary_tol=1e-9):
     -------
     LVPCCEstimate
         ``(Pt, alpha1, alpha2, flags)``, each of shape ``(...)``. Finite for every finite
-        input; ``alpha1 + alpha2 == alpha`` up to rounding, always.
+        input; ``alpha1 + alpha2 == alpha`` up to rounding, always. For a ``SINGULAR`` sample
+        ``Pt`` is the middle of the observable interval and ``alpha1 = alpha * Pt / h`` (any
+        ``Pt`` describes the same single arc).
     """
     P1, P2 = _check_fractions(P1, P2)
     h = np.asarray(h, dtype=float)
     r = np.asarray(r, dtype=float)
     if np.any(~(h > 0)) or np.any(~(r > 0)):
         raise ValueError(f"h and r must be positive, got h={h.tolist()}, r={r.tolist()}")
-    M1, M2, alpha = np.broadcast_arrays(
-        *(np.asarray(a, dtype=float) for a in (M1, M2, alpha))
-    )
+    M1, M2, alpha = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (M1, M2, alpha)))
     # Heading at the inner end of each sensor.
     s1 = P1 * h
     s2 = (1.0 - P2) * h
@@ -258,9 +271,9 @@ def backbone(Pt, alpha1, alpha2, h, fractions):
     """Planar points along the two-arc centre line.
 
     Each point is the chord of the arc piece that contains it, added to the end of arc 1 when
-    it lies on arc 2. A piece of length ``L`` turning by ``theta`` from the heading ``psi0`` has
-    the chord ``L sinc(theta / 2) (cos(psi0 + theta / 2), sin(psi0 + theta / 2))``: exact for
-    any angle and free of any division by the curvature.
+    it lies on arc 2. A piece of length ``L`` turning by ``2 b`` from the heading ``psi0`` has
+    the chord ``L sinc(b) (cos(psi0 + b), sin(psi0 + b))``: exact for any angle and free of any
+    division by the curvature (``b = 0`` gives the straight piece).
 
     Parameters
     ----------
@@ -284,32 +297,52 @@ def backbone(Pt, alpha1, alpha2, h, fractions):
     Pt, alpha1, alpha2, h = np.broadcast_arrays(
         *(np.asarray(a, dtype=float) for a in (Pt, alpha1, alpha2, h))
     )
-    # End of arc 1, per sample.
-    half1 = 0.5 * alpha1
-    chord1 = Pt * _sinc(half1)
-    end1_x = chord1 * np.cos(half1)
-    end1_y = chord1 * np.sin(half1)
+    shape = Pt.shape
+    # Per-sample rows (1, S); markers run down axis 0, so the inner loops are contiguous.
+    Pt, alpha1, alpha2, h = (a.reshape(1, -1) for a in (Pt, alpha1, alpha2, h))
+    length2 = h - Pt
+    # A quarter of the turn per metre of each arc (0 for an arc of zero length).
+    rate1 = np.zeros_like(Pt)
+    np.divide(0.25 * alpha1, Pt, out=rate1, where=Pt > 0)
+    rate2 = np.zeros_like(Pt)
+    np.divide(0.25 * alpha2, length2, out=rate2, where=length2 > 0)
+    rate_step = rate2 - rate1
+    # End of arc 1 and the heading there.
+    cos_half1, sin_half1 = _cos_sin(0.5 * alpha1)
+    chord1 = Pt * _sinc(0.5 * alpha1, sin_half1)
+    end1_x = chord1 * cos_half1
+    end1_y = chord1 * sin_half1
+    cos_a1, sin_a1 = _cos_sin(alpha1)
+    cos_a1_minus_1 = cos_a1 - 1.0
 
-    s = h[..., None] * fractions
-    Pt_ = Pt[..., None]
-    on_arc2 = s > Pt_
-    # Length and turn of the piece containing each point, from its start.
-    piece = np.where(on_arc2, s - Pt_, s)
-    span = np.where(on_arc2, (h - Pt)[..., None], Pt_)
-    turn = np.where(on_arc2, alpha2[..., None], alpha1[..., None])
-    part = np.zeros_like(piece)
-    np.divide(piece, span, out=part, where=span > 0)
-    half = 0.5 * turn * part
-    mid_heading = half + np.where(on_arc2, alpha1[..., None], 0.0)
-    chord = piece * _sinc(half)
-    out = np.empty(s.shape + (2,))
-    out[..., 0] = chord * np.cos(mid_heading) + np.where(on_arc2, end1_x[..., None], 0.0)
-    out[..., 1] = chord * np.sin(mid_heading) + np.where(on_arc2, end1_y[..., None], 0.0)
-    return out
-
-
-def _sinc(x):
-    """sin(x) / x, equal to 1 at x = 0, without a division by zero."""
-    out = np.ones_like(x)
-    np.divide(np.sin(x), x, out=out, where=x != 0)
-    return out
+    column = fractions[:, None]
+    count = Pt.shape[1]
+    out = np.empty((count, fractions.size, 2))
+    # Blocks of samples (not a per-sample loop) keep the temporaries in cache.
+    block = max(1, _BLOCK_POINTS // max(fractions.size, 1))
+    for lo in range(0, count, block):
+        sl = (slice(None), slice(lo, lo + block))
+        s = column * h[sl]
+        on_arc2 = (s > Pt[sl]).astype(float)
+        piece = s - on_arc2 * Pt[sl]
+        # quarter = piece * rate is a quarter of the piece's turn; t = tan(quarter) gives
+        # cos, sin of the half turn (1 - t^2, 2 t) / (1 + t^2) and its sinc tan(quarter) /
+        # quarter / (1 + t^2), guarded at quarter == 0 without a masked divide.
+        quarter = piece * (rate1[sl] + on_arc2 * rate_step[sl])
+        t = np.tan(quarter)
+        t2 = t * t
+        inv = 1.0 / (1.0 + t2)
+        zero = quarter == 0
+        scale = piece * ((t + zero) / (quarter + zero)) * inv * inv
+        local_x = scale * (1.0 - t2)
+        local_y = scale * (2.0 * t)
+        # Rotate by the heading at the start of the piece: 0 on arc 1, alpha1 on arc 2.
+        cos_start = 1.0 + on_arc2 * cos_a1_minus_1[sl]
+        sin_start = on_arc2 * sin_a1[sl]
+        out[lo : lo + block, :, 0] = (
+            cos_start * local_x - sin_start * local_y + on_arc2 * end1_x[sl]
+        ).T
+        out[lo : lo + block, :, 1] = (
+            sin_start * local_x + cos_start * local_y + on_arc2 * end1_y[sl]
+        ).T
+    return out.reshape(shape + (fractions.size, 2))

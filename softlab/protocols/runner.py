@@ -141,6 +141,7 @@ class Runner:
         self._align: float | None = None
         self._moved = False
         self._streaming = False
+        self.keepalive_s = max(0.05, device.rig.serial.watchdog_s / 4)
 
     # --- time -------------------------------------------------------------------------------
     def now(self) -> float:
@@ -188,8 +189,11 @@ class Runner:
                 break
             # In virtual time nothing waits: read longer stretches, fewer calls.
             step = self.batch_s * (10 if self.device.clock.virtual else 1)
+            if self._moved:
+                step = min(step, self.keepalive_s)
             batch = self.device.read_batch(min(step, left))
             self._store(batch)
+            self._keepalive()
             if self.device.exhausted:
                 self.session.event(self.now(), "end_of_replay")
                 st.stop_requested = True
@@ -197,6 +201,13 @@ class Runner:
                 break
 
     _end_reason = ""
+    _last_command = 0.0
+
+    def _keepalive(self) -> None:
+        """While actuators may move, keep the board's watchdog from stopping them."""
+        if self._moved and self.now() - self._last_command >= self.keepalive_s:
+            self.device.keepalive()
+            self._last_command = self.now()
 
     def _execute(self, msg: Msg) -> None:
         d = self.device
@@ -218,6 +229,7 @@ class Runner:
             self._acquire(a["duration_s"])
         elif k == "command":
             name, values = a["name"], a["values"]
+            self._last_command = self.now()
             self.session.event(self.now(), "command", name=name, values=values)
             if name == "speeds":
                 self._moved = True

@@ -23,7 +23,7 @@ def _columns(device: Device, names: list[str]) -> list[ColumnSpec]:
 
 def create_session(device: Device, path: str | os.PathLike, protocol: str,
                    params: dict[str, Any], force: bool = False, wire: bool = True,
-                   calibration: str = "") -> SessionWriter:
+                   calibration: str = "", chunk_rows: int | None = None) -> SessionWriter:
     """A SessionWriter with the device's channels: sensors in ``samples``, tracker in ``truth``."""
     source = getattr(device, "path", None)
     if source is not None and Path(source).resolve() == Path(path).resolve():
@@ -41,6 +41,7 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
     writer = SessionWriter(
         path, rig_text=device.rig.text, rig_name=device.rig.name, device_url=device.url,
         device_info=info, protocol=protocol, params=params, streams=streams, force=force,
-        wire=wire and device.wire.enabled, calibration=calibration)
+        wire=wire and device.wire.enabled, calibration=calibration,
+        **({"chunk_rows": chunk_rows} if chunk_rows else {}))
     writer.set_attrs("/", channel_units=json.dumps(dict(device.channels)))
     return writer

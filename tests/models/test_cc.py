@@ -27,7 +27,12 @@ def _integrate_frame(kappa, phi, ell, fractions):
 
     state0 = np.concatenate([np.eye(3).ravel(), np.zeros(3)])
     sol = solve_ivp(
-        rhs, (0.0, ell), state0, method="DOP853", rtol=1e-10, atol=1e-13,
+        rhs,
+        (0.0, ell),
+        state0,
+        method="DOP853",
+        rtol=1e-10,
+        atol=1e-13,
         t_eval=np.asarray(fractions) * ell,
     )
     assert sol.success
@@ -59,9 +64,7 @@ def test_tip_backbone_frame_match_frame_ode(kappa, phi, ell):
     fractions = np.linspace(0.0, 1.0, 11)
     rotations, points = _integrate_frame(kappa, phi, ell, fractions)
     np.testing.assert_allclose(cc.tip(kappa, phi, ell), points[-1], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(
-        cc.backbone(kappa, phi, ell, fractions), points, rtol=0, atol=1e-10
-    )
+    np.testing.assert_allclose(cc.backbone(kappa, phi, ell, fractions), points, rtol=0, atol=1e-10)
     transform = cc.frame(kappa, phi, ell)
     np.testing.assert_allclose(transform[:3, :3], rotations[-1], rtol=0, atol=1e-9)
     np.testing.assert_allclose(transform[:3, 3], points[-1], rtol=0, atol=1e-10)
@@ -73,8 +76,9 @@ def test_frame_is_a_rotation_with_tangent_column():
     kappa, phi, ell = _random_configs(rng, 200)
     transform = cc.frame(kappa, phi, ell)
     rot = transform[..., :3, :3]
-    np.testing.assert_allclose(rot @ np.swapaxes(rot, -1, -2), np.broadcast_to(np.eye(3), rot.shape),
-                               atol=1e-14)
+    np.testing.assert_allclose(
+        rot @ np.swapaxes(rot, -1, -2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-14
+    )
     np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-13)
     theta = kappa * ell
     tangent = np.stack(
@@ -156,7 +160,8 @@ def test_thesis_eqs_4_11_to_4_13_agree():
     l1, l2, l3 = lengths[:, 0], lengths[:, 1], lengths[:, 2]
     kappa_thesis = (
         # clip the rounding of the thesis form's own cancellation at kappa = 0
-        2 * np.sqrt(np.maximum(l1**2 + l2**2 + l3**2 - l1 * l2 - l1 * l3 - l2 * l3, 0.0))
+        2
+        * np.sqrt(np.maximum(l1**2 + l2**2 + l3**2 - l1 * l2 - l1 * l3 - l2 * l3, 0.0))
         / (delta * (l1 + l2 + l3))
     )
     phi_thesis = np.arctan2(l2 + l3 - 2 * l1, np.sqrt(3) * (l2 - l3))
@@ -165,9 +170,7 @@ def test_thesis_eqs_4_11_to_4_13_agree():
     np.testing.assert_allclose(ell_est, ell_thesis, rtol=1e-13)
     np.testing.assert_allclose(kappa_est, kappa_thesis, rtol=1e-8, atol=1e-9)
     bent = kappa > 1e-3
-    np.testing.assert_allclose(
-        np.angle(np.exp(1j * (phi_est - phi_thesis)))[bent], 0.0, atol=1e-9
-    )
+    np.testing.assert_allclose(np.angle(np.exp(1j * (phi_est - phi_thesis)))[bent], 0.0, atol=1e-9)
 
 
 def test_tip_round_trip_beyond_90_and_180_degrees():
@@ -203,9 +206,7 @@ def test_small_curvature_is_finite_and_continuous():
     points = cc.tip(kappas, phi, ell)
     assert np.all(np.isfinite(points))
     theta = kappas * ell
-    radial_series = kappas * ell**2 / 2 * (
-        1 - theta**2 / 12 + theta**4 / 360 - theta**6 / 20160
-    )
+    radial_series = kappas * ell**2 / 2 * (1 - theta**2 / 12 + theta**4 / 360 - theta**6 / 20160)
     axial_series = ell * (1 - theta**2 / 6 + theta**4 / 120 - theta**6 / 5040)
     np.testing.assert_allclose(np.hypot(points[:, 0], points[:, 1]), radial_series, rtol=1e-13)
     np.testing.assert_allclose(points[:, 2], axial_series, rtol=1e-14)

@@ -102,8 +102,7 @@ def _synthetic_tip_data(rng, order, length0, K, count=20, noise=1e-3):
     return tips, lengths
 
 
-@pytest.mark.parametrize(("order", "length0", "K"), [(2, 0.8, 0.06), (1, 0.5, 0.02),
-                                                      (3, 1.2, 0.1)])
+@pytest.mark.parametrize(("order", "length0", "K"), [(2, 0.8, 0.06), (1, 0.5, 0.02), (3, 1.2, 0.1)])
 def test_fit_recovers_order_length_and_sharpness(order, length0, K):
     rng = np.random.default_rng(11)
     tips, lengths = _synthetic_tip_data(rng, order, length0, K)

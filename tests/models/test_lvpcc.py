@@ -67,8 +67,7 @@ def test_single_arc_is_singular_fallback(alpha):
     P1, P2 = 0.7, 0.6
     # One arc of angle alpha, written with an arbitrary transition point.
     Pt = 0.1
-    M1, M2, tip_angle = lvpcc.sensor_lengths(Pt, alpha * Pt / H, alpha * (1 - Pt / H), H, R,
-                                             P1, P2)
+    M1, M2, tip_angle = lvpcc.sensor_lengths(Pt, alpha * Pt / H, alpha * (1 - Pt / H), H, R, P1, P2)
     est = lvpcc.estimate(M1, M2, tip_angle, H, R, P1, P2)
     assert est.flags == lvpcc.SINGULAR | lvpcc.FALLBACK
     np.testing.assert_allclose(est.Pt, 0.5 * ((1 - P2) * H + P1 * H))
@@ -100,9 +99,7 @@ def test_no_nan_on_a_grid_including_straight():
     assert np.all(np.isfinite(points))
     assert np.all(np.isfinite(lvpcc.backbone(Pt, alpha1, alpha2, H, np.linspace(0, 1, 10))))
     # Arbitrary (inconsistent) measurements stay finite too.
-    grid = np.meshgrid(
-        np.linspace(0.1, 0.2, 9), np.linspace(0.05, 0.15, 9), np.linspace(-3, 3, 9)
-    )
+    grid = np.meshgrid(np.linspace(0.1, 0.2, 9), np.linspace(0.05, 0.15, 9), np.linspace(-3, 3, 9))
     est = lvpcc.estimate(*grid, H, R, P1, P2)
     assert all(np.all(np.isfinite(field)) for field in est[:3])
 
@@ -151,8 +148,9 @@ def test_backbone_edge_transitions_and_sign():
     # Pt = 0 or h: the whole joint is arc 2 or arc 1.
     whole = lvpcc.backbone(0.0, 0.0, 1.2, H, fractions)
     np.testing.assert_allclose(lvpcc.backbone(H, 1.2, 0.0, H, fractions), whole, atol=1e-15)
-    np.testing.assert_allclose(lvpcc.backbone(0.1, 0.1 / H * 1.2, (1 - 0.1 / H) * 1.2, H,
-                                              fractions), whole, atol=1e-15)
+    np.testing.assert_allclose(
+        lvpcc.backbone(0.1, 0.1 / H * 1.2, (1 - 0.1 / H) * 1.2, H, fractions), whole, atol=1e-15
+    )
     np.testing.assert_array_equal(whole[0], [0.0, 0.0])
     # A positive angle bends toward +y and shortens both sensors.
     assert np.all(whole[1:, 1] > 0)
@@ -169,6 +167,7 @@ def test_paper_equations_with_reinterpreted_p2_agree():
     Pt, alpha1, alpha2 = _random_joint(rng, 200, (1 - P2) * H * 1.02, P1 * H * 0.98, 1.0)
     M1, M2, a = lvpcc.sensor_lengths(Pt, alpha1, alpha2, H, R, P1, P2)
     p1, p2, h, r = P1, 1 - P2, H, R  # the paper's P2: M2's attachment point from the base
+    # fmt: off
     A1 = p2 * (M1 - p1 * h + p1 * a * r)
     B1 = h - M2 - p1 * h - p2 * h - a * r + M1 * p2 + M2 * p1 + p1 * a * r + p2 * a * r
     A2 = (p1 * h**2 - M1 * h + M1 * M2 + p1 * a**2 * r**2 + M1 * p2 * h - M2 * p1 * h
@@ -179,6 +178,7 @@ def test_paper_equations_with_reinterpreted_p2_agree():
     A3 = -(p1 * h**2 - M1 * h + a**2 * r**2 + M1 * M2 - p2 * a**2 * r**2 + M1 * p2 * h
            - M2 * p1 * h + M1 * a * r + M2 * a * r - a * h * r - p1 * p2 * h**2
            - M1 * p2 * r * a - p1 * a * h * r + p2 * a * h * r + p1 * p2 * a * h * r)
+    # fmt: on
     est = lvpcc.estimate(M1, M2, a, H, R, P1, P2)
     kink = np.abs(alpha1 / Pt - alpha2 / (H - Pt)) * H
     good = kink > 1e-2
@@ -187,8 +187,10 @@ def test_paper_equations_with_reinterpreted_p2_agree():
     np.testing.assert_allclose((A3 / B2)[good], est.alpha2[good], atol=1e-9)
     # Read literally (P2 = M2's straight-length fraction) the printed equations are wrong.
     q2 = P2
-    literal = q2 * (M1 - p1 * h + p1 * a * r) / (
-        h - M2 - p1 * h - q2 * h - a * r + M1 * q2 + M2 * p1 + p1 * a * r + q2 * a * r
+    literal = (
+        q2
+        * (M1 - p1 * h + p1 * a * r)
+        / (h - M2 - p1 * h - q2 * h - a * r + M1 * q2 + M2 * p1 + p1 * a * r + q2 * a * r)
     )
     assert np.max(np.abs(literal * h - Pt)) > 1e-3
 
@@ -208,3 +210,15 @@ def test_broadcasting_and_validation():
         lvpcc.sensor_lengths(Pt, alpha1, 0.3, H, R, 0.7, 0.0)
     with pytest.raises(ValueError, match="positive"):
         lvpcc.estimate(M1, M2, alpha, H, 0.0, 0.7, 0.6)
+
+
+def test_heading_is_piecewise_linear_and_continuous():
+    s = np.linspace(0.0, H, 101)
+    psi = lvpcc.heading(0.1, 0.6, -0.2, H, s)
+    np.testing.assert_allclose(psi[[0, -1]], [0.0, 0.4], atol=1e-15)
+    np.testing.assert_allclose(lvpcc.heading(0.1, 0.6, -0.2, H, 0.1), 0.6, atol=1e-15)
+    expected = np.where(s <= 0.1, 0.6 * s / 0.1, 0.6 - 0.2 * (s - 0.1) / (H - 0.1))
+    np.testing.assert_allclose(psi, expected, atol=1e-15)
+    # Zero-length arcs divide by nothing.
+    np.testing.assert_allclose(lvpcc.heading(0.0, 0.0, 1.0, H, s), s / H, atol=1e-15)
+    np.testing.assert_allclose(lvpcc.heading(H, 1.0, 0.0, H, s), s / H, atol=1e-15)

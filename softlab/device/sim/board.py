@@ -326,12 +326,19 @@ class SimTransport:
         if self.closed:
             raise DeviceLost("the simulated board was closed")
         limit = self.board.faults.disconnect_after
-        if limit is not None and self.board.t >= limit:
+        t = self.board.t if self.clock.virtual else self.clock.now()
+        if limit is not None and t >= limit:
             raise DeviceLost(f"simulated disconnect after {limit:g} s")
+
+    def _board_now(self) -> float:
+        """Real time, but a disconnected board sends nothing after the disconnect."""
+        limit = self.board.faults.disconnect_after
+        now = self.clock.now()
+        return now if limit is None else min(now, limit)
 
     def _sync(self) -> None:
         if not self.clock.virtual:
-            self.board.advance_to(self.clock.now())
+            self.board.advance_to(self._board_now())
 
     def write(self, data: bytes) -> None:
         self._sync()
@@ -340,8 +347,9 @@ class SimTransport:
 
     def read(self, timeout: float) -> bytes:
         self._sync()
-        self._check_connected()
         board = self.board
+        if not board.outbox:
+            self._check_connected()  # bytes sent before a disconnect still arrive
         if not board.outbox:
             if self.clock.virtual:
                 end = board.t + timeout
@@ -357,8 +365,9 @@ class SimTransport:
                         break
                     wake = min(deadline, max(board.next_event(), now + 0.0005))
                     time.sleep(max(0.0, wake - now))
-                    board.advance_to(self.clock.now())
-            self._check_connected()
+                    board.advance_to(self._board_now())
+            if not board.outbox:
+                self._check_connected()
         data = bytes(board.outbox[: self.max_read])
         del board.outbox[: self.max_read]
         return data

@@ -1,0 +1,34 @@
+# softlab — a newcomer types `make demo` or `make test` on a fresh clone; both set up .venv first.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup demo test lint bench replays clean
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "softlab needs Python >= 3.11 (set PYTHON=...)")'
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+setup: $(STAMP)  ## create .venv with softlab (editable) and the dev tools
+
+demo: setup  ## the main job on the simulated rig
+	$(VENV)/bin/softlab demo
+
+test: setup  ## the test suite (a few minutes on 2 cores)
+	$(PY) -m pytest
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+bench: setup  ## benchmarks: throughput ratios measured in the same run
+	$(PY) benchmarks/run.py
+
+replays: setup  ## regenerate the small recordings in data/replays used by the tests
+	$(PY) -m softlab.replays
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache demo-output

@@ -1,0 +1,53 @@
+"""Shared fixtures: CLI runner, paths, simulator devices in virtual time."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from softlab.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+REPLAYS = ROOT / "data" / "replays"
+SOFTLAB = [sys.executable, "-m", "softlab.cli"]
+
+
+class CliResult:
+    def __init__(self, code: int, out: str, err: str):
+        self.code, self.out, self.err = code, out, err
+
+    def __repr__(self) -> str:
+        return f"CliResult(code={self.code}, err={self.err!r})"
+
+
+@pytest.fixture
+def cli(capsys):
+    """Run the CLI in-process: cli("record", "-o", path) -> CliResult."""
+
+    def run(*args: str) -> CliResult:
+        code = main([str(a) for a in args])
+        captured = capsys.readouterr()
+        return CliResult(code, captured.out, captured.err)
+
+    return run
+
+
+def spawn(*args: str, **kwargs) -> subprocess.Popen:
+    """The CLI in a child process (for signals and crashes)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "120"}
+    return subprocess.Popen([*SOFTLAB, *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT, **kwargs)
+
+
+def assert_one_line_error(result: CliResult, code: int = 2, *words: str) -> None:
+    assert result.code == code, result
+    assert "Traceback" not in result.err
+    lines = [line for line in result.err.splitlines() if line.strip()]
+    assert len(lines) == 1, result.err
+    assert lines[0].startswith("softlab: error: "), lines[0]
+    for w in words:
+        assert w in lines[0], (w, lines[0])

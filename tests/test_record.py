@@ -1,0 +1,200 @@
+"""``softlab record``: virtual-time recordings, faults, replays, interrupts, a pty board."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from softlab.device import open_device
+from softlab.protocols.record import record
+from softlab.store import SessionReader
+
+from .conftest import REPLAYS, assert_one_line_error, spawn
+
+
+def _load(path):
+    with SessionReader(path) as r:
+        data = r.stream()
+        data.update({k: v for k, v in r.stream("truth").items() if k not in data})
+        return data, r.summary()
+
+
+def test_virtual_recording_has_exactly_duration_times_rate_samples(tmp_path, cli):
+    path = tmp_path / "run.h5"
+    result = cli("record", "--device", "sim://sperling-arm?seed=3&clock=virtual",
+                 "--duration", "5", "--rate", "200", "-o", path, "--json")
+    assert result.code == 0, result
+    summary = json.loads(result.out)
+    assert summary["samples"] == 1000 and summary["lost"] == 0 and summary["corrupt"] == 0
+    assert summary["exit_status"] == "ok"
+    data, _ = _load(path)
+    np.testing.assert_array_equal(np.diff(data["seq"]), 1)
+    np.testing.assert_allclose(np.diff(data["t"]), 1 / 200, atol=1e-9)
+    np.testing.assert_allclose(data["t"] - data["board_time"],
+                               data["t"][0] - data["board_time"][0], atol=1e-9)
+
+
+def _record(url, path, duration=20.0, rate=500.0):
+    with open_device(url) as dev:
+        result = record(dev, path, duration, rate)
+        counts = dev.link.transport.board.counts
+    return result, counts
+
+
+def test_corrupt_lines_are_rejected_and_counted(tmp_path):
+    clean, _ = _record("sim://sperling-arm?seed=9&clock=virtual", tmp_path / "clean.h5")
+    result, faults = _record("sim://sperling-arm?seed=9&clock=virtual&corrupt=0.01",
+                             tmp_path / "dirty.h5")
+    assert faults.garbled_lines > 50
+    assert result.corrupt == faults.garbled_lines  # every garbled line rejected and counted
+    assert result.lost == faults.garbled_samples    # their samples are missing, nothing else
+    a, _ = _load(tmp_path / "clean.h5")
+    b, _ = _load(tmp_path / "dirty.h5")
+    keep = np.isin(a["seq"], b["seq"])
+    assert keep.sum() == len(b["seq"]) == len(a["seq"]) - faults.garbled_samples
+    for name in ("stretch1", "stretch2", "stretch3", "count1", "tip_z", "sensor_length2"):
+        # Not one corrupt value entered the file: the rest is identical to the clean run.
+        np.testing.assert_array_equal(a[name][keep], b[name])
+
+
+def test_dropped_lines_are_counted_exactly_from_sequence_numbers(tmp_path):
+    result, faults = _record("sim://sperling-arm?seed=9&clock=virtual&drop=0.01",
+                             tmp_path / "drop.h5")
+    assert faults.dropped_samples > 50
+    assert result.lost == faults.dropped_samples and result.corrupt == 0
+    _, summary = _load(tmp_path / "drop.h5")
+    assert summary["lost"] == faults.dropped_samples
+
+
+def test_disconnect_ends_with_exit_3_and_keeps_every_sample(tmp_path, cli):
+    path = tmp_path / "cut.h5"
+    result = cli("record", "--device", "sim://sperling-arm?clock=virtual&disconnect_after=2",
+                 "--duration", "10", "--rate", "100", "-o", path)
+    assert result.code == 3 and "Traceback" not in result.err
+    last = result.err.strip().splitlines()[-1]
+    assert last == "softlab: error: lost the device: simulated disconnect after 2 s"
+    data, summary = _load(path)
+    assert summary["exit_status"] == "failed" and "disconnect" in summary["stop_reason"]
+    # Every sample the board sent before the cable went is in the file.
+    assert data["board_time"][-1] == pytest.approx(1.99, abs=1e-9)
+    np.testing.assert_array_equal(np.diff(data["seq"]), 1)
+
+
+def test_record_replay_record_gives_identical_samples(tmp_path, cli):
+    a = tmp_path / "a.h5"
+    b = tmp_path / "b.h5"
+    c = tmp_path / "c.h5"
+    assert cli("record", "--device", "sim://sperling-arm?seed=5&clock=virtual&drop=0.005",
+               "--duration", "3", "--rate", "300", "-o", a).code == 0
+    assert cli("record", "--device", f"replay://{a}?clock=virtual", "--duration", "100",
+               "--rate", "300", "-o", b).code == 0
+    assert cli("record", "--device", f"replay://{a}?clock=virtual&level=wire",
+               "--duration", "100", "--rate", "300", "-o", c).code == 0
+    da, sa = _load(a)
+    for other in (b, c):
+        db, sb = _load(other)
+        assert set(da) == set(db)
+        for name in da:
+            if other == c and name in ("t", "host_time"):
+                # Byte-level replay re-times the bytes from the recorded chunk times: the
+                # host clock is reproduced to rounding, not bit for bit.
+                np.testing.assert_allclose(da[name], db[name], rtol=0, atol=1e-12)
+                continue
+            np.testing.assert_array_equal(da[name], db[name], err_msg=f"{other.name}:{name}")
+        assert sb["lost"] == sa["lost"] and sb["samples"] == sa["samples"]
+
+
+def test_shipped_replays_decode_as_stored(tmp_path):
+    """Byte-level replay of the shipped recordings reproduces their decoded samples."""
+    for name in ("sperling-arm-idle", "sperling-arm-pull"):
+        source = REPLAYS / f"{name}.h5"
+        with open_device(f"replay://{source}?level=wire") as dev:
+            out = tmp_path / f"{name}.h5"
+            result = record(dev, out, 100.0, 100.0)
+        assert result.exit_status == "ok"
+        a, _ = _load(source)
+        b, _ = _load(out)
+        for key in ("seq", "board_time", "stretch1", "count1", "tip_y"):
+            np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_pull_replay_shows_the_tendon_moving():
+    data, _ = _load(REPLAYS / "sperling-arm-pull.h5")
+    assert data["count1"].max() > 200 and data["count2"].max() == 0
+    assert data["tip_y"].max() > 0.05
+
+
+def test_existing_output_is_never_overwritten(tmp_path, cli):
+    path = tmp_path / "keep.h5"
+    path.write_bytes(b"precious")
+    result = cli("record", "--device", "sim://sperling-arm?clock=virtual", "-o", path,
+                 "--duration", "0.2")
+    assert_one_line_error(result, 2, "already exists", "--force")
+    assert path.read_bytes() == b"precious"
+    assert cli("record", "--device", "sim://sperling-arm?clock=virtual", "-o", path,
+               "--duration", "0.2", "--force").code == 0
+    # Replaying a file into itself would destroy it: refused.
+    result = cli("record", "--device", f"replay://{path}", "-o", path, "--force")
+    assert_one_line_error(result, 2, "being replayed")
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["--device", "ftp://x"], ["unknown device URL scheme 'ftp://'"]),
+    (["--device", "sim://sperling-arm?corrupt=2"], ["'corrupt' must be between 0 and 1"]),
+    (["--device", "sim://sperling-arm?clock=fast"], ["'clock' must be 'real' or 'virtual'"]),
+    (["--device", "sim://sperling-arm?colour=red"], ["unknown option 'colour'"]),
+    (["--device", "sim://"], ["names no rig"]),
+    (["--device", "/dev/no-such-port"], ["does not exist"]),
+    (["--device", "replay://no-such.h5"], ["does not exist"]),
+    (["--rate", "0"], ["--rate"]),
+    (["--duration", "-3"], ["--duration"]),
+    (["--rate", "fast"], ["--rate"]),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, cli, args, words):
+    result = cli("record", *args, "-o", tmp_path / "x.h5")
+    assert_one_line_error(result, 2, *words)
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_every_sample(tmp_path):
+    path = tmp_path / "int.h5"
+    child = spawn("record", "--device", "sim://sperling-arm?seed=1", "--duration", "60",
+                  "--rate", "200", "-o", path)
+    deadline = time.monotonic() + 20
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.5)
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=20)
+    assert child.returncode == 130, err
+    assert "Traceback" not in err
+    with SessionReader(path) as r:
+        s = r.summary()
+        seq = r.stream(columns=["seq"])["seq"]
+    assert s["exit_status"] == "interrupted" and s["complete"]
+    assert s["samples"] == len(seq) > 100
+    np.testing.assert_array_equal(np.diff(seq), 1)  # nothing dropped on the way out
+    assert s["lost"] == 0
+
+
+def test_record_from_a_board_on_a_pseudo_terminal(tmp_path):
+    server = spawn("sim", "serve", "sperling-arm", "--seed", "3", "--duration", "20")
+    try:
+        pty = server.stdout.readline().strip()
+        assert pty.startswith("/dev/"), pty
+        path = tmp_path / "pty.h5"
+        client = spawn("record", "--device", pty, "--duration", "1.5", "--rate", "200",
+                       "-o", path, "--json")
+        out, err = client.communicate(timeout=30)
+        assert client.returncode == 0, err
+        summary = json.loads(out)
+        assert summary["board"] == "sperling-arm" and summary["rig"] == "sperling-arm"
+        assert summary["lost"] == 0 and summary["corrupt"] == 0
+        assert 250 <= summary["samples"] <= 310
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(10)

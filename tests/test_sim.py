@@ -1,0 +1,155 @@
+"""The simulated sperling-arm: physics against closed forms, determinism, watchdog, stop-all."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from softlab.device import open_device
+from softlab.device.sim.sperling_arm import _first_order_lag, _play_operator
+from softlab.models import cc
+from softlab.rigs import load_rig
+
+RIG = load_rig("sperling-arm")
+
+
+def _run(url, plan, rate=100):
+    """Stream at ``rate`` while executing (command, seconds) steps; returns a dict of arrays."""
+    with open_device(url) as dev:
+        dev.start_stream(rate)
+        batches = []
+        for cmd, seconds in plan:
+            if cmd is not None:
+                getattr(dev, cmd[0])(*cmd[1:])
+            t_end = dev.clock.now() + seconds
+            while dev.clock.now() < t_end - 1e-9:
+                batches.append(dev.read_batch(min(0.2, t_end - dev.clock.now())))
+                dev.keepalive()
+        dev.stop_all()
+        names = dev.channel_names
+    values = np.concatenate([b.values for b in batches])
+    out = {n: values[:, i] for i, n in enumerate(names)}
+    out["seq"] = np.concatenate([b.seq for b in batches])
+    out["board_time"] = np.concatenate([b.board_time for b in batches])
+    return out
+
+
+def test_same_seed_same_samples_other_seed_other_noise_same_truth():
+    plan = [(("set_speeds", [0.5, 0.0, 0.2]), 1.0), (("set_speeds", [0, 0, 0]), 0.5)]
+    a = _run("sim://sperling-arm?seed=4&clock=virtual", plan)
+    b = _run("sim://sperling-arm?seed=4&clock=virtual", plan)
+    c = _run("sim://sperling-arm?seed=5&clock=virtual", plan)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    np.testing.assert_array_equal(a["tip_x"], c["tip_x"])  # the same arm moves the same way
+    assert np.any(a["stretch1"] != c["stretch1"])           # only the sensor noise differs
+
+
+def test_pulling_a_tendon_bends_toward_it_and_counts_travel():
+    data = _run("sim://sperling-arm?seed=1&clock=virtual&noise=0",
+                [(("set_speeds", [0.6, 0.0, 0.0]), 1.0), (("set_speeds", [0, 0, 0]), 0.5)])
+    # Tendon 1 sits at 90 degrees: the tip moves toward +y, not x.
+    assert data["tip_y"][-1] > 0.03 and abs(data["tip_x"][-1]) < 1e-9
+    # Counts follow the travel: 0.6 * 6 rad/s for 1 s (minus the motor's lag) at 298/rev.
+    p = RIG.actuators[0].parameters
+    theta = 0.6 * p["max_speed_rad_per_s"] * (1.0 - p["time_constant_s"] * (1 - math.exp(-20)))
+    theta += 0.6 * p["max_speed_rad_per_s"] * p["time_constant_s"]  # coasting after the stop
+    expected = theta * p["counts_per_rev"] / (2 * math.pi)
+    assert abs(data["count1"][-1] - expected) <= 2
+    assert data["count2"][-1] == 0 and data["count3"][-1] == 0
+    # Ground truth is self-consistent: the tip and the sensor lengths of one CC configuration.
+    travel = data["count1"][-1] * 2 * math.pi * p["spool_radius_m"] / p["counts_per_rev"]
+    lengths = RIG.geometry["length_m"] - np.array([travel, 0.0, 0.0])
+    kappa, phi, ell = cc.config_from_lengths(lengths, [a.radius_m for a in RIG.actuators],
+                                             [a.angle_rad for a in RIG.actuators])
+    tip = cc.tip(kappa, phi, ell)
+    # The counter quantizes the travel by 0.1 mm, so the comparison holds to that.
+    assert np.hypot(tip[0] - data["tip_x"][-1], tip[1] - data["tip_y"][-1]) < 5e-4
+    sensors = [c for c in RIG.channels if c.kind == "resistance"]
+    s_true = np.array([data[f"sensor_length{i}"][-1] for i in (1, 2, 3)])
+    kappa, phi, ell = cc.config_from_lengths(s_true, [c.radius_m for c in sensors],
+                                             [c.angle_rad for c in sensors])
+    np.testing.assert_allclose(cc.tip(kappa, phi, ell),
+                               [data["tip_x"][-1], data["tip_y"][-1], data["tip_z"][-1]],
+                               atol=2e-5)  # 1 um rounding on the wire, amplified ~10x by
+    #                                          the inverse over a 12 mm sensor radius
+
+
+def test_resistance_rises_with_sensor_length_through_the_divider():
+    data = _run("sim://sperling-arm?seed=1&clock=virtual&noise=0",
+                [(("set_speeds", [0.0, 0.8, 0.0]), 1.0)])
+    for i in (1, 2, 3):
+        order = np.argsort(data[f"sensor_length{i}"])
+        r = data[f"stretch{i}"][order]
+        # Monotone up to ADC quantization and hysteresis: a strong rank correlation.
+        assert np.corrcoef(np.arange(len(r)), np.argsort(np.argsort(r)))[0, 1] > 0.95
+    # Quantized by the 10-bit ADC: every value is R = 2000 (1023/adc - 1) for an integer adc.
+    adc = 1023 / (data["stretch1"] / 2000 + 1)
+    np.testing.assert_allclose(adc, np.round(adc), atol=0.02)
+
+
+def test_first_cycle_differs_mullins_softening():
+    # Calibration-like cycles (Algorithm 2): all motors together, compressing and releasing.
+    cycle = [(("set_speeds", [0.8, 0.8, 0.8]), 1.2), (("set_speeds", [-0.8, -0.8, -0.8]), 1.2)]
+    data = _run("sim://sperling-arm?seed=1&clock=virtual&noise=0", cycle * 3, rate=50)
+    n = len(data["stretch3"]) // 3
+    peaks = [data["stretch3"][k * n:(k + 1) * n].max() for k in range(3)]
+    lengths = [data["sensor_length3"][k * n:(k + 1) * n].max() for k in range(3)]
+    # The peaks fall, the most after the first cycle (thesis Fig. 6.1), while the true peak
+    # length of the later cycles is the same.
+    assert lengths[1] == lengths[2]
+    assert peaks[0] > peaks[1] >= peaks[2]
+    assert peaks[0] - peaks[1] > peaks[1] - peaks[2]
+
+
+def test_watchdog_stops_the_motors_when_the_host_goes_quiet():
+    with open_device("sim://sperling-arm?clock=virtual&noise=0") as dev:
+        dev.start_stream(100)
+        dev.set_speeds([0.5, 0.0, 0.0])
+        batches = [dev.read_batch(0.5) for _ in range(6)]  # 3 s without a command
+        counts = np.concatenate([b.values[:, 3] for b in batches])
+        t = np.concatenate([b.board_time for b in batches])
+        assert dev.stats.alerts and "watchdog" in dev.stats.alerts[0][1]
+    moving = np.flatnonzero(np.diff(counts) > 0)
+    t_command = t[0]
+    # Stopped within the 1 s watchdog plus the motor's coasting (tau = 50 ms).
+    assert t[moving[-1] + 1] - t_command < RIG.serial.watchdog_s + 0.3
+
+
+def test_stop_all_stops_the_motors_at_once():
+    with open_device("sim://sperling-arm?clock=virtual&noise=0") as dev:
+        dev.start_stream(1000)
+        dev.set_speeds([1.0, 1.0, 0.0])
+        before = dev.read_batch(0.3)
+        dev.stop_all()  # stops the actuators and the stream
+        plant = dev.link.transport.board.plant
+        assert not plant.moving
+        dev.start_stream(1000)
+        after = dev.read_batch(0.3)
+    assert before.values[-1, 3] > before.values[0, 3] + 50  # it was moving
+    assert np.all(after.values[:, 3] == after.values[0, 3])  # and stopped at once
+    assert after.values[0, 3] - before.values[-1, 3] <= 1
+
+
+def test_play_operator_matches_the_sequential_definition():
+    rng = np.random.default_rng(3)
+    x = np.cumsum(rng.normal(0, 0.003, (500, 2)), axis=0)
+    y0 = np.array([0.0, 0.01])
+    fast = _play_operator(x, y0, 0.004)
+    y = y0.copy()
+    for k in range(len(x)):
+        y = np.clip(y, x[k] - 0.004, x[k] + 0.004)
+        np.testing.assert_allclose(fast[k], y, atol=1e-15)
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+def test_first_order_lag_matches_the_exact_step_response(uniform):
+    dt = np.full((200, 1), 0.01) if uniform else np.random.default_rng(0).uniform(
+        0.001, 0.02, (200, 1))
+    dt[0] = 0.05
+    x = np.ones((200, 1))
+    y = _first_order_lag(x, np.zeros(1), dt, 0.8)
+    t = np.cumsum(dt[:, 0])
+    np.testing.assert_allclose(y[:, 0], 1 - np.exp(-t / 0.8), rtol=1e-12)

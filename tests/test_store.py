@@ -1,0 +1,147 @@
+"""The session file: round trip, completeness, crash safety, bad files."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import signal
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from softlab.errors import OutputExists, SessionFileError
+from softlab.store import ColumnSpec, SessionReader, SessionWriter
+
+from .conftest import REPLAYS, assert_one_line_error, spawn
+
+INSPECT_KEYS = {"format", "rig", "device", "protocol", "samples", "duration_s", "channels",
+                "lost", "corrupt", "complete", "exit_status"}
+
+
+def _writer(path, **kw):
+    return SessionWriter(path, rig_text="", rig_name="test-rig", device_url="sim://x",
+                         device_info={"board": "b", "firmware": "f", "protocol": 1},
+                         protocol="record", params={"rate_hz": 10},
+                         streams={"samples": [ColumnSpec("a", "m", "length"),
+                                              ColumnSpec("b", "ohm", "resistance")]}, **kw)
+
+
+def _rows(start, n):
+    seq = np.arange(start, start + n)
+    return {"t": seq * 0.1, "seq": seq, "board_time": seq * 0.1, "host_time": seq * 0.1,
+            "a": seq * 1e-3, "b": seq * 10.0}
+
+
+def test_round_trip_units_and_stop_record(tmp_path):
+    path = tmp_path / "s.h5"
+    w = _writer(path)
+    for k in range(5):
+        w.append("samples", _rows(k * 7, 7))
+    w.event(0.5, "phase", name="x")
+    w.close("ok", "completed")
+    with SessionReader(path) as r:
+        data = r.stream()
+        np.testing.assert_array_equal(data["seq"], np.arange(35))
+        np.testing.assert_array_equal(data["b"], np.arange(35) * 10.0)
+        assert r.units()["a"] == "m" and r.units()["t"] == "s"
+        assert r.complete and r.exit_status == "ok"
+        assert r.events() == [(0.5, "phase", {"name": "x"})]
+        summary = r.summary()
+    assert INSPECT_KEYS <= set(summary)
+    assert summary["samples"] == 35 and summary["channels"] == ["a", "b"]
+    # Readable without softlab: plain h5py sees the datasets and their units.
+    with h5py.File(path) as f:
+        assert f["samples/a"].attrs["units"] == "m"
+        assert f.attrs["exit_status"] == "ok"
+
+
+def test_file_without_stop_record_reads_as_incomplete(tmp_path):
+    path = tmp_path / "s.h5"
+    w = _writer(path)
+    w.append("samples", _rows(0, 10))
+    w.flush()
+    w.file.close()  # as if the process died after a flush: no stop record
+    with SessionReader(path) as r:
+        assert not r.complete and r.exit_status is None
+        assert r.summary()["samples"] == 10
+
+
+def test_unequal_columns_after_a_crash_read_to_the_common_length(tmp_path):
+    path = tmp_path / "s.h5"
+    w = _writer(path)
+    w.append("samples", _rows(0, 10))
+    w.flush()
+    ds = w.file["samples/a"]
+    ds.resize((12,))  # one column got further than the others before the crash
+    w.file.close()
+    with SessionReader(path) as r:
+        assert r.stream_length() == 10
+        assert len(r.stream()["a"]) == 10
+
+
+def test_never_overwrites_without_force(tmp_path):
+    path = tmp_path / "s.h5"
+    _writer(path).close()
+    with pytest.raises(OutputExists, match="--force"):
+        _writer(path)
+    _writer(path, force=True).close()
+
+
+def test_bad_files_are_one_line_errors(tmp_path, cli):
+    text = tmp_path / "notes.h5"
+    text.write_text("not hdf5 at all\n")
+    with pytest.raises(SessionFileError, match="not an HDF5 file"):
+        SessionReader(text)
+    assert_one_line_error(cli("inspect", text), 2, "not an HDF5 file")
+    assert_one_line_error(cli("inspect", tmp_path / "missing.h5"), 2, "does not exist")
+    # A truncated session (copied halfway).
+    whole = (REPLAYS / "sperling-arm-idle.h5").read_bytes()
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(whole[: len(whole) // 3])
+    assert_one_line_error(cli("inspect", cut), 2, "truncated or corrupt")
+    # HDF5 but not ours.
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["x"] = [1, 2, 3]
+    assert_one_line_error(cli("inspect", other), 2, "not a softlab session")
+
+
+def test_inspect_json_keys_are_stable(cli):
+    result = cli("inspect", REPLAYS / "sperling-arm-idle.h5", "--json")
+    assert result.code == 0
+    summary = json.loads(result.out)
+    assert INSPECT_KEYS <= set(summary)
+    assert summary["samples"] == 200 and summary["complete"] is True
+    assert summary["channels"] == ["stretch1", "stretch2", "stretch3", "count1", "count2",
+                                   "count3"]
+    table = cli("inspect", REPLAYS / "sperling-arm-idle.h5")
+    assert table.code == 0 and "stretch1 (ohm)" in table.out
+
+
+def test_sigkill_mid_run_loses_at_most_the_last_second(tmp_path, cli):
+    path = tmp_path / "killed.h5"
+    child = spawn("record", "--device", "sim://sperling-arm?seed=2", "--duration", "30",
+                  "--rate", "200", "-o", path)
+    # Wait until the file exists and has been written for a while, then kill -9.
+    deadline = time.monotonic() + 20
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(2.5)
+    killed_at = dt.datetime.now(dt.UTC)
+    child.send_signal(signal.SIGKILL)
+    child.wait(10)
+    result = cli("inspect", path, "--json")
+    assert result.code == 0, result
+    summary = json.loads(result.out)
+    assert summary["complete"] is False and summary["exit_status"] is None
+    assert summary["samples"] > 0
+    with SessionReader(path) as r:
+        created = dt.datetime.fromisoformat(r.attr("created_utc").replace("Z", "+00:00"))
+        last_t = float(r.stream(columns=["t"])["t"][-1])
+        seq = r.stream(columns=["seq"])["seq"]
+    # The last stored sample is at most ~1 s older than the kill (0.2 s for start-up jitter).
+    missing_s = (killed_at - created).total_seconds() - last_t
+    assert missing_s <= 1.2, missing_s
+    np.testing.assert_array_equal(np.diff(seq), 1)  # what is there is contiguous
