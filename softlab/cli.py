@@ -69,13 +69,12 @@ def rigs_list(ctx: typer.Context) -> None:
     table = Table(title="Built-in rigs", show_lines=False)
     for col in ("name", "title", "channels", "truth", "actuators", "simulated"):
         table.add_column(col)
-    from softlab.device.sim import PLANTS
+    from softlab.device.sim import has_simulator
 
     for name in builtin_rig_names():
         rig = load_rig(name)
         table.add_row(rig.name, rig.title, str(len(rig.channels)), str(len(rig.truth)),
-                      str(len(rig.actuators)),
-                      "yes" if rig.simulator in PLANTS else "no")
+                      str(len(rig.actuators)), "yes" if has_simulator(rig) else "no")
     out.print(table)
     out.print("Any rig option also takes the path of your own rig file (docs/rigs.md).")
 
@@ -289,7 +288,9 @@ def demo(
     duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
     clock: Annotated[str, typer.Option("--clock", help="real or virtual time.")] = "real",
 ) -> None:
-    """The main job on the simulated rig: record the simulated arm and summarize the file."""
+    """The main job on the simulated rig, end to end: record the simulated arm, then every
+    further step (calibrate, estimate, contact, move, control) that this softlab has."""
+    from softlab.commands import DemoContext, available_modules
     from softlab.device import open_device
     from softlab.protocols import record as rec
 
@@ -305,6 +306,11 @@ def demo(
     _print_result(result, path)
     _finish(result)
     inspect(path, as_json=False)
+    ctx = DemoContext(output_dir=output_dir, clock=clock, console=err, files={"record": path})
+    for module in available_modules():
+        step = getattr(module, "demo_step", None)
+        if step is not None:
+            step(ctx)
 
 
 # --- sim ------------------------------------------------------------------------------------
@@ -324,6 +330,10 @@ def sim_serve(
     from softlab.device.sim.pty import serve
 
     serve(rig, seed=seed, link=link, duration_s=duration, announce=lambda p: print(p, flush=True))
+
+
+for _module in __import__("softlab.commands", fromlist=["available_modules"]).available_modules():
+    _module.register(app)
 
 
 # --- entry point ----------------------------------------------------------------------------

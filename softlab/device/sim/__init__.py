@@ -7,6 +7,7 @@ and one line in :data:`PLANTS`.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 
 from softlab.device.sim.board import Faults, Plant, SimBoard, SimTransport
 from softlab.errors import BadInput
@@ -15,15 +16,28 @@ from softlab.rigs import Rig
 #: simulator name (a rig file's ``simulator`` key) -> "module:Class"
 PLANTS = {
     "sperling-arm": "softlab.device.sim.sperling_arm:SperlingArm",
+    "isupport": "softlab.device.sim.isupport:ISupport",
+    "tensile": "softlab.device.sim.tensile:TensileTester",
+    "squishy": "softlab.device.sim.squishy:Squishy",
+    "lvpcc-joint": "softlab.device.sim.lvpcc_joint:LVPCCJoint",
+    "growing-robot": "softlab.device.sim.growing_robot:GrowingRobot",
 }
 
 
+def _module_exists(name: str) -> bool:
+    entry = PLANTS.get(name)
+    return entry is not None and importlib.util.find_spec(entry.partition(":")[0]) is not None
+
+
+def has_simulator(rig: Rig) -> bool:
+    return rig.simulator is not None and _module_exists(rig.simulator)
+
+
 def plant_class(name: str) -> type[Plant]:
-    try:
-        module, _, cls = PLANTS[name].partition(":")
-    except KeyError:
-        known = ", ".join(sorted(PLANTS))
-        raise BadInput(f"no simulator for '{name}' (simulated rigs: {known})") from None
+    if not _module_exists(name):
+        known = ", ".join(sorted(n for n in PLANTS if _module_exists(n)))
+        raise BadInput(f"no simulator for '{name}' (simulated rigs: {known})")
+    module, _, cls = PLANTS[name].partition(":")
     return getattr(importlib.import_module(module), cls)
 
 
@@ -41,4 +55,5 @@ def make_board(rig: Rig, seed: int = 0, noise: float = 1.0, faults: Faults | Non
     return SimBoard(plant, faults=faults, seed=seed, watchdog_s=rig.serial.watchdog_s)
 
 
-__all__ = ["Faults", "Plant", "SimBoard", "SimTransport", "PLANTS", "make_board", "plant_class"]
+__all__ = ["Faults", "Plant", "SimBoard", "SimTransport", "PLANTS", "has_simulator",
+           "make_board", "plant_class"]

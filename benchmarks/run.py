@@ -1,0 +1,29 @@
+"""``make bench``: run every benchmarks/bench_*.py in turn (each prints its own table).
+
+Figures are ratios against a baseline measured in the same run: this machine is shared and noisy.
+``python benchmarks/run.py NAME`` runs only bench_NAME.py.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def main(argv: list[str]) -> int:
+    wanted = set(argv)
+    failures = 0
+    for path in sorted(HERE.glob("bench_*.py")):
+        name = path.stem.removeprefix("bench_")
+        if wanted and name not in wanted:
+            continue
+        print(f"\n=== {path.name} ===", flush=True)
+        failures += subprocess.call([sys.executable, str(path)]) != 0
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

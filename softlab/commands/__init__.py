@@ -1,0 +1,42 @@
+"""CLI commands of each area, one module per area.
+
+Each module defines ``register(app: typer.Typer) -> None`` (adds its commands) and may define
+``demo_step(ctx: DemoContext) -> None`` (its step of ``softlab demo``). ``softlab.cli`` imports
+the modules listed in :data:`COMMAND_MODULES` that exist, in that order.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+
+from rich.console import Console
+
+COMMAND_MODULES = (
+    "softlab.commands.estimate",    # softlab estimate (shape estimation)
+    "softlab.commands.calibrate",   # softlab calibrate
+    "softlab.commands.contact",     # softlab record-contact, train-contact, detect-contact
+    "softlab.commands.motion",      # softlab move, softlab control
+)
+
+
+def available_modules() -> list[ModuleType]:
+    """The command modules that exist in this checkout (an area not built yet is skipped)."""
+    modules = []
+    for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name) is not None:
+            modules.append(importlib.import_module(name))
+    return modules
+
+
+@dataclass
+class DemoContext:
+    """What ``softlab demo`` hands each step: where files go, the console, earlier results."""
+
+    output_dir: Path
+    clock: str
+    console: Console
+    files: dict[str, Path] = field(default_factory=dict)  # e.g. {"record": .../record.h5}
