@@ -398,6 +398,9 @@ class SessionReader:
 
     def stream(self, group: str = "samples", columns: Iterable[str] | None = None,
                start: int = 0, stop: int | None = None) -> dict[str, np.ndarray]:
+        """Columns of a stream group (all by default), trimmed to their common length."""
+        if not self.has_stream(group):
+            raise SessionFileError(f"'{self.path}' has no '{group}' stream")
         n = self.stream_length(group)
         stop = n if stop is None else min(stop, n)
         g = self.file[group]

@@ -19,7 +19,8 @@ from .conftest import REPLAYS, assert_one_line_error, spawn
 def _load(path):
     with SessionReader(path) as r:
         data = r.stream()
-        data.update({k: v for k, v in r.stream("truth").items() if k not in data})
+        if r.has_stream("truth"):
+            data.update({k: v for k, v in r.stream("truth").items() if k not in data})
         return data, r.summary()
 
 
@@ -198,3 +199,19 @@ def test_record_from_a_board_on_a_pseudo_terminal(tmp_path):
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(10)
+
+
+def test_a_thesis_firmware_board_is_polled(tmp_path, cli):
+    """Protocol 0 (plain lines, no identification, no streaming) still records, by polling."""
+    path = tmp_path / "thesis.h5"
+    result = cli("record", "--device", "sim://sperling-arm?protocol=0&clock=virtual&seed=2",
+                 "--rig", "sperling-arm", "--duration", "2", "--rate", "50", "-o", path,
+                 "--json")
+    assert result.code == 0, result
+    summary = json.loads(result.out)
+    assert summary["samples"] == 100 and summary["lost"] == 0 and summary["corrupt"] == 0
+    assert summary["firmware"] == "unknown (protocol 0)"
+    assert summary["truth"] == []  # a real board reports no ground truth
+    data, _ = _load(path)
+    np.testing.assert_allclose(np.diff(data["t"]), 0.02, atol=1e-9)
+    assert np.all(data["stretch1"] > 1000)

@@ -10,8 +10,8 @@
 ``sim://`` options: ``seed`` (int), ``clock`` (real|virtual, default real), ``noise`` (scale of
 the sensor noise, default 1), ``unit`` (which physical arm: fixes the sensors' constants),
 ``corrupt`` and ``drop`` (fraction of lines garbled / lost on the wire), ``disconnect_after``
-(s). ``replay://`` options: ``clock`` (real|virtual), ``speed`` (> 0), ``level``
-(samples|wire).
+(s), ``protocol`` (0 emulates the thesis's firmware: plain lines, polled with ``r``).
+``replay://`` options: ``clock`` (real|virtual), ``speed`` (> 0), ``level`` (samples|wire).
 """
 
 from __future__ import annotations
@@ -65,8 +65,9 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
 
         opts = _options(url, parts.query, {
             "seed": int, "clock": str, "noise": float, "unit": int, "corrupt": float,
-            "drop": float, "disconnect_after": float,
+            "drop": float, "disconnect_after": float, "protocol": int,
         }, {"clock": _CLOCK, "corrupt": _FRACTION, "drop": _FRACTION,
+            "protocol": (lambda v: v in (0, 1), "0 (the thesis's firmware) or 1"),
             "noise": (lambda v: v >= 0, "0 or more"),
             "disconnect_after": (lambda v: v > 0, "more than 0 s")})
         name = (parts.netloc + parts.path).strip("/")
@@ -77,6 +78,7 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
             raise BadInput(f"--rig '{rig_obj.name}' does not match the simulated rig '{name}'")
         board = make_board(rig_obj or sim_rig, seed=opts.get("seed", 0),
                            noise=opts.get("noise", 1.0), unit=opts.get("unit", 0),
+                           protocol=opts.get("protocol", 1),
                            faults=Faults(opts.get("corrupt", 0.0), opts.get("drop", 0.0),
                                          opts.get("disconnect_after")))
         transport = SimTransport(board, clock=opts.get("clock", "real"))

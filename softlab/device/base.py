@@ -270,7 +270,7 @@ class WireDevice(Device):
         rows, times = [], []
         while True:
             now = self.clock.now()
-            if self._poll_next > end:
+            if self._poll_next >= end - 1e-9:
                 self.clock.sleep(max(0.0, end - now))
                 break
             self.clock.sleep(max(0.0, self._poll_next - now))
@@ -309,9 +309,12 @@ class WireDevice(Device):
         return dict(zip(self.channel_names, values.tolist(), strict=True))
 
     # --- actuators --------------------------------------------------------------------------
-    def _tendons(self):
-        return [a for a in self.rig.actuators if a.kind in ("tendon-motor", "cable-motor",
-                                                            "length-motor")]
+    def _command(self, letter: str, *args: float) -> None:
+        """Send a command and wait for its acknowledgement (protocol 0 boards send none)."""
+        if self.info.protocol >= 1:
+            self.link.request(letter, *args, timeout=self.reply_timeout)
+        else:
+            self.link.send(letter, *args)
 
     def set_speeds(self, speeds) -> None:
         speeds = [float(s) for s in speeds]
@@ -321,7 +324,7 @@ class WireDevice(Device):
                 raise LimitError(f"speed {s:g} for '{act.name}' outside its limits "
                                  f"[{lo:g}, {hi:g}]")
         self._moved = True
-        self.link.request("s", *speeds, timeout=self.reply_timeout)
+        self._command("s", *speeds)
 
     def set_targets(self, counts) -> None:
         counts = [int(round(c)) for c in counts]
@@ -331,23 +334,27 @@ class WireDevice(Device):
                 raise LimitError(f"target {c} counts for '{act.name}' outside its limits "
                                  f"[{lo:g}, {hi:g}]")
         self._moved = True
-        self.link.request("t", *counts, timeout=self.reply_timeout)
+        self._command("t", *counts)
 
     def set_counters(self, count: int) -> None:
-        self.link.request("a", int(count), timeout=self.reply_timeout)
+        self._command("a", int(count))
 
     def calibrate_counters(self, count: int) -> None:
         self._moved = True
-        self.link.request("c", int(count), timeout=self.reply_timeout)
+        self._command("c", int(count))
 
     def keepalive(self) -> None:
-        self.link.request("k", timeout=self.reply_timeout)
+        if self.info.protocol >= 1:
+            self.link.request("k", timeout=self.reply_timeout)
 
     def stop_all(self) -> None:
         """Send stop-all; best effort, never raises (the link may already be gone)."""
         try:
-            self.link.send("x")
-            self.link.wait_reply((b"Kx",), self.reply_timeout)
+            if self.info.protocol >= 1:
+                self.link.send("x")
+                self.link.wait_reply((b"Kx",), self.reply_timeout)
+            else:  # the thesis's firmware has no stop-all: zero every speed
+                self.link.send("s", *([0.0] * max(1, len(self.rig.actuators))))
         except Exception:  # noqa: BLE001 - a stop must never mask the original error
             pass
 

@@ -12,6 +12,7 @@ their types and ranges. The simulated boards and the firmware implement the same
 from __future__ import annotations
 
 import binascii
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -261,8 +262,13 @@ def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> De
 
 
 def _parse_numbers(samples: list[bytes], n_fields: int) -> np.ndarray:
-    fields = b",".join(samples).split(b",")
-    table = np.array(fields).astype(np.float64).reshape(-1, n_fields)
+    """Parse comma-separated sample payloads into an (n, n_fields) table, in one C call."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy warns (and stops) at a malformed number
+        table = np.fromstring(b",".join(samples), dtype=np.float64, sep=",")
+    if table.size != len(samples) * n_fields:
+        raise ValueError("malformed number in a sample")
+    table = table.reshape(-1, n_fields)
     seq_and_time = table[:, :2]
     if np.any(seq_and_time < 0) or np.any(seq_and_time != np.floor(seq_and_time)):
         raise ValueError("sequence and time must be non-negative integers")

@@ -42,7 +42,7 @@ def plant_class(name: str) -> type[Plant]:
 
 
 def make_board(rig: Rig, seed: int = 0, noise: float = 1.0, faults: Faults | None = None,
-               unit: int = 0) -> SimBoard:
+               unit: int = 0, protocol: int = 1) -> SimBoard:
     """A booted-on-demand simulated board for ``rig``."""
     import numpy as np
 
@@ -52,7 +52,8 @@ def make_board(rig: Rig, seed: int = 0, noise: float = 1.0, faults: Faults | Non
     rng = np.random.default_rng([seed, 0x51A])
     kwargs = {"unit": unit} if "unit" in cls.__init__.__code__.co_varnames else {}
     plant = cls(rig, rng, noise=noise, **kwargs)
-    return SimBoard(plant, faults=faults, seed=seed, watchdog_s=rig.serial.watchdog_s)
+    return SimBoard(plant, faults=faults, seed=seed, watchdog_s=rig.serial.watchdog_s,
+                    protocol=protocol)
 
 
 __all__ = ["Faults", "Plant", "SimBoard", "SimTransport", "PLANTS", "has_simulator",

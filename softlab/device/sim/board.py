@@ -110,8 +110,11 @@ class SimBoard:
     boot_s = 0.5
 
     def __init__(self, plant: Plant, faults: Faults | None = None, seed: int = 0,
-                 watchdog_s: float = 1.0):
+                 watchdog_s: float = 1.0, protocol: int = PROTOCOL_VERSION):
         self.plant = plant
+        # protocol 0 behaves as the thesis's firmware: no banner, no identification, no
+        # checks, no acknowledgements, no streaming or watchdog; `r` reports the sensors only.
+        self.legacy = protocol == 0
         self.faults = faults or Faults()
         self.fault_rng = np.random.default_rng([seed, 0xFA17])
         self.counts = FaultCounts()
@@ -152,7 +155,8 @@ class SimBoard:
         if not self.booted and t_end >= self.boot_s:
             self.t = max(self.t, self.boot_s)
             self.booted = True
-            self._emit([encode_line(self.ident.encode())])
+            if not self.legacy:
+                self._emit([encode_line(self.ident.encode())])
         self._check_watchdog(t_end)
         if self.booted and self.stream_hz:
             # Samples strictly before t_end: a window [t, t + w) holds w * rate samples.
@@ -166,6 +170,8 @@ class SimBoard:
         self.t = t_end
 
     def _check_watchdog(self, t_end: float) -> None:
+        if self.legacy:
+            return
         if self.watchdog_s and self.plant.moving and not self.watchdog_tripped:
             deadline = self.last_command_t + self.watchdog_s
             if deadline <= t_end:
@@ -243,6 +249,9 @@ class SimBoard:
         self.watchdog_tripped = False
         plant = self.plant
         error: int | None = None
+        if self.legacy:
+            self._execute_legacy(cmd.letter, values)
+            return
         if cmd.letter == "i":
             self._reply(self.ident.encode())
             return
@@ -274,7 +283,24 @@ class SimBoard:
             self._reply("K" + cmd.letter)
 
     def _reply(self, payload: str) -> None:
-        self._emit([encode_line(payload)])
+        self._emit([encode_line(payload, check=not self.legacy)])
+
+    def _execute_legacy(self, letter: str, values: list[float]) -> None:
+        plant = self.plant
+        if letter == "r":
+            n = len(plant.rig.channels)  # the sensors; a real board has no ground truth
+            now = plant.outputs(np.array([max(self.t, plant.t)]))[0][:n]
+            self._reply("R" + ",".join(f % v for f, v in zip(self.formats[:n], now,
+                                                              strict=True)))
+        elif letter == "s":
+            plant.speeds(values)
+        elif letter == "t":
+            plant.targets(values)
+        elif letter == "a":
+            plant.set_counters(values[0])
+        elif letter == "c":
+            plant.calibrate_counters(values[0])
+        # anything else: the thesis's firmware ignores it
 
 
 class VirtualClock:
