@@ -84,3 +84,30 @@ def test_replies_are_routed_while_streaming():
     while link.pump(0.01):
         pass
     assert len(link.take_samples().seq) == 20
+
+
+def test_garbage_and_overruns_never_reach_the_samples():
+    """Random bytes, lost byte ranges (receive-buffer overruns), no newline for a while."""
+    data, values = _stream_bytes(2000)
+    rng = np.random.default_rng(11)
+    damaged = bytearray()
+    pos = 0
+    while pos < len(data):
+        step = int(rng.integers(50, 400))
+        chunk = data[pos : pos + step]
+        pos += step
+        roll = rng.random()
+        if roll < 0.05:
+            chunk = chunk[: len(chunk) // 3]  # an overrun: the rest of the chunk is lost
+        elif roll < 0.10:
+            chunk += bytes(rng.integers(0, 256, 40, dtype=np.uint8))  # line noise
+        damaged += chunk
+    link = Link(ChunkedTransport(bytes(damaged), [4096]))
+    link.n_channels = 2
+    link.require_check = True
+    while link.pump(0.01):
+        pass
+    decoded = link.take_samples()
+    assert 1500 < len(decoded.seq) < 2000 and link.corrupt > 0
+    # Every sample that got through is exactly the one the board sent with that number.
+    np.testing.assert_array_equal(decoded.values, values[decoded.seq])

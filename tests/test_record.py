@@ -215,3 +215,28 @@ def test_a_thesis_firmware_board_is_polled(tmp_path, cli):
     data, _ = _load(path)
     np.testing.assert_allclose(np.diff(data["t"]), 0.02, atol=1e-9)
     assert np.all(data["stretch1"] > 1000)
+
+
+def test_ctrl_c_twice_aborts_but_still_closes_the_file(tmp_path):
+    path = tmp_path / "abort.h5"
+    child = spawn("record", "--device", "sim://sperling-arm?seed=1", "--duration", "60",
+                  "--rate", "200", "-o", path)
+    deadline = time.monotonic() + 20
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    child.send_signal(signal.SIGINT)
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=20)
+    assert child.returncode == 130, err
+    assert "Traceback" not in err
+    with SessionReader(path) as r:
+        s = r.summary()
+    assert s["complete"] and s["exit_status"] == "interrupted" and s["samples"] > 0
+
+
+def test_demo_runs_in_virtual_time(tmp_path, cli):
+    result = cli("demo", "--output-dir", tmp_path, "--duration", "1", "--clock", "virtual")
+    assert result.code == 0, result
+    with SessionReader(tmp_path / "record.h5") as r:
+        assert r.summary()["samples"] == 100 and r.complete

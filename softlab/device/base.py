@@ -137,6 +137,18 @@ class WireDevice(Device):
 
     # --- opening ----------------------------------------------------------------------------
     def open(self) -> WireDevice:
+        """Identify the board and set it up; on any failure the port is closed again."""
+        try:
+            return self._open()
+        except BaseException:
+            self._closed = True
+            try:
+                self.link.close()
+            except Exception:  # noqa: BLE001 - the original error matters
+                pass
+            raise
+
+    def _open(self) -> WireDevice:
         serial = self._rig.serial if self._rig is not None else None
         banner_timeout = serial.banner_timeout_s if serial else 3.0
         reply_timeout = serial.reply_timeout_s if serial else 0.5
