@@ -240,3 +240,13 @@ def test_demo_runs_in_virtual_time(tmp_path, cli):
     assert result.code == 0, result
     with SessionReader(tmp_path / "record.h5") as r:
         assert r.summary()["samples"] == 100 and r.complete
+
+
+def test_a_port_that_is_no_softlab_board_is_a_clear_device_error(tmp_path, cli):
+    # pyserial's loop:// echoes what the host sends: never a valid identification.
+    result = cli("record", "--device", "loop://", "-o", tmp_path / "x.h5", "--duration", "1")
+    assert result.code == 3 and "Traceback" not in result.err
+    assert result.err.strip() == ("softlab: error: no identification from the board at loop:// "
+                                  "within 0.5 s: is it a softlab board, and is the baud rate "
+                                  "right?")
+    assert not (tmp_path / "x.h5").exists()
