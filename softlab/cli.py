@@ -255,6 +255,9 @@ def record(
                                           help="Do not keep the raw wire traffic.")] = False,
     as_json: Annotated[bool, typer.Option("--json",
                                           help="Print the file's summary as JSON.")] = False,
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", help="A calibration (softlab calibrate): also store calibrated "
+        "lengths.")] = None,
 ) -> None:
     """Stream a rig's channels into a session file, with a live display.
 
@@ -268,11 +271,16 @@ def record(
 
     rec.check_parameters(duration, rate)
     check_output(output, force)
+    cal = None
+    if calibration is not None:
+        from softlab.calibration import load_calibration
+
+        cal = load_calibration(calibration)
     with open_device(device, rig, wire_log=not no_wire) as dev:
         display = LiveDisplay(err, duration, f"recording {dev.rig.name}")
         with display:
             result = rec.record(dev, output, duration, rate, force=force, wire=not no_wire,
-                                subscribers=[display])
+                                subscribers=[display], calibration=cal)
     _print_result(result, output)
     if as_json:
         with SessionReader(output) as reader:

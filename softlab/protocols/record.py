@@ -39,10 +39,23 @@ def check_parameters(duration_s: float, rate_hz: float) -> None:
 
 def record(device: Device, output: str | os.PathLike, duration_s: float, rate_hz: float,
            force: bool = False, wire: bool = True,
-           subscribers: Iterable[Subscriber] = ()) -> RunResult:
-    """Record ``duration_s`` seconds at ``rate_hz`` from ``device`` into ``output``."""
+           subscribers: Iterable[Subscriber] = (), calibration=None) -> RunResult:
+    """Record ``duration_s`` seconds at ``rate_hz`` from ``device`` into ``output``.
+
+    With a :class:`~softlab.calibration.Calibration` (checked against the device's rig before
+    anything is recorded), the closed session also gets the calibrated lengths (a
+    ``calibrated`` stream group) and the calibration itself.
+    """
     check_parameters(duration_s, rate_hz)
+    if calibration is not None:
+        calibration.check_rig(device.rig)
     params = {"duration_s": duration_s, "rate_hz": rate_hz}
-    session = create_session(device, output, "record", params, force=force, wire=wire)
+    session = create_session(device, output, "record", params, force=force, wire=wire,
+                             calibration=calibration.describe() if calibration else "")
     runner = Runner(device, session, subscribers)
-    return runner.run(plan(duration_s, rate_hz))
+    result = runner.run(plan(duration_s, rate_hz))
+    if calibration is not None and result.samples:
+        from softlab.calibration import add_calibrated_lengths
+
+        add_calibrated_lengths(output, calibration)
+    return result

@@ -145,6 +145,12 @@ class SperlingArm(Plant):
     def moving(self) -> bool:
         return self.mode != "speed" or bool(np.any(self.u)) or bool(np.any(self.omega))
 
+    def _settled_on_target(self) -> bool:
+        """Target mode with every motor inside the dead band and at rest: nothing changes."""
+        if self.mode != "target" or np.any(np.abs(self.omega) > 1e-9):
+            return False
+        return bool(np.all(np.abs(self.target - self.counts()) <= TARGET_DEADBAND_COUNTS))
+
     def counts(self, theta=None):
         theta = self.theta if theta is None else theta
         return np.floor(theta * self.counts_per_rev / (2 * math.pi)) + self.count_offset
@@ -174,7 +180,7 @@ class SperlingArm(Plant):
         """Tendon travel (m, pulled in positive) at each time, shape (n, 3)."""
         n = len(times)
         out = np.empty((n, 3))
-        idle = not self.moving
+        idle = not self.moving or self._settled_on_target()
         if idle:
             out[:] = self.spool_radius * self.theta
             self.t = max(self.t, float(times[-1]))

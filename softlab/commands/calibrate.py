@@ -1,0 +1,402 @@
+"""``softlab calibrate``: run a calibration protocol on a rig, fit, store, compare, plot.
+
+The protocol (a TOML file in ``protocols/``) moves the rig and records a session; its analysis
+fits the curves; the calibration goes into the session (``calibration`` group) and into a
+standalone file (``-o cal.h5``) that ``softlab record``/``softlab estimate --calibration`` read.
+Lengths are SI in files and JSON; the tables print millimetres for people.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.table import Table
+
+from softlab.errors import BadInput
+
+DEFAULT_DRIFT_MM = 1.0
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe: NaN and infinities become null, numpy scalars plain numbers."""
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if hasattr(value, "item") and not isinstance(value, str | bytes):
+        try:
+            value = value.item()
+        except (ValueError, AttributeError):
+            value = value.tolist()
+            return _clean(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _mm(value, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    return f"{value * 1000:.{digits}f}"
+
+
+def _plan_duration(steps) -> float:
+    return sum(m.args.get("duration_s", 0.0) for m in steps if m.kind == "acquire")
+
+
+def _progress(console, total_s: float, title: str):
+    """The CLI's live panel, tracking the whole plan (not only the current step)."""
+    from softlab.cli import LiveDisplay
+
+    class PlanDisplay(LiveDisplay):
+        def __call__(self, batch, state) -> None:
+            if not self.started:
+                self.started = True
+                self.progress.start()
+            rate = state.samples / state.elapsed_s if state.elapsed_s > 0 else 0.0
+            self.progress.update(self.task, completed=min(state.elapsed_s, total_s),
+                                 samples=state.samples, rate=rate, lost=state.lost,
+                                 corrupt=state.corrupt)
+
+    return PlanDisplay(console, total_s, title)
+
+
+def _overrides(sets: list[str] | None, named: dict[str, Any]) -> dict[str, Any]:
+    from softlab.protocols.calibrate import parse_value
+
+    out = {k: v for k, v in named.items() if v is not None}
+    for item in sets or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise BadInput(f"--set '{item}': expected KEY=VALUE (e.g. --set cycles=4)")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
+                    session: Path | None = None, rig: str | None = None,
+                    overrides: dict[str, Any] | None = None, force: bool = False,
+                    wire: bool = True, material: str | None = None, display: bool = True):
+    """Load the protocol, run it on the device, save the standalone file. Returns the Outcome.
+
+    Raises the calibration's error (exit 2) after the session has been written, so the
+    recorded data is never lost."""
+    from softlab.cli import err
+    from softlab.device import open_device
+    from softlab.protocols import calibrate as pc
+    from softlab.store import check_output
+
+    proto = pc.load_protocol(protocol_spec, overrides)
+    session = session or output.with_name(f"{output.stem}-run{output.suffix or '.h5'}")
+    if Path(session).resolve() == Path(output).resolve():
+        raise BadInput("--session and --output must be different files")
+    check_output(output, force)
+    check_output(session, force)
+    if material is not None:
+        proto.params["material"] = material
+    with open_device(device_url, rig) as dev:
+        pc.check_rig_for(proto, dev.rig)
+        steps = list(pc.plan(proto, dev.rig))
+        pc.check_plan(steps, dev.rig)
+        subscribers = []
+        live = None
+        if display:
+            live = _progress(err, _plan_duration(steps), f"calibrating {dev.rig.name}")
+            subscribers.append(live)
+        try:
+            outcome = pc.run(dev, proto, session, force=force, wire=wire,
+                             subscribers=subscribers)
+        finally:
+            if live is not None:
+                live.__exit__(None, None, None)
+    if outcome.calibration is not None:
+        outcome.calibration.save(output, force=force)
+    return proto, outcome
+
+
+def print_report(console, outcome, output: Path | None) -> None:
+    report = outcome.report
+    cal = outcome.calibration
+    t = Table(title=f"calibration of {report.get('rig')} ({report.get('protocol')})")
+    for col in ("sensor", "kind", "R²", "fit RMSE mm", "sample RMSE mm", "R range Ω",
+                "length range mm", "reference"):
+        t.add_column(col)
+    for row in report["sensors"]:
+        rr = row["range"].get("resistance_ohm", [math.nan, math.nan])
+        lr = row["range"].get("length_m", [math.nan, math.nan])
+        r2 = row.get("r2")
+        t.add_row(row["sensor"], row["kind"], "—" if r2 is None else f"{r2:.5f}",
+                  _mm(row.get("residual_rmse_m")), _mm(row.get("sample_rmse_m")),
+                  f"{rr[0]:.4g} – {rr[1]:.4g}", f"{lr[0] * 1000:.2f} – {lr[1] * 1000:.2f}",
+                  row.get("reference") or "—")
+    console.print(t)
+    if report.get("cycles"):
+        c = Table(title="resistance range per cycle (the decay of Fig. 6.1)")
+        for col in ("sensor", "cycle", "used", "min Ω", "max Ω", "span Ω", "span / cycle 0"):
+            c.add_column(col)
+        for row in report["cycles"]:
+            c.add_row(row["sensor"], str(row["cycle"]), "yes" if row["used"] else "discarded",
+                      f"{row['r_min_ohm']:.1f}", f"{row['r_max_ohm']:.1f}",
+                      f"{row['r_span_ohm']:.1f}", f"{row['span_ratio']:.4f}")
+        console.print(c)
+    if report.get("material") and isinstance(report["material"], dict):
+        m = report["material"]
+        mt = Table(title="material curves, strain = p(R/R0), highest power first (Table I form)")
+        for col in ("curve", "coefficients", "R²", "R/R0 range"):
+            mt.add_column(col)
+        for name in ("load", "unload", "single"):
+            if name in m:
+                coef = ", ".join(f"{v:.4g}" for v in m[name]["coefficients"])
+                rng = m[name].get("range_x_ratio")
+                mt.add_row(name if name != "single" else "one curve, all data", coef,
+                           f"{m[name]['r2']:.4f}",
+                           "" if rng is None else f"{rng[0]:.3f} – {rng[1]:.3f}")
+        if m.get("table1"):
+            for name in ("load", "unload"):
+                mt.add_row(f"Table I {name}", ", ".join(f"{v:.4g}" for v in m["table1"][name]),
+                           "0.991" if name == "load" else "0.996", "")
+        console.print(mt)
+    if report.get("strips"):
+        st = Table(title=f"strips calibrated from {report.get('material')}, against the "
+                         "tracker")
+        for col in ("strip", "length RMSE mm", "in range", "slack"):
+            st.add_column(col)
+        for row in report["strips"]:
+            slack = row.get("slack_fraction")
+            st.add_row(row["sensor"], _mm(row.get("length_rmse_m"), 2),
+                       f"{row['in_range_fraction'] * 100:.1f} %",
+                       "—" if slack is None else f"{slack * 100:.1f} %")
+        console.print(st)
+    for w in report.get("warnings", []):
+        console.print(f"[yellow]warning[/yellow]: {w}")
+    if cal is not None and output is not None:
+        console.print(f"calibration → {output}; session → {outcome.session}")
+
+
+def print_drift(console, drift, old: Path, threshold_m: float) -> None:
+    t = Table(title=f"drift against {old}")
+    for col in ("sensor", "max shift mm", "rms shift mm", "reading shift at mid Ω", "note"):
+        t.add_column(col)
+    for row in drift:
+        note = row.get("note", "")
+        if row.get("warn") and not note:
+            note = f"[yellow]beyond {threshold_m * 1000:g} mm[/yellow]"
+        t.add_row(row["sensor"], _mm(row.get("max_length_shift_m")),
+                  _mm(row.get("rms_length_shift_m")),
+                  f"{row.get('resistance_shift_at_mid_ohm', math.nan):.2f}", note)
+    console.print(t)
+    for row in drift:
+        if row.get("warn"):
+            console.print(f"[yellow]warning[/yellow]: sensor '{row['sensor']}' drifted "
+                          + (f"{row['max_length_shift_m'] * 1000:.2f} mm" if row.get(
+                              "comparable") else "(not comparable)")
+                          + f" since {old} (threshold {threshold_m * 1000:g} mm): the sensors "
+                          "have aged; recalibrate before every experiment")
+
+
+def write_plots(directory: Path, outcome) -> list[Path]:
+    """PNG figures of the calibration (Fig. 6.1 / 6.2 of seed 003; Fig. 4 of seed 002)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from softlab.protocols.calibrate import read_recording
+
+    directory.mkdir(parents=True, exist_ok=True)
+    cal = outcome.calibration
+    rec = read_recording(outcome.session)
+    files = []
+    if cal.kind == "poly":
+        fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        for s in cal.sensors:
+            axes[0].plot(rec.t, rec.columns[s.sensor], lw=0.6, label=s.sensor)
+            if s.reference:
+                axes[1].plot(rec.t, rec.columns[s.reference] * 1000, lw=0.8, label=s.reference)
+        axes[0].set_ylabel("resistance (Ω)")
+        axes[1].set_ylabel("sensor length (mm)")
+        axes[1].set_xlabel("time (s)")
+        for ax in axes:
+            ax.legend(fontsize=7)
+        fig.suptitle("calibration process (cf. seed 003 Fig. 6.1)")
+        files.append(directory / "calibration-process.png")
+        fig.savefig(files[-1], dpi=120)
+        plt.close(fig)
+        fig, ax = plt.subplots(figsize=(7, 5))
+        for s in cal.sensors:
+            pts = cal.points.get(s.sensor, {})
+            r, length = pts.get("resistance_ohm"), pts.get("length_m")
+            if r is None:
+                continue
+            used = np.asarray(pts.get("used", np.ones(len(r)))).astype(bool)
+            line = ax.plot(r[used], length[used] * 1000, "o", ms=3, label=f"{s.sensor}")[0]
+            ax.plot(r[~used], length[~used] * 1000, "x", ms=3, color=line.get_color(),
+                    alpha=0.5)
+            grid = np.linspace(*s.curve.domain, 200)
+            ax.plot(grid, s.curve(grid) * 1000, "-", color=line.get_color(),
+                    label=f"{s.sensor} fit (R² {s.quality.get('r2', math.nan):.4f})")
+        ax.set_xlabel("resistance (Ω)")
+        ax.set_ylabel("length (mm)")
+        ax.set_title("3rd-order regression of the calibration data (cf. seed 003 Fig. 6.2); "
+                     "x: discarded first cycle", fontsize=9)
+        ax.legend(fontsize=7)
+        files.append(directory / "calibration-fit.png")
+        fig.savefig(files[-1], dpi=120)
+        plt.close(fig)
+    elif cal.protocol == "electrolycra-load-unload":
+        m = cal.extras.get("material", {})
+        fig, ax = plt.subplots(figsize=(7, 5))
+        grid = np.asarray(m.get("grid_strain", []))
+        ax.plot(np.asarray(m.get("load_x_ratio", [])), grid, ".", ms=3, label="load (averaged)")
+        ax.plot(np.asarray(m.get("unload_x_ratio", [])), grid, ".", ms=3,
+                label="unload (averaged)")
+        s = cal.sensors[0]
+        for name, curve in (("load fit", s.load), ("unload fit", s.unload)):
+            if curve is not None:
+                x = np.linspace(*curve.domain, 200)
+                ax.plot(x, curve(x), "-", label=name)
+        ax.set_xlabel("R / R0")
+        ax.set_ylabel("strain")
+        ax.set_title("Electrolycra load and unload curves (cf. seed 002 Fig. 4, Table I)",
+                     fontsize=9)
+        ax.legend(fontsize=7)
+        files.append(directory / "load-unload.png")
+        fig.savefig(files[-1], dpi=120)
+        plt.close(fig)
+    else:
+        res = cal.apply(rec.columns)
+        fig, axes = plt.subplots(len(cal.sensors), 1, figsize=(9, 1.6 * len(cal.sensors)),
+                                 sharex=True, squeeze=False)
+        for ax, s in zip(axes[:, 0], cal.sensors, strict=True):
+            if s.reference:
+                ax.plot(rec.t, rec.columns[s.reference] * 1000, lw=0.8, label="tracker")
+            ax.plot(rec.t, res.lengths[s.sensor] * 1000, lw=0.6, label="calibrated")
+            ax.set_ylabel(f"{s.sensor}\n(mm)", fontsize=7)
+        axes[0, 0].legend(fontsize=7)
+        axes[-1, 0].set_xlabel("time (s)")
+        files.append(directory / "strip-lengths.png")
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+    return files
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def calibrate(
+        protocol: Annotated[str, typer.Option(
+            "--protocol", "-p", help="Protocol file (protocols/*.toml) or its name, e.g. "
+            "sperling-cycles.")],
+        device: Annotated[str, typer.Option(
+            "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], "
+            "replay://FILE.h5, /dev/ttyACM0 or a pyserial URL.")] = "sim://sperling-arm",
+        output: Annotated[Path, typer.Option(
+            "--output", "-o", help="Standalone calibration file to write (.h5).")]
+        = Path("calibration.h5"),
+        session: Annotated[Path | None, typer.Option(
+            "--session", help="Session file of the run (default: OUTPUT-run.h5).")] = None,
+        rig: Annotated[str | None, typer.Option(
+            "--rig", help="Rig name or file; by default the board's identification.")] = None,
+        compare: Annotated[Path | None, typer.Option(
+            "--compare", help="An earlier calibration (.h5): report the drift against it.")]
+        = None,
+        drift_threshold: Annotated[float, typer.Option(
+            "--drift-threshold", help="Warn when a sensor drifted more than this, mm.")]
+        = DEFAULT_DRIFT_MM,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")]
+        = False,
+        plot: Annotated[Path | None, typer.Option(
+            "--plot", help="Write PNG figures into this folder.")] = None,
+        force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
+        = False,
+        no_wire: Annotated[bool, typer.Option("--no-wire",
+                                              help="Do not keep the raw wire traffic.")] = False,
+        cycles: Annotated[int | None, typer.Option(
+            "--cycles", help="Override the protocol's number of cycles.")] = None,
+        steps: Annotated[int | None, typer.Option(
+            "--steps", help="Override N_steps (sperling-cycles).")] = None,
+        c_max: Annotated[float | None, typer.Option(
+            "--c-max", help="Override c_max, counts (sperling-cycles).")] = None,
+        settle: Annotated[float | None, typer.Option(
+            "--settle", help="Override the settling wait, s (sperling-cycles).")] = None,
+        duration: Annotated[float | None, typer.Option(
+            "--duration", help="Override the babbling duration, s (isupport-babbling).")]
+        = None,
+        rate: Annotated[float | None, typer.Option("--rate", help="Override the sample rate, Hz.")]
+        = None,
+        material: Annotated[str | None, typer.Option(
+            "--material", help="I-Support: material curves, 'rig' (Table I) or a file made by "
+            "electrolycra-load-unload.")] = None,
+        set_: Annotated[list[str] | None, typer.Option(
+            "--set", help="Override any protocol parameter: KEY=VALUE (TOML value), "
+            "repeatable.")] = None,
+    ) -> None:
+        """Run a calibration protocol on a rig, fit its sensors, store the calibration.
+
+        Writes the run's session (OUTPUT-run.h5, with a 'calibration' group) and OUTPUT,
+        the file that 'record --calibration' and 'estimate --calibration' read.
+
+        Example: softlab calibrate -d sim://sperling-arm -p sperling-cycles -o cal.h5
+        """
+        from softlab.calibration import load_calibration
+        from softlab.cli import _finish, _print_result, err, out
+
+        if not drift_threshold >= 0:
+            raise BadInput(f"--drift-threshold must be 0 mm or more, got {drift_threshold:g}")
+        old = load_calibration(compare) if compare is not None else None
+        named = {"cycles": cycles, "steps": steps, "c_max_counts": c_max, "settle_s": settle,
+                 "duration_s": duration, "rate_hz": rate}
+        _proto, outcome = run_calibration(
+            device, protocol, output, session=session, rig=rig,
+            overrides=_overrides(set_, named), force=force, wire=not no_wire,
+            material=material)
+        _print_result(outcome.result, outcome.session)
+        _finish(outcome.result)
+        if outcome.error is not None:
+            raise outcome.error
+        console = err if as_json else out
+        drift = None
+        threshold_m = drift_threshold / 1000.0
+        if old is not None:
+            drift = outcome.calibration.compare(old, threshold_m)
+        if plot is not None:
+            for f in write_plots(plot, outcome):
+                err.print(f"figure → {f}")
+        if as_json:
+            data = {**outcome.report, "output": str(output), "device": device}
+            if drift is not None:
+                data["drift"] = drift
+                data["drift_threshold_m"] = threshold_m
+            print(json.dumps(_clean(data), indent=2))
+            if drift is not None:
+                for row in drift:
+                    if row.get("warn"):
+                        err.print(f"[yellow]warning[/yellow]: sensor '{row['sensor']}' drifted "
+                                  f"beyond {drift_threshold:g} mm since {compare}")
+            return
+        print_report(console, outcome, output)
+        if drift is not None:
+            print_drift(console, drift, compare, threshold_m)
+
+
+def demo_step(ctx) -> None:
+    """A short calibration of the simulated sperling-arm in virtual time; prints the fit."""
+    console = ctx.console
+    output = ctx.output_dir / "calibration.h5"
+    url = "sim://sperling-arm?seed=2&clock=virtual"
+    console.print(f"[bold]softlab demo[/bold]: calibrating {url} (2 cycles, 4 steps, the first "
+                  "cycle discarded) → " + str(output))
+    _proto, outcome = run_calibration(
+        url, "sperling-cycles", output, force=True, display=False,
+        overrides={"cycles": 2, "steps": 4, "settle_s": 1.5, "read_s": 0.5})
+    if outcome.error is not None:
+        raise outcome.error
+    print_report(console, outcome, output)
+    ctx.files["calibration"] = output
+    ctx.files["calibration_session"] = outcome.session

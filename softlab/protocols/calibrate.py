@@ -1,0 +1,1038 @@
+"""``softlab calibrate``: the calibration protocols of the papers, as plans for the Runner.
+
+Every protocol is a TOML file in ``protocols/`` (``protocol = NAME`` and a ``[parameters]``
+table, SI keys with unit suffixes) and runs in two halves:
+
+1. a **plan** (a generator of Runner steps) that moves the rig and marks, with ``phase`` events,
+   the stretches of the recording that the analysis uses. The whole plan is checked against the
+   rig's limits before anything moves (:func:`check_plan`);
+2. an **analysis** of the session file the Runner wrote (samples, ground truth, events), which
+   fits the curves, builds a :class:`~softlab.calibration.Calibration` and a report. Because it
+   reads only the session, the same analysis runs on a recording replayed with
+   ``--device replay://RUN.h5``.
+
+Protocols:
+
+``sperling-cycles`` (seed 003, Algorithm 2)
+    For N cycles, step every motor together from ``c_max`` down to 0 and back up in N_steps
+    (``t`` targets), wait for settling, then read the resistances and the reference lengths
+    (EM tracker; the simulator's ``sensor_length*``) over a window. Discard the first cycle
+    (Mullins effect) and fit a 3rd-order length(resistance) per sensor. Reports R², residual
+    RMSE, and the resistance range of every cycle (the decay of the thesis's Fig. 6.1).
+``electrolycra-load-unload`` (seed 002 §II.B, §III.A, Table I)
+    Cyclic ramps of the tensile tester to 50 % strain at several crosshead speeds; the first cycle
+    of each speed excluded; resistances low-passed by a zero-phase FIR (``fir1`` + ``filtfilt``);
+    load and unload data averaged over the cycles, then over speeds, then over the specimens, on a
+    common strain grid; each branch restricted to where it is monotonic; a 4th-order load curve
+    and a linear unload curve of the strain against R/R0, as Table I.
+``isupport-pattern1``, ``isupport-pattern2``, ``isupport-babbling`` (seed 002 §II.C)
+    A tare at rest, then the paper's activation patterns (or random pressures at 10 Hz) on the
+    I-Support module. The strips' calibration is transferred from the material curves (Table I
+    from the rig file, or a tensile calibration file) with each strip's R0 from the tare, and
+    stored in the session, ready for ``softlab estimate --model cc``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softlab.calibration import (
+    Calibration,
+    CalibrationError,
+    Curve,
+    SensorCalibration,
+    channel_fingerprint,
+    fit_curve,
+    load_calibration,
+    monotonic_span,
+    quality,
+    zero_phase_lowpass,
+)
+from softlab.device.base import Device
+from softlab.errors import BadInput, LimitError
+from softlab.protocols.runner import (
+    Msg,
+    Runner,
+    RunResult,
+    Subscriber,
+    acquire,
+    command,
+    phase,
+    stop_stream,
+    stream,
+)
+from softlab.protocols.session import create_session
+from softlab.rigs import DATA_DIR, Rig
+
+PROTOCOLS_DIR = DATA_DIR.parent / "protocols"
+MM_PER_MIN = 1.0 / 60000.0  # m/s
+
+
+# --- protocol files -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Param:
+    default: Any
+    kind: type | str           # int, float, bool, str, "floats", "table", "strings"
+    doc: str = ""
+    check: Any = None          # callable(value) -> bool
+    words: str = ""            # what check requires, for the error message
+
+
+_POS = (lambda v: v > 0, "more than 0")
+_NONNEG = (lambda v: v >= 0, "0 or more")
+
+SPERLING_PARAMS: dict[str, Param] = {
+    "cycles": Param(5, int, "N_cycles: sweeps down and up", lambda v: v >= 2,
+                    "at least 2 (the first is discarded)"),
+    "steps": Param(10, int, "N_steps: steps from c_max to 0", lambda v: v >= 1, "at least 1"),
+    "c_max_counts": Param(120.0, float, "the counter all motors start each cycle from", *_POS),
+    "settle_s": Param(3.0, float, "wait after each step before reading", *_NONNEG),
+    "read_s": Param(1.0, float, "reading window at each step (averaged)", *_POS),
+    "rate_hz": Param(100.0, float, "sample rate", lambda v: 0 < v <= 2000, "in (0, 2000]"),
+    "discard_cycles": Param(1, int, "leading cycles left out of the fit (Mullins effect)",
+                            *_NONNEG),
+    "degree": Param(3, int, "polynomial degree of length(resistance)",
+                    lambda v: 1 <= v <= 9, "between 1 and 9"),
+    "monotonic_tolerance_m": Param(1e-4, float, "largest backward run of a fit tolerated",
+                                   *_NONNEG),
+    "min_span_m": Param(1e-3, float, "a sensor whose reference length spans less never moved",
+                        *_NONNEG),
+    "release_at_end": Param(True, bool, "move every motor back to 0 at the end"),
+    "sensors": Param([], "strings", "sensor channels (default: every resistance channel)"),
+    "reference": Param({}, "table", "{sensor: truth channel} (default: length truth by order)"),
+}
+
+TENSILE_PARAMS: dict[str, Param] = {
+    "speeds_m_per_s": Param([200 * MM_PER_MIN, 300 * MM_PER_MIN, 400 * MM_PER_MIN,
+                             500 * MM_PER_MIN], "floats", "crosshead speeds"),
+    "cycles": Param(5, int, "cycles per speed", lambda v: v >= 2,
+                    "at least 2 (the first is discarded)"),
+    "max_strain_ratio": Param(0.5, float, "peak strain of each cycle",
+                              lambda v: 0 < v <= 1.0, "in (0, 1]"),
+    "discard_cycles": Param(1, int, "leading cycles of each speed left out", *_NONNEG),
+    "rest_s": Param(2.0, float, "rest before the first cycle (R0)", *_POS),
+    "rate_hz": Param(100.0, float, "sample rate", lambda v: 0 < v <= 2000, "in (0, 2000]"),
+    "filter_numtaps": Param(11, int, "FIR taps (fir1 order 10)", lambda v: v >= 1,
+                            "at least 1 (1: no filter)"),
+    "filter_cutoff_ratio": Param(0.1, float, "normalized cut-off (1 = Nyquist)",
+                                 lambda v: 0 < v < 1, "in (0, 1)"),
+    "load_degree": Param(4, int, "degree of the load curve", lambda v: 1 <= v <= 9,
+                         "between 1 and 9"),
+    "unload_degree": Param(0, int, "degree of the unload curve; 0: the lowest of 1..4 whose "
+                           "R² reaches unload_min_r2 (Table I's linear where the data are)",
+                           lambda v: 0 <= v <= 9, "between 0 (auto) and 9"),
+    "unload_min_r2": Param(0.99, float, "auto unload degree: the R² to reach",
+                           lambda v: 0 < v <= 1, "in (0, 1]"),
+    "grid_points_count": Param(101, int, "strain grid of the averaged curves",
+                               lambda v: v >= 10, "at least 10"),
+    "min_slope_ratio": Param(0.05, float, "|d(R/R0)/d(strain)| below this counts as flat",
+                             *_NONNEG),
+    "dead_band_ratio": Param(0.005, float, "change of R/R0 that counts as a reversal", *_NONNEG),
+    "monotonic_tolerance_ratio": Param(0.002, float, "largest backward run (strain) tolerated",
+                                       *_NONNEG),
+    "length_source": Param("crosshead", str, "the channel giving the specimens' extension"),
+    "sensors": Param([], "strings", "specimen channels (default: every resistance channel)"),
+    "reference": Param({}, "table", "{sensor: truth channel} (default: the length truth)"),
+}
+
+ISUPPORT_PARAMS: dict[str, Param] = {
+    "max_pressure_pa": Param(400000.0, float, "100 % pressure of the patterns", *_POS),
+    "levels_ratio": Param([0.5, 1.0, 0.5], "floats", "pattern steps, fractions of the maximum"),
+    "holds_s": Param([2.0, 4.0, 2.0], "floats", "how long each step is held"),
+    "rest_s": Param(2.0, float, "rest at 0 after each activation", *_NONNEG),
+    "repeats": Param(3, int, "repetitions of the pattern", *_POS),
+    "duration_s": Param(1200.0, float, "babbling: length of the random activation", *_POS),
+    "command_rate_hz": Param(10.0, float, "babbling: command updates per second", *_POS),
+    "command_seed": Param(0, int, "babbling: seed of the random commands", *_NONNEG),
+    "tare_s": Param(3.0, float, "rest at the start, giving each strip's R0", *_POS),
+    "rate_hz": Param(100.0, float, "sample rate", lambda v: 0 < v <= 2000, "in (0, 2000]"),
+    "material": Param("rig", str, "material curves: 'rig' (Table I) or a calibration file"),
+    "dead_band_ratio": Param(0.005, float, "change of R/R0 that counts as a reversal", *_NONNEG),
+    "slack_band_ratio": Param(0.01, float, "plain strips within this of R0 read as slack",
+                              *_NONNEG),
+    "filter_numtaps": Param(11, int, "FIR taps of the prefilter (1: none)",
+                            lambda v: v >= 1, "at least 1"),
+    "filter_cutoff_ratio": Param(0.1, float, "normalized cut-off of the prefilter",
+                                 lambda v: 0 < v < 1, "in (0, 1)"),
+}
+
+
+@dataclass(frozen=True)
+class ProtocolDef:
+    name: str
+    params: dict[str, Param]
+    rig_kind: str          # what the rig must offer: "tendon", "tensile", "isupport"
+    title: str
+
+
+PROTOCOLS: dict[str, ProtocolDef] = {
+    "sperling-cycles": ProtocolDef("sperling-cycles", SPERLING_PARAMS, "tendon",
+                                   "stretch-sensor cycles, 3rd-order fit (seed 003, Alg. 2)"),
+    "electrolycra-load-unload": ProtocolDef(
+        "electrolycra-load-unload", TENSILE_PARAMS, "tensile",
+        "cyclic tensile load/unload curves (seed 002, Table I)"),
+    "isupport-pattern1": ProtocolDef("isupport-pattern1", ISUPPORT_PARAMS, "isupport",
+                                     "I-Support pattern 1 (seed 002 §II.C)"),
+    "isupport-pattern2": ProtocolDef("isupport-pattern2", ISUPPORT_PARAMS, "isupport",
+                                     "I-Support pattern 2 (seed 002 §II.C)"),
+    "isupport-babbling": ProtocolDef("isupport-babbling", ISUPPORT_PARAMS, "isupport",
+                                     "I-Support babbling (seed 002 §II.C)"),
+}
+
+
+@dataclass
+class Protocol:
+    """A protocol file, validated: its name, rig and parameters (defaults filled in)."""
+
+    name: str
+    params: dict[str, Any]
+    rig: str | None = None
+    title: str = ""
+    path: Path | None = None
+
+    @property
+    def definition(self) -> ProtocolDef:
+        return PROTOCOLS[self.name]
+
+
+def _coerce(value: Any, p: Param, where: str) -> Any:
+    kind = p.kind
+    bad = BadInput(f"{where}: expected {_kind_words(kind)}, got {value!r}")
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise bad
+    elif kind is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or (
+                isinstance(value, float) and value.is_integer())):
+            raise bad
+        value = int(value)
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
+                value):
+            raise bad
+        value = float(value)
+    elif kind is str:
+        if not isinstance(value, str):
+            raise bad
+    elif kind == "floats":
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            value = [value]
+        if not isinstance(value, list) or not value or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in value):
+            raise bad
+        value = [float(v) for v in value]
+    elif kind == "strings":
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise bad
+    elif kind == "table":
+        if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+            raise bad
+    if p.check is not None and not p.check(value):
+        raise BadInput(f"{where}: must be {p.words}, got {value!r}")
+    return value
+
+
+def _kind_words(kind) -> str:
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string",
+            "floats": "a number or a list of numbers", "strings": "a list of channel names",
+            "table": "a table of channel names"}[kind]
+
+
+def parse_value(text: str) -> Any:
+    """A CLI override's value: TOML syntax (``3``, ``0.5``, ``true``, ``[1, 2]``) or a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def load_protocol(spec: str | os.PathLike, overrides: Mapping[str, Any] | None = None
+                  ) -> Protocol:
+    """Read and validate a protocol file (a path, or a name from ``protocols/``).
+
+    ``overrides`` replace parameters (CLI options); unknown keys or wrong types are BadInput
+    naming the file and the key.
+    """
+    path = Path(spec)
+    if not path.suffix and not path.exists():
+        path = PROTOCOLS_DIR / f"{spec}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in PROTOCOLS_DIR.glob("*.toml"))) or "none"
+        raise BadInput(f"no protocol file '{spec}' (built-in protocols: {known})")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInput(f"cannot read protocol file '{path}': {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"{path}: not valid TOML: {exc}") from None
+    allowed = {"protocol", "title", "rig", "source", "description", "parameters"}
+    unknown = [k for k in data if k not in allowed]
+    if unknown:
+        raise BadInput(f"{path}: unknown key '{unknown[0]}' "
+                       f"(allowed: {', '.join(sorted(allowed))})")
+    name = data.get("protocol")
+    if name not in PROTOCOLS:
+        raise BadInput(f"{path}: key 'protocol': expected one of {', '.join(PROTOCOLS)}, "
+                       f"got {name!r}")
+    definition = PROTOCOLS[name]
+    raw = data.get("parameters", {})
+    if not isinstance(raw, dict):
+        raise BadInput(f"{path}: key 'parameters': expected a table")
+    params = {k: p.default for k, p in definition.params.items()}
+    for source, values in ((str(path), raw), ("option", dict(overrides or {}))):
+        for key, value in values.items():
+            if key not in definition.params:
+                raise BadInput(f"{source}: unknown parameter '{key}' for protocol '{name}' "
+                               f"(parameters: {', '.join(definition.params)})")
+            params[key] = _coerce(value, definition.params[key], f"{source}: parameter '{key}'")
+    return Protocol(name, params, data.get("rig"), str(data.get("title", definition.title)),
+                    path)
+
+
+# --- plans ----------------------------------------------------------------------------------
+def _tendons(rig: Rig):
+    return [a for a in rig.actuators if a.kind in ("tendon-motor", "cable-motor")]
+
+
+def _sensors(rig: Rig, params: Mapping[str, Any]) -> list[str]:
+    names = list(params.get("sensors") or [c.name for c in rig.channels
+                                            if c.kind == "resistance"])
+    for n in names:
+        ch = rig.channel(n)
+        if ch.kind != "resistance":
+            raise BadInput(f"channel '{n}' of rig '{rig.name}' is a {ch.kind}, not a resistance")
+    if not names:
+        raise BadInput(f"rig '{rig.name}' has no resistance channels to calibrate")
+    return names
+
+
+def sperling_levels(p: Mapping[str, Any]) -> tuple[list[float], list[float]]:
+    """Counter levels of one cycle: down from c_max to 0, then back up to c_max."""
+    down = [p["c_max_counts"] * (1 - k / p["steps"]) for k in range(p["steps"] + 1)]
+    return down, down[::-1][1:]
+
+
+def sperling_plan(p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
+    n = len(_tendons(rig))
+    down, up = sperling_levels(p)
+    yield phase("calibrate", protocol="sperling-cycles", cycles=p["cycles"], steps=p["steps"])
+    yield stream(p["rate_hz"])
+    for cycle in range(p["cycles"]):
+        yield phase("cycle", cycle=cycle)
+        for direction, levels in (("release", down), ("pull", up)):
+            for step, level in enumerate(levels):
+                counts = int(round(level))
+                yield command("targets", *([counts] * n))
+                yield acquire(p["settle_s"])
+                yield phase("read", cycle=cycle, step=step, counter=counts, direction=direction)
+                yield acquire(p["read_s"])
+    if p["release_at_end"]:
+        yield phase("release")
+        yield command("targets", *([0] * n))
+        yield acquire(p["settle_s"])
+    yield stop_stream()
+
+
+def tensile_plan(p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
+    head = rig.actuators[0]
+    v_max = float(head.parameter("max_speed_m_per_s"))
+    count = float(head.parameter("count_length_m"))
+    gauge = float(rig.geometry_value("gauge_length_m"))
+    top = gauge * p["max_strain_ratio"]
+    top_counts = int(round(top / count))
+    yield phase("calibrate", protocol="electrolycra-load-unload")
+    yield stream(p["rate_hz"])
+    yield phase("rest")
+    yield acquire(p["rest_s"])
+    for speed in p["speeds_m_per_s"]:
+        ramp_s = top / speed + 0.05
+        for cycle in range(p["cycles"]):
+            yield phase("ramp", speed_m_per_s=speed, cycle=cycle, direction="load")
+            yield command("speeds", speed / v_max)
+            yield command("targets", top_counts)
+            yield acquire(ramp_s)
+            yield phase("ramp", speed_m_per_s=speed, cycle=cycle, direction="unload")
+            yield command("speeds", -speed / v_max)
+            yield command("targets", 0)
+            yield acquire(ramp_s)
+    yield phase("end")
+    yield stop_stream()
+
+
+def isupport_schedule(name: str, p: Mapping[str, Any]) -> list[tuple[list[float], float]]:
+    """(pressures Pa, hold s) steps of an I-Support pattern, after the tare."""
+    pmax = p["max_pressure_pa"]
+    levels, holds = p["levels_ratio"], p["holds_s"]
+    if len(levels) != len(holds):
+        raise BadInput(f"levels_ratio has {len(levels)} steps but holds_s {len(holds)}")
+    if name == "isupport-babbling":
+        rng = np.random.default_rng([p["command_seed"], 0xBAB])
+        period = 1.0 / p["command_rate_hz"]
+        count = max(1, int(round(p["duration_s"] * p["command_rate_hz"])))
+        commands = np.round(rng.uniform(0.0, pmax, (count, 3)))
+        return [(row.tolist(), period) for row in commands]
+    groups = ([[0], [1], [2], [0, 1, 2]] if name == "isupport-pattern1"
+              else [[0, 1], [1, 2], [0, 2]])
+    steps = []
+    for _ in range(p["repeats"]):
+        for group in groups:
+            for level, hold in zip(levels, holds, strict=True):
+                pressures = [0.0] * 3
+                for i in group:
+                    pressures[i] = round(level * pmax)
+                steps.append((pressures, hold))
+            if p["rest_s"] > 0:
+                steps.append(([0.0, 0.0, 0.0], p["rest_s"]))
+    return steps
+
+
+def isupport_plan(name: str, p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
+    yield phase("calibrate", protocol=name)
+    yield stream(p["rate_hz"])
+    yield command("targets", 0, 0, 0)
+    yield phase("tare")
+    yield acquire(p["tare_s"])
+    yield phase("pattern", pattern=name)
+    for pressures, hold in isupport_schedule(name, p):
+        yield command("targets", *pressures)
+        yield acquire(hold)
+    yield phase("end")
+    yield command("targets", 0, 0, 0)
+    yield acquire(0.5)
+    yield stop_stream()
+
+
+def plan(protocol: Protocol, rig: Rig) -> Iterator[Msg]:
+    """The protocol's plan for ``rig``."""
+    name, p = protocol.name, protocol.params
+    if name == "sperling-cycles":
+        return sperling_plan(p, rig)
+    if name == "electrolycra-load-unload":
+        return tensile_plan(p, rig)
+    return isupport_plan(name, p, rig)
+
+
+def check_rig_for(protocol: Protocol, rig: Rig) -> None:
+    """BadInput unless the rig offers what the protocol drives and reads."""
+    kind = protocol.definition.rig_kind
+    if protocol.rig and protocol.rig != rig.name:
+        raise BadInput(f"protocol '{protocol.name}' ({protocol.path}) is written for rig "
+                       f"'{protocol.rig}', and the device is a '{rig.name}'")
+    if kind == "tendon" and not _tendons(rig):
+        raise BadInput(f"protocol '{protocol.name}' steps tendon motors; rig '{rig.name}' has "
+                       "none")
+    if kind == "tensile":
+        if not [a for a in rig.actuators if a.kind == "length-motor"]:
+            raise BadInput(f"protocol '{protocol.name}' needs a tensile tester; rig "
+                           f"'{rig.name}' has no crosshead")
+        rig.geometry_value("gauge_length_m")
+    if kind == "isupport":
+        if len([a for a in rig.actuators if a.kind == "pressure"]) != 3:
+            raise BadInput(f"protocol '{protocol.name}' drives three pressure actuators; rig "
+                           f"'{rig.name}' does not have them")
+    _sensors(rig, protocol.params)
+
+
+def check_plan(steps: Iterable[Msg], rig: Rig) -> int:
+    """Refuse a plan with any actuator command outside the rig's limits, before it runs.
+
+    Returns the number of commands checked. The limits are the actuators' ``speed_fraction``
+    (speeds), ``counter_counts`` (targets) and, for pressure actuators, ``pressure_pa``.
+    """
+    checked = 0
+    for index, msg in enumerate(steps):
+        if msg.kind != "command" or msg.args["name"] not in ("speeds", "targets"):
+            continue
+        values = msg.args["values"]
+        if len(values) != len(rig.actuators):
+            raise BadInput(f"plan step {index}: {len(values)} values for "
+                           f"{len(rig.actuators)} actuators")
+        for act, value in zip(rig.actuators, values, strict=True):
+            keys = ["speed_fraction"] if msg.args["name"] == "speeds" else ["counter_counts"]
+            if msg.args["name"] == "targets" and act.kind == "pressure":
+                keys.append("pressure_pa")
+            for key in keys:
+                if key in act.limits:
+                    lo, hi = act.limits[key]
+                    if not lo <= value <= hi:
+                        raise LimitError(f"plan step {index}: {msg.args['name']} {value:g} for "
+                                         f"'{act.name}' is outside its {key} limits "
+                                         f"[{lo:g}, {hi:g}]: nothing was moved")
+        checked += 1
+    return checked
+
+
+# --- running ----------------------------------------------------------------------------------
+@dataclass
+class Outcome:
+    """What a calibration run gives: the run, the calibration (None if it failed), a report."""
+
+    result: RunResult
+    session: Path
+    calibration: Calibration | None = None
+    report: dict[str, Any] = field(default_factory=dict)
+    error: BaseException | None = None
+
+
+def run(device: Device, protocol: Protocol, session_path: str | os.PathLike,
+        force: bool = False, wire: bool = True, subscribers: Iterable[Subscriber] = (),
+        material: str | None = None) -> Outcome:
+    """Run ``protocol`` on ``device`` into ``session_path``, then analyse the session.
+
+    The calibration (when the fit succeeds) is also written into the session's ``calibration``
+    group. A fit that cannot be trusted leaves the session (the recorded data) in place and
+    returns the error in ``Outcome.error`` (a CalibrationError, exit code 2).
+    """
+    rig = device.rig
+    check_rig_for(protocol, rig)
+    steps = list(plan(protocol, rig))
+    check_plan(steps, rig)
+    params = dict(protocol.params)
+    if material is not None:
+        params["material"] = material
+    if protocol.definition.rig_kind == "isupport":
+        _material_curves(params["material"], rig)  # fail before anything moves
+    session = create_session(device, session_path, "calibrate",
+                             {"protocol": protocol.name, **params}, force=force, wire=wire)
+    runner = Runner(device, session, subscribers)
+    result = runner.run(iter(steps))
+    outcome = Outcome(result, Path(session_path))
+    if result.exit_status != "ok":
+        return outcome
+    try:
+        cal, report = analyse(Path(session_path), Protocol(protocol.name, params, protocol.rig,
+                                                           protocol.title, protocol.path))
+    except CalibrationError as exc:
+        outcome.error = exc
+        return outcome
+    cal.source = {"device": device.url, "session": str(session_path)}
+    with _open_rw(session_path) as f:
+        cal.write_group(f)
+    outcome.calibration = cal
+    outcome.report = report
+    return outcome
+
+
+def _open_rw(path):
+    import h5py
+
+    return h5py.File(path, "r+")
+
+
+# --- analysis ---------------------------------------------------------------------------------
+@dataclass
+class Recording:
+    """The columns and phase events of a calibration session."""
+
+    rig: Rig
+    t: np.ndarray
+    columns: dict[str, np.ndarray]
+    events: list[tuple[float, str, dict]]
+    url: str = ""
+
+    def phases(self, name: str) -> list[tuple[float, float, dict]]:
+        """(start, end, info) of every ``phase`` event called ``name``; a phase ends where the
+        next phase starts (or the recording ends)."""
+        starts = [(t, info) for t, kind, info in self.events if kind == "phase"]
+        out = []
+        for i, (t, info) in enumerate(starts):
+            if info.get("name") != name:
+                continue
+            end = starts[i + 1][0] if i + 1 < len(starts) else math.inf
+            out.append((t, end, info))
+        return out
+
+    def window(self, start: float, end: float) -> np.ndarray:
+        return (self.t >= start) & (self.t < end)
+
+
+def read_recording(path: Path) -> Recording:
+    from softlab.store import SessionReader
+
+    with SessionReader(path) as reader:
+        rig = reader.rig()
+        samples = reader.stream("samples")
+        n = len(samples["t"])
+        columns = dict(samples)
+        if reader.has_stream("truth"):
+            truth = reader.stream("truth", stop=n)
+            m = min(n, len(truth["t"]))
+            columns = {k: v[:m] for k, v in columns.items()}
+            columns.update({k: v[:m] for k, v in truth.items()
+                            if k not in ("t", "seq", "board_time", "host_time")})
+        events = reader.events()
+        url = reader.attr("device_url", "")
+    return Recording(rig, columns["t"], columns, events, url)
+
+
+def _reference(rig: Rig, sensors: list[str], params: Mapping[str, Any],
+               recording: Recording) -> dict[str, str | None]:
+    given = dict(params.get("reference") or {})
+    lengths = [c.name for c in rig.truth if c.kind == "length"]
+    out: dict[str, str | None] = {}
+    for i, s in enumerate(sensors):
+        ref = given.get(s)
+        if ref is None and len(lengths) == len(sensors):
+            ref = lengths[i]
+        elif ref is None and len(lengths) == 1:
+            ref = lengths[0]
+        if ref is not None and ref not in recording.columns:
+            raise CalibrationError(f"reference channel '{ref}' for sensor '{s}' is not in the "
+                                   "recording")
+        out[s] = ref
+    return out
+
+
+def analyse(path: Path, protocol: Protocol) -> tuple[Calibration, dict[str, Any]]:
+    """Fit the calibration of a finished calibration session; returns (calibration, report)."""
+    rec = read_recording(path)
+    if len(rec.t) == 0:
+        raise CalibrationError(f"'{path}' holds no samples to calibrate from")
+    if protocol.name == "sperling-cycles":
+        cal, report = analyse_sperling(rec, protocol.params)
+    elif protocol.name == "electrolycra-load-unload":
+        cal, report = analyse_tensile(rec, protocol.params)
+    else:
+        cal, report = analyse_isupport(rec, protocol.name, protocol.params)
+    cal.protocol = protocol.name
+    cal.params = dict(protocol.params)
+    cal.source = {"device": rec.url, "session": str(path)}
+    report.update(protocol=protocol.name, rig=rec.rig.name, session=str(path))
+    report.setdefault("sensors", sensor_rows(cal))
+    return cal, report
+
+
+def sensor_rows(cal: Calibration) -> list[dict[str, Any]]:
+    """The per-sensor rows of ``softlab calibrate --json``."""
+    rows = []
+    for s in cal.sensors:
+        q = s.quality
+        rows.append({"sensor": s.sensor, "kind": s.kind, "coefficients": s.coefficients(),
+                     "r2": q.get("r2"), "residual_rmse_m": q.get("residual_rmse_m"),
+                     "range": s.range, "reference": s.reference,
+                     **{k: v for k, v in q.items() if k not in ("r2", "residual_rmse_m")}})
+    return rows
+
+
+def analyse_sperling(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration, dict]:
+    rig = rec.rig
+    sensors = _sensors(rig, p)
+    refs = _reference(rig, sensors, p, rec)
+    missing = [s for s, r in refs.items() if r is None]
+    if missing:
+        raise CalibrationError(f"sensor(s) {', '.join(missing)} have no reference length "
+                               "(no EM tracker / truth channel): name them in the protocol's "
+                               "'reference' table")
+    reads = rec.phases("read")
+    if not reads:
+        raise CalibrationError("the recording has no 'read' phases: was it made by the "
+                               "sperling-cycles protocol?")
+    rows = []
+    for start, _end, info in reads:
+        mask = rec.window(start, start + p["read_s"])
+        rows.append((info, mask))
+    n_cycles = max(int(info.get("cycle", 0)) for info, _ in rows) + 1
+    cycle = np.array([int(info.get("cycle", 0)) for info, _ in rows])
+    direction = np.array([1 if info.get("direction") == "release" else -1 for info, _ in rows])
+    used = cycle >= p["discard_cycles"]
+    if not used.any():
+        raise CalibrationError(f"all {n_cycles} cycles are discarded (discard_cycles = "
+                               f"{p['discard_cycles']}): run more cycles")
+    sens: list[SensorCalibration] = []
+    points: dict[str, dict[str, np.ndarray]] = {}
+    cycles_report = []
+    warnings: list[str] = []
+    all_used_windows = np.zeros(len(rec.t), dtype=bool)
+    for (_info, mask), u in zip(rows, used, strict=True):
+        if u:
+            all_used_windows |= mask
+    for s in sensors:
+        r = rec.columns[s]
+        ref = rec.columns[refs[s]]
+        r_mean = np.array([np.nanmean(r[m]) if m.any() else np.nan for _, m in rows])
+        r_std = np.array([np.nanstd(r[m]) if m.sum() > 1 else np.nan for _, m in rows])
+        l_mean = np.array([np.nanmean(ref[m]) if m.any() else np.nan for _, m in rows])
+        points[s] = {"resistance_ohm": r_mean, "length_m": l_mean, "cycle": cycle,
+                     "direction": direction, "used": used.astype(np.int8)}
+        for c in range(n_cycles):
+            sel = (cycle == c) & np.isfinite(r_mean)
+            if sel.any():
+                cycles_report.append({"sensor": s, "cycle": c, "used": bool(c >= p[
+                    "discard_cycles"]), "r_min_ohm": float(np.min(r_mean[sel])),
+                    "r_max_ohm": float(np.max(r_mean[sel])),
+                    "r_span_ohm": float(np.ptp(r_mean[sel]))})
+        x, y = r_mean[used], l_mean[used]
+        ok = np.isfinite(x) & np.isfinite(y)
+        noise = float(np.nanmedian(r_std[used])) if np.isfinite(r_std[used]).any() else 0.0
+        span_l = float(np.ptp(y[ok])) if ok.any() else 0.0
+        span_r = float(np.ptp(x[ok])) if ok.any() else 0.0
+        if span_l < p["min_span_m"]:
+            raise CalibrationError(f"sensor '{s}': its reference length spans only "
+                                   f"{span_l * 1000:.2f} mm (less than min_span_m = "
+                                   f"{p['min_span_m'] * 1000:g} mm): the arm did not move; "
+                                   "raise c_max_counts")
+        if span_r <= max(3.0 * noise / math.sqrt(max(1.0, p["read_s"] * p["rate_hz"])), 0.0):
+            raise CalibrationError(f"sensor '{s}' never moved: its readings span "
+                                   f"{span_r:.3g} ohm while its length spans "
+                                   f"{span_l * 1000:.1f} mm: is it connected?")
+        curve, q = fit_curve(x, y, p["degree"], what=f"sensor '{s}'")
+        back = curve.monotonic_violation()
+        if back > p["monotonic_tolerance_m"]:
+            raise CalibrationError(f"sensor '{s}': the degree-{p['degree']} fit is not "
+                                   f"monotonic over its range (it runs back "
+                                   f"{back * 1000:.2f} mm): lower the degree or add steps")
+        if back > 0:
+            warnings.append(f"sensor '{s}': the fit runs back {back * 1e6:.1f} um near an end "
+                            "of its range (within tolerance)")
+        sample_q = quality(curve.clipped(r[all_used_windows]), ref[all_used_windows])
+        lo_l, hi_l = curve.range_of_values()
+        sens.append(SensorCalibration(
+            sensor=s, kind="poly", reference=refs[s], curve=curve,
+            range_tolerance=2.0 * noise,
+            quality={**q.to_dict("_m"), "sample_rmse_m": sample_q.rmse,
+                     "noise_ohm": noise, "monotonic_backrun_m": back},
+            range={"resistance_ohm": list(curve.domain), "length_m": [lo_l, hi_l]}))
+    first = {r["sensor"]: r["r_span_ohm"] for r in cycles_report if r["cycle"] == 0}
+    for row in cycles_report:
+        base = first.get(row["sensor"]) or math.nan
+        row["span_ratio"] = row["r_span_ohm"] / base if base else math.nan
+    cal = Calibration(rig=rig.name, sensors=sens,
+                      channels={s: channel_fingerprint(rig, s) for s in sensors},
+                      points=points, extras={"cycles": cycles_report})
+    report = {"cycles": cycles_report, "warnings": warnings, "n_cycles": n_cycles,
+              "points_used": int(used.sum())}
+    return cal, report
+
+
+# --- tensile -------------------------------------------------------------------------------------
+@dataclass
+class BranchCurves:
+    """Averaged branch data on a strain grid, and the fitted curves of strain(x)."""
+
+    grid: np.ndarray
+    load_x: np.ndarray
+    unload_x: np.ndarray
+    load: Curve
+    unload: Curve
+    load_quality: dict
+    unload_quality: dict
+    load_span: slice
+    unload_span: slice
+
+
+def analyse_tensile(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration, dict]:
+    rig = rec.rig
+    sensors = _sensors(rig, p)
+    refs = _reference(rig, sensors, p, rec)
+    gauge = float(rig.geometry_value("gauge_length_m"))
+    source = p["length_source"]
+    if source not in rec.columns:
+        raise CalibrationError(f"length_source '{source}' is not a channel of the recording")
+    travel = rec.columns[source]
+    if rig.channel(source).kind == "length":
+        travel = travel - gauge
+    strain = travel / gauge
+    rest = rec.phases("rest")
+    ramps = rec.phases("ramp")
+    if not rest or not ramps:
+        raise CalibrationError("the recording has no 'rest' and 'ramp' phases: was it made by "
+                               "the electrolycra-load-unload protocol?")
+    rest_mask = rec.window(rest[0][0], rest[0][1])
+    grid = np.linspace(0.0, p["max_strain_ratio"], p["grid_points_count"])
+    speeds = sorted({float(info["speed_m_per_s"]) for _, _, info in ramps})
+    per_sensor: dict[str, dict[str, np.ndarray]] = {}
+    r0: dict[str, float] = {}
+    noise: dict[str, float] = {}
+    warnings: list[str] = []
+    points: dict[str, dict[str, np.ndarray]] = {}
+    for s in sensors:
+        r = rec.columns[s]
+        if not np.isfinite(r[rest_mask]).any():
+            raise CalibrationError(f"sensor '{s}': no reading during the rest phase (R0)")
+        r0[s] = float(np.nanmean(r[rest_mask]))
+        x = zero_phase_lowpass(r / r0[s], p["filter_numtaps"], p["filter_cutoff_ratio"])
+        noise[s] = float(np.nanstd(x[rest_mask]))
+        curves = {"load": [], "unload": []}
+        for start, end, info in ramps:
+            if int(info["cycle"]) < p["discard_cycles"]:
+                continue
+            m = rec.window(start, end)
+            e, xs = strain[m], x[m]
+            ok = np.isfinite(e) & np.isfinite(xs)
+            e, xs = e[ok], xs[ok]
+            if len(e) < 3 or np.ptp(e) < 0.5 * p["max_strain_ratio"]:
+                continue
+            order = np.argsort(e, kind="stable")
+            e, xs = e[order], xs[order]
+            e, first = np.unique(e, return_index=True)
+            xs = np.add.reduceat(xs, first) / np.diff(np.r_[first, len(order)])
+            inside = (grid >= e[0]) & (grid <= e[-1])
+            row = np.full(len(grid), np.nan)
+            row[inside] = np.interp(grid[inside], e, xs)
+            curves[info["direction"]].append((float(info["speed_m_per_s"]), row))
+        if not curves["load"] or not curves["unload"]:
+            raise CalibrationError(f"sensor '{s}': no complete load and unload ramps after "
+                                   "the discarded cycles")
+        per_sensor[s] = {}
+        for branch, rows in curves.items():
+            by_speed = [np.nanmean(np.array([row for v, row in rows if v == speed]), axis=0)
+                        for speed in speeds if any(v == speed for v, _ in rows)]
+            per_sensor[s][branch] = np.nanmean(np.array(by_speed), axis=0)
+        xr = x[np.isfinite(x)]
+        if np.ptp(xr) < 10 * max(noise[s], 1e-6):
+            raise CalibrationError(f"sensor '{s}' never moved: R/R0 spans only "
+                                   f"{np.ptp(xr):.3g}: is the specimen connected?")
+        points[s] = {"strain": grid, "load_x_ratio": per_sensor[s]["load"],
+                     "unload_x_ratio": per_sensor[s]["unload"]}
+    load_x = np.nanmean(np.array([per_sensor[s]["load"] for s in sensors]), axis=0)
+    unload_x = np.nanmean(np.array([per_sensor[s]["unload"] for s in sensors]), axis=0)
+    curves = fit_branches(grid, load_x, unload_x, p)
+    single, single_q = _fit_single(grid, load_x, unload_x, p["load_degree"])
+    for name, curve in (("load", curves.load), ("unload", curves.unload)):
+        back = curve.monotonic_violation()
+        if back > p["monotonic_tolerance_ratio"]:
+            raise CalibrationError(f"the {name} curve is not monotonic over its range (it runs "
+                                   f"back {back:.4f} in strain): lower its degree")
+        if back > 0:
+            warnings.append(f"the {name} curve runs back {back:.2e} in strain near an end of "
+                            "its range (within tolerance)")
+    if curves.unload.degree == 1 and curves.unload_quality["r2"] < 0.98:
+        warnings.append(f"the linear unload curve fits poorly (R² "
+                        f"{curves.unload_quality['r2']:.3f}): the unload branch is curved here; "
+                        "try --set unload_degree=0 (auto) or 4")
+    elif curves.unload.degree != 1:
+        warnings.append(f"the unload curve needed degree {curves.unload.degree} (R² "
+                        f"{curves.unload_quality['r2']:.4f}); Table I's linear form reaches "
+                        f"only R² {_linear_r2(curves):.3f} on these data")
+    sens = []
+    dead = float(p["dead_band_ratio"])
+    measured = max(noise.values()) if noise else 0.0
+    if dead < 4 * measured:
+        warnings.append(f"the dead band {dead:g} is under 4x the filtered noise of R/R0 "
+                        f"({measured:.2g}): reversals may flicker; raise dead_band_ratio")
+    for s in sensors:
+        q = {"r2": curves.load_quality["r2"], "residual_rmse_m":
+             _combined_rmse(curves) * gauge,
+             "load_r2": curves.load_quality["r2"], "unload_r2": curves.unload_quality["r2"],
+             "load_residual_rmse_ratio": curves.load_quality["residual_rmse"],
+             "unload_residual_rmse_ratio": curves.unload_quality["residual_rmse"],
+             "single_curve_r2": single_q.r2, "noise_ratio": noise[s]}
+        lo_x = min(curves.load.domain[0], curves.unload.domain[0])
+        hi_x = max(curves.load.domain[1], curves.unload.domain[1])
+        lo_e, hi_e = curves.load.range_of_values()
+        sens.append(SensorCalibration(
+            sensor=s, kind="load-unload", reference=refs[s], load=curves.load,
+            unload=curves.unload, r0_ohm=r0[s], rest_length_m=gauge, dead_band_ratio=dead,
+            range_tolerance=max(dead, 3 * noise[s]), quality=q,
+            range={"resistance_ohm": [lo_x * r0[s], hi_x * r0[s]],
+                   "length_m": [gauge * (1 + lo_e), gauge * (1 + hi_e)]}))
+    table1 = _table1(rig)
+    extras = {"material": {"load": curves.load.to_dict(), "unload": curves.unload.to_dict(),
+                           "single": single.to_dict(), "single_quality": single_q.to_dict(),
+                           "grid_strain": grid.tolist(), "load_x_ratio": load_x.tolist(),
+                           "unload_x_ratio": unload_x.tolist(),
+                           "load_span": [curves.load_span.start, curves.load_span.stop],
+                           "unload_span": [curves.unload_span.start, curves.unload_span.stop]},
+              "r0_ohm": r0, "speeds_m_per_s": speeds}
+    if table1:
+        extras["table1"] = table1
+    cal = Calibration(rig=rig.name, sensors=sens,
+                      channels={s: channel_fingerprint(rig, s) for s in sensors},
+                      points=points, extras=extras,
+                      prefilter={"numtaps": p["filter_numtaps"],
+                                 "cutoff": p["filter_cutoff_ratio"]})
+    used = np.zeros(len(rec.t), dtype=bool)
+    for start, end, info in ramps:
+        if int(info["cycle"]) >= p["discard_cycles"]:
+            used |= rec.window(start, end)
+    applied = cal.apply(rec.columns)
+    for sc in sens:
+        if sc.reference is not None:
+            ok = used & applied.in_range[sc.sensor]
+            sc.quality["sample_rmse_m"] = quality(applied.lengths[sc.sensor][ok],
+                                                  rec.columns[sc.reference][ok]).rmse
+    report = {"warnings": warnings, "material": {
+        "load": {"coefficients": curves.load.power_coefficients(), **curves.load_quality,
+                 "range_x_ratio": list(curves.load.domain)},
+        "unload": {"coefficients": curves.unload.power_coefficients(), **curves.unload_quality,
+                   "range_x_ratio": list(curves.unload.domain)},
+        "single": {"coefficients": single.power_coefficients(), **single_q.to_dict()},
+        "table1": table1}, "r0_ohm": r0, "speeds_m_per_s": speeds}
+    return cal, report
+
+
+def fit_branches(grid, load_x, unload_x, p: Mapping[str, Any]) -> BranchCurves:
+    """Fit strain(x) to the averaged branches, each over its monotonic stretch (Table I form).
+
+    ``unload_degree = 0`` takes the lowest degree from 1 to 4 whose fit reaches
+    ``unload_min_r2`` and is monotonic (the highest tried otherwise).
+    """
+    curves = {}
+    for name, xs, degree in (("load", load_x, p["load_degree"]),
+                             ("unload", unload_x, p["unload_degree"])):
+        ok = np.isfinite(xs)
+        g = grid[ok]
+        v = xs[ok]
+        span = monotonic_span(g, v, p["min_slope_ratio"])
+        trial = [degree] if degree else [1, 2, 3, 4]
+        if span.stop - span.start < trial[0] + 2:
+            raise CalibrationError(f"the averaged {name} curve is monotonic over only "
+                                   f"{span.stop - span.start} grid points: too noisy, or the "
+                                   "specimens did not respond")
+        idx = np.flatnonzero(ok)[span]
+        for d in trial:
+            curve, q = fit_curve(xs[idx], grid[idx], d, what=f"the {name} curve")
+            if len(trial) == 1 or (q.r2 >= p.get("unload_min_r2", 0.99)
+                                   and curve.monotonic_violation()
+                                   <= p["monotonic_tolerance_ratio"]):
+                break
+        curves[name] = (curve, {**q.to_dict(), "degree": curve.degree},
+                        slice(int(idx[0]), int(idx[-1]) + 1))
+    return BranchCurves(grid, load_x, unload_x, curves["load"][0], curves["unload"][0],
+                        curves["load"][1], curves["unload"][1], curves["load"][2],
+                        curves["unload"][2])
+
+
+def _linear_r2(curves: BranchCurves) -> float:
+    span = curves.unload_span
+    x, e = curves.unload_x[span], curves.grid[span]
+    ok = np.isfinite(x)
+    return fit_curve(x[ok], e[ok], 1)[1].r2
+
+
+def _fit_single(grid, load_x, unload_x, degree):
+    """One curve fitted to both branches (the comparison the load/unload pair must beat)."""
+    x = np.concatenate([load_x, unload_x])
+    e = np.concatenate([grid, grid])
+    ok = np.isfinite(x)
+    return fit_curve(x[ok], e[ok], degree, what="the single curve")
+
+
+def _combined_rmse(curves: BranchCurves) -> float:
+    a = curves.load_quality["residual_rmse"]
+    b = curves.unload_quality["residual_rmse"]
+    na = curves.load_quality["points"]
+    nb = curves.unload_quality["points"]
+    return float(math.sqrt((a * a * na + b * b * nb) / max(na + nb, 1)))
+
+
+def _table1(rig: Rig) -> dict[str, Any] | None:
+    g = rig.geometry
+    if "load_curve_coefficients_ratio" not in g:
+        return None
+    return {"load": list(g["load_curve_coefficients_ratio"]),
+            "unload": list(g.get("unload_curve_coefficients_ratio", ()))}
+
+
+# --- I-Support ---------------------------------------------------------------------------------
+def _material_curves(material: str, rig: Rig) -> tuple[Curve, Curve | None, str]:
+    """(load, unload, description) of strain(R/R0) from the rig's Table I or a calibration."""
+    if material == "rig":
+        g = rig.geometry
+        if "load_curve_coefficients_ratio" not in g:
+            raise BadInput(f"rig '{rig.name}' has no Table I curves "
+                           "(load_curve_coefficients_ratio): give a material calibration")
+        max_strain = float(g.get("max_strain_ratio", 0.5))
+        raw = Curve.from_power(g["load_curve_coefficients_ratio"], (0.0, 1.0))
+        # Table I's load curve falls monotonically up to its minimum near x = 1.03: use it from
+        # where it reaches the working range's top strain up to x = 1.
+        lo = float(raw.inverse(max_strain))
+        load = Curve.from_power(g["load_curve_coefficients_ratio"], (lo, 1.0))
+        unload = None
+        if g.get("unload_curve_coefficients_ratio"):
+            line = Curve.from_power(g["unload_curve_coefficients_ratio"], (lo, 1.0))
+            top = float(np.clip(line.inverse(max_strain), lo, 1.0))
+            hi = float(np.clip(line.inverse(0.0), lo, 1.0)) if line(1.0) < 0 else 1.0
+            unload = Curve.from_power(g["unload_curve_coefficients_ratio"], (top, hi))
+        return load, unload, f"Table I of rig '{rig.name}'"
+    cal = load_calibration(material)
+    first = cal.sensors[0]
+    if first.kind != "load-unload":
+        raise BadInput(f"'{material}' is a {first.kind} calibration, not load/unload material "
+                       "curves")
+    return first.load, first.unload, f"{cal.protocol} calibration '{material}' ({cal.rig})"
+
+
+def analyse_isupport(rec: Recording, name: str, p: Mapping[str, Any]
+                     ) -> tuple[Calibration, dict]:
+    rig = rec.rig
+    sensors = _sensors(rig, {})
+    load, unload, described = _material_curves(p["material"], rig)
+    tare = rec.phases("tare")
+    if not tare:
+        raise CalibrationError("the recording has no 'tare' phase: was it made by an "
+                               "isupport protocol?")
+    start, end, _ = tare[0]
+    mask = rec.window(start + 0.5 * (end - start), end)   # the settled half of the tare
+    g = rig.geometry
+    plain_rest = float(g.get("plain_rest_length_m", rig.geometry_value("length_m")))
+    pre_rest = float(rig.geometry_value("prestretched_rest_length_m"))
+    prestretch = float(rig.geometry_value("prestretch_ratio"))
+    x_pre = float(load.inverse(prestretch))
+    truth = {c.name for c in rig.truth}
+    sens = []
+    rows = []
+    pattern = rec.phases("pattern")
+    p_mask = rec.window(pattern[0][0], pattern[0][1]) if pattern else np.ones(len(rec.t), bool)
+    for s in sensors:
+        r_rest = float(np.nanmean(rec.columns[s][mask]))
+        if not np.isfinite(r_rest) or r_rest <= 0:
+            raise CalibrationError(f"strip '{s}': no valid reading during the tare")
+        pre = s.startswith("prestretched")
+        number = s[len(s.rstrip("0123456789")):]
+        partner = None if pre else next((c for c in sensors if c.startswith("prestretched")
+                                         and c.endswith(number)), None)
+        ref = f"{s.rstrip('0123456789')}_length{number}"
+        sens.append(SensorCalibration(
+            sensor=s, kind="load-unload", reference=ref if ref in truth else None, load=load,
+            unload=unload, r0_ohm=r_rest / x_pre if pre else r_rest,
+            rest_length_m=pre_rest if pre else plain_rest,
+            dead_band_ratio=p["dead_band_ratio"],
+            slack_ratio=None if pre else 1.0 - p["slack_band_ratio"], partner=partner,
+            range_tolerance=p["dead_band_ratio"],
+            quality={"r2": None, "residual_rmse_m": None, "tare_ohm": r_rest,
+                     "material": described}))
+    cal = Calibration(rig=rig.name, sensors=sens,
+                      channels={s: channel_fingerprint(rig, s) for s in sensors},
+                      prefilter={"numtaps": p["filter_numtaps"],
+                                 "cutoff": p["filter_cutoff_ratio"]} if p["filter_numtaps"] > 1
+                      else None, extras={"material": described})
+    applied = cal.apply(rec.columns)
+    for sc in sens:
+        s = sc.sensor
+        est = applied.lengths[s][p_mask]
+        ok = applied.in_range[s][p_mask]
+        lo, hi = sc.load.domain
+        sc.range = {"resistance_ohm": [lo * sc.r0_ohm, hi * sc.r0_ohm],
+                    "length_m": [sc.rest_length_m * (1 + v) for v in sc.load.range_of_values()]}
+        row = {"sensor": s, "in_range_fraction": float(ok.mean()) if len(ok) else math.nan}
+        if sc.reference is not None:
+            true = rec.columns[sc.reference][p_mask]
+            good = ok & np.isfinite(est)
+            err = est[good] - true[good]
+            rmse = float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
+            sc.quality["residual_rmse_m"] = rmse
+            q = quality(est[good], true[good])
+            sc.quality["r2"] = q.r2
+            row.update(length_rmse_m=rmse, r2=q.r2)
+            if s in applied.slack:
+                row["slack_fraction"] = float(applied.slack[s][p_mask].mean())
+        rows.append(row)
+    report = {"material": described, "strips": rows, "warnings": [],
+              "next": "softlab estimate SESSION --calibration CAL --model cc"}
+    return cal, report
+
+
+__all__ = ["PROTOCOLS", "Outcome", "Protocol", "analyse", "check_plan", "load_protocol",
+           "parse_value", "plan", "run", "sensor_rows"]

@@ -1,0 +1,138 @@
+"""The simulated I-Support board: pressure dynamics, constant-curvature shape against closed
+forms, slack strips, ground truth, the patterns' schedules and limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from softlab.device import open_device
+from softlab.errors import LimitError
+from softlab.models import cc
+from softlab.protocols import calibrate as pc
+from softlab.rigs import load_rig
+
+RIG = load_rig("isupport")
+P_MAX = 400000
+
+
+def _hold(commands, seconds=2.0, url="sim://isupport?seed=1&clock=virtual&noise=0", rate=100):
+    with open_device(url) as dev:
+        dev.start_stream(rate)
+        out = []
+        for cmd in commands:
+            dev.set_targets(cmd)
+            batches = []
+            end = dev.clock.now() + seconds
+            while dev.clock.now() < end - 1e-9:
+                batches.append(dev.read_batch(min(0.2, end - dev.clock.now())))
+                dev.keepalive()
+            values = np.concatenate([b.values for b in batches])
+            out.append({n: values[:, i] for i, n in enumerate(dev.channel_names)})
+        plant = dev.link.transport.board.plant
+    return out, plant
+
+
+def _expected(pressures):
+    """Independent closed form: three lines at the actuators, lengthened by extension_m * p/p_s."""
+    acts = RIG.actuators
+    lines = np.array([RIG.geometry["length_m"] + a.parameters["extension_m"] * p / P_MAX
+                      for a, p in zip(acts, pressures, strict=True)])
+    # Three lines 120 deg apart at one radius r: ell = mean; kappa and phi from eqs 4.11/4.12.
+    r = acts[0].radius_m
+    ell = lines.mean()
+    a = np.array([x.angle_rad for x in acts])
+    u = -np.sum(lines * np.cos(a)) * 2 / (3 * r)              # ell * kappa * cos(phi)
+    v = -np.sum(lines * np.sin(a)) * 2 / (3 * r)
+    kappa = math.hypot(u, v) / ell
+    phi = math.atan2(v, u)
+    return kappa, phi, ell
+
+
+def test_one_actuator_bends_the_module_away_from_it_and_all_three_extend_it():
+    (rest, one, all3), _ = _hold([[0, 0, 0], [P_MAX, 0, 0], [P_MAX, P_MAX, P_MAX]], 3.0)
+    assert rest["tip_z"][-1] == pytest.approx(RIG.geometry["length_m"], abs=1e-9)
+    kappa, phi, ell = _expected([P_MAX, 0, 0])
+    tip = cc.tip(kappa, phi, ell)
+    # Actuator 1 sits at 90 degrees: the tip swings toward -y, about 100 mm (Table II's range).
+    assert phi == pytest.approx(-math.pi / 2, abs=1e-9)
+    settled = 1 - math.exp(-2.9 / RIG.actuators[0].parameters["time_constant_s"])
+    assert settled > 1 - 1e-9
+    np.testing.assert_allclose([one[f"tip_{a}"][-1] for a in "xyz"], tip, atol=1e-6)
+    assert -0.11 < one["tip_y"][-1] < -0.09
+    ext = RIG.actuators[0].parameters["extension_m"]
+    assert all3["tip_z"][-1] == pytest.approx(RIG.geometry["length_m"] + ext, abs=1e-6)
+    assert abs(all3["tip_x"][-1]) < 1e-6 and abs(all3["tip_y"][-1]) < 1e-6
+
+
+def test_pressure_follows_its_target_through_the_valve_lag():
+    with open_device("sim://isupport?clock=virtual&noise=0") as dev:
+        plant = dev.link.transport.board.plant
+        dev.set_targets([P_MAX, 0, 0])
+        t0 = dev.clock.now()
+        tau = RIG.actuators[0].parameters["time_constant_s"]
+        for dt in (0.05, 0.1, 0.3):
+            dev.clock.sleep(t0 + dt - dev.clock.now())
+            plant.advance(dev.clock.now())
+            assert plant.pressure[0] == pytest.approx(P_MAX * (1 - math.exp(-dt / tau)),
+                                                      rel=1e-9)
+
+
+def test_truth_paths_are_the_arcs_and_slack_plain_strips_read_unstrained():
+    (rest, one), plant = _hold([[0, 0, 0], [P_MAX, 0, 0]], 3.0)
+    kappa, phi, ell = _expected([P_MAX, 0, 0])
+    strips = [c for c in RIG.channels]
+    paths = cc.lengths_from_config(kappa, phi, ell, np.array([c.radius_m for c in strips]),
+                                   np.array([c.angle_rad for c in strips]))
+    for c, path in zip(strips, paths, strict=True):
+        stem = c.name.rstrip("0123456789")
+        assert one[f"{stem}_length{c.name[-1]}"][-1] == pytest.approx(path, abs=1e-6)
+    # Strips 2 and 3 lie on the concave side: their paths are shorter than the strips ...
+    for i in (2, 3):
+        assert one[f"plain_strip_length{i}"][-1] < RIG.geometry["plain_rest_length_m"]
+        # ... so they are slack: the resistance stays at R0 (within one ADC step).
+        assert one[f"plain_strip{i}"][-1] == pytest.approx(rest[f"plain_strip{i}"][-1],
+                                                           rel=2e-3)
+    # The stretched strip reads lower (Electrolycra's resistance falls as it stretches), and
+    # the pre-stretched partners of the slack strips stay taut.
+    assert one["plain_strip1"][-1] < 0.7 * rest["plain_strip1"][-1]
+    for i in (2, 3):
+        assert one[f"prestretched_strip_length{i}"][-1] > RIG.geometry[
+            "prestretched_rest_length_m"]
+
+
+def test_same_seed_same_samples_other_seed_other_noise():
+    a, _ = _hold([[200000, 0, 100000]], 1.0, "sim://isupport?seed=3&clock=virtual")
+    b, _ = _hold([[200000, 0, 100000]], 1.0, "sim://isupport?seed=3&clock=virtual")
+    c, _ = _hold([[200000, 0, 100000]], 1.0, "sim://isupport?seed=4&clock=virtual")
+    np.testing.assert_array_equal(a[0]["plain_strip1"], b[0]["plain_strip1"])
+    np.testing.assert_array_equal(a[0]["tip_x"], c[0]["tip_x"])
+    assert np.any(a[0]["plain_strip1"] != c[0]["plain_strip1"])
+
+
+def test_pressures_beyond_the_supply_are_refused():
+    with open_device("sim://isupport?clock=virtual") as dev:
+        with pytest.raises(LimitError, match="outside its limits"):
+            dev.set_targets([500000, 0, 0])
+        with pytest.raises(LimitError):
+            dev.set_targets([-1, 0, 0])
+
+
+def test_pattern_schedules_follow_the_paper():
+    p = pc.load_protocol("isupport-pattern1").params
+    steps = pc.isupport_schedule("isupport-pattern1", p)
+    # 3 repeats x (3 single actuators + all three) x (50 %, 100 %, 50 % + rest).
+    assert len(steps) == 3 * 4 * 4
+    assert steps[0] == ([200000, 0.0, 0.0], 2.0) and steps[1] == ([400000, 0.0, 0.0], 4.0)
+    assert steps[12] == ([200000, 200000, 200000], 2.0)
+    p2 = pc.load_protocol("isupport-pattern2").params
+    pairs = [tuple(i for i, v in enumerate(s[0]) if v) for s in
+             pc.isupport_schedule("isupport-pattern2", p2)[:12:4]]
+    assert pairs == [(0, 1), (1, 2), (0, 2)]
+    pb = {**pc.load_protocol("isupport-babbling").params, "duration_s": 5.0}
+    babble = pc.isupport_schedule("isupport-babbling", pb)
+    assert len(babble) == 50 and all(hold == 0.1 for _, hold in babble)
+    values = np.array([s for s, _ in babble])
+    assert values.min() >= 0 and values.max() <= P_MAX and len(np.unique(values)) > 100
