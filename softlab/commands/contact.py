@@ -1,0 +1,473 @@
+"""CLI of contact localization (seed 001): record-contact, train-contact, detect-contact.
+
+``softlab record-contact --device sim://squishy -o campaign.h5 [--trials N]`` runs the campaign
+of ``protocols/squishy-contact.toml``; ``softlab train-contact campaign.h5 -o model.skops
+[--classifier rf|all] [--plot DIR] [--json]`` evaluates and saves a classifier;
+``softlab detect-contact --model model.skops --device URL`` classifies contact events live.
+The demo step runs a small simulated campaign in virtual time, trains on it and detects a few
+pushes. docs/contact.md describes the files and the simulated pusher.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+KPA = 1e-3
+
+
+def _kpa(pa: float) -> str:
+    return f"{pa * KPA:.2f}"
+
+
+# --- record-contact ------------------------------------------------------------------------
+class CampaignDisplay:
+    """Progress of a campaign: subscribes to the sample stream and reads the tip monitor."""
+
+    def __init__(self, console, duration_s: float, monitor, title: str):
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.monitor = monitor
+        self.progress = Progress(
+            TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
+            TextColumn("trial {task.fields[done]}/{task.fields[trials]}"),
+            TextColumn("{task.fields[trial]}"),
+            TextColumn("{task.fields[samples]:>7,} samples"),
+            TextColumn("lost {task.fields[lost]}"), TimeRemainingColumn(),
+            console=console, refresh_per_second=4)
+        self.task = self.progress.add_task("campaign", total=duration_s, done=0, trials=0,
+                                           trial="", samples=0, lost=0)
+        self.started = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.started:
+            self.progress.stop()
+
+    def prompt(self, text: str) -> None:
+        """An instruction for the operator (a real rig), printed above the progress bar."""
+        self.progress.console.print(f"[bold yellow]→ {text}[/bold yellow]")
+
+    def __call__(self, batch, state) -> None:
+        if not self.started:
+            self.started = True
+            self.progress.start()
+        m = self.monitor
+        self.progress.update(self.task, completed=min(state.elapsed_s,
+                                                      self.progress.tasks[0].total or 0),
+                             done=m.done, trials=m.total, trial=m.trial, samples=state.samples,
+                             lost=state.lost)
+
+
+def _campaign_summary(path: Path) -> dict:
+    from softlab.store import SessionReader
+
+    with SessionReader(path) as reader:
+        summary = reader.summary()
+        events = reader.events()
+    trials = [e for e in events if e[1] == "phase" and e[2].get("name") == "trial"]
+    skipped = [e for e in events if e[1] == "phase" and e[2].get("name") == "skipped"]
+    summary["trials"] = len(trials)
+    summary["skipped"] = len(skipped)
+    return summary
+
+
+# --- train-contact -------------------------------------------------------------------------
+def comparison_table(evaluations, chosen: str) -> Table:
+    from softlab.contact import CLASSIFIERS
+
+    table = Table(title="contact classifiers · accuracy (%)")
+    table.add_column("classifier", style="bold")
+    table.add_column("held-out trials", justify="right")
+    table.add_column("random 80/20", justify="right")
+    table.add_column("fit s", justify="right")
+    for e in sorted(evaluations, key=lambda e: -e.grouped_accuracy):
+        mark = " ◀ saved" if e.classifier == chosen else ""
+        table.add_row(f"{e.classifier} ({CLASSIFIERS[e.classifier]}){mark}",
+                      f"{100 * e.grouped_accuracy:.1f}", f"{100 * e.random_split_accuracy:.1f}",
+                      f"{e.fit_s:.2f}")
+    table.caption = ("held-out trials: grouped 5-fold evaluation, every trial tested once and "
+                     "never trained on (the honest figure); random 80/20: the paper's split of "
+                     "the samples, whose trials sit on both sides")
+    return table
+
+
+def confusion_table(evaluation) -> Table:
+    labels = evaluation.labels
+    table = Table(title=f"confusion ({evaluation.classifier}, held-out trials): rows true, "
+                  "columns predicted")
+    table.add_column("", style="bold")
+    for label in labels:
+        table.add_column(label, justify="right")
+    for i, label in enumerate(labels):
+        cells = []
+        for j in range(len(labels)):
+            n = int(evaluation.confusion[i, j])
+            cells.append(("[green]" if i == j else "[red]") + str(n) + "[/]" if n else "·")
+        table.add_row(label, *cells)
+    return table
+
+
+def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
+    """confusion.png (the saved classifier, held-out trials) and classifiers.png."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    from softlab.errors import BadInput
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create the plot folder '{folder}': {exc}") from None
+    paths = []
+    cm = chosen.confusion
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    ax.imshow(cm, cmap="Blues")
+    ax.set_xticks(range(len(chosen.labels)), chosen.labels)
+    ax.set_yticks(range(len(chosen.labels)), chosen.labels)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    for i in range(cm.shape[0]):
+        for j in range(cm.shape[1]):
+            if cm[i, j]:
+                ax.text(j, i, str(cm[i, j]), ha="center", va="center", fontsize=7,
+                        color="white" if cm[i, j] > cm.max() / 2 else "black")
+    ax.set_title(f"{chosen.classifier}: {100 * chosen.grouped_accuracy:.1f} % on held-out trials")
+    fig.tight_layout()
+    paths.append(folder / "confusion.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    names = [e.classifier.upper() for e in evaluations]
+    x = range(len(evaluations))
+    ax.bar([i - 0.2 for i in x], [100 * e.grouped_accuracy for e in evaluations], 0.4,
+           label="held-out trials")
+    ax.bar([i + 0.2 for i in x], [100 * e.random_split_accuracy for e in evaluations], 0.4,
+           label="random 80/20")
+    ax.set_xticks(list(x), names)
+    ax.set_ylabel("accuracy (%)")
+    ax.set_ylim(max(0, min(100 * e.grouped_accuracy for e in evaluations) - 10), 100)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    paths.append(folder / "classifiers.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def train_json(result, output: Path, plots: list[Path]) -> dict:
+    e = result.chosen
+    return {
+        "classifier": e.classifier,
+        "grouped_accuracy": e.grouped_accuracy,
+        "random_split_accuracy": e.random_split_accuracy,
+        "labels": list(e.labels),
+        "confusion": e.confusion.tolist(),
+        "n_trials": int(result.campaign.n_trials),
+        "n_samples": int(len(result.campaign.y)),
+        "fit_s": result.fit_s,
+        "comparison": {x.classifier: {"grouped_accuracy": x.grouped_accuracy,
+                                      "random_split_accuracy": x.random_split_accuracy,
+                                      "fit_s": x.fit_s} for x in result.evaluations},
+        "files": [f["path"] for f in result.campaign.files],
+        "model": str(output),
+        "plots": [str(p) for p in plots],
+    }
+
+
+# --- detect-contact ------------------------------------------------------------------------
+class DetectDisplay:
+    """A live table of contact events: label and confidence as each is seen and when it ends."""
+
+    def __init__(self, console, classes, show_truth: bool, limit: int = 20):
+        self.console = console
+        self.classes = classes
+        self.show_truth = show_truth
+        self.limit = limit
+        self.rows: list = []
+        self.live = None
+
+    def table(self) -> Table:
+        table = Table(title="contact events (bounding sphere)")
+        for col in ("#", "t s", "kPa", "label", "confidence", "samples"):
+            table.add_column(col, justify="right" if col != "label" else "left")
+        if self.show_truth:
+            table.add_column("true")
+        for k, event in list(enumerate(self.rows, 1))[-self.limit:]:
+            label, confidence = event.label(self.classes)
+            open_ = event.end_t is None
+            cells = [str(k), f"{event.start_t:.1f}", _kpa(event.pressure),
+                     f"{label}{' …' if open_ else ''}", f"{100 * confidence:.0f} %",
+                     str(event.samples)]
+            if self.show_truth:
+                truth = event.truth or "?"
+                ok = event.truth is not None and label == event.truth
+                cells.append(f"[{'green' if ok else 'red'}]{truth}[/]" if event.truth else truth)
+            table.add_row(*cells)
+        return table
+
+    def __enter__(self):
+        from rich.live import Live
+
+        self.live = Live(self.table(), console=self.console, refresh_per_second=4,
+                         transient=False)
+        self.live.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.live is not None:
+            self.live.update(self.table())
+            self.live.stop()
+            if not self.console.is_terminal:
+                self.console.line()
+
+    def __call__(self, kind, event) -> None:
+        if kind == "open":
+            self.rows.append(event)
+        if self.live is not None:
+            self.live.update(self.table())
+
+
+def detect_json(result, report, device: str) -> dict:
+    events = []
+    for e in report.events:
+        label, confidence = e.label(report.labels)
+        events.append({"start_t": e.start_t, "end_t": e.end_t, "pressure_pa": e.pressure,
+                       "label": label, "confidence": confidence, "samples": e.samples,
+                       "first_label": e.first_label, "truth": e.truth,
+                       "predict_ms": e.predict_ms})
+    ms = report.predict_ms
+    return {"device": device, "events": events, "n_events": len(events),
+            "accuracy": report.accuracy, "tip_source": report.tip_source,
+            "predict_ms_mean": float(sum(ms) / len(ms)) if ms else None,
+            "predict_ms_max": float(max(ms)) if ms else None,
+            "exit_status": result.exit_status, "reason": result.reason}
+
+
+# --- registration --------------------------------------------------------------------------
+def register(app: typer.Typer) -> None:
+    @app.command("record-contact")
+    def record_contact(
+        output: Annotated[Path, typer.Option("--output", "-o",
+                                             help="Session file to write (.h5).")],
+        device: Annotated[str, typer.Option(
+            "--device", "-d", help="Device URL: sim://squishy[?seed=N&clock=virtual] (the "
+            "simulated pusher does the pushing), a serial port (you push, prompted), ...")]
+        = "sim://squishy",
+        rig: Annotated[str | None, typer.Option(
+            "--rig", help="Rig name or rig file; by default the board's identification.")]
+        = None,
+        trials: Annotated[int | None, typer.Option(
+            "--trials", help="Trials per label and pressure (the paper: 10).")] = None,
+        protocol: Annotated[Path | None, typer.Option(
+            "--protocol", help="Campaign file (default protocols/squishy-contact.toml).")]
+        = None,
+        seed: Annotated[int | None, typer.Option(
+            "--seed", help="Seed of the trial order and push depths.")] = None,
+        sweep_only: Annotated[bool, typer.Option(
+            "--sweep-only", help="Record only the free-space sweep (6.89 -> 20.68 -> 6.89 kPa) "
+            "for softlab estimate --model discs.")] = False,
+        no_sweep: Annotated[bool, typer.Option(
+            "--no-sweep", help="Skip the free-space sweep before the trials.")] = False,
+        force: Annotated[bool, typer.Option("--force",
+                                            help="Overwrite an existing output.")] = False,
+        as_json: Annotated[bool, typer.Option("--json",
+                                              help="Print the file's summary as JSON.")] = False,
+    ) -> None:
+        """Record a labelled contact campaign: 5 pressures x 12 labels x N trials (seed 001).
+
+        Labels are discs 2-4 pushed from East, West (the fabric), South (the ground) or North.
+        On a simulator the pusher pushes; on a real rig you are told where to push, and the
+        bounding sphere around the free-space tip confirms each contact. Ctrl-C stops cleanly.
+
+        Example: softlab record-contact --device "sim://squishy?clock=virtual" -o campaign.h5
+        """
+        from softlab.cli import _finish, _print_result, err
+        from softlab.device import open_device
+        from softlab.protocols import contact as pc
+        from softlab.store import check_output
+
+        params = pc.load_protocol(protocol, trials=trials, seed=seed,
+                                  sweep=False if no_sweep else None)
+        check_output(output, force)
+        with open_device(device, rig) as dev:
+            mode = pc.campaign_mode(dev)
+            monitor = pc.TipMonitor(dev.rig, dev.channel_names, params)
+            total = params.sweep_duration_s + params.settle_s if sweep_only else \
+                params.duration_s()
+            title = f"{'sweep' if sweep_only else 'contact campaign'} on {dev.rig.name} ({mode})"
+            with CampaignDisplay(err, total, monitor, title) as display:
+                monitor.prompt = display.prompt
+                result = pc.record_contact(dev, output, params, force=force,
+                                           sweep_only=sweep_only, subscribers=[display],
+                                           monitor=monitor)
+        _print_result(result, output)
+        if as_json:
+            print(json.dumps(_campaign_summary(output), indent=2))
+        _finish(result)
+
+    @app.command("train-contact")
+    def train_contact(
+        files: Annotated[list[Path], typer.Argument(help="Contact campaign files (.h5).")],
+        output: Annotated[Path, typer.Option("--output", "-o",
+                                             help="Model file to write (.skops).")],
+        classifier: Annotated[str, typer.Option(
+            "--classifier", "-c", help="rf (random forest, the paper's), lr, nb, svm, knn, dt, "
+            "or all: compare the six and save the best on held-out trials.")] = "rf",
+        plot: Annotated[Path | None, typer.Option(
+            "--plot", help="Folder for confusion.png and classifiers.png.")] = None,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and the "
+                                          "classifiers.")] = 0,
+        force: Annotated[bool, typer.Option("--force",
+                                            help="Overwrite an existing model file.")] = False,
+        as_json: Annotated[bool, typer.Option(
+            "--json", help="Print classifier, grouped_accuracy, random_split_accuracy, labels, "
+            "confusion, n_trials (and more) as JSON.")] = False,
+    ) -> None:
+        """Train a contact classifier on labelled campaigns and save it (skops, never pickle).
+
+        Features (the paper's): chamber pressure, IMU 1 roll and pitch, IMU 2 pitch in place of
+        IMU 1's drifting yaw, the four photocell voltages. Reports accuracy on held-out trials
+        (grouped: the honest figure) beside the paper's random 80/20 split of the samples, and
+        the confusion matrix.
+
+        Example: softlab train-contact campaign.h5 -o contact-model.skops --classifier all
+        """
+        from softlab.cli import out
+        from softlab.protocols import contact as pc
+        from softlab.store import check_output
+
+        check_output(output, force)
+        result = pc.train(files, classifier, seed)
+        pc.save_model(result.model, output, force=force)
+        plots = write_plots(plot, result.evaluations, result.chosen) if plot else []
+        if as_json:
+            print(json.dumps(train_json(result, output, plots), indent=2))
+            return
+        c = result.campaign
+        out.print(f"{len(c.y):,} labelled contact samples of {c.n_trials} trials from "
+                  f"{len(c.files)} file(s), rig {c.rig_name}, tip from the {c.tip_source}",
+                  highlight=False)
+        out.print(comparison_table(result.evaluations, result.chosen.classifier))
+        out.print(confusion_table(result.chosen))
+        out.print(f"saved {result.chosen.classifier} → {output} (fit {result.fit_s:.2f} s)",
+                  highlight=False)
+        for p in plots:
+            out.print(f"plot: {p}", highlight=False)
+
+    @app.command("detect-contact")
+    def detect_contact(
+        model: Annotated[Path, typer.Option("--model", "-m",
+                                            help="A model file from train-contact.")],
+        device: Annotated[str, typer.Option(
+            "--device", "-d", help="Device URL: sim://squishy (random simulated pushes), "
+            "replay://campaign.h5?clock=virtual, a serial port (you push).")]
+        = "sim://squishy",
+        rig: Annotated[str | None, typer.Option("--rig", help="Rig name or rig file.")] = None,
+        pushes: Annotated[int | None, typer.Option(
+            "--pushes", help="Simulator only: this many random pushes (default 12).")] = None,
+        duration: Annotated[float | None, typer.Option(
+            "--duration", help="Stop after this many seconds (default: until the replay ends "
+            "or Ctrl-C).")] = None,
+        output: Annotated[Path | None, typer.Option(
+            "--output", "-o", help="Also keep the session with its detections (.h5).")]
+        = None,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated pushes.")] = 0,
+        force: Annotated[bool, typer.Option("--force",
+                                            help="Overwrite an existing output.")] = False,
+        as_json: Annotated[bool, typer.Option("--json",
+                                              help="Print the events as JSON.")] = False,
+    ) -> None:
+        """Classify contacts live: at each bounding-sphere event, the label and its confidence.
+
+        The sphere sits around the free-space tip at the current pressure (from the model's
+        training campaign); the tip comes from the tracker when the device has one, else from
+        the photocells. On a replay of a campaign the true labels are shown beside.
+
+        Example: softlab detect-contact --model contact-model.skops --device sim://squishy
+        """
+        from softlab.cli import _finish, _print_result, err
+        from softlab.device import open_device
+        from softlab.errors import BadInput
+        from softlab.protocols import contact as pc
+        from softlab.store import check_output
+
+        bundle = pc.load_model(model)
+        if duration is not None and not duration > 0:
+            raise BadInput(f"--duration must be more than 0 s, got {duration:g}")
+        if output is not None:
+            check_output(output, force)
+        with tempfile.TemporaryDirectory(prefix="softlab-detect-") as tmp:
+            path = output if output is not None else Path(tmp) / "detect.h5"
+            with open_device(device, rig) as dev:
+                n = pushes
+                if n is None and dev.kind == "sim" and pc.has_pusher(dev.rig):
+                    n = 12
+                pc.check_detect(dev, bundle, n)
+                show_truth = n is not None or dev.kind == "replay"
+                classes = [str(c) for c in bundle["pipeline"].classes_]
+                with DetectDisplay(err, classes, show_truth) as display:
+                    result, report = pc.detect_contact(
+                        dev, bundle, path, force=force or output is None, duration_s=duration,
+                        pushes=n, seed=seed, on_event=display)
+            if output is not None:
+                _print_result(result, output)
+        summary = detect_json(result, report, device)
+        if as_json:
+            print(json.dumps(summary, indent=2))
+        else:
+            acc = summary["accuracy"]
+            ms = summary["predict_ms_mean"]
+            err.print(f"{summary['n_events']} contact event(s)"
+                      + (f", {100 * acc:.0f} % labelled right" if acc is not None else "")
+                      + (f", prediction {ms:.2f} ms per event (max "
+                         f"{summary['predict_ms_max']:.2f})" if ms is not None else ""),
+                      highlight=False)
+        _finish(result)
+
+
+def demo_step(ctx) -> None:
+    """A small simulated campaign in virtual time, a random forest trained on it, detections."""
+    from dataclasses import replace
+
+    from softlab.device import open_device
+    from softlab.protocols import contact as pc
+
+    console = ctx.console
+    folder = ctx.output_dir
+    campaign = folder / "contact-campaign.h5"
+    params = pc.load_protocol()
+    params = replace(params, pressures_pa=(params.pressures_pa[0], params.pressures_pa[-1]),
+                     trials=2, sweep=False)
+    console.print(f"[bold]contact[/bold]: a simulated campaign of {params.n_trials} pushes "
+                  f"(2 pressures x 12 labels x 2 trials, virtual time) → {campaign}")
+    with open_device("sim://squishy?seed=1&clock=virtual") as dev:
+        result = pc.record_contact(dev, campaign, params, force=True)
+    if result.exit_status != "ok":
+        console.print(f"[red]contact campaign {result.exit_status}: {result.reason}[/red]")
+        return
+    trained = pc.train([campaign], "rf", seed=0)
+    model_path = pc.save_model(trained.model, folder / "contact-model.skops", force=True)
+    e = trained.chosen
+    console.print(f"  random forest: {100 * e.grouped_accuracy:.1f} % on held-out trials, "
+                  f"{100 * e.random_split_accuracy:.1f} % on the paper's random split "
+                  f"({len(trained.campaign.y):,} samples, {trained.campaign.n_trials} trials) "
+                  f"→ {model_path}", highlight=False)
+    model = pc.load_model(model_path)
+    with open_device("sim://squishy?seed=2&clock=virtual") as dev:
+        _result, report = pc.detect_contact(dev, model, folder / "contact-detect.h5",
+                                            force=True, pushes=6, seed=4, params=params)
+    for event in report.events:
+        label, confidence = event.label(report.labels)
+        mark = "✓" if label == event.truth else f"✗ (pushed {event.truth})"
+        console.print(f"  contact at {event.pressure * KPA:.2f} kPa: {label} "
+                      f"({100 * confidence:.0f} %) {mark}", highlight=False)

@@ -1,0 +1,532 @@
+"""Physics of the simulated ``squishy`` (seed 001): pressure -> shape -> light, IMUs, contacts.
+
+Chain, per sample (vectorized over the samples of a batch):
+
+1. **Chamber.** The pressure follows its target with a first-order lag (the rig's
+   ``time_constant_s``); the bore's wall expands behind it with a slower lag (``WALL_TIME_S``).
+   The board boots at the initial state (6.89 kPa, held); stop-all and the watchdog vent it.
+2. **Free-space shape.** Bending radius and turning angle follow the pressure as
+   ``ln(R/R0) = k_R (P - P0)`` and ``ln(alpha/alpha0) = k_alpha (P - P0)``: R0 and alpha0 at the
+   initial state, 0.160 m and 9.5 deg at 20.68 kPa (assumed; the paper's robot turns "around
+   9 deg"). With these, eqs 7 and 9 read ``(V/V0)**beta = 1 + k (P - P0)``. The backbone is not
+   quite an arc: gravity adds a curvature ``(1/R)(1 + s_g (1 - 2 s/L))`` that is larger near the
+   base (``s_g`` falls with pressure, the same mean curvature, so the tip's tangent is still
+   ``L/R``): the paper's PCC model cannot follow it, one source of its pose errors.
+3. **Contact.** A push at disc i from direction d (the pusher of the rig file, or a person)
+   presses the rim point at angle d (+ jitter) of the cross-section at arc position s_i (+ jitter)
+   toward the centre, by a depth. Part of the depth dents the wall locally (the soft free
+   discs; hardly at the cap), the rest bends the body: linear statics of the curved rod clamped
+   at disc 1 (moment ``(r_c - r(s)) x F`` over ``s < s_c``, bending stiffness in-plane, laterally
+   stiffer when the fabric on the West side is stretched than when it is compressed, torsion),
+   with the force scaled so the contact point moves by that depth, then the exact kinematics of
+   the deformed curvature. Each label thus moves the tip and tilts it in its own way.
+4. **Light.** Photocells 3 and 4 follow eqs 5-10 run backwards from (R, alpha), so the paper's
+   estimator recovers the free-space shape exactly in the steady state; photocells 1 and 2 follow
+   smooth assumed laws of (R, alpha). On top, in log-illuminance: the wall's lag behind the
+   pressure (the transient lags of the paper's Fig. 6), the tip's tilt and twist relative to its
+   free-space frame, and the shadow of a dent (stronger on the photocells facing it, and the
+   nearer the dent is to the cap). Then the GL5528 divider of the rig file, LED flicker, ADC
+   noise and 10-bit quantization.
+5. **IMUs.** Two BNO055s in the cap: IMU 1 with x along the tip's tangent and z toward North, so
+   in free space its yaw is alpha and its pitch ``L/R - 90 deg``; IMU 2 rotated 90 deg about IMU
+   1's z. Fused Euler angles (z-y-x), noise, 1/16 deg steps; each yaw drifts (a per-unit rate of
+   0.5-2 deg/min plus a random walk). Gravity-referenced roll and pitch cannot see a rotation
+   about the vertical: IMU 2's pitch is, in fact, close to minus IMU 1's roll (docs/contact.md).
+6. **Pressure sensor.** The Honeywell SSC's 0.5-4.5 V output on a 10-bit ADC (122 Pa steps).
+7. **Ground truth.** The disc centres (the Polhemus, exact) and the free-space PCC parameters,
+   at the tracker's 5 Hz: a sample carries them when it is the first of a new 0.2-s tracker frame,
+   and NaN otherwise (so at 5 Hz or slower every sample carries them).
+
+Commands: ``t<pressure Pa>[,<disc>,<angle mrad>,<depth 0.1 mm>]`` (docs/contact.md). ``s``,
+``c`` and ``a`` are unknown to this board (``E1``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from softlab.device.sim.board import Plant, WireChannel
+from softlab.models import discs
+from softlab.rigs import Rig
+
+SEGMENTS = 24              # backbone segments of the shape integration (discs at multiples of 8)
+RADIUS_AT_MAX_M = 0.160    # curve radius at the top pressure (assumed)
+TURNING_AT_MAX_RAD = math.radians(9.5)  # turning at the top pressure (assumed; paper ~9 deg)
+SAG_FRACTION = 0.08        # gravity's extra curvature near the base at 0 Pa ... (assumed)
+SAG_PRESSURE_PA = 8000.0   # ... falling with pressure on this scale (assumed)
+WALL_TIME_S = 0.8          # the bore's expansion lags the pressure (assumed)
+WALL_LIGHT = np.array([-0.8, -0.8, -1.5, -1.5])  # log-lux per relative diameter lag, V1..V4
+# Photocells 1 and 2 in free space: V = V0 + a ln(R/R0) + b (alpha - alpha0) (assumed).
+PHOTOCELL12_V0 = np.array([1.35, 1.85])
+PHOTOCELL12_A = np.array([0.9, -0.6])
+PHOTOCELL12_B = np.array([-1.5, -2.5])
+# Contact light effects, log-illuminance (assumed).
+TILT_GAIN = -4.0           # per rad of tip tilt toward a photocell, saturating ...
+TILT_SATURATION_RAD = 0.15  # ... on this scale (the photocell leaves the light cone's core)
+TILT_DARKENING = -6.0      # per rad^2 of tilt, every photocell
+TWIST_GAIN = np.array([0.9, -0.7, 0.4, -0.8])  # per rad of twist about the tangent, V1..V4
+BORE_SHADE = -6.0          # a bend of the bore toward a photocell's side shades it (per rad) ...
+BORE_SHADE_REACH_M = 0.08  # ... the more, the nearer the bend is to the LED at the base
+DENT_UNIFORM = 4.0         # shadow of a dent per unit relative depth (dent / diameter) ...
+DENT_FACING = 3.0          # ... plus this much on the photocells facing it, near the cap ...
+DENT_REACH_M = 0.12        # ... falling with the dent's distance from the cap
+# Share of a push's depth that dents the wall at discs 2-3 (the rest bends the body): a soft,
+# barely inflated chamber buckles locally, a taut one bends. Logistic in pressure (assumed).
+DENT_SHARE_LOW = 0.6       # well below ...
+DENT_SHARE_HIGH = 0.1      # ... and well above
+DENT_SHARE_PRESSURE_PA = 12000.0  # this pressure, over
+DENT_SHARE_WIDTH_PA = 2000.0      # this width
+DENT_SHARE_CAP = 0.05      # the rigid cap (disc 4) hardly dents
+CAP_LENGTH_M = 0.02        # the cap's length at the tip
+SQUEEZE_PA_PER_M = 20000.0  # a dent raises the chamber pressure (assumed)
+# Bending stiffness ratios (only ratios matter: the pusher sets a depth, not a force).
+STIFF_IN_PLANE = 1.0
+STIFF_LATERAL_FABRIC_STRETCHED = 1.6  # bending away from the fabric: it is in tension,
+STIFF_FABRIC_PRESSURE = 1.0           # the more so the tauter it is: + this x (P / P_max)^2
+STIFF_LATERAL_FABRIC_COMPRESSED = 0.9
+STIFF_TORSION = 0.7
+# Pusher imprecision: the person (or the rig) does not hit the disc exactly.
+ANGLE_JITTER_RAD = math.radians(10.0)
+SPOT_JITTER_M = 0.008
+SPOT_LIMIT_M = 0.020
+TILT_JITTER = 0.15         # axial component of the push direction, rms
+# Sensors.
+PHOTOCELL_NOISE_LSB = 0.8
+LED_FLICKER = 0.001        # common relative light noise
+LED_DRIFT = 0.0005         # the LED's slow brightness random walk, log-lux per sqrt(s) ...
+CELL_DRIFT = 0.0003        # ... and each photocell's own (temperature, aging)
+IMU_NOISE_RAD = math.radians(0.1)
+IMU_LSB_RAD = math.pi / 2880.0  # BNO055: 1/16 deg
+IMU_MOUNT_ERROR_RAD = math.radians(0.3)
+YAW_DRIFT_RATE_RAD_PER_S = (math.radians(0.5) / 60.0, math.radians(2.0) / 60.0)
+YAW_RANDOM_WALK_RAD = math.radians(0.02)  # per sqrt(s)
+YAW_HEADING_RAD = 0.35     # the robot's xz plane seen from magnetic north (assumed)
+PRESSURE_NOISE_LSB = 0.5
+TRUTH_RATE_HZ = 5.0
+
+
+def _hat(w):
+    """Skew matrices of vectors w, shape (..., 3) -> (..., 3, 3)."""
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -w[..., 2], w[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = w[..., 2], -w[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -w[..., 1], w[..., 0]
+    return out
+
+
+def _rot_y(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.zeros(np.shape(angle) + (3, 3))
+    out[..., 0, 0], out[..., 0, 2], out[..., 1, 1] = c, s, 1.0
+    out[..., 2, 0], out[..., 2, 2] = -s, c
+    return out
+
+
+def _rot_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.zeros(np.shape(angle) + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def _small_rotation(w):
+    """exp([w]x) for small rotation vectors w, shape (..., 3)."""
+    theta2 = np.sum(w * w, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1 - theta2 / 6, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(safe)) / (safe * safe))
+    k = _hat(w)
+    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def integrate_backbone(curvature, base, step):
+    """Frames and points along a rod of piecewise-constant curvature, exactly per segment.
+
+    curvature : ndarray, shape (n, N, 3), 1/m   curvature vector of each segment, material frame
+    base      : ndarray, shape (n, 3, 3)        the frame at s = 0 (column 2: the tangent)
+    step      : float, m                        segment length
+    returns   : frames (n, N + 1, 3, 3), points (n, N + 1, 3), m
+    """
+    n, segments, _ = curvature.shape
+    w = curvature * step
+    theta2 = np.sum(w * w, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1 - theta2 / 6, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(safe)) / (safe * safe))
+    c = np.where(small, 1 / 6 - theta2 / 120, (safe - np.sin(safe)) / safe**3)
+    k = _hat(w)
+    rotations = np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    # integral of exp([u] sigma) e_z over a segment, in the segment's frame
+    advance = np.empty_like(w)
+    advance[..., 0] = b * w[..., 1] + c * w[..., 0] * w[..., 2]
+    advance[..., 1] = -b * w[..., 0] + c * w[..., 1] * w[..., 2]
+    advance[..., 2] = 1.0 + c * (w[..., 2] ** 2 - theta2)
+    advance *= step
+    frames = np.empty((n, segments + 1, 3, 3))
+    points = np.zeros((n, segments + 1, 3))
+    frames[:, 0] = base
+    for j in range(segments):
+        frames[:, j + 1] = frames[:, j] @ rotations[:, j]
+        points[:, j + 1] = points[:, j] + np.einsum("nij,nj->ni", frames[:, j], advance[:, j])
+    return frames, points
+
+
+def planar_backbone(curvature, turning, step):
+    """:func:`integrate_backbone` for in-plane curvature only (a loop-free closed form).
+
+    curvature : ndarray, shape (n, N), 1/m   bending toward the local x axis, per segment
+    turning   : ndarray, shape (n,), rad     the plane's rotation about z
+    returns   : frames (n, N + 1, 3, 3), points (n, N + 1, 3), m
+    """
+    n, segments = curvature.shape
+    bend = np.zeros((n, segments + 1))
+    np.cumsum(curvature * step, axis=1, out=bend[:, 1:])
+    half = 0.5 * curvature * step
+    # each segment an arc: chord 2 sin(h)/k along the mean angle, h = k step / 2
+    chord = step * np.where(np.abs(half) < 1e-8, 1.0, np.sin(half) / np.where(
+        half == 0, 1.0, half))
+    mean = 0.5 * (bend[:, 1:] + bend[:, :-1])
+    radial = np.zeros((n, segments + 1))
+    axial = np.zeros((n, segments + 1))
+    np.cumsum(chord * np.sin(mean), axis=1, out=radial[:, 1:])
+    np.cumsum(chord * np.cos(mean), axis=1, out=axial[:, 1:])
+    ca, sa = np.cos(turning)[:, None], np.sin(turning)[:, None]
+    points = np.stack([radial * ca, radial * sa, axial], axis=-1)
+    frames = _rot_z(turning)[:, None] @ _rot_y(bend)
+    return frames, points
+
+
+def euler_zyx(rotation):
+    """(yaw, pitch, roll) of R = Rz(yaw) Ry(pitch) Rx(roll), rotation shape (..., 3, 3)."""
+    pitch = -np.arcsin(np.clip(rotation[..., 2, 0], -1.0, 1.0))
+    roll = np.arctan2(rotation[..., 2, 1], rotation[..., 2, 2])
+    yaw = np.arctan2(rotation[..., 1, 0], rotation[..., 0, 0])
+    return yaw, pitch, roll
+
+
+def _wrap(angle):
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _lag_chain(x0, y0, target, dt, tau_x, tau_y):
+    """Two first-order lags in series after a step: x -> target (tau_x), y -> x (tau_y).
+
+    Exact: ``x = T + (x0 - T) e^{-t/tau_x}``, ``y = T + (y0 - T) e^{-t/tau_y} +
+    (x0 - T) tau_x / (tau_x - tau_y) (e^{-t/tau_x} - e^{-t/tau_y})``. dt shape (n,).
+    """
+    ex, ey = np.exp(-dt / tau_x), np.exp(-dt / tau_y)
+    x = target + (x0 - target) * ex
+    y = target + (y0 - target) * ey + (x0 - target) * tau_x / (tau_x - tau_y) * (ex - ey)
+    return x, y
+
+
+class Squishy(Plant):
+    firmware = "sim-squishy-1.0.0"
+
+    def __init__(self, rig: Rig, rng: np.random.Generator, noise: float = 1.0, unit: int = 0):
+        super().__init__(rig, rng, noise)
+        g = rig.geometry
+        self.length = float(g["length_m"])
+        self.law = discs.PhotocellLaw.from_geometry(g)
+        self.p0 = float(g["initial_pressure_pa"])
+        chamber = rig.actuator("chamber")
+        self.p_max = chamber.limits["pressure_pa"][1]
+        self.tau_p = float(chamber.parameter("time_constant_s"))
+        self.k_radius = math.log(RADIUS_AT_MAX_M / self.law.r0) / (self.p_max - self.p0)
+        self.k_turning = math.log(TURNING_AT_MAX_RAD / self.law.alpha0) / (self.p_max - self.p0)
+        self.d0 = float(g["disc_diameter_m"])
+        self.d_slope = float(g["disc_diameter_slope_m_per_pa"])
+        self.d_curv = float(g["disc_diameter_curvature_m_per_pa2"])
+        self.n_discs = int(g["disc_count"])
+        self.disc_s = np.asarray(g["disc_positions_m"], dtype=float)
+        cells = [rig.channel(f"photocell{k}") for k in (1, 2, 3, 4)]
+        self.cell_angles = np.array([c.angle_rad for c in cells])
+        conv = cells[0].conversion
+        self.r_fixed, self.v_in = conv["r_fixed_ohm"], conv["v_in_v"]
+        self.r_ref, self.gamma = conv["r_ref_ohm"], conv["gamma_ratio"]
+        self.adc_max = 2 ** conv["adc_bits"] - 1
+        ps = rig.channel("chamber_pressure").conversion
+        self.ps = (ps["v_min_v"], ps["v_max_v"], ps["p_min_pa"], ps["p_max_pa"])
+        self.pusher_steps = (
+            rig.actuator("pusher_angle").parameter("wire_step_rad"),
+            rig.actuator("pusher_depth").parameter("wire_step_m"))
+        self.tau_depth = float(rig.actuator("pusher_depth").parameter("time_constant_s"))
+        self.depth_max = rig.actuator("pusher_depth").limits["depth_m"][1]
+        self.step = self.length / SEGMENTS
+        self.s_mid = (np.arange(SEGMENTS) + 0.5) * self.step
+        # Constants of this physical robot (its IMUs), fixed by the unit number, not the seed.
+        unit_rng = np.random.default_rng([unit, 0x5C15])
+        lo, hi = YAW_DRIFT_RATE_RAD_PER_S
+        self.yaw_rate = unit_rng.uniform(lo, hi, 2) * unit_rng.choice([-1.0, 1.0], 2)
+        self.mount = [_small_rotation(unit_rng.normal(0, IMU_MOUNT_ERROR_RAD, 3))
+                      for _ in range(2)]
+        self.imu1_in_tip = _rot_y(-math.pi / 2) @ self.mount[0]
+        self.imu2_in_imu1 = _rot_z(float(g.get("imu_mount_rotation_rad", math.pi / 2))) \
+            @ self.mount[1]
+        # State.
+        self.p = self.p0                # chamber pressure, Pa
+        self.p_wall = self.p0           # the wall's pressure equivalent (lags), Pa
+        self.p_target = self.p0
+        self.depth = 0.0                # pusher depth, m
+        self.depth_target = 0.0
+        self.contact = None             # (disc, angle_cmd, s_c, angle, tilt) of the push
+        self.commanded = False          # the host has sent a target: the watchdog guards it
+        self.drift = np.zeros(7)        # yaw of IMU 1 and 2 (rad), LED, photocells 1-4 (log-lux)
+        self._walk_scale = np.array([YAW_RANDOM_WALK_RAD] * 2 + [LED_DRIFT] + [CELL_DRIFT] * 4)
+        self.last_frame = -1
+        names = [*rig.channel_names, *rig.truth_names]
+        fmt = {"voltage": "%.5f", "angle": "%.6f", "pressure": "%.1f", "position": "%.6f",
+               "length": "%.6f"}
+        self._channels = tuple(WireChannel(n, rig.channel(n).unit, fmt[rig.channel(n).kind])
+                               for n in names)
+
+    @property
+    def wire_channels(self) -> tuple[WireChannel, ...]:
+        return self._channels
+
+    # --- commands ---------------------------------------------------------------------------
+    def targets(self, values):
+        if len(values) not in (1, 4):
+            return 2
+        pressure = float(values[0])
+        if not 0.0 <= pressure <= self.p_max + 0.5:
+            return 3
+        if len(values) == 4:
+            disc, angle_w, depth_w = (int(v) for v in values[1:])
+            angle = angle_w * self.pusher_steps[0]
+            depth = depth_w * self.pusher_steps[1]
+            if disc not in (0, *range(2, self.n_discs + 1)) or not 0 <= angle <= 2 * math.pi \
+                    + 1e-9 or not 0 <= depth <= self.depth_max + 1e-9:
+                return 3
+        else:
+            disc, angle, depth = 0, 0.0, 0.0
+        self.p_target = pressure
+        self.commanded = True
+        if disc == 0 or depth == 0:
+            self.depth_target = 0.0
+        else:
+            if self.contact is None or self.contact[:2] != (disc, angle) or self.depth < 1e-5:
+                self.contact = self._draw_contact(disc, angle)
+            self.depth_target = depth
+        return None
+
+    def _draw_contact(self, disc: int, angle: float):
+        """Where the push really lands: the aimed spot plus the pusher's imprecision."""
+        rng = self.rng
+        s_aim = self.disc_s[disc - 1]
+        s_c = s_aim + float(np.clip(rng.normal(0, SPOT_JITTER_M), -SPOT_LIMIT_M, SPOT_LIMIT_M))
+        s_c = min(max(s_c, 0.3 * self.disc_s[1]), self.length - 0.002)
+        actual = angle + float(np.clip(rng.normal(0, ANGLE_JITTER_RAD), -3 * ANGLE_JITTER_RAD,
+                                       3 * ANGLE_JITTER_RAD))
+        tilt = float(np.clip(rng.normal(0, TILT_JITTER), -0.4, 0.4))
+        return (disc, angle, s_c, actual, tilt)
+
+    def stop(self):
+        """Stop-all and the watchdog: vent the chamber, retract the pusher."""
+        self.p_target = 0.0
+        self.depth_target = 0.0
+        self.commanded = False
+
+    @property
+    def moving(self) -> bool:
+        return self.commanded
+
+    # --- time -------------------------------------------------------------------------------
+    def _evolve(self, times: np.ndarray):
+        """Chamber, wall and pusher state at ``times`` (sorted, >= self.t); updates the state."""
+        dt = np.maximum(times - self.t, 0.0)
+        p, p_wall = _lag_chain(self.p, self.p_wall, self.p_target, dt, self.tau_p, WALL_TIME_S)
+        depth = self.depth_target + (self.depth - self.depth_target) * np.exp(-dt / self.tau_depth)
+        steps = np.maximum(np.diff(times, prepend=self.t), 0.0)
+        # slow random walks: the IMUs' yaw (plus a steady rate), the LED, each photocell
+        walk = self.rng.normal(0.0, 1.0, (len(times), 7)) * (
+            self.noise * np.sqrt(steps))[:, None] * self._walk_scale
+        walk[:, :2] += steps[:, None] * self.yaw_rate
+        drift = self.drift + np.cumsum(walk, axis=0)
+        self.p, self.p_wall, self.depth = float(p[-1]), float(p_wall[-1]), float(depth[-1])
+        self.drift = drift[-1].copy()
+        self.t = max(self.t, float(times[-1]))
+        if self.depth_target == 0.0 and self.depth < 1e-6:
+            self.contact = None
+        return p, p_wall, depth, drift
+
+    def advance(self, t: float) -> None:
+        if t > self.t:
+            self._evolve(np.array([t]))
+
+    # --- physics ----------------------------------------------------------------------------
+    def free_pcc(self, pressure):
+        """Free-space (R m, alpha rad) at chamber pressures (Pa), shape (...)."""
+        dp = np.asarray(pressure, dtype=float) - self.p0
+        return (self.law.r0 * np.exp(self.k_radius * dp),
+                self.law.alpha0 * np.exp(self.k_turning * dp))
+
+    def diameter(self, pressure):
+        return discs.disc_diameter(pressure, self.d0, self.d_slope, self.d_curv)
+
+    def shape(self, pressure, depth, contact):
+        """Frames and points of the backbone, shapes (n, N+1, 3, 3) and (n, N+1, 3).
+
+        pressure, depth : ndarray (n,)   Pa, m (depth 0: free space)
+        contact         : the push (disc, aimed angle, s_c, angle, tilt) or None
+        """
+        radius, turning = self.free_pcc(pressure)
+        n = len(radius)
+        sag = SAG_FRACTION * np.exp(-np.asarray(pressure) / SAG_PRESSURE_PA)
+        curvature = np.zeros((n, SEGMENTS, 3))
+        curvature[..., 1] = (1.0 / radius)[:, None] * (
+            1.0 + sag[:, None] * (1.0 - 2.0 * self.s_mid / self.length))
+        base = _rot_z(turning)
+        frames, points = planar_backbone(curvature[..., 1], turning, self.step)
+        pushed = depth > 1e-7
+        if contact is None or not np.any(pushed):
+            self._shade = np.zeros((n, 2))
+            return frames, points, np.zeros(n)
+        idx = np.flatnonzero(pushed)
+        extra, dent = self._contact_curvature(frames[idx], points[idx], pressure[idx],
+                                              depth[idx], contact)
+        curvature[idx] += extra
+        frames[idx], points[idx] = integrate_backbone(curvature[idx], base[idx], self.step)
+        dents = np.zeros(n)
+        dents[idx] = dent
+        # the push's bend of the bore, in section coordinates (South, West), weighted toward
+        # the LED at the base: (n, 2) rad
+        weight = np.exp(-self.s_mid / BORE_SHADE_REACH_M) * self.step
+        shade = np.zeros((n, 2))
+        shade[idx, 0] = np.sum(extra[..., 1] * weight, axis=1)
+        shade[idx, 1] = -np.sum(extra[..., 0] * weight, axis=1)
+        self._shade = shade
+        return frames, points, dents
+
+    def _contact_curvature(self, frames, points, pressure, depth, contact):
+        """Curvature change (n, N, 3) of a push by ``depth`` (n,), and the wall's dent (n,)."""
+        _disc, _aim, s_c, angle, tilt = contact
+        n = len(depth)
+        j = min(int(s_c / self.step), SEGMENTS - 1)
+        frac = s_c / self.step - j
+        at = frames[:, j] if frac < 0.5 else frames[:, j + 1]
+        centre = points[:, j] + frac * (points[:, j + 1] - points[:, j])
+        radial = np.cos(angle) * at[:, :, 0] + np.sin(angle) * at[:, :, 1]
+        rim = centre + 0.5 * self.diameter(pressure)[:, None] * radial
+        force = -radial + tilt * at[:, :, 2]
+        force /= np.linalg.norm(force, axis=1, keepdims=True)
+        if s_c < self.length - CAP_LENGTH_M:
+            share = DENT_SHARE_HIGH + (DENT_SHARE_LOW - DENT_SHARE_HIGH) / (
+                1.0 + np.exp((pressure - DENT_SHARE_PRESSURE_PA) / DENT_SHARE_WIDTH_PA))
+        else:
+            share = np.full(n, DENT_SHARE_CAP)
+        dent = share * depth
+        bend = depth - dent
+        # Linear statics on the free shape: moment of a unit force over the segments before it.
+        weight = np.clip((s_c - self.s_mid + 0.5 * self.step) / self.step, 0.0, 1.0)
+        mid = 0.5 * (points[:, :-1] + points[:, 1:])
+        arm = rim[:, None, :] - mid
+        moment = np.cross(arm, force[:, None, :]) * weight[None, :, None]
+        local = np.einsum("nsji,nsj->nsi", frames[:, :-1], moment)
+        stiffness = np.empty_like(local)
+        taut = STIFF_LATERAL_FABRIC_STRETCHED + STIFF_FABRIC_PRESSURE * (
+            pressure / self.p_max) ** 2
+        stiffness[..., 0] = np.where(local[..., 0] > 0, taut[:, None],
+                                     STIFF_LATERAL_FABRIC_COMPRESSED)
+        stiffness[..., 1] = STIFF_IN_PLANE
+        stiffness[..., 2] = STIFF_TORSION
+        change = local / stiffness
+        # How far the contact point moves along the force per unit force: sum of the rotation
+        # increments of the segments about their midpoints.
+        spin = np.einsum("nsij,nsj->nsi", frames[:, :-1], change) * self.step
+        moved = np.cross(spin, arm).sum(axis=1)
+        compliance = np.einsum("ni,ni->n", moved, force)
+        scale = bend / np.maximum(compliance, 1e-12)
+        return change * scale[:, None, None], dent
+
+    # --- sensors ----------------------------------------------------------------------------
+    def _volts_to_loglux(self, volts):
+        resistance = self.r_fixed * (self.v_in / volts - 1.0)
+        return -np.log(resistance / self.r_ref) / self.gamma
+
+    def _loglux_to_volts(self, loglux):
+        resistance = self.r_ref * np.exp(-self.gamma * loglux)
+        return self.v_in * self.r_fixed / (resistance + self.r_fixed)
+
+    def photocells(self, pressure, p_wall, frames, dents, contact, drift):
+        """Photocell divider voltages (n, 4) before the ADC; drift (n, 4) in log-lux."""
+        radius, turning = self.free_pcc(pressure)
+        v3, v4 = self.law.voltages_from_pcc(radius, turning)
+        v12 = (PHOTOCELL12_V0 + PHOTOCELL12_A * np.log(radius / self.law.r0)[:, None]
+               + PHOTOCELL12_B * (turning - self.law.alpha0)[:, None])
+        volts = np.column_stack([v12, v3, v4])
+        loglux = self._volts_to_loglux(np.clip(volts, 1e-3, self.v_in - 1e-3))
+        lag = (self.diameter(p_wall) - self.diameter(pressure)) / self.d0
+        loglux += WALL_LIGHT * lag[:, None] + drift
+        if contact is not None and np.any(dents > 0):
+            free_tip = _rot_z(turning) @ _rot_y(self.length / radius)
+            rel = np.swapaxes(free_tip, -1, -2) @ frames[:, -1]
+            # tilt of the tangent toward the tip's South (x) and West (y) axes, and twist
+            tilt = np.column_stack([rel[:, 0, 2], rel[:, 1, 2]])
+            twist = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
+            toward = tilt[:, :1] * np.cos(self.cell_angles) + tilt[:, 1:] * np.sin(
+                self.cell_angles)
+            loglux += TILT_GAIN * TILT_SATURATION_RAD * np.tanh(toward / TILT_SATURATION_RAD)
+            loglux += TILT_DARKENING * np.sum(tilt**2, axis=1)[:, None]
+            loglux += TWIST_GAIN * twist[:, None]
+            shade = self._shade
+            loglux += BORE_SHADE * (shade[:, :1] * np.cos(self.cell_angles)
+                                    + shade[:, 1:] * np.sin(self.cell_angles))
+            _disc, _aim, s_c, angle, _tilt = contact
+            reach = math.exp(-(self.length - s_c) / DENT_REACH_M)
+            facing = 0.5 * (1.0 + np.cos(self.cell_angles - angle))
+            relative = dents / self.diameter(pressure)
+            loglux -= relative[:, None] * (DENT_UNIFORM + DENT_FACING * reach * facing)
+        return self._loglux_to_volts(loglux)
+
+    def outputs(self, times: np.ndarray) -> np.ndarray:
+        times = np.asarray(times, dtype=float)
+        n = len(times)
+        contact = self.contact
+        p, p_wall, depth, drift = self._evolve(times)
+        frames, points, dents = self.shape(p, depth, contact)
+        rng, noise = self.rng, self.noise
+        # photocells
+        volts = self.photocells(p, p_wall, frames, dents, contact,
+                                drift[:, 2:3] + drift[:, 3:])
+        volts *= 1.0 + LED_FLICKER * noise * rng.normal(0.0, 1.0, (n, 1))
+        counts = volts / self.v_in * self.adc_max
+        counts = counts + rng.normal(0.0, PHOTOCELL_NOISE_LSB * noise, counts.shape)
+        counts = np.clip(np.round(counts), 0, self.adc_max)
+        photocells = counts / self.adc_max * self.v_in
+        # IMUs
+        imu1 = frames[:, -1] @ self.imu1_in_tip
+        imu2 = imu1 @ self.imu2_in_imu1
+        angles = []
+        for k, rot in enumerate((imu1, imu2)):
+            yaw, pitch, roll = euler_zyx(rot)
+            yaw = _wrap(yaw + YAW_HEADING_RAD + drift[:, k])
+            for a in (roll, pitch, yaw):
+                a = a + rng.normal(0.0, IMU_NOISE_RAD * noise, n)
+                angles.append(np.round(a / IMU_LSB_RAD) * IMU_LSB_RAD)
+        # pressure sensor
+        v_min, v_max, p_min, p_max = self.ps
+        sensed = p + SQUEEZE_PA_PER_M * dents
+        v = v_min + (sensed - p_min) * (v_max - v_min) / (p_max - p_min)
+        adc = np.clip(np.round(v / self.v_in * self.adc_max
+                               + rng.normal(0.0, PRESSURE_NOISE_LSB * noise, n)),
+                      0, self.adc_max)
+        pressure = p_min + (adc / self.adc_max * self.v_in - v_min) * (p_max - p_min) / (
+            v_max - v_min)
+        # ground truth at the tracker's frames
+        frame_index = np.floor(times * TRUTH_RATE_HZ + 1e-9)
+        previous = np.r_[self.last_frame, frame_index[:-1]]
+        fresh = frame_index > previous
+        self.last_frame = max(self.last_frame, int(frame_index[-1]))
+        nodes = points[:, :: SEGMENTS // (self.n_discs - 1)]
+        radius, turning = self.free_pcc(p)
+        truth = np.column_stack([nodes.reshape(n, -1), radius, turning])
+        truth[~fresh] = np.nan
+        return np.column_stack([photocells, *angles, pressure, truth])

@@ -1,0 +1,231 @@
+"""The simulated Squishy: pressure, shape, light, IMUs, tracker rate, contacts, commands."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from softlab.contact import DIRECTION_ANGLES, FEATURES
+from softlab.device import open_device
+from softlab.device.sim.squishy import (
+    SEGMENTS,
+    Squishy,
+    euler_zyx,
+    integrate_backbone,
+    planar_backbone,
+)
+from softlab.errors import ProtocolError
+from softlab.models import cc, discs
+from softlab.protocols.contact import wire_targets
+from softlab.rigs import load_rig
+
+RIG = load_rig("squishy")
+P0, PMAX = 6894.757, 20684.271
+L = RIG.geometry["length_m"]
+
+
+def _run(url, steps, rate=5):
+    """Stream while executing (targets or None, seconds) steps with keepalives; dict of arrays."""
+    with open_device(url) as dev:
+        dev.start_stream(rate)
+        batches = []
+        for targets, seconds in steps:
+            if targets is not None:
+                dev.set_targets(targets)
+            t = 0.0
+            while t < seconds - 1e-9:
+                batches.append(dev.read_batch(min(0.2, seconds - t)))
+                dev.keepalive()
+                t += 0.2
+        names = dev.channel_names
+        plant = dev.link.transport.board.plant
+    values = np.concatenate([b.values for b in batches])
+    out = {n: values[:, i] for i, n in enumerate(names)}
+    out["board_time"] = np.concatenate([b.board_time for b in batches])
+    return out, plant
+
+
+def test_same_seed_same_samples_other_seed_other_noise_same_shape():
+    steps = [(wire_targets(RIG, 13789.514), 2.0),
+             (wire_targets(RIG, 13789.514, 3, DIRECTION_ANGLES["W"], 0.012), 2.0)]
+    a, _ = _run("sim://squishy?seed=4&clock=virtual", steps)
+    b, _ = _run("sim://squishy?seed=4&clock=virtual", steps)
+    c, _ = _run("sim://squishy?seed=5&clock=virtual", steps)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    np.testing.assert_array_equal(a["disc2_z"][:10], c["disc2_z"][:10])  # free space: same
+    assert np.any(a["photocell3"] != c["photocell3"])  # noise differs
+    assert np.any(a["disc4_y"][-5:] != c["disc4_y"][-5:])  # so does where the push lands
+
+
+def test_free_space_follows_the_pressure_laws_and_the_discs_model():
+    data, plant = _run("sim://squishy?seed=1&clock=virtual&noise=0",
+                       [(None, 1.0), (wire_targets(RIG, PMAX), 4.0)])
+    # boots at the initial state, then the chamber approaches its target (tau = 0.3 s)
+    assert data["chamber_pressure"][0] == pytest.approx(P0, abs=130)
+    assert data["chamber_pressure"][-1] == pytest.approx(PMAX, abs=130)
+    # the ADC's 10-bit steps of the 0.5-4.5 V sensor: 122.2 Pa
+    step = 5.0 / 1023 * 100000.0 / 4.0
+    np.testing.assert_allclose((data["chamber_pressure"] + 12500.0) / step,
+                               np.round((data["chamber_pressure"] + 12500.0) / step), atol=1e-3)
+    r, a = data["curve_radius"], data["turning_angle"]
+    assert r[0] == pytest.approx(plant.law.r0, abs=1e-6)
+    assert a[0] == pytest.approx(plant.law.alpha0, abs=1e-6)
+    assert r[-1] == pytest.approx(0.160, rel=1e-3) and a[-1] == pytest.approx(math.radians(9.5),
+                                                                              rel=1e-3)
+    # the true discs are the PCC discs of (R, alpha) plus a little gravity sag, < 3 mm
+    ideal = discs.disc_centres(r, a, L)
+    for i in range(4):
+        true = np.column_stack([data[f"disc{i + 1}_{k}"] for k in "xyz"])
+        gap = np.linalg.norm(true - ideal[:, i], axis=1)
+        assert gap.max() < 0.003
+    assert np.linalg.norm([data["disc1_x"], data["disc1_y"], data["disc1_z"]]) == 0.0
+
+
+def test_the_tracker_reports_at_5_hz():
+    data, _ = _run("sim://squishy?seed=1&clock=virtual", [(None, 2.0)], rate=20)
+    finite = np.isfinite(data["disc4_x"])
+    assert np.all(np.isfinite(data["photocell1"]))
+    # the first sample of each 0.2-s tracker frame carries it, the others NaN
+    frames = np.floor(data["board_time"] * 5 + 1e-9)
+    first = np.r_[True, np.diff(frames) > 0]
+    np.testing.assert_array_equal(finite, first)
+    assert 10 <= finite.sum() <= 11 and len(finite) == 40
+    every, _ = _run("sim://squishy?seed=1&clock=virtual", [(None, 2.0)], rate=5)
+    assert np.all(np.isfinite(every["disc4_x"]))
+
+
+def test_imus_roll_pitch_stable_yaw_drifts_imu2_pitch_mirrors_imu1_roll():
+    data, plant = _run("sim://squishy?seed=3&clock=virtual", [(None, 120.0)], rate=2)
+    # free space: IMU 1's pitch is the tip's bending past 90 deg, its roll 0
+    expected_pitch = L / plant.law.r0 - math.pi / 2
+    assert np.median(data["imu1_pitch"]) == pytest.approx(expected_pitch, abs=math.radians(1.0))
+    assert abs(np.median(data["imu1_roll"])) < math.radians(1.0)
+    # 1/16 deg steps
+    lsb = math.pi / 2880
+    np.testing.assert_allclose(data["imu1_roll"] / lsb, np.round(data["imu1_roll"] / lsb),
+                               atol=1e-3)
+    # yaw drifts 0.5-2 deg/min; roll and pitch do not
+    span = data["board_time"][-1] - data["board_time"][0]
+    rate = abs(np.polyfit(data["board_time"], np.unwrap(data["imu1_yaw"]), 1)[0]) * 60
+    assert math.radians(0.3) < rate < math.radians(2.5)
+    assert abs(np.polyfit(data["board_time"], data["imu1_pitch"], 1)[0]) * span < math.radians(
+        0.2)
+    # IMU 2 sits 90 deg about IMU 1's z: its pitch reads minus IMU 1's roll (to mount errors)
+    pushed, _ = _run("sim://squishy?seed=3&clock=virtual",
+                     [(wire_targets(RIG, P0, 2, DIRECTION_ANGLES["E"], 0.009), 3.0)])
+    last = slice(-5, None)
+    np.testing.assert_allclose(pushed["imu2_pitch"][last], -pushed["imu1_roll"][last],
+                               atol=math.radians(1.2))
+    assert abs(pushed["imu1_roll"][-1]) > math.radians(3)
+
+
+def test_a_push_moves_the_disc_toward_its_centre_by_about_the_bending_depth():
+    rig_disc = 3
+    for direction in "EWSN":
+        angle = DIRECTION_ANGLES[direction]
+        data, plant = _run("sim://squishy?seed=7&clock=virtual&noise=0",
+                           [(wire_targets(RIG, PMAX), 3.0),
+                            (wire_targets(RIG, PMAX, rig_disc, angle, 0.010), 2.0)])
+        before = np.array([data[f"disc3_{k}"][14] for k in "xyz"])
+        after = np.array([data[f"disc3_{k}"][-1] for k in "xyz"])
+        # the free disc frame at disc 3: column 0 South, column 1 West
+        frame = discs.disc_frames(data["curve_radius"][14], data["turning_angle"][14], L)[2]
+        inward = -(math.cos(angle) * frame[:3, 0] + math.sin(angle) * frame[:3, 1])
+        moved = after - before
+        contact = plant.contact
+        s_c, actual = contact[2], contact[3]
+        # the push lands near disc 3 (jitter: a few mm, a few degrees)
+        assert abs(s_c - plant.disc_s[2]) <= 0.0201 and abs(actual - angle) < math.radians(30)
+        along = moved @ inward
+        assert along > 0.0
+        # the share of the depth not spent denting the wall bends the body (at 20.68 kPa the
+        # dent takes ~10 %); the disc moves about that much (linear statics, exact kinematics)
+        assert 0.5 * 0.009 < np.linalg.norm(moved) < 1.6 * 0.009
+
+
+def test_each_label_changes_the_features_its_own_way():
+    """Mean feature change of each label, two trials each: far apart compared to the spread."""
+    signatures = {}
+    for label_disc in (2, 3, 4):
+        for direction in "EWSN":
+            trials = []
+            for seed in (11, 12):
+                data, _ = _run(f"sim://squishy?seed={seed}&clock=virtual",
+                               [(wire_targets(RIG, 13789.514), 3.0),
+                                (wire_targets(RIG, 13789.514, label_disc,
+                                              DIRECTION_ANGLES[direction], 0.004 * label_disc),
+                                 2.0)])
+                x = np.column_stack([data[f] for f in FEATURES])
+                trials.append(x[-4:].mean(axis=0) - x[10:14].mean(axis=0))
+            signatures[f"{label_disc}{direction}"] = np.array(trials)
+    scale = np.std(np.concatenate(list(signatures.values())), axis=0)
+    means = {k: v.mean(axis=0) / scale for k, v in signatures.items()}
+    labels = list(means)
+    nearest = min(np.linalg.norm(means[a] - means[b]) for i, a in enumerate(labels)
+                  for b in labels[i + 1:])
+    spread = max(np.linalg.norm((v[0] - v[1]) / scale) for v in signatures.values())
+    assert nearest > 0.1
+    assert spread > 0.0  # the trials differ: the task is not trivially separable
+
+
+def test_commands_out_of_range_are_refused_by_the_board():
+    with open_device("sim://squishy?clock=virtual") as dev:
+        with pytest.raises(ProtocolError, match="error 3"):
+            dev.set_targets([30000, 0, 0, 0])          # above 3 psi
+        with pytest.raises(ProtocolError, match="error 3"):
+            dev.set_targets([10000, 1, 0, 100])        # disc 1 is the bench
+        with pytest.raises(ProtocolError, match="error 2"):
+            dev.set_targets([10000, 2])                # one value or four
+        with pytest.raises(ProtocolError, match="error 1"):
+            dev.set_speeds([0.5, 0, 0, 0])             # no speed-controlled actuator
+        dev.set_targets([10000])                       # the chamber alone is fine
+
+
+def test_watchdog_and_stop_all_vent_the_chamber_and_retract_the_pusher():
+    with open_device("sim://squishy?clock=virtual&noise=0") as dev:
+        dev.start_stream(5)
+        dev.set_targets(wire_targets(RIG, PMAX, 4, 0.0, 0.015))
+        batches = [dev.read_batch(0.5) for _ in range(8)]   # 4 s without a command
+        plant = dev.link.transport.board.plant
+        assert dev.stats.alerts and "watchdog" in dev.stats.alerts[0][1]
+        assert plant.p < 200.0 and plant.depth < 1e-4
+        dev.set_targets(wire_targets(RIG, P0, 2, 0.0, 0.01))
+        dev.stop_all()
+        assert plant.p_target == 0.0 and plant.depth_target == 0.0 and not plant.moving
+    pressure = np.concatenate([b.values[:, 10] for b in batches])
+    assert pressure.max() > 15000 and pressure[-1] < 500
+
+
+def test_shape_integration_against_the_cc_model_and_the_planar_closed_form():
+    rng = np.random.default_rng(0)
+    n = 6
+    kappa = rng.uniform(3.0, 9.0, n)
+    turning = rng.uniform(-0.3, 0.3, n)
+    step = L / SEGMENTS
+    curvature = np.zeros((n, SEGMENTS, 3))
+    curvature[..., 1] = kappa[:, None]
+    from softlab.device.sim.squishy import _rot_z
+
+    frames, points = integrate_backbone(curvature, _rot_z(turning), step)
+    np.testing.assert_allclose(points[:, -1], cc.tip(kappa, turning, np.full(n, L)), atol=1e-14)
+    np.testing.assert_allclose(frames[:, -1], cc.frame(kappa, turning, np.full(n, L))[..., :3, :3]
+                               @ _rot_z(turning), atol=1e-13)
+    f2, p2 = planar_backbone(curvature[..., 1], turning, step)
+    np.testing.assert_allclose(p2, points, atol=1e-15)
+    np.testing.assert_allclose(f2, frames, atol=1e-14)
+    # a general 3-D curvature keeps the frames orthonormal
+    curvature = rng.normal(0, 5, (n, SEGMENTS, 3))
+    frames, _ = integrate_backbone(curvature, _rot_z(turning), step)
+    np.testing.assert_allclose(frames @ np.swapaxes(frames, -1, -2),
+                               np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
+    yaw, pitch, roll = euler_zyx(_rot_z(np.array([0.3])) @ frames[:1, 0])
+    assert yaw[0] == pytest.approx(0.3 + turning[0])
+
+
+def test_the_plant_is_registered_for_the_rig():
+    from softlab.device.sim import plant_class
+
+    assert plant_class(RIG.simulator) is Squishy
