@@ -263,6 +263,10 @@ class SessionWriter:
         if fsync or now - self._last_fsync >= FSYNC_INTERVAL_S:
             self._fsync()
 
+    def since_fsync(self) -> float:
+        """Wall-clock seconds since the file was last fsynced."""
+        return time.monotonic() - self._last_fsync
+
     def _fsync(self) -> None:
         with contextlib.suppress(OSError, ValueError, TypeError):
             fd = self.file.id.get_vfd_handle()

@@ -215,7 +215,9 @@ class Runner:
         if k == "phase":
             self.state.phase = a["name"]
             self.session.event(self.now(), "phase", **a)
-            self.session.flush(fsync=True)
+            # A phase boundary is a checkpoint: flush, and fsync unless one ran < 1 s ago
+            # (protocols with hundreds of short phases would otherwise spend their time there).
+            self.session.flush(fsync=self.session.since_fsync() >= 1.0)
         elif k == "stream":
             d.start_stream(a["rate_hz"])
             self._streaming = True
