@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from softlab.device import open_device
+from softlab.protocols import configurations
 from softlab.protocols.runner import Runner, acquire, command, phase, stop_stream, stream
 from softlab.protocols.session import create_session
 from softlab.rigs import DATA_DIR
@@ -29,6 +30,12 @@ REPLAYS = {
                  phase("release"), command("speeds", -0.6, 0.0, 0.0), acquire(1.5),
                  phase("still"), command("speeds", 0.0, 0.0, 0.0), acquire(1.0),
                  stop_stream()],
+    ),
+    "lvpcc-joint-configs": (
+        "sim://lvpcc-joint?seed=3&clock=virtual",
+        "4 of protocols/lvpcc-56.toml's loaded configurations (settle 0.4 s, hold 0.4 s) at "
+        "100 Hz, realistic sensor noise",
+        lambda: configurations.replay_plan(),
     ),
 }
 

@@ -29,6 +29,7 @@ ESTIMATORS: dict[str, str] = {
     "lvpcc": "softlab.estimators.lvpcc:estimate",
     "discs": "softlab.estimators.discs:estimate",
     "continuous": "softlab.estimators.continuous:estimate",
+    "poly": "softlab.estimators.poly:estimate",
 }
 
 
@@ -44,6 +45,7 @@ class Estimate:
     tip     : ndarray (n, 3)              estimated tip position, m
     flags   : ndarray (n,) int            model-specific bitmask; 0 = nominal
     flag_names : {bit: name}              what each bit means
+    source  : str                         what the estimate was computed from, for a person
     """
 
     model: str
@@ -53,6 +55,7 @@ class Estimate:
     point_names: list[str] = field(default_factory=list)
     flags: np.ndarray | None = None
     flag_names: dict[int, str] = field(default_factory=dict)
+    source: str = ""
 
 
 Estimator = Callable[..., Estimate]

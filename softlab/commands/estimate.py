@@ -1,0 +1,263 @@
+"""CLI of shape estimation: ``softlab estimate`` and ``softlab record-protocol``.
+
+``softlab estimate IN.h5 --model cc|lvpcc|poly|discs|continuous|all [-o OUT.h5] [--plot DIR]
+[--json] [--calibration CAL.h5]`` and ``softlab record-protocol protocols/lvpcc-56.toml -o
+run.h5`` (a configurations protocol: seed 000's 56 held configurations). The demo step estimates
+the demo's recording and prints the leaderboard.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+MM = 1e3
+
+
+def _mm(value, digits=2) -> str:
+    return "–" if value is None else f"{value * MM:.{digits}f}"
+
+
+def _pct(value) -> str:
+    return "–" if value is None else f"{value:.1f}"
+
+
+def _axes(values: dict | None, fmt, axes) -> str:
+    if not values:
+        return "–"
+    return " ".join(fmt(values.get(k)) for k in axes)
+
+
+def _flags(counts: dict) -> str:
+    return ", ".join(f"{k} {v:,}" for k, v in counts.items() if k != "nominal" and v)
+
+
+def leaderboard(report) -> Table:
+    """The models' metrics as a rich table, best mean marker error first (mm for people)."""
+    from softlab.protocols.estimate import _clean
+
+    rows = [_clean(r.metrics) for r in report.results if r.skipped is None]
+    rows.sort(key=lambda m: (m["marker_error_mean_m"] is None, m["marker_error_mean_m"] or 0.0))
+    many = len(rows) > 1
+    axes = "xy" if report.planar else "xyz"
+    title = (f"{report.input.name} · {report.rig} · {report.samples:,} samples"
+             f"{f' · {report.configurations} configurations' if report.configurations else ''}"
+             " · errors in mm")
+    table = Table(title=title)
+    if many:
+        table.add_column("#", justify="right")
+    table.add_column("model", style="bold", no_wrap=True)
+    table.add_column("mean", justify="right")
+    table.add_column("median", justify="right")
+    if report.configurations:
+        table.add_column("config\nmedian", justify="right")
+    table.add_column(f"tip RMSE\n{' '.join(axes)}", justify="right", no_wrap=True)
+    table.add_column(f"NRMSE %\n{' '.join(axes)}", justify="right", no_wrap=True)
+    table.add_column("flagged", justify="right")
+    for i, m in enumerate(rows, 1):
+        cells = [str(i)] if many else []
+        cells += [m["model"], _mm(m["marker_error_mean_m"]), _mm(m["marker_error_median_m"])]
+        if report.configurations:
+            conf = m.get("configurations") or {}
+            cells.append(_mm(conf.get("config_median_mean_m")))
+        flagged = m["samples"] - m["flags"].get("nominal", m["samples"])
+        cells += [_axes(m["tip_rmse_m"], _mm, axes), _axes(m["tip_nrmse_percent"], _pct, axes),
+                  f"{flagged:,}"]
+        table.add_row(*cells)
+    if report.configurations:
+        table.caption = ("mean, median: every marker of every held sample; config median: seed "
+                         "000's mean over configurations of the median marker error of "
+                         "window-averaged estimates")
+    return table
+
+
+def _print_report(report, console) -> None:
+    if report.has_truth:
+        console.print(leaderboard(report))
+    else:
+        console.print(f"{report.input}: no ground truth in this recording, estimates only "
+                      f"({report.samples:,} samples)")
+    for r in report.results:
+        if r.skipped is None:
+            flags = _flags(r.metrics["flags"])
+            source = r.metrics.get("source") or "its sensors"
+            console.print(f"  {r.model}: from {source}{f'; flags: {flags}' if flags else ''}",
+                          soft_wrap=True, highlight=False)
+    for r in report.results:
+        if r.skipped is not None:
+            console.print(f"  [dim]{r.model}: skipped — {r.skipped}[/dim]", soft_wrap=True,
+                          highlight=False)
+    if report.length_rmse_m:
+        text = ", ".join(f"{k} {v * MM:.2f} mm" for k, v in report.length_rmse_m.items())
+        console.print(f"  calibrated sensor lengths, RMSE vs truth: {text}", highlight=False)
+    if report.output is not None:
+        console.print(f"estimates written to {report.output}", highlight=False)
+    for p in report.plots:
+        console.print(f"plot: {p}", highlight=False)
+
+
+class ProtocolDisplay:
+    """Progress of a whole protocol run: subscribes to the sample stream (never in the loop)."""
+
+    def __init__(self, console, duration_s: float, title: str):
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.progress = Progress(
+            TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
+            TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
+            TextColumn("{task.fields[phase]}"),
+            TextColumn("{task.fields[samples]:>8,} samples"),
+            TextColumn("lost {task.fields[lost]}"), TimeRemainingColumn(),
+            console=console, refresh_per_second=4)
+        self.task = self.progress.add_task("run", total=duration_s, phase="", samples=0, lost=0)
+        self.started = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.started:
+            self.progress.stop()
+
+    def __call__(self, batch, state) -> None:
+        if not self.started:
+            self.started = True
+            self.progress.start()
+        self.progress.update(self.task, completed=min(state.elapsed_s,
+                                                      self.progress.tasks[0].total or 0),
+                             phase=state.phase, samples=state.samples, lost=state.lost)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def estimate(
+        file: Annotated[Path, typer.Argument(help="A session file (.h5) to estimate from.")],
+        model: Annotated[str, typer.Option(
+            "--model", "-m", help="cc, lvpcc, poly, discs, continuous, or all (every model "
+            "that applies to the rig, as a leaderboard).")] = "all",
+        output: Annotated[Path | None, typer.Option(
+            "--output", "-o", help="Write a copy of the input with the estimates added "
+            "(estimates/<model>/...). The input is never modified.")] = None,
+        force: Annotated[bool, typer.Option("--force",
+                                            help="Overwrite an existing output.")] = False,
+        plot: Annotated[Path | None, typer.Option(
+            "--plot", help="Folder for PNG figures: overlays, error per marker, "
+            "histogram.")] = None,
+        as_json: Annotated[bool, typer.Option("--json",
+                                              help="Print the metrics as JSON.")] = False,
+        calibration: Annotated[Path | None, typer.Option(
+            "--calibration", help="A calibration file (softlab calibrate) that turns resistive "
+            "sensors into lengths.")] = None,
+    ) -> None:
+        """Estimate the robot's shape in every sample and compare it with the ground truth.
+
+        Prints the papers' metrics (in mm): mean, median and 95th-percentile error of the
+        tracked markers, seed 000's per-configuration median, tip RMSE per axis and seed 002's
+        normalized RMSE. --json prints them in SI units for scripts.
+
+        Example: softlab estimate run.h5 --model all --plot figures/ -o run-estimated.h5
+        """
+        from softlab.cli import out
+        from softlab.protocols.estimate import estimate_session
+
+        report = estimate_session(file, model, output=output, force=force,
+                                  calibration=calibration, plot_dir=plot)
+        if as_json:
+            print(json.dumps(report.to_json(), indent=2))
+            return
+        _print_report(report, out)
+
+    @app.command("record-protocol")
+    def record_protocol(
+        protocol: Annotated[Path, typer.Argument(
+            help="A configurations protocol file, e.g. protocols/lvpcc-56.toml.")],
+        output: Annotated[Path | None, typer.Option(
+            "--output", "-o", help="Session file to write (.h5).")] = None,
+        device: Annotated[str | None, typer.Option(
+            "--device", "-d", help="Device URL; by default the protocol's (e.g. "
+            "sim://lvpcc-joint). Add ?noise=0 for exact simulated sensors, "
+            "&clock=virtual to run as fast as possible.")] = None,
+        seed: Annotated[int | None, typer.Option(
+            "--seed", help="Draw other random configurations.")] = None,
+        configurations: Annotated[int | None, typer.Option(
+            "--configurations", help="Number of configurations (default: the file's).")] = None,
+        hold: Annotated[float | None, typer.Option(
+            "--hold", help="Hold time per configuration, s.")] = None,
+        force: Annotated[bool, typer.Option("--force",
+                                            help="Overwrite an existing output.")] = False,
+        no_wire: Annotated[bool, typer.Option("--no-wire",
+                                              help="Do not keep the raw wire traffic.")] = False,
+        dry_run: Annotated[bool, typer.Option(
+            "--dry-run", help="Check the plan against the rig's limits and print it; move "
+            "nothing.")] = False,
+        as_json: Annotated[bool, typer.Option("--json",
+                                              help="Print the file's summary as JSON.")] = False,
+    ) -> None:
+        """Hold the rig in a series of configurations and record each (seed 000's experiment).
+
+        Every command of the whole plan is checked against the rig's limits before anything
+        moves; Ctrl-C stops cleanly, releasing the loads and keeping every sample.
+
+        Example: softlab record-protocol protocols/lvpcc-56.toml -o lvpcc-56.h5
+        """
+        from softlab.cli import _finish, _print_result, err, out
+        from softlab.device import open_device
+        from softlab.errors import BadInput
+        from softlab.protocols import configurations as conf
+        from softlab.rigs import load_rig
+        from softlab.store import SessionReader, check_output
+
+        spec = conf.load_spec(protocol).replace(seed=seed, configurations=configurations,
+                                                hold_s=hold)
+        if dry_run:
+            steps = conf.prepare(spec, load_rig(spec.rig))
+            rig = load_rig(spec.rig)
+            efforts = conf.draw_efforts(spec, rig)
+            table = Table(title=f"{spec.name}: {spec.configurations} configurations, "
+                                f"{spec.duration_s:g} s, {len(steps)} steps (limits checked)")
+            table.add_column("configuration", justify="right")
+            for a in rig.actuators:
+                table.add_column(f"{a.name} effort", justify="right")
+            for k, row in enumerate(efforts):
+                table.add_row(str(k), *(f"{v:.4f}" for v in row))
+            out.print(table)
+            return
+        if output is None:
+            raise BadInput("record-protocol needs --output FILE.h5 (or --dry-run)")
+        check_output(output, force)
+        url = device or spec.device
+        if not url:
+            raise BadInput(f"protocol '{spec.name}' names no device: pass --device")
+        with open_device(url) as dev:
+            conf.prepare(spec, dev.rig)  # refuse before the file exists
+            with ProtocolDisplay(err, spec.duration_s,
+                                 f"{spec.name} on {dev.rig.name}") as display:
+                result = conf.run(dev, spec, output, force=force, wire=not no_wire,
+                                  subscribers=[display])
+        _print_result(result, output)
+        if as_json:
+            with SessionReader(output) as reader:
+                print(json.dumps(reader.summary(), indent=2))
+        _finish(result)
+
+
+def demo_step(ctx) -> None:
+    """Estimate the demo's recording with every model that applies and print the leaderboard;
+    then the same on the shipped recording of the loaded LVPCC joint, where the models differ."""
+    from softlab.protocols.estimate import estimate_session
+    from softlab.rigs import DATA_DIR
+
+    path = ctx.files.get("record")
+    if path is not None:
+        ctx.console.print(f"[bold]softlab demo[/bold]: estimate {path} --model all")
+        report = estimate_session(path, "all", calibration=ctx.files.get("calibration"))
+        _print_report(report, ctx.console)
+    joint = DATA_DIR / "replays" / "lvpcc-joint-configs.h5"
+    if joint.exists():
+        ctx.console.print(f"[bold]softlab demo[/bold]: estimate {joint.name} --model all "
+                          "(4 loaded configurations of the simulated LVPCC joint, seed 000)")
+        _print_report(estimate_session(joint, "all"), ctx.console)

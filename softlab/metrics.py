@@ -1,0 +1,339 @@
+"""Accuracy metrics of shape estimates against ground truth: pure numerics, SI units.
+
+The papers' metrics, vectorized over samples:
+
+* error per marker (seed 000 Fig. 7): the Euclidean distance of each estimated point from its
+  tracked marker, :func:`point_errors`;
+* the error distribution (seed 000 Fig. 8): :func:`error_summary` over every marker and sample;
+* median and mean per configuration (seed 000 Fig. 6 and its headline "average median error"):
+  :func:`per_configuration`. As the paper does, a configuration's estimates and markers are first
+  averaged over its hold window ("the estimated values were averaged across that time"), then
+  the per-marker errors of those averages are summarized;
+* RMSE per axis and normalized RMSE in percent (seed 002 eq 2,
+  ``RMSE_i[%] = RMSE_i / disp_max,i * 100``): :func:`rmse_per_axis`,
+  :func:`normalized_rmse_percent`. ``disp_max,i`` is read as the peak-to-peak range of the true
+  coordinate i over the recording (the paper: "the maximum displacement along coordinate i during
+  the overall activation"); a coordinate that does not move (z of a planar rig) has no
+  normalized RMSE (NaN).
+
+Samples where an estimate or the truth is not finite are left out of every statistic (and
+counted by the caller as flagged); no function divides by zero.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "ConfigurationErrors",
+    "configuration_labels",
+    "error_summary",
+    "normalized_rmse_percent",
+    "per_configuration",
+    "per_configuration_errors",
+    "point_errors",
+    "quantiles",
+    "rmse",
+    "rmse_per_axis",
+    "window_average",
+    "window_sums",
+]
+
+
+def point_errors(estimated, truth):
+    """Euclidean distance between estimated and true points.
+
+    Parameters
+    ----------
+    estimated, truth : ndarray, shape (n, M, D), metres
+        Points (D = 2 or 3); NaN where unknown.
+
+    Returns
+    -------
+    ndarray, shape (n, M), metres
+        NaN where either point is not finite.
+    """
+    estimated = np.asarray(estimated, dtype=float)
+    truth = np.asarray(truth, dtype=float)
+    if estimated.shape != truth.shape:
+        raise ValueError(f"estimated {estimated.shape} and truth {truth.shape} differ in shape")
+    out = np.empty(estimated.shape[:-1])
+    flat_e = estimated.reshape(-1, estimated.shape[-1])
+    flat_t = truth.reshape(-1, truth.shape[-1])
+    flat_o = out.reshape(-1)
+    block = 1 << 16
+    for lo in range(0, len(flat_o), block):  # blocks of points keep the temporaries in cache
+        diff = flat_e[lo:lo + block] - flat_t[lo:lo + block]
+        flat_o[lo:lo + block] = np.sqrt(np.einsum("pd,pd->p", diff, diff))
+    return out
+
+
+def error_summary(errors) -> dict[str, float | int]:
+    """Mean, median, 95th percentile, maximum and count of the finite values of ``errors``.
+
+    Parameters
+    ----------
+    errors : ndarray, any shape, metres
+
+    Returns
+    -------
+    dict with ``mean``, ``median``, ``p95``, ``max`` (metres, NaN when empty) and ``count``.
+    """
+    values = np.asarray(errors, dtype=float).reshape(-1)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return {"mean": float("nan"), "median": float("nan"), "p95": float("nan"),
+                "max": float("nan"), "count": 0}
+    p50, p95 = quantiles(values, (0.5, 0.95))
+    return {"mean": float(values.mean()), "median": float(p50), "p95": float(p95),
+            "max": float(values.max()), "count": int(values.size)}
+
+
+def quantiles(values, q):
+    """Quantiles ``q`` (fractions in [0, 1]) of the finite values, linear interpolation.
+
+    The same numbers as ``np.percentile(values[finite], 100 q)``, from one partial sort of one
+    copy (for the tens of millions of errors of a long recording). NaN when nothing is finite.
+
+    Parameters
+    ----------
+    values : ndarray, any shape
+    q : sequence of float
+
+    Returns
+    -------
+    ndarray (len(q),), float64
+    """
+    flat = np.asarray(values).reshape(-1)
+    if not np.isfinite(flat.sum()):
+        flat = flat[np.isfinite(flat)]
+    else:
+        flat = flat.copy()
+    q = np.asarray(q, dtype=float)
+    if flat.size == 0:
+        return np.full(q.shape, np.nan)
+    position = q * (flat.size - 1)
+    low = np.floor(position).astype(np.int64)
+    high = np.minimum(low + 1, flat.size - 1)
+    flat.partition(np.unique(np.concatenate([low, high])))
+    a, b = flat[low].astype(float), flat[high].astype(float)
+    return a + (b - a) * (position - low)
+
+
+def rmse(estimated, truth):
+    """Root mean square of ``estimated - truth`` over axis 0, ignoring non-finite rows.
+
+    Parameters
+    ----------
+    estimated, truth : ndarray, shape (n, ...)
+
+    Returns
+    -------
+    ndarray, shape (...): NaN where no row is finite.
+    """
+    diff = np.asarray(estimated, dtype=float) - np.asarray(truth, dtype=float)
+    ok = np.isfinite(diff)
+    count = ok.sum(axis=0)
+    total = np.where(ok, diff * diff, 0.0).sum(axis=0)
+    out = np.full(np.shape(total), np.nan)
+    np.divide(total, count, out=out, where=count > 0)
+    return np.sqrt(out)
+
+
+def rmse_per_axis(estimated, truth):
+    """RMSE of each coordinate (seed 002's RMSE_x, RMSE_y, RMSE_z).
+
+    Parameters
+    ----------
+    estimated, truth : ndarray, shape (n, D), metres
+
+    Returns
+    -------
+    ndarray, shape (D,), metres
+    """
+    return rmse(estimated, truth)
+
+
+def normalized_rmse_percent(estimated, truth):
+    """Normalized RMSE per coordinate, percent of its peak-to-peak range (seed 002 eq 2).
+
+    Parameters
+    ----------
+    estimated, truth : ndarray, shape (n, D), metres
+
+    Returns
+    -------
+    ndarray, shape (D,), percent: NaN for a coordinate whose true range is 0 (or unknown).
+    """
+    truth = np.asarray(truth, dtype=float)
+    finite = np.isfinite(truth)
+    low = np.where(finite, truth, np.inf).min(axis=0)
+    high = np.where(finite, truth, -np.inf).max(axis=0)
+    span = high - low
+    errors = rmse(estimated, truth)
+    out = np.full(errors.shape, np.nan)
+    np.divide(100.0 * errors, span, out=out, where=np.isfinite(span) & (span > 0))
+    return out
+
+
+def configuration_labels(times, windows):
+    """Configuration index of each sample from hold windows.
+
+    Parameters
+    ----------
+    times : ndarray (n,), s
+        Sample times.
+    windows : sequence of (start_s, stop_s)
+        Hold windows in time order, non-overlapping; ``stop_s`` may be ``inf``.
+
+    Returns
+    -------
+    ndarray (n,) int: the window's index, -1 outside every window.
+    """
+    times = np.asarray(times, dtype=float)
+    labels = np.full(times.shape, -1, dtype=np.int64)
+    if not len(windows):
+        return labels
+    bounds = np.asarray(windows, dtype=float).reshape(-1, 2)
+    index = np.searchsorted(bounds[:, 0], times, side="right") - 1
+    inside = (index >= 0) & (times < bounds[np.clip(index, 0, None), 1])
+    labels[inside] = index[inside]
+    return labels
+
+
+def window_sums(values, labels, count):
+    """Per-configuration sums and counts of the finite values, for averages over many blocks.
+
+    Parameters
+    ----------
+    values : ndarray, shape (n, ...)
+    labels : ndarray (n,) int
+        Configuration of each sample (-1: none).
+    count : int
+        Number of configurations K.
+
+    Returns
+    -------
+    sums, hits : ndarray, shape (K, ...)
+        Sum and number of the finite values of each configuration; add the results of
+        consecutive blocks of samples, then divide (:func:`window_average` does it at once).
+    """
+    values = np.asarray(values, dtype=float)
+    labels = np.asarray(labels)
+    shape = (count,) + values.shape[1:]
+    sums = np.zeros((count, int(np.prod(values.shape[1:], dtype=int))))
+    hits = np.zeros_like(sums)
+    keep = labels >= 0
+    if count <= 0 or not keep.any():
+        return sums.reshape(shape), hits.reshape(shape)
+    flat = values.reshape(len(values), -1)
+    lab = labels
+    if not keep.all():
+        flat, lab = flat[keep], labels[keep]
+    all_finite = bool(np.isfinite(flat.sum()))
+    ok = None if all_finite else np.isfinite(flat)
+    clean = flat if all_finite else np.where(ok, flat, 0.0)
+    if np.all(lab[1:] >= lab[:-1]):
+        # Time-ordered windows: contiguous runs, one reduceat over the rows.
+        starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+        runs = lab[starts]
+        sums[runs] += np.add.reduceat(clean, starts, axis=0)
+        if all_finite:
+            hits[runs] += np.diff(np.r_[starts, len(lab)])[:, None]
+        else:
+            hits[runs] += np.add.reduceat(ok.astype(float), starts, axis=0)
+    else:
+        ok = np.isfinite(flat) if ok is None else ok
+        for j in range(flat.shape[1]):  # one bincount per column, not per sample
+            sums[:, j] += np.bincount(lab, weights=clean[:, j], minlength=count)[:count]
+            hits[:, j] += np.bincount(lab, weights=ok[:, j], minlength=count)[:count]
+    return sums.reshape(shape), hits.reshape(shape)
+
+
+def window_average(values, labels, count=None):
+    """Mean of ``values`` over the samples of each configuration (non-finite rows ignored).
+
+    Parameters
+    ----------
+    values : ndarray, shape (n, ...)
+    labels : ndarray (n,) int
+        Configuration of each sample (-1: none), from :func:`configuration_labels`.
+    count : int, optional
+        Number of configurations (default ``labels.max() + 1``).
+
+    Returns
+    -------
+    ndarray, shape (K, ...): NaN for a configuration without finite samples.
+    """
+    labels = np.asarray(labels)
+    count = int(labels.max()) + 1 if count is None else int(count)
+    values = np.asarray(values, dtype=float)
+    if count <= 0:
+        return np.empty((0,) + values.shape[1:])
+    sums, hits = window_sums(values, labels, count)
+    out = np.full(sums.shape, np.nan)
+    np.divide(sums, hits, out=out, where=hits > 0)
+    return out
+
+
+class ConfigurationErrors(NamedTuple):
+    """Per-configuration errors of window-averaged estimates (seed 000 Figs. 6-8).
+
+    marker_errors : ndarray (K, M), metres   error of each marker's window-averaged estimate
+    mean, median : ndarray (K,), metres      over the markers of each configuration
+    samples : ndarray (K,) int               samples in each window
+    """
+
+    marker_errors: np.ndarray
+    mean: np.ndarray
+    median: np.ndarray
+    samples: np.ndarray
+
+
+def per_configuration_errors(marker_errors) -> ConfigurationErrors:
+    """Mean and median over the markers of each configuration's errors, (K, M) -> (K,) each.
+
+    Non-finite errors are left out; a configuration without any gives NaN. ``samples`` is not
+    known here and is returned as zeros.
+    """
+    errors = np.asarray(marker_errors, dtype=float)
+    count = errors.shape[0]
+    finite = np.isfinite(errors)
+    n_ok = finite.sum(axis=1)
+    mean = np.full(count, np.nan)
+    np.divide(np.where(finite, errors, 0.0).sum(axis=1), n_ok, out=mean, where=n_ok > 0)
+    median = np.full(count, np.nan)
+    rows = n_ok > 0
+    if rows.any():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            median[rows] = np.nanmedian(errors[rows], axis=1)
+    return ConfigurationErrors(errors, mean, median, np.zeros(count, np.int64))
+
+
+def per_configuration(estimated, truth, labels, count=None) -> ConfigurationErrors:
+    """Errors of the window-averaged estimates of each configuration.
+
+    Parameters
+    ----------
+    estimated, truth : ndarray, shape (n, M, D), metres
+        Estimated and true points of every sample.
+    labels : ndarray (n,) int
+        Configuration of each sample (-1: none).
+    count : int, optional
+        Number of configurations.
+
+    Returns
+    -------
+    ConfigurationErrors
+    """
+    labels = np.asarray(labels)
+    count = int(labels.max()) + 1 if count is None else int(count)
+    est = window_average(estimated, labels, count)
+    tru = window_average(truth, labels, count)
+    summary = per_configuration_errors(point_errors(est, tru))
+    samples = np.bincount(labels[labels >= 0], minlength=count)[:count]
+    return summary._replace(samples=samples)

@@ -1,0 +1,197 @@
+"""PNG figures of shape estimates (matplotlib, Agg backend: no display needed).
+
+After seed 000: estimate-vs-truth overlays of a few configurations (Fig. 5), the mean error of
+each marker (Fig. 7) and the error distribution over every marker and configuration (Fig. 8).
+Rigs that track only the tip get its trajectory, estimated and true, instead of the overlay.
+The functions take plain arrays (SI units; the figures label mm) and write one file each;
+:func:`write_report_plots` draws all three from an ``EstimateReport``
+(:mod:`softlab.protocols.estimate`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from softlab.errors import BadInput
+
+#: Line colours per model, the paper's where it has one (CC green, LVPCC black, truth red).
+COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
+           "continuous": "tab:purple", "discs": "tab:orange"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _colour(name: str, k: int) -> str:
+    return COLOURS.get(name, f"C{k % 10}")
+
+
+def overlay(path, truth, estimates, titles=None, planar=True):
+    """Estimated centre lines against the tracked markers, one panel per configuration.
+
+    Parameters
+    ----------
+    path : str or Path
+        PNG file to write.
+    truth : ndarray, shape (K, M, 3), metres
+        True marker positions of K configurations (or samples).
+    estimates : {model: ndarray (K, M, 3)}, metres
+        The models' points at the same markers.
+    titles : list of K str, optional
+    planar : bool
+        Draw (y, x) of a planar rig (the joint upright, as seed 000's Fig. 5); otherwise
+        (x, z), the spatial rigs' bending plane seen from the side.
+    """
+    plt = _pyplot()
+    k = len(truth)
+    cols = min(k, 3)
+    rows = int(np.ceil(k / max(cols, 1)))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.6 * rows), squeeze=False)
+    a, b = (1, 0) if planar else (0, 2)
+
+    def line(points):
+        base = np.zeros((1, 3))
+        p = np.concatenate([base, points], axis=0) * 1e3
+        return p[:, a], p[:, b]
+
+    for i, ax in enumerate(axes.flat):
+        if i >= k:
+            ax.axis("off")
+            continue
+        for j, (name, pts) in enumerate(estimates.items()):
+            ax.plot(*line(pts[i]), "-", color=_colour(name, j), lw=1.5, label=name)
+        ax.plot(*line(truth[i]), "o", color=COLOURS["truth"], ms=3.5, label="truth")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(titles[i] if titles else f"{i}", fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(fontsize=7, loc="best")
+    fig.supxlabel("y (mm)" if planar else "x (mm)", fontsize=9)
+    fig.supylabel("x (mm)" if planar else "z (mm)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def trajectory(path, times, truth, estimates):
+    """Tip coordinates over time, estimated and true (rigs that track only the tip).
+
+    truth : ndarray (n, 3) m; estimates : {model: ndarray (n, 3)} m; times : ndarray (n,) s.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    for k, ax in enumerate(axes):
+        ax.plot(times, truth[:, k] * 1e3, color=COLOURS["truth"], lw=2, label="truth")
+        for j, (name, tip) in enumerate(estimates.items()):
+            ax.plot(times, tip[:, k] * 1e3, color=_colour(name, j), lw=1, label=name)
+        ax.set_ylabel(f"tip {'xyz'[k]} (mm)", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def error_per_marker(path, errors, names):
+    """Mean error of each marker per model (seed 000 Fig. 7).
+
+    errors : {model: ndarray (M,)} metres; names : M marker names.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    x = np.arange(len(names))
+    for j, (name, values) in enumerate(errors.items()):
+        ax.plot(x, np.asarray(values) * 1e3, "o-", color=_colour(name, j), label=name)
+    ax.set_xticks(x, [str(n).removeprefix("marker") for n in names], fontsize=8)
+    ax.set_xlabel("marker (proximal to distal)")
+    ax.set_ylabel("mean error (mm)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def error_histogram(path, errors, bins=40):
+    """Distribution of the errors of every marker and sample per model (seed 000 Fig. 8).
+
+    errors : {model: ndarray, any shape} metres (non-finite values ignored).
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    finite = {k: np.asarray(v, float).reshape(-1) for k, v in errors.items()}
+    finite = {k: v[np.isfinite(v)] * 1e3 for k, v in finite.items()}
+    top = max((np.percentile(v, 99.5) for v in finite.values() if v.size), default=1.0)
+    edges = np.linspace(0.0, max(top, 1e-3), bins + 1)
+    for j, (name, values) in enumerate(finite.items()):
+        if values.size:
+            ax.hist(np.clip(values, 0, edges[-1]), bins=edges, histtype="step", lw=1.5,
+                    color=_colour(name, j),
+                    label=f"{name}: mean {values.mean():.2f}, median {np.median(values):.2f}")
+    ax.set_xlabel("error (mm)")
+    ax.set_ylabel("count")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report_plots(report, folder: Path, panels: int = 6) -> list[Path]:
+    """The three figures of an estimate report into ``folder``; returns their paths."""
+    folder = Path(folder)
+    done = [r for r in report.results if r.skipped is None and r.errors is not None]
+    if not report.has_truth or not done:
+        raise BadInput(f"'{report.input}' has no ground truth to plot the estimates against")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create the plot folder '{folder}': {exc}") from None
+    written = []
+    names = report.point_names
+    same = [r for r in done if r.point_names == names]
+    if len(names) > 1:
+        if report.configurations:
+            count = report.configurations
+            pick = np.unique(np.linspace(0, count - 1, min(panels, count)).round().astype(int))
+            truth = report.truth_window_points[pick]
+            ests = {r.model: r.window_points[pick] for r in same}
+            titles = [f"configuration {k}" for k in pick]
+        else:
+            truth = report.truth_picked_points
+            ests = {r.model: r.picked_points for r in same}
+            titles = [f"sample {k}" for k in report.picks]
+        path = folder / "overlay.png"
+        overlay(path, truth, ests, titles, planar=report.planar)
+        written.append(path)
+    elif report.truth_tip is not None:
+        path = folder / "tip_trajectory.png"
+        trajectory(path, report.times - report.times[0], report.truth_tip,
+                   {r.model: r.tip for r in done})
+        written.append(path)
+    evaluate = report.evaluate
+    per_marker = {}
+    for r in same:
+        e = r.errors[evaluate]
+        ok = np.isfinite(e)
+        per_marker[r.model] = np.where(ok, e, 0).sum(0) / np.maximum(ok.sum(0), 1)
+    path = folder / "error_per_marker.png"
+    error_per_marker(path, per_marker, names)
+    written.append(path)
+    path = folder / "error_histogram.png"
+    error_histogram(path, {r.model: r.errors[evaluate] for r in done})
+    written.append(path)
+    return written
+
+
+__all__ = ["error_histogram", "error_per_marker", "overlay", "trajectory", "write_report_plots"]

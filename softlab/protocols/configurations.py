@@ -1,0 +1,273 @@
+"""``softlab record-protocol``: hold a rig in a series of configurations and record each one.
+
+Seed 000's experiment (sec. V): the joint is deflected into 56 random configurations, each held
+for two seconds while its sensors stream at about 100 Hz. A *configurations* protocol file
+(``protocols/lvpcc-56.toml``) says how many configurations, how long each settles and is held,
+the rate, a seed, and the actuators' efforts (the ``s`` command: one value per actuator, each
+fixed or drawn uniformly from a ``[min, max]`` range, per configuration)::
+
+    name = "lvpcc-56"
+    kind = "configurations"
+    rig = "lvpcc-joint"
+    device = "sim://lvpcc-joint"      # the default --device
+    configurations = 56
+    settle_s = 1.0
+    hold_s = 2.0
+    rate_hz = 100.0
+    seed = 56
+    [efforts]
+    bellows = 0.4
+    winch = [0.0, 1.0]
+    hand = [-1.0, 1.0]
+    [release]                          # efforts after the last configuration (default all 0)
+    bellows = 0.4
+
+The plan is a list of runner steps (:mod:`softlab.protocols.runner`): set the efforts, a
+``settle`` phase, a ``configuration`` phase (``index``, ``efforts``) held for ``hold_s``, a
+checkpoint, and so on; every command of the whole plan is checked against the rig's limits
+before anything moves. ``softlab estimate`` reads the ``configuration`` phases back as the hold
+windows of its per-configuration metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softlab.device.base import Device
+from softlab.errors import BadInput, LimitError
+from softlab.protocols.runner import (
+    Msg,
+    Runner,
+    RunResult,
+    Subscriber,
+    acquire,
+    checkpoint,
+    collect,
+    command,
+    phase,
+    stop_stream,
+    stream,
+)
+from softlab.protocols.session import create_session
+from softlab.rigs import Rig
+
+KIND = "configurations"
+MAX_RATE_HZ = 2000.0
+_KEYS = {"name", "kind", "description", "rig", "device", "configurations", "settle_s", "hold_s",
+         "rate_hz", "seed", "efforts", "release"}
+
+
+@dataclass(frozen=True)
+class ConfigurationsSpec:
+    """A parsed configurations protocol file (see the module docstring)."""
+
+    name: str
+    rig: str
+    configurations: int
+    settle_s: float
+    hold_s: float
+    rate_hz: float
+    seed: int
+    efforts: dict[str, float | tuple[float, float]]
+    release: dict[str, float] = field(default_factory=dict)
+    device: str | None = None
+    description: str = ""
+    path: str = ""
+
+    @property
+    def duration_s(self) -> float:
+        return self.configurations * (self.settle_s + self.hold_s) + self.settle_s
+
+    def replace(self, **changes: Any) -> ConfigurationsSpec:
+        from dataclasses import replace
+
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def params(self) -> dict[str, Any]:
+        return {"file": self.path, "name": self.name, "configurations": self.configurations,
+                "settle_s": self.settle_s, "hold_s": self.hold_s, "rate_hz": self.rate_hz,
+                "seed": self.seed, "efforts": {k: list(v) if isinstance(v, tuple) else v
+                                               for k, v in self.efforts.items()},
+                "release": self.release}
+
+
+def _number(data, key, where, integer=False, positive=True):
+    value = data.get(key)
+    if value is None:
+        raise BadInput(f"{where}: key '{key}' is required")
+    if isinstance(value, bool) or not isinstance(value, int | float) or (
+            integer and not isinstance(value, int)):
+        raise BadInput(f"{where}: key '{key}': expected {'an integer' if integer else 'a number'}"
+                       f", got {value!r}")
+    if not math.isfinite(value) or (positive and value <= 0):
+        raise BadInput(f"{where}: key '{key}': expected a positive number, got {value!r}")
+    return value
+
+
+def _efforts(table, where, key, ranges=True):
+    if not isinstance(table, dict):
+        raise BadInput(f"{where}: '{key}' must be a table of actuator = effort")
+    out: dict[str, float | tuple[float, float]] = {}
+    for name, value in table.items():
+        if isinstance(value, list) and ranges:
+            if (len(value) != 2 or any(isinstance(v, bool) or not isinstance(v, int | float)
+                                       for v in value) or value[0] > value[1]):
+                raise BadInput(f"{where}: key '{key}.{name}': expected a number or a "
+                               f"[min, max] pair, got {value!r}")
+            out[name] = (float(value[0]), float(value[1]))
+        elif isinstance(value, int | float) and not isinstance(value, bool):
+            out[name] = float(value)
+        else:
+            raise BadInput(f"{where}: key '{key}.{name}': expected a number"
+                           f"{' or a [min, max] pair' if ranges else ''}, got {value!r}")
+    return out
+
+
+def load_spec(path: str | os.PathLike) -> ConfigurationsSpec:
+    """Parse and validate a configurations protocol file; errors name the file and the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"protocol file '{path}' does not exist")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInput(f"cannot read protocol file '{path}': {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"{path}: not valid TOML: {exc}") from None
+    where = str(path)
+    unknown = sorted(set(data) - _KEYS)
+    if unknown:
+        raise BadInput(f"{where}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(_KEYS))})")
+    if data.get("kind") != KIND:
+        raise BadInput(f"{where}: this command runs protocols of kind '{KIND}', the file says "
+                       f"kind = {data.get('kind')!r}")
+    for key in ("name", "rig"):
+        if not isinstance(data.get(key), str) or not data[key]:
+            raise BadInput(f"{where}: key '{key}': expected a string")
+    return ConfigurationsSpec(
+        name=data["name"], rig=data["rig"],
+        configurations=int(_number(data, "configurations", where, integer=True)),
+        settle_s=float(_number(data, "settle_s", where)),
+        hold_s=float(_number(data, "hold_s", where)),
+        rate_hz=float(_number(data, "rate_hz", where)),
+        seed=int(_number(data, "seed", where, integer=True, positive=False)),
+        efforts=_efforts(data.get("efforts"), where, "efforts"),
+        release=_efforts(data.get("release", {}), where, "release", ranges=False),
+        device=data.get("device"), description=str(data.get("description", "")),
+        path=str(path))
+
+
+def check_spec(spec: ConfigurationsSpec) -> None:
+    if not 0 < spec.rate_hz <= MAX_RATE_HZ:
+        raise BadInput(f"{spec.path or spec.name}: rate_hz must be in (0, {MAX_RATE_HZ:g}] Hz, "
+                       f"got {spec.rate_hz:g}")
+    if spec.configurations < 1:
+        raise BadInput(f"{spec.path or spec.name}: configurations must be at least 1")
+
+
+def draw_efforts(spec: ConfigurationsSpec, rig: Rig) -> np.ndarray:
+    """The efforts of every configuration, shape (configurations, actuators), rig order."""
+    names = [a.name for a in rig.actuators]
+    where = spec.path or spec.name
+    for table, key in ((spec.efforts, "efforts"), (spec.release, "release")):
+        for name in table:
+            if name not in names:
+                raise BadInput(f"{where}: '{key}.{name}': rig '{rig.name}' has no actuator "
+                               f"'{name}' (actuators: {', '.join(names)})")
+    missing = [n for n in names if n not in spec.efforts]
+    if missing:
+        raise BadInput(f"{where}: 'efforts' gives no value for actuator '{missing[0]}'")
+    rng = np.random.default_rng(spec.seed)
+    out = np.empty((spec.configurations, len(names)))
+    for j, name in enumerate(names):  # one draw per actuator over all configurations
+        value = spec.efforts[name]
+        out[:, j] = rng.uniform(*value, spec.configurations) if isinstance(value, tuple) else value
+    return np.round(out, 4)  # the wire carries four decimals: record what is sent
+
+
+def plan(spec: ConfigurationsSpec, rig: Rig) -> list[Msg]:
+    """Every step of the run (see the module docstring)."""
+    efforts = draw_efforts(spec, rig)
+    release = [spec.release.get(a.name, 0.0) for a in rig.actuators]
+    steps = [phase("setup", protocol=spec.name, configurations=spec.configurations),
+             stream(spec.rate_hz)]
+    for k, row in enumerate(efforts):
+        steps += [command("speeds", *row.tolist()), phase("settle", index=k),
+                  acquire(spec.settle_s),
+                  phase("configuration", index=k, efforts=row.tolist()),
+                  acquire(spec.hold_s), checkpoint()]
+    steps += [command("speeds", *release), phase("release"), acquire(spec.settle_s),
+              stop_stream()]
+    return steps
+
+
+def check_limits(steps: Iterable[Msg], rig: Rig) -> None:
+    """Refuse the whole plan if any command lies outside the rig's limits (nothing moves)."""
+    for msg in steps:
+        if msg.kind != "command" or msg.args["name"] != "speeds":
+            continue
+        values = msg.args["values"]
+        if len(values) != len(rig.actuators):
+            raise LimitError(f"a command gives {len(values)} efforts; rig '{rig.name}' has "
+                             f"{len(rig.actuators)} actuators")
+        for act, value in zip(rig.actuators, values, strict=True):
+            lo, hi = act.limits.get("speed_fraction", (-1.0, 1.0))
+            if not lo <= value <= hi:
+                raise LimitError(f"effort {value:g} for '{act.name}' lies outside its limits "
+                                 f"[{lo:g}, {hi:g}]: fix the protocol file")
+
+
+def prepare(spec: ConfigurationsSpec, rig: Rig) -> list[Msg]:
+    """The checked plan of ``spec`` on ``rig`` (a dry run stops here)."""
+    check_spec(spec)
+    if rig.name != spec.rig:
+        raise BadInput(f"protocol '{spec.name}' is for rig '{spec.rig}', the device is a "
+                       f"'{rig.name}'")
+    steps = collect(plan(spec, rig))
+    check_limits(steps, rig)
+    return steps
+
+
+def run(device: Device, spec: ConfigurationsSpec, output: str | os.PathLike,
+        force: bool = False, wire: bool = True,
+        subscribers: Iterable[Subscriber] = ()) -> RunResult:
+    """Record ``spec``'s configurations from ``device`` into ``output``."""
+    steps = prepare(spec, device.rig)
+    session = create_session(device, output, KIND, spec.params(), force=force, wire=wire)
+    return Runner(device, session, subscribers).run(steps)
+
+
+def hold_windows(events: list[tuple[float, str, dict]]) -> list[tuple[float, float, int]]:
+    """(start_s, stop_s, index) of every ``configuration`` phase in a session's events.
+
+    A window ends at the next phase (or the stop record, or never).
+    """
+    marks = [(t, kind, info) for t, kind, info in events if kind in ("phase", "stop")]
+    windows = []
+    for i, (t, kind, info) in enumerate(marks):
+        if kind == "phase" and info.get("name") == "configuration":
+            stop = marks[i + 1][0] if i + 1 < len(marks) else math.inf
+            windows.append((t, stop, int(info.get("index", len(windows)))))
+    return windows
+
+
+__all__ = ["ConfigurationsSpec", "check_limits", "draw_efforts", "hold_windows", "load_spec",
+           "plan", "prepare", "run"]
+
+
+def replay_plan(configurations: int = 4, settle_s: float = 0.4, hold_s: float = 0.4) -> list[Msg]:
+    """The plan of the shipped ``data/replays/lvpcc-joint-configs.h5``: the first loads of
+    ``protocols/lvpcc-56.toml``, shortened (``softlab/replays.py`` records it)."""
+    from softlab.rigs import DATA_DIR, load_rig
+
+    spec = load_spec(DATA_DIR.parent / "protocols" / "lvpcc-56.toml").replace(
+        configurations=configurations, settle_s=settle_s, hold_s=hold_s)
+    return prepare(spec, load_rig(spec.rig))

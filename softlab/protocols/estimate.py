@@ -1,0 +1,584 @@
+"""``softlab estimate``: shape estimates of a recording, and their errors against ground truth.
+
+:func:`estimate_session` reads a session file, applies a calibration when one is given, runs
+each requested estimator (:mod:`softlab.estimators`) over every sample, and, where the recording
+has ground truth, computes the papers' metrics (:mod:`softlab.metrics`): error per marker, the
+error distribution, mean and median per configuration, RMSE per axis and normalized RMSE.
+
+With an output path it writes a **copy** of the input with the estimates added under
+``estimates/<model>/`` (``docs/estimate.md``); the input itself is never modified, and an
+existing output is refused without ``force``. The copy is written to a temporary file beside the
+output and renamed into place when complete, so an error leaves no half-written file.
+
+Configurations: a recording made by ``softlab record-protocol`` marks each held configuration
+with a ``configuration`` phase; per-sample statistics then cover the samples inside those hold
+windows only (the transitions between them are left out), and the per-configuration metrics
+average each window's estimates and markers first, as seed 000 does. A recording without such
+phases is one window: every sample counts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import h5py
+import numpy as np
+
+import softlab
+from softlab import metrics
+from softlab.errors import BadInput, SessionFileError
+from softlab.estimators import Estimate, available, get
+from softlab.estimators._rig import tracked_points
+from softlab.protocols.configurations import hold_windows
+from softlab.store import SessionReader, check_output
+
+#: Units of the estimators' parameters, by name (others are written without a unit).
+PARAM_UNITS = {
+    "kappa": "1/m", "phi": "rad", "ell": "m", "Pt": "m", "alpha1": "rad", "alpha2": "rad",
+    "alpha": "rad", "curvature0": "1/m", "curvature1": "1/m^2", "curvature2": "1/m^3",
+    "theta": "rad", "length0": "m", "length": "m", "sharpness": "rad/m^n",
+}
+
+
+#: Samples per block: each block is estimated by every model, scored and written, so the
+#: temporaries stay in cache and memory stays bounded however long the recording.
+BLOCK_ROWS = 1 << 14
+#: Samples kept per model for the overlay plot of a recording without configurations.
+PLOT_SAMPLES = 6
+
+
+@dataclass
+class ModelResult:
+    """One model's metrics and what the plots need, or why it was skipped.
+
+    errors : ndarray (n, M) m or None         per-sample error of each tracked point
+    tip : ndarray (n, 3) m or None            estimated tip
+    window_points : ndarray (K, M, 3) or None window-averaged points per configuration
+    picked_points : ndarray (P, M, 3) or None points at ``EstimateReport.picks``
+    """
+
+    model: str
+    metrics: dict[str, Any] = field(default_factory=dict)
+    skipped: str | None = None
+    point_names: list[str] = field(default_factory=list)
+    errors: np.ndarray | None = None
+    tip: np.ndarray | None = None
+    window_points: np.ndarray | None = None
+    picked_points: np.ndarray | None = None
+
+
+@dataclass
+class EstimateReport:
+    """What ``softlab estimate`` prints (``to_json``), and what its plots draw."""
+
+    input: Path
+    rig: str
+    samples: int
+    has_truth: bool
+    configurations: int
+    calibration: str | None
+    output: Path | None
+    results: list[ModelResult]
+    length_rmse_m: dict[str, float] = field(default_factory=dict)
+    plots: list[Path] = field(default_factory=list)
+    point_names: list[str] = field(default_factory=list)
+    planar: bool = False
+    labels: np.ndarray | None = None
+    evaluate: np.ndarray | None = None
+    picks: np.ndarray | None = None              # sample indices for the overlay
+    truth_window_points: np.ndarray | None = None  # (K, M, 3)
+    truth_picked_points: np.ndarray | None = None  # (P, M, 3)
+    truth_tip: np.ndarray | None = None            # (n, 3)
+    times: np.ndarray | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return _clean({
+            "input": str(self.input), "rig": self.rig, "samples": self.samples,
+            "ground_truth": self.has_truth, "configurations": self.configurations,
+            "calibration": self.calibration,
+            "output": str(self.output) if self.output else None,
+            "length_rmse_m": self.length_rmse_m or None,
+            "models": [r.metrics for r in self.results if r.skipped is None],
+            "skipped": [{"model": r.model, "reason": r.skipped}
+                        for r in self.results if r.skipped is not None],
+            "plots": [str(p) for p in self.plots],
+        })
+
+
+def _clean(value):
+    """JSON-ready: NaN and inf become None, numpy scalars Python numbers."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class _Calibrated:
+    """A calibration applied once over the whole recording (it may depend on the history of
+    each sensor), handed to the estimators block by block."""
+
+    def __init__(self, calibration):
+        self.calibration = calibration
+        self.result = None
+
+    def prepare(self, samples) -> None:
+        self.result = self.calibration.apply(samples)
+
+    def view(self, lo: int, hi: int):
+        return _CalibrationView(self, lo, hi)
+
+    def __getattr__(self, name):
+        return getattr(self.calibration, name)
+
+
+class _CalibrationView:
+    """What an estimator sees of a calibration for samples ``lo:hi``."""
+
+    def __init__(self, calibrated: _Calibrated, lo: int, hi: int):
+        self._calibrated, self._lo, self._hi = calibrated, lo, hi
+
+    def apply(self, samples):
+        full, sl = self._calibrated.result, slice(self._lo, self._hi)
+        in_range = getattr(full, "in_range", {}) or {}
+        return SimpleNamespace(
+            lengths={k: np.asarray(v)[sl] for k, v in full.lengths.items()},
+            in_range={k: np.asarray(v)[sl] for k, v in in_range.items()},
+            reference=dict(getattr(full, "reference", {}) or {}))
+
+    def __getattr__(self, name):
+        return getattr(self._calibrated.calibration, name)
+
+
+def load_calibration(path: str | os.PathLike, rig):
+    """The calibration at ``path``, checked against ``rig`` (issue 4's contract)."""
+    try:
+        from softlab.calibration import load_calibration as load
+    except ImportError:
+        raise BadInput("this softlab has no calibration support yet (softlab.calibration): "
+                       "run without --calibration") from None
+    calibration = load(path)
+    calibration.check_rig(rig)
+    return calibration
+
+
+def model_names(model: str) -> list[str]:
+    """``all`` (every available estimator) or one checked model name."""
+    if model == "all":
+        return available()
+    get(model)  # a BadInput listing the models if unknown
+    return [model]
+
+
+def _read(reader: SessionReader):
+    n = reader.stream_length("samples")
+    if n == 0:
+        raise SessionFileError(f"'{reader.path}' has no samples to estimate from")
+    truth = {}
+    if reader.has_stream("truth"):
+        n = min(n, reader.stream_length("truth"))
+        truth = reader.stream("truth", columns=reader.channel_names("truth"), stop=n)
+    samples = reader.stream("samples", stop=n)
+    return samples, truth, n
+
+
+def _truth_points(rig, names: list[str], truth: dict, lo: int, hi: int):
+    """(hi - lo, M, 3) true positions of the points ``names`` (NaN where none is tracked)."""
+    out = np.full((hi - lo, len(names), 3), np.nan)
+    known = {p.name: p for p in tracked_points(rig)}
+    for j, name in enumerate(names):
+        point = known.get(name)
+        if point is None:
+            continue
+        for k, axis in enumerate("xyz"):
+            column = f"{name}_{axis}"
+            if column in truth:
+                out[:, j, k] = truth[column][lo:hi]
+            elif axis not in point.axes:
+                out[:, j, k] = 0.0   # a planar rig: z = 0 on both sides
+    return out
+
+
+def _tip_name(rig) -> str | None:
+    """The tracked tip: a point named 'tip', or the point at the rig's full length."""
+    points = tracked_points(rig)
+    if any(p.name == "tip" for p in points):
+        return "tip"
+    length = rig.geometry.get("length_m")
+    for p in points:
+        if length is not None and p.position_m is not None and math.isclose(
+                p.position_m, float(length), abs_tol=1e-9):
+            return p.name
+    return None
+
+
+def _check_estimate(est: Estimate, n: int) -> None:
+    if np.shape(est.tip) != (n, 3):
+        raise ValueError(f"estimator '{est.model}' returned tip of shape {np.shape(est.tip)}, "
+                         f"expected ({n}, 3)")
+    if est.points is not None and (np.ndim(est.points) != 3 or est.points.shape[0] != n
+                                   or est.points.shape[2] != 3
+                                   or est.points.shape[1] != len(est.point_names)):
+        raise ValueError(f"estimator '{est.model}' returned points of shape "
+                         f"{np.shape(est.points)} for {len(est.point_names)} point names")
+
+
+class _ModelRun:
+    """Accumulates one model's estimates block by block; :meth:`finish` gives its metrics.
+
+    Means, RMSEs and window averages are running sums over the blocks; the per-sample point
+    errors are kept (float32, for the median, the percentiles and the plots).
+    """
+
+    def __init__(self, name, func, n, count, has_truth, picks, writer):
+        self.name, self.func, self.n, self.count = name, func, n, count
+        self.has_truth, self.picks, self.writer = has_truth, picks, writer
+        self.first: Estimate | None = None
+        self.errors = None
+        self.picked = None
+        self.evaluated = 0
+        self.err_max = -np.inf
+
+    def add(self, lo, hi, est: Estimate, truth_block, tip_block, labels_block, evaluate_block):
+        _check_estimate(est, hi - lo)
+        if self.first is None:
+            self.first = est
+            self.flags = np.zeros(self.n, np.int64)
+            self.tip = np.empty((self.n, 3))
+            self.tip_sq = np.zeros(3)
+            self.tip_count = np.zeros(3)
+            if est.points is not None and self.has_truth:
+                m = len(est.point_names)
+                self.errors = np.empty((self.n, m), np.float32)
+                self.err_sum = np.zeros(m)
+                self.err_count = np.zeros(m)
+                self.sums = np.zeros((self.count, m, 3))
+                self.hits = np.zeros((self.count, m, 3))
+                self.picked = np.full((len(self.picks), m, 3), np.nan)
+        if est.flags is not None:
+            self.flags[lo:hi] = est.flags
+        self.tip[lo:hi] = est.tip
+        every = bool(evaluate_block.all())
+        if tip_block is not None:
+            diff = est.tip - tip_block
+            if not every:
+                diff = diff[evaluate_block]
+            ok = np.isfinite(diff)
+            self.tip_sq += np.where(ok, diff * diff, 0.0).sum(axis=0)
+            self.tip_count += ok.sum(axis=0)
+        if self.errors is not None and est.point_names == self.first.point_names:
+            errors = metrics.point_errors(est.points, truth_block)
+            self.errors[lo:hi] = errors
+            chosen = errors if every else errors[evaluate_block]
+            if chosen.size and np.isfinite(chosen.sum()):   # the common case: one pass
+                self.err_sum += chosen.sum(axis=0)
+                self.err_count += len(chosen)
+                self.evaluated += len(chosen)
+                self.err_max = max(self.err_max, float(chosen.max()))
+            elif chosen.size:
+                ok = np.isfinite(chosen)
+                self.err_sum += np.where(ok, chosen, 0.0).sum(axis=0)
+                self.err_count += ok.sum(axis=0)
+                self.evaluated += int(np.count_nonzero(ok.any(axis=1)))
+                if ok.any():
+                    self.err_max = max(self.err_max, float(chosen[ok].max()))
+            if self.count:
+                s, h = metrics.window_sums(est.points, labels_block, self.count)
+                self.sums += s
+                self.hits += h
+            inside = (self.picks >= lo) & (self.picks < hi)
+            self.picked[inside] = est.points[self.picks[inside] - lo]
+        if self.writer is not None:
+            self.writer.put(self.name, lo, hi, est, self.n)
+
+    def finish(self, tip_span, truth_windows, evaluate) -> ModelResult:
+        est = self.first
+        out: dict[str, Any] = {
+            "model": self.name, "source": getattr(est, "source", None), "samples": self.n,
+            "points": list(est.point_names), "flags": self._flag_counts(),
+            "evaluated_samples": 0, "marker_error_mean_m": None, "marker_error_median_m": None,
+            "marker_error_p95_m": None, "marker_error_max_m": None,
+            "marker_error_per_marker_m": None, "tip_rmse_m": None, "tip_nrmse_percent": None,
+        }
+        result = ModelResult(self.name, out, point_names=list(est.point_names),
+                             errors=self.errors, tip=self.tip, picked_points=self.picked)
+        if self.errors is not None and self.err_count.sum() > 0:
+            chosen = self.errors if evaluate.all() else self.errors[evaluate]
+            p50, p95 = metrics.quantiles(chosen, (0.5, 0.95))
+            per_marker = np.full(len(self.err_sum), np.nan)
+            np.divide(self.err_sum, self.err_count, out=per_marker, where=self.err_count > 0)
+            out.update({
+                "evaluated_samples": self.evaluated,
+                "marker_error_mean_m": float(self.err_sum.sum() / self.err_count.sum()),
+                "marker_error_median_m": float(p50), "marker_error_p95_m": float(p95),
+                "marker_error_max_m": self.err_max,
+                "marker_error_per_marker_m": dict(zip(est.point_names, per_marker.tolist(),
+                                                      strict=True)),
+            })
+        if tip_span is not None and self.tip_count.sum() > 0:
+            rmse = np.full(3, np.nan)
+            np.divide(self.tip_sq, self.tip_count, out=rmse, where=self.tip_count > 0)
+            rmse = np.sqrt(rmse)
+            nrmse = np.full(3, np.nan)
+            np.divide(100.0 * rmse, tip_span, out=nrmse, where=np.isfinite(tip_span)
+                      & (tip_span > 0))
+            out["tip_rmse_m"] = dict(zip("xyz", rmse.tolist(), strict=True))
+            out["tip_nrmse_percent"] = dict(zip("xyz", nrmse.tolist(), strict=True))
+        if self.count and self.errors is not None and truth_windows is not None:
+            window = np.full(self.sums.shape, np.nan)
+            np.divide(self.sums, self.hits, out=window, where=self.hits > 0)
+            result.window_points = window
+            errors = metrics.point_errors(window, truth_windows)
+            per = metrics.per_configuration_errors(errors)
+            samples = self.hits[:, 0, 0].astype(int)
+            finite = np.isfinite(per.median)
+            any_error = np.isfinite(errors).any()
+            out["configurations"] = {
+                "count": self.count,
+                # seed 000's numbers: window-averaged estimates, then errors per marker
+                "window_marker_error_mean_m": float(np.nanmean(errors)) if any_error else None,
+                "window_marker_error_median_m": float(np.nanmedian(errors))
+                if any_error else None,
+                "config_median_mean_m": float(per.median[finite].mean())
+                if finite.any() else None,
+                "config_median_min_m": float(per.median[finite].min()) if finite.any() else None,
+                "per_configuration": [
+                    {"index": k, "samples": int(samples[k]), "mean_m": float(per.mean[k]),
+                     "median_m": float(per.median[k])} for k in range(self.count)],
+            }
+        if self.writer is not None:
+            self.writer.finish(self.name, est, out)
+        return result
+
+    def _flag_counts(self) -> dict[str, int]:
+        counts = {"nominal": int(np.count_nonzero(self.flags == 0))}
+        for bit, name in sorted(self.first.flag_names.items()):
+            counts[name] = int(np.count_nonzero(self.flags & bit))
+        return counts
+
+
+def estimate_session(input_path: str | os.PathLike, model: str = "all",
+                     output: str | os.PathLike | None = None, force: bool = False,
+                     calibration: str | os.PathLike | None = None,
+                     plot_dir: str | os.PathLike | None = None) -> EstimateReport:
+    """Estimate every sample of a recording with one model or ``all``; see the module docstring.
+
+    Raises BadInput (exit 2) for an unknown model, a model that does not apply to the rig (when
+    one model is asked for; ``all`` skips those and says why), a file that is not a session, an
+    existing output without ``force``, or an output that is the input.
+    """
+    input_path = Path(input_path)
+    names = model_names(model)
+    if output is not None:
+        output = Path(output)
+        if output.exists() and input_path.exists() and output.resolve() == input_path.resolve():
+            raise BadInput(f"the output '{output}' is the input file: the input is never "
+                           "modified, choose another name")
+        check_output(output, force)
+    with SessionReader(input_path) as reader:
+        rig = reader.rig()
+        samples, truth, n = _read(reader)
+        events = reader.events()
+    windows = hold_windows(events)
+    times = np.asarray(samples["t"], dtype=float)
+    labels = metrics.configuration_labels(times, [(a, b) for a, b, _ in windows])
+    count = len(windows)
+    evaluate = labels >= 0 if count else np.ones(n, bool)
+    cal = None
+    if calibration is not None:
+        cal = _Calibrated(load_calibration(calibration, rig))
+        cal.prepare(samples)
+    has_truth = bool(truth)
+    picks = np.unique(np.linspace(0, n - 1, min(PLOT_SAMPLES, n)).round().astype(np.int64))
+    # Which models apply: each estimator checks the rig (and the channels) on the first block.
+    results: dict[str, ModelResult] = {}
+    runs: list[_ModelRun] = []
+    writer = _OutputWriter(input_path, output, calibration, force) if output is not None else None
+    try:
+        first = {k: v[:min(n, BLOCK_ROWS)] for k, v in samples.items()}
+        for name in names:
+            func = get(name)
+            try:
+                est = func(rig, first, cal.view(0, len(first["t"])) if cal else None)
+            except BadInput as exc:
+                if model != "all":
+                    raise
+                results[name] = ModelResult(name, skipped=str(exc))
+                continue
+            run = _ModelRun(name, func, n, count, has_truth, picks, writer)
+            run.pending = est
+            runs.append(run)
+        if not runs:
+            reasons = "; ".join(r.skipped or "" for r in results.values())
+            raise BadInput(f"no model applies to rig '{rig.name}' ({reasons})")
+        point_names = runs[0].pending.point_names
+        tip_name = _tip_name(rig) if has_truth else None
+        truth_sums = truth_hits = None
+        if has_truth and count:
+            truth_sums = np.zeros((count, len(point_names), 3))
+            truth_hits = np.zeros_like(truth_sums)
+        truth_picked = np.full((len(picks), len(point_names), 3), np.nan)
+        tip_truth = _truth_points(rig, [tip_name], truth, 0, n)[:, 0] if tip_name else None
+        tip_span = None
+        if tip_truth is not None:
+            chosen = tip_truth[evaluate]
+            finite = np.isfinite(chosen)
+            if finite.any():
+                tip_span = (np.where(finite, chosen, -np.inf).max(axis=0)
+                            - np.where(finite, chosen, np.inf).min(axis=0))
+        for lo in range(0, n, BLOCK_ROWS):  # blocks of samples, every model on each
+            hi = min(n, lo + BLOCK_ROWS)
+            block = first if lo == 0 else {k: v[lo:hi] for k, v in samples.items()}
+            truth_block = None
+            if has_truth:
+                truth_block = _truth_points(rig, point_names, truth, lo, hi)
+                if count:
+                    s, h = metrics.window_sums(truth_block, labels[lo:hi], count)
+                    truth_sums += s
+                    truth_hits += h
+                inside = (picks >= lo) & (picks < hi)
+                truth_picked[inside] = truth_block[picks[inside] - lo]
+            for run in runs:
+                est = run.pending if lo == 0 else run.func(rig, block,
+                                                           cal.view(lo, hi) if cal else None)
+                run.pending = None
+                tb = truth_block if est.point_names == point_names or truth_block is None \
+                    else _truth_points(rig, est.point_names, truth, lo, hi)
+                run.add(lo, hi, est, tb, None if tip_truth is None else tip_truth[lo:hi],
+                        labels[lo:hi], evaluate[lo:hi])
+        truth_windows = None
+        if truth_sums is not None:
+            truth_windows = np.full(truth_sums.shape, np.nan)
+            np.divide(truth_sums, truth_hits, out=truth_windows, where=truth_hits > 0)
+        for run in runs:
+            results[run.name] = run.finish(tip_span, truth_windows, evaluate)
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    report = EstimateReport(
+        input_path, rig.name, n, has_truth, count,
+        str(calibration) if calibration is not None else None, output,
+        [results[name] for name in names if name in results], point_names=point_names,
+        planar=not any("z" in p.axes for p in tracked_points(rig)), labels=labels,
+        evaluate=evaluate, picks=picks, truth_window_points=truth_windows,
+        truth_picked_points=truth_picked if has_truth else None, truth_tip=tip_truth,
+        times=times)
+    if cal is not None and has_truth:
+        report.length_rmse_m = _length_rmse(cal.result, truth)
+        for r in report.results:
+            if r.skipped is None:
+                r.metrics["length_rmse_m"] = dict(report.length_rmse_m)
+    if plot_dir is not None:
+        from softlab import plots
+
+        report.plots = plots.write_report_plots(report, Path(plot_dir))
+    return report
+
+
+def _length_rmse(result, truth) -> dict[str, float]:
+    out = {}
+    for sensor, reference in (getattr(result, "reference", {}) or {}).items():
+        if reference and reference in truth and sensor in result.lengths:
+            out[sensor] = float(metrics.rmse(np.asarray(result.lengths[sensor], float),
+                                             np.asarray(truth[reference], float)))
+    return out
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+class _OutputWriter:
+    """A copy of the input at ``output`` with ``estimates/<model>/`` groups, filled block by
+    block; written to a temporary file beside it and renamed into place by :meth:`close`."""
+
+    def __init__(self, input_path: Path, output: Path, calibration, force: bool):
+        check_output(output, force)
+        self.input_path, self.output, self.calibration = input_path, output, calibration
+        self.tmp = output.with_name(f".{output.name}.part")
+        try:
+            shutil.copyfile(input_path, self.tmp)
+            self.file = h5py.File(self.tmp, "r+")
+        except OSError as exc:
+            self.abort()
+            raise SessionFileError(f"cannot write '{output}': {exc}") from None
+        group = self.file.require_group("estimates")
+        group.attrs["description"] = ("shape estimates per model (softlab estimate; "
+                                      "docs/estimate.md)")
+        self.group = group
+
+    def _dataset(self, parent, name, n, row_shape, dtype, unit, description):
+        rows = max(1, min(n, 16384))
+        ds = parent.create_dataset(name, shape=(n,) + row_shape, dtype=dtype,
+                                   chunks=(rows,) + row_shape)
+        ds.attrs["units"] = unit
+        ds.attrs["description"] = description
+        return ds
+
+    def put(self, model: str, lo: int, hi: int, est: Estimate, n: int) -> None:
+        if lo == 0:
+            if model in self.group:
+                del self.group[model]
+            g = self.group.create_group(model)
+            self._dataset(g, "tip", n, (3,), "f8", "m", "estimated tip position (x, y, z)")
+            if est.points is not None:
+                self._dataset(g, "points", n, est.points.shape[1:], "f8", "m",
+                              "estimated positions of the tracked points, (sample, point, "
+                              "xyz); see point_names")
+            self._dataset(g, "flags", n, (), "i8", "1", "bitmask per sample; see flag_names")
+            params = g.create_group("params")
+            for name in est.params:
+                self._dataset(params, name, n, (), "f8", PARAM_UNITS.get(name, ""),
+                              f"model parameter {name}")
+        g = self.group[model]
+        g["tip"][lo:hi] = est.tip
+        if est.points is not None and "points" in g:
+            g["points"][lo:hi] = est.points
+        g["flags"][lo:hi] = np.zeros(hi - lo, np.int64) if est.flags is None else est.flags
+        for name, values in est.params.items():
+            g["params"][name][lo:hi] = values
+
+    def finish(self, model: str, est: Estimate, metrics_json: dict) -> None:
+        a = self.group[model].attrs
+        a["model"] = model
+        a["source"] = getattr(est, "source", "") or ""
+        a["created_utc"] = _utc_now()
+        a["softlab_version"] = softlab.__version__
+        a["input"] = str(self.input_path)
+        a["calibration"] = str(self.calibration) if self.calibration is not None else ""
+        a["point_names"] = json.dumps(list(est.point_names))
+        a["flag_names"] = json.dumps({str(k): v for k, v in est.flag_names.items()})
+        a["metrics"] = json.dumps(_clean(metrics_json))
+
+    def close(self) -> None:
+        try:
+            self.file.close()
+            os.replace(self.tmp, self.output)
+        except OSError as exc:
+            self.abort()
+            raise SessionFileError(f"cannot write '{self.output}': {exc}") from None
+
+    def abort(self) -> None:
+        with contextlib.suppress(Exception):
+            self.file.close()
+        with contextlib.suppress(OSError):
+            self.tmp.unlink()
+
+
+__all__ = ["BLOCK_ROWS", "EstimateReport", "ModelResult", "estimate_session", "model_names"]

@@ -1,0 +1,185 @@
+"""The simulated lvpcc-joint: the Kirchhoff rod against closed forms and independent solvers,
+the sensors against the offset-curve geometry, loads, limits, watchdog, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_bvp, solve_ivp
+
+from softlab.device import open_device
+from softlab.device.sim.lvpcc_joint import rod_grid, solve_rod
+from softlab.errors import LimitError
+from softlab.rigs import load_rig
+
+RIG = load_rig("lvpcc-joint")
+H = 0.25
+
+
+def test_pure_tip_moment_gives_an_exact_circular_arc():
+    s = rod_grid(H)
+    moments = np.array([-1.0, 0.3, 1.7])
+    stiffness = 0.5
+    sol = solve_rod(0.0, 0.0, moments, stiffness, H, s)
+    kappa = moments[:, None] / stiffness
+    np.testing.assert_allclose(sol.heading, kappa * s, atol=1e-13)
+    np.testing.assert_allclose(sol.x, np.sin(kappa * s) / kappa, atol=1e-12)
+    np.testing.assert_allclose(sol.y, (1 - np.cos(kappa * s)) / kappa, atol=1e-12)
+    np.testing.assert_allclose(sol.moment, np.broadcast_to(moments[:, None], sol.moment.shape),
+                               atol=1e-12)
+
+
+def test_small_loads_match_linear_beam_theory():
+    s = rod_grid(H)
+    stiffness = 0.5
+    force = 1e-3    # N: deflection ~ 1e-5 h, so the geometric nonlinearity is ~1e-10
+    sol = solve_rod(0.0, force, 0.0, stiffness, H, s)
+    # Cantilever under a tip load: w(s) = F s^2 (3h - s) / (6 EI), tip slope F h^2 / (2 EI).
+    np.testing.assert_allclose(sol.y, force * s**2 * (3 * H - s) / (6 * stiffness),
+                               rtol=1e-6, atol=1e-15)
+    assert sol.heading[-1] == pytest.approx(force * H**2 / (2 * stiffness), rel=1e-6)
+    moment = 1e-4
+    sol = solve_rod(0.0, 0.0, moment, stiffness, H, s)
+    assert sol.y[-1] == pytest.approx(moment * H**2 / (2 * stiffness), rel=1e-6)
+
+
+def _bvp_reference(fx, fy, moment, stiffness, ripple, count):
+    """scipy.integrate.solve_bvp on the same rod, an independent solver."""
+    def ei(s):
+        return stiffness * (1 + ripple * np.cos(2 * np.pi * count * s / H))
+
+    def rhs(s, y):
+        psi, m, x, yy = y
+        return np.vstack([m / ei(s), fx * np.sin(psi) - fy * np.cos(psi), np.cos(psi),
+                          np.sin(psi)])
+
+    def bc(a, b):
+        return np.array([a[0], b[1] - moment, a[2], a[3]])
+
+    mesh = np.linspace(0, H, 201)
+    guess = np.zeros((4, mesh.size))
+    guess[1] = moment + fy * (H - mesh)
+    guess[2] = mesh
+    res = solve_bvp(rhs, bc, mesh, guess, tol=1e-10, max_nodes=100000)
+    assert res.success, res.message
+    return res.sol
+
+
+@pytest.mark.parametrize(("fx", "fy", "moment"), [
+    (0.0, 14.0, -2.0),   # S-shape: the moment against the force
+    (0.0, 10.0, 1.5),    # C-shape
+    (-3.0, 8.0, 0.5),    # a force with a compressive component
+])
+def test_rod_matches_solve_bvp_and_forward_integration(fx, fy, moment):
+    stiffness, ripple, count = 0.5, 0.1, 4.0
+    s = rod_grid(H, [0.0625, 0.1875])
+    sol = solve_rod(fx, fy, moment, stiffness, H, s, ripple=ripple, ripple_count=count)
+    ref = _bvp_reference(fx, fy, moment, stiffness, ripple, count)(s)
+    np.testing.assert_allclose(sol.heading, ref[0], atol=1e-8)
+    np.testing.assert_allclose(sol.x, ref[2], atol=1e-9)
+    np.testing.assert_allclose(sol.y, ref[3], atol=1e-9)
+    # Forward integration (adaptive RK45) from the shooting's base moment lands on m(h) = M.
+    def ivp(t, y):
+        e = stiffness * (1 + ripple * np.cos(2 * np.pi * count * t / H))
+        return [y[1] / e, fx * np.sin(y[0]) - fy * np.cos(y[0]), np.cos(y[0]), np.sin(y[0])]
+
+    fwd = solve_ivp(ivp, (0, H), [0.0, sol.moment[0], 0.0, 0.0], t_eval=s, rtol=1e-12,
+                    atol=1e-14)
+    assert fwd.y[1, -1] == pytest.approx(moment, abs=1e-8)
+    np.testing.assert_allclose(fwd.y[3], sol.y, atol=1e-9)
+
+
+def test_loads_give_s_and_c_shapes_that_are_not_constant_curvature():
+    s = rod_grid(H)
+    sol = solve_rod(0.0, [14.0, 10.0], [-2.0, 1.5], 0.5, H, s)
+    curvature = np.diff(sol.heading, axis=-1) / np.diff(s)
+    s_shape, c_shape = curvature
+    assert s_shape.max() > 2 and s_shape.min() < -2      # changes sign: an S
+    assert c_shape.min() > 2 and c_shape.max() > 2 * c_shape.min()  # one side, far from CC
+
+
+def test_many_load_cases_are_solved_together_fast():
+    rng = np.random.default_rng(0)
+    n = 2000
+    sol = solve_rod(0.0, rng.uniform(0, 16, n), rng.uniform(-2, 2, n), 0.5, H, ripple=0.1)
+    assert sol.heading.shape[0] == n and np.all(np.isfinite(sol.heading))
+
+
+def _stream(url, steps, rate=100):
+    """Stream while applying (efforts or None, seconds, keepalive) steps; dict of columns."""
+    with open_device(url) as dev:
+        dev.start_stream(rate)
+        batches = []
+        for efforts, seconds, keep in steps:
+            if efforts is not None:
+                dev.set_speeds(efforts)
+            end = dev.clock.now() + seconds
+            while dev.clock.now() < end - 1e-9:
+                batches.append(dev.read_batch(min(0.2, end - dev.clock.now())))
+                if keep:
+                    dev.keepalive()
+        plant = dev.link.transport.board.plant
+        names = dev.channel_names
+        dev.stop_all()
+    values = np.concatenate([b.values for b in batches])
+    out = {n: values[:, i] for i, n in enumerate(names)}
+    out["t"] = np.concatenate([b.board_time for b in batches])
+    return out, plant
+
+
+def test_exact_sensors_measure_the_offset_curves_of_the_true_shape():
+    efforts = [0.4, 0.8, -0.7]
+    data, plant = _stream("sim://lvpcc-joint?clock=virtual&noise=0",
+                          [(efforts, 1.5, True)])
+    g = RIG.geometry
+    p1, p2, r = g["sensor1_fraction_ratio"], g["sensor2_fraction_ratio"], g["sensor_offset_m"]
+    s1, s2 = p1 * H, (1 - p2) * H
+    fx, fy, m, ei = plant.loads(np.array([efforts]))
+    sol = solve_rod(fx, fy, m, ei, H, rod_grid(H, [s1, s2, *g["marker_positions_m"]]),
+                    ripple=g["stiffness_ripple_ratio"], ripple_count=g["bellows_count"])
+
+    def at(a, s):
+        return float(np.interp(s, sol.s, a[0]))
+
+    last = {k: v[-1] for k, v in data.items()}
+    assert last["string_length1"] == pytest.approx(s1 - r * at(sol.heading, s1), abs=1e-7)
+    assert last["string_length2"] == pytest.approx(
+        p2 * H - r * (sol.heading[0, -1] - at(sol.heading, s2)), abs=1e-7)
+    assert last["tip_angle"] == pytest.approx(sol.heading[0, -1], abs=1e-7)
+    for i, pos in enumerate(g["marker_positions_m"]):
+        assert last[f"marker{i}_x"] == pytest.approx(at(sol.x, pos), abs=1e-7)
+        assert last[f"marker{i}_y"] == pytest.approx(at(sol.y, pos), abs=1e-7)
+    # A held configuration is solved once: the ramp's distinct states, then the cache.
+    assert plant.solves <= 60   # 0.5 s of bellows ramp at 100 Hz, then nothing new
+
+
+def test_noise_levels_and_determinism():
+    steps = [([0.4, 0.5, 0.3], 0.6, True), (None, 2.0, True)]
+    a, _ = _stream("sim://lvpcc-joint?clock=virtual&seed=4", steps)
+    b, _ = _stream("sim://lvpcc-joint?clock=virtual&seed=4", steps)
+    c, _ = _stream("sim://lvpcc-joint?clock=virtual&seed=5", steps)
+    exact, _ = _stream("sim://lvpcc-joint?clock=virtual&noise=0", steps)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert np.any(a["string_length1"] != c["string_length1"])
+    np.testing.assert_array_equal(a["marker9_y"], c["marker9_y"])   # truth has no noise
+    hold = a["t"] > 0.7
+    for name, sigma in (("string_length1", 5e-4), ("string_length2", 5e-4),
+                        ("tip_angle", np.radians(1.0))):
+        noise = (a[name] - exact[name])[hold]
+        assert np.std(noise) == pytest.approx(sigma, rel=0.15), name
+
+
+def test_watchdog_releases_the_loads_but_keeps_the_pressure():
+    data, plant = _stream("sim://lvpcc-joint?clock=virtual&noise=0",
+                          [([0.4, 1.0, 0.5], 0.8, True), (None, 2.5, False)])
+    loaded = data["tip_angle"][data["t"] < 0.8].max()
+    assert loaded > 0.5
+    assert abs(data["tip_angle"][-1]) < 1e-6        # released after the host went quiet
+    assert plant.target[0] == pytest.approx(0.4)    # the bellows stay inflated
+
+
+def test_a_cable_cannot_push_the_host_refuses_negative_winch_effort():
+    with open_device("sim://lvpcc-joint?clock=virtual") as dev:
+        with pytest.raises(LimitError, match="winch"):
+            dev.set_speeds([0.4, -0.2, 0.0])
