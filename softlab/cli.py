@@ -296,8 +296,10 @@ def demo(
     duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
     clock: Annotated[str, typer.Option("--clock", help="real or virtual time.")] = "real",
 ) -> None:
-    """The main job on the simulated rig, end to end: record the simulated arm, then every
-    further step (calibrate, estimate, contact, move, control) that this softlab has."""
+    """The main job on the simulated rigs, end to end: record, calibrate, estimate, move, control.
+
+    Records the simulated tendon arm, then runs each area's demo step in turn.
+    """
     from softlab.commands import DemoContext, available_modules
     from softlab.device import open_device
     from softlab.protocols import record as rec
