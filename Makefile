@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test lint bench replays clean
+.PHONY: setup demo test lint bench replays clean firmware toolchain
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "softlab needs Python >= 3.11 (set PYTHON=...)")'
@@ -18,7 +18,7 @@ setup: $(STAMP)  ## create .venv with softlab (editable) and the dev tools
 demo: setup  ## the main job on the simulated rig
 	$(VENV)/bin/softlab demo
 
-test: setup  ## the test suite (a few minutes on 2 cores)
+test: setup toolchain  ## the test suite (a few minutes on 2 cores)
 	$(PY) -m pytest
 
 lint: setup
@@ -27,8 +27,14 @@ lint: setup
 bench: setup  ## benchmarks: throughput ratios measured in the same run
 	$(PY) benchmarks/run.py
 
+firmware: toolchain  ## build the board's firmware and its emulator harness; prints flash and RAM use
+	$(MAKE) -C firmware all
+
+toolchain:  ## install the firmware toolchain (apt, as root) when missing; otherwise say what is missing
+	@sh firmware/toolchain.sh
+
 replays: setup  ## regenerate the small recordings in data/replays used by the tests
 	$(PY) -m softlab.replays
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache demo-output
+	rm -rf $(VENV) .pytest_cache .ruff_cache demo-output firmware/build

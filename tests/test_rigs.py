@@ -39,11 +39,11 @@ def test_sperling_arm_matches_the_thesis():
 
 @pytest.mark.parametrize(("edit", "words"), [
     (lambda t: t.replace('title = "', 'titel = "', 1), ["unknown key 'titel'", "allowed here"]),
-    (lambda t: t.replace("baudrate = 115200", 'baudrate = "fast"'),
+    (lambda t: t.replace("baudrate = 500000", 'baudrate = "fast"'),
      ["key 'serial.baudrate'", "expected an integer", "'fast'"]),
     (lambda t: t.replace('unit = "ohm"', 'unit = "ohms"', 1),
      ["key 'channels[0].unit'", "expected one of", "'ohms'"]),
-    (lambda t: t.replace("[serial]\nbaudrate = 115200", "[serial]"),
+    (lambda t: t.replace("[serial]\nbaudrate = 500000", "[serial]"),
      ["key 'serial.baudrate'", "required"]),
     (lambda t: t.replace("length_m = 0.200", "length = 0.200"),
      ["key 'geometry.length'", "ending in its unit"]),
@@ -93,13 +93,13 @@ def test_cli_rigs_lists_and_shows(cli):
         assert name in listing.out
     shown = cli("rigs", "show", "sperling-arm", "--json")
     assert shown.code == 0
-    assert '"baudrate": 115200' in shown.out
+    assert '"baudrate": 500000' in shown.out
 
 
 def test_cli_bad_rig_is_one_line_exit_2(cli, tmp_path):
     assert_one_line_error(cli("rigs", "show", "no-such-rig"), 2, "unknown rig 'no-such-rig'")
     bad = tmp_path / "bad.toml"
-    bad.write_text(SPERLING.replace("baudrate = 115200", "baudrate = 1.5"))
+    bad.write_text(SPERLING.replace("baudrate = 500000", "baudrate = 1.5"))
     assert_one_line_error(cli("rigs", "show", bad), 2, "serial.baudrate", "integer")
     assert_one_line_error(cli("record", "--rig", bad, "-o", tmp_path / "x.h5"), 2,
                           "serial.baudrate")

@@ -5,6 +5,7 @@
 ``replay://FILE.h5?clock=virtual``   a recording played back (``level=wire`` replays the bytes)
 ``/dev/ttyACM0``, ``COM3``           a real serial port
 ``loop://``, ``socket://h:p``, ...   any pyserial URL
+``avr://sperling-arm``               the real firmware on an emulated ATmega328P (simavr)
 ===================================  ==========================================================
 
 ``sim://`` options: ``seed`` (int), ``clock`` (real|virtual, default real), ``noise`` (scale of
@@ -24,6 +25,7 @@ from softlab.errors import BadInput
 from softlab.rigs import Rig, load_rig
 
 DEFAULT_DEVICE = "sim://sperling-arm"
+DEFAULT_BAUDRATE = 500000  # softlab's firmware (firmware/); the rig file's [serial] overrides
 _SERIAL_SCHEMES = {"loop", "socket", "rfc2217", "spy", "hwgrep", "alt", "cp2110"}
 
 
@@ -83,6 +85,10 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
                                          opts.get("disconnect_after")))
         transport = SimTransport(board, clock=opts.get("clock", "real"))
         return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim").open()
+    if scheme == "avr":
+        from softlab.device.avr import open_avr
+
+        return open_avr(url, rig_obj, wire_log)
     if scheme == "replay":
         from softlab.device.replay import ReplayDevice, ReplayTransport
 
@@ -107,14 +113,14 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
     if scheme and (scheme in _SERIAL_SCHEMES):
         from softlab.device.serial import SerialTransport
 
-        transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else 115200)
+        transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else DEFAULT_BAUDRATE)
         return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open()
     if scheme and len(scheme) > 1:
         raise BadInput(f"unknown device URL scheme '{scheme}://' in '{url}' (use sim://RIG, "
-                       "replay://FILE.h5, a serial port path or a pyserial URL)")
+                       "replay://FILE.h5, avr://RIG, a serial port path or a pyserial URL)")
     from softlab.device.serial import SerialTransport
 
-    transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else 115200)
+    transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else DEFAULT_BAUDRATE)
     return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open()
 
 

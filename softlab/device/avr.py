@@ -1,0 +1,458 @@
+"""``avr://sperling-arm``: the board's real firmware on an emulated ATmega328P, in a closed loop.
+
+Three pieces, one per job:
+
+* ``firmware/build/sperling_arm.elf`` — the Arduino Uno sketch of ``firmware/``, unchanged;
+* ``firmware/build/avr-harness`` — a small C program around libsimavr: it runs the chip at
+  16 MHz in real time, bridges UART0 to a pseudo-terminal of its own, answers the ADC with
+  millivolts, turns Hall-pulse counts into pin edges and reads the motor pins back;
+* :class:`Plant` — a thread here that closes the loop with the ``sperling-arm`` simulator's
+  physics (:class:`~softlab.device.sim.sperling_arm.SperlingArm`): motor PWM + direction →
+  speed command in [-1, 1] → the motor model → Hall pulses to the chip; tendon travel → shape →
+  sensor lengths → the resistance model → divider millivolts to the ADC.
+
+The host then opens the pseudo-terminal like any serial port (:class:`SerialTransport`) and
+talks to the firmware through a :class:`~softlab.device.base.WireDevice` (:class:`AvrDevice`
+only adds the plant's ground truth, below): the codec, the link and the serial stack all run
+for real. Like an Uno, the chip resets when the port opens.
+
+The harness and the plant talk over the harness's stdin/stdout, one line per message
+(``firmware/harness/avr_harness.c`` documents them): every plant period of emulated time the
+harness sends ``S <t_us> <d1> <d2> <d3>`` (the motor drives read from the pins, -255…255), the
+plant integrates the arm up to ``t_us`` and answers ``U <t_us> <pulses1..3> <mv1..3>``. The
+harness never runs the chip more than a few plant periods ahead of the plant's answers, so a
+busy host slows the emulation down rather than breaking the loop.
+
+URL options: ``seed`` (ADC noise seed), ``noise`` (scale of the ADC noise, default 1 = 0.5 LSB
+rms), ``unit`` (which physical arm: the sensors' constants), ``speed`` (emulation speed
+relative to real time, default 1; 0 runs free), ``truth`` (1, the default: add the rig's
+ground-truth channels; 0: the board's channels only).
+
+The board's wire carries no ground truth (a real board has none). Like the EM tracker beside a
+real arm, the plant supplies it on the side: :class:`AvrDevice` appends the rig's truth
+channels (tip position, true sensor lengths) to every sample, taken from the plant's history at
+the sample's board time, so ``softlab calibrate`` can fit against them as on ``sim://``.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from softlab.device.base import SampleBatch, WireDevice
+from softlab.device.serial import SerialTransport
+from softlab.device.sim.sperling_arm import DRIFT_TIME_S, SperlingArm
+from softlab.errors import BadInput, DeviceError, ProtocolError
+from softlab.models import cc
+from softlab.rigs import Rig, load_rig
+
+FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
+#: where ``make firmware`` puts the ELF and the harness (override: SOFTLAB_FIRMWARE_BUILD)
+BUILD_DIR = Path(os.environ.get("SOFTLAB_FIRMWARE_BUILD", FIRMWARE_DIR / "build"))
+HARNESS = "avr-harness"
+FIRMWARES = {"sperling-arm": "sperling_arm.elf"}  # rig -> firmware ELF
+PLANT_PERIOD_US = 10000  # the plant closes the loop at 100 Hz of emulated time
+ADC_NOISE_MV = 0.5 * 5000.0 / 1023.0  # 0.5 LSB rms at noise=1, as the simulator's readout
+START_TIMEOUT_S = 5.0
+TRUTH_NAMES = ("tip_x", "tip_y", "tip_z", "sensor_length1", "sensor_length2", "sensor_length3")
+TRUTH_HISTORY = 4000     # plant steps kept for the truth channels: 40 s
+MICROS_WRAP_S = 2**32 * 1e-6  # the board's micros() wraps after 71.6 min
+
+#: what building and running the emulated board needs: program -> Debian package
+TOOLCHAIN = {
+    "avr-gcc": "gcc-avr",
+    "avr-size": "binutils-avr",
+    "cc": "gcc",
+}
+TOOLCHAIN_FILES = {
+    "/usr/share/arduino/hardware/arduino/avr/cores/arduino/Arduino.h": "arduino-core-avr",
+    "/usr/lib/avr/include/avr/io.h": "avr-libc",
+    "/usr/include/simavr/sim_avr.h": "libsimavr-dev",
+}
+
+
+def missing_toolchain() -> list[str]:
+    """Debian packages missing to build and run the emulated board (empty: all there)."""
+    missing = [pkg for prog, pkg in TOOLCHAIN.items() if shutil.which(prog) is None]
+    missing += [pkg for path, pkg in TOOLCHAIN_FILES.items() if not os.path.exists(path)]
+    return sorted(set(missing))
+
+
+def built_files(rig_name: str = "sperling-arm") -> tuple[Path, Path]:
+    """The ELF and the harness for ``rig_name``; DeviceError if they are not built."""
+    elf = BUILD_DIR / FIRMWARES[rig_name]
+    harness = BUILD_DIR / HARNESS
+    if not (elf.exists() and harness.exists()):
+        missing = missing_toolchain()
+        hint = (f"install {', '.join(missing)} and run `make firmware`" if missing
+                else "run `make firmware`")
+        raise DeviceError(f"the emulated board is not built ({elf.name} and {HARNESS} in "
+                          f"{BUILD_DIR}): {hint}")
+    return elf, harness
+
+
+class EmulatedArm(SperlingArm):
+    """The sperling-arm physics with an analog readout: divider voltages, not ohms.
+
+    The chip's own ADC quantizes (and the harness adds the ADC's noise), so the plant hands
+    out the divider's exact voltage instead of the simulator's already converted reading.
+    """
+
+    def sense(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance to ``t`` (s); the divider volts (3,), tip (3,) and sensor lengths (3,)."""
+        times = np.array([t])
+        t_prev = self.t
+        travel = self._motor_travel(times)
+        kappa, phi, ell = self.shape(travel)
+        lengths = cc.lengths_from_config(kappa, phi, ell, self.sensor_radius, self.sensor_angles)
+        strain = np.maximum(lengths / self.sensor_rest - 1.0, 0.0)
+        eff = self._effective_strain(strain, np.diff(times, prepend=t_prev)[:, None])
+        # The resistance model of SperlingArm.outputs, stopped before the ADC.
+        base = self.r0 * (1 + self.drift * (1 - np.exp(-times[:, None] / DRIFT_TIME_S)))
+        resistance = base * (1 + self.g1 * eff + self.g2 * eff**2)
+        volts = self.v_in * self.r_fixed / (resistance + self.r_fixed)
+        tip = cc.tip(kappa, phi, ell)
+        return volts[0], np.asarray(tip)[0], lengths[0]
+
+    def hall_position(self) -> np.ndarray:
+        """The motors' Hall count positions (integers, from the straight untensioned arm)."""
+        return np.floor(self.theta * self.counts_per_rev / (2 * math.pi) + 1e-9)
+
+
+@dataclass
+class PlantState:
+    """What the plant last saw and did (for tests and the benchmark)."""
+
+    t: float = 0.0                       # emulated time of the last step, s
+    drives: tuple[int, int, int] = (0, 0, 0)  # the motor pins: -255..255
+    pulses: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
+    boots: int = 0
+    steps: int = 0
+    last_line_t: float | None = None     # emulated time the chip got the host's last line
+    emulated_s: float = 0.0              # from the harness's once-a-second report
+    wall_s: float = 0.0
+    bytes_dropped: int = 0
+    plant_wait_s: float = 0.0            # the harness waited this long for the plant
+    slip_s: float = 0.0                  # real time the emulation gave up (a loaded machine)
+
+
+class Plant(threading.Thread):
+    """Closes the loop: the harness's motor drives in, Hall pulses and millivolts out."""
+
+    def __init__(self, rig: Rig, proc: subprocess.Popen, unit: int = 0):
+        super().__init__(name="avr-plant", daemon=True)
+        self.arm = EmulatedArm(rig, np.random.default_rng(0), noise=0.0, unit=unit)
+        self.proc = proc
+        self.state = PlantState()
+        self.truth: dict[str, float] = {}
+        #: (emulated s, wall s, drives) whenever the motor drives change
+        self.drive_log: collections.deque[tuple[float, float, tuple[int, int, int]]] = (
+            collections.deque(maxlen=10000))
+        self.cpu_s = 0.0
+        #: millivolts to give the ADC instead of the arm's (None: the arm's), per sensor
+        self.sensor_override: list[float | None] = [None] * 3
+        self.lock = threading.Lock()
+        #: (emulated s, truth row) of the recent plant steps; boot_t: the chip's last reset
+        self.history: collections.deque = collections.deque(maxlen=TRUTH_HISTORY)
+        self.boot_t = 0.0
+        self._hall_last = self.arm.hall_position()
+        self._odometer = np.zeros(3, np.int64)
+        self._stopping = False
+
+    def initial_update(self) -> bytes:
+        volts, tip, lengths = self.arm.sense(0.0)
+        self._keep_truth(tip, lengths)
+        return self._update_line(0, volts)
+
+    def _update_line(self, t_us: int, volts: np.ndarray) -> bytes:
+        mv = [v * 1000.0 if o is None else float(o)
+              for v, o in zip(volts, self.sensor_override, strict=True)]
+        p = self._odometer
+        return (f"U {t_us} {p[0]} {p[1]} {p[2]} {mv[0]:.3f} {mv[1]:.3f} {mv[2]:.3f}\n").encode()
+
+    def _keep_truth(self, tip, lengths, t: float = 0.0) -> None:
+        row = [*map(float, tip), *map(float, lengths)]
+        self.truth = dict(zip(TRUTH_NAMES, row, strict=True))
+        self.history.append((t, row))
+
+    def truth_at(self, board_times: np.ndarray, names: list[str]) -> np.ndarray:
+        """Ground truth at board times (s since the chip's reset), shape (n, len(names)).
+
+        Waits briefly for the plant to pass the newest time (it trails the chip by at most a
+        few plant periods), then interpolates its history linearly.
+        """
+        board_times = np.asarray(board_times, dtype=float)
+        if len(board_times) == 0:
+            return np.empty((0, len(names)))
+        t = self.boot_t + board_times
+        # Board times restart at a micros() wrap: put them back next to the plant's clock.
+        t += MICROS_WRAP_S * np.round((self.state.t - float(t.max())) / MICROS_WRAP_S)
+        deadline = time.monotonic() + 0.05
+        while self.state.t < t.max() and time.monotonic() < deadline and self.is_alive():
+            time.sleep(0.002)
+        with self.lock:
+            times = np.array([h for h, _ in self.history])
+            rows = np.array([r for _, r in self.history])
+        cols = [TRUTH_NAMES.index(n) for n in names]
+        return np.column_stack([np.interp(t, times, rows[:, c]) for c in cols])
+
+    def step(self, t_us: int, drives: tuple[int, int, int]) -> bytes:
+        """Integrate the arm to ``t_us`` under the drives held since the last step, then take
+        the new drives; the update for the harness."""
+        arm = self.arm
+        t = t_us * 1e-6
+        if t > arm.t:
+            volts, tip, lengths = arm.sense(t)
+        else:
+            volts, tip, lengths = arm.sense(arm.t)
+        hall = arm.hall_position()
+        self._odometer += np.abs(hall - self._hall_last).astype(np.int64)
+        self._hall_last = hall
+        arm.mode = "speed"
+        arm.u = np.asarray(drives, dtype=float) / 255.0
+        with self.lock:
+            state = self.state
+            if drives != state.drives:
+                self.drive_log.append((t, time.monotonic(), drives))
+            state.t, state.drives = t, drives
+            state.pulses = self._odometer.copy()
+            state.steps += 1
+            self._keep_truth(tip, lengths, t)
+        return self._update_line(t_us, volts)
+
+    def run(self) -> None:
+        t_cpu = time.thread_time()
+        out, inp = self.proc.stdin, self.proc.stdout
+        try:
+            for raw in inp:
+                reply = self._handle(raw.split())
+                if reply:
+                    out.write(reply)
+                    out.flush()
+                self.cpu_s = time.thread_time() - t_cpu
+        except (OSError, ValueError):
+            if not self._stopping:
+                raise
+        finally:
+            self.cpu_s = time.thread_time() - t_cpu
+
+    def _handle(self, words: list[bytes]) -> bytes | None:
+        if not words:
+            return None
+        kind = words[0]
+        if kind == b"S" and len(words) == 5:
+            drives = (int(words[2]), int(words[3]), int(words[4]))
+            return self.step(int(words[1]), drives)
+        if kind == b"L":
+            with self.lock:
+                self.state.last_line_t = int(words[1]) * 1e-6
+        elif kind == b"BOOT":
+            with self.lock:
+                self.state.boots += 1
+                self.boot_t = int(words[1]) * 1e-6
+        elif kind == b"T" and len(words) == 8:
+            with self.lock:
+                self.state.emulated_s = int(words[1]) * 1e-6
+                self.state.wall_s = int(words[2]) * 1e-6
+                self.state.bytes_dropped = int(words[5])
+                self.state.plant_wait_s = int(words[6]) * 1e-6
+                self.state.slip_s = int(words[7]) * 1e-6
+        return None
+
+
+class Emulator:
+    """The harness process running the firmware, and the plant thread closing the loop."""
+
+    def __init__(self, rig: Rig, elf: Path, harness: Path, seed: int = 0, noise: float = 1.0,
+                 unit: int = 0, speed: float = 1.0):
+        self.rig = rig
+        self.elf, self.harness = elf, harness
+        self.seed, self.noise, self.unit, self.speed = seed, noise, unit, speed
+        self.proc: subprocess.Popen | None = None
+        self.plant: Plant | None = None
+        self.pty: str | None = None
+        self._stderr = None
+
+    def start(self) -> str:
+        """Start the harness and the plant; returns the board's pseudo-terminal."""
+        self._stderr = tempfile.TemporaryFile()
+        cmd = [str(self.harness), "-p", str(PLANT_PERIOD_US), "-s", str(self.seed),
+               "-n", f"{ADC_NOISE_MV * self.noise:.4f}", "-x", f"{self.speed:g}", str(self.elf)]
+        try:
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=self._stderr)
+        except OSError as exc:
+            raise DeviceError(f"cannot start the emulator {self.harness}: {exc}") from None
+        first = self._first_line()
+        if not first.startswith(b"PTY "):
+            self.stop()
+            raise DeviceError(f"the emulator did not start: {self.diagnostics() or first!r}")
+        self.pty = first.split(None, 1)[1].decode().strip()
+        self.plant = Plant(self.rig, self.proc, unit=self.unit)
+        self.proc.stdin.write(self.plant.initial_update())
+        self.proc.stdin.flush()
+        self.plant.start()
+        return self.pty
+
+    def _first_line(self) -> bytes:
+        result: list[bytes] = []
+        reader = threading.Thread(target=lambda: result.append(self.proc.stdout.readline()),
+                                  daemon=True)
+        reader.start()
+        reader.join(START_TIMEOUT_S)
+        if not result:
+            self.stop()
+            raise DeviceError(f"the emulator gave no pseudo-terminal within "
+                              f"{START_TIMEOUT_S:g} s: {self.diagnostics()}")
+        return result[0]
+
+    def diagnostics(self) -> str:
+        """The harness's stderr (its last lines), for error messages."""
+        if self._stderr is None:
+            return ""
+        with contextlib.suppress(OSError, ValueError):
+            self._stderr.seek(0)
+            text = self._stderr.read().decode(errors="replace").strip()
+            return " | ".join(text.splitlines()[-3:])
+        return ""
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def cpu_seconds(self) -> float:
+        """CPU time the harness process has used so far (user + system), s."""
+        if self.proc is None:
+            return 0.0
+        try:
+            with open(f"/proc/{self.proc.pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return 0.0
+
+    def stop(self) -> None:
+        proc = self.proc
+        if proc is None:
+            return
+        if self.plant is not None:
+            self.plant._stopping = True
+        with contextlib.suppress(OSError, ValueError):
+            proc.stdin.write(b"Q\n")
+            proc.stdin.flush()
+        try:
+            proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(2.0)
+        for pipe in (proc.stdin, proc.stdout):
+            with contextlib.suppress(OSError, ValueError):
+                pipe.close()
+        if self.plant is not None and self.plant.is_alive():
+            self.plant.join(2.0)
+        if self._stderr is not None:
+            with contextlib.suppress(OSError):
+                self._stderr.close()
+            self._stderr = None
+
+
+class EmulatorTransport(SerialTransport):
+    """The serial port of an emulated board: closing it also stops the emulator."""
+
+    def __init__(self, emulator: Emulator, baudrate: int):
+        self.emulator = emulator
+        super().__init__(emulator.pty, baudrate)
+
+    def close(self) -> None:
+        super().close()
+        self.emulator.stop()
+
+
+class AvrDevice(WireDevice):
+    """The emulated board: a plain WireDevice, plus the plant's ground truth on the side."""
+
+    emulator: Emulator
+    with_truth = True
+
+    @property
+    def truth_channels(self) -> list[tuple[str, str]]:
+        if not self.with_truth:
+            return []
+        return [(n, self.rig.channel(n).unit) for n in self.rig.truth_names if n in TRUTH_NAMES]
+
+    @property
+    def channels(self) -> list[tuple[str, str]]:
+        return [*self.info.channels, *self.truth_channels]
+
+    @property
+    def channel_names(self) -> list[str]:
+        return [n for n, _ in self.channels]
+
+    def _accept(self, seq_raw, us_raw, values) -> SampleBatch:
+        batch = super()._accept(seq_raw, us_raw, values)
+        names = [n for n, _ in self.truth_channels]
+        if names:
+            truth = self.emulator.plant.truth_at(batch.board_time, names)
+            batch.values = np.hstack([batch.values, truth])
+        return batch
+
+    def read_now(self) -> dict[str, float]:
+        values = self._read_values()
+        if values is None:
+            raise ProtocolError("malformed reading from the board")
+        truth = self.emulator.plant.truth
+        row = [*values.tolist(), *(truth[n] for n, _ in self.truth_channels)]
+        return dict(zip(self.channel_names, row, strict=True))
+
+
+def open_avr(url: str, rig: Rig | None = None, wire_log: bool = True) -> WireDevice:
+    """Open ``avr://RIG?seed=N&noise=X&unit=K&speed=S&truth=1`` (see the module docstring)."""
+    from softlab.device import _options
+
+    parts = urlsplit(url)
+    opts = _options(url, parts.query, {"seed": int, "noise": float, "unit": int, "speed": float,
+                                       "truth": int},
+                    {"noise": (lambda v: v >= 0, "0 or more"),
+                     "truth": (lambda v: v in (0, 1), "0 or 1"),
+                     "seed": (lambda v: v >= 0, "0 or more"),
+                     "speed": (lambda v: v >= 0, "0 (free running) or more")})
+    name = (parts.netloc + parts.path).strip("/")
+    if not name:
+        raise BadInput(f"device URL '{url}' names no rig (e.g. avr://sperling-arm)")
+    if name not in FIRMWARES:
+        raise BadInput(f"no emulated firmware for rig '{name}' (emulated boards: "
+                       f"{', '.join(sorted(FIRMWARES))})")
+    board_rig = load_rig(name)
+    if rig is not None and rig.name != board_rig.name:
+        raise BadInput(f"--rig '{rig.name}' does not match the emulated rig '{name}'")
+    rig = rig or board_rig
+    elf, harness = built_files(name)
+    emulator = Emulator(rig, elf, harness, seed=opts.get("seed", 0),
+                        noise=opts.get("noise", 1.0), unit=opts.get("unit", 0),
+                        speed=opts.get("speed", 1.0))
+    emulator.start()
+    try:
+        transport = EmulatorTransport(emulator, rig.serial.baudrate)
+    except Exception:
+        emulator.stop()
+        raise
+    device = AvrDevice(url, transport, rig, wire_log, kind="avr")
+    device.emulator = emulator
+    device.with_truth = bool(opts.get("truth", 1))
+    try:
+        return device.open()
+    except Exception:
+        transport.close()
+        raise
