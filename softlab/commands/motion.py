@@ -1,0 +1,484 @@
+"""``softlab move`` and ``softlab control``: IK moves and closed-loop PI control.
+
+Thin: parse options, call :mod:`softlab.protocols.move` / :mod:`softlab.protocols.control`,
+print. Options and files are SI (m, s); the tables a person reads are in mm and degrees.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from softlab.errors import BadInput
+
+DEFAULT_DEVICE = "sim://sperling-arm"
+
+
+def _default_output(protocol: str) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path(f"{protocol}-{stamp}.h5")
+
+
+def _floats(text: str, option: str, count: tuple[int, ...] | None = None) -> list[float]:
+    try:
+        values = [float(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise BadInput(f"{option} expects comma-separated numbers in metres, got "
+                       f"'{text}'") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise BadInput(f"{option} expects finite numbers, got '{text}'")
+    if count is not None and len(values) not in count:
+        want = " or ".join(str(c) for c in count)
+        raise BadInput(f"{option} expects {want} comma-separated numbers (m), got '{text}'")
+    return values
+
+
+def json_safe(value: Any) -> Any:
+    """NaN/inf -> None, numpy -> Python, recursively (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _rig_for_dry_run(device: str, rig: str | None):
+    from urllib.parse import urlsplit
+
+    from softlab.rigs import load_rig
+
+    if rig is not None:
+        return load_rig(rig)
+    parts = urlsplit(device)
+    if parts.scheme == "sim" and (parts.netloc + parts.path).strip("/"):
+        return load_rig((parts.netloc + parts.path).strip("/"))
+    raise BadInput("--dry-run needs --rig (or a sim://RIG device) to know the robot")
+
+
+def _mm(v) -> str:
+    return "—" if v is None or not np.isfinite(v) else f"{v * 1000:.2f}"
+
+
+def _print_plan(console, plan) -> None:
+    t = Table(title=f"move plan: {len(plan.targets)} target(s), model {plan.model}")
+    axes = plan.point_names
+    t.add_column("point")
+    for a in axes:
+        t.add_column(f"{a} mm", justify="right")
+    if plan.model == "cc-tendon":
+        sol = plan.solution
+        t.add_column("bend °", justify="right")
+        t.add_column("φ °", justify="right")
+        t.add_column("ℓ mm", justify="right")
+    else:
+        sol = plan.solution
+        t.add_column("θ °", justify="right")
+        t.add_column("L0 mm", justify="right")
+        t.add_column("P rad", justify="right")
+    t.add_column("counts")
+    for i, label in enumerate(plan.trajectory.labels):
+        p = plan.targets[i]
+        cells = [label, *(f"{v * 1000:.1f}" for v in p)]
+        if plan.model == "cc-tendon":
+            cells += [f"{math.degrees(sol.bending_angle[i]):.1f}",
+                      f"{math.degrees(sol.phi[i]):.1f}", f"{sol.ell[i] * 1000:.1f}"]
+        else:
+            cells += [f"{math.degrees(sol.theta[i]):.1f}", f"{sol.length0[i] * 1000:.1f}",
+                      f"{sol.pull[i]:.3f}"]
+        cells.append(",".join(str(int(c)) for c in plan.counts[i]))
+        t.add_row(*cells)
+    console.print(t)
+
+
+def _print_points(console, result) -> None:
+    plan = result.plan
+    t = Table(title="move: per point (mm)")
+    t.add_column("point")
+    t.add_column("target")
+    t.add_column("reached")
+    t.add_column("tip (ground truth)")
+    t.add_column("error", justify="right")
+    t.add_column("model error", justify="right")
+    for p in result.points:
+        t.add_row(p["label"], ", ".join(f"{v * 1000:.1f}" for v in p["target"]),
+                  "yes" if p["reached"] else "[red]no[/red]",
+                  ", ".join(_mm(v) for v in p["truth"]), _mm(p["tracking_error_m"]),
+                  _mm(p["model_error_m"]))
+    console.print(t)
+    s = result.summary
+    rmse = s["tracking_rmse_m"]
+    missed = [p["label"] for p in result.points if not p["reached"]]
+    if missed:
+        console.print(f"[yellow]not reached: {', '.join(missed)}[/yellow] (the counters did not "
+                      "arrive in the time allowed: a motor stalled, e.g. at the arm's stop, or "
+                      "was too slow)")
+    console.print(f"reached {s['reached']}/{s['targets']}; tracking RMSE "
+                  f"{_mm(rmse)} mm; IK residual {s['model_residual_m']:.2e} m; "
+                  f"median solve {s['solve_time_s'] * 1e6:.0f} µs per target "
+                  f"({plan.model})")
+
+
+def _counters_now(dev, tr):
+    if tr.home is not None:
+        return None
+    from softlab.protocols.move import counter_channels
+
+    reading = dev.read_now()
+    return [reading[c] for _, c in counter_channels(dev.rig) if c in reading]
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``move`` and ``control`` to the softlab CLI."""
+
+    @app.command()
+    def move(
+        device: Annotated[str, typer.Option(
+            "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
+            "port or a pyserial URL.")] = DEFAULT_DEVICE,
+        rig: Annotated[str | None, typer.Option(
+            "--rig", help="Rig name or rig file; by default the board's identification.")]
+        = None,
+        to: Annotated[str | None, typer.Option(
+            "--to", help="One target: X,Y,Z in metres (tendon arm) or X,Y (growing robot).")]
+        = None,
+        trajectory: Annotated[Path | None, typer.Option(
+            "--trajectory", help="A move protocol file, e.g. protocols/circle.toml.")] = None,
+        home: Annotated[bool | None, typer.Option(
+            "--home/--no-home", help="Home first (pull every tendon to its stop, release). "
+            "Default: as the trajectory file says; off for --to.")] = None,
+        output: Annotated[Path | None, typer.Option(
+            "--output", "-o", help="Session file to write (default move-DATE-TIME.h5).")]
+        = None,
+        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        no_wire: Annotated[bool, typer.Option(
+            "--no-wire", help="Do not keep the raw wire traffic.")] = False,
+        dry_run: Annotated[bool, typer.Option(
+            "--dry-run", help="Solve and check the whole move, print the plan; move nothing.")]
+        = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")]
+        = False,
+    ) -> None:
+        """Move the tip to a target, or along a trajectory, by inverse kinematics (open loop).
+
+        Every target is solved and the whole move checked against the rig's limits before
+        anything moves; one unreachable point refuses the move. The session records every
+        command, counter, sensor and ground-truth sample, and a row per point.
+
+        Example: softlab move --device sim://sperling-arm --trajectory protocols/circle.toml
+        """
+        from dataclasses import replace
+
+        from softlab.cli import LiveDisplay, _finish, _print_result, err, out
+        from softlab.device import open_device
+        from softlab.protocols import move as mv
+        from softlab.store import check_output
+
+        if (to is None) == (trajectory is None):
+            raise BadInput("give one of --to X,Y,Z or --trajectory FILE")
+        if trajectory is not None:
+            tr = mv.load_trajectory(trajectory)
+            if home is not None:
+                tr = replace(tr, home=(tr.home or mv.Homing()) if home else None)
+        else:
+            tr = mv.single_target(_floats(to, "--to", (2, 3)), home=bool(home))
+        if dry_run:
+            plan = mv.plan_move(_rig_for_dry_run(device, rig), tr)
+            if as_json:
+                print(json.dumps(json_safe({
+                    "targets": len(plan.targets), "model": plan.model,
+                    "counts": plan.counts, "model_residual_m": float(
+                        np.max(plan.model_residual_m)),
+                    "solve_time_s": float(np.median(plan.solve_times_s)),
+                    "steps": len(plan.steps)}), indent=2))
+            else:
+                _print_plan(out, plan)
+                out.print(f"{len(plan.steps)} plan steps, all within the rig's limits (dry "
+                          "run: nothing sent)")
+            return
+        output = output or _default_output("move")
+        check_output(output, force)
+        with open_device(device, rig, wire_log=not no_wire) as dev:
+            budget = mv.expected_duration(mv.plan_move(dev.rig, tr, _counters_now(dev, tr)))
+            with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
+                result = mv.move(dev, output, tr, force=force, wire=not no_wire,
+                                 subscribers=[display])
+        _print_result(result.run, output)
+        if as_json:
+            print(json.dumps(json_safe({**result.summary, "session": str(output)}), indent=2))
+        else:
+            _print_points(out, result)
+        _finish(result.run)
+
+    @app.command()
+    def control(
+        device: Annotated[str, typer.Option(
+            "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
+            "port or a pyserial URL.")] = DEFAULT_DEVICE,
+        rig: Annotated[str | None, typer.Option(
+            "--rig", help="Rig name or rig file; by default the board's identification.")]
+        = None,
+        tendon: Annotated[str | None, typer.Option(
+            "--tendon", help="Tendon(s) to control: 1, 1,2,3 or all (default 1, or the "
+            "protocol file's).")] = None,
+        step: Annotated[float | None, typer.Option(
+            "--step", help="Step of the target tendon length from its current value, m "
+            "(negative pulls in: --step -0.01 is a 10 mm pull).")] = None,
+        target: Annotated[float | None, typer.Option(
+            "--target", help="Target tendon length, m (e.g. 0.195).")] = None,
+        targets: Annotated[str | None, typer.Option(
+            "--targets", help="A sequence of target lengths L1,L2,... in m, each held --hold "
+            "seconds.")] = None,
+        hold: Annotated[float, typer.Option("--hold", help="Seconds per --targets entry.")]
+        = 2.0,
+        targets_file: Annotated[Path | None, typer.Option(
+            "--targets-file", help="CSV of targets: t_s, length_m[, length_m ...].")] = None,
+        step_at: Annotated[float | None, typer.Option(
+            "--step-at", help="Seconds of holding before the step (default 0.5).")] = None,
+        duration: Annotated[float | None, typer.Option(
+            "--duration", help="Length of the control loop, s.")] = None,
+        protocol: Annotated[Path | None, typer.Option(
+            "--protocol", help="A control protocol file (gains, targets), e.g. "
+            "protocols/pi-step.toml; options override it.")] = None,
+        kp: Annotated[float | None, typer.Option(
+            "--kp", help="Proportional gain, speed fraction per metre.")] = None,
+        ki: Annotated[float | None, typer.Option(
+            "--ki", help="Integral gain, speed fraction per metre-second.")] = None,
+        filter_samples: Annotated[int | None, typer.Option(
+            "--filter", help="Moving-average window, samples.")] = None,
+        rate: Annotated[float | None, typer.Option(
+            "--rate", help="Control loop rate, Hz (default 100).")] = None,
+        calibration: Annotated[Path | None, typer.Option(
+            "--calibration", help="Stretch-sensor calibration (softlab calibrate): measure "
+            "the tendon length from the stretch sensors.")] = None,
+        measure: Annotated[str | None, typer.Option(
+            "--measure", help="stretch (needs --calibration), counters (the default without "
+            "one) or truth (simulator only).")] = None,
+        output: Annotated[Path | None, typer.Option(
+            "--output", "-o", help="Session file to write (default control-DATE-TIME.h5).")]
+        = None,
+        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        plot: Annotated[Path | None, typer.Option(
+            "--plot", help="Step-response plot (PNG); default: beside the session.")] = None,
+        no_plot: Annotated[bool, typer.Option("--no-plot", help="Write no plot.")] = False,
+        no_wire: Annotated[bool, typer.Option(
+            "--no-wire", help="Do not keep the raw wire traffic.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")]
+        = False,
+    ) -> None:
+        """Closed-loop PI control of tendon length(s), with step-response metrics.
+
+        The controlled variable is the tendon length in m (L0 - travel). It is measured from
+        the calibrated stretch sensors (--calibration), else from the motor counters;
+        --measure truth uses the simulator's ground truth. Reports rise time, overshoot,
+        settling time, steady-state error and the loop's period jitter, and plots the step
+        response.
+
+        Example: softlab control --device sim://sperling-arm --tendon 1 --step -0.01
+        --duration 3
+        """
+        from softlab.cli import LiveDisplay, _finish, _print_result, err, out
+        from softlab.device import open_device
+        from softlab.models import ik
+        from softlab.protocols import control as pc
+        from softlab.store import check_output
+
+        proto = pc.load_protocol(protocol) if protocol is not None else None
+        pg = proto.gains if proto else {}
+        pt = proto.target if proto else {}
+        defaults = pc.Gains()
+        gains = pc.Gains(
+            kp_per_m=kp if kp is not None else pg.get("kp_per_m", defaults.kp_per_m),
+            ki_per_m_s=ki if ki is not None else pg.get("ki_per_m_s", defaults.ki_per_m_s),
+            filter_samples=filter_samples if filter_samples is not None else int(
+                pg.get("filter_samples", defaults.filter_samples)),
+            rate_hz=rate if rate is not None else pg.get("rate_hz", defaults.rate_hz),
+            stream_rate_hz=pg.get("stream_rate_hz", defaults.stream_rate_hz),
+            max_speed_fraction=pg.get("max_speed_fraction", defaults.max_speed_fraction),
+            integral_band_m=pg.get("integral_band_m", defaults.integral_band_m))
+        given = [x is not None for x in (step, target, targets, targets_file)]
+        if sum(given) > 1:
+            raise BadInput("give only one of --step, --target, --targets, --targets-file")
+        if not any(given):
+            if "sequence" in pt:
+                pass
+            elif "step_m" in pt:
+                step = pt["step_m"]
+            elif "length_m" in pt:
+                target = pt["length_m"]
+            else:
+                raise BadInput("give a target: --step METRES, --target METRES, --targets "
+                               "L1,L2,... or --targets-file FILE")
+        if tendon is None:
+            tendon = ",".join(str(int(x)) for x in pt.get("tendons", [1]))
+        measure = measure if measure is not None else pt.get("measure")
+        step_at_s = step_at if step_at is not None else pt.get("step_at_s", 0.5)
+        duration_s = duration if duration is not None else pt.get("duration_s")
+        output = output or _default_output("control")
+        check_output(output, force)
+        if plot is not None and not no_plot and not plot.parent.exists():
+            raise BadInput(f"--plot: the folder '{plot.parent}' does not exist")
+        with open_device(device, rig, wire_log=not no_wire) as dev:
+            arm = ik.TendonArm.from_rig(dev.rig)
+            cal = None
+            if calibration is not None:
+                cal = pc.load_calibration_file(calibration, dev.rig)
+            meas = pc.make_measurement(measure, dev.rig, arm, cal, str(calibration or ""))
+            tendons = pc.parse_tendons(tendon, arm)
+            if targets_file is not None:
+                schedule = pc.read_targets_file(targets_file, len(tendons))
+            elif targets is not None:
+                schedule = pc.sequence_schedule(_floats(targets, "--targets"), hold,
+                                                len(tendons))
+            elif step is None and target is None and "sequence" in pt:
+                seq = np.asarray(pt["sequence"], dtype=float)
+                if seq.ndim != 2 or seq.shape[1] < 2:
+                    raise BadInput(f"{proto.source}: target.sequence must be "
+                                   "[[t_s, length_m, ...], ...]")
+                schedule = pc._schedule(seq[:, 0], seq[:, 1:], len(tendons), proto.source)
+            else:
+                initial = pc.initial_lengths(dev, meas, tendons)
+                schedule = pc.step_schedule(initial, step, target, step_at_s)
+            if duration_s is None:
+                duration_s = float(schedule.times[-1]) + 3.0
+            spec = pc.make_spec(dev.rig, tendons, schedule, duration_s=duration_s,
+                                gains=gains, measurement=meas, arm=arm)
+            err.print(f"measurement: {meas.label}")
+            with LiveDisplay(err, duration_s + 0.5, f"PI control {', '.join(spec.names)}"
+                             ) as display:
+                result = pc.run_control(
+                    dev, output, spec, force=force, wire=not no_wire, subscribers=[display],
+                    calibration=str(calibration or ""),
+                    extra_params={"protocol_file": str(protocol or "")})
+        _print_result(result.run, output)
+        summary = {**result.summary, "session": str(output)}
+        if not no_plot and len(result.log.get("t", ())):
+            plot_path = plot or output.with_suffix(".png")
+            plot_step_response(result, plot_path)
+            summary["plot"] = str(plot_path)
+        if as_json:
+            print(json.dumps(json_safe(summary), indent=2))
+        else:
+            _print_control(out, summary)
+        _finish(result.run)
+
+
+def _print_control(console, s: dict[str, Any]) -> None:
+    t = Table(title=f"PI control of {', '.join(s['tendons'])} ({s['measurement']})")
+    t.add_column("metric")
+    t.add_column("controller's measurement", justify="right")
+    has_truth = "truth_rise_time_s" in s
+    if has_truth:
+        t.add_column("ground truth", justify="right")
+
+    def sec(v):
+        return "—" if v is None else f"{v:.3f} s"
+
+    def pct(v):
+        return "—" if v is None else f"{v * 100:.1f} %"
+
+    def mm(v):
+        return "—" if v is None else f"{v * 1000:.3f} mm"
+
+    for label, key, fmt in (("rise time (10-90 %)", "rise_time_s", sec),
+                            ("overshoot", "overshoot", pct),
+                            ("settling time (2 %)", "settling_time_s", sec),
+                            ("steady-state error", "steady_state_error_m", mm)):
+        row = [label, fmt(s.get(key))]
+        if has_truth:
+            row.append(fmt(s.get(f"truth_{key}")))
+        t.add_row(*row)
+    console.print(t)
+    jit = s.get("period_jitter_p99_s")
+    console.print(f"loop: {s['ticks']} ticks, mean period "
+                  f"{(s.get('mean_period_s') or float('nan')) * 1000:.3f} ms, jitter p99 "
+                  f"{'—' if jit is None else f'{jit * 1000:.3f} ms'} ({s['clock']} time); "
+                  f"measurement: {s['measurement_label']}")
+    if s.get("plot"):
+        console.print(f"step response plot: {s['plot']}")
+
+
+def plot_step_response(result, path: Path) -> Path:
+    """Fig. 6.8-like plot: target, measured (and true) tendon length, and the speed command."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = result.log
+    spec = result.spec
+    t = log["t"]
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5), sharex=True,
+                                      gridspec_kw={"height_ratios": [3, 1]})
+    for i, name in enumerate(spec.names):
+        top.step(t, log["target"][:, i] * 1000, where="post", color=f"C{i}", ls="--",
+                 label=f"{name} target")
+        top.plot(t, log["measured"][:, i] * 1000, color=f"C{i}",
+                 label=f"{name} measured ({spec.measurement.kind})")
+        if "truth" in log:
+            top.plot(t, log["truth"][:, i] * 1000, color=f"C{i}", ls=":", lw=1.2,
+                     label=f"{name} ground truth (simulator)")
+        bottom.plot(t, log["speed"][:, i], color=f"C{i}")
+    top.set_ylabel("tendon length (mm)")
+    top.legend(fontsize=8)
+    s = spec.results
+    if s.get("rise_time_s") is not None:
+        top.set_title(f"rise {s['rise_time_s']:.2f} s, overshoot "
+                      f"{(s['overshoot'] or 0) * 100:.1f} %, settling "
+                      f"{(s['settling_time_s'] or float('nan')):.2f} s, SSE "
+                      f"{(s['steady_state_error_m'] or float('nan')) * 1000:.2f} mm", fontsize=9)
+    bottom.set_ylabel("speed u")
+    bottom.set_xlabel("time (s)")
+    bottom.set_ylim(-1.05, 1.05)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def demo_step(ctx) -> None:
+    """A short IK move and a 10 mm PI step on the simulated arm, in virtual time."""
+    from softlab.device import open_device
+    from softlab.models import ik
+    from softlab.protocols import control as pc
+    from softlab.protocols import move as mv
+
+    url = "sim://sperling-arm?seed=1&clock=virtual"
+    console = ctx.console
+    path = ctx.output_dir / "move.h5"
+    tr = mv.single_target([0.04, 0.02, 0.185], point_time_s=2.0, dwell_s=0.3)
+    with open_device(url) as dev:
+        result = mv.move(dev, path, tr, force=True)
+    s = result.summary
+    console.print(f"[bold]move[/bold] (virtual time) to (40, 20, 185) mm: reached "
+                  f"{s['reached']}/{s['targets']}, tip error "
+                  f"{_mm(s['tracking_rmse_m'])} mm → {path}")
+    ctx.files["move"] = path
+    path = ctx.output_dir / "control.h5"
+    with open_device(url) as dev:
+        arm = ik.TendonArm.from_rig(dev.rig)
+        meas = pc.make_measurement("counters", dev.rig, arm)
+        tendons = [0]
+        schedule = pc.step_schedule(pc.initial_lengths(dev, meas, tendons), -0.010, None, 0.5)
+        spec = pc.make_spec(dev.rig, tendons, schedule, duration_s=3.0, gains=pc.Gains(),
+                            measurement=meas, arm=arm)
+        result = pc.run_control(dev, path, spec, force=True)
+    s = result.summary
+    console.print(f"[bold]control[/bold] (virtual time) 10 mm step of tendon1: rise "
+                  f"{s['rise_time_s']:.2f} s, overshoot {s['overshoot'] * 100:.1f} %, settling "
+                  f"{s['settling_time_s']:.2f} s, steady-state error "
+                  f"{s['steady_state_error_m'] * 1000:.2f} mm → {path}")
+    plot_step_response(result, ctx.output_dir / "control.png")
+    ctx.files["control"] = path

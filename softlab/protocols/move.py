@@ -1,0 +1,845 @@
+"""``softlab move``: inverse-kinematics moves, open loop, checked whole before anything moves.
+
+A move is a plan (:mod:`softlab.protocols.runner`): stream, optionally home (pull every tendon
+to its stop with ``c``, then release with ``t`` to zero, as the thesis's sec. 6.2), then for each
+target point a ``t`` command with the IK's counter targets, a wait until the counters arrive
+(:func:`settle`), a dwell, and a :func:`mark` that records the point: commanded and reached
+counts, the forward model's tip from the reached counts, the ground-truth tip (where the rig has
+a tracker) and the tracking error. Those rows form the session's ``move`` stream group.
+
+Safety: every target is solved and the *whole* plan is checked against the rig's limits
+(:func:`check_plan`: counters, tendon travel, the speed each step needs) before the session is
+created or anything moves; one bad point refuses the whole move with a message naming it.
+:class:`MotionRunner` adds to the :class:`~softlab.protocols.runner.Runner` what a moving
+protocol needs: acquisition in short chunks (a Ctrl-C stops the motors within ~50 ms), the
+``settle`` and ``mark`` steps, and a board watchdog alert (``E5``) turned into a failure.
+Ctrl-C, an exception, a lost device or a watchdog trip send stop-all and close the session
+``interrupted`` or ``failed`` (the Runner's finalization).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import tomllib
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softlab.device.base import Device, SampleBatch
+from softlab.errors import BadInput, DeviceError, LimitError
+from softlab.models import ik
+from softlab.protocols.runner import (
+    BATCH_S,
+    Msg,
+    Runner,
+    RunResult,
+    Subscriber,
+    acquire,
+    collect,
+    command,
+    phase,
+    stop_stream,
+    stream,
+)
+from softlab.protocols.session import create_session
+from softlab.rigs import Rig
+from softlab.store import ColumnSpec, SessionWriter
+
+#: Chunk of acquisition while actuators may move: bounds the Ctrl-C -> stop-all latency.
+MOVING_CHUNK_S = 0.05
+
+
+# --- plan steps added by this module ------------------------------------------------------------
+def settle(targets: Sequence[float], tolerance_counts: float, hold_s: float, timeout_s: float,
+           label: str = "") -> Msg:
+    """Acquire until every counter is within ``tolerance_counts`` of ``targets`` and has not
+    changed for ``hold_s``, or until ``timeout_s``; records a ``settled`` event either way."""
+    return Msg("settle", {"targets": [float(c) for c in targets],
+                          "tolerance_counts": float(tolerance_counts), "hold_s": float(hold_s),
+                          "timeout_s": float(timeout_s), "label": label})
+
+
+def mark(index: int, label: str, target: Sequence[float], counts: Sequence[int]) -> Msg:
+    """Record point ``index``: its target, commanded counts, the state reached, the errors."""
+    return Msg("mark", {"index": int(index), "label": label,
+                        "target": [float(v) for v in target],
+                        "counts": [int(c) for c in counts]})
+
+
+def add_stream(session: SessionWriter, group: str, specs: list[ColumnSpec]) -> None:
+    """Add a stream group to a session before its first sample.
+
+    (``SessionWriter`` has no public call for a protocol's own stream yet; this uses its
+    internal one, which creates and flushes every dataset up front as the format requires.)
+    """
+    public = getattr(session, "add_stream", None)
+    if public is not None:
+        public(group, specs)
+    else:
+        session._create_stream(group, specs)
+    session.flush()
+
+
+def counter_channels(rig: Rig) -> list[tuple[str, str]]:
+    """(actuator, its counter channel) pairs, in the actuators' order.
+
+    A counter named ``<actuator>_count`` belongs to that actuator; otherwise the counters
+    (kind ``count``) pair with the actuators in order (sperling-arm: count1 <-> tendon1).
+    """
+    counters = [c.name for c in rig.channels if c.kind == "count"]
+    pairs = []
+    for i, a in enumerate(rig.actuators):
+        if f"{a.name}_count" in counters:
+            pairs.append((a.name, f"{a.name}_count"))
+        elif i < len(counters) and not counters[i].endswith("_count"):
+            pairs.append((a.name, counters[i]))
+    return pairs
+
+
+class MotionRunner(Runner):
+    """A Runner for protocols that move actuators.
+
+    Adds the ``settle`` and ``mark`` steps, acquires in chunks of at most
+    :data:`MOVING_CHUNK_S` once anything may move (so a stop request is honoured within that),
+    fails the run when the board reports its watchdog tripped (``E5``), and keeps the newest
+    value of every channel (``latest``). ``forward`` maps reached counters (N,) to the model's
+    tip (for the ``move`` rows); ``point_names`` names the target coordinates.
+    """
+
+    def __init__(self, device: Device, session: SessionWriter,
+                 subscribers: Iterable[Subscriber] = (), batch_s: float = BATCH_S,
+                 forward: Callable[[np.ndarray], np.ndarray] | None = None,
+                 point_names: Sequence[str] = ("x", "y", "z"),
+                 expected_s: float | None = None):
+        super().__init__(device, session, subscribers, batch_s)
+        self.expected_s = expected_s
+        self.state.duration_s = expected_s
+        names = device.channel_names
+        pairs = counter_channels(device.rig)
+        self.actuators = [a for a, _ in pairs]
+        self._count_cols = [names.index(c) for _, c in pairs]
+        self.latest = np.full(len(names), np.nan)
+        self.latest_t = math.nan
+        self.forward = forward
+        self.point_names = tuple(point_names)
+        self.marks: list[dict[str, Any]] = []
+        self.settles: list[dict[str, Any]] = []
+        self._watchdog_seen = 0
+        self._last_change = 0.0
+        self._last_counts: np.ndarray | None = None
+        self._dwell: list[np.ndarray] | None = None  # samples since the last settle
+
+    # --- storage and safety ---------------------------------------------------------------
+    def _store(self, batch: SampleBatch) -> None:
+        self._store_parts(batch, *self.device.wire.drain())
+
+    def _store_parts(self, batch: SampleBatch, rx, tx) -> None:
+        """Runner._store with the wire chunks already drained (so another thread may store)."""
+        s = self.session
+        if len(batch):
+            host = batch.host_time - self._t0
+            if self._align is None:
+                self._align = float(host[-1] - batch.board_time[-1])
+            t = batch.board_time + self._align
+            index = {"t": t, "seq": batch.seq, "board_time": batch.board_time, "host_time": host}
+            s.append("samples", {**index, **{self._names[i]: batch.values[:, i]
+                                             for i in self._sample_cols}})
+            if self._truth_cols:
+                s.append("truth", {**index, **{self._names[i]: batch.values[:, i]
+                                               for i in self._truth_cols}})
+        s.append_wire(rx, tx, t_offset=self._t0)
+        stats = self.device.stats
+        s.update_counters(stats.lost, stats.corrupt)
+        alerts = list(stats.alerts)
+        for t_alert, text in alerts[self._alerts_seen:]:
+            s.event(t_alert - self._t0, "alert", message=text)
+        self._alerts_seen = len(alerts)
+        st = self.state
+        st.elapsed_s = self.now()
+        st.samples = stats.samples
+        st.lost, st.corrupt = stats.lost, stats.corrupt
+        for sub in self.subscribers:
+            sub(batch, st)
+        if len(batch):
+            self.latest = batch.values[-1].copy()
+            self.latest_t = float(batch.board_time[-1])
+            if self._dwell is not None:
+                self._dwell.append(batch.values)
+            counts = batch.values[:, self._count_cols]
+            if self._last_counts is None:
+                self._last_counts = counts[0]
+            changed = np.flatnonzero(np.any(counts != np.vstack([self._last_counts,
+                                                                 counts[:-1]]), axis=1))
+            if len(changed):
+                # Board time of the last change, on the session's clock.
+                self._last_change = float(batch.board_time[changed[-1]]) + (self._align or 0.0)
+            self._last_counts = counts[-1]
+        new, self._watchdog_seen = alerts[self._watchdog_seen:], len(alerts)
+        for _t, text in new:
+            if text.startswith("E5"):
+                raise DeviceError(f"the board's watchdog stopped the actuators ({text}): the "
+                                  "host was silent for longer than the rig's watchdog_s")
+
+    @property
+    def counts(self) -> np.ndarray:
+        """The newest counter values, one per actuator with a counter (NaN before any)."""
+        return self.latest[self._count_cols]
+
+    def _hold(self, duration_s: float, until: Callable[[], bool] | None = None) -> bool:
+        """Acquire for ``duration_s`` (in short chunks while moving); True if ``until()``."""
+        end = self.now() + duration_s
+        st = self.state
+        if self.expected_s is None:
+            st.duration_s = duration_s
+        while not st.stop_requested:
+            left = end - self.now()
+            if left <= 1e-9:
+                return False
+            step = self.batch_s * (10 if self.device.clock.virtual else 1)
+            if self._moved:
+                step = min(step, MOVING_CHUNK_S, self.keepalive_s)
+            batch = self.device.read_batch(min(step, left))
+            self._store(batch)
+            self._keepalive()
+            if until is not None and until():
+                return True
+            if self.device.exhausted:
+                self.session.event(self.now(), "end_of_replay")
+                st.stop_requested = True
+                self._end_reason = "the replay ended"
+        return False
+
+    def _acquire(self, duration_s: float) -> None:
+        self._hold(duration_s)
+
+    # --- steps ----------------------------------------------------------------------------
+    def _execute(self, msg: Msg) -> None:
+        if msg.kind == "settle":
+            self._settle(**msg.args)
+        elif msg.kind == "mark":
+            self._mark(**msg.args)
+        else:
+            super()._execute(msg)
+
+    def _settle(self, targets, tolerance_counts, hold_s, timeout_s, label) -> None:
+        targets = np.asarray(targets, dtype=float)
+        start = self.now()
+
+        def arrived() -> bool:
+            counts = self.counts
+            return bool(np.all(np.abs(counts - targets) <= tolerance_counts)
+                        and self.now() - self._last_change >= hold_s)
+
+        reached = self._hold(timeout_s, until=arrived) or arrived()
+        info = {"label": label, "reached": reached, "after_s": self.now() - start,
+                "counts": self.counts.tolist(), "targets": targets.tolist()}
+        self.settles.append(info)
+        self.session.event(self.now(), "settled", **info)
+        self._dwell = []
+
+    def _mark(self, index, label, target, counts) -> None:
+        names = self.device.channel_names
+        reached_counts = self.counts
+        settle_info = self.settles[-1] if self.settles else {"reached": False, "after_s": 0.0}
+        # The tracker's tip, averaged over the dwell (the samples since the settle ended).
+        held = np.concatenate(self._dwell) if self._dwell else self.latest[None, :]
+        self._dwell = None
+        truth = np.full(len(self.point_names), np.nan)
+        for i, axis in enumerate(self.point_names):
+            name = f"tip_{axis}"
+            if name in names:
+                truth[i] = float(np.mean(held[:, names.index(name)]))
+        model = (np.asarray(self.forward(reached_counts), dtype=float)
+                 if self.forward is not None and np.all(np.isfinite(reached_counts))
+                 else np.full(len(self.point_names), np.nan))
+        target = np.asarray(target, dtype=float)
+        row = {
+            "index": index, "label": label, "target": target.tolist(), "counts": counts,
+            "reached_counts": reached_counts.tolist(), "reached": bool(settle_info["reached"]),
+            "settle_time_s": float(settle_info["after_s"]), "truth": truth.tolist(),
+            "model": model.tolist(),
+            "tracking_error_m": float(np.linalg.norm(truth - target)),
+            "model_error_m": float(np.linalg.norm(model - target)),
+        }
+        self.marks.append(row)
+        now = self.now()
+        columns = {"t": [now], "seq": [index], "board_time": [self.latest_t],
+                   "host_time": [now], "reached": [float(row["reached"])],
+                   "settle_time": [row["settle_time_s"]], "error": [row["tracking_error_m"]],
+                   "model_error": [row["model_error_m"]]}
+        for i, axis in enumerate(self.point_names):
+            columns[f"target_{axis}"] = [target[i]]
+            columns[f"tip_{axis}"] = [truth[i]]
+            columns[f"model_{axis}"] = [model[i]]
+        for i, act in enumerate(self.actuators):
+            columns[f"commanded_{act}"] = [float(counts[i])]
+            columns[f"reached_{act}"] = [float(reached_counts[i])]
+        self.session.append("move", columns)
+        self.session.event(now, "point", **{k: v for k, v in row.items()})
+
+
+def move_stream_specs(point_names: Sequence[str], actuators: Sequence[str]) -> list[ColumnSpec]:
+    """Columns of the ``move`` stream group: one row per target point."""
+    specs = []
+    for axis in point_names:
+        specs.append(ColumnSpec(f"target_{axis}", "m", "position", f"target tip {axis}"))
+    for axis in point_names:
+        specs.append(ColumnSpec(f"tip_{axis}", "m", "position",
+                                f"ground-truth tip {axis}, mean over the dwell (NaN without a "
+                                "tracker)"))
+    for axis in point_names:
+        specs.append(ColumnSpec(f"model_{axis}", "m", "position",
+                                f"forward model's tip {axis} from the reached counters"))
+    for act in actuators:
+        specs.append(ColumnSpec(f"commanded_{act}", "count", "count",
+                                f"counter target sent to {act}"))
+        specs.append(ColumnSpec(f"reached_{act}", "count", "count",
+                                f"{act}'s counter when the point was recorded"))
+    specs += [
+        ColumnSpec("reached", "1", "other", "1 if the counters arrived within the tolerance"),
+        ColumnSpec("settle_time", "s", "time", "time the counters took to arrive"),
+        ColumnSpec("error", "m", "length", "tracking error |ground-truth tip - target|"),
+        ColumnSpec("model_error", "m", "length", "|model tip from the reached counters - target|"),
+    ]
+    return specs
+
+
+# --- the protocol file ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class Homing:
+    """Pull every tendon to its stop (``c``), then release to ``release_counts`` (thesis 6.2).
+
+    stop_travel_m : tendon travel at the stop; the board sets the counters to that many counts
+    there (one value for all, as ``c<n>`` does).
+    """
+
+    stop_travel_m: float = 0.040
+    hold_s: float = 0.5
+    timeout_s: float = 6.0
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """What to move through, and how (``protocols/circle.toml`` is an example).
+
+    points : (M, D) m, D = 3 (tendon arm x, y, z) or 2 (growing robot x, y);  labels : (M,)
+    """
+
+    points: np.ndarray
+    labels: tuple[str, ...]
+    home: Homing | None = None
+    rate_hz: float = 100.0
+    point_time_s: float | None = None   # None: what the slowest actuator needs (auto_time)
+    dwell_s: float = 0.3
+    tolerance_counts: float = 2.0
+    settle_hold_s: float = 0.1
+    max_travel_m: float | None = None
+    length_at_zero_count_m: float | None = None
+    source: str = "command line"
+    rig: str | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+def circle_points(centre, radius_m: float, height_m: float, points: int,
+                  start_angle_rad: float = 0.0, turns: float = 1.0) -> np.ndarray:
+    """``points`` tip targets (points, 3), m, evenly spaced on a horizontal circle."""
+    angles = start_angle_rad + 2 * np.pi * turns * np.arange(points) / points
+    cx, cy = centre
+    return np.column_stack([cx + radius_m * np.cos(angles), cy + radius_m * np.sin(angles),
+                            np.full(points, float(height_m))])
+
+
+_SCHEMA: dict[str, dict[str, tuple[type, Any]]] = {
+    "": {"protocol": (str, None), "rig": (str, None), "title": (str, None),
+         "description": (str, None)},
+    "stream": {"rate_hz": (float, 100.0)},
+    "home": {"enabled": (bool, True), "stop_travel_m": (float, 0.040), "hold_s": (float, 0.5),
+             "timeout_s": (float, 6.0)},
+    "motion": {"point_time_s": (float, None), "dwell_s": (float, 0.3),
+               "tolerance_counts": (float, 2.0), "settle_hold_s": (float, 0.1),
+               "max_travel_m": (float, None), "length_at_zero_count_m": (float, None)},
+    "circle": {"centre_m": (list, [0.0, 0.0]), "radius_m": (float, None),
+               "height_m": (float, None), "points_count": (int, None),
+               "start_angle_rad": (float, 0.0), "turns_count": (float, 1.0)},
+    "points": {"xyz_m": (list, None), "xy_m": (list, None), "label": (str, None)},
+}
+
+
+def _value(source: str, key: str, value: Any, kind: type) -> Any:
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
+                value):
+            raise BadInput(f"{source}: key '{key}': expected a number, got {value!r}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise BadInput(f"{source}: key '{key}': expected an integer, got {value!r}")
+        return value
+    if kind is list:
+        if not isinstance(value, list) or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in value):
+            raise BadInput(f"{source}: key '{key}': expected an array of numbers, "
+                           f"got {value!r}")
+        return [float(v) for v in value]
+    if not isinstance(value, kind):
+        raise BadInput(f"{source}: key '{key}': expected {kind.__name__}, got {value!r}")
+    return value
+
+
+def _table(source: str, data: Any, where: str) -> dict[str, Any]:
+    spec = _SCHEMA[where]
+    if not isinstance(data, dict):
+        raise BadInput(f"{source}: key '{where}': expected a table")
+    out = {}
+    for key, value in data.items():
+        if key not in spec:
+            raise BadInput(f"{source}: unknown key '{where + '.' if where else ''}{key}' "
+                           f"(allowed here: {', '.join(spec)})")
+        out[key] = _value(source, f"{where + '.' if where else ''}{key}", value, spec[key][0])
+    for key, (_kind, default) in spec.items():
+        out.setdefault(key, default)
+    return out
+
+
+def load_trajectory(path: str | os.PathLike) -> Trajectory:
+    """Read a move protocol file (TOML): a ``[circle]`` or ``[[points]]``, homing, motion.
+
+    Strict: an unknown key or a wrong type is a BadInput naming the file and the key.
+    """
+    path = Path(path)
+    source = str(path)
+    if not path.is_file():
+        raise BadInput(f"trajectory file '{path}' does not exist")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise BadInput(f"{source}: not a readable TOML file: {exc}") from None
+    top = {k: v for k, v in data.items() if not isinstance(v, dict | list)}
+    top = _table(source, top, "")
+    for key in data:
+        if isinstance(data[key], dict | list) and key not in _SCHEMA:
+            raise BadInput(f"{source}: unknown table '{key}' (tables: stream, home, motion, "
+                           "circle, points)")
+    if top["protocol"] not in (None, "move"):
+        raise BadInput(f"{source}: key 'protocol': this is a '{top['protocol']}' protocol "
+                       "file, not a 'move' one")
+    stream_ = _table(source, data.get("stream", {}), "stream")
+    home = _table(source, data.get("home", {}), "home")
+    motion = _table(source, data.get("motion", {}), "motion")
+    if "circle" in data and "points" in data:
+        raise BadInput(f"{source}: give either [circle] or [[points]], not both")
+    if "circle" in data:
+        c = _table(source, data["circle"], "circle")
+        for key in ("radius_m", "height_m", "points_count"):
+            if c[key] is None:
+                raise BadInput(f"{source}: key 'circle.{key}' is required")
+        if c["points_count"] < 1:
+            raise BadInput(f"{source}: key 'circle.points_count': expected at least 1")
+        if len(c["centre_m"]) != 2:
+            raise BadInput(f"{source}: key 'circle.centre_m': expected [x, y]")
+        points = circle_points(c["centre_m"], c["radius_m"], c["height_m"], c["points_count"],
+                               c["start_angle_rad"], c["turns_count"])
+        labels = tuple(f"point {i + 1}" for i in range(len(points)))
+    elif "points" in data:
+        rows = data["points"]
+        if not isinstance(rows, list) or not rows:
+            raise BadInput(f"{source}: key 'points': expected [[points]] tables")
+        pts, labels_ = [], []
+        for i, row in enumerate(rows):
+            p = _table(source, row, "points")
+            xyz = p["xyz_m"] if p["xyz_m"] is not None else p["xy_m"]
+            if xyz is None or (p["xyz_m"] is not None and p["xy_m"] is not None):
+                raise BadInput(f"{source}: points[{i}]: give xyz_m (tendon arm) or xy_m "
+                               "(growing robot)")
+            pts.append(xyz)
+            labels_.append(p["label"] or f"point {i + 1}")
+        if len({len(p) for p in pts}) != 1 or len(pts[0]) not in (2, 3):
+            raise BadInput(f"{source}: every point needs the same 2 (x, y) or 3 (x, y, z) "
+                           "coordinates")
+        points, labels = np.array(pts, dtype=float), tuple(labels_)
+    else:
+        raise BadInput(f"{source}: no targets: add a [circle] table or [[points]]")
+    homing = Homing(home["stop_travel_m"], home["hold_s"], home["timeout_s"]) if home[
+        "enabled"] else None
+    trajectory = Trajectory(
+        points=points, labels=labels, home=homing, rate_hz=stream_["rate_hz"],
+        point_time_s=motion["point_time_s"], dwell_s=motion["dwell_s"],
+        tolerance_counts=motion["tolerance_counts"], settle_hold_s=motion["settle_hold_s"],
+        max_travel_m=motion["max_travel_m"],
+        length_at_zero_count_m=motion["length_at_zero_count_m"], source=source, rig=top["rig"],
+        params={"stream": stream_, "home": home, "motion": motion,
+                **({"circle": data["circle"]} if "circle" in data else {})})
+    check_trajectory(trajectory)
+    return trajectory
+
+
+def check_trajectory(tr: Trajectory) -> None:
+    """Parameter sanity (positive times, rates): BadInput naming the parameter."""
+    where = tr.source
+    for name in ("point_time_s", "rate_hz"):
+        value = getattr(tr, name)
+        if value is not None and not value > 0:
+            raise BadInput(f"{where}: {name} must be more than 0, got {value:g}")
+    for name in ("dwell_s", "tolerance_counts", "settle_hold_s"):
+        if not getattr(tr, name) >= 0:
+            raise BadInput(f"{where}: {name} must be 0 or more, got {getattr(tr, name):g}")
+    if tr.rate_hz > 2000:
+        raise BadInput(f"{where}: rate_hz must be at most 2000, got {tr.rate_hz:g}")
+
+
+def single_target(point: Sequence[float], home: bool = False, **overrides) -> Trajectory:
+    """A trajectory of one point (``softlab move --to X,Y,Z``)."""
+    point = np.asarray(point, dtype=float).reshape(1, -1)
+    tr = Trajectory(points=point, labels=("target",), home=Homing() if home else None)
+    return replace(tr, **overrides)
+
+
+# --- planning and checking ------------------------------------------------------------------
+@dataclass
+class MovePlan:
+    """A solved, checked move: the plan steps and what they came from."""
+
+    rig: Rig
+    trajectory: Trajectory
+    model: str                        # "cc-tendon" | "growing"
+    counts: np.ndarray                # (M, N) int counter targets
+    solution: Any                     # ik.TendonSolution | ik.GrowingSolution
+    solve_times_s: np.ndarray         # (M,) per-target solve time
+    point_times_s: np.ndarray         # (M,) time allowed to reach each point
+    model_residual_m: np.ndarray      # (M,)
+    steps: list[Msg]
+    start_counts: np.ndarray
+    forward: Callable[[np.ndarray], np.ndarray] | None
+    point_names: tuple[str, ...]
+
+    @property
+    def targets(self) -> np.ndarray:
+        return self.trajectory.points
+
+
+def _solve_timed(solver, points: np.ndarray) -> np.ndarray:
+    """Each target solved alone, timed (after one warm-up solve: imports, one-time checks)."""
+    solver(points[:1])
+    times = np.empty(len(points))
+    for i, p in enumerate(points):
+        start = time.perf_counter()
+        solver(p[None, :])
+        times[i] = time.perf_counter() - start
+    return times
+
+
+def _actuator_motion(rig: Rig):
+    """Per counted actuator: (name, travel per count m, max speed m/s, speed limits)."""
+    out = []
+    for a in rig.actuators:
+        p = a.parameters or {}
+        if "counts_per_rev" not in p or "spool_radius_m" not in p:
+            continue
+        per = 2 * math.pi * p["spool_radius_m"] / p["counts_per_rev"]
+        speed = p.get("max_speed_rad_per_s", math.inf) * p["spool_radius_m"]
+        out.append((a.name, per, speed, a.limits.get("speed_fraction", (-1.0, 1.0)), a))
+    return out
+
+
+def check_plan(steps: list[Msg], rig: Rig, start_counts: Sequence[float],
+               max_travel_m: float | None = None) -> None:
+    """Check every actuator command of a collected plan against the rig's limits.
+
+    * ``targets``: each counter within ``counter_counts``, its travel within
+      ``tendon_travel_m`` / ``cable_travel_m`` (and ``max_travel_m``);
+    * the speed each ``targets`` step needs: the largest counter change over the time its
+      following ``settle`` allows must not exceed the motor's full speed (rig parameter
+      ``max_speed_rad_per_s`` times the spool radius, times the ``speed_fraction`` limit);
+    * ``speeds``: within ``speed_fraction``; ``calibrate_counters``/``set_counters``: the
+      value within ``counter_counts``.
+
+    Raises LimitError naming the step's label (the following ``settle``'s) and the actuator.
+    """
+    motion = _actuator_motion(rig)
+    position = np.asarray(start_counts, dtype=float)
+    pending: tuple[np.ndarray, int] | None = None
+    for k, msg in enumerate(steps):
+        label = _label_after(steps, k)
+        if msg.kind == "command":
+            name, values = msg.args["name"], msg.args["values"]
+            if name == "targets":
+                values = np.asarray(values, dtype=float)
+                for i, (act_name, per, _speed, _lim, act) in enumerate(motion[:len(values)]):
+                    c = values[i]
+                    lo, hi = act.limits.get("counter_counts", (-math.inf, math.inf))
+                    if not lo <= c <= hi:
+                        raise LimitError(f"{label}: counter target {c:g} for '{act_name}' is "
+                                         f"outside its limits [{lo:g}, {hi:g}]")
+                    for key in ("tendon_travel_m", "cable_travel_m"):
+                        t_lo, t_hi = act.limits.get(key, (-math.inf, math.inf))
+                        if max_travel_m is not None and key == "tendon_travel_m":
+                            t_hi = min(t_hi, max_travel_m)
+                        travel = c * per
+                        if not t_lo - 1e-12 <= travel <= t_hi + 1e-12:
+                            raise LimitError(
+                                f"{label}: '{act_name}' would travel {travel * 1000:.1f} mm, "
+                                f"outside its {key} limits [{t_lo * 1000:g}, "
+                                f"{t_hi * 1000:g}] mm")
+                pending = (values, k)
+            elif name == "speeds":
+                for (act_name, _per, _speed, (lo, hi), _a), v in zip(motion, values,
+                                                                      strict=False):
+                    if not lo <= v <= hi:
+                        raise LimitError(f"{label}: speed {v:g} for '{act_name}' is outside "
+                                         f"its limits [{lo:g}, {hi:g}]")
+            elif name in ("calibrate_counters", "set_counters"):
+                for act_name, _per, _speed, _lim, act in motion:
+                    lo, hi = act.limits.get("counter_counts", (-math.inf, math.inf))
+                    if not lo <= values[0] <= hi:
+                        raise LimitError(f"{label}: counter value {values[0]:g} for "
+                                         f"'{act_name}' is outside its limits [{lo:g}, {hi:g}]")
+                position = np.full(len(motion), float(values[0]))
+                pending = None
+        elif msg.kind == "settle" and pending is not None:
+            values, _ = pending
+            allowed = msg.args["timeout_s"]
+            for i, (act_name, per, speed, (lo, hi), _a) in enumerate(motion[:len(values)]):
+                distance = abs(values[i] - position[i]) * per
+                top = speed * max(abs(lo), abs(hi))
+                need = distance / allowed if allowed > 0 else math.inf
+                if need > top * (1 + 1e-9):
+                    raise LimitError(
+                        f"{label}: '{act_name}' must move {distance * 1000:.1f} mm within "
+                        f"{allowed:g} s ({need * 1000:.1f} mm/s), faster than its motor's "
+                        f"{top * 1000:.1f} mm/s at full speed: allow more time per point "
+                        "(motion.point_time_s)")
+            position = values.copy()
+            pending = None
+
+
+def _label_after(steps: list[Msg], k: int) -> str:
+    for msg in steps[k:]:
+        if msg.kind in ("settle", "mark") and msg.args.get("label"):
+            return msg.args["label"]
+    return f"step {k + 1}"
+
+
+def auto_time(distance_counts: np.ndarray, motion) -> float:
+    """Time to allow for a move: the slowest actuator at full speed, x 1.5, plus 1 s."""
+    need = 0.0
+    for i, (_name, per, speed, (lo, hi), _a) in enumerate(motion[:len(distance_counts)]):
+        top = speed * max(abs(lo), abs(hi))
+        need = max(need, abs(distance_counts[i]) * per / top if top > 0 else math.inf)
+    return 1.5 * need + 1.0
+
+
+def point_times(tr: Trajectory, counts: np.ndarray, start: np.ndarray, rig: Rig,
+                homed: bool) -> np.ndarray:
+    """The time allowed for each point: the trajectory's ``point_time_s`` or :func:`auto_time`."""
+    if tr.point_time_s is not None:
+        return np.full(len(counts), float(tr.point_time_s))
+    motion = _actuator_motion(rig)
+    previous = np.zeros(counts.shape[1]) if homed else np.asarray(start, float)
+    out = []
+    for c in counts:
+        out.append(auto_time(c - previous, motion))
+        previous = c
+    return np.array(out)
+
+
+def build_steps(tr: Trajectory, counts: np.ndarray, home_count: int | None,
+                n_actuators: int, labels: Sequence[str],
+                times: Sequence[float] | None = None) -> Iterator[Msg]:
+    """The move plan: stream, [home, release], then target / settle / dwell / mark per point.
+
+    ``times``: the time allowed to reach each point (default ``tr.point_time_s``).
+    """
+    if times is None:
+        times = [tr.point_time_s] * len(counts)
+    yield phase("move", points=len(counts), source=tr.source)
+    yield stream(tr.rate_hz)
+    yield acquire(0.2)
+    zeros = [0] * n_actuators
+    if tr.home is not None and home_count is not None:
+        yield phase("home", stop_count=home_count)
+        yield command("calibrate_counters", home_count)
+        yield settle([home_count] * n_actuators, 1.0, tr.home.hold_s, tr.home.timeout_s,
+                     label="homing (pull to the stop)")
+        yield command("targets", *zeros)
+        yield settle(zeros, tr.tolerance_counts, tr.settle_hold_s, tr.home.timeout_s,
+                     label="homing (release)")
+    yield phase("trajectory", points=len(counts))
+    for i, c in enumerate(counts):
+        yield command("targets", *[int(v) for v in c])
+        yield settle(c, tr.tolerance_counts, tr.settle_hold_s, float(times[i]),
+                     label=labels[i])
+        if tr.dwell_s > 0:
+            yield acquire(tr.dwell_s)
+        yield mark(i, labels[i], tr.points[i], c)
+    yield stop_stream()
+
+
+def plan_move(rig: Rig, tr: Trajectory, start_counts: Sequence[float] | None = None) -> MovePlan:
+    """Solve every target, build the plan and check all of it; nothing is sent.
+
+    ``start_counts``: the counters before the move (needed without homing, for the speed
+    check); zeros by default. Raises LimitError / BadInput naming the first bad point.
+    """
+    if tr.rig is not None and tr.rig != rig.name:
+        raise BadInput(f"{tr.source} is written for rig '{tr.rig}', not '{rig.name}'")
+    points = tr.points
+    labels = list(tr.labels)
+    kinds = {a.kind for a in rig.actuators}
+    if "tendon-motor" in kinds:
+        if points.shape[1] != 3:
+            raise BadInput(f"rig '{rig.name}' takes (x, y, z) targets; got {points.shape[1]} "
+                           "coordinates per point")
+        arm = ik.TendonArm.from_rig(rig, max_travel_m=tr.max_travel_m)
+        solve_times = _solve_timed(lambda p: arm.solve(p, check=False), points)
+        solution = arm.solve(points, check=False)
+        arm.check(solution, labels=labels)
+        counts = solution.counts
+        residual = solution.residual_m
+        forward, names, model = arm.tip_from_counts, ("x", "y", "z"), "cc-tendon"
+        per = float(arm.travel_per_count[0])
+        home_count = (int(math.floor(tr.home.stop_travel_m / per + 1e-9))
+                      if tr.home is not None else None)
+    elif {"cable-motor", "length-motor"} <= kinds:
+        if points.shape[1] != 2:
+            raise BadInput(f"rig '{rig.name}' takes (x, y) targets; got {points.shape[1]} "
+                           "coordinates per point")
+        robot = ik.GrowingRobot.from_rig(rig)
+        solve_times = _solve_timed(lambda p: robot.solve(p, check=False), points)
+        solution = robot.solve(points, labels=labels)
+        counts = _growing_counts(rig, solution, tr)
+        residual = solution.residual_m
+        forward, names, model = _growing_forward(rig, robot, tr), ("x", "y"), "growing"
+        home_count = None
+    else:
+        raise BadInput(f"rig '{rig.name}' has no actuators softlab can plan a move for "
+                       "(tendon motors, or a cable and a length motor)")
+    n_act = counts.shape[1]
+    start = np.zeros(n_act) if start_counts is None else np.asarray(start_counts, float)[:n_act]
+    homed = tr.home is not None and home_count is not None
+    times = point_times(tr, counts, start, rig, homed)
+    steps = collect(build_steps(tr, counts, home_count, n_act, labels, times))
+    check_plan(steps, rig, start, tr.max_travel_m)
+    return MovePlan(rig, tr, model, counts, solution, solve_times, times,
+                    np.asarray(residual), steps, start, forward, names)
+
+
+def _length_zero(rig: Rig, tr: Trajectory, actuator) -> float:
+    zero = tr.length_at_zero_count_m
+    if zero is None:
+        zero = rig.geometry.get("length_at_zero_count_m")
+    if zero is None:
+        zero = actuator.limits.get("length_m", (0.0, 0.0))[0]
+    return float(zero)
+
+
+def _growing_forward(rig: Rig, robot: ik.GrowingRobot, tr: Trajectory):
+    """Counters (steering, length) -> the model's tip (x, y): the inverse of _growing_counts."""
+    acts = list(rig.actuators)
+
+    def forward(counts):
+        pull = length0 = None
+        for a, c in zip(acts, counts, strict=False):
+            p = a.parameters or {}
+            if a.kind == "cable-motor":
+                pull = max(float(c), 0.0) * 2 * math.pi / p["counts_per_rev"]
+            elif a.kind == "length-motor":
+                payout = float(c) * 2 * math.pi * p["spool_radius_m"] / p["counts_per_rev"]
+                length0 = _length_zero(rig, tr, a) + payout * p.get("growth_per_payout_ratio",
+                                                                    1.0)
+        theta = pull / float(robot.pull_per_angle(length0))
+        return robot.forward(np.array(length0), np.array(theta))
+
+    return forward
+
+
+def _growing_counts(rig: Rig, solution: ik.GrowingSolution, tr: Trajectory) -> np.ndarray:
+    """Counter targets (M, 2) for the growing robot: steering angle P, tail-reel length L0.
+
+    The steering counter turns ``counts_per_rev`` per motor revolution (P is the motor angle,
+    eq 4); the reel's counter pays out tail, growing the body by ``growth_per_payout_ratio``
+    of it, from ``length_at_zero_count_m`` at count 0 (the motion table's, else the rig
+    geometry's, else the reel's lower ``length_m`` limit).
+    """
+    cols = []
+    for a in rig.actuators:
+        p = a.parameters or {}
+        if a.kind == "cable-motor":
+            cols.append(solution.pull * p["counts_per_rev"] / (2 * math.pi))
+        elif a.kind == "length-motor":
+            zero = _length_zero(rig, tr, a)
+            payout = (solution.length0 - zero) / p.get("growth_per_payout_ratio", 1.0)
+            cols.append(payout * p["counts_per_rev"] / (2 * math.pi * p["spool_radius_m"]))
+    return np.rint(np.column_stack(cols)).astype(np.int64)
+
+
+# --- running --------------------------------------------------------------------------------
+def expected_duration(plan: MovePlan) -> float:
+    """An upper bound of the move's length, s (for progress displays)."""
+    total = 0.0
+    for msg in plan.steps:
+        if msg.kind == "acquire":
+            total += msg.args["duration_s"]
+        elif msg.kind == "settle":
+            total += msg.args["timeout_s"]
+    return total
+
+@dataclass
+class MoveResult:
+    run: RunResult
+    plan: MovePlan
+    points: list[dict[str, Any]]
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        """The ``--json`` summary (SI units)."""
+        errors = np.array([p["tracking_error_m"] for p in self.points], dtype=float)
+        have_truth = errors.size and np.all(np.isfinite(errors))
+        return {
+            "targets": len(self.plan.targets),
+            "reached": int(sum(p["reached"] for p in self.points)),
+            "model_residual_m": float(np.max(self.plan.model_residual_m)),
+            "solve_time_s": float(np.median(self.plan.solve_times_s)),
+            "tracking_rmse_m": float(np.sqrt(np.mean(errors**2))) if have_truth else None,
+            "model": self.plan.model,
+            "exit_status": self.run.exit_status,
+            "points": self.points,
+        }
+
+
+def move(device: Device, output: str | os.PathLike, trajectory: Trajectory, *,
+         force: bool = False, wire: bool = True,
+         subscribers: Iterable[Subscriber] = ()) -> MoveResult:
+    """Plan, check, then run a move on ``device``, writing the session to ``output``.
+
+    Raises LimitError / BadInput before the session exists (and before anything moves) when a
+    target is out of reach or a step breaks a limit.
+    """
+    start_counts = None
+    if trajectory.home is None:
+        reading = device.read_now()
+        start_counts = [reading[c] for _, c in counter_channels(device.rig) if c in reading]
+    plan = plan_move(device.rig, trajectory, start_counts)
+    params = {"source": trajectory.source, "model": plan.model,
+              "targets": trajectory.points.tolist(), "labels": list(trajectory.labels),
+              "counts": plan.counts.tolist(), "homing": trajectory.home is not None,
+              "point_times_s": plan.point_times_s.tolist(), "dwell_s": trajectory.dwell_s,
+              "tolerance_counts": trajectory.tolerance_counts, "rate_hz": trajectory.rate_hz,
+              **trajectory.params}
+    session = create_session(device, output, "move", params, force=force, wire=wire)
+    runner = MotionRunner(device, session, subscribers, forward=plan.forward,
+                          point_names=plan.point_names, expected_s=expected_duration(plan))
+    try:
+        add_stream(session, "move", move_stream_specs(plan.point_names, runner.actuators))
+        session.set_attrs("move", description="one row per target point: target, commanded "
+                          "and reached counters, model and ground-truth tip, errors (m)")
+    except Exception:
+        session.close("failed", "could not create the move group")
+        raise
+    result = runner.run(iter(plan.steps))
+    return MoveResult(result, plan, runner.marks)
