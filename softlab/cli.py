@@ -227,14 +227,14 @@ class LiveDisplay:
                              corrupt=state.corrupt)
 
 
-def _print_result(result, output: Path) -> None:
+def print_result(result, output: Path) -> None:
     style = {"ok": "green", "interrupted": "yellow", "failed": "red"}[result.exit_status]
     err.print(f"[{style}]{result.exit_status}[/{style}]: {result.samples:,} samples, "
               f"{result.lost} lost, {result.corrupt} corrupt → {output} ({result.reason})",
               soft_wrap=True)
 
 
-def _finish(result) -> None:
+def finish_run(result) -> None:
     if result.exit_status == "interrupted":
         raise typer.Exit(EXIT_INTERRUPTED)
     if result.exit_status == "failed":
@@ -281,11 +281,11 @@ def record(
         with display:
             result = rec.record(dev, output, duration, rate, force=force, wire=not no_wire,
                                 subscribers=[display], calibration=cal)
-    _print_result(result, output)
+    print_result(result, output)
     if as_json:
         with SessionReader(output) as reader:
             print(json.dumps(reader.summary(), indent=2))
-    _finish(result)
+    finish_run(result)
 
 
 # --- demo -----------------------------------------------------------------------------------
@@ -313,8 +313,8 @@ def demo(
     with open_device(url) as dev:
         with LiveDisplay(err, duration, "recording sperling-arm") as display:
             result = rec.record(dev, path, duration, 100.0, force=True, subscribers=[display])
-    _print_result(result, path)
-    _finish(result)
+    print_result(result, path)
+    finish_run(result)
     inspect(path, as_json=False)
     ctx = DemoContext(output_dir=output_dir, clock=clock, console=err, files={"record": path})
     for module in available_modules():

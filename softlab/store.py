@@ -171,6 +171,11 @@ class SessionWriter:
         self._datasets[group] = [g[name] for name in self._columns[group]]
         self._pending[group] = []
 
+    def add_stream(self, group: str, specs: list[ColumnSpec]) -> None:
+        """Add a protocol's own stream group (created and flushed before its first row)."""
+        self._create_stream(group, specs)
+        self.file.flush()
+
     def set_attrs(self, group: str = "/", **attrs: Any) -> None:
         target = self.file[group]
         for key, value in attrs.items():

@@ -290,7 +290,7 @@ def test_unreachable_target_is_refused_before_anything_moves(tmp_path, cli):
         assert b"\ns" not in b"\n" + sent and b"\nt" not in b"\n" + sent  # no s, no t
         assert not plant.moving and np.all(plant.theta == 0)
     res = cli("control", "--device", SIM, "--step", "-0.08", "-o", tmp_path / "no.h5")
-    assert_one_line_error(res, 2, "80.0 mm of tendon travel, beyond the limit 70.0 mm")
+    assert_one_line_error(res, 2, "80.0 mm of tendon travel, beyond the limit 40.0 mm")
     assert not (tmp_path / "no.h5").exists()
     res = cli("control", "--device", SIM, "--tendon", "4", "--step", "-0.01",
               "-o", tmp_path / "no.h5")

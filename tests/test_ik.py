@@ -78,8 +78,8 @@ def test_counts_from_the_spool_and_counts_per_revolution():
 
 
 def test_limits_come_from_the_rig():
-    np.testing.assert_allclose(ARM.travel_limits, [[0.0, 0.070]] * 3)  # narrower than 700 counts
-    np.testing.assert_allclose(ARM.count_limits, [[-20.0, 700.0]] * 3)
+    np.testing.assert_allclose(ARM.travel_limits, [[0.0, 0.040]] * 3)  # narrower than 400 counts
+    np.testing.assert_allclose(ARM.count_limits, [[-20.0, 400.0]] * 3)
     np.testing.assert_allclose(ARM.max_speed, 0.030)  # 6 rad/s on a 5 mm spool
     fenced = ik.TendonArm.from_rig(load_rig("sperling-arm"), max_travel_m=0.04)
     np.testing.assert_allclose(fenced.travel_limits[:, 1], 0.04)

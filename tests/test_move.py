@@ -75,7 +75,7 @@ def test_unreachable_target_is_refused_before_any_motion(tmp_path, cli):
     assert not (tmp_path / "no.h5").exists()  # no session for a move that never started
     res = cli("move", "--device", SIM, "--to", "0.1,0,0.09", "-o", tmp_path / "no.h5")
     assert_one_line_error(res, 2, "target (100.0, 0.0, 90.0 mm) is out of reach",
-                          "tendon3", "beyond its limit of 70.0 mm")
+                          "tendon1", "beyond its limit of 40.0 mm")
     assert not (tmp_path / "no.h5").exists()
 
 

@@ -345,7 +345,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab calibrate -d sim://sperling-arm -p sperling-cycles -o cal.h5
         """
         from softlab.calibration import load_calibration
-        from softlab.cli import _finish, _print_result, err, out
+        from softlab.cli import err, finish_run, out, print_result
 
         if not drift_threshold >= 0:
             raise BadInput(f"--drift-threshold must be 0 mm or more, got {drift_threshold:g}")
@@ -356,8 +356,8 @@ def register(app: typer.Typer) -> None:
             device, protocol, output, session=session, rig=rig,
             overrides=_overrides(set_, named), force=force, wire=not no_wire,
             material=material)
-        _print_result(outcome.result, outcome.session)
-        _finish(outcome.result)
+        print_result(outcome.result, outcome.session)
+        finish_run(outcome.result)
         if outcome.error is not None:
             raise outcome.error
         console = err if as_json else out

@@ -291,7 +291,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab record-contact --device "sim://squishy?clock=virtual" -o campaign.h5
         """
-        from softlab.cli import _finish, _print_result, err
+        from softlab.cli import err, finish_run, print_result
         from softlab.device import open_device
         from softlab.protocols import contact as pc
         from softlab.store import check_output
@@ -310,10 +310,10 @@ def register(app: typer.Typer) -> None:
                 result = pc.record_contact(dev, output, params, force=force,
                                            sweep_only=sweep_only, subscribers=[display],
                                            monitor=monitor)
-        _print_result(result, output)
+        print_result(result, output)
         if as_json:
             print(json.dumps(_campaign_summary(output), indent=2))
-        _finish(result)
+        finish_run(result)
 
     @app.command("train-contact")
     def train_contact(
@@ -395,7 +395,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab detect-contact --model contact-model.skops --device sim://squishy
         """
-        from softlab.cli import _finish, _print_result, err
+        from softlab.cli import err, finish_run, print_result
         from softlab.device import open_device
         from softlab.errors import BadInput
         from softlab.protocols import contact as pc
@@ -420,7 +420,7 @@ def register(app: typer.Typer) -> None:
                         dev, bundle, path, force=force or output is None, duration_s=duration,
                         pushes=n, seed=seed, on_event=display)
             if output is not None:
-                _print_result(result, output)
+                print_result(result, output)
         summary = detect_json(result, report, device)
         if as_json:
             print(json.dumps(summary, indent=2))
@@ -432,7 +432,7 @@ def register(app: typer.Typer) -> None:
                       + (f", prediction {ms:.2f} ms per event (max "
                          f"{summary['predict_ms_max']:.2f})" if ms is not None else ""),
                       highlight=False)
-        _finish(result)
+        finish_run(result)
 
 
 def demo_step(ctx) -> None:

@@ -204,7 +204,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab record-protocol protocols/lvpcc-56.toml -o lvpcc-56.h5
         """
-        from softlab.cli import _finish, _print_result, err, out
+        from softlab.cli import err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.errors import BadInput
         from softlab.protocols import configurations as conf
@@ -238,11 +238,11 @@ def register(app: typer.Typer) -> None:
                                  f"{spec.name} on {dev.rig.name}") as display:
                 result = conf.run(dev, spec, output, force=force, wire=not no_wire,
                                   subscribers=[display])
-        _print_result(result, output)
+        print_result(result, output)
         if as_json:
             with SessionReader(output) as reader:
                 print(json.dumps(reader.summary(), indent=2))
-        _finish(result)
+        finish_run(result)
 
 
 def demo_step(ctx) -> None:

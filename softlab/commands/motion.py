@@ -181,7 +181,7 @@ def register(app: typer.Typer) -> None:
         """
         from dataclasses import replace
 
-        from softlab.cli import LiveDisplay, _finish, _print_result, err, out
+        from softlab.cli import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.protocols import move as mv
         from softlab.store import check_output
@@ -215,12 +215,12 @@ def register(app: typer.Typer) -> None:
             with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
                 result = mv.move(dev, output, tr, force=force, wire=not no_wire,
                                  subscribers=[display])
-        _print_result(result.run, output)
+        print_result(result.run, output)
         if as_json:
             print(json.dumps(json_safe({**result.summary, "session": str(output)}), indent=2))
         else:
             _print_points(out, result)
-        _finish(result.run)
+        finish_run(result.run)
 
     @app.command()
     def control(
@@ -289,7 +289,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab control --device sim://sperling-arm --tendon 1 --step -0.01
         --duration 3
         """
-        from softlab.cli import LiveDisplay, _finish, _print_result, err, out
+        from softlab.cli import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.models import ik
         from softlab.protocols import control as pc
@@ -362,7 +362,7 @@ def register(app: typer.Typer) -> None:
                     dev, output, spec, force=force, wire=not no_wire, subscribers=[display],
                     calibration=str(calibration or ""),
                     extra_params={"protocol_file": str(protocol or "")})
-        _print_result(result.run, output)
+        print_result(result.run, output)
         summary = {**result.summary, "session": str(output)}
         if not no_plot and len(result.log.get("t", ())):
             plot_path = plot or output.with_suffix(".png")
@@ -372,7 +372,7 @@ def register(app: typer.Typer) -> None:
             print(json.dumps(json_safe(summary), indent=2))
         else:
             _print_control(out, summary)
-        _finish(result.run)
+        finish_run(result.run)
 
 
 def _print_control(console, s: dict[str, Any]) -> None:

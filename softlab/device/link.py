@@ -10,6 +10,7 @@ streams.
 from __future__ import annotations
 
 import collections
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -63,14 +64,18 @@ class WireLog:
     enabled: bool = True
     rx: list[tuple[float, bytes]] = field(default_factory=list)
     tx: list[tuple[float, bytes]] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def add(self, direction: str, t: float, data: bytes) -> None:
         if self.enabled and data:
-            (self.rx if direction == "rx" else self.tx).append((t, data))
+            with self._lock:
+                (self.rx if direction == "rx" else self.tx).append((t, data))
 
     def drain(self) -> tuple[list[tuple[float, bytes]], list[tuple[float, bytes]]]:
-        rx, tx = self.rx, self.tx
-        self.rx, self.tx = [], []
+        """Everything logged since the last drain; safe against a concurrent add()."""
+        with self._lock:
+            rx, tx = self.rx, self.tx
+            self.rx, self.tx = [], []
         return rx, tx
 
 

@@ -309,7 +309,7 @@ class _Bookkeeper:
                 continue
             try:
                 if item[0] == "store":
-                    self.runner._store_parts(*item[1:])
+                    self.runner._store(*item[1:])
                 else:
                     self.runner.session.append(item[1], item[2])
             except BaseException as exc:  # noqa: BLE001 - handed to the loop thread
@@ -337,7 +337,7 @@ class _Inline:
         self.runner = runner
 
     def store(self, batch, rx, tx) -> None:
-        self.runner._store_parts(batch, rx, tx)
+        self.runner._store(batch, rx, tx)
 
     def append(self, group: str, row) -> None:
         self.runner.session.append(group, row)

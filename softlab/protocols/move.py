@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from softlab.device.base import Device, SampleBatch
-from softlab.errors import BadInput, DeviceError, LimitError
+from softlab.errors import BadInput, LimitError
 from softlab.models import ik
 from softlab.protocols.runner import (
     BATCH_S,
@@ -72,17 +72,8 @@ def mark(index: int, label: str, target: Sequence[float], counts: Sequence[int])
 
 
 def add_stream(session: SessionWriter, group: str, specs: list[ColumnSpec]) -> None:
-    """Add a stream group to a session before its first sample.
-
-    (``SessionWriter`` has no public call for a protocol's own stream yet; this uses its
-    internal one, which creates and flushes every dataset up front as the format requires.)
-    """
-    public = getattr(session, "add_stream", None)
-    if public is not None:
-        public(group, specs)
-    else:
-        session._create_stream(group, specs)
-    session.flush()
+    """Add a stream group to a session before its first sample."""
+    session.add_stream(group, specs)
 
 
 def counter_channels(rig: Rig) -> list[tuple[str, str]]:
@@ -129,42 +120,15 @@ class MotionRunner(Runner):
         self.point_names = tuple(point_names)
         self.marks: list[dict[str, Any]] = []
         self.settles: list[dict[str, Any]] = []
-        self._watchdog_seen = 0
         self._last_change = 0.0
         self._last_counts: np.ndarray | None = None
         self._dwell: list[np.ndarray] | None = None  # samples since the last settle
 
     # --- storage and safety ---------------------------------------------------------------
-    def _store(self, batch: SampleBatch) -> None:
-        self._store_parts(batch, *self.device.wire.drain())
-
-    def _store_parts(self, batch: SampleBatch, rx, tx) -> None:
-        """Runner._store with the wire chunks already drained (so another thread may store)."""
-        s = self.session
-        if len(batch):
-            host = batch.host_time - self._t0
-            if self._align is None:
-                self._align = float(host[-1] - batch.board_time[-1])
-            t = batch.board_time + self._align
-            index = {"t": t, "seq": batch.seq, "board_time": batch.board_time, "host_time": host}
-            s.append("samples", {**index, **{self._names[i]: batch.values[:, i]
-                                             for i in self._sample_cols}})
-            if self._truth_cols:
-                s.append("truth", {**index, **{self._names[i]: batch.values[:, i]
-                                               for i in self._truth_cols}})
-        s.append_wire(rx, tx, t_offset=self._t0)
-        stats = self.device.stats
-        s.update_counters(stats.lost, stats.corrupt)
-        alerts = list(stats.alerts)
-        for t_alert, text in alerts[self._alerts_seen:]:
-            s.event(t_alert - self._t0, "alert", message=text)
-        self._alerts_seen = len(alerts)
-        st = self.state
-        st.elapsed_s = self.now()
-        st.samples = stats.samples
-        st.lost, st.corrupt = stats.lost, stats.corrupt
-        for sub in self.subscribers:
-            sub(batch, st)
+    def _store(self, batch: SampleBatch, rx=None, tx=None) -> None:
+        """Runner._store (which may be given wire chunks drained by another thread), then
+        track the newest readings and the last counter change."""
+        super()._store(batch, rx, tx)
         if len(batch):
             self.latest = batch.values[-1].copy()
             self.latest_t = float(batch.board_time[-1])
@@ -179,11 +143,6 @@ class MotionRunner(Runner):
                 # Board time of the last change, on the session's clock.
                 self._last_change = float(batch.board_time[changed[-1]]) + (self._align or 0.0)
             self._last_counts = counts[-1]
-        new, self._watchdog_seen = alerts[self._watchdog_seen:], len(alerts)
-        for _t, text in new:
-            if text.startswith("E5"):
-                raise DeviceError(f"the board's watchdog stopped the actuators ({text}): the "
-                                  "host was silent for longer than the rig's watchdog_s")
 
     @property
     def counts(self) -> np.ndarray:

@@ -149,8 +149,15 @@ class Runner:
         return self.device.clock.now() - self._t0
 
     # --- steps ------------------------------------------------------------------------------
-    def _store(self, batch: SampleBatch) -> None:
+    def _store(self, batch: SampleBatch, rx=None, tx=None) -> None:
+        """Write a batch (and the wire chunks, drained here unless given), then notify.
+
+        A watchdog alert from the board while actuators may move fails the run: the board has
+        stopped them, so the protocol can no longer do what it planned.
+        """
         s = self.session
+        if rx is None:
+            rx, tx = self.device.wire.drain()
         if len(batch):
             host = batch.host_time - self._t0
             if self._align is None:
@@ -163,19 +170,23 @@ class Runner:
             if self._truth_cols:
                 s.append("truth", {**index, **{self._names[i]: batch.values[:, i]
                                                for i in self._truth_cols}})
-        rx, tx = self.device.wire.drain()
         s.append_wire(rx, tx, t_offset=self._t0)
         stats = self.device.stats
         s.update_counters(stats.lost, stats.corrupt)
-        for t_alert, text in stats.alerts[self._alerts_seen:]:
+        alerts = list(stats.alerts)
+        new_alerts = alerts[self._alerts_seen:]
+        for t_alert, text in new_alerts:
             s.event(t_alert - self._t0, "alert", message=text)
-        self._alerts_seen = len(stats.alerts)
+        self._alerts_seen = len(alerts)
         st = self.state
         st.elapsed_s = self.now()
         st.samples = stats.samples
         st.lost, st.corrupt = stats.lost, stats.corrupt
         for sub in self.subscribers:
             sub(batch, st)
+        if self._moved and any(text.startswith("E5") for _, text in new_alerts):
+            raise DeviceError("the board's watchdog stopped the actuators: the host was silent "
+                              "for longer than the rig's watchdog_s")
 
     _alerts_seen = 0
 

@@ -48,7 +48,6 @@ ADC_NOISE_LSB = 0.5      # rms at noise=1
 TARGET_GAIN_PER_COUNT = 1.0 / 15.0  # on-board P loop of the ``t`` command
 TARGET_DEADBAND_COUNTS = 1.0
 STEP_S = 0.001           # integration step of the on-board loop and stall checks
-STALL_TRAVEL_M = 0.040   # tendon travel at which the arm is fully compressed on that side
 
 
 class SperlingArm(Plant):
@@ -74,6 +73,8 @@ class SperlingArm(Plant):
         self.spool_radius = np.array([x["spool_radius_m"] for x in p])
         self.max_speed = np.array([x["max_speed_rad_per_s"] for x in p])
         self.tau = np.array([x["time_constant_s"] for x in p])
+        # Tendon travel at which the arm is fully compressed on that side: the motor stalls.
+        self.stop_travel = np.array([x.get("stop_travel_m", 0.040) for x in p])
         div = [c.conversion for c in stretch]
         self.r_fixed = np.array([d["r_fixed_ohm"] for d in div])
         self.v_in = np.array([d["v_in_v"] for d in div])
@@ -166,9 +167,9 @@ class SperlingArm(Plant):
         decay = np.exp(-h / self.tau)
         self.theta = self.theta + omega_inf * h + (self.omega - omega_inf) * self.tau * (1 - decay)
         self.omega = omega_inf + (self.omega - omega_inf) * decay
-        stall = self.spool_radius * self.theta >= STALL_TRAVEL_M
+        stall = self.spool_radius * self.theta >= self.stop_travel
         if np.any(stall):
-            self.theta = np.where(stall, STALL_TRAVEL_M / self.spool_radius, self.theta)
+            self.theta = np.where(stall, self.stop_travel / self.spool_radius, self.theta)
             self.omega = np.where(stall & (self.omega > 0), 0.0, self.omega)
         if self.mode == "calibrate" and np.all(stall):
             self.calibrate_hold += h
