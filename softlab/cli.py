@@ -188,7 +188,11 @@ RigOpt = Annotated[str | None, typer.Option(
 
 
 class LiveDisplay:
-    """A rich live panel that subscribes to the sample stream (never inside the loop)."""
+    """A rich live panel that subscribes to the sample stream (never inside the loop).
+
+    ``duration_s`` is the whole run's planned length (every step of a plan together); the bar
+    shows the time elapsed against it, the current phase, samples, rate, lost and corrupt.
+    """
 
     def __init__(self, console: Console, duration_s: float, title: str):
         from rich.progress import (
@@ -198,15 +202,17 @@ class LiveDisplay:
             TimeRemainingColumn,
         )
 
+        self.total = float(duration_s)
         self.progress = Progress(
             TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
             TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+            TextColumn("{task.fields[phase]}"),
             TextColumn("{task.fields[samples]:>9,} samples"),
             TextColumn("{task.fields[rate]:>8.1f} Hz"),
             TextColumn("lost {task.fields[lost]}"), TextColumn("corrupt {task.fields[corrupt]}"),
             TimeRemainingColumn(), console=console, transient=False, refresh_per_second=4)
-        self.task = self.progress.add_task("record", total=duration_s, samples=0, rate=0.0,
-                                           lost=0, corrupt=0)
+        self.task = self.progress.add_task("run", total=self.total, phase="", samples=0,
+                                           rate=0.0, lost=0, corrupt=0)
 
     started = False
 
@@ -222,9 +228,9 @@ class LiveDisplay:
             self.started = True
             self.progress.start()
         rate = state.samples / state.elapsed_s if state.elapsed_s > 0 else 0.0
-        self.progress.update(self.task, completed=min(state.elapsed_s, state.duration_s or 0),
-                             samples=state.samples, rate=rate, lost=state.lost,
-                             corrupt=state.corrupt)
+        self.progress.update(self.task, completed=min(state.elapsed_s, self.total),
+                             phase=state.phase, samples=state.samples, rate=rate,
+                             lost=state.lost, corrupt=state.corrupt)
 
 
 def print_result(result, output: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -41,6 +42,15 @@ def spawn(*args: str, **kwargs) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "120"}
     return subprocess.Popen([*SOFTLAB, *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT, **kwargs)
+
+
+def wait_for_file(path: Path, then_s: float, timeout_s: float = 20.0) -> None:
+    """Wait until a child process has created ``path``, then ``then_s`` more seconds."""
+    deadline = time.monotonic() + timeout_s
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert path.exists(), f"{path} was never created"
+    time.sleep(then_s)
 
 
 def assert_one_line_error(result: CliResult, code: int = 2, *words: str) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from softlab.device import open_device
 from softlab.protocols.record import record
 from softlab.store import SessionReader
 
-from .conftest import REPLAYS, assert_one_line_error, spawn
+from .conftest import REPLAYS, assert_one_line_error, spawn, wait_for_file
 
 
 def _load(path):
@@ -165,10 +164,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_every_sample(tmp_path):
     path = tmp_path / "int.h5"
     child = spawn("record", "--device", "sim://sperling-arm?seed=1", "--duration", "60",
                   "--rate", "200", "-o", path)
-    deadline = time.monotonic() + 20
-    while not path.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(1.5)
+    wait_for_file(path, then_s=1.5)
     child.send_signal(signal.SIGINT)
     _, err = child.communicate(timeout=20)
     assert child.returncode == 130, err
@@ -221,10 +217,7 @@ def test_ctrl_c_twice_aborts_but_still_closes_the_file(tmp_path):
     path = tmp_path / "abort.h5"
     child = spawn("record", "--device", "sim://sperling-arm?seed=1", "--duration", "60",
                   "--rate", "200", "-o", path)
-    deadline = time.monotonic() + 20
-    while not path.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(1.0)
+    wait_for_file(path, then_s=1.0)
     child.send_signal(signal.SIGINT)
     child.send_signal(signal.SIGINT)
     _, err = child.communicate(timeout=20)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import signal
-import time
 
 import h5py
 import numpy as np
@@ -14,7 +13,7 @@ import pytest
 from softlab.errors import OutputExists, SessionFileError
 from softlab.store import ColumnSpec, SessionReader, SessionWriter
 
-from .conftest import REPLAYS, assert_one_line_error, spawn
+from .conftest import REPLAYS, assert_one_line_error, spawn, wait_for_file
 
 INSPECT_KEYS = {"format", "rig", "device", "protocol", "samples", "duration_s", "channels",
                 "lost", "corrupt", "complete", "exit_status"}
@@ -125,10 +124,7 @@ def test_sigkill_mid_run_loses_at_most_the_last_second(tmp_path, cli):
     child = spawn("record", "--device", "sim://sperling-arm?seed=2", "--duration", "30",
                   "--rate", "200", "-o", path)
     # Wait until the file exists and has been written for a while, then kill -9.
-    deadline = time.monotonic() + 20
-    while not path.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(2.5)
+    wait_for_file(path, then_s=2.5)
     killed_at = dt.datetime.now(dt.UTC)
     child.send_signal(signal.SIGKILL)
     child.wait(10)

@@ -100,38 +100,6 @@ def _print_report(report, console) -> None:
         console.print(f"plot: {p}", highlight=False)
 
 
-class ProtocolDisplay:
-    """Progress of a whole protocol run: subscribes to the sample stream (never in the loop)."""
-
-    def __init__(self, console, duration_s: float, title: str):
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-        self.progress = Progress(
-            TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
-            TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
-            TextColumn("{task.fields[phase]}"),
-            TextColumn("{task.fields[samples]:>8,} samples"),
-            TextColumn("lost {task.fields[lost]}"), TimeRemainingColumn(),
-            console=console, refresh_per_second=4)
-        self.task = self.progress.add_task("run", total=duration_s, phase="", samples=0, lost=0)
-        self.started = False
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        if self.started:
-            self.progress.stop()
-
-    def __call__(self, batch, state) -> None:
-        if not self.started:
-            self.started = True
-            self.progress.start()
-        self.progress.update(self.task, completed=min(state.elapsed_s,
-                                                      self.progress.tasks[0].total or 0),
-                             phase=state.phase, samples=state.samples, lost=state.lost)
-
-
 def register(app: typer.Typer) -> None:
     @app.command()
     def estimate(
@@ -204,7 +172,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab record-protocol protocols/lvpcc-56.toml -o lvpcc-56.h5
         """
-        from softlab.cli import err, finish_run, out, print_result
+        from softlab.cli import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.errors import BadInput
         from softlab.protocols import configurations as conf
@@ -234,8 +202,7 @@ def register(app: typer.Typer) -> None:
             raise BadInput(f"protocol '{spec.name}' names no device: pass --device")
         with open_device(url) as dev:
             conf.prepare(spec, dev.rig)  # refuse before the file exists
-            with ProtocolDisplay(err, spec.duration_s,
-                                 f"{spec.name} on {dev.rig.name}") as display:
+            with LiveDisplay(err, spec.duration_s, f"{spec.name} on {dev.rig.name}") as display:
                 result = conf.run(dev, spec, output, force=force, wire=not no_wire,
                                   subscribers=[display])
         print_result(result, output)
