@@ -7,7 +7,6 @@ Arduino core, libsimavr) is missing and cannot be installed: ``make test`` insta
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import subprocess
@@ -251,8 +250,6 @@ def test_calibrate_pulls_every_tendon_to_its_stop_then_sets_the_counters(board):
 
 # --- the colleagues' protocols against the real firmware ---------------------------------------
 def test_control_steps_a_tendon_on_the_emulated_board(build, cli, tmp_path):
-    if importlib.util.find_spec("softlab.commands.motion") is None:
-        pytest.skip("softlab control is not in this checkout")
     result = cli("control", "--device", URL, "--tendon", "1", "--step", "-0.01",
                  "--duration", "2.5", "--no-plot", "-o", tmp_path / "control.h5", "--json")
     assert result.code == 0, result
@@ -263,8 +260,6 @@ def test_control_steps_a_tendon_on_the_emulated_board(build, cli, tmp_path):
 
 
 def test_calibrate_fits_the_sensors_of_the_emulated_board(build, cli, tmp_path):
-    if importlib.util.find_spec("softlab.commands.calibrate") is None:
-        pytest.skip("softlab calibrate is not in this checkout")
     result = cli("calibrate", "--device", URL, "--protocol", "sperling-cycles", "--cycles", "2",
                  "--steps", "3", "--settle", "0.5", "--set", "read_s=0.25",
                  "-o", tmp_path / "cal.h5", "--json")
