@@ -315,10 +315,12 @@ def demo(
     output_dir.mkdir(parents=True, exist_ok=True)
     path = output_dir / "record.h5"
     url = f"sim://sperling-arm?seed=1&clock={clock}"
-    err.print(f"[bold]softlab demo[/bold]: {duration:g} s from {url} at 100 Hz → {path}")
+    err.print(f"[bold]softlab demo[/bold]: {duration:g} s from {url} at 100 Hz, pulling and "
+              f"releasing each tendon in turn → {path}")
     with open_device(url) as dev:
         with LiveDisplay(err, duration, "recording sperling-arm") as display:
-            result = rec.record(dev, path, duration, 100.0, force=True, subscribers=[display])
+            result = rec.record_exercise(dev, path, duration, 100.0, force=True,
+                                         subscribers=[display])
     print_result(result, path)
     finish_run(result)
     inspect(path, as_json=False)

@@ -13,6 +13,7 @@ from softlab.protocols.runner import (
     RunResult,
     Subscriber,
     acquire,
+    command,
     phase,
     stop_stream,
     stream,
@@ -59,3 +60,44 @@ def record(device: Device, output: str | os.PathLike, duration_s: float, rate_hz
 
         add_calibrated_lengths(output, calibration)
     return result
+
+
+def exercise_plan(duration_s: float, rate_hz: float, n_motors: int,
+                  speed: float = 0.5) -> Iterator[Msg]:
+    """Record while pulling and releasing each motor in turn, then resting (``softlab demo``).
+
+    ``duration_s`` is split into 2·n_motors + 1 equal parts: pull motor i at ``speed``, release
+    it at the same speed (back to where it started), ..., then rest.
+    """
+    part = duration_s / (2 * n_motors + 1)
+    yield phase("record", duration_s=duration_s, rate_hz=rate_hz, exercise=True)
+    yield stream(rate_hz)
+    zeros = [0.0] * n_motors
+    for i in range(n_motors):
+        pull = list(zeros)
+        pull[i] = speed
+        yield phase(f"pull motor {i + 1}")
+        yield command("speeds", *pull)
+        yield acquire(part)
+        pull[i] = -speed
+        yield phase(f"release motor {i + 1}")
+        yield command("speeds", *pull)
+        yield acquire(part)
+    yield phase("rest")
+    yield command("speeds", *zeros)
+    yield acquire(part)
+    yield stop_stream()
+
+
+def record_exercise(device: Device, output: str | os.PathLike, duration_s: float,
+                    rate_hz: float, force: bool = False,
+                    subscribers: Iterable[Subscriber] = ()) -> RunResult:
+    """Record ``duration_s`` seconds while exercising every motor of the rig in turn."""
+    check_parameters(duration_s, rate_hz)
+    n_motors = len([a for a in device.rig.actuators if "speed_fraction" in a.limits])
+    if n_motors == 0:
+        raise BadInput(f"rig '{device.rig.name}' has no motors to exercise")
+    params = {"duration_s": duration_s, "rate_hz": rate_hz, "exercise": "pull and release "
+              "each motor in turn at half speed"}
+    session = create_session(device, output, "record", params, force=force)
+    return Runner(device, session, subscribers).run(exercise_plan(duration_s, rate_hz, n_motors))
