@@ -355,9 +355,10 @@ class _ModelRun:
                 "config_median_mean_m": float(per.median[finite].mean())
                 if finite.any() else None,
                 "config_median_min_m": float(per.median[finite].min()) if finite.any() else None,
-                "per_configuration": [
-                    {"index": k, "samples": int(samples[k]), "mean_m": float(per.mean[k]),
-                     "median_m": float(per.median[k])} for k in range(self.count)],
+                # Columns, one entry per configuration (pandas.DataFrame(...) reads it as is).
+                "per_configuration": {
+                    "index": list(range(self.count)), "samples": samples.tolist(),
+                    "mean_m": _json_floats(per.mean), "median_m": _json_floats(per.median)},
             }
         if self.writer is not None:
             self.writer.finish(self.name, est, out)
@@ -582,3 +583,8 @@ class _OutputWriter:
 
 
 __all__ = ["BLOCK_ROWS", "EstimateReport", "ModelResult", "estimate_session", "model_names"]
+
+
+def _json_floats(values: np.ndarray) -> list[float | None]:
+    """Floats for JSON: NaN (a configuration without an estimate) becomes null."""
+    return [None if v != v else v for v in np.asarray(values, dtype=float).tolist()]
