@@ -58,6 +58,7 @@ from softlab.calibration import (
 )
 from softlab.device.base import Device
 from softlab.errors import BadInput, LimitError
+from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
     Runner,
@@ -70,9 +71,8 @@ from softlab.protocols.runner import (
     stream,
 )
 from softlab.protocols.session import create_session
-from softlab.rigs import DATA_DIR, Rig
+from softlab.rigs import Rig
 
-PROTOCOLS_DIR = DATA_DIR.parent / "protocols"
 MM_PER_MIN = 1.0 / 60000.0  # m/s
 
 
@@ -264,18 +264,7 @@ def load_protocol(spec: str | os.PathLike, overrides: Mapping[str, Any] | None =
     ``overrides`` replace parameters (CLI options); unknown keys or wrong types are BadInput
     naming the file and the key.
     """
-    path = Path(spec)
-    if not path.suffix and not path.exists():
-        path = PROTOCOLS_DIR / f"{spec}.toml"
-    if not path.is_file():
-        known = ", ".join(sorted(p.stem for p in PROTOCOLS_DIR.glob("*.toml"))) or "none"
-        raise BadInput(f"no protocol file '{spec}' (built-in protocols: {known})")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BadInput(f"cannot read protocol file '{path}': {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"{path}: not valid TOML: {exc}") from None
+    path, data = protocol_files.read(spec)
     allowed = {"protocol", "title", "rig", "source", "description", "parameters"}
     unknown = [k for k in data if k not in allowed]
     if unknown:

@@ -33,16 +33,15 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from softlab.device.base import Device
 from softlab.errors import BadInput, LimitError
+from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
     Runner,
@@ -133,15 +132,7 @@ def _efforts(table, where, key, ranges=True):
 
 def load_spec(path: str | os.PathLike) -> ConfigurationsSpec:
     """Parse and validate a configurations protocol file; errors name the file and the key."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"protocol file '{path}' does not exist")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BadInput(f"cannot read protocol file '{path}': {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"{path}: not valid TOML: {exc}") from None
+    path, data = protocol_files.read(path)
     where = str(path)
     unknown = sorted(set(data) - _KEYS)
     if unknown:

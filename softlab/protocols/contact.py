@@ -21,7 +21,6 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import os
-import tomllib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -33,6 +32,7 @@ import softlab
 from softlab import contact
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import BadInput, LimitError, SessionFileError
+from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
     Runner,
@@ -52,8 +52,7 @@ from softlab.store import SessionReader, check_output
 
 PROTOCOL = "record-contact"
 DETECT_PROTOCOL = "detect-contact"
-PROTOCOLS_DIR = Path(__file__).resolve().parents[2] / "protocols"
-DEFAULT_PROTOCOL = PROTOCOLS_DIR / "squishy-contact.toml"
+DEFAULT_PROTOCOL = protocol_files.PROTOCOLS_DIR / "squishy-contact.toml"
 MODEL_FORMAT = "softlab-contact-model"
 MODEL_FORMAT_VERSION = 1
 #: Types a contact model may hold beyond those skops trusts by default: the trees of the forest
@@ -139,13 +138,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, type]]] = {
 
 def load_protocol(path: str | os.PathLike | None = None, **overrides: Any) -> ContactParams:
     """Read and check a contact protocol file (the built-in one by default); CLI overrides win."""
-    path = Path(path) if path is not None else DEFAULT_PROTOCOL
-    if not path.is_file():
-        raise BadInput(f"protocol file '{path}' does not exist")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise BadInput(f"{path}: not a readable TOML file: {exc}") from None
+    path, data = protocol_files.read(path if path is not None else DEFAULT_PROTOCOL)
     values: dict[str, Any] = {}
     depth = dict(ContactParams().depth_m)
     for section, table in data.items():

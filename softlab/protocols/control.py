@@ -42,7 +42,6 @@ import queue
 import sys
 import threading
 import time
-import tomllib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +53,7 @@ from softlab import control as ctl
 from softlab.device.base import Device
 from softlab.errors import BadInput, DeviceError, LimitError
 from softlab.models import cc, ik
+from softlab.protocols import files as protocol_files
 from softlab.protocols.move import MotionRunner, add_stream
 from softlab.protocols.runner import (
     Msg,
@@ -646,14 +646,8 @@ class ControlProtocol:
 
 def load_protocol(path: str | os.PathLike) -> ControlProtocol:
     """Read a control protocol file; unknown keys and wrong types name the file and key."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"protocol file '{path}' does not exist")
+    path, data = protocol_files.read(path)
     source = str(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise BadInput(f"{source}: not a readable TOML file: {exc}") from None
     out: dict[str, dict[str, Any]] = {"": {}, "controller": {}, "target": {}}
     for key, value in data.items():
         if isinstance(value, dict):

@@ -22,10 +22,8 @@ from __future__ import annotations
 import math
 import os
 import time
-import tomllib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,6 +31,7 @@ import numpy as np
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import BadInput, LimitError
 from softlab.models import ik
+from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     BATCH_S,
     Msg,
@@ -371,14 +370,8 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
 
     Strict: an unknown key or a wrong type is a BadInput naming the file and the key.
     """
-    path = Path(path)
+    path, data = protocol_files.read(path, "trajectory file")
     source = str(path)
-    if not path.is_file():
-        raise BadInput(f"trajectory file '{path}' does not exist")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise BadInput(f"{source}: not a readable TOML file: {exc}") from None
     top = {k: v for k, v in data.items() if not isinstance(v, dict | list)}
     top = _table(source, top, "")
     for key in data:

@@ -1,0 +1,46 @@
+"""Protocol files (TOML in ``protocols/``): finding them and reading them, with one-line errors.
+
+Each protocol module validates its own keys; this is the part they share.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from softlab.errors import BadInput
+from softlab.rigs import DATA_DIR
+
+#: The protocol files shipped with softlab (``protocols/`` at the project's root).
+PROTOCOLS_DIR = DATA_DIR.parent / "protocols"
+
+
+def builtin_protocols() -> list[str]:
+    return sorted(p.stem for p in PROTOCOLS_DIR.glob("*.toml"))
+
+
+def resolve(spec: str | os.PathLike, what: str = "protocol file") -> Path:
+    """A protocol file by path, or by the name of a built-in one (``sperling-cycles``)."""
+    path = Path(spec)
+    if not path.suffix and not path.exists() and os.sep not in str(spec):
+        named = PROTOCOLS_DIR / f"{spec}.toml"
+        if named.is_file():
+            return named
+        known = ", ".join(builtin_protocols()) or "none"
+        raise BadInput(f"no protocol file '{spec}' (built-in protocols: {known})")
+    if not path.is_file():
+        raise BadInput(f"{what} '{path}' does not exist")
+    return path
+
+
+def read(spec: str | os.PathLike, what: str = "protocol file") -> tuple[Path, dict[str, Any]]:
+    """Resolve and parse a protocol file: (its path, its TOML tables)."""
+    path = resolve(spec, what)
+    try:
+        return path, tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInput(f"cannot read {what} '{path}': {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"{path}: not valid TOML: {exc}") from None
