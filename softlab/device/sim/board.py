@@ -54,9 +54,12 @@ class Plant:
         self.noise = noise
         self.t = 0.0
 
+    #: The channels the board sends, in order (sensors, then ground truth); set by subclasses.
+    _channels: tuple[WireChannel, ...] = ()
+
     @property
     def wire_channels(self) -> tuple[WireChannel, ...]:
-        raise NotImplementedError
+        return self._channels
 
     def outputs(self, times: np.ndarray) -> np.ndarray:
         """Advance to ``times[-1]`` and return channel values at each time, shape (n, C)."""

@@ -110,9 +110,6 @@ class GrowingRobot(Plant):
         raise RigError(f"rig '{self.rig.name}': counter '{channel.name}' matches no actuator "
                        "(name it <actuator>_count)")
 
-    @property
-    def wire_channels(self) -> tuple[WireChannel, ...]:
-        return self._channels
 
     # --- motors -----------------------------------------------------------------------------
     def motor_angles(self, times: np.ndarray) -> np.ndarray:

@@ -72,9 +72,6 @@ class ISupport(Plant):
                                for n, f in zip(names, formats, strict=True))
         self._truth_names = rig.truth_names
 
-    @property
-    def wire_channels(self) -> tuple[WireChannel, ...]:
-        return self._channels
 
     # --- commands -------------------------------------------------------------------------------
     def targets(self, values):

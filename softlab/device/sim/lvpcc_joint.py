@@ -337,9 +337,6 @@ class LVPCCJoint(Plant):
                                for n_ in names)
         self._conversions = {c.name: c.conversion for c in rig.channels}
 
-    @property
-    def wire_channels(self) -> tuple[WireChannel, ...]:
-        return self._channels
 
     # --- loads ------------------------------------------------------------------------------
     def efforts_at(self, times: np.ndarray) -> np.ndarray:

@@ -107,9 +107,6 @@ class SperlingArm(Plant):
         self._channels = tuple(WireChannel(n, u, f) for n, u, f in zip(names, units, formats,
                                                                          strict=True))
 
-    @property
-    def wire_channels(self) -> tuple[WireChannel, ...]:
-        return self._channels
 
     # --- commands ---------------------------------------------------------------------------
     def speeds(self, values):

@@ -287,9 +287,6 @@ class Squishy(Plant):
         self._channels = tuple(WireChannel(n, rig.channel(n).unit, fmt[rig.channel(n).kind])
                                for n in names)
 
-    @property
-    def wire_channels(self) -> tuple[WireChannel, ...]:
-        return self._channels
 
     # --- commands ---------------------------------------------------------------------------
     def targets(self, values):

@@ -200,9 +200,6 @@ class TensileTester(Plant):
         self._channels = tuple(WireChannel(n, rig.channel(n).unit, f)
                                for n, f in zip(names, formats, strict=True))
 
-    @property
-    def wire_channels(self) -> tuple[WireChannel, ...]:
-        return self._channels
 
     # --- commands -------------------------------------------------------------------------------
     def speeds(self, values):
