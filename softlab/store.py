@@ -81,6 +81,41 @@ def check_output(path: str | os.PathLike, force: bool) -> Path:
     return path
 
 
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two paths name the same existing file (by device and inode, not by name)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike, *, force: bool = False,
+                  inputs: Iterable[str | os.PathLike] = ()):
+    """Write a whole output file beside its target, then rename it into place.
+
+    Yields the temporary path to write (in the target's folder, so the rename is atomic). The
+    target is replaced only when the block ends without an exception; otherwise the temporary
+    file is removed and the target (if any) is untouched. An output that is one of ``inputs``
+    (the same file by inode) is refused even with ``force``.
+    """
+    target = check_output(path, force)
+    for source in inputs:
+        if same_file(target, source):
+            raise OutputExists(f"'{target}' is also an input of this command: choose another "
+                               "output name")
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.part")
+    try:
+        yield tmp
+        if tmp.exists():
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, target)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
 class SessionWriter:
     """Creates a session file and appends to it. Use as a context manager or call close()."""
 

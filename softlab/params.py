@@ -1,0 +1,263 @@
+"""One declarative parameter schema: protocol files, rig files, device URLs and CLI options.
+
+A :class:`Param` says what one value is (its type, unit, range, default and meaning); a schema is
+a ``{name: Param}`` mapping. :func:`validate` checks a whole table against a schema (unknown keys,
+missing required keys, wrong types, values out of range) and fills in the defaults;
+:meth:`Param.coerce` checks one value and :meth:`Param.parse` one value given as text (a URL query
+value, a ``--set key=value`` override). Every failure is a :class:`~softlab.errors.BadInput` with
+one line that names where the value came from, what was expected and what was given::
+
+    >>> RATE = Param(float, 100.0, unit="Hz", doc="sample rate", min=0, min_open=True, max=2000)
+    >>> RATE.coerce(0.5, "option '--rate'")
+    0.5
+    >>> RATE.coerce(float("nan"), "option '--rate'")
+    Traceback (most recent call last):
+    softlab.errors.BadInput: option '--rate': expected a finite number, got nan
+
+NaN and infinities are never numbers here; ranges are judged before anything is opened or sent.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from softlab.errors import BadInput
+
+
+class _Required:
+    def __repr__(self) -> str:
+        return "REQUIRED"
+
+
+#: The default of a parameter that has none: :func:`validate` refuses a table that lacks it.
+REQUIRED: Any = _Required()
+
+#: The kinds a Param can have, besides a tuple of allowed values (a choice).
+KINDS = (int, float, bool, str, "floats", "ints", "strings", "table")
+
+_KIND_WORDS: dict[Any, str] = {
+    int: "an integer", float: "a finite number", bool: "true or false", str: "a string",
+    "floats": "a number or a list of numbers", "ints": "an integer or a list of integers",
+    "strings": "a string or a list of strings", "table": "a table of strings",
+}
+
+
+def _number_text(x: float) -> str:
+    return f"{x:g}"
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: its kind, default, unit, meaning and allowed range.
+
+    ``kind`` is ``int``, ``float``, ``bool``, ``str``, ``"floats"``, ``"ints"``, ``"strings"``,
+    ``"table"`` (a table of strings) or a tuple of allowed values. ``min``/``max`` bound numbers
+    (every element of a list), inclusive unless ``min_open``/``max_open``; ``min_items`` and
+    ``max_items`` bound a list's length. ``check``/``words`` add a rule that a range cannot say
+    (``words`` completes "must be ...").
+    """
+
+    kind: Any = float
+    default: Any = REQUIRED
+    unit: str = ""
+    doc: str = ""
+    min: float | None = None
+    max: float | None = None
+    min_open: bool = False
+    max_open: bool = False
+    min_items: int | None = None
+    max_items: int | None = None
+    check: Callable[[Any], bool] | None = None
+    words: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.kind, tuple) and self.kind not in KINDS:
+            raise TypeError(f"Param kind {self.kind!r} is not one of {KINDS} or a tuple")
+
+    # --- words -------------------------------------------------------------------------------
+    @property
+    def required(self) -> bool:
+        return self.default is REQUIRED
+
+    def kind_words(self) -> str:
+        if isinstance(self.kind, tuple):
+            return "one of " + ", ".join(repr(k) for k in self.kind)
+        return _KIND_WORDS[self.kind]
+
+    def range_words(self) -> str:
+        """The range in words, as it completes "must be ...": ``in (0, 2000]``, ``at least 2``."""
+        lo, hi = self.min, self.max
+        u = f" {self.unit}" if self.unit and self.unit not in ("1", "-") else ""
+        if lo is not None and hi is not None:
+            if not self.min_open and not self.max_open:
+                return f"between {_number_text(lo)} and {_number_text(hi)}{u}"
+            return (f"in {'(' if self.min_open else '['}{_number_text(lo)}, "
+                    f"{_number_text(hi)}{')' if self.max_open else ']'}{u}")
+        if lo is not None:
+            if self.min_open:
+                return f"more than {_number_text(lo)}{u}"
+            if lo == 0:
+                return f"0{u} or more"
+            return f"at least {_number_text(lo)}{u}"
+        if hi is not None:
+            return (f"less than {_number_text(hi)}{u}" if self.max_open
+                    else f"at most {_number_text(hi)}{u}")
+        return ""
+
+    def describe(self) -> str:
+        """One line for help texts and docs: meaning, unit, range, default."""
+        bits = [self.doc] if self.doc else []
+        if self.unit:
+            bits.append(f"unit {self.unit}")
+        r = self.range_words() or self.words
+        if r:
+            bits.append(r)
+        if not self.required:
+            bits.append(f"default {self.default!r}")
+        return "; ".join(bits)
+
+    # --- checking ----------------------------------------------------------------------------
+    def _fail(self, where: str, value: Any) -> BadInput:
+        return BadInput(f"{where}: expected {self.kind_words()}, got {_shown(value)}")
+
+    def _scalar(self, value: Any, kind: Any, where: str) -> Any:
+        if kind is bool:
+            if not isinstance(value, bool):
+                raise self._fail(where, value)
+            return value
+        if kind is str:
+            if not isinstance(value, str):
+                raise self._fail(where, value)
+            return value
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self._fail(where, value)
+        if kind is int:
+            if isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
+                raise BadInput(f"{where}: expected an integer, got {_shown(value)}")
+            value = int(value)
+        else:
+            if not math.isfinite(value):
+                raise BadInput(f"{where}: expected a finite number, got {_shown(value)}")
+            value = float(value)
+        self._check_range(value, where)
+        return value
+
+    def _check_range(self, value: float, where: str) -> None:
+        lo, hi = self.min, self.max
+        bad = ((lo is not None and (value < lo or (self.min_open and value == lo)))
+               or (hi is not None and (value > hi or (self.max_open and value == hi))))
+        if bad:
+            raise BadInput(f"{where}: must be {self.range_words()}, got {_shown(value)}")
+
+    def coerce(self, value: Any, where: str) -> Any:
+        """``value`` checked against this parameter (ints given as 3.0 become 3); or BadInput."""
+        kind = self.kind
+        if isinstance(kind, tuple):
+            if value not in kind or isinstance(value, bool) != any(isinstance(k, bool)
+                                                                  for k in kind):
+                raise BadInput(f"{where}: expected {self.kind_words()}, got {_shown(value)}")
+            out = value
+        elif kind in ("floats", "ints", "strings"):
+            item = {"floats": float, "ints": int, "strings": str}[kind]
+            items = value if isinstance(value, list) else [value]
+            if isinstance(value, dict | tuple):
+                raise self._fail(where, value)
+            out = [self._scalar(v, item, f"{where}[{i}]" if isinstance(value, list) else where)
+                   for i, v in enumerate(items)]
+            n = len(out)
+            if self.min_items is not None and n < self.min_items:
+                raise BadInput(f"{where}: expected at least {self.min_items} item(s), got {n}")
+            if self.max_items is not None and n > self.max_items:
+                raise BadInput(f"{where}: expected at most {self.max_items} item(s), got {n}")
+        elif kind == "table":
+            if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+                raise self._fail(where, value)
+            out = dict(value)
+        else:
+            out = self._scalar(value, kind, where)
+        if self.check is not None and not self.check(out):
+            raise BadInput(f"{where}: must be {self.words}, got {_shown(value)}")
+        return out
+
+    def parse(self, text: str, where: str) -> Any:
+        """A value given as text (URL query, CLI override): TOML syntax, else the string."""
+        value: Any = text
+        if self.kind is not str:
+            value = parse_value(text)
+            if isinstance(value, str) and self.kind in (int, float, "floats", "ints"):
+                low = text.strip().lower()
+                if low in ("nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity"):
+                    value = float(low.replace("infinity", "inf"))
+        return self.coerce(value, where)
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, float):
+        return _number_text(value) if math.isfinite(value) else repr(value)
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def parse_value(text: str) -> Any:
+    """A value in TOML syntax (``3``, ``0.5``, ``true``, ``[1, 2]``, ``nan``), else the string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def validate(values: Mapping[str, Any] | None, schema: Mapping[str, Param], where: str,
+             what: str = "key", defaults: bool = True,
+             allowed_extra: Iterable[str] = ()) -> dict[str, Any]:
+    """A table checked against ``schema``; returns every key of the schema with its value.
+
+    Unknown keys (other than ``allowed_extra``, passed through unchecked) and missing required
+    ones are refused, naming ``where`` and the allowed keys. With ``defaults=False`` only the
+    keys given are returned.
+    """
+    if values is None:
+        values = {}
+    if not isinstance(values, Mapping):
+        raise BadInput(f"{where}: expected a table, got {_shown(values)}")
+    extra = set(allowed_extra)
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if key in extra:
+            out[key] = value
+            continue
+        if key not in schema:
+            known = ", ".join(schema) or "none"
+            raise BadInput(f"{where}: unknown {what} '{key}' (allowed: {known})")
+        out[key] = schema[key].coerce(value, f"{where}: {what} '{key}'")
+    if defaults:
+        for key, p in schema.items():
+            if key in out:
+                continue
+            if p.required:
+                raise BadInput(f"{where}: {what} '{key}' is required ({p.kind_words()})")
+            out[key] = p.default
+    return out
+
+
+def parse_texts(texts: Mapping[str, str], schema: Mapping[str, Param], where: str,
+                what: str = "option") -> dict[str, Any]:
+    """Values given as text (a URL's query), checked against ``schema``; only those given."""
+    out: dict[str, Any] = {}
+    for key, text in texts.items():
+        if key not in schema:
+            known = ", ".join(schema) or "none"
+            raise BadInput(f"{where}: unknown {what} '{key}' ({what}s: {known})")
+        out[key] = schema[key].parse(text, f"{where}: {what} '{key}'")
+    return out
+
+
+def check(value: Any, param: Param, name: str) -> Any:
+    """A CLI option's value checked against its Param: ``option '--rate': must be ...``."""
+    return param.coerce(value, f"option '{name}'")
+
+
+__all__ = ["Param", "REQUIRED", "validate", "parse_texts", "parse_value", "check"]
