@@ -23,9 +23,25 @@ from typing import Any
 
 from softlab.errors import RigError
 
-#: Where the built-in rigs live: ``data/rigs`` at the project's root, or ``$SOFTLAB_DATA/rigs``.
+
+def package_dir(package: str) -> Path:
+    """The folder of a data package shipped inside softlab (``softlab._rigs``, ...).
+
+    Found with :mod:`importlib.resources`, so it works from a checkout, an editable install and a
+    wheel alike (pyproject.toml maps ``softlab._rigs`` to ``data/rigs`` and ``softlab._protocols``
+    to ``protocols``).
+    """
+    from importlib.resources import files
+
+    return Path(str(files(package)))
+
+
+#: The project's ``data`` folder in a checkout (the replays the tests use live there), or
+#: ``$SOFTLAB_DATA``.
 DATA_DIR = Path(os.environ.get("SOFTLAB_DATA", Path(__file__).resolve().parent.parent / "data"))
-RIGS_DIR = DATA_DIR / "rigs"
+#: Where the built-in rigs live: shipped in the package (``data/rigs`` in the checkout), or
+#: ``$SOFTLAB_DATA/rigs`` when that is set.
+RIGS_DIR = DATA_DIR / "rigs" if "SOFTLAB_DATA" in os.environ else package_dir("softlab._rigs")
 
 CHANNEL_KINDS = (
     "resistance", "voltage", "adc", "count", "length", "angle", "pressure", "position",
@@ -394,7 +410,7 @@ def parse_rig(text: str, source: str = "<rig>", path: Path | None = None) -> Rig
 
 
 def builtin_rig_names() -> list[str]:
-    """Names of the rigs shipped in ``data/rigs``."""
+    """Names of the rigs shipped with softlab (``data/rigs`` in the checkout)."""
     return sorted(p.stem for p in RIGS_DIR.glob("*.toml"))
 
 

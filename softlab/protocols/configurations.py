@@ -257,8 +257,9 @@ __all__ = ["ConfigurationsSpec", "check_limits", "draw_efforts", "hold_windows",
 def replay_plan(configurations: int = 4, settle_s: float = 0.4, hold_s: float = 0.4) -> list[Msg]:
     """The plan of the shipped ``data/replays/lvpcc-joint-configs.h5``: the first loads of
     ``protocols/lvpcc-56.toml``, shortened (``softlab/replays.py`` records it)."""
-    from softlab.rigs import DATA_DIR, load_rig
+    from softlab.protocols.files import PROTOCOLS_DIR
+    from softlab.rigs import load_rig
 
-    spec = load_spec(DATA_DIR.parent / "protocols" / "lvpcc-56.toml").replace(
+    spec = load_spec(PROTOCOLS_DIR / "lvpcc-56.toml").replace(
         configurations=configurations, settle_s=settle_s, hold_s=hold_s)
     return prepare(spec, load_rig(spec.rig))

@@ -11,10 +11,11 @@ from pathlib import Path
 from typing import Any
 
 from softlab.errors import BadInput
-from softlab.rigs import DATA_DIR
+from softlab.rigs import package_dir
 
-#: The protocol files shipped with softlab (``protocols/`` at the project's root).
-PROTOCOLS_DIR = DATA_DIR.parent / "protocols"
+#: The protocol files shipped with softlab (``protocols/`` at the project's root, packaged as
+#: ``softlab._protocols``).
+PROTOCOLS_DIR = package_dir("softlab._protocols")
 
 
 def builtin_protocols() -> list[str]:

@@ -1,0 +1,1 @@
+"""The built-in rig files, shipped in the package as ``softlab._rigs``."""

@@ -1,0 +1,1 @@
+"""The built-in protocol files, shipped in the package as ``softlab._protocols``."""
