@@ -61,6 +61,45 @@ def test_corrupt_lines_are_rejected_and_counted(tmp_path):
         np.testing.assert_array_equal(a[name][keep], b[name])
 
 
+class _Duplicating:
+    """A transport that sends every 25th sample line twice (as a flaky USB bridge might)."""
+
+    def __init__(self, inner):
+        self.inner, self.seen, self.duplicated = inner, 0, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def read(self, timeout):
+        data = self.inner.read(timeout)
+        out = []
+        for line in data.split(b"\n"):
+            out.append(line)
+            if line.startswith(b"D"):
+                self.seen += 1
+                if self.seen % 25 == 0:
+                    out.append(line)
+                    self.duplicated += 1
+        return b"\n".join(out)
+
+
+def test_duplicates_and_garbled_lines_are_both_counted_across_batches(tmp_path):
+    """A duplicate is corrupt; the next batch must not overwrite that count with the link's."""
+    with open_device("sim://sperling-arm?seed=9&clock=virtual&corrupt=0.01") as dev:
+        dup = _Duplicating(dev.link.transport)
+        dev.link.transport = dup
+        result = record(dev, tmp_path / "dup.h5", 20.0, 500.0)
+        faults = dup.inner.board.counts
+    assert faults.garbled_lines > 50 and dup.duplicated > 300
+    # A duplicate of a garbled line is garbled too (rejected by the link, not here).
+    assert result.corrupt == faults.garbled_lines + dup.duplicated
+    assert result.lost == faults.garbled_samples
+    data, summary = _load(tmp_path / "dup.h5")
+    assert summary["corrupt"] == result.corrupt
+    assert len(data["seq"]) == 10000 - faults.garbled_samples
+    assert np.all(np.diff(data["seq"]) > 0)
+
+
 def test_dropped_lines_are_counted_exactly_from_sequence_numbers(tmp_path):
     result, faults = _record("sim://sperling-arm?seed=9&clock=virtual&drop=0.01",
                              tmp_path / "drop.h5")

@@ -85,6 +85,10 @@ class Device:
         """Samples that arrived within ``wait_s`` seconds (of the device's clock)."""
         raise NotImplementedError
 
+    def take_pending(self) -> SampleBatch:
+        """Samples already received but not yet handed over (read after a stop or an error)."""
+        return SampleBatch.empty(len(self.channels))
+
     def read_now(self) -> dict[str, float]:
         """One reading of every channel (the ``r`` command)."""
         raise NotImplementedError
@@ -125,6 +129,7 @@ class WireDevice(Device):
         self.link = Link(transport, self.wire)
         self.clock = transport.clock
         self.stats = LinkStats()
+        self._rejected = 0  # samples and readings this side refused; the link counts its own
         self._rig = rig
         self._last_seq: int | None = None
         self._last_us: int | None = None
@@ -245,14 +250,25 @@ class WireDevice(Device):
                     break
         except EndOfReplay:
             self.exhausted = True
-        decoded = link.take_samples()
-        self.stats.corrupt = link.corrupt
-        self.stats.alerts = link.alerts
+        return self.take_pending()
+
+    def take_pending(self) -> SampleBatch:
+        """The samples the link has decoded but not yet handed over (also after a stop or an
+        error), checked and counted like any batch."""
+        decoded = self.link.take_samples()
+        self.stats.alerts = self.link.alerts
         return self._accept(decoded.seq, decoded.board_us, decoded.values)
+
+    def _count_corrupt(self, rejected: int = 0) -> None:
+        """corrupt = frames the link rejected + samples and readings refused here (duplicates,
+        malformed replies), so neither count overwrites the other."""
+        self._rejected += rejected
+        self.stats.corrupt = self.link.corrupt + self._rejected
 
     def _accept(self, seq_raw, us_raw, values) -> SampleBatch:
         n = len(seq_raw)
         now = self.clock.now()
+        self._count_corrupt()
         if n == 0:
             return SampleBatch.empty(self.link.n_channels)
         seq = _unwrap(seq_raw, self._last_seq, SEQ_WRAP)
@@ -265,7 +281,7 @@ class WireDevice(Device):
             dup |= seq <= prev
         if dup.any():
             keep &= ~dup
-            self.stats.corrupt += int(dup.sum())
+            self._count_corrupt(int(dup.sum()))
         seq, us_raw, values = seq[keep], us_raw[keep], values[keep]
         if len(seq) == 0:
             return SampleBatch.empty(self.link.n_channels)
@@ -307,10 +323,10 @@ class WireDevice(Device):
         try:
             values = np.array([float(x) for x in reply[1:].split(b",")])
         except ValueError:
-            self.stats.corrupt += 1
+            self._count_corrupt(1)
             return None
         if len(values) != self.link.n_channels:
-            self.stats.corrupt += 1
+            self._count_corrupt(1)
             return None
         return values
 

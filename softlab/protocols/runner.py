@@ -309,12 +309,8 @@ class Runner:
 
     def _store_tail(self) -> None:
         """Samples already received but not yet stored (after a stop or an error)."""
-        link = getattr(self.device, "link", None)
-        if link is None:
-            return
         try:
-            decoded = link.take_samples()
-            batch = self.device._accept(decoded.seq, decoded.board_us, decoded.values)
+            batch = self.device.take_pending()
         except Exception:  # noqa: BLE001
             batch = SampleBatch.empty(len(self._names))
         self._store(batch)
