@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["MovingAverage", "PIController", "StepMetrics", "step_metrics", "jitter"]
+__all__ = ["MovingAverage", "PIController", "PILaw", "StepMetrics", "step_metrics", "jitter"]
 
 
 class MovingAverage:
@@ -171,6 +171,49 @@ class PIController:
         u = np.where(valid, np.clip(v, self.u_min, self.u_max), 0.0)
         self.saturated = valid & (u != v)
         return u
+
+
+class PILaw:
+    """The control law of ``softlab control``: moving average, then PI, then every actuator's
+    speed. Pure: the control plan measures and sends, this only computes.
+
+    kp, ki, period_s, u_min, u_max, sign, integral_band : as :class:`PIController`
+    window : int              moving-average window, samples
+    tendons : list[int]       the controlled actuators' indices (K of them)
+    actuators : int           N, the length of the speeds vector (uncontrolled ones get 0)
+    """
+
+    def __init__(self, kp, ki, period_s: float, u_min, u_max, *, window: int,
+                 tendons: list[int], actuators: int, sign: float = -1.0,
+                 integral_band=None):
+        k = len(tendons)
+        self.tendons = list(tendons)
+        self.actuators = int(actuators)
+        self.filter = MovingAverage(window, k)
+        self.pi = PIController(kp, ki, period_s, u_min, u_max, sign=sign, channels=k,
+                               integral_band=integral_band)
+        self.measured = np.full(k, np.nan)   # the newest measurement, (K,)
+        self.filtered = np.full(k, np.nan)   # after the moving average, (K,)
+        self.u = np.zeros(k)                 # the controlled actuators' speeds, (K,)
+
+    def start(self, measured) -> None:
+        """Prime the filter with one measurement (K,) taken before the loop."""
+        self.measured = np.asarray(measured, dtype=float).reshape(-1)
+        self.filter.update(self.measured)
+
+    def tick(self, readings, reference) -> np.ndarray:
+        """One period: the lengths measured since the last tick, shape (n, K) (n may be 0),
+        and the reference (K,) -> speeds of every actuator, shape (N,)."""
+        readings = np.asarray(readings, dtype=float).reshape(-1, len(self.tendons))
+        if len(readings):
+            self.measured = readings[-1]
+            self.filtered = self.filter.update(readings)
+        else:
+            self.filtered = self.filter.value
+        self.u = self.pi.update(reference, self.filtered)
+        speeds = np.zeros(self.actuators)
+        speeds[self.tendons] = self.u
+        return speeds
 
 
 @dataclass(frozen=True)

@@ -409,6 +409,22 @@ def parse_rig(text: str, source: str = "<rig>", path: Path | None = None) -> Rig
     )
 
 
+def counter_channels(rig: Rig) -> list[tuple[str, str]]:
+    """(actuator, its counter channel) pairs, in the actuators' order.
+
+    A counter named ``<actuator>_count`` belongs to that actuator; otherwise the counters
+    (kind ``count``) pair with the actuators in order (sperling-arm: count1 <-> tendon1).
+    """
+    counters = [c.name for c in rig.channels if c.kind == "count"]
+    pairs = []
+    for i, a in enumerate(rig.actuators):
+        if f"{a.name}_count" in counters:
+            pairs.append((a.name, f"{a.name}_count"))
+        elif i < len(counters) and not counters[i].endswith("_count"):
+            pairs.append((a.name, counters[i]))
+    return pairs
+
+
 def builtin_rig_names() -> list[str]:
     """Names of the rigs shipped with softlab (``data/rigs`` in the checkout)."""
     return sorted(p.stem for p in RIGS_DIR.glob("*.toml"))

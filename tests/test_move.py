@@ -14,6 +14,7 @@ import pytest
 from softlab.device import open_device
 from softlab.errors import LimitError
 from softlab.protocols import move as mv
+from softlab.protocols.runner import Runner
 from softlab.rigs import load_rig
 from softlab.store import SessionReader
 
@@ -164,7 +165,7 @@ def test_lost_device_during_a_move_fails_cleanly(tmp_path, cli):
 
 
 def test_a_watchdog_trip_fails_the_move_and_the_board_stops_the_motors(tmp_path, monkeypatch):
-    monkeypatch.setattr(mv.MotionRunner, "_keepalive", lambda self: None)  # a silent host
+    monkeypatch.setattr(Runner, "_keepalive", lambda self: None)  # a silent host
     tr = mv.single_target([0.0, 0.06, 0.17], point_time_s=3.0)
     with open_device(SIM) as dev:
         result = mv.move(dev, tmp_path / "wd.h5", tr)

@@ -410,7 +410,7 @@ def register(app: typer.Typer) -> None:
             path = output if output is not None else Path(tmp) / "detect.h5"
             with open_device(device, rig) as dev:
                 n = pushes
-                if n is None and dev.kind == "sim" and pc.has_pusher(dev.rig):
+                if n is None and dev.simulated and pc.has_pusher(dev.rig):
                     n = 12
                 pc.check_detect(dev, bundle, n)
                 show_truth = n is not None or dev.kind == "replay"

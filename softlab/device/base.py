@@ -66,6 +66,11 @@ class Device:
         return list(self.info.channels)
 
     @property
+    def simulated(self) -> bool:
+        """True for a simulated board (its plant can be driven by a plan: a pusher, say)."""
+        return self.kind == "sim"
+
+    @property
     def channel_names(self) -> list[str]:
         return [n for n, _ in self.info.channels]
 

@@ -35,6 +35,7 @@ from softlab.errors import BadInput, LimitError, SessionFileError
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
+    Reading,
     Runner,
     RunResult,
     RunState,
@@ -46,6 +47,7 @@ from softlab.protocols.runner import (
     stop_stream,
     stream,
 )
+from softlab.protocols.runner import label as label_step
 from softlab.protocols.session import create_session
 from softlab.rigs import Rig
 from softlab.store import SessionReader, check_output
@@ -315,11 +317,12 @@ def tip_positions(rig: Rig, columns: Mapping[str, np.ndarray], source: str) -> n
 
 
 class TipMonitor:
-    """Subscriber: the tip position of each batch, free-space references, the sphere test.
+    """The campaign plan's view of the tip: free-space references and the sphere test.
 
-    The plan drives it: :meth:`begin_reference` / :meth:`end_reference` around a free-space
-    window, :meth:`begin_contact` / :meth:`end_contact` around a push; ``outside_now`` says
-    whether the latest tip lies outside the bounding sphere.
+    The plan feeds it the samples each acquiring step replies with (:meth:`see`) and drives it:
+    :meth:`begin_reference` / :meth:`end_reference` around a free-space window,
+    :meth:`begin_contact` / :meth:`end_contact` around a push; ``outside_now`` says whether the
+    latest tip lies outside the bounding sphere. A live display reads its progress fields.
     """
 
     def __init__(self, rig: Rig, channel_names: list[str], params: ContactParams,
@@ -342,8 +345,10 @@ class TipMonitor:
         self.total = 0
         self.detected = 0
 
-    def __call__(self, batch: SampleBatch, state: RunState) -> None:
-        if not len(batch):
+    def see(self, reading: Reading | None) -> None:
+        """The samples of one acquiring step (None in a dry run: nothing was read)."""
+        batch = None if reading is None else reading.batch
+        if batch is None or not len(batch):
             return
         cols = {n: batch.values[:, i] for i, n in enumerate(self.names)}
         tip = tip_positions(self.rig, cols, self.source)
@@ -404,6 +409,11 @@ def sweep_plan(rig: Rig, params: ContactParams) -> Iterator[Msg]:
         yield acquire(params.sweep_duration_s / steps)
 
 
+def _watch(monitor: TipMonitor, duration_s: float) -> Iterator[Msg]:
+    """Acquire, and hand the step's samples to the monitor (the plan reacts to them)."""
+    monitor.see((yield acquire(duration_s, samples=True)))
+
+
 def campaign_plan(rig: Rig, params: ContactParams, monitor: TipMonitor, mode: str,
                   sweep_only: bool = False) -> Iterator[Msg]:
     """The whole campaign as plan steps; ``mode`` "pusher" (simulator) or "operator"."""
@@ -424,12 +434,12 @@ def campaign_plan(rig: Rig, params: ContactParams, monitor: TipMonitor, mode: st
         yield command("targets", *free)
         monitor.trial = f"settling at {pressure / 1000:.2f} kPa"
         yield phase("settle", pressure_pa=pressure)
-        yield acquire(params.settle_s)
+        yield from _watch(monitor, params.settle_s)
         monitor.begin_reference(pressure)
         yield phase("reference", pressure_pa=pressure)
-        yield acquire(params.reference_s)
+        yield from _watch(monitor, params.reference_s)
         monitor.end_reference()
-        yield acquire(params.before_s)
+        yield from _watch(monitor, params.before_s)
         for label, repeat in _cases(params, rng):
             disc, direction = contact.parse_label(label)
             angle = contact.DIRECTION_ANGLES[direction]
@@ -444,9 +454,9 @@ def campaign_plan(rig: Rig, params: ContactParams, monitor: TipMonitor, mode: st
                 yield command("targets", *wire_targets(rig, pressure, disc, angle, depth))
                 monitor.begin_contact()
                 yield phase("trial", **info, depth_m=depth)
-                yield acquire(params.hold_s)
+                yield from _watch(monitor, params.hold_s)
                 yield command("targets", *free)
-                yield acquire(params.after_s)
+                yield from _watch(monitor, params.after_s)
                 monitor.end_contact()
             else:
                 yield from _operator_trial(params, monitor, info, trial)
@@ -454,7 +464,7 @@ def campaign_plan(rig: Rig, params: ContactParams, monitor: TipMonitor, mode: st
             trial += 1
     yield phase("done", trials=trial, detected=monitor.detected)
     yield command("targets", *wire_targets(rig, params.pressures_pa[0]))
-    yield acquire(params.settle_s)
+    yield from _watch(monitor, params.settle_s)
     yield stop_stream()
 
 
@@ -463,13 +473,13 @@ def _operator_trial(params: ContactParams, monitor: TipMonitor, info: dict,
     """A real rig: ask for the push, wait for the sphere to see it, hold, ask for release."""
     where = contact.DIRECTION_NAMES[info["direction"]]
     yield phase("trial", **info)
-    yield acquire(params.before_s)
+    yield from _watch(monitor, params.before_s)
     monitor.prompt(f"trial {monitor.done + 1}/{monitor.total}: push disc {info['disc']} from "
                    f"the {where} toward its centre, and hold")
     monitor.begin_contact()
     waited = 0.0
     while not monitor.outside_now and waited < params.operator_timeout_s:
-        yield acquire(POLL_S)
+        yield from _watch(monitor, POLL_S)
         waited += POLL_S
     if not monitor.outside_now:
         monitor.end_contact()
@@ -477,22 +487,22 @@ def _operator_trial(params: ContactParams, monitor: TipMonitor, info: dict,
         yield phase("skipped", trial=trial, reason="no contact seen")
         return
     yield phase("contact", trial=trial)
-    yield acquire(params.hold_s)
+    yield from _watch(monitor, params.hold_s)
     monitor.prompt("release")
     seen = monitor.end_contact()
     yield phase("release", trial=trial, outside_samples=seen)
     waited = 0.0
     while monitor.outside_now and waited < params.operator_timeout_s:
-        yield acquire(POLL_S)
+        yield from _watch(monitor, POLL_S)
         waited += POLL_S
-    yield acquire(params.after_s)
+    yield from _watch(monitor, params.after_s)
 
 
 def campaign_mode(device: Device) -> str:
     if device.kind == "replay":
         raise BadInput("record-contact needs a rig or a simulator, not a replay (to classify "
                        "a recording: softlab detect-contact --device replay://FILE.h5)")
-    return "pusher" if device.kind == "sim" and has_pusher(device.rig) else "operator"
+    return "pusher" if device.simulated and has_pusher(device.rig) else "operator"
 
 
 def record_contact(device: Device, output: str | os.PathLike, params: ContactParams,
@@ -506,11 +516,11 @@ def record_contact(device: Device, output: str | os.PathLike, params: ContactPar
     check_against_rig(rig, params)
     monitor = monitor or TipMonitor(rig, device.channel_names, params, prompt)
     if mode == "pusher":  # a static plan: check every step before anything moves
-        dry = TipMonitor(rig, device.channel_names, params)
-        collect(campaign_plan(rig, params, dry, mode, sweep_only))
+        collect(campaign_plan(rig, params, TipMonitor(rig, device.channel_names, params), mode,
+                              sweep_only))
     info = {**params.to_dict(), "mode": mode, "sweep_only": sweep_only}
     session = create_session(device, output, PROTOCOL, info, force=force)
-    runner = Runner(device, session, [monitor, *subscribers])
+    runner = Runner(device, session, subscribers)
     return runner.run(campaign_plan(rig, params, monitor, mode, sweep_only))
 
 
@@ -838,8 +848,9 @@ class DetectReport:
 class ContactDetector:
     """Subscriber: bounding-sphere events on the stream, each classified by the model.
 
-    ``on_event(kind, event)`` is called with "open" and "close"; ``truth`` (set by a simulated
-    plan, or found from a replayed campaign's trial windows) labels events for scoring.
+    ``on_event(kind, event)`` is called with "open" and "close"; the truth that labels events
+    for scoring comes from the run (a simulated plan's ``label(truth=...)`` step, seen in
+    ``RunState.labels``) or from a replayed campaign's trial windows.
     """
 
     def __init__(self, model: dict, rig: Rig, channel_names: list[str],
@@ -863,7 +874,7 @@ class ContactDetector:
         self.on_event = on_event or (lambda kind, event: None)
         self.session = session
         self.time_offset = time_offset
-        self.truth: str | None = None          # set by a simulated plan
+        self.truth: str | None = None          # the run's label(truth=...), batch by batch
         self.truth_windows: list[tuple[float, float, str]] = []  # from a replayed campaign
         self.last_t = 0.0
 
@@ -875,7 +886,9 @@ class ContactDetector:
                 return label
         return None
 
-    def __call__(self, batch: SampleBatch, state: RunState) -> None:
+    def __call__(self, batch: SampleBatch, state: RunState | None) -> None:
+        if state is not None:
+            self.truth = state.labels.get("truth")
         if not len(batch):
             return
         cols = {n: batch.values[:, i] for i, n in enumerate(self.names)}
@@ -939,7 +952,7 @@ def _hold(tip: np.ndarray) -> np.ndarray:
     return out
 
 
-def push_plan(rig: Rig, model: dict, detector: ContactDetector, pushes: int, seed: int,
+def push_plan(rig: Rig, model: dict, pushes: int, seed: int,
               params: ContactParams) -> Iterator[Msg]:
     """Simulator: ``pushes`` random contacts at the model's pressures, for the detector."""
     rng = np.random.default_rng([seed, 0xD7])
@@ -964,11 +977,11 @@ def push_plan(rig: Rig, model: dict, detector: ContactDetector, pushes: int, see
         yield acquire(params.before_s)
         yield command("targets", *wire_targets(rig, pressure, disc,
                                                contact.DIRECTION_ANGLES[direction], depth))
-        detector.truth = label
+        yield label_step(truth=label)
         yield acquire(params.hold_s)
         yield command("targets", *free)
         yield acquire(params.after_s)
-        detector.truth = None
+        yield label_step()
     yield stop_stream()
 
 
@@ -1003,7 +1016,7 @@ def check_detect(device: Device, model: dict, pushes: int | None,
     """Everything detect-contact can check before it starts (BadInput, exit 2)."""
     rig = device.rig
     check_model_rig(model, rig, device.channel_names, f"the device {device.url}")
-    if pushes is not None and not (device.kind == "sim" and has_pusher(rig)):
+    if pushes is not None and not (device.simulated and has_pusher(rig)):
         raise BadInput("--pushes needs a simulated rig with a pusher (sim://squishy)")
     if pushes is not None and pushes < 1:
         raise BadInput(f"--pushes must be at least 1, got {pushes}")
@@ -1033,7 +1046,7 @@ def detect_contact(device: Device, model: dict, output: str | os.PathLike, force
     detector = ContactDetector(model, rig, device.channel_names, on_event, session)
     detector.truth_windows = windows
     if pushes is not None:
-        plan = push_plan(rig, model, detector, pushes, seed, params)
+        plan = push_plan(rig, model, pushes, seed, params)
     else:
         plan = passive_plan(params.rate_hz, duration_s)
     runner = Runner(device, session, [detector, *subscribers])

@@ -54,19 +54,21 @@ from softlab.device.base import Device
 from softlab.errors import BadInput, DeviceError, LimitError
 from softlab.models import cc, ik
 from softlab.protocols import files as protocol_files
-from softlab.protocols.move import MotionRunner, add_stream
 from softlab.protocols.runner import (
+    MOVING_CHUNK_S,
     Msg,
+    Runner,
     RunResult,
     Subscriber,
     acquire,
     command,
     phase,
+    register,
     stop_stream,
     stream,
 )
 from softlab.protocols.session import create_session
-from softlab.rigs import Rig
+from softlab.rigs import Rig, counter_channels
 from softlab.store import ColumnSpec
 
 #: Real-time loops spin-wait the last this much of each period (time.sleep overshoots).
@@ -110,8 +112,6 @@ class CounterMeasurement(Measurement):
 
     def __init__(self, rig: Rig, arm: ik.TendonArm):
         self.arm = arm
-        from softlab.protocols.move import counter_channels
-
         pairs = dict(counter_channels(rig))
         self.channels = [pairs[name] for name in arm.names]
 
@@ -282,7 +282,7 @@ class _Bookkeeper:
     the GIL. An error here (a full disk, the board's watchdog alert) is re-raised in the loop.
     """
 
-    def __init__(self, runner: ControlRunner):
+    def __init__(self, runner: Runner):
         self.runner = runner
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.error: BaseException | None = None
@@ -309,7 +309,7 @@ class _Bookkeeper:
                 continue
             try:
                 if item[0] == "store":
-                    self.runner._store(*item[1:])
+                    self.runner.store(*item[1:])
                 else:
                     self.runner.session.append(item[1], item[2])
             except BaseException as exc:  # noqa: BLE001 - handed to the loop thread
@@ -333,11 +333,11 @@ class _Bookkeeper:
 class _Inline:
     """The same interface, synchronous (virtual time: deterministic)."""
 
-    def __init__(self, runner: ControlRunner):
+    def __init__(self, runner: Runner):
         self.runner = runner
 
     def store(self, batch, rx, tx) -> None:
-        self.runner._store(batch, rx, tx)
+        self.runner.store(batch, rx, tx)
 
     def append(self, group: str, row) -> None:
         self.runner.session.append(group, row)
@@ -349,186 +349,175 @@ class _Inline:
         pass
 
 
-class ControlRunner(MotionRunner):
-    """A MotionRunner with the fixed-rate ``control`` step."""
+def _wait_until(clock, due: float) -> None:
+    left = due - clock.now()
+    if left <= 0:
+        return
+    if clock.virtual:
+        clock.sleep(left)
+        return
+    if left > SPIN_S:
+        time.sleep(left - SPIN_S)
+    while clock.now() < due:
+        pass
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._truth_t: list[np.ndarray] = []
-        self._truth_v: list[np.ndarray] = []
-        self.log: dict[str, np.ndarray] = {}
 
-    def _execute(self, msg: Msg) -> None:
-        if msg.kind == "control":
-            self._control(msg.args["spec"])
-        else:
-            super()._execute(msg)
-
-    def _wait_until(self, due: float) -> None:
-        clock = self.device.clock
-        left = due - clock.now()
-        if left <= 0:
-            return
-        if clock.virtual:
-            clock.sleep(left)
-            return
-        if left > SPIN_S:
-            time.sleep(left - SPIN_S)
-        while clock.now() < due:
-            pass
-
-    def _control(self, spec: ControlSpec) -> None:
-        d = self.device
-        names = d.channel_names
-        g = spec.gains
-        period = 1.0 / g.rate_hz
-        k_tendons = len(spec.tendons)
-        n_act = len(spec.arm.names)
-        meas_cols = [names.index(c) for c in spec.measurement.channels]
-        count_cols = self._count_cols
-        truth_meas = None
-        if spec.measurement.kind != "truth":
-            try:
-                truth_meas = TruthMeasurement(d.rig, spec.arm)
-                truth_cols = [names.index(c) for c in truth_meas.channels]
-            except (BadInput, ValueError):
-                truth_meas = None
-        filt = ctl.MovingAverage(g.filter_samples, k_tendons)
-        pi = ctl.PIController(g.kp_per_m, g.ki_per_m_s, period, spec.u_limits[:, 0],
-                              spec.u_limits[:, 1], sign=-1.0, channels=k_tendons,
-                              integral_band=g.integral_band_m)
-        self.session.event(self.now(), "control", **spec.describe())
-        c_lo, c_hi = spec.arm.count_limits[:, 0], spec.arm.count_limits[:, 1]
-        clock = d.clock
-        realtime = not clock.virtual
-        switch = sys.getswitchinterval()
-        gc_was_enabled = gc.isenabled()
-        if realtime:
-            # Wake on time even while another thread (a live display) holds the GIL, and no
-            # cyclic-GC pause inside a period (gen-0 collections run in the slack instead).
-            gc.collect()
-            gc.disable()
-            sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
-        keeper = _Bookkeeper(self) if realtime else _Inline(self)
-        start = clock.now()
-        last_sample = start
-        measured = np.full(k_tendons, np.nan)
-        if np.all(np.isfinite(self.latest[meas_cols])):
-            # Start from the newest sample the baseline acquisition stored.
-            measured = spec.measurement(self.latest[meas_cols][None, :])[0, spec.tendons]
-            filt.update(measured)
-        board_time = self.latest_t
-        ticks, periods, late, used = [], [], [], []
-        targets, meas_log, filt_log, speed_log = [], [], [], []
-        previous = math.nan
-        k = 0
+@register("control")
+def control_loop(runner: Runner, spec: ControlSpec) -> dict[str, np.ndarray]:
+    """The ``control`` step: the fixed-rate loop (measure, :class:`softlab.control.PILaw`,
+    send the speeds) for ``spec.duration_s``; replies with the loop's log (also left in
+    ``runner.outputs["control"]``, after an error too)."""
+    d = runner.device
+    names = d.channel_names
+    g = spec.gains
+    period = 1.0 / g.rate_hz
+    n_act = len(spec.arm.names)
+    meas_cols = [names.index(c) for c in spec.measurement.channels]
+    count_cols = runner.count_cols
+    truth_meas = None
+    if spec.measurement.kind != "truth":
         try:
-            while not self.state.stop_requested:
-                due = start + k * period
-                if due - start >= spec.duration_s - 1e-9:
-                    break
-                self._wait_until(due)
-                tick = clock.now()
-                batch = d.read_batch(0.0)
-                if len(batch):
-                    counts = batch.values[-1, count_cols]
-                    bad = (counts < c_lo[:len(counts)]) | (counts > c_hi[:len(counts)])
-                    if np.any(bad):
-                        keeper.store(batch, *d.wire.drain())
-                        i = int(np.flatnonzero(bad)[0])
-                        raise LimitError(f"{spec.arm.names[i]} reached counter {counts[i]:g}, "
-                                         f"outside its limits [{c_lo[i]:g}, {c_hi[i]:g}]: "
-                                         "stopped")
-                    lengths = spec.measurement(batch.values[:, meas_cols])[:, spec.tendons]
-                    measured = lengths[-1]
-                    filtered = filt.update(lengths)
-                    last_sample = tick
-                else:
-                    filtered = filt.value
-                    if tick - last_sample > STALE_S:
-                        keeper.store(batch, *d.wire.drain())
-                        raise DeviceError(f"no samples from the board for "
-                                          f"{tick - last_sample:.2f} s during closed-loop "
-                                          "control: stopped")
-                reference = spec.schedule.at(tick - start)
-                u = pi.update(reference, filtered)
-                full = np.zeros(n_act)
-                full[spec.tendons] = u
-                self._moved = True
-                d.set_speeds(full)
-                self._last_command = self.now()
-                # Book-keeping after the command, in the period's slack: the session (HDF5
-                # writes every 0.1 s), the subscribers, the ground truth for the report.
-                keeper.store(batch, *d.wire.drain())
-                keeper.check()
-                if len(batch):
-                    board_time = float(batch.board_time[-1])
-                if len(batch) and truth_meas is not None:
-                    self._truth_t.append(batch.board_time + (self._align or 0.0))
-                    self._truth_v.append(truth_meas(batch.values[:, truth_cols]))
-                if realtime and k % 100 == 50:
-                    gc.collect(0)
-                ticks.append(tick)
-                periods.append(tick - previous)
-                late.append(tick - due)
-                used.append(len(batch))
-                targets.append(reference)
-                meas_log.append(measured)
-                filt_log.append(filtered)
-                speed_log.append(u)
-                previous = tick
-                row = {"t": [tick - self._t0], "seq": [k], "board_time": [board_time],
-                       "host_time": [tick - self._t0], "period": [periods[-1]],
-                       "lateness": [late[-1]], "samples_used": [float(len(batch))]}
-                for i, n in enumerate(spec.names):
-                    row[f"target_{n}"] = [reference[i]]
-                    row[f"measured_{n}"] = [measured[i]]
-                    row[f"filtered_{n}"] = [filtered[i]]
-                    row[f"speed_{n}"] = [u[i]]
-                keeper.append("control", row)
-                k += 1
-            if not self.state.stop_requested:
-                d.set_speeds(np.zeros(n_act))
-                self._last_command = self.now()
-        finally:
-            keeper.close()
-            if realtime:
-                sys.setswitchinterval(switch)
-                if gc_was_enabled:
-                    gc.enable()
-            self._keep_log(spec, start, ticks, periods, late, used, targets, meas_log,
-                           filt_log, speed_log)
-        keeper.check()
-        spec.results = analyse(spec, self.log, virtual=clock.virtual)
-        self.session.set_attrs("control", **{k: (json.dumps(v) if isinstance(v, dict | list)
-                                                 else _attr(v))
-                                             for k, v in spec.results.items()})
-        self.session.event(self.now(), "control_result", **spec.results)
+            truth_meas = TruthMeasurement(d.rig, spec.arm)
+            truth_cols = [names.index(c) for c in truth_meas.channels]
+        except (BadInput, ValueError):
+            truth_meas = None
+    law = ctl.PILaw(g.kp_per_m, g.ki_per_m_s, period, spec.u_limits[:, 0], spec.u_limits[:, 1],
+                    window=g.filter_samples, tendons=spec.tendons, actuators=n_act, sign=-1.0,
+                    integral_band=g.integral_band_m)
+    runner.session.event(runner.now(), "control", **spec.describe())
+    c_lo, c_hi = spec.arm.count_limits[:, 0], spec.arm.count_limits[:, 1]
+    clock = d.clock
+    realtime = not clock.virtual
+    switch = sys.getswitchinterval()
+    gc_was_enabled = gc.isenabled()
+    if realtime:
+        # Wake on time even while another thread (a live display) holds the GIL, and no
+        # cyclic-GC pause inside a period (gen-0 collections run in the slack instead).
+        gc.collect()
+        gc.disable()
+        sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
+    keeper = _Bookkeeper(runner) if realtime else _Inline(runner)
+    start = clock.now()
+    last_sample = start
+    if np.all(np.isfinite(runner.latest[meas_cols])):
+        # Start from the newest sample the baseline acquisition stored.
+        law.start(spec.measurement(runner.latest[meas_cols][None, :])[0, spec.tendons])
+    board_time = runner.latest_t
+    log = _LoopLog(spec, start, runner.t0)
+    truth_t: list[np.ndarray] = []
+    truth_v: list[np.ndarray] = []
+    previous = math.nan
+    k = 0
+    try:
+        while not runner.state.stop_requested:
+            due = start + k * period
+            if due - start >= spec.duration_s - 1e-9:
+                break
+            _wait_until(clock, due)
+            tick = clock.now()
+            batch = d.read_batch(0.0)
+            if len(batch):
+                counts = batch.values[-1, count_cols]
+                bad = (counts < c_lo[:len(counts)]) | (counts > c_hi[:len(counts)])
+                if np.any(bad):
+                    keeper.store(batch, *d.wire.drain())
+                    i = int(np.flatnonzero(bad)[0])
+                    raise LimitError(f"{spec.arm.names[i]} reached counter {counts[i]:g}, "
+                                     f"outside its limits [{c_lo[i]:g}, {c_hi[i]:g}]: "
+                                     "stopped")
+                lengths = spec.measurement(batch.values[:, meas_cols])[:, spec.tendons]
+                last_sample = tick
+            else:
+                lengths = np.empty((0, len(spec.tendons)))
+                if tick - last_sample > STALE_S:
+                    keeper.store(batch, *d.wire.drain())
+                    raise DeviceError(f"no samples from the board for "
+                                      f"{tick - last_sample:.2f} s during closed-loop "
+                                      "control: stopped")
+            reference = spec.schedule.at(tick - start)
+            speeds = law.tick(lengths, reference)
+            d.set_speeds(speeds)
+            runner.commanded()
+            # Book-keeping after the command, in the period's slack: the session (HDF5
+            # writes every 0.1 s), the subscribers, the ground truth for the report.
+            keeper.store(batch, *d.wire.drain())
+            keeper.check()
+            if len(batch):
+                board_time = float(batch.board_time[-1])
+            if len(batch) and truth_meas is not None:
+                truth_t.append(batch.board_time + (runner.align or 0.0))
+                truth_v.append(truth_meas(batch.values[:, truth_cols]))
+            if realtime and k % 100 == 50:
+                gc.collect(0)
+            log.add(tick, tick - previous, tick - due, len(batch), reference, law)
+            previous = tick
+            row = {"t": [tick - runner.t0], "seq": [k], "board_time": [board_time],
+                   "host_time": [tick - runner.t0], "period": [log.periods[-1]],
+                   "lateness": [log.late[-1]], "samples_used": [float(len(batch))]}
+            for i, n in enumerate(spec.names):
+                row[f"target_{n}"] = [reference[i]]
+                row[f"measured_{n}"] = [law.measured[i]]
+                row[f"filtered_{n}"] = [law.filtered[i]]
+                row[f"speed_{n}"] = [law.u[i]]
+            keeper.append("control", row)
+            k += 1
+        if not runner.state.stop_requested:
+            d.set_speeds(np.zeros(n_act))
+            runner.commanded()
+    finally:
+        keeper.close()
+        if realtime:
+            sys.setswitchinterval(switch)
+            if gc_was_enabled:
+                gc.enable()
+        runner.outputs["control"] = log.arrays(truth_t, truth_v)
+    keeper.check()
+    result = runner.outputs["control"]
+    spec.results = analyse(spec, result, virtual=clock.virtual)
+    runner.session.set_attrs("control", **{k: (json.dumps(v) if isinstance(v, dict | list)
+                                               else _attr(v))
+                                           for k, v in spec.results.items()})
+    runner.session.event(runner.now(), "control_result", **spec.results)
+    return result
 
-    def _keep_log(self, spec, start, ticks, periods, late, used, targets, meas_log, filt_log,
-                  speed_log) -> None:
-        """The loop's record as arrays (also after an error, for the session and the plot)."""
+
+class _LoopLog:
+    """The loop's record, tick by tick, as arrays at the end (also after an error)."""
+
+    def __init__(self, spec: ControlSpec, start: float, t0: float):
+        self.spec, self.start, self.t0 = spec, start, t0
+        self.ticks, self.periods, self.late, self.used = [], [], [], []
+        self.targets, self.measured, self.filtered, self.speeds = [], [], [], []
+
+    def add(self, tick, period, late, used, reference, law: ctl.PILaw) -> None:
+        self.ticks.append(tick)
+        self.periods.append(period)
+        self.late.append(late)
+        self.used.append(used)
+        self.targets.append(reference)
+        self.measured.append(law.measured)
+        self.filtered.append(law.filtered)
+        self.speeds.append(law.u)
+
+    def arrays(self, truth_t, truth_v) -> dict[str, np.ndarray]:
+        spec = self.spec
         k_tendons = len(spec.tendons)
-        self.log = {
-            "t": np.asarray(ticks) - start, "period": np.asarray(periods),
-            "lateness": np.asarray(late), "samples_used": np.asarray(used),
-            "target": np.asarray(targets).reshape(-1, k_tendons),
-            "measured": np.asarray(meas_log).reshape(-1, k_tendons),
-            "filtered": np.asarray(filt_log).reshape(-1, k_tendons),
-            "speed": np.asarray(speed_log).reshape(-1, k_tendons),
-            "start": start - self._t0,
+        log = {
+            "t": np.asarray(self.ticks) - self.start, "period": np.asarray(self.periods),
+            "lateness": np.asarray(self.late), "samples_used": np.asarray(self.used),
+            "target": np.asarray(self.targets).reshape(-1, k_tendons),
+            "measured": np.asarray(self.measured).reshape(-1, k_tendons),
+            "filtered": np.asarray(self.filtered).reshape(-1, k_tendons),
+            "speed": np.asarray(self.speeds).reshape(-1, k_tendons),
+            "start": self.start - self.t0,
         }
-        truth = self._truth_series()
-        if truth is not None and len(ticks):
-            order = np.argsort(truth[0])
-            self.log["truth"] = np.column_stack([
-                np.interp(self.log["t"] + self.log["start"], truth[0][order],
-                          truth[1][order, j]) for j in spec.tendons])
-
-    def _truth_series(self):
-        if not self._truth_t:
-            return None
-        return np.concatenate(self._truth_t), np.concatenate(self._truth_v)
+        if truth_t and len(self.ticks):
+            tt, tv = np.concatenate(truth_t), np.concatenate(truth_v)
+            order = np.argsort(tt)
+            log["truth"] = np.column_stack([
+                np.interp(log["t"] + log["start"], tt[order], tv[order, j])
+                for j in spec.tendons])
+        return log
 
 
 def _attr(v):
@@ -849,9 +838,9 @@ def run_control(device: Device, output: str | os.PathLike, spec: ControlSpec, *,
     params = {**spec.describe(), **(extra_params or {})}
     session = create_session(device, output, "control", params, force=force, wire=wire,
                              calibration=calibration)
-    runner = ControlRunner(device, session, subscribers)
+    runner = Runner(device, session, subscribers, moving_chunk_s=MOVING_CHUNK_S)
     try:
-        add_stream(session, "control", control_stream_specs(spec.names))
+        session.add_stream("control", control_stream_specs(spec.names))
         session.set_attrs("control", description="one row per control-loop tick",
                           measurement=spec.measurement.kind,
                           measurement_label=spec.measurement.label)
@@ -859,6 +848,7 @@ def run_control(device: Device, output: str | os.PathLike, spec: ControlSpec, *,
         session.close("failed", "could not create the control group")
         raise
     result = runner.run(plan(spec))
-    if not spec.results and len(runner.log.get("t", ())):
-        spec.results = analyse(spec, runner.log, virtual=device.clock.virtual)
-    return ControlResult(result, spec, runner.log)
+    log = runner.outputs.get("control", {})
+    if not spec.results and len(log.get("t", ())):
+        spec.results = analyse(spec, log, virtual=device.clock.virtual)
+    return ControlResult(result, spec, log)

@@ -10,8 +10,8 @@ a tracker) and the tracking error. Those rows form the session's ``move`` stream
 Safety: every target is solved and the *whole* plan is checked against the rig's limits
 (:func:`check_plan`: counters, tendon travel, the speed each step needs) before the session is
 created or anything moves; one bad point refuses the whole move with a message naming it.
-:class:`MotionRunner` adds to the :class:`~softlab.protocols.runner.Runner` what a moving
-protocol needs: acquisition in short chunks (a Ctrl-C stops the motors within ~50 ms), the
+The :class:`~softlab.protocols.runner.Runner` gives a moving protocol what it needs:
+acquisition in short chunks (``moving_chunk_s``: a Ctrl-C stops the motors within ~50 ms), the
 ``settle`` and ``mark`` steps, and a board watchdog alert (``E5``) turned into a failure.
 Ctrl-C, an exception, a lost device or a watchdog trip send stop-all and close the session
 ``interrupted`` or ``failed`` (the Runner's finalization).
@@ -28,12 +28,12 @@ from typing import Any
 
 import numpy as np
 
-from softlab.device.base import Device, SampleBatch
+from softlab.device.base import Device
 from softlab.errors import BadInput, LimitError
 from softlab.models import ik
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
-    BATCH_S,
+    MOVING_CHUNK_S,
     Msg,
     Runner,
     RunResult,
@@ -41,204 +41,20 @@ from softlab.protocols.runner import (
     acquire,
     collect,
     command,
+    mark,
     phase,
+    settle,
     stop_stream,
     stream,
 )
 from softlab.protocols.session import create_session
-from softlab.rigs import Rig
+from softlab.rigs import Rig, counter_channels
 from softlab.store import ColumnSpec, SessionWriter
-
-#: Chunk of acquisition while actuators may move: bounds the Ctrl-C -> stop-all latency.
-MOVING_CHUNK_S = 0.05
-
-
-# --- plan steps added by this module ------------------------------------------------------------
-def settle(targets: Sequence[float], tolerance_counts: float, hold_s: float, timeout_s: float,
-           label: str = "") -> Msg:
-    """Acquire until every counter is within ``tolerance_counts`` of ``targets`` and has not
-    changed for ``hold_s``, or until ``timeout_s``; records a ``settled`` event either way."""
-    return Msg("settle", {"targets": [float(c) for c in targets],
-                          "tolerance_counts": float(tolerance_counts), "hold_s": float(hold_s),
-                          "timeout_s": float(timeout_s), "label": label})
-
-
-def mark(index: int, label: str, target: Sequence[float], counts: Sequence[int]) -> Msg:
-    """Record point ``index``: its target, commanded counts, the state reached, the errors."""
-    return Msg("mark", {"index": int(index), "label": label,
-                        "target": [float(v) for v in target],
-                        "counts": [int(c) for c in counts]})
 
 
 def add_stream(session: SessionWriter, group: str, specs: list[ColumnSpec]) -> None:
     """Add a stream group to a session before its first sample."""
     session.add_stream(group, specs)
-
-
-def counter_channels(rig: Rig) -> list[tuple[str, str]]:
-    """(actuator, its counter channel) pairs, in the actuators' order.
-
-    A counter named ``<actuator>_count`` belongs to that actuator; otherwise the counters
-    (kind ``count``) pair with the actuators in order (sperling-arm: count1 <-> tendon1).
-    """
-    counters = [c.name for c in rig.channels if c.kind == "count"]
-    pairs = []
-    for i, a in enumerate(rig.actuators):
-        if f"{a.name}_count" in counters:
-            pairs.append((a.name, f"{a.name}_count"))
-        elif i < len(counters) and not counters[i].endswith("_count"):
-            pairs.append((a.name, counters[i]))
-    return pairs
-
-
-class MotionRunner(Runner):
-    """A Runner for protocols that move actuators.
-
-    Adds the ``settle`` and ``mark`` steps, acquires in chunks of at most
-    :data:`MOVING_CHUNK_S` once anything may move (so a stop request is honoured within that),
-    fails the run when the board reports its watchdog tripped (``E5``), and keeps the newest
-    value of every channel (``latest``). ``forward`` maps reached counters (N,) to the model's
-    tip (for the ``move`` rows); ``point_names`` names the target coordinates.
-    """
-
-    def __init__(self, device: Device, session: SessionWriter,
-                 subscribers: Iterable[Subscriber] = (), batch_s: float = BATCH_S,
-                 forward: Callable[[np.ndarray], np.ndarray] | None = None,
-                 point_names: Sequence[str] = ("x", "y", "z"),
-                 expected_s: float | None = None):
-        super().__init__(device, session, subscribers, batch_s)
-        self.expected_s = expected_s
-        self.state.duration_s = expected_s
-        names = device.channel_names
-        pairs = counter_channels(device.rig)
-        self.actuators = [a for a, _ in pairs]
-        self._count_cols = [names.index(c) for _, c in pairs]
-        self.latest = np.full(len(names), np.nan)
-        self.latest_t = math.nan
-        self.forward = forward
-        self.point_names = tuple(point_names)
-        self.marks: list[dict[str, Any]] = []
-        self.settles: list[dict[str, Any]] = []
-        self._last_change = 0.0
-        self._last_counts: np.ndarray | None = None
-        self._dwell: list[np.ndarray] | None = None  # samples since the last settle
-
-    # --- storage and safety ---------------------------------------------------------------
-    def _store(self, batch: SampleBatch, rx=None, tx=None) -> None:
-        """Runner._store (which may be given wire chunks drained by another thread), then
-        track the newest readings and the last counter change."""
-        super()._store(batch, rx, tx)
-        if len(batch):
-            self.latest = batch.values[-1].copy()
-            self.latest_t = float(batch.board_time[-1])
-            if self._dwell is not None:
-                self._dwell.append(batch.values)
-            counts = batch.values[:, self._count_cols]
-            if self._last_counts is None:
-                self._last_counts = counts[0]
-            changed = np.flatnonzero(np.any(counts != np.vstack([self._last_counts,
-                                                                 counts[:-1]]), axis=1))
-            if len(changed):
-                # Board time of the last change, on the session's clock.
-                self._last_change = float(batch.board_time[changed[-1]]) + (self._align or 0.0)
-            self._last_counts = counts[-1]
-
-    @property
-    def counts(self) -> np.ndarray:
-        """The newest counter values, one per actuator with a counter (NaN before any)."""
-        return self.latest[self._count_cols]
-
-    def _hold(self, duration_s: float, until: Callable[[], bool] | None = None) -> bool:
-        """Acquire for ``duration_s`` (in short chunks while moving); True if ``until()``."""
-        end = self.now() + duration_s
-        st = self.state
-        if self.expected_s is None:
-            st.duration_s = duration_s
-        while not st.stop_requested:
-            left = end - self.now()
-            if left <= 1e-9:
-                return False
-            step = self.batch_s * (10 if self.device.clock.virtual else 1)
-            if self._moved:
-                step = min(step, MOVING_CHUNK_S, self.keepalive_s)
-            batch = self.device.read_batch(min(step, left))
-            self._store(batch)
-            self._keepalive()
-            if until is not None and until():
-                return True
-            if self.device.exhausted:
-                self.session.event(self.now(), "end_of_replay")
-                st.stop_requested = True
-                self._end_reason = "the replay ended"
-        return False
-
-    def _acquire(self, duration_s: float) -> None:
-        self._hold(duration_s)
-
-    # --- steps ----------------------------------------------------------------------------
-    def _execute(self, msg: Msg) -> None:
-        if msg.kind == "settle":
-            self._settle(**msg.args)
-        elif msg.kind == "mark":
-            self._mark(**msg.args)
-        else:
-            super()._execute(msg)
-
-    def _settle(self, targets, tolerance_counts, hold_s, timeout_s, label) -> None:
-        targets = np.asarray(targets, dtype=float)
-        start = self.now()
-
-        def arrived() -> bool:
-            counts = self.counts
-            return bool(np.all(np.abs(counts - targets) <= tolerance_counts)
-                        and self.now() - self._last_change >= hold_s)
-
-        reached = self._hold(timeout_s, until=arrived) or arrived()
-        info = {"label": label, "reached": reached, "after_s": self.now() - start,
-                "counts": self.counts.tolist(), "targets": targets.tolist()}
-        self.settles.append(info)
-        self.session.event(self.now(), "settled", **info)
-        self._dwell = []
-
-    def _mark(self, index, label, target, counts) -> None:
-        names = self.device.channel_names
-        reached_counts = self.counts
-        settle_info = self.settles[-1] if self.settles else {"reached": False, "after_s": 0.0}
-        # The tracker's tip, averaged over the dwell (the samples since the settle ended).
-        held = np.concatenate(self._dwell) if self._dwell else self.latest[None, :]
-        self._dwell = None
-        truth = np.full(len(self.point_names), np.nan)
-        for i, axis in enumerate(self.point_names):
-            name = f"tip_{axis}"
-            if name in names:
-                truth[i] = float(np.mean(held[:, names.index(name)]))
-        model = (np.asarray(self.forward(reached_counts), dtype=float)
-                 if self.forward is not None and np.all(np.isfinite(reached_counts))
-                 else np.full(len(self.point_names), np.nan))
-        target = np.asarray(target, dtype=float)
-        row = {
-            "index": index, "label": label, "target": target.tolist(), "counts": counts,
-            "reached_counts": reached_counts.tolist(), "reached": bool(settle_info["reached"]),
-            "settle_time_s": float(settle_info["after_s"]), "truth": truth.tolist(),
-            "model": model.tolist(),
-            "tracking_error_m": float(np.linalg.norm(truth - target)),
-            "model_error_m": float(np.linalg.norm(model - target)),
-        }
-        self.marks.append(row)
-        now = self.now()
-        columns = {"t": [now], "seq": [index], "board_time": [self.latest_t],
-                   "host_time": [now], "reached": [float(row["reached"])],
-                   "settle_time": [row["settle_time_s"]], "error": [row["tracking_error_m"]],
-                   "model_error": [row["model_error_m"]]}
-        for i, axis in enumerate(self.point_names):
-            columns[f"target_{axis}"] = [target[i]]
-            columns[f"tip_{axis}"] = [truth[i]]
-            columns[f"model_{axis}"] = [model[i]]
-        for i, act in enumerate(self.actuators):
-            columns[f"commanded_{act}"] = [float(counts[i])]
-            columns[f"reached_{act}"] = [float(reached_counts[i])]
-        self.session.append("move", columns)
-        self.session.event(now, "point", **{k: v for k, v in row.items()})
 
 
 def move_stream_specs(point_names: Sequence[str], actuators: Sequence[str]) -> list[ColumnSpec]:
@@ -784,8 +600,9 @@ def move(device: Device, output: str | os.PathLike, trajectory: Trajectory, *,
               "tolerance_counts": trajectory.tolerance_counts, "rate_hz": trajectory.rate_hz,
               **trajectory.params}
     session = create_session(device, output, "move", params, force=force, wire=wire)
-    runner = MotionRunner(device, session, subscribers, forward=plan.forward,
-                          point_names=plan.point_names, expected_s=expected_duration(plan))
+    runner = Runner(device, session, subscribers, moving_chunk_s=MOVING_CHUNK_S,
+                    forward=plan.forward, point_names=plan.point_names,
+                    expected_s=expected_duration(plan))
     try:
         add_stream(session, "move", move_stream_specs(plan.point_names, runner.actuators))
         session.set_attrs("move", description="one row per target point: target, commanded "

@@ -1,7 +1,15 @@
 """Plans and the runner that executes them.
 
 A protocol is a *plan*: a generator of small :class:`Msg` steps ("phase", "stream", "acquire",
-"command", "wait"). The :class:`Runner` executes them against a Device and a SessionWriter:
+"command", "settle", "mark", ...). The :class:`Runner` executes them against a Device and a
+SessionWriter, each step by the handler registered for its kind (:func:`register`: a protocol
+that needs a step of its own registers it, as ``control`` does, instead of subclassing the
+runner), and sends each step's reply back into the plan, so a plan that reacts to readings does
+it through the runner::
+
+    reading = yield acquire(0.5)          # a Reading: the newest value of every channel
+    if reading["tip_z"] < 0.1: ...
+    info = yield settle(targets, 2, 0.1, 5.0)   # the settle record: reached, after_s, counts
 
 * every sample batch is written to the session (samples, ground truth, raw wire traffic) and then
   handed to the subscribers (live displays), which never sit inside the acquisition loop;
@@ -16,17 +24,24 @@ whole before anything moves (:func:`collect`), dry-run, or run on a simulator or
 
 from __future__ import annotations
 
+import math
 import signal
 import threading
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import DeviceError, SoftlabError
+from softlab.rigs import counter_channels
 from softlab.store import SessionWriter
 
 BATCH_S = 0.1  # samples are read and written in batches of about this long
+#: Chunk of acquisition while actuators may move, for the protocols that ask for it
+#: (``moving_chunk_s``): bounds the Ctrl-C -> stop-all latency.
+MOVING_CHUNK_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -47,8 +62,14 @@ def stop_stream() -> Msg:
     return Msg("stop_stream")
 
 
-def acquire(duration_s: float) -> Msg:
-    """Read and store samples for ``duration_s`` seconds of the device's clock."""
+def acquire(duration_s: float, samples: bool = False) -> Msg:
+    """Read and store samples for ``duration_s`` seconds of the device's clock.
+
+    Replies with a :class:`Reading` (the newest value of every channel); with ``samples`` it
+    also carries every sample the step stored (for short windows a plan analyses itself).
+    """
+    if samples:
+        return Msg("acquire", {"duration_s": duration_s, "samples": True})
     return Msg("acquire", {"duration_s": duration_s})
 
 
@@ -61,12 +82,71 @@ def checkpoint() -> Msg:
     return Msg("checkpoint")
 
 
+def label(**info: Any) -> Msg:
+    """Set what subscribers see in ``RunState.labels`` (nothing is written to the session): a
+    simulated plan's ground truth for a live classifier, say. ``label()`` clears them."""
+    return Msg("label", dict(info))
+
+
+def settle(targets: Sequence[float], tolerance_counts: float, hold_s: float, timeout_s: float,
+           label: str = "") -> Msg:
+    """Acquire until every counter is within ``tolerance_counts`` of ``targets`` and has not
+    changed for ``hold_s``, or until ``timeout_s``; records a ``settled`` event either way and
+    replies with it (label, reached, after_s, counts, targets)."""
+    return Msg("settle", {"targets": [float(c) for c in targets],
+                          "tolerance_counts": float(tolerance_counts), "hold_s": float(hold_s),
+                          "timeout_s": float(timeout_s), "label": label})
+
+
+def mark(index: int, label: str, target: Sequence[float], counts: Sequence[int]) -> Msg:
+    """Record point ``index`` in the session's ``move`` group: its target, commanded counts,
+    the state reached, the errors (replies with the row)."""
+    return Msg("mark", {"index": int(index), "label": label,
+                        "target": [float(v) for v in target],
+                        "counts": [int(c) for c in counts]})
+
+
 def collect(plan: Iterable[Msg]) -> list[Msg]:
     """Every step of a plan, without running it (for limit checks and dry runs)."""
     return list(plan)
 
 
 Subscriber = Callable[[SampleBatch, "RunState"], None]
+#: A step handler: ``handler(runner, **msg.args) -> reply`` (the reply goes back into the plan).
+Handler = Callable[..., Any]
+
+_HANDLERS: dict[str, Handler] = {}
+
+
+def register(kind: str, handler: Handler | None = None):
+    """Register the handler of a plan step ``kind`` for every Runner (usable as a decorator).
+
+    A handler gets the runner and the step's arguments, may use the runner's public interface
+    (:meth:`Runner.hold`, :meth:`Runner.store`, :meth:`Runner.commanded`, ``latest``,
+    ``counts``, ``session``, ``device``, ``state``) and returns the step's reply.
+    """
+    def add(fn: Handler) -> Handler:
+        _HANDLERS[kind] = fn
+        return fn
+
+    return add if handler is None else add(handler)
+
+
+@dataclass
+class Reading:
+    """The reply of an acquiring step: the newest value of every channel (NaN before any).
+
+    ``reading["tip_z"]`` is one channel's newest value; ``batch`` holds every sample the step
+    stored when the step asked for them (``acquire(..., samples=True)``), else None.
+    """
+
+    names: list[str]
+    values: np.ndarray
+    board_time: float
+    batch: SampleBatch | None = None
+
+    def __getitem__(self, name: str) -> float:
+        return float(self.values[self.names.index(name)])
 
 
 @dataclass
@@ -81,6 +161,7 @@ class RunState:
     duration_s: float | None = None
     rate_hz: float = 0.0
     stop_requested: bool = False
+    labels: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -122,34 +203,93 @@ class _Interrupts:
             signal.signal(signal.SIGINT, self._old)
 
 
+def install_interrupts(state: RunState) -> _Interrupts:
+    """The run's interrupt handling (SIGINT: once a stop request, twice abort), entered by
+    :meth:`Runner.run` around the plan. The one place a run's signal handling is set up."""
+    return _Interrupts(state)
+
+
 class Runner:
-    """Executes a plan on a device, writing to a session."""
+    """Executes a plan on a device, writing to a session.
+
+    Every step is executed by the handler registered for its kind (:func:`register`); its reply
+    is sent back into the plan. The timed loop (:meth:`hold`: read, store, keepalive, honour a
+    stop request, end of replay) serves every acquiring step. Once anything may move it reads in
+    chunks of at most ``moving_chunk_s`` (when given) and the board's watchdog period, and a
+    watchdog alert (``E5``) fails the run. It keeps the newest value of every channel
+    (``latest``) and of every counter (``counts``), for ``settle``, ``mark`` and the plans.
+    ``forward`` maps reached counters (N,) to the model's tip (for ``mark``); ``point_names``
+    names the target coordinates; ``expected_s`` is the whole plan's planned length (the
+    display's bar), else each acquiring step's own.
+    """
 
     def __init__(self, device: Device, session: SessionWriter,
-                 subscribers: Iterable[Subscriber] = (), batch_s: float = BATCH_S):
+                 subscribers: Iterable[Subscriber] = (), batch_s: float = BATCH_S, *,
+                 moving_chunk_s: float | None = None,
+                 forward: Callable[[np.ndarray], np.ndarray] | None = None,
+                 point_names: Sequence[str] = ("x", "y", "z"),
+                 expected_s: float | None = None):
         self.device = device
         self.session = session
         self.subscribers = list(subscribers)
         self.batch_s = batch_s
+        self.moving_chunk_s = moving_chunk_s
+        self.handlers: dict[str, Handler] = dict(_HANDLERS)
         self.state = RunState()
         self.truth_names = set(device.rig.truth_names)
         names = device.channel_names
         self._sample_cols = [i for i, n in enumerate(names) if n not in self.truth_names]
         self._truth_cols = [i for i, n in enumerate(names) if n in self.truth_names]
         self._names = names
-        self._t0 = device.clock.now()
-        self._align: float | None = None
-        self._moved = False
+        self.t0 = device.clock.now()
+        self.align: float | None = None
+        self.moved = False
         self._streaming = False
         self.keepalive_s = max(0.05, device.rig.serial.watchdog_s / 4)
+        self.expected_s = expected_s
+        self.state.duration_s = expected_s
+        pairs = counter_channels(device.rig)
+        self.actuators = [a for a, _ in pairs]
+        self.count_cols = [names.index(c) for _, c in pairs]
+        self.latest = np.full(len(names), np.nan)
+        self.latest_t = math.nan
+        self.forward = forward
+        self.point_names = tuple(point_names)
+        self.marks: list[dict[str, Any]] = []
+        self.settles: list[dict[str, Any]] = []
+        #: What step handlers leave for the protocol that ran them (``control``: its log).
+        self.outputs: dict[str, Any] = {}
+        self.last_command = 0.0
+        self._last_change = 0.0
+        self._last_counts: np.ndarray | None = None
+        self._dwell: list[np.ndarray] | None = None  # samples since the last settle
+        self._step: list[SampleBatch] | None = None  # samples of a step that asked for them
+
+    def register(self, kind: str, handler: Handler) -> None:
+        """Register a step handler for this runner only."""
+        self.handlers[kind] = handler
 
     # --- time -------------------------------------------------------------------------------
     def now(self) -> float:
         """Seconds since the session started, on the device's clock."""
-        return self.device.clock.now() - self._t0
+        return self.device.clock.now() - self.t0
 
-    # --- steps ------------------------------------------------------------------------------
-    def _store(self, batch: SampleBatch, rx=None, tx=None) -> None:
+    @property
+    def counts(self) -> np.ndarray:
+        """The newest counter values, one per actuator with a counter (NaN before any)."""
+        return self.latest[self.count_cols]
+
+    def reading(self, batch: SampleBatch | None = None) -> Reading:
+        return Reading(self._names, self.latest.copy(), self.latest_t, batch)
+
+    def commanded(self, moves: bool = True) -> None:
+        """Note that a command went out now (``moves``: actuators may move from now on)."""
+        if moves:
+            self.moved = True
+        self.last_command = self.now()
+
+    # --- storage and safety -----------------------------------------------------------------
+    def store(self, batch: SampleBatch, rx=None, tx=None) -> None:
         """Write a batch (and the wire chunks, drained here unless given), then notify.
 
         A watchdog alert from the board while actuators may move fails the run: the board has
@@ -159,121 +299,130 @@ class Runner:
         if rx is None:
             rx, tx = self.device.wire.drain()
         if len(batch):
-            host = batch.host_time - self._t0
-            if self._align is None:
+            host = batch.host_time - self.t0
+            if self.align is None:
                 # The last sample of the first batch waited least for the host: align to it.
-                self._align = float(host[-1] - batch.board_time[-1])
-            t = batch.board_time + self._align
+                self.align = float(host[-1] - batch.board_time[-1])
+            t = batch.board_time + self.align
             index = {"t": t, "seq": batch.seq, "board_time": batch.board_time, "host_time": host}
             s.append("samples", {**index, **{self._names[i]: batch.values[:, i]
                                              for i in self._sample_cols}})
             if self._truth_cols:
                 s.append("truth", {**index, **{self._names[i]: batch.values[:, i]
                                                for i in self._truth_cols}})
-        s.append_wire(rx, tx, t_offset=self._t0)
+        s.append_wire(rx, tx, t_offset=self.t0)
         stats = self.device.stats
         s.update_counters(stats.lost, stats.corrupt)
         alerts = list(stats.alerts)
         new_alerts = alerts[self._alerts_seen:]
         for t_alert, text in new_alerts:
-            s.event(t_alert - self._t0, "alert", message=text)
+            s.event(t_alert - self.t0, "alert", message=text)
         self._alerts_seen = len(alerts)
+        if len(batch):
+            self._track(batch)
         st = self.state
         st.elapsed_s = self.now()
         st.samples = stats.samples
         st.lost, st.corrupt = stats.lost, stats.corrupt
         for sub in self.subscribers:
             sub(batch, st)
-        if self._moved and any(text.startswith("E5") for _, text in new_alerts):
+        if self.moved and any(text.startswith("E5") for _, text in new_alerts):
             raise DeviceError("the board's watchdog stopped the actuators: the host was silent "
                               "for longer than the rig's watchdog_s")
 
     _alerts_seen = 0
 
-    def _acquire(self, duration_s: float) -> None:
+    def _track(self, batch: SampleBatch) -> None:
+        """The newest readings, the samples since the last settle, the last counter change."""
+        self.latest = batch.values[-1].copy()
+        self.latest_t = float(batch.board_time[-1])
+        if self._dwell is not None:
+            self._dwell.append(batch.values)
+        if self._step is not None:
+            self._step.append(batch)
+        if not self.count_cols:
+            return
+        counts = batch.values[:, self.count_cols]
+        if self._last_counts is None:
+            self._last_counts = counts[0]
+        changed = np.flatnonzero(np.any(counts != np.vstack([self._last_counts,
+                                                             counts[:-1]]), axis=1))
+        if len(changed):
+            # Board time of the last change, on the session's clock.
+            self._last_change = float(batch.board_time[changed[-1]]) + (self.align or 0.0)
+        self._last_counts = counts[-1]
+
+    # --- the timed loop ---------------------------------------------------------------------
+    def hold(self, duration_s: float, until: Callable[[], bool] | None = None) -> bool:
+        """Acquire for ``duration_s`` (in short chunks while moving); True if ``until()``."""
         end = self.now() + duration_s
         st = self.state
-        st.duration_s = duration_s
+        if self.expected_s is None:
+            st.duration_s = duration_s
         while not st.stop_requested:
             left = end - self.now()
             if left <= 1e-9:
-                break
+                return False
             # In virtual time nothing waits: read longer stretches, fewer calls.
             step = self.batch_s * (10 if self.device.clock.virtual else 1)
-            if self._moved:
+            if self.moved:
                 step = min(step, self.keepalive_s)
+                if self.moving_chunk_s is not None:
+                    step = min(step, self.moving_chunk_s)
             batch = self.device.read_batch(min(step, left))
-            self._store(batch)
+            self.store(batch)
             self._keepalive()
+            if until is not None and until():
+                return True
             if self.device.exhausted:
                 self.session.event(self.now(), "end_of_replay")
                 st.stop_requested = True
                 self._end_reason = "the replay ended"
-                break
+        return False
 
     _end_reason = ""
-    _last_command = 0.0
 
     def _keepalive(self) -> None:
         """While actuators may move, keep the board's watchdog from stopping them."""
-        if self._moved and self.now() - self._last_command >= self.keepalive_s:
+        if self.moved and self.now() - self.last_command >= self.keepalive_s:
             self.device.keepalive()
-            self._last_command = self.now()
+            self.last_command = self.now()
 
-    def _execute(self, msg: Msg) -> None:
-        d = self.device
-        k, a = msg.kind, msg.args
-        if k == "phase":
-            self.state.phase = a["name"]
-            self.session.event(self.now(), "phase", **a)
-            # A phase boundary is a checkpoint: flush, and fsync unless one ran < 1 s ago
-            # (protocols with hundreds of short phases would otherwise spend their time there).
-            self.session.flush(fsync=self.session.since_fsync() >= 1.0)
-        elif k == "stream":
-            d.start_stream(a["rate_hz"])
-            self._streaming = True
-            self.state.rate_hz = a["rate_hz"]
-            self.session.event(self.now(), "stream", rate_hz=a["rate_hz"])
-        elif k == "stop_stream":
-            d.stop_stream()
-            self._streaming = False
-            self.session.event(self.now(), "stop_stream")
-        elif k == "acquire":
-            self._acquire(a["duration_s"])
-        elif k == "command":
-            name, values = a["name"], a["values"]
-            self._last_command = self.now()
-            self.session.event(self.now(), "command", name=name, values=values)
-            if name == "speeds":
-                self._moved = True
-                d.set_speeds(values)
-            elif name == "targets":
-                self._moved = True
-                d.set_targets(values)
-            elif name == "set_counters":
-                d.set_counters(int(values[0]))
-            elif name == "calibrate_counters":
-                self._moved = True
-                d.calibrate_counters(int(values[0]))
-            elif name == "stop_all":
-                d.stop_all()
-            else:
-                raise ValueError(f"unknown command step '{name}'")
-        elif k == "checkpoint":
-            self.session.flush()
-        else:
-            raise ValueError(f"unknown plan step '{k}'")
+    def _execute(self, msg: Msg) -> Any:
+        handler = self.handlers.get(msg.kind)
+        if handler is None:
+            raise ValueError(f"unknown plan step '{msg.kind}'")
+        return handler(self, **msg.args)
 
     # --- running ----------------------------------------------------------------------------
+    def _drive(self, plan: Iterator[Msg] | Iterable[Msg]) -> None:
+        """Execute every step; a generator plan gets each step's reply back."""
+        st = self.state
+        if not hasattr(plan, "send"):
+            for msg in plan:
+                if st.stop_requested:
+                    break
+                self._execute(msg)
+            return
+        reply = None
+        try:
+            while True:
+                try:
+                    msg = plan.send(reply)
+                except StopIteration:
+                    return
+                if st.stop_requested:
+                    return
+                reply = self._execute(msg)
+        finally:
+            plan.close()
+
     def run(self, plan: Iterator[Msg] | Iterable[Msg]) -> RunResult:
         status, reason, error = "ok", "", None
-        interrupts = _Interrupts(self.state)
+        interrupts = install_interrupts(self.state)
         with interrupts:
             try:
-                for msg in plan:
-                    if self.state.stop_requested:
-                        break
-                    self._execute(msg)
+                self._drive(plan)
                 if self.state.stop_requested and interrupts.count:
                     status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
                 else:
@@ -293,7 +442,7 @@ class Runner:
     def _finish(self, status: str, reason: str) -> None:
         """Safe state, last batch, stop record. Never raises."""
         d = self.device
-        if self._moved or status != "ok":
+        if self.moved or status != "ok":
             d.stop_all()
         if status == "ok" and self._streaming:
             try:
@@ -313,8 +462,149 @@ class Runner:
             batch = self.device.take_pending()
         except Exception:  # noqa: BLE001
             batch = SampleBatch.empty(len(self._names))
-        self._store(batch)
+        self.store(batch)
 
 
-__all__ = ["Msg", "Runner", "RunResult", "RunState", "acquire", "checkpoint", "collect",
-           "command", "phase", "stop_stream", "stream"]
+# --- the built-in steps ---------------------------------------------------------------------
+@register("phase")
+def _phase(runner: Runner, name: str, **info: Any) -> None:
+    runner.state.phase = name
+    runner.session.event(runner.now(), "phase", name=name, **info)
+    # A phase boundary is a checkpoint: flush, and fsync unless one ran < 1 s ago
+    # (protocols with hundreds of short phases would otherwise spend their time there).
+    runner.session.flush(fsync=runner.session.since_fsync() >= 1.0)
+
+
+@register("stream")
+def _stream(runner: Runner, rate_hz: float) -> None:
+    runner.device.start_stream(rate_hz)
+    runner._streaming = True
+    runner.state.rate_hz = rate_hz
+    runner.session.event(runner.now(), "stream", rate_hz=rate_hz)
+
+
+@register("stop_stream")
+def _stop_stream(runner: Runner) -> None:
+    runner.device.stop_stream()
+    runner._streaming = False
+    runner.session.event(runner.now(), "stop_stream")
+
+
+@register("acquire")
+def _acquire(runner: Runner, duration_s: float, samples: bool = False) -> Reading:
+    if not samples:
+        runner.hold(duration_s)
+        return runner.reading()
+    runner._step = []
+    try:
+        runner.hold(duration_s)
+        kept = runner._step
+    finally:
+        runner._step = None
+    if not kept:
+        return runner.reading(SampleBatch.empty(len(runner._names)))
+    return runner.reading(SampleBatch(*(np.concatenate([getattr(b, f) for b in kept])
+                                        for f in ("seq", "board_time", "host_time", "values"))))
+
+
+#: Command steps: name -> (the device method's call, whether actuators may move after it).
+_COMMANDS: dict[str, tuple[Callable[[Device, list], None], bool]] = {
+    "speeds": (lambda d, v: d.set_speeds(v), True),
+    "targets": (lambda d, v: d.set_targets(v), True),
+    "set_counters": (lambda d, v: d.set_counters(int(v[0])), False),
+    "calibrate_counters": (lambda d, v: d.calibrate_counters(int(v[0])), True),
+    "stop_all": (lambda d, v: d.stop_all(), False),
+}
+
+
+@register("command")
+def _command(runner: Runner, name: str, values: list) -> None:
+    runner.last_command = runner.now()
+    runner.session.event(runner.now(), "command", name=name, values=values)
+    if name not in _COMMANDS:
+        raise ValueError(f"unknown command step '{name}'")
+    call, moves = _COMMANDS[name]
+    if moves:
+        runner.moved = True
+    call(runner.device, values)
+
+
+@register("checkpoint")
+def _checkpoint(runner: Runner) -> None:
+    runner.session.flush()
+
+
+@register("label")
+def _label(runner: Runner, **info: Any) -> None:
+    if info:
+        runner.state.labels.update(info)
+    else:
+        runner.state.labels.clear()
+
+
+@register("settle")
+def _settle(runner: Runner, targets, tolerance_counts, hold_s, timeout_s, label) -> dict:
+    targets = np.asarray(targets, dtype=float)
+    start = runner.now()
+
+    def arrived() -> bool:
+        counts = runner.counts
+        return bool(np.all(np.abs(counts - targets) <= tolerance_counts)
+                    and runner.now() - runner._last_change >= hold_s)
+
+    reached = runner.hold(timeout_s, until=arrived) or arrived()
+    info = {"label": label, "reached": reached, "after_s": runner.now() - start,
+            "counts": runner.counts.tolist(), "targets": targets.tolist()}
+    runner.settles.append(info)
+    runner.session.event(runner.now(), "settled", **info)
+    runner._dwell = []
+    return info
+
+
+@register("mark")
+def _mark(runner: Runner, index, label, target, counts) -> dict:
+    names = runner.device.channel_names
+    reached_counts = runner.counts
+    settled = runner.settles[-1] if runner.settles else {"reached": False, "after_s": 0.0}
+    # The tracker's tip, averaged over the dwell (the samples since the settle ended).
+    held = np.concatenate(runner._dwell) if runner._dwell else runner.latest[None, :]
+    runner._dwell = None
+    point_names = runner.point_names
+    truth = np.full(len(point_names), np.nan)
+    for i, axis in enumerate(point_names):
+        name = f"tip_{axis}"
+        if name in names:
+            truth[i] = float(np.mean(held[:, names.index(name)]))
+    model = (np.asarray(runner.forward(reached_counts), dtype=float)
+             if runner.forward is not None and np.all(np.isfinite(reached_counts))
+             else np.full(len(point_names), np.nan))
+    target = np.asarray(target, dtype=float)
+    row = {
+        "index": index, "label": label, "target": target.tolist(), "counts": counts,
+        "reached_counts": reached_counts.tolist(), "reached": bool(settled["reached"]),
+        "settle_time_s": float(settled["after_s"]), "truth": truth.tolist(),
+        "model": model.tolist(),
+        "tracking_error_m": float(np.linalg.norm(truth - target)),
+        "model_error_m": float(np.linalg.norm(model - target)),
+    }
+    runner.marks.append(row)
+    now = runner.now()
+    columns = {"t": [now], "seq": [index], "board_time": [runner.latest_t],
+               "host_time": [now], "reached": [float(row["reached"])],
+               "settle_time": [row["settle_time_s"]], "error": [row["tracking_error_m"]],
+               "model_error": [row["model_error_m"]]}
+    for i, axis in enumerate(point_names):
+        columns[f"target_{axis}"] = [target[i]]
+        columns[f"tip_{axis}"] = [truth[i]]
+        columns[f"model_{axis}"] = [model[i]]
+    for i, act in enumerate(runner.actuators):
+        columns[f"commanded_{act}"] = [float(counts[i])]
+        columns[f"reached_{act}"] = [float(reached_counts[i])]
+    runner.session.append("move", columns)
+    runner.session.event(now, "point", **dict(row))
+    return row
+
+
+__all__ = ["MOVING_CHUNK_S", "Msg", "Reading", "Runner", "RunResult", "RunState", "acquire",
+           "checkpoint", "collect", "command", "install_interrupts", "label", "mark", "phase",
+           "register", "settle", "stop_stream", "stream"]
