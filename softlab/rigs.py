@@ -13,7 +13,6 @@ Everything inside is SI. Free-form numeric tables (``geometry``, actuator ``limi
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import tomllib
@@ -21,7 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from softlab.errors import RigError
+from softlab.errors import BadInput, RigError
+from softlab.params import REQUIRED, Param
 
 
 def package_dir(package: str) -> Path:
@@ -61,101 +61,136 @@ UNIT_SUFFIXES = (
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 _RIG_NAME_RE = re.compile(r"^[a-z][a-z0-9-]*$")
 
-# --- a small declarative schema ------------------------------------------------------------
-# A field spec is (type, required, default); types are the Python types below, a tuple of
-# allowed strings, a dict (a nested table spec), or a list holding one dict (array of tables).
+# --- the schema ----------------------------------------------------------------------------
+# Scalar fields are softlab.params.Param (kind, unit, range, default, meaning); a structural
+# field is a _Nested (a table spec, an array of tables, a free table of numbers, limits or a
+# conversion). Free-form numeric tables accept any ``<name>_<unit>`` key; the keys below (by
+# pattern) also get a physical range.
 _ANY_NUMBERS = "numbers"  # a free table of unit-suffixed numbers or lists of numbers
 
-CONVERSION_TYPES: dict[str, dict[str, tuple]] = {
+
+@dataclass(frozen=True)
+class _Nested:
+    kind: Any
+    required: bool = True
+    default: Any = None
+
+
+def _positive(unit: str, doc: str = "", default: Any = None) -> Param:
+    return Param(float, default, unit=unit, doc=doc, min=0, min_open=True)
+
+
+def _at_least_0(unit: str, doc: str = "") -> Param:
+    return Param(float, None, unit=unit, doc=doc, min=0)
+
+
+def _bits(default: Any = None) -> Param:
+    return Param(int, default, unit="bits", doc="ADC resolution", min=1, max=32)
+
+
+_BITS = _bits()
+
+#: Ranges of the keys of free-form numeric tables (geometry, actuator parameters), by pattern;
+#: a key matching none is any finite number (new keys stay welcome).
+NUMBER_RULES: tuple[tuple[re.Pattern, Param], ...] = (
+    (re.compile(r"^(.*_)?(length|radius|diameter)_m$"), _positive("m", "a size")),
+    (re.compile(r"^(.*_)?rate_hz$"), _positive("Hz", "a rate")),
+    (re.compile(r"^counts_per_rev$"), _positive("count/rev")),
+    (re.compile(r"^(.*_)?count$"), _at_least_0("count", "a number of parts")),
+    (re.compile(r"^(time_constant|ramp)_s$"), _at_least_0("s")),
+    (re.compile(r"^(.*_)?bits$"), _BITS),
+)
+
+CONVERSION_TYPES: dict[str, dict[str, Param]] = {
     # Sensor in a voltage divider read by an ADC. "high": the sensor sits between the supply and
     # the measured node, the fixed resistor to ground (a pull-down), so V = v_in·R_f/(R_s + R_f).
     "divider": {
-        "r_fixed_ohm": (float, True, None),
-        "v_in_v": (float, True, None),
-        "adc_bits": (int, True, None),
-        "sensor_position": (("high", "low"), False, "high"),
+        "r_fixed_ohm": _positive("ohm", "the fixed resistor", default=REQUIRED),
+        "v_in_v": _positive("V", "the divider's supply", default=REQUIRED),
+        "adc_bits": _bits(REQUIRED),
+        "sensor_position": Param(("high", "low"), "high"),
     },
     # String potentiometer: V = v_offset_v + sensitivity_v_per_m · length.
     "string-pot": {
-        "sensitivity_v_per_m": (float, True, None),
-        "v_supply_v": (float, True, None),
-        "v_offset_v": (float, False, 0.0),
-        "adc_bits": (int, False, None),
+        "sensitivity_v_per_m": Param(float, unit="V/m"),
+        "v_supply_v": _positive("V", default=REQUIRED),
+        "v_offset_v": Param(float, 0.0, unit="V"),
+        "adc_bits": _BITS,
     },
     # Linear: SI value = gain · raw + offset.
     "linear": {
-        "gain": (float, True, None),
-        "offset": (float, False, 0.0),
-        "raw_unit": (str, False, None),
+        "gain": Param(float),
+        "offset": Param(float, 0.0),
+        "raw_unit": Param(str, None),
     },
     # Analog pressure transducer, linear between (v_min_v, p_min_pa) and (v_max_v, p_max_pa).
     "pressure-sensor": {
-        "v_min_v": (float, True, None),
-        "v_max_v": (float, True, None),
-        "p_min_pa": (float, True, None),
-        "p_max_pa": (float, True, None),
+        "v_min_v": Param(float, unit="V"),
+        "v_max_v": Param(float, unit="V"),
+        "p_min_pa": Param(float, unit="Pa"),
+        "p_max_pa": Param(float, unit="Pa"),
     },
     # Photocell (LDR) in a divider: R = r_ref_ohm · (lux / lux_ref)^(-gamma_ratio).
     "photocell": {
-        "r_fixed_ohm": (float, True, None),
-        "v_in_v": (float, True, None),
-        "adc_bits": (int, False, None),
-        "r_ref_ohm": (float, False, None),
-        "gamma_ratio": (float, False, None),
+        "r_fixed_ohm": _positive("ohm", default=REQUIRED),
+        "v_in_v": _positive("V", default=REQUIRED),
+        "adc_bits": _BITS,
+        "r_ref_ohm": _positive("ohm"),
+        "gamma_ratio": _positive("1"),
     },
     # Quadrature or Hall encoder on a spool:
     # tendon travel = count · 2π·spool_radius_m / counts_per_rev.
     "encoder": {
-        "counts_per_rev": (float, True, None),
-        "spool_radius_m": (float, True, None),
+        "counts_per_rev": _positive("count/rev", default=REQUIRED),
+        "spool_radius_m": _positive("m", default=REQUIRED),
     },
 }
 
-_CHANNEL_SPEC: dict[str, tuple] = {
-    "name": (str, True, None),
-    "kind": (CHANNEL_KINDS, True, None),
-    "unit": (UNITS, True, None),
-    "description": (str, False, ""),
-    "angle_rad": (float, False, None),
-    "radius_m": (float, False, None),
-    "position_m": (float, False, None),
-    "noise": (float, False, None),
-    "conversion": ("conversion", False, None),
+_CHANNEL_SPEC: dict[str, Any] = {
+    "name": Param(str),
+    "kind": Param(CHANNEL_KINDS),
+    "unit": Param(UNITS),
+    "description": Param(str, ""),
+    "angle_rad": Param(float, None, unit="rad"),
+    "radius_m": _at_least_0("m", "distance from the centre line"),
+    "position_m": Param(float, None, unit="m"),
+    "noise": _at_least_0("", "the simulator's noise, in the channel's unit"),
+    "conversion": _Nested("conversion", False),
 }
 
-_ACTUATOR_SPEC: dict[str, tuple] = {
-    "name": (str, True, None),
-    "kind": (ACTUATOR_KINDS, True, None),
-    "description": (str, False, ""),
-    "angle_rad": (float, False, None),
-    "radius_m": (float, False, None),
-    "limits": ("limits", True, None),
-    "parameters": (_ANY_NUMBERS, False, None),
+_ACTUATOR_SPEC: dict[str, Any] = {
+    "name": Param(str),
+    "kind": Param(ACTUATOR_KINDS),
+    "description": Param(str, ""),
+    "angle_rad": Param(float, None, unit="rad"),
+    "radius_m": _at_least_0("m", "distance from the centre line"),
+    "limits": _Nested("limits"),
+    "parameters": _Nested(_ANY_NUMBERS, False),
 }
 
-_SERIAL_SPEC: dict[str, tuple] = {
-    "baudrate": (int, True, None),
-    "board": (str, True, None),
-    "reset_on_open": (bool, False, True),
-    "banner_timeout_s": (float, False, 3.0),
-    "reply_timeout_s": (float, False, 0.5),
-    "watchdog_s": (float, False, 1.0),
+_SERIAL_SPEC: dict[str, Any] = {
+    "baudrate": Param(int, unit="baud", min=300, max=4_000_000),
+    "board": Param(str),
+    "reset_on_open": Param(bool, True),
+    "banner_timeout_s": Param(float, 3.0, unit="s", min=0, max=60),
+    "reply_timeout_s": Param(float, 0.5, unit="s", min=0, min_open=True, max=60),
+    "watchdog_s": Param(float, 1.0, unit="s", min=0, min_open=True, max=60),
 }
 
-_RIG_SPEC: dict[str, tuple] = {
-    "name": (str, True, None),
-    "title": (str, True, None),
-    "source": (str, True, None),
-    "description": (str, False, ""),
-    "simulator": (str, False, None),
-    "geometry": (_ANY_NUMBERS, True, None),
-    "serial": (_SERIAL_SPEC, True, None),
-    "channels": ([_CHANNEL_SPEC], True, None),
-    "truth": ([_CHANNEL_SPEC], False, ()),
-    "actuators": ([_ACTUATOR_SPEC], False, ()),
+_RIG_SPEC: dict[str, Any] = {
+    "name": Param(str),
+    "title": Param(str),
+    "source": Param(str),
+    "description": Param(str, ""),
+    "simulator": Param(str, None),
+    "geometry": _Nested(_ANY_NUMBERS),
+    "serial": _Nested(_SERIAL_SPEC),
+    "channels": _Nested([_CHANNEL_SPEC]),
+    "truth": _Nested([_CHANNEL_SPEC], False, ()),
+    "actuators": _Nested([_ACTUATOR_SPEC], False, ()),
 }
 
-_TYPE_WORDS = {str: "a string", float: "a number", int: "an integer", bool: "true or false"}
+_FLOAT = Param(float)
 
 
 def _type_name(value: Any) -> str:
@@ -165,8 +200,15 @@ def _type_name(value: Any) -> str:
     }.get(type(value), type(value).__name__)
 
 
+def _number_rule(key: str) -> Param:
+    for pattern, param in NUMBER_RULES:
+        if pattern.match(key):
+            return param
+    return _FLOAT
+
+
 class _Validator:
-    """Checks one parsed TOML document against the schema; errors name file and key."""
+    """Walks one parsed TOML document through the schema; errors name file and key."""
 
     def __init__(self, source: str):
         self.source = source
@@ -177,7 +219,7 @@ class _Validator:
             tail = f", got {got!r}"
         raise RigError(f"{self.source}: key '{key}': expected {expected}{tail}")
 
-    def table(self, data: Any, spec: dict[str, tuple], where: str) -> dict[str, Any]:
+    def table(self, data: Any, spec: dict[str, Any], where: str) -> dict[str, Any]:
         if not isinstance(data, dict):
             self.fail(where or "(top level)", "a table", data)
         out: dict[str, Any] = {}
@@ -186,19 +228,23 @@ class _Validator:
                 allowed = ", ".join(spec)
                 raise RigError(f"{self.source}: unknown key '{_join(where, key)}' "
                                f"(allowed here: {allowed})")
-        for key, (kind, required, default) in spec.items():
+        for key, field_spec in spec.items():
             path = _join(where, key)
             if key not in data:
+                required, default = field_spec.required, field_spec.default
+                if isinstance(field_spec, Param) and required:
+                    default = None
                 if required:
-                    self.fail(path, f"{self.describe(kind)} (this field is required)")
+                    self.fail(path, f"{self.describe(field_spec)} (this field is required)")
                 out[key] = default
                 continue
-            out[key] = self.value(data[key], kind, path)
+            out[key] = self.value(data[key], field_spec, path)
         return out
 
-    def describe(self, kind: Any) -> str:
-        if isinstance(kind, tuple):
-            return "one of " + ", ".join(repr(k) for k in kind)
+    def describe(self, spec: Any) -> str:
+        if isinstance(spec, Param):
+            return spec.kind_words()
+        kind = spec.kind
         if isinstance(kind, dict):
             return "a table"
         if isinstance(kind, list):
@@ -207,33 +253,20 @@ class _Validator:
             return "a table of numbers"
         if kind == "limits":
             return "a table of [min, max] pairs"
-        if kind == "conversion":
-            return "a conversion table"
-        return _TYPE_WORDS[kind]
+        return "a conversion table"
 
-    def value(self, value: Any, kind: Any, path: str) -> Any:
-        if kind is float:
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                self.fail(path, "a number", value)
-            if not math.isfinite(value):
-                self.fail(path, "a finite number", value)
-            return float(value)
-        if kind is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                self.fail(path, "an integer", value)
-            return value
-        if kind is bool:
-            if not isinstance(value, bool):
-                self.fail(path, "true or false", value)
-            return value
-        if kind is str:
-            if not isinstance(value, str):
-                self.fail(path, "a string", value)
-            return value
-        if isinstance(kind, tuple):
-            if value not in kind:
-                self.fail(path, self.describe(kind), value)
-            return value
+    def scalar(self, value: Any, param: Param, path: str) -> Any:
+        try:
+            return param.coerce(value, f"{self.source}: key '{path}'")
+        except RigError:
+            raise
+        except BadInput as exc:
+            raise RigError(str(exc)) from None
+
+    def value(self, value: Any, spec: Any, path: str) -> Any:
+        if isinstance(spec, Param):
+            return self.scalar(value, spec, path)
+        kind = spec.kind
         if isinstance(kind, dict):
             return self.table(value, kind, path)
         if isinstance(kind, list):
@@ -248,7 +281,8 @@ class _Validator:
             return self.conversion(value, path)
         raise AssertionError(kind)  # pragma: no cover - schema bug
 
-    def numbers(self, value: Any, path: str) -> dict[str, float | tuple[float, ...]]:
+    def numbers(self, value: Any, path: str, ranged: bool = True
+                ) -> dict[str, float | tuple[float, ...]]:
         if not isinstance(value, dict):
             self.fail(path, "a table of numbers", value)
         out: dict[str, float | tuple[float, ...]] = {}
@@ -257,14 +291,18 @@ class _Validator:
             if not _NAME_RE.match(key) or not key.endswith(UNIT_SUFFIXES):
                 self.fail(sub, "a snake_case name ending in its unit (e.g. length_m, "
                           "pressure_pa, counts_per_rev)")
+            rule = _number_rule(key) if ranged else _FLOAT
+            if rule.kind is int:  # free tables hold numbers; 10.0 bits is 10 bits
+                rule = Param(float, None, unit=rule.unit, min=rule.min, max=rule.max,
+                             check=lambda v: float(v).is_integer(), words="a whole number")
             if isinstance(item, list):
-                out[key] = tuple(self.value(x, float, f"{sub}[{i}]") for i, x in enumerate(item))
+                out[key] = tuple(self.scalar(x, rule, f"{sub}[{i}]") for i, x in enumerate(item))
             else:
-                out[key] = self.value(item, float, sub)
+                out[key] = self.scalar(item, rule, sub)
         return out
 
     def limits(self, value: Any, path: str) -> dict[str, tuple[float, float]]:
-        numbers = self.numbers(value, path)
+        numbers = self.numbers(value, path, ranged=False)
         out = {}
         for key, pair in numbers.items():
             if not isinstance(pair, tuple) or len(pair) != 2 or pair[0] > pair[1]:

@@ -48,7 +48,7 @@ def test_sperling_arm_matches_the_thesis():
     (lambda t: t.replace("length_m = 0.200", "length = 0.200"),
      ["key 'geometry.length'", "ending in its unit"]),
     (lambda t: t.replace("r_fixed_ohm = 2000.0", "r_fixed_ohm = true", 1),
-     ["channels[0].conversion.r_fixed_ohm", "a number"]),
+     ["channels[0].conversion.r_fixed_ohm", "a finite number"]),
     (lambda t: t.replace("speed_fraction = [-1.0, 1.0]", "speed_fraction = [1.0, -1.0]", 1),
      ["actuators[0].limits.speed_fraction", "min <= max"]),
     (lambda t: t + "\n[[channels]]\nname = \"stretch1\"\nkind = \"length\"\nunit = \"m\"\n",
@@ -108,3 +108,23 @@ def test_cli_bad_rig_is_one_line_exit_2(cli, tmp_path):
 def test_parse_rejects_bad_rig_name():
     with pytest.raises(RigError, match="key 'name'"):
         parse_rig(SPERLING.replace('name = "sperling-arm"', 'name = "Sperling Arm"', 1), "x")
+
+
+@pytest.mark.parametrize(("edit", "words"), [
+    (lambda t: t.replace("length_m = 0.200", "length_m = -0.200", 1),
+     ["key 'geometry.length_m'", "must be more than 0 m", "-0.2"]),
+    (lambda t: t.replace("spool_radius_m = 0.005", "spool_radius_m = 0.0", 1),
+     ["spool_radius_m", "must be more than 0 m", "got 0"]),
+    (lambda t: t.replace("adc_bits = 10", "adc_bits = 4000", 1),
+     ["channels[0].conversion.adc_bits", "between 1 and 32 bits", "4000"]),
+    (lambda t: t.replace("reply_timeout_s = 0.5", "reply_timeout_s = -0.5", 1),
+     ["key 'serial.reply_timeout_s'", "in (0, 60] s", "-0.5"]),
+    (lambda t: t.replace("baudrate = 500000", "baudrate = 0", 1),
+     ["key 'serial.baudrate'", "between 300 and 4e+06 baud"]),
+])
+def test_out_of_range_rig_values_are_one_line_exit_2(tmp_path, cli, edit, words):
+    path = tmp_path / "bad.toml"
+    text = edit(SPERLING)
+    assert text != SPERLING
+    path.write_text(text)
+    assert_one_line_error(cli("rigs", "show", path), 2, str(path), *words)
