@@ -173,7 +173,10 @@ def test_isupport_babbling_transfers_the_material_curves(tmp_path, cli):
 @pytest.mark.parametrize(("args", "words"), [
     (["-p", "no-such-protocol"], ["no protocol file 'no-such-protocol'"]),
     (["-p", "sperling-cycles", "--set", "colour=3"], ["unknown parameter 'colour'"]),
-    (["-p", "sperling-cycles", "--cycles", "1"], ["must be at least 2"]),
+    (["-p", "sperling-cycles", "--cycles", "1"], ["must be between 2 and 1000"]),
+    (["-p", "sperling-cycles", "--set", "steps=100000000000"], ["'steps'",
+                                                                "between 1 and 10000"]),
+    (["-p", "sperling-cycles", "--set", "rate_hz=-5"], ["'rate_hz'", "in (0, 2000] Hz"]),
     (["-p", "sperling-cycles", "--set", "steps=many"], ["expected an integer"]),
     (["-p", "sperling-cycles", "--c-max", "800"], ["outside its counter_counts limits",
                                                    "nothing was moved"]),

@@ -82,3 +82,25 @@ def test_atomic_output_refuses_an_input_even_with_force(tmp_path):
             atomic_output(link, force=True, inputs=[src]):
         pass
     assert src.read_bytes() == b"data"
+
+
+def test_absurd_counts_in_protocol_files_are_one_line_exit_2(tmp_path, cli):
+    """Counts are bounded: nothing allocates a plan for 1e11 configurations or cycles."""
+    from pathlib import Path
+
+    from .conftest import assert_one_line_error
+
+    root = Path(__file__).resolve().parent.parent / "protocols"
+    big = tmp_path / "big.toml"
+    big.write_text((root / "lvpcc-56.toml").read_text().replace(
+        "configurations = 56", "configurations = 100000000000"))
+    assert_one_line_error(cli("record-protocol", big, "-o", tmp_path / "x.h5", "--device",
+                              "sim://lvpcc-joint?clock=virtual"), 2,
+                          "key 'configurations'", "between 1 and 100000")
+    cycles = tmp_path / "cycles.toml"
+    cycles.write_text((root / "sperling-cycles.toml").read_text().replace(
+        "cycles = 5 ", "cycles = 100000000000 "))
+    assert_one_line_error(cli("calibrate", "-p", cycles, "-o", tmp_path / "c.h5", "-d",
+                              "sim://sperling-arm?clock=virtual"), 2,
+                          "parameter 'cycles'", "between 2 and 1000")
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "c.h5").exists()

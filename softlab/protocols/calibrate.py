@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +57,7 @@ from softlab.calibration import (
 )
 from softlab.device.base import Device
 from softlab.errors import BadInput, LimitError
+from softlab.params import Param, parse_value
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
@@ -77,91 +77,102 @@ MM_PER_MIN = 1.0 / 60000.0  # m/s
 
 
 # --- protocol files -----------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Param:
-    default: Any
-    kind: type | str           # int, float, bool, str, "floats", "table", "strings"
-    doc: str = ""
-    check: Any = None          # callable(value) -> bool
-    words: str = ""            # what check requires, for the error message
+#: Counts are bounded so that no protocol file can ask for an absurd plan (memory, hours).
+MAX_CYCLES = 1000
+MAX_STEPS = 10_000
+RATE = Param(float, 100.0, unit="Hz", doc="sample rate", min=0, min_open=True, max=2000)
 
 
-_POS = (lambda v: v > 0, "more than 0")
-_NONNEG = (lambda v: v >= 0, "0 or more")
+def _pos(default, unit: str, doc: str, max: float | None = None) -> Param:
+    return Param(float, default, unit=unit, doc=doc, min=0, min_open=True, max=max)
+
+
+def _nonneg(default, unit: str, doc: str, max: float | None = None) -> Param:
+    return Param(float, default, unit=unit, doc=doc, min=0, max=max)
+
 
 SPERLING_PARAMS: dict[str, Param] = {
-    "cycles": Param(5, int, "N_cycles: sweeps down and up", lambda v: v >= 2,
-                    "at least 2 (the first is discarded)"),
-    "steps": Param(10, int, "N_steps: steps from c_max to 0", lambda v: v >= 1, "at least 1"),
-    "c_max_counts": Param(120.0, float, "the counter all motors start each cycle from", *_POS),
-    "settle_s": Param(3.0, float, "wait after each step before reading", *_NONNEG),
-    "read_s": Param(1.0, float, "reading window at each step (averaged)", *_POS),
-    "rate_hz": Param(100.0, float, "sample rate", lambda v: 0 < v <= 2000, "in (0, 2000]"),
-    "discard_cycles": Param(1, int, "leading cycles left out of the fit (Mullins effect)",
-                            *_NONNEG),
-    "degree": Param(3, int, "polynomial degree of length(resistance)",
-                    lambda v: 1 <= v <= 9, "between 1 and 9"),
-    "monotonic_tolerance_m": Param(1e-4, float, "largest backward run of a fit tolerated",
-                                   *_NONNEG),
-    "min_span_m": Param(1e-3, float, "a sensor whose reference length spans less never moved",
-                        *_NONNEG),
-    "release_at_end": Param(True, bool, "move every motor back to 0 at the end"),
-    "sensors": Param([], "strings", "sensor channels (default: every resistance channel)"),
-    "reference": Param({}, "table", "{sensor: truth channel} (default: length truth by order)"),
+    "cycles": Param(int, 5, unit="1", doc="N_cycles: sweeps down and up", min=2,
+                    max=MAX_CYCLES),
+    "steps": Param(int, 10, unit="1", doc="N_steps: steps from c_max to 0", min=1,
+                   max=MAX_STEPS),
+    "c_max_counts": _pos(120.0, "count", "the counter all motors start each cycle from",
+                         max=1e7),
+    "settle_s": _nonneg(3.0, "s", "wait after each step before reading", max=3600),
+    "read_s": _pos(1.0, "s", "reading window at each step (averaged)", max=3600),
+    "rate_hz": RATE,
+    "discard_cycles": Param(int, 1, unit="1", doc="leading cycles left out of the fit "
+                            "(Mullins effect)", min=0, max=MAX_CYCLES),
+    "degree": Param(int, 3, unit="1", doc="polynomial degree of length(resistance)", min=1,
+                    max=9),
+    "monotonic_tolerance_m": _nonneg(1e-4, "m", "largest backward run of a fit tolerated",
+                                     max=1),
+    "min_span_m": _nonneg(1e-3, "m", "a sensor whose reference length spans less never moved",
+                          max=1),
+    "release_at_end": Param(bool, True, doc="move every motor back to 0 at the end"),
+    "sensors": Param("strings", [], doc="sensor channels (default: every resistance channel)",
+                     max_items=64),
+    "reference": Param("table", {}, doc="{sensor: truth channel} (default: length truth by "
+                       "order)"),
 }
 
 TENSILE_PARAMS: dict[str, Param] = {
-    "speeds_m_per_s": Param([200 * MM_PER_MIN, 300 * MM_PER_MIN, 400 * MM_PER_MIN,
-                             500 * MM_PER_MIN], "floats", "crosshead speeds"),
-    "cycles": Param(5, int, "cycles per speed", lambda v: v >= 2,
-                    "at least 2 (the first is discarded)"),
-    "max_strain_ratio": Param(0.5, float, "peak strain of each cycle",
-                              lambda v: 0 < v <= 1.0, "in (0, 1]"),
-    "discard_cycles": Param(1, int, "leading cycles of each speed left out", *_NONNEG),
-    "rest_s": Param(2.0, float, "rest before the first cycle (R0)", *_POS),
-    "rate_hz": Param(100.0, float, "sample rate", lambda v: 0 < v <= 2000, "in (0, 2000]"),
-    "filter_numtaps": Param(11, int, "FIR taps (fir1 order 10)", lambda v: v >= 1,
-                            "at least 1 (1: no filter)"),
-    "filter_cutoff_ratio": Param(0.1, float, "normalized cut-off (1 = Nyquist)",
-                                 lambda v: 0 < v < 1, "in (0, 1)"),
-    "load_degree": Param(4, int, "degree of the load curve", lambda v: 1 <= v <= 9,
-                         "between 1 and 9"),
-    "unload_degree": Param(0, int, "degree of the unload curve; 0: the lowest of 1..4 whose "
-                           "R² reaches unload_min_r2 (Table I's linear where the data are)",
-                           lambda v: 0 <= v <= 9, "between 0 (auto) and 9"),
-    "unload_min_r2": Param(0.99, float, "auto unload degree: the R² to reach",
-                           lambda v: 0 < v <= 1, "in (0, 1]"),
-    "grid_points_count": Param(101, int, "strain grid of the averaged curves",
-                               lambda v: v >= 10, "at least 10"),
-    "min_slope_ratio": Param(0.05, float, "|d(R/R0)/d(strain)| below this counts as flat",
-                             *_NONNEG),
-    "dead_band_ratio": Param(0.005, float, "change of R/R0 that counts as a reversal", *_NONNEG),
-    "monotonic_tolerance_ratio": Param(0.002, float, "largest backward run (strain) tolerated",
-                                       *_NONNEG),
-    "length_source": Param("crosshead", str, "the channel giving the specimens' extension"),
-    "sensors": Param([], "strings", "specimen channels (default: every resistance channel)"),
-    "reference": Param({}, "table", "{sensor: truth channel} (default: the length truth)"),
+    "speeds_m_per_s": Param("floats", [200 * MM_PER_MIN, 300 * MM_PER_MIN, 400 * MM_PER_MIN,
+                                       500 * MM_PER_MIN], unit="m/s", doc="crosshead speeds",
+                            min=0, min_open=True, max=1.0, min_items=1, max_items=100),
+    "cycles": Param(int, 5, unit="1", doc="cycles per speed", min=2, max=MAX_CYCLES),
+    "max_strain_ratio": Param(float, 0.5, unit="1", doc="peak strain of each cycle", min=0,
+                              min_open=True, max=1.0),
+    "discard_cycles": Param(int, 1, unit="1", doc="leading cycles of each speed left out",
+                            min=0, max=MAX_CYCLES),
+    "rest_s": _pos(2.0, "s", "rest before the first cycle (R0)", max=3600),
+    "rate_hz": RATE,
+    "filter_numtaps": Param(int, 11, unit="1", doc="FIR taps (fir1 order 10; 1: no filter)",
+                            min=1, max=1001),
+    "filter_cutoff_ratio": Param(float, 0.1, unit="1", doc="normalized cut-off (1 = Nyquist)",
+                                 min=0, max=1, min_open=True, max_open=True),
+    "load_degree": Param(int, 4, unit="1", doc="degree of the load curve", min=1, max=9),
+    "unload_degree": Param(int, 0, unit="1", doc="degree of the unload curve; 0: the lowest "
+                           "of 1..4 whose R² reaches unload_min_r2 (Table I's linear where the "
+                           "data are)", min=0, max=9),
+    "unload_min_r2": Param(float, 0.99, unit="1", doc="auto unload degree: the R² to reach",
+                           min=0, min_open=True, max=1),
+    "grid_points_count": Param(int, 101, unit="1", doc="strain grid of the averaged curves",
+                               min=10, max=100_000),
+    "min_slope_ratio": _nonneg(0.05, "1", "|d(R/R0)/d(strain)| below this counts as flat"),
+    "dead_band_ratio": _nonneg(0.005, "1", "change of R/R0 that counts as a reversal"),
+    "monotonic_tolerance_ratio": _nonneg(0.002, "1", "largest backward run (strain) "
+                                         "tolerated"),
+    "length_source": Param(str, "crosshead", doc="the channel giving the specimens' "
+                           "extension"),
+    "sensors": Param("strings", [], doc="specimen channels (default: every resistance "
+                     "channel)", max_items=64),
+    "reference": Param("table", {}, doc="{sensor: truth channel} (default: the length truth)"),
 }
 
 ISUPPORT_PARAMS: dict[str, Param] = {
-    "max_pressure_pa": Param(400000.0, float, "100 % pressure of the patterns", *_POS),
-    "levels_ratio": Param([0.5, 1.0, 0.5], "floats", "pattern steps, fractions of the maximum"),
-    "holds_s": Param([2.0, 4.0, 2.0], "floats", "how long each step is held"),
-    "rest_s": Param(2.0, float, "rest at 0 after each activation", *_NONNEG),
-    "repeats": Param(3, int, "repetitions of the pattern", *_POS),
-    "duration_s": Param(1200.0, float, "babbling: length of the random activation", *_POS),
-    "command_rate_hz": Param(10.0, float, "babbling: command updates per second", *_POS),
-    "command_seed": Param(0, int, "babbling: seed of the random commands", *_NONNEG),
-    "tare_s": Param(3.0, float, "rest at the start, giving each strip's R0", *_POS),
-    "rate_hz": Param(100.0, float, "sample rate", lambda v: 0 < v <= 2000, "in (0, 2000]"),
-    "material": Param("rig", str, "material curves: 'rig' (Table I) or a calibration file"),
-    "dead_band_ratio": Param(0.005, float, "change of R/R0 that counts as a reversal", *_NONNEG),
-    "slack_band_ratio": Param(0.01, float, "plain strips within this of R0 read as slack",
-                              *_NONNEG),
-    "filter_numtaps": Param(11, int, "FIR taps of the prefilter (1: none)",
-                            lambda v: v >= 1, "at least 1"),
-    "filter_cutoff_ratio": Param(0.1, float, "normalized cut-off of the prefilter",
-                                 lambda v: 0 < v < 1, "in (0, 1)"),
+    "max_pressure_pa": _pos(400000.0, "Pa", "100 % pressure of the patterns", max=1e7),
+    "levels_ratio": Param("floats", [0.5, 1.0, 0.5], unit="1", doc="pattern steps, fractions "
+                          "of the maximum", min=0, max=1, min_items=1, max_items=1000),
+    "holds_s": Param("floats", [2.0, 4.0, 2.0], unit="s", doc="how long each step is held",
+                     min=0, max=3600, min_items=1, max_items=1000),
+    "rest_s": _nonneg(2.0, "s", "rest at 0 after each activation", max=3600),
+    "repeats": Param(int, 3, unit="1", doc="repetitions of the pattern", min=1,
+                     max=MAX_CYCLES),
+    "duration_s": _pos(1200.0, "s", "babbling: length of the random activation", max=86400),
+    "command_rate_hz": _pos(10.0, "Hz", "babbling: command updates per second", max=1000),
+    "command_seed": Param(int, 0, unit="1", doc="babbling: seed of the random commands",
+                          min=0, max=2**63 - 1),
+    "tare_s": _pos(3.0, "s", "rest at the start, giving each strip's R0", max=3600),
+    "rate_hz": RATE,
+    "material": Param(str, "rig", doc="material curves: 'rig' (Table I) or a calibration "
+                      "file"),
+    "dead_band_ratio": _nonneg(0.005, "1", "change of R/R0 that counts as a reversal"),
+    "slack_band_ratio": _nonneg(0.01, "1", "plain strips within this of R0 read as slack"),
+    "filter_numtaps": Param(int, 11, unit="1", doc="FIR taps of the prefilter (1: none)",
+                            min=1, max=1001),
+    "filter_cutoff_ratio": Param(float, 0.1, unit="1", doc="normalized cut-off of the "
+                                 "prefilter", min=0, max=1, min_open=True, max_open=True),
 }
 
 
@@ -203,60 +214,6 @@ class Protocol:
         return PROTOCOLS[self.name]
 
 
-def _coerce(value: Any, p: Param, where: str) -> Any:
-    kind = p.kind
-    bad = BadInput(f"{where}: expected {_kind_words(kind)}, got {value!r}")
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise bad
-    elif kind is int:
-        if isinstance(value, bool) or not (isinstance(value, int) or (
-                isinstance(value, float) and value.is_integer())):
-            raise bad
-        value = int(value)
-    elif kind is float:
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
-                value):
-            raise bad
-        value = float(value)
-    elif kind is str:
-        if not isinstance(value, str):
-            raise bad
-    elif kind == "floats":
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            value = [value]
-        if not isinstance(value, list) or not value or not all(
-                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                for v in value):
-            raise bad
-        value = [float(v) for v in value]
-    elif kind == "strings":
-        if isinstance(value, str):
-            value = [value]
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise bad
-    elif kind == "table":
-        if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
-            raise bad
-    if p.check is not None and not p.check(value):
-        raise BadInput(f"{where}: must be {p.words}, got {value!r}")
-    return value
-
-
-def _kind_words(kind) -> str:
-    return {int: "an integer", float: "a number", bool: "true or false", str: "a string",
-            "floats": "a number or a list of numbers", "strings": "a list of channel names",
-            "table": "a table of channel names"}[kind]
-
-
-def parse_value(text: str) -> Any:
-    """A CLI override's value: TOML syntax (``3``, ``0.5``, ``true``, ``[1, 2]``) or a string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
 def load_protocol(spec: str | os.PathLike, overrides: Mapping[str, Any] | None = None
                   ) -> Protocol:
     """Read and validate a protocol file (a path, or a name from ``protocols/``).
@@ -284,7 +241,7 @@ def load_protocol(spec: str | os.PathLike, overrides: Mapping[str, Any] | None =
             if key not in definition.params:
                 raise BadInput(f"{source}: unknown parameter '{key}' for protocol '{name}' "
                                f"(parameters: {', '.join(definition.params)})")
-            params[key] = _coerce(value, definition.params[key], f"{source}: parameter '{key}'")
+            params[key] = definition.params[key].coerce(value, f"{source}: parameter '{key}'")
     return Protocol(name, params, data.get("rig"), str(data.get("title", definition.title)),
                     path)
 

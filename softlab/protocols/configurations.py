@@ -41,6 +41,7 @@ import numpy as np
 
 from softlab.device.base import Device
 from softlab.errors import BadInput, LimitError
+from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
@@ -98,17 +99,26 @@ class ConfigurationsSpec:
                 "release": self.release}
 
 
-def _number(data, key, where, integer=False, positive=True):
-    value = data.get(key)
-    if value is None:
+#: The numeric keys of a configurations file, with their units and ranges (the count is bounded:
+#: the plan holds every configuration's efforts in memory).
+MAX_CONFIGURATIONS = 100_000
+NUMBERS: dict[str, Param] = {
+    "configurations": Param(int, unit="1", doc="loaded configurations to hold", min=1,
+                            max=MAX_CONFIGURATIONS),
+    "settle_s": Param(float, unit="s", doc="wait after each load", min=0, min_open=True,
+                      max=3600),
+    "hold_s": Param(float, unit="s", doc="recorded window of each load", min=0, min_open=True,
+                    max=3600),
+    "rate_hz": Param(float, unit="Hz", doc="sample rate", min=0, min_open=True,
+                     max=MAX_RATE_HZ),
+    "seed": Param(int, unit="1", doc="seed of the random efforts", min=0, max=2**63 - 1),
+}
+
+
+def _number(data, key, where):
+    if data.get(key) is None:
         raise BadInput(f"{where}: key '{key}' is required")
-    if isinstance(value, bool) or not isinstance(value, int | float) or (
-            integer and not isinstance(value, int)):
-        raise BadInput(f"{where}: key '{key}': expected {'an integer' if integer else 'a number'}"
-                       f", got {value!r}")
-    if not math.isfinite(value) or (positive and value <= 0):
-        raise BadInput(f"{where}: key '{key}': expected a positive number, got {value!r}")
-    return value
+    return NUMBERS[key].coerce(data[key], f"{where}: key '{key}'")
 
 
 def _efforts(table, where, key, ranges=True):
@@ -145,11 +155,11 @@ def load_spec(path: str | os.PathLike) -> ConfigurationsSpec:
             raise BadInput(f"{where}: key '{key}': expected a string")
     return ConfigurationsSpec(
         name=data["name"], rig=data["rig"],
-        configurations=int(_number(data, "configurations", where, integer=True)),
-        settle_s=float(_number(data, "settle_s", where)),
-        hold_s=float(_number(data, "hold_s", where)),
-        rate_hz=float(_number(data, "rate_hz", where)),
-        seed=int(_number(data, "seed", where, integer=True, positive=False)),
+        configurations=_number(data, "configurations", where),
+        settle_s=_number(data, "settle_s", where),
+        hold_s=_number(data, "hold_s", where),
+        rate_hz=_number(data, "rate_hz", where),
+        seed=_number(data, "seed", where),
         efforts=_efforts(data.get("efforts"), where, "efforts"),
         release=_efforts(data.get("release", {}), where, "release", ranges=False),
         device=data.get("device"), description=str(data.get("description", "")),
@@ -157,11 +167,10 @@ def load_spec(path: str | os.PathLike) -> ConfigurationsSpec:
 
 
 def check_spec(spec: ConfigurationsSpec) -> None:
-    if not 0 < spec.rate_hz <= MAX_RATE_HZ:
-        raise BadInput(f"{spec.path or spec.name}: rate_hz must be in (0, {MAX_RATE_HZ:g}] Hz, "
-                       f"got {spec.rate_hz:g}")
-    if spec.configurations < 1:
-        raise BadInput(f"{spec.path or spec.name}: configurations must be at least 1")
+    """The numbers again after CLI overrides (``--configurations``, ``--rate``...)."""
+    where = spec.path or spec.name
+    for key in ("configurations", "settle_s", "hold_s", "rate_hz"):
+        NUMBERS[key].coerce(getattr(spec, key), f"{where}: {key}")
 
 
 def draw_efforts(spec: ConfigurationsSpec, rig: Rig) -> np.ndarray:
