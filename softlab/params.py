@@ -37,12 +37,13 @@ class _Required:
 REQUIRED: Any = _Required()
 
 #: The kinds a Param can have, besides a tuple of allowed values (a choice).
-KINDS = (int, float, bool, str, "floats", "ints", "strings", "table")
+KINDS = (int, float, bool, str, "floats", "ints", "strings", "table", "rows")
 
 _KIND_WORDS: dict[Any, str] = {
     int: "an integer", float: "a finite number", bool: "true or false", str: "a string",
     "floats": "a number or a list of numbers", "ints": "an integer or a list of integers",
     "strings": "a string or a list of strings", "table": "a table of strings",
+    "rows": "a list of rows of numbers",
 }
 
 
@@ -55,7 +56,9 @@ class Param:
     """One parameter: its kind, default, unit, meaning and allowed range.
 
     ``kind`` is ``int``, ``float``, ``bool``, ``str``, ``"floats"``, ``"ints"``, ``"strings"``,
-    ``"table"`` (a table of strings) or a tuple of allowed values. ``min``/``max`` bound numbers
+    ``"table"`` (a table of strings), ``"rows"`` (a list of lists of numbers: a table of
+    rows; ``min``/``max`` bound every number, the item counts the rows) or a tuple of allowed
+    values. ``min``/``max`` bound numbers
     (every element of a list), inclusive unless ``min_open``/``max_open``; ``min_items`` and
     ``max_items`` bound a list's length. ``check``/``words`` add a rule that a range cannot say
     (``words`` completes "must be ...").
@@ -177,6 +180,16 @@ class Param:
             if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
                 raise self._fail(where, value)
             out = dict(value)
+        elif kind == "rows":
+            if not isinstance(value, list) or not all(isinstance(r, list) for r in value):
+                raise self._fail(where, value)
+            out = [[self._scalar(v, float, f"{where}[{i}][{j}]") for j, v in enumerate(row)]
+                   for i, row in enumerate(value)]
+            n = len(out)
+            if self.min_items is not None and n < self.min_items:
+                raise BadInput(f"{where}: expected at least {self.min_items} row(s), got {n}")
+            if self.max_items is not None and n > self.max_items:
+                raise BadInput(f"{where}: expected at most {self.max_items} row(s), got {n}")
         else:
             out = self._scalar(value, kind, where)
         if self.check is not None and not self.check(out):

@@ -353,7 +353,7 @@ def test_record_contact_checks_its_protocol_before_anything_moves(cli, tmp_path)
     assert_one_line_error(cli("record-contact", "--device", "sim://squishy?clock=virtual",
                               "--protocol", deep, "-o", out), 2, "pusher_depth")
     assert_one_line_error(cli("record-contact", "--trials", "0", "-o", out), 2,
-                          "trials must be at least 1")
+                          "trials: must be between 1 and 1000")
     assert not out.exists()
 
 

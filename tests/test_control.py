@@ -360,7 +360,7 @@ def test_protocol_file_errors_name_the_key(tmp_path, cli):
     bad.write_text('[controller]\nkp_per_m = "fast"\n')
     res = cli("control", "--device", SIM, "--protocol", bad, "--step", "-0.01",
               "-o", tmp_path / "b.h5")
-    assert_one_line_error(res, 2, "controller.kp_per_m", "a number")
+    assert_one_line_error(res, 2, "controller.kp_per_m", "a finite number")
     bad.write_text("[controller]\nkp = 3.0\n")
     res = cli("control", "--device", SIM, "--protocol", bad, "--step", "-0.01",
               "-o", tmp_path / "b.h5")

@@ -343,11 +343,7 @@ def register(app: typer.Typer) -> None:
                 schedule = pc.sequence_schedule(_floats(targets, "--targets"), hold,
                                                 len(tendons))
             elif step is None and target is None and "sequence" in pt:
-                seq = np.asarray(pt["sequence"], dtype=float)
-                if seq.ndim != 2 or seq.shape[1] < 2:
-                    raise BadInput(f"{proto.source}: target.sequence must be "
-                                   "[[t_s, length_m, ...], ...]")
-                schedule = pc._schedule(seq[:, 0], seq[:, 1:], len(tendons), proto.source)
+                schedule = pc.schedule_from_rows(pt["sequence"], len(tendons), proto.source)
             else:
                 initial = pc.initial_lengths(dev, meas, tendons)
                 schedule = pc.step_schedule(initial, step, target, step_at_s)

@@ -32,6 +32,7 @@ import softlab
 from softlab import contact
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import BadInput, LimitError, SessionFileError
+from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
@@ -122,20 +123,56 @@ class ContactParams:
         return data
 
 
-_SCHEMA: dict[str, dict[str, tuple[str, type]]] = {
-    "campaign": {"rate_hz": ("rate_hz", float), "pressures_pa": ("pressures_pa", list),
-                 "discs": ("discs", list), "directions": ("directions", list),
-                 "trials": ("trials", int), "order": ("order", str), "seed": ("seed", int)},
-    "timing": {k: (k, float) for k in ("settle_s", "reference_s", "before_s", "hold_s",
-                                       "after_s")},
-    "sweep": {"enabled": ("sweep", bool), "duration_s": ("sweep_duration_s", float),
-              "low_pa": ("sweep_low_pa", float), "high_pa": ("sweep_high_pa", float),
-              "step_s": ("sweep_step_s", float)},
-    "pusher": {},  # discN_depth_m = [min, max]
-    "detector": {"sphere_radius_m": ("sphere_radius_m", float),
-                 "estimate_sphere_radius_m": ("estimate_sphere_radius_m", float)},
-    "operator": {"timeout_s": ("operator_timeout_s", float)},
+def _pos(unit: str, doc: str, max: float) -> Param:
+    return Param(float, unit=unit, doc=doc, min=0, min_open=True, max=max)
+
+
+#: Each field of ContactParams with its unit and range (checked in files and after overrides).
+FIELDS: dict[str, Param] = {
+    "rate_hz": _pos("Hz", "sample rate", 200),
+    "pressures_pa": Param("floats", unit="Pa", doc="chamber pressures of the campaign", min=0,
+                          min_open=True, max=1e7, min_items=1, max_items=100),
+    "discs": Param("ints", unit="1", doc="discs pushed", min=min(contact.DISCS),
+                   max=max(contact.DISCS), min_items=1, max_items=len(contact.DISCS)),
+    "directions": Param("strings", doc="directions pushed from (E, W, S, N)", min_items=1,
+                        max_items=4, check=lambda v: all(k in contact.DIRECTION_ANGLES
+                                                         for k in v),
+                        words="among E, W, S, N"),
+    "trials": Param(int, unit="1", doc="trials per label and pressure", min=1, max=1000),
+    "order": Param(("shuffled", "sequential")),
+    "seed": Param(int, unit="1", doc="seed of the order and the depths", min=0,
+                  max=2**63 - 1),
+    "settle_s": _pos("s", "wait after a pressure change", 3600),
+    "reference_s": _pos("s", "free-space reference window", 3600),
+    "before_s": _pos("s", "free window before a push", 3600),
+    "hold_s": _pos("s", "push held", 3600),
+    "after_s": _pos("s", "free window after a push", 3600),
+    "sweep": Param(bool, doc="the free-space validation sweep first"),
+    "sweep_duration_s": _pos("s", "length of the sweep", 86400),
+    "sweep_low_pa": _pos("Pa", "lowest pressure of the sweep", 1e7),
+    "sweep_high_pa": _pos("Pa", "highest pressure of the sweep", 1e7),
+    "sweep_step_s": _pos("s", "time between the sweep's targets", 3600),
+    "sphere_radius_m": _pos("m", "bounding sphere radius (tracker)", 1),
+    "estimate_sphere_radius_m": _pos("m", "bounding sphere radius (estimated tip)", 1),
+    "operator_timeout_s": _pos("s", "how long to wait for an operator's push", 86400),
 }
+#: At most this many targets in a sweep (duration_s / step_s): the plan is checked whole.
+MAX_SWEEP_STEPS = 100_000
+
+#: File sections: {section: {key: field}}.
+_SCHEMA: dict[str, dict[str, str]] = {
+    "campaign": {k: k for k in ("rate_hz", "pressures_pa", "discs", "directions", "trials",
+                                "order", "seed")},
+    "timing": {k: k for k in ("settle_s", "reference_s", "before_s", "hold_s", "after_s")},
+    "sweep": {"enabled": "sweep", "duration_s": "sweep_duration_s", "low_pa": "sweep_low_pa",
+              "high_pa": "sweep_high_pa", "step_s": "sweep_step_s"},
+    "pusher": {},  # discN_depth_m = [min, max]
+    "detector": {"sphere_radius_m": "sphere_radius_m",
+                 "estimate_sphere_radius_m": "estimate_sphere_radius_m"},
+    "operator": {"timeout_s": "operator_timeout_s"},
+}
+_DEPTH = Param("floats", unit="m", min=0, min_open=True, max=1, min_items=2, max_items=2,
+               check=lambda v: v[0] <= v[1], words="[min, max] with min <= max")
 
 
 def load_protocol(path: str | os.PathLike | None = None, **overrides: Any) -> ContactParams:
@@ -155,15 +192,15 @@ def load_protocol(path: str | os.PathLike | None = None, **overrides: Any) -> Co
                 disc = key.removeprefix("disc").removesuffix("_depth_m")
                 if not (key.startswith("disc") and key.endswith("_depth_m") and disc.isdigit()):
                     raise BadInput(f"{where}: expected discN_depth_m = [min, max]")
-                if (not isinstance(value, list) or len(value) != 2
-                        or not all(_is_number(v) for v in value) or not 0 < value[0] <= value[1]):
+                if not isinstance(value, list):
                     raise BadInput(f"{where}: expected [min, max] in m with 0 < min <= max")
-                depth[int(disc)] = (float(value[0]), float(value[1]))
+                lo, hi = _DEPTH.coerce(value, where)
+                depth[int(disc)] = (lo, hi)
                 continue
             if key not in _SCHEMA[section]:
                 raise BadInput(f"{where}: unknown key (allowed: {', '.join(_SCHEMA[section])})")
-            name, kind = _SCHEMA[section][key]
-            values[name] = _typed(where, value, kind)
+            name = _SCHEMA[section][key]
+            values[name] = FIELDS[name].coerce(value, where)
     values["depth_m"] = depth
     for name, value in overrides.items():
         if value is not None:
@@ -176,64 +213,24 @@ def load_protocol(path: str | os.PathLike | None = None, **overrides: Any) -> Co
     return params
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(
-        value)
-
-
-def _typed(where: str, value: Any, kind: type) -> Any:
-    if kind is float:
-        if not _is_number(value):
-            raise BadInput(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise BadInput(f"{where}: expected an integer, got {value!r}")
-        return value
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise BadInput(f"{where}: expected true or false, got {value!r}")
-        return value
-    if kind is str:
-        if not isinstance(value, str):
-            raise BadInput(f"{where}: expected a string, got {value!r}")
-        return value
-    if not isinstance(value, list) or not value:
-        raise BadInput(f"{where}: expected a non-empty array, got {value!r}")
-    return value
-
-
 def check_params(params: ContactParams, where: str = "contact protocol") -> None:
     """Values that make sense on their own (the rig's limits: :func:`check_against_rig`)."""
     p = params
-    if not 0 < p.rate_hz <= 200:
-        raise BadInput(f"{where}: rate_hz must be in (0, 200], got {p.rate_hz:g}")
-    if p.trials < 1:
-        raise BadInput(f"{where}: trials must be at least 1, got {p.trials}")
-    if p.order not in ("shuffled", "sequential"):
-        raise BadInput(f"{where}: order must be 'shuffled' or 'sequential', got '{p.order}'")
-    if not all(_is_number(x) and x > 0 for x in p.pressures_pa):
-        raise BadInput(f"{where}: pressures_pa must be positive numbers (Pa)")
+    for name, param in FIELDS.items():
+        value = getattr(p, name)
+        param.coerce(list(value) if isinstance(value, tuple) else value, f"{where}: {name}")
     for d in p.discs:
-        if isinstance(d, bool) or not isinstance(d, int) or d not in contact.DISCS:
+        if d not in contact.DISCS:
             raise BadInput(f"{where}: discs must be among {list(contact.DISCS)}, got {d!r}")
         if d not in p.depth_m:
             raise BadInput(f"{where}: no [pusher] disc{d}_depth_m for disc {d}")
-    for k in p.directions:
-        if k not in contact.DIRECTION_ANGLES:
-            raise BadInput(f"{where}: directions must be among E, W, S, N, got {k!r}")
     if len(set(p.labels)) != len(p.labels):
         raise BadInput(f"{where}: a disc or a direction is listed twice")
-    for name in ("settle_s", "reference_s", "before_s", "hold_s", "after_s"):
-        if not getattr(p, name) > 0:
-            raise BadInput(f"{where}: {name} must be more than 0 s")
-    if p.sweep and not (p.sweep_duration_s > 0 and p.sweep_step_s > 0
-                        and 0 < p.sweep_low_pa <= p.sweep_high_pa):
-        raise BadInput(f"{where}: [sweep] needs duration_s > 0, step_s > 0, 0 < low_pa <= high_pa")
-    if not (p.sphere_radius_m > 0 and p.estimate_sphere_radius_m > 0):
-        raise BadInput(f"{where}: the [detector]'s sphere radii must be more than 0 m")
-    if not p.operator_timeout_s > 0:
-        raise BadInput(f"{where}: [operator] timeout_s must be more than 0 s")
+    if p.sweep and not p.sweep_low_pa <= p.sweep_high_pa:
+        raise BadInput(f"{where}: [sweep] needs low_pa <= high_pa")
+    if p.sweep and p.sweep_duration_s / p.sweep_step_s > MAX_SWEEP_STEPS:
+        raise BadInput(f"{where}: [sweep] duration_s / step_s must be at most "
+                       f"{MAX_SWEEP_STEPS} targets, got {p.sweep_duration_s / p.sweep_step_s:g}")
 
 
 # --- the rig's actuators: SI <-> the t command ---------------------------------------------

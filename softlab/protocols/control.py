@@ -53,6 +53,7 @@ from softlab import control as ctl
 from softlab.device.base import Device
 from softlab.errors import BadInput, DeviceError, LimitError
 from softlab.models import cc, ik
+from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     MOVING_CHUNK_S,
@@ -610,17 +611,40 @@ def analyse(spec: ControlSpec, log: dict[str, np.ndarray], virtual: bool = False
 
 
 # --- protocol file and targets ---------------------------------------------------------------
-_SCHEMA = {
-    "": {"protocol": str, "rig": str, "title": str, "description": str},
-    "controller": {"kp_per_m": float, "ki_per_m_s": float, "filter_samples": int,
-                   "rate_hz": float, "stream_rate_hz": float, "max_speed_fraction": float,
-                   "integral_band_m": float},
-    "target": {"tendons": list, "step_m": float, "length_m": float, "step_at_s": float,
-               "duration_s": float, "sequence": list, "measure": str},
+#: The controller's parameters with their units and ranges (a protocol file's [controller],
+#: the CLI options, and Gains before a run: :func:`check_targets`).
+GAINS: dict[str, Param] = {
+    "kp_per_m": Param(float, unit="1/m", doc="speed fraction per metre of error", min=0,
+                      max=1e6),
+    "ki_per_m_s": Param(float, unit="1/(m s)", doc="speed fraction per metre-second", min=0,
+                        max=1e6),
+    "filter_samples": Param(int, unit="1", doc="moving-average window, samples", min=1,
+                            max=10_000),
+    "rate_hz": Param(float, unit="Hz", doc="control loop rate", min=0, min_open=True,
+                     max=1000),
+    "stream_rate_hz": Param(float, unit="Hz", doc="sample stream rate", min=0, min_open=True,
+                            max=2000),
+    "max_speed_fraction": Param(float, unit="1", doc="|u| limit", min=0, min_open=True, max=1),
+    "integral_band_m": Param(float, unit="m", doc="integrate only while |error| <= this",
+                             min=0, max=1),
 }
-
-
-_TYPE_WORDS = {float: "a number", int: "an integer", str: "a string", list: "an array"}
+_SCHEMA: dict[str, dict[str, Param]] = {
+    "": {k: Param(str, None) for k in ("protocol", "rig", "title", "description")},
+    "controller": GAINS,
+    "target": {
+        "tendons": Param("ints", unit="1", doc="tendons controlled, numbered from 1", min=1,
+                         max=64, min_items=1, max_items=64),
+        "step_m": Param(float, unit="m", doc="step of the tendon length", min=-1, max=1),
+        "length_m": Param(float, unit="m", doc="target tendon length", min=0, min_open=True,
+                          max=10),
+        "step_at_s": Param(float, unit="s", doc="when the step comes", min=0, max=86400),
+        "duration_s": Param(float, unit="s", doc="length of the control phase", min=0,
+                            min_open=True, max=86400),
+        "sequence": Param("rows", doc="[[t_s, length_m, ...], ...]: targets from each time",
+                          min_items=1, max_items=100_000),
+        "measure": Param(str, doc="stretch, counters or truth"),
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -653,15 +677,8 @@ def load_protocol(path: str | os.PathLike) -> ControlProtocol:
             if k2 not in spec:
                 raise BadInput(f"{source}: unknown key '{full}' (allowed here: "
                                f"{', '.join(spec)})")
-            kind = spec[k2]
-            ok = (isinstance(v2, int | float) and not isinstance(v2, bool) and math.isfinite(v2)
-                  if kind is float else
-                  isinstance(v2, int) and not isinstance(v2, bool) if kind is int else
-                  isinstance(v2, kind))
-            if not ok:
-                raise BadInput(f"{source}: key '{full}': expected {_TYPE_WORDS[kind]}, "
-                               f"got {v2!r}")
-            out[where][k2] = float(v2) if kind is float else v2
+            value = spec[k2].coerce(v2, f"{source}: key '{full}'")
+            out[where][k2] = value
     top = out[""]
     if top.get("protocol") not in (None, "control"):
         raise BadInput(f"{source}: key 'protocol': this is a '{top['protocol']}' protocol "
@@ -696,6 +713,14 @@ def read_targets_file(path: str | os.PathLike, tendons: int) -> Schedule:
         raise BadInput(f"{path}: every row needs t_s and 1 or {tendons} length(s)")
     table = np.array(rows)
     return _schedule(table[:, 0], table[:, 1:], tendons, str(path))
+
+
+def schedule_from_rows(rows, tendons: int, source: str) -> Schedule:
+    """Targets from rows ``[t_s, length_m, ...]`` (a protocol file's ``target.sequence``)."""
+    seq = np.asarray(rows, dtype=float) if rows and len({len(r) for r in rows}) == 1 else None
+    if seq is None or seq.ndim != 2 or seq.shape[1] < 2:
+        raise BadInput(f"{source}: target.sequence must be [[t_s, length_m, ...], ...]")
+    return _schedule(seq[:, 0], seq[:, 1:], tendons, source)
 
 
 def _schedule(times, values, tendons: int, source: str) -> Schedule:
@@ -749,17 +774,8 @@ def check_targets(spec: ControlSpec) -> None:
                     f"travel, beyond the limit {hi * 1000:.1f} mm")
     if not spec.duration_s > 0:
         raise BadInput(f"--duration must be more than 0 s, got {spec.duration_s:g}")
-    g = spec.gains
-    if not 0 < g.rate_hz <= 1000:
-        raise BadInput(f"rate_hz must be in (0, 1000] Hz, got {g.rate_hz:g}")
-    if not 0 < g.stream_rate_hz <= 2000:
-        raise BadInput(f"stream_rate_hz must be in (0, 2000] Hz, got {g.stream_rate_hz:g}")
-    if g.filter_samples < 1:
-        raise BadInput(f"filter_samples must be at least 1, got {g.filter_samples}")
-    if not 0 < g.max_speed_fraction <= 1:
-        raise BadInput(f"max_speed_fraction must be in (0, 1], got {g.max_speed_fraction:g}")
-    if g.kp_per_m < 0 or g.ki_per_m_s < 0:
-        raise BadInput("the gains must be 0 or more")
+    for name, param in GAINS.items():
+        param.coerce(getattr(spec.gains, name), name)
 
 
 def parse_tendons(text: str | Sequence[int], arm: ik.TendonArm) -> list[int]:
