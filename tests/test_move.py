@@ -124,7 +124,7 @@ def test_trajectory_file_errors_name_the_file_and_key(tmp_path, cli):
     bad.write_text("[motion]\ndwell_s = 'long'\n[circle]\nradius_m = 0.05\nheight_m = 0.17\n"
                    "points_count = 4\n")
     res = cli("move", "--device", SIM, "--trajectory", bad, "--dry-run")
-    assert_one_line_error(res, 2, "motion.dwell_s", "a number")
+    assert_one_line_error(res, 2, "motion.dwell_s", "a finite number")
     res = cli("move", "--device", SIM, "-o", tmp_path / "x.h5")
     assert_one_line_error(res, 2, "--to X,Y,Z or --trajectory")
 

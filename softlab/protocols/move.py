@@ -31,6 +31,7 @@ import numpy as np
 from softlab.device.base import Device
 from softlab.errors import BadInput, LimitError
 from softlab.models import ik
+from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     MOVING_CHUNK_S,
@@ -128,42 +129,55 @@ def circle_points(centre, radius_m: float, height_m: float, points: int,
                             np.full(points, float(height_m))])
 
 
-_SCHEMA: dict[str, dict[str, tuple[type, Any]]] = {
-    "": {"protocol": (str, None), "rig": (str, None), "title": (str, None),
-         "description": (str, None)},
-    "stream": {"rate_hz": (float, 100.0)},
-    "home": {"enabled": (bool, True), "stop_travel_m": (float, 0.040), "hold_s": (float, 0.5),
-             "timeout_s": (float, 6.0)},
-    "motion": {"point_time_s": (float, None), "dwell_s": (float, 0.3),
-               "tolerance_counts": (float, 2.0), "settle_hold_s": (float, 0.1),
-               "max_travel_m": (float, None), "length_at_zero_count_m": (float, None)},
-    "circle": {"centre_m": (list, [0.0, 0.0]), "radius_m": (float, None),
-               "height_m": (float, None), "points_count": (int, None),
-               "start_angle_rad": (float, 0.0), "turns_count": (float, 1.0)},
-    "points": {"xyz_m": (list, None), "xy_m": (list, None), "label": (str, None)},
+#: At most this many target points in one move (the plan is solved and checked whole).
+MAX_POINTS = 100_000
+
+_SCHEMA: dict[str, dict[str, Param]] = {
+    "": {k: Param(str, None) for k in ("protocol", "rig", "title", "description")},
+    "stream": {"rate_hz": Param(float, 100.0, unit="Hz", doc="sample rate", min=0,
+                                min_open=True, max=2000)},
+    "home": {
+        "enabled": Param(bool, True, doc="home before the move"),
+        "stop_travel_m": Param(float, 0.040, unit="m", doc="tendon travel at the stop", min=0,
+                               max=1),
+        "hold_s": Param(float, 0.5, unit="s", doc="counters still this long: arrived", min=0,
+                        max=60),
+        "timeout_s": Param(float, 6.0, unit="s", doc="longest wait for each homing move",
+                           min=0, min_open=True, max=600),
+    },
+    "motion": {
+        "point_time_s": Param(float, None, unit="s", doc="time per point (default: what the "
+                              "slowest actuator needs)", min=0, min_open=True, max=3600),
+        "dwell_s": Param(float, 0.3, unit="s", doc="recorded dwell at each point", min=0,
+                         max=3600),
+        "tolerance_counts": Param(float, 2.0, unit="count", doc="arrived within this", min=0,
+                                  max=1e6),
+        "settle_hold_s": Param(float, 0.1, unit="s", doc="counters still this long: arrived",
+                               min=0, max=60),
+        "max_travel_m": Param(float, None, unit="m", doc="tendon travel limit", min=0,
+                              min_open=True, max=10),
+        "length_at_zero_count_m": Param(float, None, unit="m", doc="growing robot: length at "
+                                        "counter 0", min=0, min_open=True, max=100),
+    },
+    "circle": {
+        "centre_m": Param("floats", [0.0, 0.0], unit="m", doc="[x, y] of the circle's centre",
+                          min=-10, max=10),
+        "radius_m": Param(float, None, unit="m", doc="circle radius", min=0, max=10),
+        "height_m": Param(float, None, unit="m", doc="height of the circle", min=-10, max=10),
+        "points_count": Param(int, None, unit="1", doc="points on the circle", min=1,
+                              max=MAX_POINTS),
+        "start_angle_rad": Param(float, 0.0, unit="rad", doc="angle of the first point"),
+        "turns_count": Param(float, 1.0, unit="1", doc="turns around the circle", min=0,
+                             min_open=True, max=1000),
+    },
+    "points": {
+        "xyz_m": Param("floats", None, unit="m", doc="tendon arm: tip target x, y, z",
+                       min=-10, max=10),
+        "xy_m": Param("floats", None, unit="m", doc="growing robot: tip target x, y", min=-10,
+                      max=10),
+        "label": Param(str, None),
+    },
 }
-
-
-def _value(source: str, key: str, value: Any, kind: type) -> Any:
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
-                value):
-            raise BadInput(f"{source}: key '{key}': expected a number, got {value!r}")
-        return float(value)
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise BadInput(f"{source}: key '{key}': expected an integer, got {value!r}")
-        return value
-    if kind is list:
-        if not isinstance(value, list) or not all(
-                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                for v in value):
-            raise BadInput(f"{source}: key '{key}': expected an array of numbers, "
-                           f"got {value!r}")
-        return [float(v) for v in value]
-    if not isinstance(value, kind):
-        raise BadInput(f"{source}: key '{key}': expected {kind.__name__}, got {value!r}")
-    return value
 
 
 def _table(source: str, data: Any, where: str) -> dict[str, Any]:
@@ -172,12 +186,12 @@ def _table(source: str, data: Any, where: str) -> dict[str, Any]:
         raise BadInput(f"{source}: key '{where}': expected a table")
     out = {}
     for key, value in data.items():
+        full = f"{where + '.' if where else ''}{key}"
         if key not in spec:
-            raise BadInput(f"{source}: unknown key '{where + '.' if where else ''}{key}' "
-                           f"(allowed here: {', '.join(spec)})")
-        out[key] = _value(source, f"{where + '.' if where else ''}{key}", value, spec[key][0])
-    for key, (_kind, default) in spec.items():
-        out.setdefault(key, default)
+            raise BadInput(f"{source}: unknown key '{full}' (allowed here: {', '.join(spec)})")
+        out[key] = spec[key].coerce(value, f"{source}: key '{full}'")
+    for key, param in spec.items():
+        out.setdefault(key, param.default)
     return out
 
 
@@ -248,17 +262,15 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
 
 
 def check_trajectory(tr: Trajectory) -> None:
-    """Parameter sanity (positive times, rates): BadInput naming the parameter."""
+    """Parameter sanity after CLI overrides (the file's ranges): BadInput naming it."""
     where = tr.source
-    for name in ("point_time_s", "rate_hz"):
+    params = {"rate_hz": _SCHEMA["stream"]["rate_hz"], **_SCHEMA["motion"]}
+    for name in ("point_time_s", "rate_hz", "dwell_s", "tolerance_counts", "settle_hold_s"):
         value = getattr(tr, name)
-        if value is not None and not value > 0:
-            raise BadInput(f"{where}: {name} must be more than 0, got {value:g}")
-    for name in ("dwell_s", "tolerance_counts", "settle_hold_s"):
-        if not getattr(tr, name) >= 0:
-            raise BadInput(f"{where}: {name} must be 0 or more, got {getattr(tr, name):g}")
-    if tr.rate_hz > 2000:
-        raise BadInput(f"{where}: rate_hz must be at most 2000, got {tr.rate_hz:g}")
+        if value is not None:
+            params[name].coerce(value, f"{where}: {name}")
+    if len(tr.points) > MAX_POINTS:
+        raise BadInput(f"{where}: at most {MAX_POINTS} target points, got {len(tr.points)}")
 
 
 def single_target(point: Sequence[float], home: bool = False, **overrides) -> Trajectory:
