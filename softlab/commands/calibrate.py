@@ -46,10 +46,6 @@ def _mm(value, digits: int = 3) -> str:
     return f"{value * 1000:.{digits}f}"
 
 
-def _plan_duration(steps) -> float:
-    return sum(m.args.get("duration_s", 0.0) for m in steps if m.kind == "acquire")
-
-
 def _progress(console, total_s: float, title: str):
     """The CLI's live panel, tracking the whole plan (not only the current step)."""
     from softlab.cli import LiveDisplay
@@ -90,6 +86,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     from softlab.cli import err
     from softlab.device import open_device
     from softlab.protocols import calibrate as pc
+    from softlab.protocols.runner import planned_duration
     from softlab.store import check_output
 
     proto = pc.load_protocol(protocol_spec, overrides)
@@ -107,7 +104,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
         subscribers = []
         live = None
         if display:
-            live = _progress(err, _plan_duration(steps), f"calibrating {dev.rig.name}")
+            live = _progress(err, planned_duration(steps), f"calibrating {dev.rig.name}")
             subscribers.append(live)
         try:
             outcome = pc.run(dev, proto, session, force=force, wire=wire,

@@ -56,7 +56,7 @@ from softlab.calibration import (
     zero_phase_lowpass,
 )
 from softlab.device.base import Device
-from softlab.errors import BadInput, LimitError
+from softlab.errors import BadInput
 from softlab.params import Param, parse_value
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
@@ -65,6 +65,7 @@ from softlab.protocols.runner import (
     RunResult,
     Subscriber,
     acquire,
+    check_limits,
     command,
     phase,
     stop_stream,
@@ -390,33 +391,8 @@ def check_rig_for(protocol: Protocol, rig: Rig) -> None:
     _sensors(rig, protocol.params)
 
 
-def check_plan(steps: Iterable[Msg], rig: Rig) -> int:
-    """Refuse a plan with any actuator command outside the rig's limits, before it runs.
-
-    Returns the number of commands checked. The limits are the actuators' ``speed_fraction``
-    (speeds), ``counter_counts`` (targets) and, for pressure actuators, ``pressure_pa``.
-    """
-    checked = 0
-    for index, msg in enumerate(steps):
-        if msg.kind != "command" or msg.args["name"] not in ("speeds", "targets"):
-            continue
-        values = msg.args["values"]
-        if len(values) != len(rig.actuators):
-            raise BadInput(f"plan step {index}: {len(values)} values for "
-                           f"{len(rig.actuators)} actuators")
-        for act, value in zip(rig.actuators, values, strict=True):
-            keys = ["speed_fraction"] if msg.args["name"] == "speeds" else ["counter_counts"]
-            if msg.args["name"] == "targets" and act.kind == "pressure":
-                keys.append("pressure_pa")
-            for key in keys:
-                if key in act.limits:
-                    lo, hi = act.limits[key]
-                    if not lo <= value <= hi:
-                        raise LimitError(f"plan step {index}: {msg.args['name']} {value:g} for "
-                                         f"'{act.name}' is outside its {key} limits "
-                                         f"[{lo:g}, {hi:g}]: nothing was moved")
-        checked += 1
-    return checked
+#: The plan-wide limit check (one for every protocol: softlab.protocols.runner).
+check_plan = check_limits
 
 
 # --- running ----------------------------------------------------------------------------------

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from softlab.device.base import Device
-from softlab.errors import BadInput, LimitError
+from softlab.errors import BadInput
 from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
@@ -49,6 +49,7 @@ from softlab.protocols.runner import (
     RunResult,
     Subscriber,
     acquire,
+    check_limits,
     checkpoint,
     collect,
     command,
@@ -207,22 +208,6 @@ def plan(spec: ConfigurationsSpec, rig: Rig) -> list[Msg]:
     steps += [command("speeds", *release), phase("release"), acquire(spec.settle_s),
               stop_stream()]
     return steps
-
-
-def check_limits(steps: Iterable[Msg], rig: Rig) -> None:
-    """Refuse the whole plan if any command lies outside the rig's limits (nothing moves)."""
-    for msg in steps:
-        if msg.kind != "command" or msg.args["name"] != "speeds":
-            continue
-        values = msg.args["values"]
-        if len(values) != len(rig.actuators):
-            raise LimitError(f"a command gives {len(values)} efforts; rig '{rig.name}' has "
-                             f"{len(rig.actuators)} actuators")
-        for act, value in zip(rig.actuators, values, strict=True):
-            lo, hi = act.limits.get("speed_fraction", (-1.0, 1.0))
-            if not lo <= value <= hi:
-                raise LimitError(f"effort {value:g} for '{act.name}' lies outside its limits "
-                                 f"[{lo:g}, {hi:g}]: fix the protocol file")
 
 
 def prepare(spec: ConfigurationsSpec, rig: Rig) -> list[Msg]:

@@ -44,6 +44,7 @@ from softlab.protocols.runner import (
     command,
     mark,
     phase,
+    planned_duration,
     settle,
     stop_stream,
     stream,
@@ -561,13 +562,7 @@ def _growing_counts(rig: Rig, solution: ik.GrowingSolution, tr: Trajectory) -> n
 # --- running --------------------------------------------------------------------------------
 def expected_duration(plan: MovePlan) -> float:
     """An upper bound of the move's length, s (for progress displays)."""
-    total = 0.0
-    for msg in plan.steps:
-        if msg.kind == "acquire":
-            total += msg.args["duration_s"]
-        elif msg.kind == "settle":
-            total += msg.args["timeout_s"]
-    return total
+    return planned_duration(plan.steps)
 
 @dataclass
 class MoveResult:

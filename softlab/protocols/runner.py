@@ -111,6 +111,50 @@ def collect(plan: Iterable[Msg]) -> list[Msg]:
     return list(plan)
 
 
+def planned_duration(steps: Iterable[Msg]) -> float:
+    """The planned length of a whole plan, s: every acquiring step's duration and every
+    ``settle``'s timeout (an upper bound; the progress display's total)."""
+    total = 0.0
+    for msg in steps:
+        if msg.kind == "acquire":
+            total += msg.args["duration_s"]
+        elif msg.kind == "settle":
+            total += msg.args["timeout_s"]
+    return total
+
+
+def check_limits(steps: Iterable[Msg], rig) -> int:
+    """Refuse a whole plan with any actuator command outside the rig's limits, before it runs.
+
+    Returns the number of commands checked. The limits are the actuators' ``speed_fraction``
+    (speeds; [-1, 1] where a rig gives none), ``counter_counts`` (targets) and, for pressure
+    actuators, ``pressure_pa``. A LimitError names the step, the value and the actuator.
+    """
+    from softlab.errors import BadInput, LimitError
+
+    checked = 0
+    for index, msg in enumerate(steps):
+        if msg.kind != "command" or msg.args["name"] not in ("speeds", "targets"):
+            continue
+        name, values = msg.args["name"], msg.args["values"]
+        if len(values) != len(rig.actuators):
+            raise BadInput(f"plan step {index}: {len(values)} values for "
+                           f"{len(rig.actuators)} actuators")
+        for act, value in zip(rig.actuators, values, strict=True):
+            keys = ["speed_fraction"] if name == "speeds" else ["counter_counts"]
+            if name == "targets" and act.kind == "pressure":
+                keys.append("pressure_pa")
+            for key in keys:
+                default = (-1.0, 1.0) if key == "speed_fraction" else None
+                lo, hi = act.limits.get(key, default) or (-math.inf, math.inf)
+                if not lo <= value <= hi:
+                    raise LimitError(f"plan step {index}: {name} {value:g} for "
+                                     f"'{act.name}' is outside its {key} limits "
+                                     f"[{lo:g}, {hi:g}]: nothing was moved")
+        checked += 1
+    return checked
+
+
 Subscriber = Callable[[SampleBatch, "RunState"], None]
 #: A step handler: ``handler(runner, **msg.args) -> reply`` (the reply goes back into the plan).
 Handler = Callable[..., Any]
@@ -606,5 +650,5 @@ def _mark(runner: Runner, index, label, target, counts) -> dict:
 
 
 __all__ = ["MOVING_CHUNK_S", "Msg", "Reading", "Runner", "RunResult", "RunState", "acquire",
-           "checkpoint", "collect", "command", "install_interrupts", "label", "mark", "phase",
-           "register", "settle", "stop_stream", "stream"]
+           "check_limits", "checkpoint", "collect", "command", "install_interrupts", "label",
+           "mark", "phase", "planned_duration", "register", "settle", "stop_stream", "stream"]
