@@ -715,7 +715,8 @@ class Calibration:
                    prefilter=d.get("prefilter"))
 
     def write_group(self, parent, name: str = "calibration"):
-        """Write this calibration as group ``name`` of an open h5py File or Group.
+        """Write this calibration as group ``name`` of an open HDF5 file or group (opened by
+        :mod:`softlab.store`).
 
         The group's ``spec`` attribute (JSON) is what :func:`load_calibration` reads; the
         provenance is repeated as plain attributes, every sensor gets a subgroup with its
@@ -762,14 +763,13 @@ class Calibration:
         return g
 
     def save(self, path: str | os.PathLike, force: bool = False) -> Path:
-        """Write a standalone calibration file (root attribute ``format = softlab-calibration``)."""
-        import h5py
+        """Write a standalone calibration file (root attribute ``format = softlab-calibration``),
+        beside the target first and renamed into place when complete (store.atomic_output)."""
+        from softlab.store import atomic_output, create_h5
 
-        from softlab.store import check_output
-
-        path = check_output(path, force)
+        path = Path(path)
         try:
-            with h5py.File(path, "w" if force else "w-") as f:
+            with atomic_output(path, force=force) as tmp, create_h5(tmp) as f:
                 f.attrs["format"] = FORMAT
                 f.attrs["format_version"] = FORMAT_VERSION
                 f.attrs["created_utc"] = self.created_utc
@@ -862,16 +862,14 @@ def add_calibrated_lengths(path: str | os.PathLike, cal: Calibration) -> int:
     the calibration itself goes into the session's ``calibration`` group. Returns the rows
     written. Raises BadInput if the calibration does not fit the session's rig.
     """
-    import h5py
-
-    from softlab.store import STREAM_INDEX, SessionReader
+    from softlab.store import STREAM_INDEX, SessionReader, open_h5_update
 
     with SessionReader(path) as reader:
         cal.check_rig(reader.rig())
         samples = reader.stream("samples")
     res = cal.apply(samples)
     n = len(samples["t"])
-    with h5py.File(path, "r+") as f:
+    with open_h5_update(path) as f:
         if CALIBRATED_GROUP in f:
             del f[CALIBRATED_GROUP]
         g = f.create_group(CALIBRATED_GROUP)

@@ -365,6 +365,25 @@ def open_h5(path: str | os.PathLike) -> h5py.File:
                                f"({msg})") from None
 
 
+def open_h5_update(path: str | os.PathLike) -> h5py.File:
+    """Open an existing HDF5 file to add groups to it (a calibration, calibrated lengths, the
+    estimates of a copy), or raise a one-line SessionFileError."""
+    open_h5(path).close()  # the same checks and messages as reading
+    try:
+        return h5py.File(path, "r+")
+    except OSError as exc:
+        raise SessionFileError(f"cannot write '{path}': {exc}") from None
+
+
+def create_h5(path: str | os.PathLike) -> h5py.File:
+    """Create a new HDF5 file (the temporary path of :func:`atomic_output`), or raise a
+    one-line SessionFileError."""
+    try:
+        return h5py.File(path, "w")
+    except OSError as exc:
+        raise SessionFileError(f"cannot write '{path}': {exc}") from None
+
+
 class SessionReader:
     """Read access to a session file, complete or not."""
 

@@ -447,9 +447,9 @@ def run(device: Device, protocol: Protocol, session_path: str | os.PathLike,
 
 
 def _open_rw(path):
-    import h5py
+    from softlab.store import open_h5_update
 
-    return h5py.File(path, "r+")
+    return open_h5_update(path)
 
 
 # --- analysis ---------------------------------------------------------------------------------

@@ -30,7 +30,6 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-import h5py
 import numpy as np
 
 import softlab
@@ -39,7 +38,7 @@ from softlab.errors import BadInput, SessionFileError
 from softlab.estimators import Estimate, available, get
 from softlab.estimators._rig import tracked_points
 from softlab.protocols.configurations import hold_windows
-from softlab.store import SessionReader, check_output
+from softlab.store import SessionReader, check_output, open_h5_update
 
 #: Units of the estimators' parameters, by name (others are written without a unit).
 PARAM_UNITS = {
@@ -515,8 +514,8 @@ class _OutputWriter:
         self.tmp = output.with_name(f".{output.name}.part")
         try:
             shutil.copyfile(input_path, self.tmp)
-            self.file = h5py.File(self.tmp, "r+")
-        except OSError as exc:
+            self.file = open_h5_update(self.tmp)
+        except (OSError, SessionFileError) as exc:
             self.abort()
             raise SessionFileError(f"cannot write '{output}': {exc}") from None
         group = self.file.require_group("estimates")
