@@ -2,7 +2,9 @@
 
 Each module defines ``register(app: typer.Typer) -> None`` (adds its commands) and may define
 ``demo_step(ctx: DemoContext) -> None`` (its step of ``softlab demo``). ``softlab.cli`` imports
-the modules listed in :data:`COMMAND_MODULES` that exist, in that order.
+the modules listed in :data:`COMMAND_MODULES` that exist, in that order. What they share (the
+consoles, the live display, the run summary) is in :mod:`softlab.commands.ui`; no command
+imports ``softlab.cli``.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from types import ModuleType
 from rich.console import Console
 
 COMMAND_MODULES = (
+    "softlab.commands.rigs",        # softlab rigs, softlab rigs show
+    "softlab.commands.record",      # softlab sim serve, inspect, record, demo
     "softlab.commands.estimate",    # softlab estimate (shape estimation)
     "softlab.commands.calibrate",   # softlab calibrate
     "softlab.commands.contact",     # softlab record-contact, train-contact, detect-contact

@@ -48,7 +48,7 @@ def _mm(value, digits: int = 3) -> str:
 
 def _progress(console, total_s: float, title: str):
     """The CLI's live panel, tracking the whole plan (not only the current step)."""
-    from softlab.cli import LiveDisplay
+    from softlab.commands.ui import LiveDisplay
 
     class PlanDisplay(LiveDisplay):
         def __call__(self, batch, state) -> None:
@@ -83,7 +83,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
 
     Raises the calibration's error (exit 2) after the session has been written, so the
     recorded data is never lost."""
-    from softlab.cli import err
+    from softlab.commands.ui import err
     from softlab.device import open_device
     from softlab.protocols import calibrate as pc
     from softlab.protocols.runner import planned_duration
@@ -342,7 +342,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab calibrate -d sim://sperling-arm -p sperling-cycles -o cal.h5
         """
         from softlab.calibration import load_calibration
-        from softlab.cli import err, finish_run, out, print_result
+        from softlab.commands.ui import err, finish_run, out, print_result
 
         if not drift_threshold >= 0:
             raise BadInput(f"--drift-threshold must be 0 mm or more, got {drift_threshold:g}")

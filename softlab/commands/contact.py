@@ -291,7 +291,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab record-contact --device "sim://squishy?clock=virtual" -o campaign.h5
         """
-        from softlab.cli import err, finish_run, print_result
+        from softlab.commands.ui import err, finish_run, print_result
         from softlab.device import open_device
         from softlab.protocols import contact as pc
         from softlab.store import check_output
@@ -342,7 +342,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab train-contact campaign.h5 -o contact-model.skops --classifier all
         """
-        from softlab.cli import out
+        from softlab.commands.ui import out
         from softlab.protocols import contact as pc
         from softlab.store import check_output
 
@@ -395,7 +395,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab detect-contact --model contact-model.skops --device sim://squishy
         """
-        from softlab.cli import err, finish_run, print_result
+        from softlab.commands.ui import err, finish_run, print_result
         from softlab.device import open_device
         from softlab.errors import BadInput
         from softlab.protocols import contact as pc

@@ -129,7 +129,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab estimate run.h5 --model all --plot figures/ -o run-estimated.h5
         """
-        from softlab.cli import out
+        from softlab.commands.ui import out
         from softlab.protocols.estimate import estimate_session
 
         report = estimate_session(file, model, output=output, force=force,
@@ -172,7 +172,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab record-protocol protocols/lvpcc-56.toml -o lvpcc-56.h5
         """
-        from softlab.cli import LiveDisplay, err, finish_run, out, print_result
+        from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.errors import BadInput
         from softlab.protocols import configurations as conf

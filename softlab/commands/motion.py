@@ -181,7 +181,7 @@ def register(app: typer.Typer) -> None:
         """
         from dataclasses import replace
 
-        from softlab.cli import LiveDisplay, err, finish_run, out, print_result
+        from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.protocols import move as mv
         from softlab.store import check_output
@@ -289,7 +289,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab control --device sim://sperling-arm --tendon 1 --step -0.01
         --duration 3
         """
-        from softlab.cli import LiveDisplay, err, finish_run, out, print_result
+        from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.models import ik
         from softlab.protocols import control as pc

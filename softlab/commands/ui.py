@@ -1,0 +1,90 @@
+"""What every command shares: the consoles, the one live progress display, the run summary and
+the exit code of a run, the device and rig options. The only module the commands share."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from softlab.errors import SoftlabError
+
+out = Console()
+err = Console(stderr=True)
+
+EXIT_INTERRUPTED = 130
+
+# --- record ---------------------------------------------------------------------------------
+DeviceOpt = Annotated[str, typer.Option(
+    "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], replay://FILE.h5, "
+    "/dev/ttyACM0 or a pyserial URL.")]
+RigOpt = Annotated[str | None, typer.Option(
+    "--rig", help="Rig name or rig file; by default the board's identification picks it.")]
+
+
+class LiveDisplay:
+    """A rich live panel that subscribes to the sample stream (never inside the loop).
+
+    ``duration_s`` is the whole run's planned length (every step of a plan together); the bar
+    shows the time elapsed against it, the current phase, samples, rate, lost and corrupt.
+    """
+
+    def __init__(self, console: Console, duration_s: float, title: str):
+        from rich.progress import (
+            BarColumn,
+            Progress,
+            TextColumn,
+            TimeRemainingColumn,
+        )
+
+        self.total = float(duration_s)
+        self.progress = Progress(
+            TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
+            TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+            TextColumn("{task.fields[phase]}"),
+            TextColumn("{task.fields[samples]:>9,} samples"),
+            TextColumn("{task.fields[rate]:>8.1f} Hz"),
+            TextColumn("lost {task.fields[lost]}"), TextColumn("corrupt {task.fields[corrupt]}"),
+            TimeRemainingColumn(), console=console, transient=False, refresh_per_second=4)
+        self.task = self.progress.add_task("run", total=self.total, phase="", samples=0,
+                                           rate=0.0, lost=0, corrupt=0)
+
+    started = False
+
+    def __enter__(self):
+        return self  # starts with the first batch, so set-up errors print alone
+
+    def __exit__(self, *exc):
+        if self.started:
+            self.progress.stop()
+
+    def __call__(self, batch, state) -> None:
+        if not self.started:
+            self.started = True
+            self.progress.start()
+        rate = state.samples / state.elapsed_s if state.elapsed_s > 0 else 0.0
+        self.progress.update(self.task, completed=min(state.elapsed_s, self.total),
+                             phase=state.phase, samples=state.samples, rate=rate,
+                             lost=state.lost, corrupt=state.corrupt)
+
+
+def print_result(result, output: Path) -> None:
+    style = {"ok": "green", "interrupted": "yellow", "failed": "red"}[result.exit_status]
+    err.print(f"[{style}]{result.exit_status}[/{style}]: {result.samples:,} samples, "
+              f"{result.lost} lost, {result.corrupt} corrupt → {output} ({result.reason})",
+              soft_wrap=True)
+
+
+def finish_run(result) -> None:
+    if result.exit_status == "interrupted":
+        raise typer.Exit(EXIT_INTERRUPTED)
+    if result.exit_status == "failed":
+        if isinstance(result.error, SoftlabError):
+            raise result.error
+        raise result.error  # an unexpected bug: main() prints it in one line (or --debug)
+
+
+__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "RigOpt", "err", "finish_run", "out",
+           "print_result"]
