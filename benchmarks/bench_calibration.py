@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from softlab.calibration import Calibration, Curve, zero_phase_lowpass
 from softlab.device import open_device
 from softlab.models import cc
+from softlab.numerics.calibration import Calibration, Curve, zero_phase_lowpass
 from softlab.protocols import calibrate as pc
 from softlab.protocols.runner import Runner, acquire, command, phase, stop_stream, stream
 from softlab.protocols.session import create_session
@@ -235,7 +235,7 @@ def cal_rig_table1(cal) -> list[float]:
 
 # --- 3. I-Support ---------------------------------------------------------------------------------
 def isupport(tmp: Path, quick: bool, material: Path) -> None:
-    from softlab.calibration import load_calibration
+    from softlab.numerics.calibration import load_calibration
 
     single = Curve.from_dict(load_calibration(material).extras["material"]["single"])
     print("\n3. I-Support (seed 3): strips calibrated by transfer of the material curves (the "
@@ -320,7 +320,7 @@ def best(function, repeats: int = 3) -> float:
 
 
 def speed(tmp: Path) -> None:
-    from softlab.calibration import load_calibration
+    from softlab.numerics.calibration import load_calibration
 
     print("\n4. speed (best of 3)")
     n = 1_000_000
@@ -336,7 +336,7 @@ def speed(tmp: Path) -> None:
     print(f"   load/unload apply (filter, branch detection), 2 sensors: "
           f"{2 * n / t / 1e6:.1f} M readings/s")
     xs = rng.uniform(2000, 4000, 200)
-    from softlab.calibration import fit_curve
+    from softlab.numerics.calibration import fit_curve
 
     t = best(lambda: fit_curve(xs, 1e-5 * xs, 3), repeats=20)
     print(f"   one 3rd-order fit (200 points): {t * 1e6:.0f} us")

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from softlab import contact
 from softlab.device import open_device
 from softlab.estimators.discs import disc_errors, estimate
+from softlab.numerics import contact
 from softlab.protocols import contact as pc
 from softlab.store import SessionReader
 

@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from softlab import metrics
 from softlab.device import open_device
 from softlab.device.sim.lvpcc_joint import LVPCCJoint, rod_grid, solve_rod
 from softlab.estimators import get
 from softlab.models import lvpcc
+from softlab.numerics import metrics
 from softlab.protocols import configurations as conf
 from softlab.protocols.estimate import BLOCK_ROWS, estimate_session
 from softlab.rigs import load_rig, parse_rig

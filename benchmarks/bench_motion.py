@@ -13,7 +13,7 @@ Prints each figure against its target (issue 6):
   the bare loop shows what the machine alone adds;
 * the open-loop circle (protocols/circle.toml) on the simulated arm: tip tracking RMSE against
   ground truth;
-* (with softlab.calibration) PI on the calibrated stretch sensors, all three tendons.
+* (with softlab.numerics.calibration) PI on the calibrated stretch sensors, all three tendons.
 
 Histograms (PNG) and the sessions go to ``--out`` (default: a temporary folder, printed).
 """
@@ -236,7 +236,7 @@ def bench_stretch(out: Path) -> None:
     try:
         from softlab.protocols import calibrate as cp
     except ImportError:
-        print("\n(no softlab.calibration: the stretch-sensor case is skipped)")
+        print("\n(no softlab.numerics.calibration: the stretch-sensor case is skipped)")
         return
     print("\nPI on the calibrated stretch sensors (sperling-cycles, 3rd-order fits): all three "
           "tendons pulled 10 mm")

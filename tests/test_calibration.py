@@ -1,5 +1,6 @@
-"""softlab.calibration: fits against known polynomials, the play operator against its definition,
-branch detection, apply (ranges, slack strips), the file round trip and the rig checks."""
+"""softlab.numerics.calibration: fits against known polynomials, the play operator against its
+definition, branch detection, apply (ranges, slack strips), the file round trip and the rig
+checks."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ import numpy as np
 import pytest
 from scipy.signal import filtfilt, firwin
 
-from softlab.calibration import (
+from softlab.errors import BadInput
+from softlab.models import cc
+from softlab.numerics.calibration import (
     Calibration,
     CalibrationError,
     Curve,
@@ -23,8 +26,6 @@ from softlab.calibration import (
     play,
     zero_phase_lowpass,
 )
-from softlab.errors import BadInput
-from softlab.models import cc
 from softlab.rigs import load_rig, parse_rig
 
 SPERLING = load_rig("sperling-arm")

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from softlab.calibration import load_calibration
+from softlab.numerics.calibration import load_calibration
 from softlab.store import SessionReader
 
 from .conftest import assert_one_line_error
@@ -208,8 +208,8 @@ def test_untrustworthy_fits_exit_2_and_keep_the_recording(tmp_path, cli, args, w
 
 
 def test_non_monotonic_fit_is_refused(tmp_path):
-    from softlab.calibration import CalibrationError
     from softlab.device import open_device
+    from softlab.numerics.calibration import CalibrationError
     from softlab.protocols import calibrate as pc
 
     rec_path = tmp_path / "run.h5"
@@ -244,7 +244,7 @@ def test_demo_step_calibrates_quickly(tmp_path):
 def test_a_sensor_that_never_moves_is_refused(tmp_path, sperling_cal):
     import shutil
 
-    from softlab.calibration import CalibrationError
+    from softlab.numerics.calibration import CalibrationError
     from softlab.protocols import calibrate as pc
 
     session = tmp_path / "dead.h5"

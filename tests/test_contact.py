@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softlab import contact
 from softlab.cli import main
 from softlab.device import open_device
 from softlab.errors import BadInput
+from softlab.numerics import contact
 from softlab.protocols import contact as pc
 from softlab.rigs import load_rig
 from softlab.store import SessionReader

@@ -12,10 +12,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from softlab import control as ctl
 from softlab.device import open_device
 from softlab.errors import LimitError
 from softlab.models import ik
+from softlab.numerics import control as ctl
 from softlab.protocols import control as pc
 from softlab.store import SessionReader
 
@@ -223,7 +223,7 @@ def test_truth_measurement_is_labelled_as_simulator_only(tmp_path, cli):
 
 
 class FakeCalibration:
-    """A calibration with the softlab.calibration contract: per-sensor cubic length(R)."""
+    """A calibration with the softlab.numerics.calibration contract: per-sensor cubic length(R)."""
 
     def __init__(self, polys):
         self.polys = polys

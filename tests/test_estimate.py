@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from softlab import metrics
 from softlab.errors import BadInput
 from softlab.estimators import available, get
 from softlab.estimators.poly import centre_line, curvature_coefficients
 from softlab.models import cc, lvpcc
+from softlab.numerics import metrics
 from softlab.rigs import load_rig
 
 JOINT = load_rig("lvpcc-joint")

@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from softlab.contact import DIRECTION_ANGLES, FEATURES
 from softlab.device import open_device
 from softlab.device.sim.squishy import (
     SEGMENTS,
@@ -18,6 +17,7 @@ from softlab.device.sim.squishy import (
 )
 from softlab.errors import ProtocolError
 from softlab.models import cc, discs
+from softlab.numerics.contact import DIRECTION_ANGLES, FEATURES
 from softlab.protocols.contact import wire_targets
 from softlab.rigs import load_rig
 

@@ -341,8 +341,8 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab calibrate -d sim://sperling-arm -p sperling-cycles -o cal.h5
         """
-        from softlab.calibration import load_calibration
         from softlab.commands.ui import err, finish_run, out, print_result
+        from softlab.numerics.calibration import load_calibration
 
         if not drift_threshold >= 0:
             raise BadInput(f"--drift-threshold must be 0 mm or more, got {drift_threshold:g}")

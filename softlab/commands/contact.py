@@ -81,7 +81,7 @@ def _campaign_summary(path: Path) -> dict:
 
 # --- train-contact -------------------------------------------------------------------------
 def comparison_table(evaluations, chosen: str) -> Table:
-    from softlab.contact import CLASSIFIERS
+    from softlab.numerics.contact import CLASSIFIERS
 
     table = Table(title="contact classifiers · accuracy (%)")
     table.add_column("classifier", style="bold")

@@ -6,9 +6,10 @@ An estimator turns a recording's sensor columns into per-sample shape estimates:
 
 ``samples`` maps channel names (and ``t``, ``seq``) to arrays of shape (n,), SI units, exactly as
 :meth:`softlab.store.SessionReader.stream` returns them. ``calibration`` is a
-:class:`softlab.calibration.Calibration` or None. An estimator that cannot run on a rig (missing
-channels or geometry, or a calibration it needs) raises :class:`~softlab.errors.BadInput` with a
-one-line reason. Estimators live in modules of this package; :data:`ESTIMATORS` maps each model
+:class:`softlab.numerics.calibration.Calibration` or None. An estimator that cannot run
+on a rig (missing channels or geometry, or a calibration it needs) raises
+:class:`~softlab.errors.BadInput` with a one-line reason. Estimators live in modules of this
+package; :data:`ESTIMATORS` maps each model
 name to ``"module:function"`` (a module not written yet is skipped).
 """
 

@@ -7,8 +7,8 @@ table, SI keys with unit suffixes) and runs in two halves:
    the stretches of the recording that the analysis uses. The whole plan is checked against the
    rig's limits before anything moves (:func:`check_plan`);
 2. an **analysis** of the session file the Runner wrote (samples, ground truth, events), which
-   fits the curves, builds a :class:`~softlab.calibration.Calibration` and a report. Because it
-   reads only the session, the same analysis runs on a recording replayed with
+   fits the curves, builds a :class:`~softlab.numerics.calibration.Calibration` and a report.
+   Because it reads only the session, the same analysis runs on a recording replayed with
    ``--device replay://RUN.h5``.
 
 Protocols:
@@ -43,7 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from softlab.calibration import (
+from softlab.device.base import Device
+from softlab.errors import BadInput
+from softlab.numerics.calibration import (
     Calibration,
     CalibrationError,
     Curve,
@@ -55,8 +57,6 @@ from softlab.calibration import (
     quality,
     zero_phase_lowpass,
 )
-from softlab.device.base import Device
-from softlab.errors import BadInput
 from softlab.params import Param, parse_value
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (

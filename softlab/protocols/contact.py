@@ -29,9 +29,9 @@ from typing import Any
 import numpy as np
 
 import softlab
-from softlab import contact
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import BadInput, LimitError, SessionFileError
+from softlab.numerics import contact
 from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (

@@ -20,9 +20,10 @@ arm), so a sensor-based measurement goes sensors -> constant-curvature arc -> te
 
 **The loop.** A fixed-rate loop (``rate_hz``, 100 Hz by default) on the device's clock: each tick
 takes the samples that arrived, pushes them through a moving-average filter, runs the PI
-(:class:`softlab.control.PIController`, sign -1: pulling, u > 0, shortens the tendon) and sends
-the speeds (``s``), which also feeds the board's watchdog. It sleeps to each tick's absolute due
-time (the last ~0.5 ms spin-waited in real time), so lateness never accumulates; each tick's
+(:class:`softlab.numerics.control.PILaw`, sign -1: pulling, u > 0, shortens the tendon) and
+sends the speeds (``s``), which also feeds the board's watchdog. It sleeps to each tick's
+absolute due time (the last ~0.5 ms spin-waited in real time), so lateness never accumulates;
+each tick's
 start, period and lateness are recorded in the session's ``control`` stream group beside the
 targets, measurements, filtered values and speeds, and the p99 period jitter goes into the
 ``control`` group's attributes. A counter outside the rig's limits stops the run (failed).
@@ -49,10 +50,10 @@ from typing import Any
 
 import numpy as np
 
-from softlab import control as ctl
 from softlab.device.base import Device
 from softlab.errors import BadInput, DeviceError, LimitError
 from softlab.models import cc, ik
+from softlab.numerics import control as ctl
 from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
@@ -188,11 +189,13 @@ def make_measurement(kind: str | None, rig: Rig, arm: ik.TendonArm, calibration=
 
 
 def load_calibration_file(path: str | os.PathLike, rig: Rig):
-    """A calibration from ``softlab calibrate`` (softlab.calibration), checked against ``rig``."""
+    """A calibration from ``softlab calibrate`` (softlab.numerics.calibration), checked against
+    ``rig``."""
     try:
-        from softlab.calibration import load_calibration
+        from softlab.numerics.calibration import load_calibration
     except ImportError:
-        raise BadInput("this softlab has no calibration support (softlab.calibration) yet: "
+        raise BadInput("this softlab has no calibration support (softlab.numerics.calibration) "
+                       "yet: "
                        "run without --calibration (the counters are used)") from None
     cal = load_calibration(path)
     cal.check_rig(rig)
@@ -365,7 +368,7 @@ def _wait_until(clock, due: float) -> None:
 
 @register("control")
 def control_loop(runner: Runner, spec: ControlSpec) -> dict[str, np.ndarray]:
-    """The ``control`` step: the fixed-rate loop (measure, :class:`softlab.control.PILaw`,
+    """The ``control`` step: the fixed-rate loop (measure, :class:`softlab.numerics.control.PILaw`,
     send the speeds) for ``spec.duration_s``; replies with the loop's log (also left in
     ``runner.outputs["control"]``, after an error too)."""
     d = runner.device

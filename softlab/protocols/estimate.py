@@ -2,8 +2,9 @@
 
 :func:`estimate_session` reads a session file, applies a calibration when one is given, runs
 each requested estimator (:mod:`softlab.estimators`) over every sample, and, where the recording
-has ground truth, computes the papers' metrics (:mod:`softlab.metrics`): error per marker, the
-error distribution, mean and median per configuration, RMSE per axis and normalized RMSE.
+has ground truth, computes the papers' metrics (:mod:`softlab.numerics.metrics`): error per
+marker, the error distribution, mean and median per configuration, RMSE per axis and
+normalized RMSE.
 
 With an output path it writes a **copy** of the input with the estimates added under
 ``estimates/<model>/`` (``docs/estimate.md``); the input itself is never modified, and an
@@ -33,10 +34,10 @@ from typing import Any
 import numpy as np
 
 import softlab
-from softlab import metrics
 from softlab.errors import BadInput, SessionFileError
 from softlab.estimators import Estimate, available, get
 from softlab.estimators._rig import tracked_points
+from softlab.numerics import metrics
 from softlab.protocols.configurations import hold_windows
 from softlab.store import SessionReader, check_output, open_h5_update
 
@@ -165,9 +166,10 @@ class _CalibrationView:
 def load_calibration(path: str | os.PathLike, rig):
     """The calibration at ``path``, checked against ``rig`` (issue 4's contract)."""
     try:
-        from softlab.calibration import load_calibration as load
+        from softlab.numerics.calibration import load_calibration as load
     except ImportError:
-        raise BadInput("this softlab has no calibration support yet (softlab.calibration): "
+        raise BadInput("this softlab has no calibration support yet "
+                       "(softlab.numerics.calibration): "
                        "run without --calibration") from None
     calibration = load(path)
     calibration.check_rig(rig)

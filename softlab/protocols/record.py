@@ -43,8 +43,8 @@ def record(device: Device, output: str | os.PathLike, duration_s: float, rate_hz
            subscribers: Iterable[Subscriber] = (), calibration=None) -> RunResult:
     """Record ``duration_s`` seconds at ``rate_hz`` from ``device`` into ``output``.
 
-    With a :class:`~softlab.calibration.Calibration` (checked against the device's rig before
-    anything is recorded), the closed session also gets the calibrated lengths (a
+    With a :class:`~softlab.numerics.calibration.Calibration` (checked against the device's rig
+    before anything is recorded), the closed session also gets the calibrated lengths (a
     ``calibrated`` stream group) and the calibration itself.
     """
     check_parameters(duration_s, rate_hz)
@@ -56,7 +56,7 @@ def record(device: Device, output: str | os.PathLike, duration_s: float, rate_hz
     runner = Runner(device, session, subscribers)
     result = runner.run(plan(duration_s, rate_hz))
     if calibration is not None and result.samples:
-        from softlab.calibration import add_calibrated_lengths
+        from softlab.numerics.calibration import add_calibrated_lengths
 
         add_calibrated_lengths(output, calibration)
     return result
