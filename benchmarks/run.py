@@ -1,7 +1,8 @@
 """``make bench``: run every benchmarks/bench_*.py in turn (each prints its own table).
 
 Figures are ratios against a baseline measured in the same run: this machine is shared and noisy.
-``python benchmarks/run.py NAME`` runs only bench_NAME.py.
+``python benchmarks/run.py NAME`` runs only bench_NAME.py (``startup``: ``softlab --help`` and the
+time to the first recorded sample as whole processes, against ``python -c pass``).
 """
 
 from __future__ import annotations

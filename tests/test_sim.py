@@ -153,3 +153,17 @@ def test_first_order_lag_matches_the_exact_step_response(uniform):
     y = _first_order_lag(x, np.zeros(1), dt, 0.8)
     t = np.cumsum(dt[:, 0])
     np.testing.assert_allclose(y[:, 0], 1 - np.exp(-t / 0.8), rtol=1e-12)
+
+
+def test_first_order_filter_matches_lfilter():
+    """The simulators' lag filter (numpy, no scipy.signal at start-up) against lfilter."""
+    from scipy.signal import lfilter
+
+    from softlab.numerics.filters import first_order_filter
+
+    rng = np.random.default_rng(5)
+    for n, ak in ((1, 0.5), (63, 0.98), (64, 0.9), (1000, 0.999), (5000, 0.0)):
+        x = rng.normal(size=(n, 6))
+        zi = rng.normal(size=6)
+        want, _ = lfilter([1 - ak], [1, -ak], x, axis=0, zi=zi[None, :])
+        np.testing.assert_allclose(first_order_filter(x, ak, zi), want, rtol=1e-12, atol=1e-12)

@@ -12,7 +12,6 @@ import math
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 import typer
 from rich.table import Table
 
@@ -42,6 +41,8 @@ def _floats(text: str, option: str, count: tuple[int, ...] | None = None) -> lis
 
 def json_safe(value: Any) -> Any:
     """NaN/inf -> None, numpy -> Python, recursively (JSON has no NaN)."""
+    import numpy as np
+
     if isinstance(value, dict):
         return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -69,6 +70,8 @@ def _rig_for_dry_run(device: str, rig: str | None):
 
 
 def _mm(v) -> str:
+    import numpy as np
+
     return "—" if v is None or not np.isfinite(v) else f"{v * 1000:.2f}"
 
 
@@ -195,6 +198,8 @@ def register(app: typer.Typer) -> None:
         else:
             tr = mv.single_target(_floats(to, "--to", (2, 3)), home=bool(home))
         if dry_run:
+            import numpy as np
+
             plan = mv.plan_move(_rig_for_dry_run(device, rig), tr)
             if as_json:
                 print(json.dumps(json_safe({

@@ -29,14 +29,16 @@ import signal
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import DeviceError, SoftlabError
 from softlab.rigs import counter_channels
-from softlab.store import SessionWriter
+
+if TYPE_CHECKING:  # the store (h5py) loads when a session is created, not with the runner
+    from softlab.store import SessionWriter
 
 BATCH_S = 0.1  # samples are read and written in batches of about this long
 #: Chunk of acquisition while actuators may move, for the protocols that ask for it

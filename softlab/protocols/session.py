@@ -5,14 +5,18 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
-from softlab.store import ColumnSpec, SessionWriter
+
+if TYPE_CHECKING:  # h5py loads with the first session, not with every protocol
+    from softlab.store import ColumnSpec, SessionWriter
 
 
 def _columns(device: Device, names: list[str]) -> list[ColumnSpec]:
+    from softlab.store import ColumnSpec
+
     units = dict(device.channels)
     specs = []
     for name in names:
@@ -25,6 +29,8 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
                    params: dict[str, Any], force: bool = False, wire: bool = True,
                    calibration: str = "", chunk_rows: int | None = None) -> SessionWriter:
     """A SessionWriter with the device's channels: sensors in ``samples``, tracker in ``truth``."""
+    from softlab.store import SessionWriter
+
     source = getattr(device, "path", None)
     if source is not None and Path(source).resolve() == Path(path).resolve():
         raise BadInput(f"the output '{path}' is the file being replayed: choose another name")

@@ -29,10 +29,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import lfilter
 
 from softlab.device.sim.board import Plant, WireChannel
 from softlab.models import cc
+from softlab.numerics.filters import first_order_filter
 from softlab.rigs import Rig
 
 PLAY_WIDTH = 0.004       # play-operator half width, strain
@@ -291,7 +291,7 @@ def _first_order_lag(x: np.ndarray, y0: np.ndarray, dt: np.ndarray, tau: float) 
 
     ``x`` shape (n, m), ``y0`` (m,), ``dt`` (n, 1): the step ending at each sample. The first
     step may differ from the others (the gap since the previous batch); the rest run through
-    ``scipy.signal.lfilter`` when uniform, as a stream's are.
+    ``first_order_filter`` (softlab.numerics.filters) when uniform, as a stream's are.
     """
     a = np.exp(-dt[:, 0] / tau)
     out = np.empty_like(x)
@@ -301,7 +301,7 @@ def _first_order_lag(x: np.ndarray, y0: np.ndarray, dt: np.ndarray, tau: float) 
     rest = a[1:]
     if np.allclose(rest, rest[0], rtol=1e-9, atol=0):
         ak = float(rest[0])
-        out[1:], _ = lfilter([1 - ak], [1, -ak], x[1:], axis=0, zi=(ak * out[0])[None, :])
+        out[1:] = first_order_filter(x[1:], ak, ak * out[0])
         return out
     for k in range(1, len(x)):
         out[k] = a[k] * out[k - 1] + (1 - a[k]) * x[k]

@@ -44,10 +44,10 @@ import math
 
 import numpy as np
 from numpy.polynomial import Polynomial
-from scipy.signal import lfilter
 
 from softlab.device.sim.board import Plant, WireChannel
 from softlab.numerics.calibration import play
+from softlab.numerics.filters import first_order_filter
 from softlab.rigs import Rig
 
 HYSTERESIS = 0.30         # mean relative play width of the unload branch (assumed)
@@ -112,8 +112,7 @@ class Electrolycra:
                 lagged[0] = a[0] * self.lag + (1 - a[0]) * e[0]
                 if len(e) > 1:
                     ak = float(a[1])
-                    lagged[1:], _ = lfilter([1 - ak], [1, -ak], e[1:], axis=0,
-                                            zi=(ak * lagged[0])[None, :])
+                    lagged[1:] = first_order_filter(e[1:], ak, ak * lagged[0])
             else:
                 y = self.lag
                 for k in range(len(e)):
