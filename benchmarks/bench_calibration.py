@@ -171,12 +171,14 @@ def tensile_steps(rig, rng, kind: str):
 
 
 def tensile(tmp: Path, quick: bool) -> tuple[bool, Path]:
+    from softlab.formats.calibration import save_calibration
+
     over = {"cycles": 3, "speeds_m_per_s": [0.005, 0.008333]} if quick else {}
     path = tmp / "electrolycra.h5"
     proto, outcome = calibrate("sim://tensile?seed=1&clock=virtual", "electrolycra-load-unload",
                                tmp / "electrolycra-run.h5", over)
     cal = outcome.calibration
-    cal.save(path, force=True)
+    save_calibration(cal, path, force=True)
     fit_s = best(lambda: pc.analyse(tmp / "electrolycra-run.h5", proto))
     m = outcome.report["material"]
     single = Curve.from_dict(cal.extras["material"]["single"])
@@ -235,7 +237,7 @@ def cal_rig_table1(cal) -> list[float]:
 
 # --- 3. I-Support ---------------------------------------------------------------------------------
 def isupport(tmp: Path, quick: bool, material: Path) -> None:
-    from softlab.numerics.calibration import load_calibration
+    from softlab.formats.calibration import load_calibration
 
     single = Curve.from_dict(load_calibration(material).extras["material"]["single"])
     print("\n3. I-Support (seed 3): strips calibrated by transfer of the material curves (the "
@@ -320,7 +322,7 @@ def best(function, repeats: int = 3) -> float:
 
 
 def speed(tmp: Path) -> None:
-    from softlab.numerics.calibration import load_calibration
+    from softlab.formats.calibration import load_calibration
 
     print("\n4. speed (best of 3)")
     n = 1_000_000

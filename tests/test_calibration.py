@@ -12,6 +12,7 @@ import pytest
 from scipy.signal import filtfilt, firwin
 
 from softlab.errors import BadInput
+from softlab.formats.calibration import load_calibration, save_calibration, write_group
 from softlab.models import cc
 from softlab.numerics.calibration import (
     Calibration,
@@ -21,7 +22,6 @@ from softlab.numerics.calibration import (
     branch_modes,
     channel_fingerprint,
     fit_curve,
-    load_calibration,
     monotonic_span,
     play,
     zero_phase_lowpass,
@@ -159,9 +159,9 @@ def test_poly_apply_flags_and_holds_readings_outside_the_range():
 def test_standalone_file_and_session_group_round_trip(tmp_path):
     cal = _poly_cal()
     cal.points = {"stretch1": {"resistance_ohm": np.arange(5.0), "length_m": np.ones(5)}}
-    path = cal.save(tmp_path / "cal.h5")
+    path = save_calibration(cal, tmp_path / "cal.h5")
     with pytest.raises(BadInput, match="already exists"):
-        cal.save(path)
+        save_calibration(cal, path)
     back = load_calibration(path)
     r = np.linspace(2400, 3600, 50)
     samples = {s: r for s in cal.sensor_names}
@@ -179,7 +179,7 @@ def test_standalone_file_and_session_group_round_trip(tmp_path):
     session = tmp_path / "session.h5"
     with h5py.File(session, "w") as f:
         f.attrs["format"] = "softlab-session"
-        cal.write_group(f)
+        write_group(cal, f)
     assert load_calibration(session).sensor_names == cal.sensor_names
 
 

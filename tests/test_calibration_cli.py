@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from softlab.numerics.calibration import load_calibration
+from softlab.formats.calibration import load_calibration
 from softlab.store import SessionReader
 
 from .conftest import assert_one_line_error

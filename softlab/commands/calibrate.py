@@ -85,6 +85,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     recorded data is never lost."""
     from softlab.commands.ui import err
     from softlab.device import open_device
+    from softlab.formats.calibration import save_calibration
     from softlab.protocols import calibrate as pc
     from softlab.protocols.runner import planned_duration
     from softlab.store import check_output
@@ -113,7 +114,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
             if live is not None:
                 live.__exit__(None, None, None)
     if outcome.calibration is not None:
-        outcome.calibration.save(output, force=force)
+        save_calibration(outcome.calibration, output, force=force)
     return proto, outcome
 
 
@@ -342,7 +343,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab calibrate -d sim://sperling-arm -p sperling-cycles -o cal.h5
         """
         from softlab.commands.ui import err, finish_run, out, print_result
-        from softlab.numerics.calibration import load_calibration
+        from softlab.formats.calibration import load_calibration
 
         if not drift_threshold >= 0:
             raise BadInput(f"--drift-threshold must be 0 mm or more, got {drift_threshold:g}")

@@ -82,7 +82,7 @@ def record(
     check_output(output, force)
     cal = None
     if calibration is not None:
-        from softlab.numerics.calibration import load_calibration
+        from softlab.formats.calibration import load_calibration
 
         cal = load_calibration(calibration)
     with open_device(device, rig, wire_log=not no_wire) as dev:

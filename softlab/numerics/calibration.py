@@ -23,15 +23,13 @@ A reading outside the calibrated range is never silently extrapolated: its lengt
 end of the range and ``in_range`` is False there.
 
 The HDF5 form (a ``calibration`` group, in a session file or a standalone ``cal.h5``) is written
-and read by :meth:`Calibration.write_group`, :meth:`Calibration.save` and
-:func:`load_calibration`; ``docs/calibrate.md`` describes it.
+and read by :mod:`softlab.formats.calibration` (``write_group``, ``save_calibration``,
+``load_calibration``); ``docs/calibrate.md`` describes it.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
-import json
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -714,87 +712,6 @@ class Calibration:
                    source=dict(d.get("source") or {}), extras=dict(d.get("extras") or {}),
                    prefilter=d.get("prefilter"))
 
-    def write_group(self, parent, name: str = "calibration"):
-        """Write this calibration as group ``name`` of an open HDF5 file or group (opened by
-        :mod:`softlab.store`).
-
-        The group's ``spec`` attribute (JSON) is what :func:`load_calibration` reads; the
-        provenance is repeated as plain attributes, every sensor gets a subgroup with its
-        numbers as attributes, and ``points/`` holds the calibration points (SI, ``units``).
-        """
-        if name in parent:
-            del parent[name]
-        g = parent.create_group(name)
-        spec = self.to_dict()
-        a = g.attrs
-        a["format"] = FORMAT
-        a["format_version"] = FORMAT_VERSION
-        a["spec"] = json.dumps(spec, default=_json_default)
-        a["kind"] = self.kind
-        a["rig"] = self.rig
-        a["sensors"] = json.dumps(self.sensor_names)
-        a["protocol"] = self.protocol
-        a["protocol_params"] = json.dumps(self.params, default=_json_default)
-        a["created_utc"] = self.created_utc
-        a["softlab_version"] = self.softlab_version
-        a["quality"] = json.dumps({s.sensor: s.quality for s in self.sensors},
-                                  default=_json_default)
-        a["range"] = json.dumps({s.sensor: s.range for s in self.sensors}, default=_json_default)
-        for s in self.sensors:
-            sg = g.create_group(s.sensor)
-            sg.attrs["kind"] = s.kind
-            sg.attrs["reference"] = s.reference or ""
-            sg.attrs["coefficients_highest_first"] = json.dumps(s.coefficients())
-            for key, value in s.quality.items():
-                if isinstance(value, int | float):
-                    sg.attrs[key] = value
-            for key in ("r0_ohm", "rest_length_m", "partner"):
-                value = getattr(s, key)
-                if value is not None:
-                    sg.attrs[key] = value
-        if self.points:
-            pg = g.create_group("points")
-            for sensor, cols in self.points.items():
-                sg = pg.create_group(sensor)
-                for col, values in cols.items():
-                    values = np.asarray(values)
-                    ds = sg.create_dataset(col, data=values)
-                    ds.attrs["units"] = _POINT_UNITS.get(col, "1")
-        return g
-
-    def save(self, path: str | os.PathLike, force: bool = False) -> Path:
-        """Write a standalone calibration file (root attribute ``format = softlab-calibration``),
-        beside the target first and renamed into place when complete (store.atomic_output)."""
-        from softlab.store import atomic_output, create_h5
-
-        path = Path(path)
-        try:
-            with atomic_output(path, force=force) as tmp, create_h5(tmp) as f:
-                f.attrs["format"] = FORMAT
-                f.attrs["format_version"] = FORMAT_VERSION
-                f.attrs["created_utc"] = self.created_utc
-                f.attrs["softlab_version"] = self.softlab_version
-                f.attrs["rig_name"] = self.rig
-                self.write_group(f)
-        except OSError as exc:
-            raise BadInput(f"cannot write '{path}': {exc}") from None
-        self.path = path
-        return path
-
-
-_POINT_UNITS = {"resistance_ohm": "ohm", "length_m": "m", "cycle": "1", "used": "1",
-                "x_ratio": "1", "strain": "1", "direction": "1", "t": "s"}
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
-
 
 def _close(a, b) -> bool:
     if a is None or b is None:
@@ -809,98 +726,8 @@ def _comparable_curves(new_s: SensorCalibration, old_s: SensorCalibration):
     return new_s.load, old_s.load, float(new_s.rest_length_m)
 
 
-def load_calibration(path: str | os.PathLike) -> Calibration:
-    """Read a calibration from a standalone ``cal.h5`` or a session file with a calibration group.
-
-    Raises :class:`CalibrationError` (exit code 2) naming the file when it is missing, not HDF5,
-    holds no calibration or a malformed one.
-    """
-    from softlab.errors import SessionFileError
-    from softlab.store import open_h5
-
-    path = Path(path)
-    try:
-        f = open_h5(path)
-    except SessionFileError as exc:
-        raise CalibrationError(str(exc)) from None
-    with f:
-        g = f.get("calibration")
-        if g is None or "spec" not in g.attrs:
-            raise CalibrationError(f"'{path}' holds no calibration (no 'calibration' group): "
-                                   "make one with softlab calibrate")
-        raw = g.attrs["spec"]
-        if isinstance(raw, bytes):
-            raw = raw.decode()
-        try:
-            spec = json.loads(raw)
-            version = int(spec.get("format_version", 0))
-            if version > FORMAT_VERSION:
-                raise CalibrationError(f"'{path}' has calibration format version {version}; "
-                                       f"this softlab reads up to {FORMAT_VERSION}")
-            cal = Calibration.from_dict(spec)
-        except CalibrationError:
-            raise
-        except (ValueError, KeyError, TypeError) as exc:
-            raise CalibrationError(f"'{path}': malformed calibration ({exc})") from None
-        points: dict[str, dict[str, np.ndarray]] = {}
-        if "points" in g:
-            for sensor, sg in g["points"].items():
-                points[sensor] = {col: ds[()] for col, ds in sg.items()}
-        cal.points = points
-    cal.path = path
-    return cal
-
-
-CALIBRATED_GROUP = "calibrated"
-
-
-def add_calibrated_lengths(path: str | os.PathLike, cal: Calibration) -> int:
-    """Append the calibrated lengths of a closed session as a ``calibrated`` stream group.
-
-    The group has the ``samples`` index columns (``t``, ``seq``, ``board_time``,
-    ``host_time``) and, per sensor, ``<sensor>_length`` (m) and ``<sensor>_in_range`` (1 or 0);
-    the calibration itself goes into the session's ``calibration`` group. Returns the rows
-    written. Raises BadInput if the calibration does not fit the session's rig.
-    """
-    from softlab.store import STREAM_INDEX, SessionReader, open_h5_update
-
-    with SessionReader(path) as reader:
-        cal.check_rig(reader.rig())
-        samples = reader.stream("samples")
-    res = cal.apply(samples)
-    n = len(samples["t"])
-    with open_h5_update(path) as f:
-        if CALIBRATED_GROUP in f:
-            del f[CALIBRATED_GROUP]
-        g = f.create_group(CALIBRATED_GROUP)
-        g.attrs["kind"] = "stream"
-        g.attrs["description"] = f"lengths from the {cal.describe()}"
-        names = []
-        for col in STREAM_INDEX:
-            ds = g.create_dataset(col, data=samples[col], maxshape=(None,),
-                                  chunks=(max(1, min(n, 4096)),))
-            ds.attrs["units"] = STREAM_INDEX[col][0]
-        for s in cal.sensors:
-            for suffix, data, unit, kind, text in (
-                    ("_length", res.lengths[s.sensor], "m", "length",
-                     f"calibrated length of {s.sensor}"),
-                    ("_in_range", res.in_range[s.sensor].astype("f8"), "1", "other",
-                     f"1 where {s.sensor}'s reading lies in its calibrated range")):
-                name = s.sensor + suffix
-                ds = g.create_dataset(name, data=data, maxshape=(None,),
-                                      chunks=(max(1, min(n, 4096)),))
-                ds.attrs["units"] = unit
-                ds.attrs["kind"] = kind
-                ds.attrs["description"] = text
-                names.append(name)
-        g.attrs["channels"] = json.dumps(names)
-        cal.write_group(f)
-    return n
-
-
 __all__ = [
-    "CALIBRATED_GROUP", "add_calibrated_lengths",
     "Calibration", "CalibratedLengths", "CalibrationError", "Curve", "FitQuality",
-    "SensorCalibration", "branch_modes", "channel_fingerprint", "fit_curve", "load_calibration",
-    "monotonic_span", "play", "quality", "zero_phase_lowpass",
+    "SensorCalibration", "branch_modes", "channel_fingerprint", "fit_curve", "monotonic_span",
+    "play", "quality", "zero_phase_lowpass",
 ]

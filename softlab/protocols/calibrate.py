@@ -45,6 +45,7 @@ import numpy as np
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
+from softlab.formats.calibration import load_calibration, write_group
 from softlab.numerics.calibration import (
     Calibration,
     CalibrationError,
@@ -52,7 +53,6 @@ from softlab.numerics.calibration import (
     SensorCalibration,
     channel_fingerprint,
     fit_curve,
-    load_calibration,
     monotonic_span,
     quality,
     zero_phase_lowpass,
@@ -440,7 +440,7 @@ def run(device: Device, protocol: Protocol, session_path: str | os.PathLike,
         return outcome
     cal.source = {"device": device.url, "session": str(session_path)}
     with _open_rw(session_path) as f:
-        cal.write_group(f)
+        write_group(cal, f)
     outcome.calibration = cal
     outcome.report = report
     return outcome

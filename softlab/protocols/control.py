@@ -192,7 +192,7 @@ def load_calibration_file(path: str | os.PathLike, rig: Rig):
     """A calibration from ``softlab calibrate`` (softlab.numerics.calibration), checked against
     ``rig``."""
     try:
-        from softlab.numerics.calibration import load_calibration
+        from softlab.formats.calibration import load_calibration
     except ImportError:
         raise BadInput("this softlab has no calibration support (softlab.numerics.calibration) "
                        "yet: "

@@ -166,7 +166,7 @@ class _CalibrationView:
 def load_calibration(path: str | os.PathLike, rig):
     """The calibration at ``path``, checked against ``rig`` (issue 4's contract)."""
     try:
-        from softlab.numerics.calibration import load_calibration as load
+        from softlab.formats.calibration import load_calibration as load
     except ImportError:
         raise BadInput("this softlab has no calibration support yet "
                        "(softlab.numerics.calibration): "

@@ -56,7 +56,7 @@ def record(device: Device, output: str | os.PathLike, duration_s: float, rate_hz
     runner = Runner(device, session, subscribers)
     result = runner.run(plan(duration_s, rate_hz))
     if calibration is not None and result.samples:
-        from softlab.numerics.calibration import add_calibrated_lengths
+        from softlab.formats.calibration import add_calibrated_lengths
 
         add_calibrated_lengths(output, calibration)
     return result
