@@ -30,7 +30,13 @@ import numpy as np
 
 import softlab
 from softlab.device.base import Device, SampleBatch
-from softlab.errors import BadInput, LimitError, SessionFileError
+from softlab.errors import BadInput, LimitError
+from softlab.formats.contact_model import (
+    MODEL_FORMAT,
+    MODEL_FORMAT_VERSION,
+    load_model,
+    save_model,
+)
 from softlab.numerics import contact
 from softlab.params import Param
 from softlab.protocols import files as protocol_files
@@ -51,24 +57,11 @@ from softlab.protocols.runner import (
 from softlab.protocols.runner import label as label_step
 from softlab.protocols.session import create_session
 from softlab.rigs import Rig
-from softlab.store import SessionReader, atomic_output
+from softlab.store import SessionReader
 
 PROTOCOL = "record-contact"
 DETECT_PROTOCOL = "detect-contact"
 DEFAULT_PROTOCOL = protocol_files.PROTOCOLS_DIR / "squishy-contact.toml"
-MODEL_FORMAT = "softlab-contact-model"
-MODEL_FORMAT_VERSION = 1
-#: Types a contact model may hold beyond those skops trusts by default: the trees of the forest
-#: and of the decision tree, the neighbours' search tree and its metric, the SVM's probability
-#: calibration. A file holding any other type is refused, never loaded.
-TRUSTED_TYPES = (
-    "sklearn.tree._tree.Tree",
-    "sklearn.neighbors._kd_tree.KDTree",
-    "sklearn.neighbors._ball_tree.BallTree",
-    "sklearn.metrics._dist_metrics.EuclideanDistance64",
-    "sklearn.calibration._CalibratedClassifier",
-    "sklearn.calibration._SigmoidCalibration",
-)
 POLL_S = 0.2   # the operator loop's step
 SETTLE_STEP_PA = 400.0  # the detector pauses while the pressure changes by more per sample ...
 SETTLE_S = 2.0          # ... and this long after
@@ -742,69 +735,6 @@ def train(paths: Iterable[str | os.PathLike], classifier: str = "rf", seed: int 
                        "trials": int(data.n_trials), "trained_utc": _utc_now()},
     }
     return TrainResult(model, evaluations, chosen, data, fit_s)
-
-
-def save_model(model: dict, path: str | os.PathLike, force: bool = False) -> Path:
-    """Write the model dict as a skops file (refuses to overwrite without ``force``)."""
-    import skops.io
-
-    path = Path(path)
-    try:
-        with atomic_output(path, force=force) as tmp:
-            skops.io.dump(model, tmp)
-    except OSError as exc:
-        raise SessionFileError(f"cannot write '{path}': {exc}") from None
-    return path
-
-
-def load_model(path: str | os.PathLike) -> dict:
-    """A contact model from a skops file, trusting only the types a softlab model uses.
-
-    Raises BadInput (exit 2) for a missing file, a file that is not a skops file or not a
-    softlab contact model, untrusted types, other features or unknown labels.
-    """
-    import skops.io
-
-    path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"model file '{path}' does not exist")
-    try:
-        untrusted = skops.io.get_untrusted_types(file=path)
-    except Exception:  # noqa: BLE001 - any parse failure means the same to the user
-        raise BadInput(f"'{path}' is not a softlab contact model (not a skops file)") from None
-    unknown = [t for t in untrusted if t not in TRUSTED_TYPES]
-    if unknown:
-        raise BadInput(f"'{path}' holds types a softlab contact model never uses "
-                       f"({', '.join(unknown[:5])}): not loaded")
-    try:
-        model = skops.io.load(path, trusted=list(untrusted))
-    except Exception as exc:  # noqa: BLE001
-        raise BadInput(f"'{path}' is not a readable softlab contact model: "
-                       f"{type(exc).__name__}") from None
-    if not isinstance(model, dict) or model.get("format") != MODEL_FORMAT:
-        raise BadInput(f"'{path}' is a skops file but not a softlab contact model (no "
-                       f"'format' = '{MODEL_FORMAT}')")
-    version = model.get("format_version")
-    if not isinstance(version, int) or version > MODEL_FORMAT_VERSION:
-        raise BadInput(f"'{path}' has model format version {version}; this softlab reads up "
-                       f"to {MODEL_FORMAT_VERSION}: upgrade softlab")
-    from sklearn.pipeline import Pipeline
-
-    pipeline = model.get("pipeline")
-    if not isinstance(pipeline, Pipeline) or not hasattr(pipeline, "classes_"):
-        raise BadInput(f"'{path}' holds no fitted scikit-learn Pipeline")
-    features = list(model.get("features") or [])
-    if features != list(contact.FEATURES):
-        raise BadInput(f"'{path}' uses the features {features}; this softlab computes "
-                       f"{list(contact.FEATURES)}: retrain it with softlab train-contact")
-    labels = [str(c) for c in pipeline.classes_]
-    unknown_labels = [c for c in labels if c not in contact.LABELS]
-    if unknown_labels or labels != list(model.get("labels") or []):
-        raise BadInput(f"'{path}' has unknown labels {unknown_labels or labels} (labels: "
-                       f"{', '.join(contact.LABELS)})")
-    if not isinstance(model.get("spheres"), dict) or not model["spheres"]:
-        raise BadInput(f"'{path}' has no bounding sphere")
-    return model
 
 
 def check_model_rig(model: dict, rig: Rig, channel_names: Iterable[str], where: str) -> None:
