@@ -31,7 +31,6 @@ windows of its per-configuration metrics.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -57,7 +56,7 @@ from softlab.protocols.runner import (
     stop_stream,
     stream,
 )
-from softlab.protocols.session import create_session
+from softlab.protocols.session import create_session, phase_windows
 from softlab.rigs import Rig
 
 KIND = "configurations"
@@ -231,17 +230,8 @@ def run(device: Device, spec: ConfigurationsSpec, output: str | os.PathLike,
 
 
 def hold_windows(events: list[tuple[float, str, dict]]) -> list[tuple[float, float, int]]:
-    """(start_s, stop_s, index) of every ``configuration`` phase in a session's events.
-
-    A window ends at the next phase (or the stop record, or never).
-    """
-    marks = [(t, kind, info) for t, kind, info in events if kind in ("phase", "stop")]
-    windows = []
-    for i, (t, kind, info) in enumerate(marks):
-        if kind == "phase" and info.get("name") == "configuration":
-            stop = marks[i + 1][0] if i + 1 < len(marks) else math.inf
-            windows.append((t, stop, int(info.get("index", len(windows)))))
-    return windows
+    """(start_s, stop_s, index) of every ``configuration`` phase in a session's events."""
+    return phase_windows(events, "configuration")
 
 
 __all__ = ["ConfigurationsSpec", "check_limits", "draw_efforts", "hold_windows", "load_spec",

@@ -38,7 +38,7 @@ from softlab.errors import BadInput, SessionFileError
 from softlab.estimators import Estimate, available, get
 from softlab.estimators._rig import tracked_points
 from softlab.numerics import metrics
-from softlab.protocols.configurations import hold_windows
+from softlab.protocols.session import phase_windows
 from softlab.store import SessionReader, check_output, open_h5_update
 
 #: Units of the estimators' parameters, by name (others are written without a unit).
@@ -394,7 +394,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
         rig = reader.rig()
         samples, truth, n = _read(reader)
         events = reader.events()
-    windows = hold_windows(events)
+    windows = phase_windows(events, "configuration")
     times = np.asarray(samples["t"], dtype=float)
     labels = metrics.configuration_labels(times, [(a, b) for a, b, _ in windows])
     count = len(windows)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -51,3 +52,16 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
         **({"chunk_rows": chunk_rows} if chunk_rows else {}))
     writer.set_attrs("/", channel_units=json.dumps(dict(device.channels)))
     return writer
+
+
+def phase_windows(events: list[tuple[float, str, dict]], name: str
+                  ) -> list[tuple[float, float, int]]:
+    """(start_s, stop_s, index) of every phase ``name`` in a session's events (its ``index``
+    field, else its order). A window ends at the next phase (or the stop record, or never)."""
+    marks = [(t, kind, info) for t, kind, info in events if kind in ("phase", "stop")]
+    windows = []
+    for i, (t, kind, info) in enumerate(marks):
+        if kind == "phase" and info.get("name") == name:
+            stop = marks[i + 1][0] if i + 1 < len(marks) else math.inf
+            windows.append((t, stop, int(info.get("index", len(windows)))))
+    return windows

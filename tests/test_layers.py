@@ -1,0 +1,85 @@
+"""The layers of docs/architecture.md, checked on the import graph (module text, nothing runs).
+
+* h5py is imported only by the store;
+* no command imports ``softlab.cli`` (the app is assembled there, from ``softlab.commands``);
+* no protocol imports another protocol (they share ``runner``, ``files`` and ``session``);
+* the numerics (``numerics``, ``models``, ``estimators``) import no device, store, protocol,
+  format or command;
+* ``import softlab.cli`` loads no numpy, scipy, matplotlib, scikit-learn or h5py (start-up).
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGE = ROOT / "softlab"
+SHARED_PROTOCOL_MODULES = {"runner", "files", "session"}
+
+
+def _module(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _imports() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for path in PACKAGE.rglob("*.py"):
+        name = _module(path)
+        found: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                found.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module)
+                found.update(f"{node.module}.{a.name}" for a in node.names)
+        graph[name] = found
+    return graph
+
+
+GRAPH = _imports()
+
+
+def _offenders(source_prefixes: tuple[str, ...], target) -> list[str]:
+    return sorted(f"{m} -> {t}" for m, targets in GRAPH.items()
+                  if m.startswith(source_prefixes) for t in targets if target(m, t))
+
+
+def test_h5py_only_in_the_store():
+    assert _offenders(("softlab",), lambda m, t: t.split(".")[0] == "h5py"
+                      and m != "softlab.store" and not m.startswith("softlab.store.")) == []
+
+
+def test_no_command_imports_the_cli():
+    assert _offenders(("softlab.commands",), lambda m, t: t == "softlab.cli"
+                      or t.startswith("softlab.cli.")) == []
+
+
+def test_no_protocol_imports_another_protocol():
+    def other_protocol(m, t):
+        if not t.startswith("softlab.protocols."):
+            return False
+        target = t.split(".")[2]
+        return target != m.split(".")[2] and target not in SHARED_PROTOCOL_MODULES
+    assert _offenders(("softlab.protocols.",), other_protocol) == []
+
+
+def test_numerics_import_nothing_above_them():
+    above = ("softlab.device", "softlab.store", "softlab.protocols", "softlab.formats",
+             "softlab.commands", "softlab.cli")
+    assert _offenders(("softlab.numerics", "softlab.models", "softlab.estimators"),
+                      lambda m, t: t.startswith(above)) == []
+
+
+def test_the_cli_imports_no_heavy_library():
+    code = ("import sys, softlab.cli; heavy = [m for m in ('numpy', 'scipy', 'matplotlib', "
+            "'sklearn', 'h5py') if m in sys.modules]; print(','.join(heavy))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == ""
