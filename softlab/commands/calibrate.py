@@ -46,23 +46,6 @@ def _mm(value, digits: int = 3) -> str:
     return f"{value * 1000:.{digits}f}"
 
 
-def _progress(console, total_s: float, title: str):
-    """The CLI's live panel, tracking the whole plan (not only the current step)."""
-    from softlab.commands.ui import LiveDisplay
-
-    class PlanDisplay(LiveDisplay):
-        def __call__(self, batch, state) -> None:
-            if not self.started:
-                self.started = True
-                self.progress.start()
-            rate = state.samples / state.elapsed_s if state.elapsed_s > 0 else 0.0
-            self.progress.update(self.task, completed=min(state.elapsed_s, total_s),
-                                 samples=state.samples, rate=rate, lost=state.lost,
-                                 corrupt=state.corrupt)
-
-    return PlanDisplay(console, total_s, title)
-
-
 def _overrides(sets: list[str] | None, named: dict[str, Any]) -> dict[str, Any]:
     from softlab.protocols.calibrate import parse_value
 
@@ -83,7 +66,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
 
     Raises the calibration's error (exit 2) after the session has been written, so the
     recorded data is never lost."""
-    from softlab.commands.ui import err
+    from softlab.commands.ui import LiveDisplay, err
     from softlab.device import open_device
     from softlab.formats.calibration import save_calibration
     from softlab.protocols import calibrate as pc
@@ -105,7 +88,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
         subscribers = []
         live = None
         if display:
-            live = _progress(err, planned_duration(steps), f"calibrating {dev.rig.name}")
+            live = LiveDisplay(err, planned_duration(steps), f"calibrating {dev.rig.name}")
             subscribers.append(live)
         try:
             outcome = pc.run(dev, proto, session, force=force, wire=wire,

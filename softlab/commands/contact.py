@@ -26,44 +26,18 @@ def _kpa(pa: float) -> str:
 
 
 # --- record-contact ------------------------------------------------------------------------
-class CampaignDisplay:
-    """Progress of a campaign: subscribes to the sample stream and reads the tip monitor."""
+def campaign_detail(trials: int):
+    """What the shared display says about a campaign, from the runner's phase events."""
+    def detail(state) -> str:
+        info = state.phase_info
+        kpa = f"{info['pressure_pa'] / 1000:.2f} kPa" if "pressure_pa" in info else ""
+        if state.phase == "trial":
+            return f"trial {info.get('trial', 0) + 1}/{trials} {info.get('label', '')} at {kpa}"
+        if state.phase in ("settle", "reference"):
+            return f"{state.phase} at {kpa}"
+        return {"sweep": "free-space sweep"}.get(state.phase, state.phase)
 
-    def __init__(self, console, duration_s: float, monitor, title: str):
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-        self.monitor = monitor
-        self.progress = Progress(
-            TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
-            TextColumn("trial {task.fields[done]}/{task.fields[trials]}"),
-            TextColumn("{task.fields[trial]}"),
-            TextColumn("{task.fields[samples]:>7,} samples"),
-            TextColumn("lost {task.fields[lost]}"), TimeRemainingColumn(),
-            console=console, refresh_per_second=4)
-        self.task = self.progress.add_task("campaign", total=duration_s, done=0, trials=0,
-                                           trial="", samples=0, lost=0)
-        self.started = False
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        if self.started:
-            self.progress.stop()
-
-    def prompt(self, text: str) -> None:
-        """An instruction for the operator (a real rig), printed above the progress bar."""
-        self.progress.console.print(f"[bold yellow]→ {text}[/bold yellow]")
-
-    def __call__(self, batch, state) -> None:
-        if not self.started:
-            self.started = True
-            self.progress.start()
-        m = self.monitor
-        self.progress.update(self.task, completed=min(state.elapsed_s,
-                                                      self.progress.tasks[0].total or 0),
-                             done=m.done, trials=m.total, trial=m.trial, samples=state.samples,
-                             lost=state.lost)
+    return detail
 
 
 def _campaign_summary(path: Path) -> dict:
@@ -291,7 +265,7 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab record-contact --device "sim://squishy?clock=virtual" -o campaign.h5
         """
-        from softlab.commands.ui import err, finish_run, print_result
+        from softlab.commands.ui import LiveDisplay, err, finish_run, print_result
         from softlab.device import open_device
         from softlab.protocols import contact as pc
         from softlab.store import check_output
@@ -305,7 +279,8 @@ def register(app: typer.Typer) -> None:
             total = params.sweep_duration_s + params.settle_s if sweep_only else \
                 params.duration_s()
             title = f"{'sweep' if sweep_only else 'contact campaign'} on {dev.rig.name} ({mode})"
-            with CampaignDisplay(err, total, monitor, title) as display:
+            detail = campaign_detail(0 if sweep_only else params.n_trials)
+            with LiveDisplay(err, total, title, detail) as display:
                 monitor.prompt = display.prompt
                 result = pc.record_contact(dev, output, params, force=force,
                                            sweep_only=sweep_only, subscribers=[display],

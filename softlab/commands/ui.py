@@ -28,10 +28,11 @@ class LiveDisplay:
     """A rich live panel that subscribes to the sample stream (never inside the loop).
 
     ``duration_s`` is the whole run's planned length (every step of a plan together); the bar
-    shows the time elapsed against it, the current phase, samples, rate, lost and corrupt.
+    shows the time elapsed against it, the current phase (from the runner's phase events;
+    ``detail(state) -> str`` words it instead when given), samples, rate, lost and corrupt.
     """
 
-    def __init__(self, console: Console, duration_s: float, title: str):
+    def __init__(self, console: Console, duration_s: float, title: str, detail=None):
         from rich.progress import (
             BarColumn,
             Progress,
@@ -40,6 +41,7 @@ class LiveDisplay:
         )
 
         self.total = float(duration_s)
+        self.detail = detail
         self.progress = Progress(
             TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
             TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
@@ -65,9 +67,14 @@ class LiveDisplay:
             self.started = True
             self.progress.start()
         rate = state.samples / state.elapsed_s if state.elapsed_s > 0 else 0.0
+        phase = self.detail(state) if self.detail is not None else state.phase
         self.progress.update(self.task, completed=min(state.elapsed_s, self.total),
-                             phase=state.phase, samples=state.samples, rate=rate,
+                             phase=phase, samples=state.samples, rate=rate,
                              lost=state.lost, corrupt=state.corrupt)
+
+    def prompt(self, text: str) -> None:
+        """An instruction for the operator (a real rig), printed above the progress bar."""
+        self.progress.console.print(f"[bold yellow]→ {text}[/bold yellow]")
 
 
 def print_result(result, output: Path) -> None:

@@ -312,7 +312,7 @@ class TipMonitor:
     The plan feeds it the samples each acquiring step replies with (:meth:`see`) and drives it:
     :meth:`begin_reference` / :meth:`end_reference` around a free-space window,
     :meth:`begin_contact` / :meth:`end_contact` around a push; ``outside_now`` says whether the
-    latest tip lies outside the bounding sphere. A live display reads its progress fields.
+    latest tip lies outside the bounding sphere.
     """
 
     def __init__(self, rig: Rig, channel_names: list[str], params: ContactParams,

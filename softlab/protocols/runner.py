@@ -204,6 +204,7 @@ class RunState:
     lost: int = 0
     corrupt: int = 0
     phase: str = ""
+    phase_info: dict[str, Any] = field(default_factory=dict)  # the current phase's fields
     duration_s: float | None = None
     rate_hz: float = 0.0
     stop_requested: bool = False
@@ -515,6 +516,7 @@ class Runner:
 @register("phase")
 def _phase(runner: Runner, name: str, **info: Any) -> None:
     runner.state.phase = name
+    runner.state.phase_info = dict(info)
     runner.session.event(runner.now(), "phase", name=name, **info)
     # A phase boundary is a checkpoint: flush, and fsync unless one ran < 1 s ago
     # (protocols with hundreds of short phases would otherwise spend their time there).
