@@ -156,6 +156,13 @@ class Param:
         if bad:
             raise BadInput(f"{where}: must be {self.range_words()}, got {_shown(value)}")
 
+    def _check_items(self, n: int, where: str, noun: str) -> None:
+        """A list's length against min_items/max_items (before its items are converted)."""
+        if self.min_items is not None and n < self.min_items:
+            raise BadInput(f"{where}: expected at least {self.min_items} {noun}(s), got {n}")
+        if self.max_items is not None and n > self.max_items:
+            raise BadInput(f"{where}: expected at most {self.max_items} {noun}(s), got {n}")
+
     def coerce(self, value: Any, where: str) -> Any:
         """``value`` checked against this parameter (ints given as 3.0 become 3); or BadInput."""
         kind = self.kind
@@ -169,13 +176,9 @@ class Param:
             items = value if isinstance(value, list) else [value]
             if isinstance(value, dict | tuple):
                 raise self._fail(where, value)
+            self._check_items(len(items), where, "item")
             out = [self._scalar(v, item, f"{where}[{i}]" if isinstance(value, list) else where)
                    for i, v in enumerate(items)]
-            n = len(out)
-            if self.min_items is not None and n < self.min_items:
-                raise BadInput(f"{where}: expected at least {self.min_items} item(s), got {n}")
-            if self.max_items is not None and n > self.max_items:
-                raise BadInput(f"{where}: expected at most {self.max_items} item(s), got {n}")
         elif kind == "table":
             if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
                 raise self._fail(where, value)
@@ -183,13 +186,9 @@ class Param:
         elif kind == "rows":
             if not isinstance(value, list) or not all(isinstance(r, list) for r in value):
                 raise self._fail(where, value)
+            self._check_items(len(value), where, "row")
             out = [[self._scalar(v, float, f"{where}[{i}][{j}]") for j, v in enumerate(row)]
                    for i, row in enumerate(value)]
-            n = len(out)
-            if self.min_items is not None and n < self.min_items:
-                raise BadInput(f"{where}: expected at least {self.min_items} row(s), got {n}")
-            if self.max_items is not None and n > self.max_items:
-                raise BadInput(f"{where}: expected at most {self.max_items} row(s), got {n}")
         else:
             out = self._scalar(value, kind, where)
         if self.check is not None and not self.check(out):

@@ -104,3 +104,14 @@ def test_absurd_counts_in_protocol_files_are_one_line_exit_2(tmp_path, cli):
                               "sim://sperling-arm?clock=virtual"), 2,
                           "parameter 'cycles'", "between 2 and 1000")
     assert not (tmp_path / "x.h5").exists() and not (tmp_path / "c.h5").exists()
+
+
+def test_rows_are_lists_of_number_lists_with_a_bounded_count():
+    rows = Param("rows", min_items=1, max_items=3)
+    assert rows.coerce([[0, 0.19], [1.5, 0.18]], "x") == [[0.0, 0.19], [1.5, 0.18]]
+    with pytest.raises(BadInput, match=r"x: expected at most 3 row\(s\), got 4"):
+        rows.coerce([[0]] * 4, "x")
+    with pytest.raises(BadInput, match=r"x\[1\]\[0\]: expected a finite number"):
+        rows.coerce([[0], ["a"]], "x")
+    with pytest.raises(BadInput, match="x: expected a list of rows of numbers"):
+        rows.coerce([1, 2], "x")
