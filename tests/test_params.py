@@ -111,7 +111,7 @@ def test_rows_are_lists_of_number_lists_with_a_bounded_count():
     assert rows.coerce([[0, 0.19], [1.5, 0.18]], "x") == [[0.0, 0.19], [1.5, 0.18]]
     with pytest.raises(BadInput, match=r"x: expected at most 3 row\(s\), got 4"):
         rows.coerce([[0]] * 4, "x")
-    with pytest.raises(BadInput, match=r"x\[1\]\[0\]: expected a finite number"):
+    with pytest.raises(BadInput, match=r"x\[1\]\[0\]: expected a list of rows of numbers, got .a."):
         rows.coerce([[0], ["a"]], "x")
     with pytest.raises(BadInput, match="x: expected a list of rows of numbers"):
         rows.coerce([1, 2], "x")
