@@ -275,16 +275,14 @@ def register(app: typer.Typer) -> None:
         check_output(output, force)
         with open_device(device, rig) as dev:
             mode = pc.campaign_mode(dev)
-            monitor = pc.TipMonitor(dev.rig, dev.channel_names, params)
             total = params.sweep_duration_s + params.settle_s if sweep_only else \
                 params.duration_s()
             title = f"{'sweep' if sweep_only else 'contact campaign'} on {dev.rig.name} ({mode})"
             detail = campaign_detail(0 if sweep_only else params.n_trials)
             with LiveDisplay(err, total, title, detail) as display:
-                monitor.prompt = display.prompt
                 result = pc.record_contact(dev, output, params, force=force,
                                            sweep_only=sweep_only, subscribers=[display],
-                                           monitor=monitor)
+                                           prompt=display.prompt)
         print_result(result, output)
         if as_json:
             print(json.dumps(_campaign_summary(output), indent=2))

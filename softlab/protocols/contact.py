@@ -330,8 +330,7 @@ class TipMonitor:
         self.outside_now = False
         self._counting = False
         self.outside_samples = 0
-        self.trial = ""      # what the display shows
-        self.done = 0
+        self.done = 0        # trials run, of total (for the operator's prompts)
         self.total = 0
         self.detected = 0
 
@@ -404,16 +403,21 @@ def _watch(monitor: TipMonitor, duration_s: float) -> Iterator[Msg]:
     monitor.see((yield acquire(duration_s, samples=True)))
 
 
-def campaign_plan(rig: Rig, params: ContactParams, monitor: TipMonitor, mode: str,
-                  sweep_only: bool = False) -> Iterator[Msg]:
-    """The whole campaign as plan steps; ``mode`` "pusher" (simulator) or "operator"."""
+def campaign_plan(rig: Rig, params: ContactParams, mode: str, sweep_only: bool = False, *,
+                  channel_names: list[str],
+                  prompt: Callable[[str], None] | None = None) -> Iterator[Msg]:
+    """The whole campaign as plan steps; ``mode`` "pusher" (simulator) or "operator".
+
+    The plan keeps its own :class:`TipMonitor` over the device's ``channel_names`` and feeds it
+    the samples its acquiring steps reply with; ``prompt`` tells an operator what to do.
+    """
+    monitor = TipMonitor(rig, channel_names, params, prompt)
     rng = np.random.default_rng(params.seed)
     monitor.total = 0 if sweep_only else params.n_trials
     yield phase("campaign", mode=mode, trials=monitor.total, labels=params.labels,
                 tip_source=monitor.source)
     yield stream(params.rate_hz)
     if params.sweep or sweep_only:
-        monitor.trial = "free-space sweep"
         yield from sweep_plan(rig, params)
     if sweep_only:
         yield stop_stream()
@@ -422,7 +426,6 @@ def campaign_plan(rig: Rig, params: ContactParams, monitor: TipMonitor, mode: st
     for pressure in params.pressures_pa:
         free = wire_targets(rig, pressure)
         yield command("targets", *free)
-        monitor.trial = f"settling at {pressure / 1000:.2f} kPa"
         yield phase("settle", pressure_pa=pressure)
         yield from _watch(monitor, params.settle_s)
         monitor.begin_reference(pressure)
@@ -437,7 +440,6 @@ def campaign_plan(rig: Rig, params: ContactParams, monitor: TipMonitor, mode: st
             depth = float(rng.uniform(lo, hi))
             info = {"trial": trial, "label": label, "disc": disc, "direction": direction,
                     "repeat": repeat, "pressure_pa": pressure, "angle_rad": angle}
-            monitor.trial = f"{label} at {pressure / 1000:.2f} kPa"
             if mode == "pusher":
                 # One event per trial (each phase costs a flush): the push starts with it, and
                 # its window runs to the next phase event; the sphere picks the contact samples.
@@ -498,20 +500,19 @@ def campaign_mode(device: Device) -> str:
 def record_contact(device: Device, output: str | os.PathLike, params: ContactParams,
                    force: bool = False, sweep_only: bool = False,
                    subscribers: Iterable[Subscriber] = (),
-                   prompt: Callable[[str], None] | None = None,
-                   monitor: TipMonitor | None = None) -> RunResult:
+                   prompt: Callable[[str], None] | None = None) -> RunResult:
     """Run a contact campaign on ``device`` into the session file ``output``."""
     rig = device.rig
     mode = campaign_mode(device)
     check_against_rig(rig, params)
-    monitor = monitor or TipMonitor(rig, device.channel_names, params, prompt)
+    names = device.channel_names
     if mode == "pusher":  # a static plan: check every step before anything moves
-        collect(campaign_plan(rig, params, TipMonitor(rig, device.channel_names, params), mode,
-                              sweep_only))
+        collect(campaign_plan(rig, params, mode, sweep_only, channel_names=names))
     info = {**params.to_dict(), "mode": mode, "sweep_only": sweep_only}
     session = create_session(device, output, PROTOCOL, info, force=force)
     runner = Runner(device, session, subscribers)
-    return runner.run(campaign_plan(rig, params, monitor, mode, sweep_only))
+    return runner.run(campaign_plan(rig, params, mode, sweep_only, channel_names=names,
+                                    prompt=prompt))
 
 
 # --- reading campaigns ---------------------------------------------------------------------
