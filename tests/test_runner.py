@@ -1,0 +1,97 @@
+"""The runner: step handlers by registration, replies sent back into the plan, labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from softlab.device import open_device
+from softlab.errors import LimitError
+from softlab.protocols.runner import (
+    Msg,
+    Runner,
+    acquire,
+    check_limits,
+    collect,
+    command,
+    label,
+    phase,
+    planned_duration,
+    settle,
+    stop_stream,
+    stream,
+)
+from softlab.protocols.session import create_session
+from softlab.store import SessionReader
+
+SIM = "sim://sperling-arm?seed=2&clock=virtual"
+
+
+def test_a_plan_gets_each_steps_reply(tmp_path):
+    seen = {}
+
+    def plan():
+        yield stream(100.0)
+        reading = yield acquire(0.5)
+        seen["first"] = reading
+        yield command("targets", 40, 0, 0)
+        seen["settled"] = yield settle([40, 0, 0], 2.0, 0.1, 6.0, label="pull")
+        seen["window"] = yield acquire(0.2, samples=True)
+        yield stop_stream()
+
+    with open_device(SIM) as dev:
+        session = create_session(dev, tmp_path / "r.h5", "test", {})
+        result = Runner(dev, session).run(plan())
+    assert result.exit_status == "ok", result
+    first = seen["first"]
+    assert first.batch is None and np.isfinite(first["stretch1"])
+    assert first["count1"] == 0.0
+    info = seen["settled"]
+    assert info["reached"] and abs(info["counts"][0] - 40) <= 2 and info["label"] == "pull"
+    window = seen["window"]
+    assert len(window.batch) == 20  # 0.2 s at 100 Hz, the step's own samples
+    assert window["count1"] == window.batch.values[-1, dev.channel_names.index("count1")]
+    with SessionReader(tmp_path / "r.h5") as reader:
+        assert reader.summary()["samples"] == 50 + len(window.batch) + int(
+            round(info["after_s"] * 100))
+
+
+def test_a_registered_step_and_labels(tmp_path):
+    calls = []
+
+    def hello(runner, word):
+        calls.append((word, runner.state.labels.get("truth")))
+        return word.upper()
+
+    def plan():
+        yield stream(50.0)
+        yield phase("greet")
+        yield label(truth="3W")
+        calls.append((yield Msg("hello", {"word": "hi"})))
+        yield label()
+        yield acquire(0.1)
+        yield stop_stream()
+
+    with open_device(SIM) as dev:
+        session = create_session(dev, tmp_path / "h.h5", "test", {})
+        runner = Runner(dev, session)
+        runner.register("hello", hello)  # this runner only; register() adds to every runner
+        result = runner.run(plan())
+        other = create_session(dev, tmp_path / "i.h5", "test", {})
+        assert "hello" not in Runner(dev, other).handlers and "settle" in runner.handlers
+        other.close("ok", "unused")
+    assert result.exit_status == "ok", result
+    assert calls == [("hi", "3W"), "HI"]
+    assert runner.state.labels == {}
+
+
+def test_whole_plan_checks_and_duration():
+    with open_device(SIM) as dev:
+        rig = dev.rig
+    steps = collect([stream(100.0), command("targets", 40, 0, 0), acquire(1.5),
+                     settle([40, 0, 0], 2.0, 0.1, 4.0), acquire(0.5)])
+    assert planned_duration(steps) == 6.0
+    assert check_limits(steps, rig) == 1
+    with pytest.raises(LimitError, match="plan step 1: targets 5000 for 'tendon1' is outside "
+                       "its counter_counts limits"):
+        check_limits([stream(100.0), command("targets", 5000, 0, 0)], rig)
