@@ -95,3 +95,15 @@ def test_whole_plan_checks_and_duration():
     with pytest.raises(LimitError, match="plan step 1: targets 5000 for 'tendon1' is outside "
                        "its counter_counts limits"):
         check_limits([stream(100.0), command("targets", 5000, 0, 0)], rig)
+
+
+def test_an_absurd_plan_is_refused_while_it_is_collected():
+    from softlab.errors import BadInput
+    from softlab.protocols.runner import MAX_PLAN_STEPS
+
+    def endless():
+        while True:
+            yield acquire(1.0)
+
+    with pytest.raises(BadInput, match=f"more than {MAX_PLAN_STEPS:,} steps"):
+        collect(endless())

@@ -66,6 +66,7 @@ from softlab.protocols.runner import (
     Subscriber,
     acquire,
     check_limits,
+    collect,
     command,
     phase,
     stop_stream,
@@ -418,7 +419,7 @@ def run(device: Device, protocol: Protocol, session_path: str | os.PathLike,
     """
     rig = device.rig
     check_rig_for(protocol, rig)
-    steps = list(plan(protocol, rig))
+    steps = collect(plan(protocol, rig))
     check_plan(steps, rig)
     params = dict(protocol.params)
     if material is not None:

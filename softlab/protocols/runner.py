@@ -108,9 +108,25 @@ def mark(index: int, label: str, target: Sequence[float], counts: Sequence[int])
                         "counts": [int(c) for c in counts]})
 
 
+#: The most steps a plan checked whole may have (a few hundred bytes each): a protocol file that
+#: asks for more is refused before it allocates an absurd plan.
+MAX_PLAN_STEPS = 200_000
+
+
 def collect(plan: Iterable[Msg]) -> list[Msg]:
-    """Every step of a plan, without running it (for limit checks and dry runs)."""
-    return list(plan)
+    """Every step of a plan, without running it (for limit checks and dry runs).
+
+    Refuses (BadInput) a plan of more than :data:`MAX_PLAN_STEPS` steps, counting as it goes.
+    """
+    from softlab.errors import BadInput
+
+    steps = []
+    for msg in plan:
+        steps.append(msg)
+        if len(steps) > MAX_PLAN_STEPS:
+            raise BadInput(f"the plan has more than {MAX_PLAN_STEPS:,} steps: ask for fewer "
+                           "cycles, steps, points or trials")
+    return steps
 
 
 def planned_duration(steps: Iterable[Msg]) -> float:
