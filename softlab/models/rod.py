@@ -1,0 +1,556 @@
+"""Planar elastica: the tip loads of a clamped rod from the three LVPCC readings, and its shape.
+
+A planar, inextensible, unshearable elastic rod (Euler's elastica) of length ``h`` and uniform
+bending stiffness ``EI``, clamped at the base (heading 0 along +x), loaded at the tip by a force
+``F`` (two components) and a moment ``M``, and optionally by its own weight, a known uniform load
+``w`` (N/m) along the gravity direction ``g = (cos gamma, sin gamma)`` in the base frame. Frame and
+signs are those of :mod:`softlab.models.lvpcc`: base at the origin, ``x`` along the undeformed
+axis, headings from +x toward +y, the sensors on the +y side, so a positive angle bends toward
+them.
+
+Equations (derived here)
+------------------------
+With ``psi(s)`` the heading, ``kappa = psi'`` the curvature and ``n(s)`` the resultant of the
+loads acting on the part ``[s, h]``, ``n(s) = F + w g (h - s)``. Moment balance of ``[s, h]``
+about ``p(s)``, differentiated, gives ``m'(s) = -t x n = n_x sin psi - n_y cos psi`` with the
+tangent ``t = (cos psi, sin psi)`` and ``m = EI kappa``. ``EI`` cancels out of the shape: per
+unit stiffness, ``f = F / EI`` (1/m^2), ``mu = M / EI`` (1/m), ``q = w g / EI`` (1/m^3)::
+
+    psi' = kappa                     kappa' = nx sin psi - ny cos psi
+    nx = f_x + q_x (h - s)           ny = f_y + q_y (h - s)
+    psi(0) = 0                       kappa(h) = mu
+
+Three unknowns per sample. Rather than shoot on ``kappa(0)`` for given ``(f, mu)`` inside a
+second solve, the unknowns here are ``u = (kappa(0), f_x, f_y)``: then the shape is one initial
+value problem from the base, and ``mu = kappa(h)`` is read off its end. In the dimensionless arc
+length ``sigma = s / h`` with ``k = kappa h``, ``f h^2``, ``q h^3`` the length ``h`` drops out.
+
+Readings
+--------
+The offset curve at ``r`` of any planar centre line without folds (``r kappa < 1``) has the
+length ``ds - r dpsi``, so the string pots give the heading at their inner ends exactly, the
+measurement model :mod:`softlab.models.lvpcc` uses (M1 over ``[0, P1 h]``, M2 over
+``[(1 - P2) h, h]``)::
+
+    psi(P1 h) = (P1 h - M1) / r              psi((1 - P2) h) = alpha - (P2 h - M2) / r
+    psi(h) = alpha
+
+Checked against ``lvpcc.sensor_lengths``: ``M1 = s1 - r psi(s1)`` and
+``M2 = P2 h - r (alpha - psi(s2))`` there too (``tests/models/test_rod.py``).
+
+Solver
+------
+Shooting: a classical fourth-order Runge-Kutta integration over a fixed grid of ``steps``
+steps per unit ``sigma`` (nodes on both sensor ends), with the variational equations alongside
+(``d/du`` of ``(psi, k)``: 6 more states), so each pass gives the three residuals
+``psi(s_i) - psi_i`` and their 3 x 3 Jacobian. Levenberg-Marquardt on ``u`` (a Newton step
+when the step reduces the residual, more damping when not), all samples of a batch at once
+(arrays of shape ``(8, n)``: no per-sample loop), with the samples that have converged dropped
+from the work set. Start: the cubic heading through the readings (the ``poly`` estimator's
+shape) gives ``kappa(0)`` and, by least squares on the equilibrium equation along the rod, ``f``;
+or a previous estimate (``initial=``). A sample that does not converge from that start is
+restarted from the solution of the sample before it (a stream warm start), then refitted.
+
+Where no elastica matches the readings (noise no rod explains, readings past a fold, loads that
+coil the rod), the result is the least-squares shape that LM stopped at and the sample is flagged
+``RESIDUAL`` (its ``residual`` says by how much, in rad); where the Jacobian is nearly singular
+(a load the readings do not observe: the axial force of a straight rod) it is flagged
+``ILL_CONDITIONED``, the shape still being the fitted one. Non-finite readings give NaN with
+``INVALID``; a finite reading never gives a NaN.
+
+Regularization (``prior``, ``prior_weight``): Tikhonov toward a prior ``u`` (a previous
+sample's, or a smoothed one), minimizing ``|r|^2 + prior_weight^2 |u - u_prior|^2`` in the
+dimensionless ``u``; 0 (the default) is the exact fit.
+
+Notes on the sources
+--------------------
+Seed 000's printed eqs (1)-(3) are exact for its two-arc geometry only if its ``P2`` is read as
+M2's attachment point from the base (``1 - P2`` here: M2's straight length is ``P2 h``), against
+its own sentence; and its OCR is unreliable (signs and subscripts). Nothing here uses those
+equations: only the offset-curve reading above, derived from first principles. The paper has no
+rod model; this module is new.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from softlab.models.cc import _cos_sin
+
+__all__ = [
+    "RESIDUAL",
+    "ILL_CONDITIONED",
+    "RESTARTED",
+    "INVALID",
+    "FOLD",
+    "RodEstimate",
+    "estimate",
+    "backbone",
+    "readings",
+    "gravity_load",
+]
+
+#: Flag bit: no elastica matches the readings within ``tol``; the least-squares shape is
+#: returned (``residual`` gives the heading misfit, rad).
+RESIDUAL = 1
+#: Flag bit: the readings barely observe a load (condition number of the 3 x 3 Jacobian above
+#: ``max_condition``), e.g. the axial force of a nearly straight rod.
+ILL_CONDITIONED = 2
+#: Flag bit: the cold start did not converge; the sample was restarted from its predecessor's
+#: solution.
+RESTARTED = 4
+#: Flag bit: a reading was not finite; that sample's outputs are NaN.
+INVALID = 8
+#: Flag bit: the fitted curvature toward the sensors reaches ``1 / r`` somewhere, where the
+#: sensed surface would fold and the length readings no longer hold.
+FOLD = 16
+
+STEPS = 40              # RK4 steps per unit of sigma = s / h (shape error ~1e-8 h)
+MAX_ITERATIONS = 40
+TOLERANCE = 1e-10       # rad: residual norm of a converged sample
+MAX_CONDITION = 1e7
+MAX_STEP = 4.0          # largest LM step in the dimensionless u per iteration
+RESTART_SWEEPS = 3
+
+
+class RodEstimate(NamedTuple):
+    """Result of :func:`estimate`; every field has the sample shape ``(...)``.
+
+    Attributes
+    ----------
+    kappa0 : ndarray, 1/m            base moment per unit stiffness (the base curvature)
+    fx, fy : ndarray, 1/m^2          tip force per unit bending stiffness, base frame
+    m : ndarray, 1/m                 tip moment per unit bending stiffness (the tip curvature)
+    qx, qy : ndarray, 1/m^3          distributed load per unit stiffness (gravity), as given
+    residual : ndarray, rad          norm of the heading misfit at the fitted loads
+    iterations : ndarray of int64    LM iterations spent
+    flags : ndarray of int64         bitmask of RESIDUAL, ILL_CONDITIONED, RESTARTED, INVALID,
+                                     FOLD; 0 for an exact, well-conditioned fit
+    """
+
+    kappa0: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    m: np.ndarray
+    qx: np.ndarray
+    qy: np.ndarray
+    residual: np.ndarray
+    iterations: np.ndarray
+    flags: np.ndarray
+
+
+def gravity_load(w_over_ei, gravity_angle):
+    """(qx, qy), 1/m^3: the weight per length per unit stiffness along ``gravity_angle``.
+
+    w_over_ei : float or ndarray, 1/m^3     weight per length / EI = mass per length g / EI
+    gravity_angle : float or ndarray, rad   direction of gravity in the base frame, from +x
+                                            toward +y (pi: the joint stands upright)
+    """
+    w = np.asarray(w_over_ei, dtype=float)
+    a = np.asarray(gravity_angle, dtype=float)
+    return w * np.cos(a), w * np.sin(a)
+
+
+def _grid(stops, steps):
+    """Nodes of [0, 1] with every value of ``stops`` on a node; (nodes (G,), index of stops)."""
+    stops = np.asarray(stops, dtype=float)
+    breaks = np.unique(np.concatenate([[0.0, 1.0], np.clip(stops, 0.0, 1.0)]))
+    nodes = [breaks[:1]]
+    for a, b in zip(breaks[:-1], breaks[1:], strict=True):
+        count = max(1, int(np.ceil((b - a) * steps - 1e-9)))
+        nodes.append(a + (b - a) * np.arange(1, count + 1) / count)
+    grid = np.concatenate(nodes)
+    grid[-1] = 1.0
+    index = np.searchsorted(grid, np.clip(stops, 0.0, 1.0) - 1e-12)
+    return grid, index
+
+
+def _flexibility(grid, profile):
+    """(3, G - 1) values of EI_ref / EI at each step's start, middle and end (None: uniform).
+
+    One-sided at the nodes, so a stiffness jump placed on a node is integrated exactly.
+    """
+    if profile is None:
+        return None
+    eps = 1e-12
+    at = (grid[:-1] + eps, 0.5 * (grid[1:] + grid[:-1]), grid[1:] - eps)
+    relative = np.stack([np.broadcast_to(np.asarray(profile(a), dtype=float), a.shape)
+                         for a in at])
+    if not np.all(np.isfinite(relative) & (relative > 0)):
+        raise ValueError("the stiffness profile must be positive and finite on [0, 1]")
+    return 1.0 / relative
+
+
+def _shoot(u, q, grid, wanted, flex=None, sensitivity=True):
+    """RK4 of (psi, k) and, with ``sensitivity``, d(psi, k)/du, in sigma = s / h.
+
+    u : (3, n) dimensionless (k0, fx h^2, fy h^2); q : (2, n) or (2, 1) dimensionless q h^3.
+    ``k`` is the bending moment per unit reference stiffness, times h (the curvature times h
+    where the stiffness is the reference one); ``flex`` from :func:`_flexibility`.
+    Returns psi at the ``wanted`` node indices (W, n), J (W, 3, n) or None, k at the tip (n,)
+    and the largest curvature times h on the grid (n,).
+    """
+    n = u.shape[1]
+    size = 8 if sensitivity else 2
+    y = np.zeros((size, n))
+    y[1] = u[0]
+    if sensitivity:
+        y[5] = 1.0
+    fx, fy = u[1], u[2]
+    qx, qy = q[0], q[1]
+    out_psi = np.empty((len(wanted), n))
+    out_jac = np.empty((len(wanted), 3, n)) if sensitivity else None
+    k_max = y[1] * (1.0 if flex is None else flex[0, 0])
+    slot = {int(i): j for j, i in enumerate(wanted)}
+    if 0 in slot:
+        out_psi[slot[0]] = 0.0
+        if sensitivity:
+            out_jac[slot[0]] = 0.0
+
+    def rhs(sig, y, f):
+        cos, sin = _cos_sin(y[0])
+        rest = 1.0 - sig
+        nx = fx + qx * rest
+        ny = fy + qy * rest
+        d = np.empty_like(y)
+        if f == 1.0:
+            d[0] = y[1]
+        else:
+            np.multiply(y[1], f, out=d[0])
+        d[1] = nx * sin - ny * cos
+        if sensitivity:
+            if f == 1.0:
+                d[2:5] = y[5:8]
+            else:
+                np.multiply(y[5:8], f, out=d[2:5])
+            np.multiply(nx * cos + ny * sin, y[2:5], out=d[5:8])
+            d[6] += sin
+            d[7] -= cos
+        return d
+
+    for i in range(len(grid) - 1):
+        a, b = grid[i], grid[i + 1]
+        fa, fm, fb = (1.0, 1.0, 1.0) if flex is None else flex[:, i]
+        dt = b - a
+        mid = 0.5 * (a + b)
+        k1 = rhs(a, y, fa)
+        k2 = rhs(mid, y + (0.5 * dt) * k1, fm)
+        k3 = rhs(mid, y + (0.5 * dt) * k2, fm)
+        k4 = rhs(b, y + dt * k3, fb)
+        k2 += k3
+        k2 *= 2.0
+        k1 += k4
+        k1 += k2
+        k1 *= dt / 6.0
+        y += k1
+        np.maximum(k_max, y[1] if fb == 1.0 else fb * y[1], out=k_max)
+        j = slot.get(i + 1)
+        if j is not None:
+            out_psi[j] = y[0]
+            if sensitivity:
+                out_jac[j] = y[2:5]
+    return out_psi, out_jac, y[1].copy(), k_max
+
+
+def _cold_start(target, sig, q):
+    """Start u (3, n) from the cubic heading through the readings and the equilibrium equation.
+
+    target : (3, n) headings at ``sig`` (3,). The cubic ``psi = a s + b s^2/2 + c s^3/3``
+    (in sigma) gives k0 = a and k'(sigma) = b + 2 c sigma; f then solves, by least squares over
+    points along the rod (lightly damped toward 0), ``k' = nx sin psi - ny cos psi``.
+    """
+    design = np.column_stack([sig, sig**2 / 2.0, sig**3 / 3.0])
+    coef = np.linalg.solve(design, target)                           # (3, n)
+    pts = np.linspace(0.05, 0.95, 10)[:, None]                       # (P, 1)
+    psi = coef[0] * pts + coef[1] * pts**2 / 2.0 + coef[2] * pts**3 / 3.0
+    dk = coef[1] + 2.0 * coef[2] * pts
+    sin, cos = np.sin(psi), np.cos(psi)
+    rest = 1.0 - pts
+    rhs = dk - (q[0] * rest * sin - q[1] * rest * cos)
+    # Normal equations of [sin, -cos] [fx, fy] = rhs, with a small ridge.
+    a11 = (sin * sin).sum(0) + 1e-3
+    a12 = -(sin * cos).sum(0)
+    a22 = (cos * cos).sum(0) + 1e-3
+    b1 = (sin * rhs).sum(0)
+    b2 = -(cos * rhs).sum(0)
+    det = a11 * a22 - a12 * a12
+    fx = (a22 * b1 - a12 * b2) / det
+    fy = (a11 * b2 - a12 * b1) / det
+    return np.stack([coef[0], fx, fy])
+
+
+def _solve3(a, b):
+    """Batched solve of a (n, 3, 3) x = b (n, 3)."""
+    return np.linalg.solve(a, b[..., None])[..., 0]
+
+
+def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
+    """Levenberg-Marquardt on every column of u at once.
+
+    Returns u, residuals r (W, n), J (W, 3, n), k at the tip, the largest k, iterations, cost.
+    """
+    n = u.shape[1]
+    psi, jac, k_tip, k_max = _shoot(u, q, grid, wanted, flex)
+    r = psi - target
+    cost = (r * r).sum(0)
+    if prior is not None:
+        d = u - prior
+        cost = cost + weight**2 * (d * d).sum(0)
+    lam = np.full(n, 1e-6)
+    its = np.zeros(n, np.int64)
+    eye = np.eye(3)
+    active = np.flatnonzero(np.isfinite(cost))
+    for _ in range(max_iterations):
+        # Done: an exact fit, or a stationary point of the cost (least squares).
+        g = np.einsum("wpn,wn->pn", jac[:, :, active], r[:, active])
+        if prior is not None:
+            g += weight**2 * (u[:, active] - prior[:, active])
+        done = (np.sqrt((g * g).sum(0)) <= 1e-3 * tol)
+        if prior is None:
+            done |= np.sqrt(cost[active]) <= tol
+        active = active[~done & (lam[active] < 1e12)]
+        if active.size == 0:
+            break
+        J = jac[:, :, active]                                        # (W, 3, a)
+        ra = r[:, active]
+        jtj = np.einsum("wpa,wqa->apq", J, J)                         # (a, 3, 3)
+        grad = np.einsum("wpa,wa->ap", J, ra)                         # (a, 3)
+        if prior is not None:
+            jtj = jtj + weight**2 * eye
+            grad = grad + weight**2 * (u[:, active] - prior[:, active]).T
+        scale = np.maximum(np.trace(jtj, axis1=1, axis2=2) / 3.0, 1e-12)
+        step = -_solve3(jtj + (lam[active] * scale)[:, None, None] * eye, grad).T  # (3, a)
+        size = np.sqrt((step * step).sum(0))
+        step *= np.minimum(1.0, MAX_STEP / np.maximum(size, 1e-300))
+        trial = u[:, active] + step
+        t_psi, t_jac, t_tip, t_max = _shoot(trial, q[:, active] if q.shape[1] > 1 else q,
+                                            grid, wanted, flex)
+        t_r = t_psi - target[:, active]
+        t_cost = (t_r * t_r).sum(0)
+        if prior is not None:
+            d = trial - prior[:, active]
+            t_cost = t_cost + weight**2 * (d * d).sum(0)
+        better = np.isfinite(t_cost) & (t_cost < cost[active])
+        its[active] += 1
+        take = active[better]
+        u[:, take] = trial[:, better]
+        r[:, take] = t_r[:, better]
+        jac[:, :, take] = t_jac[:, :, better]
+        cost[take] = t_cost[better]
+        k_tip[take] = t_tip[better]
+        k_max[take] = t_max[better]
+        lam[take] = np.maximum(lam[take] * 0.1, 1e-12)
+        worse = active[~better]
+        lam[worse] *= 10.0
+    return u, r, jac, k_tip, k_max, its, cost
+
+
+def readings(M1, M2, alpha, h, r, P1, P2):
+    """The measured headings ``(psi(P1 h), psi((1 - P2) h), alpha)``, rad, each shape ``(...)``."""
+    M1, M2, alpha = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (M1, M2, alpha)))
+    return (P1 * h - M1) / r, alpha - (P2 * h - M2) / r, alpha
+
+
+def _check(h, r, P1, P2):
+    for name, value in (("h", h), ("r", r)):
+        if not (np.ndim(value) == 0 and float(value) > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+    for name, value in (("P1", P1), ("P2", P2)):
+        if not (np.ndim(value) == 0 and 0 < float(value) < 1):
+            raise ValueError(f"sensor fraction {name} must lie in (0, 1), got {value!r}")
+    if abs((1.0 - float(P2)) - float(P1)) < 1e-6:
+        raise ValueError("the sensors' inner ends coincide (P1 + P2 = 1): only two headings "
+                         "are measured, the three tip loads are undetermined")
+
+
+def estimate(M1, M2, alpha, h, r, P1, P2, *, w_over_ei=None, gravity_angle=None,
+             profile=None, initial=None, prior=None, prior_weight=0.0, residual_tol=None,
+             steps=STEPS, tol=TOLERANCE, max_iterations=MAX_ITERATIONS,
+             max_condition=MAX_CONDITION) -> RodEstimate:
+    """Tip loads (per unit stiffness) of the clamped elastica that matches the three readings.
+
+    Parameters
+    ----------
+    M1, M2 : ndarray, shape (...), metres
+        String-pot lengths (M1 from the base over ``P1 h``, M2 from the tip over ``P2 h``).
+    alpha : ndarray, shape (...), rad
+        Tip angle, positive toward the sensors.
+    h, r : float, metres
+        Centre-line length; sensors' offset from the centre line (+y side).
+    P1, P2 : float
+        Straight-length fractions of M1 and M2, in (0, 1), ``P1 + P2 != 1``.
+    w_over_ei : float or ndarray (...), 1/m^3, optional
+        Weight per unit length over the bending stiffness (``mass_per_length g / EI``); with
+        ``gravity_angle`` (rad, direction of gravity in the base frame; pi = upright joint).
+        Omitted: no distributed load.
+    profile : callable, optional
+        ``profile(sigma)`` -> ``EI(s) / EI_ref`` at ``sigma = s / h`` (ndarray in, ndarray out):
+        a known stiffness variation along the rod (the bellows' ripple); the loads are then per
+        unit ``EI_ref``. Omitted: uniform.
+    initial : RodEstimate, optional
+        A previous estimate of the same sample shape to start from (a stream's warm start).
+    prior, prior_weight : RodEstimate or None, float
+        Tikhonov regularization: minimize ``|r|^2 + prior_weight^2 |u - u_prior|^2`` over the
+        dimensionless ``u = (kappa0 h, fx h^2, fy h^2)``, toward ``prior``'s loads (zero loads
+        when None). 0 (the default): the exact fit.
+    residual_tol : float, rad, optional
+        Heading misfit above which a sample is flagged ``RESIDUAL`` (default ``tol``; raise it
+        to the readings' noise when regularizing).
+    steps : int
+        RK4 steps per rod length.
+    tol : float
+        Convergence: residual norm (rad) of an exact fit, or gradient norm with a prior.
+
+    Returns
+    -------
+    RodEstimate
+        Per-sample arrays of shape ``(...)``.
+    """
+    _check(h, r, P1, P2)
+    h, r, P1, P2 = float(h), float(r), float(P1), float(P2)
+    psi1, psi2, alpha = readings(M1, M2, alpha, h, r, P1, P2)
+    shape = psi1.shape
+    target = np.stack([psi1.reshape(-1), psi2.reshape(-1), alpha.reshape(-1)])
+    n = target.shape[1]
+    finite = np.isfinite(target).all(0)
+    target = np.where(finite, target, 0.0)
+    if w_over_ei is None:
+        q = np.zeros((2, 1))
+    else:
+        if gravity_angle is None:
+            raise ValueError("w_over_ei needs gravity_angle (the direction of gravity)")
+        qx, qy = gravity_load(w_over_ei, gravity_angle)
+        if np.ndim(qx) == 0 and np.ndim(qy) == 0:
+            q = np.array([[float(qx)], [float(qy)]]) * h**3
+        else:
+            q = np.stack([np.broadcast_to(a, shape).reshape(-1) * h**3 for a in (qx, qy)])
+    sig = np.array([P1, 1.0 - P2, 1.0])
+    grid, wanted = _grid(sig, steps)
+    flex = _flexibility(grid, profile)
+
+    def to_u(est):
+        return np.stack([np.broadcast_to(np.asarray(a, float), shape).reshape(-1) * s
+                         for a, s in ((est.kappa0, h), (est.fx, h * h), (est.fy, h * h))])
+
+    if initial is not None:
+        u = to_u(initial)
+    else:
+        u = _cold_start(target, sig, np.broadcast_to(q, (2, n)))
+        if profile is not None:   # the cubic gives the curvature; u[0] is the moment
+            u[0] *= float(np.asarray(profile(np.array([0.0])), float).reshape(-1)[0])
+    u = np.where(np.isfinite(u), u, 0.0)
+    weight = float(prior_weight)
+    prior_u = None
+    if weight > 0.0:
+        prior_u = np.zeros((3, n)) if prior is None else to_u(prior)
+        prior_u = np.where(np.isfinite(prior_u), prior_u, 0.0)
+    u, res, jac, k_tip, k_max, its, cost = _lm(u, target, q, grid, wanted, flex, prior_u, weight,
+                                               tol, max_iterations)
+    residual = np.sqrt((res * res).sum(0))
+    limit = tol if residual_tol is None else max(float(residual_tol), tol)
+    flags = np.zeros(n, np.int64)
+    # Stream warm start: a sample left with a misfit restarts from its predecessor's solution.
+    for _ in range(RESTART_SWEEPS if n > 1 else 0):
+        bad = np.flatnonzero((residual > limit) & finite)
+        bad = bad[bad > 0]
+        bad = bad[residual[bad - 1] <= limit]
+        if bad.size == 0:
+            break
+        qb = q if q.shape[1] == 1 else q[:, bad]
+        pb = None if prior_u is None else prior_u[:, bad]
+        ub, rb, jb, tb, mb, ib, cb = _lm(u[:, bad - 1].copy(), target[:, bad], qb, grid,
+                                         wanted, flex, pb, weight, tol, max_iterations)
+        win = cb < cost[bad]
+        sel = bad[win]
+        u[:, sel], res[:, sel], jac[:, :, sel] = ub[:, win], rb[:, win], jb[:, :, win]
+        k_tip[sel], k_max[sel], cost[sel] = tb[win], mb[win], cb[win]
+        residual[sel] = np.sqrt((rb[:, win] ** 2).sum(0))
+        its[bad] += ib
+        flags[sel] |= RESTARTED
+    flags |= np.where(residual > limit, RESIDUAL, 0)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        cond = np.linalg.cond(np.moveaxis(jac, -1, 0))
+    flags |= np.where(~(cond <= max_condition), ILL_CONDITIONED, 0)
+    flags |= np.where(k_max / h * r >= 1.0, FOLD, 0)
+    ok = finite & np.isfinite(u).all(0) & np.isfinite(k_tip)
+    flags = np.where(ok, flags, INVALID).astype(np.int64)
+    nan = np.where(ok, 0.0, np.nan)
+
+    def out(a):
+        return (np.broadcast_to(a, (n,)) + nan).reshape(shape)
+
+    return RodEstimate(out(u[0] / h), out(u[1] / h**2), out(u[2] / h**2), out(k_tip / h),
+                       out(q[0] / h**3), out(q[1] / h**3), out(residual), its.reshape(shape),
+                       flags.reshape(shape))
+
+
+def backbone(est: RodEstimate, h, fractions, *, profile=None, steps=STEPS):
+    """Planar centre-line points of fitted rods, frame and signs of :func:`lvpcc.backbone`.
+
+    Parameters
+    ----------
+    est : RodEstimate
+        From :func:`estimate` (its sample shape ``(...)``).
+    h : float, metres
+        Centre-line length.
+    fractions : ndarray, shape (F,)
+        Arc-length fractions ``s / h`` of the wanted points, in [0, 1].
+    profile : callable, optional
+        The stiffness profile the estimate was made with (see :func:`estimate`).
+
+    Returns
+    -------
+    ndarray, shape (..., F, 2), metres
+        ``(x, y)``: base at the origin, ``x`` along the undeformed axis, ``y`` toward the
+        sensors. NaN where the estimate is NaN.
+    """
+    fractions = np.asarray(fractions, dtype=float)
+    if fractions.ndim != 1 or np.any(~((fractions >= 0) & (fractions <= 1))):
+        raise ValueError(f"fractions must have shape (F,) in [0, 1], got {fractions!r}")
+    h = float(h)
+    k0 = np.asarray(est.kappa0, dtype=float)
+    shape = k0.shape
+    u = np.stack([k0.reshape(-1) * h, np.asarray(est.fx, float).reshape(-1) * h * h,
+                  np.asarray(est.fy, float).reshape(-1) * h * h])
+    qx = np.broadcast_to(np.asarray(est.qx, float), shape).reshape(-1) * h**3
+    qy = np.broadcast_to(np.asarray(est.qy, float), shape).reshape(-1) * h**3
+    n = u.shape[1]
+    grid, wanted = _grid(fractions, steps)
+    flex = _flexibility(grid, profile)
+    out = np.empty((fractions.size, 2, n))
+    y = np.zeros((4, n))       # psi, k, x, y
+    y[1] = u[0]
+    fx, fy = u[1], u[2]
+
+    def rhs(sig, y, f):
+        cos, sin = _cos_sin(y[0])
+        rest = 1.0 - sig
+        d = np.empty_like(y)
+        d[0] = y[1] if f == 1.0 else f * y[1]
+        d[1] = (fx + qx * rest) * sin - (fy + qy * rest) * cos
+        d[2] = cos
+        d[3] = sin
+        return d
+
+    out[wanted == 0] = 0.0
+    for i in range(len(grid) - 1):
+        a, b = grid[i], grid[i + 1]
+        fa, fm, fb = (1.0, 1.0, 1.0) if flex is None else flex[:, i]
+        dt = b - a
+        mid = 0.5 * (a + b)
+        k1 = rhs(a, y, fa)
+        k2 = rhs(mid, y + (0.5 * dt) * k1, fm)
+        k3 = rhs(mid, y + (0.5 * dt) * k2, fm)
+        k4 = rhs(b, y + dt * k3, fb)
+        k2 += k3
+        k2 *= 2.0
+        k1 += k4
+        k1 += k2
+        k1 *= dt / 6.0
+        y += k1
+        hit = wanted == i + 1
+        if hit.any():
+            out[hit] = y[2:4]
+    return (np.moveaxis(out, -1, 0) * h).reshape(shape + (fractions.size, 2))
