@@ -30,6 +30,7 @@ ESTIMATORS: dict[str, str] = {
     "discs": "softlab.estimators.discs:estimate",
     "continuous": "softlab.estimators.continuous:estimate",
     "poly": "softlab.estimators.poly:estimate",
+    "rod": "softlab.estimators.rod:estimate",
 }
 
 

@@ -90,6 +90,8 @@ __all__ = [
     "backbone",
     "readings",
     "gravity_load",
+    "reading_covariance",
+    "smooth_readings",
 ]
 
 #: Flag bit: no elastica matches the readings within ``tol``; the least-squares shape is
@@ -107,12 +109,14 @@ INVALID = 8
 #: sensed surface would fold and the length readings no longer hold.
 FOLD = 16
 
-STEPS = 40              # RK4 steps per unit of sigma = s / h (shape error ~1e-8 h)
-MAX_ITERATIONS = 40
+STEPS = 24              # RK4 steps per rod length (shape error ~1e-7 h at 2 rad of bending)
+MAX_ITERATIONS = 15
 TOLERANCE = 1e-10       # rad: residual norm of a converged sample
 MAX_CONDITION = 1e7
 MAX_STEP = 4.0          # largest LM step in the dimensionless u per iteration
-RESTART_SWEEPS = 3
+RESTART_SWEEPS = 1
+SMOOTHING_WINDOW = 21     # samples (0.2 s at the rig's 100 Hz)
+CHI2_GATE = 11.34         # chi^2 of 3 readings at 99 %: the prior explains the sample
 
 
 class RodEstimate(NamedTuple):
@@ -310,7 +314,7 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
         done = (np.sqrt((g * g).sum(0)) <= 1e-3 * tol)
         if prior is None:
             done |= np.sqrt(cost[active]) <= tol
-        active = active[~done & (lam[active] < 1e12)]
+        active = active[~done & (lam[active] < 1e3)]   # 1e3: stalled at a least-squares point
         if active.size == 0:
             break
         J = jac[:, :, active]                                        # (W, 3, a)
@@ -484,6 +488,62 @@ def estimate(M1, M2, alpha, h, r, P1, P2, *, w_over_ei=None, gravity_angle=None,
     return RodEstimate(out(u[0] / h), out(u[1] / h**2), out(u[2] / h**2), out(k_tip / h),
                        out(q[0] / h**3), out(q[1] / h**3), out(residual), its.reshape(shape),
                        flags.reshape(shape))
+
+
+def reading_covariance(noise_m1, noise_m2, noise_alpha, r):
+    """(3, 3) covariance, rad^2, of the readings ``(psi1, psi2, alpha)`` from the sensor noise.
+
+    ``psi1 = (P1 h - M1) / r``, ``psi2 = alpha - (P2 h - M2) / r``: psi2 and alpha share the
+    IMU's noise.
+    """
+    a, b, c = (float(noise_m1) / r) ** 2, (float(noise_m2) / r) ** 2, float(noise_alpha) ** 2
+    return np.array([[a, 0.0, 0.0], [0.0, b + c, c], [0.0, c, c]])
+
+
+def smooth_readings(M1, M2, alpha, h, r, P1, P2, *, covariance, window=SMOOTHING_WINDOW,
+                    gate=CHI2_GATE):
+    """Readings averaged over the previous samples of a stream, where they agree with them.
+
+    The regularization toward the previous samples: each sample's readings ``(psi1, psi2,
+    alpha)`` are replaced by their mean over the ``window`` samples up to and including it
+    (causal), unless the sample departs from that mean by more than the sensors' noise explains
+    (``chi^2 = d^T (C (1 - 1/N))^-1 d > gate``, 3 degrees of freedom, ``C`` = ``covariance``):
+    a load that changed, a step, the first samples after one. Fitting the rod to the averaged
+    readings is the infinite-weight limit of a Tikhonov term toward the fits of the previous
+    samples, without the loads' own (strongly correlated) noise. Samples run along the last
+    axis; a window reaching before the first sample uses the samples there are.
+
+    Returns
+    -------
+    (M1, M2, alpha, used) : each of the readings' shape; ``used`` (bool) marks the samples
+    that took the average.
+    """
+    M1, M2, alpha = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (M1, M2, alpha)))
+    window = int(window)
+    if M1.size == 0 or window <= 1:
+        return M1, M2, alpha, np.zeros(M1.shape, bool)
+    stack = np.stack([M1, M2, alpha])                                 # (3, ..., n)
+    finite = np.isfinite(stack).all(0)
+    clean = np.where(finite, stack, 0.0)
+    n = stack.shape[-1]
+    total = np.cumsum(clean, axis=-1)
+    count = np.cumsum(finite, axis=-1).astype(float)
+    lag_total = np.zeros_like(total)
+    lag_count = np.zeros_like(count)
+    if n > window:
+        lag_total[..., window:] = total[..., :-window]
+        lag_count[..., window:] = count[..., :-window]
+    number = np.maximum(count - lag_count, 1.0)
+    mean = (total - lag_total) / number
+    psi_now = np.stack(readings(*stack, h, r, P1, P2))
+    psi_mean = np.stack(readings(*mean, h, r, P1, P2))
+    d = np.moveaxis(psi_now - psi_mean, 0, -1)[..., None]             # (..., n, 3, 1)
+    inverse = np.linalg.inv(np.asarray(covariance, dtype=float))
+    shrink = np.maximum(1.0 - 1.0 / number, 1e-12)
+    chi2 = (d[..., 0] * (d[..., 0] @ inverse)).sum(-1) / shrink
+    used = finite & (number > 1) & (chi2 <= gate)
+    out = np.where(used, mean, stack)
+    return out[0], out[1], out[2], used
 
 
 def backbone(est: RodEstimate, h, fractions, *, profile=None, steps=STEPS):

@@ -46,6 +46,9 @@ PARAM_UNITS = {
     "kappa": "1/m", "phi": "rad", "ell": "m", "Pt": "m", "alpha1": "rad", "alpha2": "rad",
     "alpha": "rad", "curvature0": "1/m", "curvature1": "1/m^2", "curvature2": "1/m^3",
     "theta": "rad", "length0": "m", "length": "m", "sharpness": "rad/m^n",
+    "tip_force_x_per_ei": "1/m^2", "tip_force_y_per_ei": "1/m^2", "tip_moment_per_ei": "1/m",
+    "base_moment_per_ei": "1/m", "tip_force_x": "N", "tip_force_y": "N", "tip_moment": "N m",
+    "residual": "rad", "smoothed": "1",
 }
 
 
