@@ -8,7 +8,8 @@ those headings, and :func:`softlab.models.rod.backbone` gives its centre line at
 
 From the rig file (``data/rigs/lvpcc-joint.toml``, the block "rod estimator"):
 
-* ``rod_bending_stiffness_nm2`` (optional): ``EI``; the loads are then also recorded in N and
+* ``rod_unit_bend_moment_nm`` (optional): ``EI / h`` (the tip moment bending the joint by
+  1 rad, the simulator's convention for its stiffness); the loads are then also recorded in N and
   N m (``tip_force_x``, ``tip_force_y``, ``tip_moment``). Without it only the loads per unit
   stiffness are (``tip_force_x_per_ei`` 1/m^2, ``tip_force_y_per_ei``, ``tip_moment_per_ei``
   1/m): the shape does not depend on ``EI`` for tip loads.
@@ -48,16 +49,16 @@ FLAG_NAMES = {rod.RESIDUAL: "residual", rod.ILL_CONDITIONED: "ill_conditioned",
 def rig_physics(rig) -> dict:
     """What the rig file says about the rod: stiffness, gravity, stiffness profile, noise."""
     g = rig.geometry
-    stiffness = g.get("rod_bending_stiffness_nm2")
+    unit = g.get("rod_unit_bend_moment_nm")
     mass = float(g.get("rod_mass_per_length_kg_per_m", 0.0) or 0.0)
-    out = {"stiffness": None if stiffness is None else float(stiffness), "w_over_ei": None,
-           "gravity_angle": None, "profile": None}
+    out = {"stiffness": None if unit is None else float(unit) * float(g["length_m"]),
+           "w_over_ei": None, "gravity_angle": None, "profile": None}
     if out["stiffness"] is not None and not out["stiffness"] > 0:
-        raise BadInput(f"rig '{rig.name}': rod_bending_stiffness_nm2 must be positive")
+        raise BadInput(f"rig '{rig.name}': rod_unit_bend_moment_nm must be positive")
     if mass:
         if out["stiffness"] is None or "rod_gravity_angle_rad" not in g:
             raise BadInput(f"model '{MODEL}' on rig '{rig.name}': rod_mass_per_length_kg_per_m "
-                           "needs rod_bending_stiffness_nm2 and rod_gravity_angle_rad")
+                           "needs rod_unit_bend_moment_nm and rod_gravity_angle_rad")
         out["w_over_ei"] = mass * GRAVITY_M_PER_S2 / out["stiffness"]
         out["gravity_angle"] = float(g["rod_gravity_angle_rad"])
     ripple = float(g.get("stiffness_ripple_ratio", 0.0) or 0.0)

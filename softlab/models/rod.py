@@ -302,7 +302,7 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
     if prior is not None:
         d = u - prior
         cost = cost + weight**2 * (d * d).sum(0)
-    lam = np.full(n, 1e-6)
+    lam = np.full(n, 1e-10)
     its = np.zeros(n, np.int64)
     eye = np.eye(3)
     active = np.flatnonzero(np.isfinite(cost))
@@ -345,7 +345,7 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
         cost[take] = t_cost[better]
         k_tip[take] = t_tip[better]
         k_max[take] = t_max[better]
-        lam[take] = np.maximum(lam[take] * 0.1, 1e-12)
+        lam[take] = np.maximum(lam[take] * 0.1, 1e-16)
         worse = active[~better]
         lam[worse] *= 10.0
     return u, r, jac, k_tip, k_max, its, cost
@@ -354,7 +354,8 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
 def readings(M1, M2, alpha, h, r, P1, P2):
     """The measured headings ``(psi(P1 h), psi((1 - P2) h), alpha)``, rad, each shape ``(...)``."""
     M1, M2, alpha = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (M1, M2, alpha)))
-    return (P1 * h - M1) / r, alpha - (P2 * h - M2) / r, alpha
+    with np.errstate(invalid="ignore"):     # inf - inf: an invalid sample, flagged later
+        return (P1 * h - M1) / r, alpha - (P2 * h - M2) / r, alpha
 
 
 def _check(h, r, P1, P2):
