@@ -44,7 +44,7 @@ from softlab.store import ColumnSpec, SessionWriter
 ROOT = Path(__file__).resolve().parent.parent
 PROTOCOL = ROOT / "protocols" / "lvpcc-56.toml"
 MM = 1e3
-MODELS = ("cc", "lvpcc", "poly")
+MODELS = ("cc", "lvpcc", "poly", "rod")
 
 
 def mark(ok: bool) -> str:
@@ -83,7 +83,7 @@ def accuracy(folder: Path) -> dict:
               f"{'win median':>10} {'cfg median':>10} {'marker0':>8} {'marker9':>8}")
     print("\n" + header)
     for label, models in rows.items():
-        for name in ("cc", "lvpcc", "poly", "continuous"):
+        for name in ("cc", "lvpcc", "poly", "rod", "continuous"):
             if name not in models:
                 continue
             m = models[name]
@@ -101,9 +101,10 @@ def accuracy(folder: Path) -> dict:
     print("   targets: LVPCC mean marker error <= 2.5 mm and >= 7x below CC")
     for label, models in rows.items():
         for reading, windowed in (("per sample", False), ("seed 000 window-averaged", True)):
-            a, b, c = (mean_error(models[k], windowed) for k in ("lvpcc", "cc", "poly"))
+            a, b, c, d = (mean_error(models[k], windowed) for k in ("lvpcc", "cc", "poly", "rod"))
             print(f"   {label:6} {reading:25} LVPCC {a * MM:5.2f} mm [{mark(a <= 2.5e-3)}]  "
-                  f"CC/LVPCC {b / a:5.1f}x [{mark(b / a >= 7)}]   poly {c * MM:5.2f} mm")
+                  f"CC/LVPCC {b / a:5.1f}x [{mark(b / a >= 7)}]   poly {c * MM:5.2f} mm   "
+                  f"rod {d * MM:5.2f} mm [{mark(d <= 0.5 * min(a, c))}: <= half of both]")
     return rows
 
 
@@ -153,8 +154,9 @@ def placement() -> None:
     base = load_rig("lvpcc-joint")
     spec = conf.load_spec(PROTOCOL)
     efforts = conf.draw_efforts(spec, base)
-    print(f"   {'P1':>5} {'P2':>5} | {'exact: cc':>9} {'lvpcc':>7} {'poly':>7} | "
-          f"{'noisy: lvpcc':>12} {'poly':>7} | {'win: lvpcc':>10} {'poly':>7} | best (noisy)")
+    print(f"   {'P1':>5} {'P2':>5} | {'exact: cc':>9} {'lvpcc':>7} {'poly':>7} {'rod':>7} | "
+          f"{'noisy: lvpcc':>12} {'poly':>7} {'rod':>7} | {'win: lvpcc':>10} {'poly':>7} "
+          f"{'rod':>7} | best (noisy)")
     for p1, p2 in ((0.75, 0.75), (0.65, 0.65), (0.6, 0.6), (0.85, 0.85), (0.55, 0.55),
                    (0.52, 0.52), (0.6, 0.8), (0.8, 0.6), (0.4, 0.9), (0.9, 0.4), (0.3, 0.3),
                    (0.95, 0.95)):
@@ -163,11 +165,14 @@ def placement() -> None:
         rows = plant.shape_values(efforts)
         exact = score(rig, *synthetic(rig, rows, 1, 0.0))
         noisy = score(rig, *synthetic(rig, rows, 200, 1.0))
-        best = min(("lvpcc", "poly"), key=lambda k: noisy[k][0])
+        best = min(("lvpcc", "poly", "rod"), key=lambda k: noisy[k][0])
         print(f"   {p1:5.2f} {p2:5.2f} | {exact['cc'][0] * MM:9.2f} "
-              f"{exact['lvpcc'][0] * MM:7.2f} {exact['poly'][0] * MM:7.2f} | "
-              f"{noisy['lvpcc'][0] * MM:12.2f} {noisy['poly'][0] * MM:7.2f} | "
-              f"{noisy['lvpcc'][1] * MM:10.2f} {noisy['poly'][1] * MM:7.2f} | {best}")
+              f"{exact['lvpcc'][0] * MM:7.2f} {exact['poly'][0] * MM:7.2f} "
+              f"{exact['rod'][0] * MM:7.2f} | "
+              f"{noisy['lvpcc'][0] * MM:12.2f} {noisy['poly'][0] * MM:7.2f} "
+              f"{noisy['rod'][0] * MM:7.2f} | "
+              f"{noisy['lvpcc'][1] * MM:10.2f} {noisy['poly'][1] * MM:7.2f} "
+              f"{noisy['rod'][1] * MM:7.2f} | {best}")
     print("   (P1 + P2 < 1: the sensors do not overlap and LVPCC's transition must lie in the "
           "gap between them;\n    P1 + P2 near 1: the sensors' inner ends meet and the cubic "
           "is ill-conditioned)")
@@ -205,6 +210,183 @@ def two_zone() -> None:
         print(f"   {force:8.1f} N | {exact['cc'][0] * MM:9.2f} {exact['lvpcc'][0] * MM:7.2f} "
               f"{exact['poly'][0] * MM:7.2f} | {noisy['lvpcc'][0] * MM:12.2f} "
               f"{noisy['poly'][0] * MM:7.2f}")
+
+
+# --- 5. held out: elastica from an independent integrator -------------------------------------
+HELD_OUT_EI = 0.5          # N m^2: the rig's EI at 60 kPa
+HELD_OUT_MASS = 0.4        # kg/m: a real joint's order of magnitude (the simulator has none)
+
+
+def elastica_bvp(force, moment, q, h, points):
+    """A clamped planar elastica by scipy's collocation (solve_bvp), written here apart from
+    softlab: state (psi, kappa, x, y) in s, kappa' = n_x sin psi - n_y cos psi with
+    n(s) = F/EI + q (h - s); psi(0) = x(0) = y(0) = 0, kappa(h) = M/EI. Continuation in the
+    load from straight. Returns heading at ``points`` and (x, y) there, or None."""
+    from scipy.integrate import solve_bvp
+
+    def solve(lam, guess_s, guess_y):
+        f, mu, qq = lam * np.asarray(force), lam * moment, lam * np.asarray(q)
+
+        def rhs(s, y):
+            nx = f[0] + qq[0] * (h - s)
+            ny = f[1] + qq[1] * (h - s)
+            return np.vstack([y[1], nx * np.sin(y[0]) - ny * np.cos(y[0]), np.cos(y[0]),
+                              np.sin(y[0])])
+
+        def bc(a, b):
+            return np.array([a[0], b[1] - mu, a[2], a[3]])
+
+        return solve_bvp(rhs, bc, guess_s, guess_y, tol=1e-9, max_nodes=200000)
+
+    s = np.linspace(0, h, 81)
+    y = np.vstack([np.zeros_like(s), np.zeros_like(s), s, np.zeros_like(s)])
+    sol = None
+    for lam in np.linspace(0.25, 1.0, 4):
+        sol = solve(lam, s, y)
+        if not sol.success:
+            return None
+        s, y = sol.x, sol.y
+    values = sol.sol(np.asarray(points))
+    return values[0], values[2:4].T
+
+
+def held_out_set(k: int, seed: int = 2026):
+    """k loaded joints in three families of k / 3: any tip force (up to 16 N, any direction)
+    and moment (+-2 N m); a strong force lateral and back toward the base with a moment the
+    same way (1.5-3 N m: C-shapes, many past 90 degrees); a lateral force with a moment against it
+    (S-shapes). Gravity upright or
+    sideways at random. Returns F / EI (k, 2), M / EI (k,), gravity angle (k,)."""
+    rng = np.random.default_rng(seed)
+    family = np.arange(k) % 3
+    side = np.where(rng.random(k) < 0.5, 1.0, -1.0)
+    magnitude = np.where(family == 0, rng.uniform(0, 16, k), rng.uniform(6, 16, k))
+    # C: lateral and back toward the base (a cable pulled over), so the tip turns past 90 deg.
+    direction = np.where(family == 0, rng.uniform(-np.pi, np.pi, k),
+                         side * np.where(family == 1, rng.uniform(0.5 * np.pi, 0.85 * np.pi, k),
+                                         rng.uniform(np.pi / 3, 2 * np.pi / 3, k)))
+    force = np.stack([magnitude * np.cos(direction), magnitude * np.sin(direction)], -1)
+    moment = np.where(family == 0, rng.uniform(-2, 2, k),
+                      np.where(family == 1, side * rng.uniform(1.5, 3, k),
+                               -side * rng.uniform(0.8, 2, k)))
+    gravity = np.where(rng.random(k) < 0.5, np.pi, -np.pi / 2)   # upright or lying sideways
+    return force / HELD_OUT_EI, moment / HELD_OUT_EI, gravity
+
+
+def held_out_rig(p: float, gravity_angle: float, noise: bool):
+    text = joint_rig(p, p).text
+    text = text.replace("stiffness_ripple_ratio = 0.1 ", "stiffness_ripple_ratio = 0.0 ")
+    text = text.replace("rod_mass_per_length_kg_per_m = 0.0 ",
+                        f"rod_mass_per_length_kg_per_m = {HELD_OUT_MASS} ")
+    text = text.replace("rod_gravity_angle_rad = 3.141592653589793 ",
+                        f"rod_gravity_angle_rad = {gravity_angle!r} ")
+    if not noise:   # a rig without noise figures: the rod fits every sample alone
+        text = text.replace("noise = 0.0005 ", "noise = 0.0 ").replace(
+            "noise = 0.017453292519943295 ", "noise = 0.0 ")
+    return parse_rig(text, source=f"held-out lvpcc-joint P={p}")
+
+
+def held_out(k: int = 120, repeats: int = 200) -> None:
+    print(f"\n5. Held out: {k} loaded elastica from scipy's solve_bvp (collocation, written in "
+          "this benchmark,\n   not softlab's rod code): tip force up to 16 N in any direction, "
+          f"tip moment up to 3 N m,\n   EI {HELD_OUT_EI} N m^2, own weight {HELD_OUT_MASS} kg/m "
+          "upright or sideways, uniform stiffness (the rig's ripple set to 0).\n"
+          f"   Mean marker error, mm; noisy: {repeats} samples per joint with the rig's noise "
+          "(0.5 mm, 1 deg);\n   rod* = rod without the smoothing\n")
+    f, mu, gravity = held_out_set(k)
+    w_over_ei = HELD_OUT_MASS * 9.80665 / HELD_OUT_EI
+    print(f"   {'P':>5} | {'sensors':7} | {'lvpcc':>7} {'poly':>7} {'rod':>7} {'rod*':>7} | "
+          f"{'win: lvpcc':>10} {'poly':>7} {'rod':>7} | target: rod <= half of lvpcc and poly")
+    for p in (0.75, 0.6):
+        h = 0.25
+        points = np.r_[p * h, (1 - p) * h, h, np.arange(1, 11) * h / 10]
+        rows, kinds = [], []
+        for i in range(k):
+            q = w_over_ei * np.array([np.cos(gravity[i]), np.sin(gravity[i])])
+            out = elastica_bvp(f[i], mu[i], q, h, points)
+            if out is None:
+                continue
+            heading, xy = out
+            kappa_sign = np.sign(np.diff(heading[3:]))
+            kinds.append(("S" if (kappa_sign > 0).any() and (kappa_sign < 0).any() else "C",
+                          abs(heading[2]) > np.pi / 2))
+            rows.append((i, heading[:3], xy[3:]))
+        n_s = sum(1 for kind, _ in kinds if kind == "S")
+        n_90 = sum(1 for _, past in kinds if past)
+        print(f"   (P = {p}: {len(rows)} of {k} solved: {n_s} S-shapes, {len(rows) - n_s} "
+              f"C-shapes, {n_90} with the tip past 90 degrees)")
+        for label, noise in (("exact", False), ("noisy", True)):
+            results = {name: [] for name in ("lvpcc", "poly", "rod", "rod*")}
+            for angle in (np.pi, -np.pi / 2):
+                chosen = [row for row in rows if gravity[row[0]] == angle]
+                if not chosen:
+                    continue
+                headings = np.array([row[1] for row in chosen])
+                truth_xy = np.array([row[2] for row in chosen])
+                table = np.column_stack([headings, truth_xy.reshape(len(chosen), -1)])
+                reps = repeats if noise else 1
+                rig = held_out_rig(p, float(angle), noise)
+                samples, truth, labels = synthetic(rig, table, reps, 1.0 if noise else 0.0)
+                plain = held_out_rig(p, float(angle), False)
+                for name, use_rig, model in (("lvpcc", rig, "lvpcc"), ("poly", rig, "poly"),
+                                             ("rod", rig, "rod"), ("rod*", plain, "rod")):
+                    est = get(model)(use_rig, samples)
+                    err = metrics.point_errors(est.points, truth)
+                    per = metrics.per_configuration(est.points, truth, labels)
+                    results[name].append((np.nansum(err), np.isfinite(err).sum(),
+                                          np.nansum(per.marker_errors),
+                                          np.isfinite(per.marker_errors).sum()))
+            mean = {name: sum(v[0] for v in vals) / sum(v[1] for v in vals)
+                    for name, vals in results.items()}
+            win = {name: sum(v[2] for v in vals) / sum(v[3] for v in vals)
+                   for name, vals in results.items()}
+            ok = mean["rod"] <= 0.5 * min(mean["lvpcc"], mean["poly"])
+            ok_win = win["rod"] <= 0.5 * min(win["lvpcc"], win["poly"])
+            print(f"   {p:5.2f} | {label:7} | {mean['lvpcc'] * MM:7.3f} {mean['poly'] * MM:7.3f} "
+                  f"{mean['rod'] * MM:7.3f} {mean['rod*'] * MM:7.3f} | "
+                  f"{win['lvpcc'] * MM:10.3f} {win['poly'] * MM:7.3f} {win['rod'] * MM:7.3f} | "
+                  f"per sample [{mark(ok)}], window-averaged [{mark(ok_win)}]")
+
+
+def rod_speed(configurations: int = 56, per: int = 200) -> None:
+    """Batched rod.estimate + 10-marker backbone over one session's worth of samples, against
+    a per-sample loop of the same code."""
+    from softlab.models import rod
+
+    print(f"\n6. Rod speed: rod.estimate + rod.backbone (10 markers) over {configurations} x {per} "
+          "noisy samples (seed 000's session), batched, against a per-sample loop\n")
+    rig = load_rig("lvpcc-joint")
+    plant = LVPCCJoint(rig, np.random.default_rng(0), noise=0)
+    spec = conf.load_spec(PROTOCOL)
+    rows = plant.shape_values(conf.draw_efforts(spec, rig))
+    data, _, _ = synthetic(rig, rows, per, 1.0)
+    g = rig.geometry
+    h, r, p1, p2 = (g[k] for k in ("length_m", "sensor_offset_m", "sensor1_fraction_ratio",
+                                   "sensor2_fraction_ratio"))
+    fractions = np.array(g["marker_positions_m"]) / h
+    m1, m2, al = data["string_length1"], data["string_length2"], data["tip_angle"]
+    best = np.inf
+    for _ in range(3):
+        start = time.perf_counter()
+        e = rod.estimate(m1, m2, al, h, r, p1, p2)
+        rod.backbone(e, h, fractions)
+        best = min(best, time.perf_counter() - start)
+    rate = len(m1) / best
+    loop_n = 200
+    start = time.perf_counter()
+    for i in range(0, len(m1), len(m1) // loop_n):
+        e1 = rod.estimate(m1[i], m2[i], al[i], h, r, p1, p2)
+        rod.backbone(e1, h, fractions)
+    loop_rate = loop_n / (time.perf_counter() - start)
+    func = get("rod")
+    start = time.perf_counter()
+    func(rig, data)
+    est_rate = len(m1) / (time.perf_counter() - start)
+    print(f"   batched: {len(m1):,} samples in {best:.3f} s = {rate:,.0f} samples/s "
+          f"[{mark(rate >= 20000)}: >= 20,000/s]; mean LM iterations {e.iterations.mean():.1f}")
+    print(f"   per-sample loop: {loop_rate:,.0f} samples/s; batched / loop = "
+          f"{rate / loop_rate:,.0f}x [{mark(rate / loop_rate >= 100)}: >= 100x]")
+    print(f"   estimators.rod (smoothing, ripple profile, 10 markers + tip): {est_rate:,.0f} "
+          "samples/s")
 
 
 # --- 4. speed --------------------------------------------------------------------------------
@@ -281,7 +463,7 @@ def speed(folder: Path, samples: int) -> None:
           "samples, as softlab estimate calls them)")
     print(f"   {'per-sample Python loop':28} {loop_rate:12,.0f} {1.0:8.1f}   "
           "(lvpcc.estimate + backbone, one sample per call)")
-    for name in ("lvpcc", "poly", "cc", "continuous"):
+    for name in ("lvpcc", "poly", "cc", "continuous"):   # rod: section 6 (25x slower)
         func = get(name)
         start = time.perf_counter()
         for lo in range(0, len(m1), BLOCK_ROWS):
@@ -294,13 +476,27 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=1_000_000)
     parser.add_argument("--skip-speed", action="store_true")
+    parser.add_argument("--only", default="", help="comma-separated sections to run: "
+                        "board,placement,two-zone,held-out,rod-speed,speed (default: all)")
     args = parser.parse_args(argv)
+    only = {x.strip() for x in args.only.split(",") if x.strip()}
+
+    def want(name):
+        return not only or name in only
+
     with tempfile.TemporaryDirectory(prefix="bench-estimate-") as tmp:
         folder = Path(tmp)
-        accuracy(folder)
-        placement()
-        two_zone()
-        if not args.skip_speed:
+        if want("board"):
+            accuracy(folder)
+        if want("placement"):
+            placement()
+        if want("two-zone"):
+            two_zone()
+        if want("held-out"):
+            held_out()
+        if want("rod-speed") and not args.skip_speed:
+            rod_speed()
+        if want("speed") and not args.skip_speed:
             speed(folder, args.samples)
     return 0
 
