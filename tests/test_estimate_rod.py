@@ -85,7 +85,8 @@ def test_held_configurations_with_the_rigs_noise_model():
     samples, xy = _samples(np.zeros(n), tension, moment, repeats=hold)
     est = get("rod")(JOINT, samples)
     settled = (np.arange(n * hold) % hold) >= 25
-    np.testing.assert_allclose(est.points[settled][..., :2], xy[settled], atol=1e-6)
+    # (the noise-sized Tikhonov term toward zero loads costs a few um on exact readings)
+    np.testing.assert_allclose(est.points[settled][..., :2], xy[settled], atol=2e-5)
     assert est.params["smoothed"][settled].all()
     assert not est.params["smoothed"][np.arange(1, n) * hold].any()   # each new load: own fit
     # With noise, the averaged loads are several times steadier than the per-sample fits.

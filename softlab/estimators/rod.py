@@ -19,7 +19,11 @@ From the rig file (``data/rigs/lvpcc-joint.toml``, the block "rod estimator"):
 * ``stiffness_ripple_ratio`` and ``bellows_count`` (optional, the simulator's keys): the
   bending stiffness ripples along the bellows, ``EI(s) = EI (1 + ripple cos(2 pi n s / h))``;
   the fit uses that profile (loads per unit mean-line ``EI``).
-* Each channel's ``noise``: the readings are regularized toward the previous samples
+* Each channel's ``noise``: a weak Tikhonov term toward zero loads, sized so that a load of
+  ``LOAD_SCALE`` (dimensionless ``F h^2 / EI``) costs as much as one noise standard deviation of
+  misfit, keeps the fit off the far branches that noise alone would call for (a nearly straight
+  joint "explained" by 400 N of axial force); ``residual`` is then flagged beyond 3 noise
+  standard deviations of misfit. And the readings are regularized toward the previous samples
   (:func:`softlab.models.rod.smooth_readings`: a causal mean over ``SMOOTHING_WINDOW`` samples
   where the sample agrees with it within that noise, chi^2 gate at 99 %); a rig without noise
   figures gets the exact per-sample fit. ``smoothed`` (0/1) records which samples took it.
@@ -42,6 +46,11 @@ from softlab.models import rod
 MODEL = "rod"
 GRAVITY_M_PER_S2 = 9.80665
 SMOOTHING_WINDOW = rod.SMOOTHING_WINDOW
+#: Dimensionless load (kappa0 h, F h^2 / EI) that the noise-sized Tikhonov term toward zero
+#: loads weighs like one noise standard deviation of misfit. The rig's loads stay below ~3
+#: (first buckling: 2.5); noisy readings of a nearly straight or S-shaped joint otherwise send
+#: the axial force to ~50 (400 N). 20 costs ~4 um of bias on exact readings (benchmark).
+LOAD_SCALE = 20.0
 FLAG_NAMES = {rod.RESIDUAL: "residual", rod.ILL_CONDITIONED: "ill_conditioned",
               rod.RESTARTED: "restarted", rod.INVALID: "invalid", rod.FOLD: "fold"}
 
@@ -89,13 +98,18 @@ def estimate(rig, samples, calibration=None) -> Estimate:
     noise = [float(c.noise or 0.0) for c in (sensors.base_length, sensors.tip_length,
                                              sensors.tip_angle)]
     smoothed = np.zeros(m1.shape, bool)
+    weight, residual_tol = 0.0, None
     if all(v > 0 for v in noise):
         covariance = rod.reading_covariance(*noise, r)
         m1, m2, alpha, smoothed = rod.smooth_readings(m1, m2, alpha, h, r, p1, p2,
                                                       covariance=covariance,
                                                       window=SMOOTHING_WINDOW)
+        spread = float(np.sqrt(np.trace(covariance)))     # rad: the readings' noise
+        weight = spread / LOAD_SCALE
+        residual_tol = 3.0 * spread
     result = rod.estimate(m1, m2, alpha, h, r, p1, p2, w_over_ei=physics["w_over_ei"],
-                          gravity_angle=physics["gravity_angle"], profile=physics["profile"])
+                          gravity_angle=physics["gravity_angle"], profile=physics["profile"],
+                          prior_weight=weight, residual_tol=residual_tol)
     xy = rod.backbone(result, h, np.append(fractions, 1.0), profile=physics["profile"])
     params = {"tip_force_x_per_ei": result.fx, "tip_force_y_per_ei": result.fy,
               "tip_moment_per_ei": result.m, "base_moment_per_ei": result.kappa0}

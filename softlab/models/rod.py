@@ -109,7 +109,7 @@ INVALID = 8
 #: sensed surface would fold and the length readings no longer hold.
 FOLD = 16
 
-STEPS = 24              # RK4 steps per rod length (shape error ~1e-7 h at 2 rad of bending)
+STEPS = 16              # RK4 steps per rod length (shape error < 1e-7 m here at 2 rad of bending)
 MAX_ITERATIONS = 15
 TOLERANCE = 1e-10       # rad: residual norm of a converged sample
 MAX_CONDITION = 1e7
@@ -285,6 +285,22 @@ def _cold_start(target, sig, q):
     return np.stack([coef[0], fx, fy])
 
 
+def _condition(jac):
+    """Frobenius-norm condition number of each (3, 3, n) Jacobian (inf where singular):
+    ``|J| |adj J| / |det J|``, closed form (an SVD per sample costs 10x more)."""
+    j = jac
+    cof = np.stack([
+        j[1, 1] * j[2, 2] - j[1, 2] * j[2, 1], j[1, 2] * j[2, 0] - j[1, 0] * j[2, 2],
+        j[1, 0] * j[2, 1] - j[1, 1] * j[2, 0], j[0, 2] * j[2, 1] - j[0, 1] * j[2, 2],
+        j[0, 0] * j[2, 2] - j[0, 2] * j[2, 0], j[0, 1] * j[2, 0] - j[0, 0] * j[2, 1],
+        j[0, 1] * j[1, 2] - j[0, 2] * j[1, 1], j[0, 2] * j[1, 0] - j[0, 0] * j[1, 2],
+        j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]])
+    det = j[0, 0] * cof[0] + j[0, 1] * cof[1] + j[0, 2] * cof[2]
+    norm = np.sqrt((j * j).sum((0, 1)) * (cof * cof).sum(0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(det != 0, norm / np.abs(det), np.inf)
+
+
 def _solve3(a, b):
     """Batched solve of a (n, 3, 3) x = b (n, 3)."""
     return np.linalg.solve(a, b[..., None])[..., 0]
@@ -303,6 +319,7 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
         d = u - prior
         cost = cost + weight**2 * (d * d).sum(0)
     lam = np.full(n, 1e-10)
+    last = np.full(n, np.inf)          # size of each sample's last accepted step
     its = np.zeros(n, np.int64)
     eye = np.eye(3)
     active = np.flatnonzero(np.isfinite(cost))
@@ -311,7 +328,7 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
         g = np.einsum("wpn,wn->pn", jac[:, :, active], r[:, active])
         if prior is not None:
             g += weight**2 * (u[:, active] - prior[:, active])
-        done = (np.sqrt((g * g).sum(0)) <= 1e-3 * tol)
+        done = (np.sqrt((g * g).sum(0)) <= 1e-3 * tol) | (last[active] <= 1e-3 * tol)
         if prior is None:
             done |= np.sqrt(cost[active]) <= tol
         active = active[~done & (lam[active] < 1e3)]   # 1e3: stalled at a least-squares point
@@ -328,6 +345,7 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
         step = -_solve3(jtj + (lam[active] * scale)[:, None, None] * eye, grad).T  # (3, a)
         size = np.sqrt((step * step).sum(0))
         step *= np.minimum(1.0, MAX_STEP / np.maximum(size, 1e-300))
+        size = np.minimum(size, MAX_STEP)
         trial = u[:, active] + step
         t_psi, t_jac, t_tip, t_max = _shoot(trial, q[:, active] if q.shape[1] > 1 else q,
                                             grid, wanted, flex)
@@ -346,6 +364,7 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
         k_tip[take] = t_tip[better]
         k_max[take] = t_max[better]
         lam[take] = np.maximum(lam[take] * 0.1, 1e-16)
+        last[take] = size[better]
         worse = active[~better]
         lam[worse] *= 10.0
     return u, r, jac, k_tip, k_max, its, cost
@@ -475,8 +494,7 @@ def estimate(M1, M2, alpha, h, r, P1, P2, *, w_over_ei=None, gravity_angle=None,
         its[bad] += ib
         flags[sel] |= RESTARTED
     flags |= np.where(residual > limit, RESIDUAL, 0)
-    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        cond = np.linalg.cond(np.moveaxis(jac, -1, 0))
+    cond = _condition(jac)
     flags |= np.where(~(cond <= max_condition), ILL_CONDITIONED, 0)
     flags |= np.where(k_max / h * r >= 1.0, FOLD, 0)
     ok = finite & np.isfinite(u).all(0) & np.isfinite(k_tip)
