@@ -36,6 +36,7 @@ from softlab.device import open_device
 from softlab.device.sim.lvpcc_joint import LVPCCJoint, rod_grid, solve_rod
 from softlab.estimators import get
 from softlab.models import lvpcc
+from softlab.models import rod as rod_model
 from softlab.protocols import configurations as conf
 from softlab.protocols.estimate import BLOCK_ROWS, estimate_session
 from softlab.rigs import load_rig, parse_rig
@@ -194,8 +195,9 @@ def two_zone() -> None:
     def at(v):
         return node[round(min(node, key=lambda q: abs(q - v)), 12)]
 
-    print(f"   {'tip force':>10} | {'exact: cc':>9} {'lvpcc':>7} {'poly':>7} | "
-          f"{'noisy: lvpcc':>12} {'poly':>7}")
+    print(f"   {'tip force':>10} | {'exact: cc':>9} {'lvpcc':>7} {'poly':>7} {'rod':>7} | "
+          f"{'noisy: lvpcc':>12} {'poly':>7} {'rod':>7}   (rod assumes the rig's uniform EI "
+          "with its ripple)")
     for force in (0.0, 2.0, 6.0):
         moment = rng.uniform(-2, 2, k)
         sol = solve_rod(0.0, force * rng.uniform(0, 1, k), moment, 0.5, h, grid,
@@ -208,8 +210,9 @@ def two_zone() -> None:
         exact = score(rig, *synthetic(rig, rows, 1, 0.0))
         noisy = score(rig, *synthetic(rig, rows, 200, 1.0))
         print(f"   {force:8.1f} N | {exact['cc'][0] * MM:9.2f} {exact['lvpcc'][0] * MM:7.2f} "
-              f"{exact['poly'][0] * MM:7.2f} | {noisy['lvpcc'][0] * MM:12.2f} "
-              f"{noisy['poly'][0] * MM:7.2f}")
+              f"{exact['poly'][0] * MM:7.2f} {exact['rod'][0] * MM:7.2f} | "
+              f"{noisy['lvpcc'][0] * MM:12.2f} {noisy['poly'][0] * MM:7.2f} "
+              f"{noisy['rod'][0] * MM:7.2f}")
 
 
 # --- 5. held out: elastica from an independent integrator -------------------------------------
@@ -291,10 +294,13 @@ def held_out(k: int = 120, repeats: int = 200) -> None:
           f"tip moment up to 3 N m,\n   EI {HELD_OUT_EI} N m^2, own weight {HELD_OUT_MASS} kg/m "
           "upright or sideways, uniform stiffness (the rig's ripple set to 0).\n"
           f"   Mean marker error, mm; noisy: {repeats} samples per joint with the rig's noise "
-          "(0.5 mm, 1 deg);\n   rod* = rod without the smoothing\n")
+          "(0.5 mm, 1 deg);\n   rod* = rod without its regularization (no smoothing, no load "
+          "prior); poly+s = poly fed the rod's\n   smoothed readings (the same averaging over the "
+          "previous samples, for a fair comparison)\n")
     f, mu, gravity = held_out_set(k)
     w_over_ei = HELD_OUT_MASS * 9.80665 / HELD_OUT_EI
-    print(f"   {'P':>5} | {'sensors':7} | {'lvpcc':>7} {'poly':>7} {'rod':>7} {'rod*':>7} | "
+    print(f"   {'P':>5} | {'sensors':7} | {'lvpcc':>7} {'poly':>7} {'rod':>7} {'rod*':>7} "
+          f"{'poly+s':>7} | "
           f"{'win: lvpcc':>10} {'poly':>7} {'rod':>7} | target: rod <= half of lvpcc and poly")
     for p in (0.75, 0.6):
         h = 0.25
@@ -315,7 +321,7 @@ def held_out(k: int = 120, repeats: int = 200) -> None:
         print(f"   (P = {p}: {len(rows)} of {k} solved: {n_s} S-shapes, {len(rows) - n_s} "
               f"C-shapes, {n_90} with the tip past 90 degrees)")
         for label, noise in (("exact", False), ("noisy", True)):
-            results = {name: [] for name in ("lvpcc", "poly", "rod", "rod*")}
+            results = {name: [] for name in ("lvpcc", "poly", "rod", "rod*", "poly+s")}
             for angle in (np.pi, -np.pi / 2):
                 chosen = [row for row in rows if gravity[row[0]] == angle]
                 if not chosen:
@@ -324,12 +330,20 @@ def held_out(k: int = 120, repeats: int = 200) -> None:
                 truth_xy = np.array([row[2] for row in chosen])
                 table = np.column_stack([headings, truth_xy.reshape(len(chosen), -1)])
                 reps = repeats if noise else 1
-                rig = held_out_rig(p, float(angle), noise)
+                rig = held_out_rig(p, float(angle), True)   # the estimator knows the noise
                 samples, truth, labels = synthetic(rig, table, reps, 1.0 if noise else 0.0)
                 plain = held_out_rig(p, float(angle), False)
-                for name, use_rig, model in (("lvpcc", rig, "lvpcc"), ("poly", rig, "poly"),
-                                             ("rod", rig, "rod"), ("rod*", plain, "rod")):
-                    est = get(model)(use_rig, samples)
+                smoothed = dict(samples)
+                cov = rod_model.reading_covariance(5e-4, 5e-4, np.radians(1.0), 0.1)
+                (smoothed["string_length1"], smoothed["string_length2"],
+                 smoothed["tip_angle"], _) = rod_model.smooth_readings(
+                    samples["string_length1"], samples["string_length2"], samples["tip_angle"],
+                    h, 0.1, p, p, covariance=cov)
+                for name, use_rig, model, data in (
+                        ("lvpcc", rig, "lvpcc", samples), ("poly", rig, "poly", samples),
+                        ("rod", rig, "rod", samples), ("rod*", plain, "rod", samples),
+                        ("poly+s", rig, "poly", smoothed)):
+                    est = get(model)(use_rig, data)
                     err = metrics.point_errors(est.points, truth)
                     per = metrics.per_configuration(est.points, truth, labels)
                     results[name].append((np.nansum(err), np.isfinite(err).sum(),
@@ -342,7 +356,7 @@ def held_out(k: int = 120, repeats: int = 200) -> None:
             ok = mean["rod"] <= 0.5 * min(mean["lvpcc"], mean["poly"])
             ok_win = win["rod"] <= 0.5 * min(win["lvpcc"], win["poly"])
             print(f"   {p:5.2f} | {label:7} | {mean['lvpcc'] * MM:7.3f} {mean['poly'] * MM:7.3f} "
-                  f"{mean['rod'] * MM:7.3f} {mean['rod*'] * MM:7.3f} | "
+                  f"{mean['rod'] * MM:7.3f} {mean['rod*'] * MM:7.3f} {mean['poly+s'] * MM:7.3f} | "
                   f"{win['lvpcc'] * MM:10.3f} {win['poly'] * MM:7.3f} {win['rod'] * MM:7.3f} | "
                   f"per sample [{mark(ok)}], window-averaged [{mark(ok_win)}]")
 

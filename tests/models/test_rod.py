@@ -223,3 +223,28 @@ def test_smoothing_averages_a_hold_and_lets_a_step_through():
     assert used[hold].mean() > 0.95
     assert np.std(sa[hold] - alpha[hold]) < 0.3 * np.std(noisy[hold] - alpha[hold])
     np.testing.assert_array_equal(sa[~used], noisy[~used])
+
+
+def test_a_noise_sized_load_prior_keeps_noisy_straight_joints_off_far_branches():
+    # Nearly straight joint, readings with the rig's noise: the exact fit "explains" the noise
+    # with huge axial forces on some samples; the Tikhonov term toward zero loads does not.
+    rng = np.random.default_rng(8)
+    n, p = 300, 0.75
+    psi1 = rng.normal(0, 5e-3, n)
+    alpha = rng.normal(0, 0.0175, n)
+    psi2 = alpha + rng.normal(0, 5e-3, n)
+    args = (*_lengths(psi1, psi2, alpha, p, p), alpha, H, R, p, p)
+    free = rod.estimate(*args)
+    held = rod.estimate(*args, prior_weight=0.026 / 20, residual_tol=0.078)
+    assert np.mean(np.abs(free.fx * H * H) > 20) > 0.9        # 160 N on this joint
+    assert np.mean(np.abs(held.fx * H * H) > 20) < 0.05
+    assert np.median(np.abs(held.fx * H * H)) < 1.0
+    assert np.abs(rod.backbone(held, H, [1.0])[:, 0, 1]).max() < 0.01
+    # On exact readings the same term costs micrometres.
+    rng = np.random.default_rng(9)
+    psi1, psi2, alpha, xy = _solve_rod(np.zeros(30), rng.uniform(0, 16, 30),
+                                       rng.uniform(-2, 2, 30), p, p)
+    est = rod.estimate(*_lengths(psi1, psi2, alpha, p, p), alpha, H, R, p, p,
+                       prior_weight=0.026 / 20, residual_tol=0.078)
+    assert np.abs(rod.backbone(est, H, FRACTIONS) - xy).max() < 2e-5
+    assert not np.any(est.flags & rod.RESIDUAL)
