@@ -58,9 +58,20 @@ coil the rod), the result is the least-squares shape that LM stopped at and the 
 ``ILL_CONDITIONED``, the shape still being the fitted one. Non-finite readings give NaN with
 ``INVALID``; a finite reading never gives a NaN.
 
-Regularization (``prior``, ``prior_weight``): Tikhonov toward a prior ``u`` (a previous
-sample's, or a smoothed one), minimizing ``|r|^2 + prior_weight^2 |u - u_prior|^2`` in the
-dimensionless ``u``; 0 (the default) is the exact fit.
+Stiffness profile (``profile``): a known ``EI(s) / EI_ref`` (the bellows' ripple) makes the
+second state the bending moment per unit ``EI_ref`` and ``psi' = (EI_ref / EI(s)) k``.
+
+Regularization, two kinds, both off by default (the exact fit):
+
+* ``prior``, ``prior_weight``: Tikhonov toward a prior ``u`` (zero loads by default), minimizing
+  ``|r|^2 + prior_weight^2 |u - u_prior|^2`` in the dimensionless ``u``. Sized by the noise it
+  keeps noisy readings of a nearly straight joint from being "explained" by huge axial forces.
+* :func:`smooth_readings`: the readings of a stream averaged over its previous samples where
+  they agree within the sensors' noise (a chi^2 gate), to be fitted instead of the raw ones.
+
+RK4 with ``STEPS = 16`` per length puts the centre line within 1e-7 m of the simulator's rod
+(0.5 mm steps) for loads bending the 250 mm joint by up to 2 rad (``tests/models/test_rod.py``
+asks 1e-6 m).
 
 Notes on the sources
 --------------------
