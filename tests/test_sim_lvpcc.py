@@ -136,7 +136,9 @@ def test_exact_sensors_measure_the_offset_curves_of_the_true_shape():
     s1, s2 = p1 * H, (1 - p2) * H
     fx, fy, m, ei = plant.loads(np.array([efforts]))
     sol = solve_rod(fx, fy, m, ei, H, rod_grid(H, [s1, s2, *g["marker_positions_m"]]),
-                    ripple=g["stiffness_ripple_ratio"], ripple_count=g["bellows_count"])
+                    ripple=g["stiffness_ripple_ratio"], ripple_count=g["bellows_count"],
+                    weight_n_per_m=9.81 * g["mass_per_length_kg_per_m"],
+                    tip_weight_n=9.81 * g["top_plate_mass_kg"])
 
     def at(a, s):
         return float(np.interp(s, sol.s, a[0]))
@@ -149,8 +151,9 @@ def test_exact_sensors_measure_the_offset_curves_of_the_true_shape():
     for i, pos in enumerate(g["marker_positions_m"]):
         assert last[f"marker{i}_x"] == pytest.approx(at(sol.x, pos), abs=1e-7)
         assert last[f"marker{i}_y"] == pytest.approx(at(sol.y, pos), abs=1e-7)
-    # A held configuration is solved once: the ramp's distinct states, then the cache.
-    assert plant.solves <= 60   # 0.5 s of bellows ramp at 100 Hz, then nothing new
+    # A held configuration is solved once: the ramps' states at RAMP_STEP_S (0.5 s of bellows
+    # ramp: 51, the release's 0.3 s: 31, its kink), then nothing new.
+    assert plant.solves <= 84
 
 
 def test_noise_levels_and_determinism():
@@ -162,8 +165,17 @@ def test_noise_levels_and_determinism():
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
     assert np.any(a["string_length1"] != c["string_length1"])
-    np.testing.assert_array_equal(a["marker9_y"], c["marker9_y"])   # truth has no noise
     hold = a["t"] > 0.7
+    # The mocap: each marker off the centre line by its placement error (the same for every
+    # seed: the unit's), plus white tracker noise.
+    g = RIG.geometry
+    for i in range(10):
+        dx = (a[f"marker{i}_x"] - exact[f"marker{i}_x"])[hold]
+        dy = (a[f"marker{i}_y"] - exact[f"marker{i}_y"])[hold]
+        assert np.hypot(dx.mean(), dy.mean()) == pytest.approx(g["marker_bias_m"], abs=1e-4)
+        assert np.std(dx) == pytest.approx(g["mocap_noise_m"], rel=0.2)
+        cx = (c[f"marker{i}_x"] - exact[f"marker{i}_x"])[hold]
+        assert cx.mean() == pytest.approx(dx.mean(), abs=1e-4)
     for name, sigma in (("string_length1", 5e-4), ("string_length2", 5e-4),
                         ("tip_angle", np.radians(1.0))):
         noise = (a[name] - exact[name])[hold]

@@ -31,16 +31,29 @@ the fixed pulley direction ``direction_rad``, and the tip moment ``e max_moment_
 the watchdog release the winch and the moment (the bellows keep their pressure). ``t``, ``a``
 and ``c`` are not supported by this board (``E1``).
 
+The rod is the plants' mechanics core (:mod:`softlab.device.sim.rod`) in the joint's plane, with
+its own weight and the top plate's (``mass_per_length_kg_per_m``, ``top_plate_mass_kg``; the
+joint stands upright, gravity along -x: assumed, the paper does not say).
+
 Sensors: the string potentiometers measure the offset curves at ``r`` on the +y side, exactly
 ``M1 = P1 h - r psi(P1 h)`` and ``M2 = P2 h - r (alpha - psi((1 - P2) h))`` for any shape
-without folds (``r |kappa| < 1``), with Gaussian noise of the channel's ``noise`` (0.5 mm) and the
-string-pot conversion's ADC quantization; the tip IMU reports ``alpha = psi(h)`` with its noise
-(1 deg). ``noise=0`` in the device URL gives exact sensors (wire rounding only, 0.1 um). Ground
-truth: every ``[[truth]]`` channel named ``<point>_x`` / ``<point>_y`` with a ``position_m`` is the
-centre line's position at that arc length (the ten mocap markers), exact.
+without folds (``r |kappa| < 1``), each read through its own offset and scale error (fixed by the
+unit: ``string_pot_offset_error_m``, ``string_pot_scale_error_ratio``), with Gaussian noise of the
+channel's ``noise`` (0.5 mm) and the string-pot conversion's ADC quantization; the tip IMU reports
+``alpha = psi(h)`` with a bias (``imu_bias_rad``) and its noise (1 deg). Ground truth is what the
+motion capture sees: every ``[[truth]]`` channel named ``<point>_x`` / ``<point>_y`` with a
+``position_m`` is a marker stuck on the joint near that arc length, off the centre line by a
+placement error of ``marker_bias_m`` in a direction fixed on the body (drawn per marker by the
+unit), plus the tracker's white noise ``mocap_noise_m``. The errors of a unit are fixed by
+``unit`` (the physical joint), not by the noise seed. ``noise=0`` in the device URL gives an ideal
+rig: exact sensors and markers on the centre line (wire rounding only, 0.1 um).
 
-Not modelled: the string pots' 2.2 N spring, gravity, bellows inflation dynamics beyond the ramp,
-contact with the backstop (the deflection stays in the plane by construction).
+While the loads ramp, the states are solved at ``RAMP_STEP_S`` when the command arrives and
+interpolated linearly in time; a held state is solved exactly, once.
+
+Not modelled: the string pots' 2.2 N spring, bellows inflation dynamics beyond the ramp, contact
+with the backstop (the deflection stays in the plane by construction), markers shifting on the
+skin between configurations.
 """
 
 from __future__ import annotations
@@ -50,15 +63,16 @@ from typing import NamedTuple
 
 import numpy as np
 
+from softlab.device.sim import rod
 from softlab.device.sim.board import Plant, WireChannel
 from softlab.errors import RigError
 from softlab.rigs import Rig
 
-ROD_STEP_M = 0.0025        # largest integration step of the rod (RK4): error < 1e-9 m here
-NEWTON_TOL_NM = 1e-12      # |m(h) - M| at convergence
-NEWTON_ITERATIONS = 30
-CONTINUATION_STEPS = 8     # load steps for cases plain Newton does not converge on
+ROD_STEP_M = 0.0025        # default largest integration step of the rod (RK4): error < 1e-9 m
+PLANT_STEP_M = 0.00625     # the plant's (2.5 x faster): heading error < 3e-7 rad, position 1e-8 m
 CACHE_SIZE = 4096          # solved load states kept
+RAMP_STEP_S = 0.01         # time step of the states solved along a load ramp
+GRAVITY_M_PER_S2 = 9.81
 WIRE_FORMAT = "%.7f"       # 0.1 um, 0.1 urad on the wire
 
 
@@ -96,81 +110,25 @@ def rod_grid(length: float, points=(), max_step: float = ROD_STEP_M) -> np.ndarr
     return out
 
 
-def _flexibility(s, length, ripple, ripple_count, profile=None):
-    """1 / (EI(s) / EI0) at arc lengths ``s``."""
-    s = np.asarray(s, dtype=float)
-    relative = np.ones_like(s) if profile is None else np.asarray(profile(s), dtype=float)
-    if ripple:
-        relative = relative * (1.0 + ripple * np.cos(2.0 * np.pi * ripple_count * s / length))
-    return 1.0 / relative
-
-
-def _shoot(base_moment, force_x, force_y, stiffness, grid, flex, sensitivity=True):
-    """RK4 over the grid from psi(0) = 0, m(0) = base_moment (all arrays (K,)).
-
-    ``flex`` is (start, middle, end) of each step's 1 / relative stiffness, (G - 1,) each
-    (one-sided at the ends, so a stiffness jump on a node is integrated exactly). Returns psi(h),
-    m(h), dm(h)/dm(0) (the last None without ``sensitivity``).
-    """
-    flex_lo, flex_mid, flex_hi = flex
-    psi = np.zeros_like(base_moment)
-    m = base_moment.copy()
-    dpsi = np.zeros_like(base_moment)
-    dm = np.ones_like(base_moment)
-    inv_ei = 1.0 / stiffness
-
-    def rhs(psi, m, dpsi, dm, f):
-        sin, cos = np.sin(psi), np.cos(psi)
-        g = f * inv_ei
-        d_psi = m * g
-        d_m = force_x * sin - force_y * cos
-        if not sensitivity:
-            return d_psi, d_m, None, None
-        return d_psi, d_m, dm * g, (force_x * cos + force_y * sin) * dpsi
-
-    for i in range(len(grid) - 1):
-        d = grid[i + 1] - grid[i]
-        half = 0.5 * d
-        k1 = rhs(psi, m, dpsi, dm, flex_lo[i])
-        if sensitivity:
-            k2 = rhs(psi + half * k1[0], m + half * k1[1], dpsi + half * k1[2],
-                     dm + half * k1[3], flex_mid[i])
-            k3 = rhs(psi + half * k2[0], m + half * k2[1], dpsi + half * k2[2],
-                     dm + half * k2[3], flex_mid[i])
-            k4 = rhs(psi + d * k3[0], m + d * k3[1], dpsi + d * k3[2], dm + d * k3[3],
-                     flex_hi[i])
-            dpsi = dpsi + d / 6.0 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
-            dm = dm + d / 6.0 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
-        else:
-            k2 = rhs(psi + half * k1[0], m + half * k1[1], None, None, flex_mid[i])
-            k3 = rhs(psi + half * k2[0], m + half * k2[1], None, None, flex_mid[i])
-            k4 = rhs(psi + d * k3[0], m + d * k3[1], None, None, flex_hi[i])
-        psi = psi + d / 6.0 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
-        m = m + d / 6.0 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-    return psi, m, (dm if sensitivity else None)
-
-
-def _newton(base_moment, force_x, force_y, moment, stiffness, grid, flex):
-    """Newton on m(0); returns (base_moment, converged mask)."""
-    converged = np.zeros(base_moment.shape, bool)
-    for _ in range(NEWTON_ITERATIONS):
-        _, m_tip, dm_tip = _shoot(base_moment, force_x, force_y, stiffness, grid, flex)
-        residual = m_tip - moment
-        converged = np.abs(residual) <= NEWTON_TOL_NM * np.maximum(1.0, np.abs(moment))
-        if converged.all():
-            break
-        step = np.zeros_like(residual)
-        np.divide(residual, dm_tip, out=step, where=dm_tip != 0)
-        # A damped step: never more than the scale of the loads (keeps far guesses sane).
-        limit = 0.5 * (np.abs(moment) + np.hypot(force_x, force_y) * grid[-1]) + 1e-3
-        base_moment = np.where(converged, base_moment,
-                               base_moment - np.clip(step, -limit, limit))
-    return base_moment, converged & np.isfinite(base_moment)
+def _relative_stiffness(length, ripple, ripple_count, profile=None):
+    """EI(s) / EI0 along the rod as a callable for the core (:class:`rod.Rod`)."""
+    def relative(s):
+        s = np.asarray(s, dtype=float)
+        out = np.ones_like(s) if profile is None else np.asarray(profile(s), dtype=float)
+        if ripple:
+            out = out * (1.0 + ripple * np.cos(2.0 * np.pi * ripple_count * s / length))
+        return out
+    return relative
 
 
 def solve_rod(force_x, force_y, moment, stiffness, length, grid=None, *, ripple=0.0,
-              ripple_count=4.0, profile=None) -> RodSolution:
-    """Static planar Kirchhoff rod, clamped at the base, loaded by a tip force and moment.
+              ripple_count=4.0, profile=None, weight_n_per_m=0.0, tip_weight_n=0.0
+              ) -> RodSolution:
+    """Static planar rod, clamped at the base, loaded by a tip force and moment and its weight.
+
+    The joint's plane of the mechanics core (:mod:`softlab.device.sim.rod`): this frame's x is
+    the core's z (the undeformed backbone), y the core's x; a moment about the core's y bends
+    toward +y here.
 
     Parameters
     ----------
@@ -191,8 +149,9 @@ def solve_rod(force_x, force_y, moment, stiffness, length, grid=None, *, ripple=
         Ripple periods over the length (the bellows).
     profile : callable, optional
         ``profile(s)`` -> relative stiffness along the rod (ndarray (G,) from (G,)), multiplying
-        ``EI0`` (and the ripple): e.g. a joint stiffer over its base half. Put the profile's
-        jumps on grid nodes.
+        ``EI0`` (and the ripple). Put the profile's jumps on grid nodes.
+    weight_n_per_m, tip_weight_n : float, N/m and N
+        The joint's own weight and its top plate's, along -x (an upright joint).
 
     Returns
     -------
@@ -206,65 +165,23 @@ def solve_rod(force_x, force_y, moment, stiffness, length, grid=None, *, ripple=
     """
     force_x, force_y, moment, stiffness = np.broadcast_arrays(
         *(np.asarray(a, dtype=float) for a in (force_x, force_y, moment, stiffness)))
-    shape = force_x.shape
-    fx, fy, mt, ei = (a.reshape(-1) for a in (force_x, force_y, moment, stiffness))
-    if np.any(~(ei > 0)):
+    if np.any(~(stiffness > 0)):
         raise ValueError("the bending stiffness must be positive")
     grid = rod_grid(length) if grid is None else np.asarray(grid, dtype=float)
-    eps = 1e-12 * length
-    flex = tuple(_flexibility(at, length, ripple, ripple_count, profile) for at in
-                 (grid[:-1] + eps, 0.5 * (grid[1:] + grid[:-1]), grid[1:] - eps))
-    # Small-deflection guess: m(0) = M + F_y h.
-    base = mt + fy * length
-    base, ok = _newton(base, fx, fy, mt, ei, grid, flex)
-    if not ok.all():
-        # Continuation in the load for the hard cases: from straight, in CONTINUATION_STEPS.
-        bad = ~ok
-        b = np.zeros(int(bad.sum()))
-        for k in range(1, CONTINUATION_STEPS + 1):
-            lam = k / CONTINUATION_STEPS
-            b, good = _newton(b, lam * fx[bad], lam * fy[bad], lam * mt[bad], ei[bad], grid,
-                              flex)
-        if not good.all():
-            raise RuntimeError("the rod's shooting did not converge (a load past buckling?)")
-        base[bad] = b
-    # Final pass: heading, moment and position on the grid.
-    count = len(grid)
-    heading = np.zeros((count, fx.size))
-    bending = np.zeros((count, fx.size))
-    x = np.zeros((count, fx.size))
-    y = np.zeros((count, fx.size))
-    psi = np.zeros(fx.size)
-    m = base.copy()
-    px = np.zeros(fx.size)
-    py = np.zeros(fx.size)
-    bending[0] = m
-    inv_ei = 1.0 / ei
-    for i in range(count - 1):
-        d = grid[i + 1] - grid[i]
-        half = 0.5 * d
-        fa, fm, fb = flex[0][i] * inv_ei, flex[1][i] * inv_ei, flex[2][i] * inv_ei
-        s1, c1 = np.sin(psi), np.cos(psi)
-        a_psi, a_m = m * fa, fx * s1 - fy * c1
-        p2, m2 = psi + half * a_psi, m + half * a_m
-        s2, c2 = np.sin(p2), np.cos(p2)
-        b_psi, b_m = m2 * fm, fx * s2 - fy * c2
-        p3, m3 = psi + half * b_psi, m + half * b_m
-        s3, c3 = np.sin(p3), np.cos(p3)
-        c_psi, c_m = m3 * fm, fx * s3 - fy * c3
-        p4, m4 = psi + d * c_psi, m + d * c_m
-        s4, c4 = np.sin(p4), np.cos(p4)
-        d_psi, d_m = m4 * fb, fx * s4 - fy * c4
-        px = px + d / 6.0 * (c1 + 2.0 * (c2 + c3) + c4)
-        py = py + d / 6.0 * (s1 + 2.0 * (s2 + s3) + s4)
-        psi = psi + d / 6.0 * (a_psi + 2.0 * (b_psi + c_psi) + d_psi)
-        m = m + d / 6.0 * (a_m + 2.0 * (b_m + c_m) + d_m)
-        heading[i + 1], bending[i + 1], x[i + 1], y[i + 1] = psi, m, px, py
-
-    def out(a):
-        return np.moveaxis(a, 0, -1).reshape(shape + (count,))
-
-    return RodSolution(grid, out(heading), out(x), out(y), out(bending))
+    zero = np.zeros_like(force_x)
+    beam = rod.Rod(float(length), 1.0, torsional_stiffness_nm2=1.0,
+                   stiffness_profile=_relative_stiffness(length, ripple, ripple_count, profile))
+    shape = rod.solve(
+        beam, stiffness_scale=stiffness, grid_m=grid,
+        tip_force_n=np.stack([force_y, zero, force_x - tip_weight_n], -1),
+        tip_moment_nm=np.stack([zero, moment, zero], -1),
+        distributed_force_n_per_m=np.array([0.0, 0.0, -float(weight_n_per_m)]))
+    if not shape.converged.all():
+        raise RuntimeError("the rod's shooting did not converge (a load past buckling?)")
+    tangent = shape.rotation[..., :, 2]
+    heading = np.unwrap(np.arctan2(tangent[..., 0], tangent[..., 2]), axis=-1)
+    return RodSolution(grid, heading, shape.position[..., 2], shape.position[..., 0],
+                       shape.moment[..., 1])
 
 
 class LVPCCJoint(Plant):
@@ -272,7 +189,7 @@ class LVPCCJoint(Plant):
 
     firmware = "sim-lvpcc-joint-1.0.0"
 
-    def __init__(self, rig: Rig, rng: np.random.Generator, noise: float = 1.0):
+    def __init__(self, rig: Rig, rng: np.random.Generator, noise: float = 1.0, unit: int = 0):
         super().__init__(rig, rng, noise)
         g = rig.geometry
         name = rig.name
@@ -290,6 +207,8 @@ class LVPCCJoint(Plant):
         self.stiffen_pa = geo("stiffening_pressure_pa")
         self.ripple = float(g.get("stiffness_ripple_ratio", 0.0))
         self.ripple_count = float(g.get("bellows_count", 4.0))
+        self.weight = float(g.get("mass_per_length_kg_per_m", 0.0)) * GRAVITY_M_PER_S2
+        self.tip_weight = float(g.get("top_plate_mass_kg", 0.0)) * GRAVITY_M_PER_S2
         # Sensors: two length channels (at the base and at the tip) and the tip angle.
         lengths = [c for c in rig.channels if c.kind == "length"]
         angles = [c for c in rig.channels if c.kind == "angle"]
@@ -309,7 +228,21 @@ class LVPCCJoint(Plant):
                                "<point>_y with a position_m")
             self.truth_points.append((c.name, float(c.position_m), c.name.endswith("_y")))
         points = [p for _, p, _ in self.truth_points]
-        self.grid = rod_grid(self.length, [*points, self.end1, self.end2])
+        # The unit's errors (fixed by the physical joint, not by the noise seed), scaled by noise.
+        unit_rng = np.random.default_rng([unit, 0x1CC0])
+        scale = float(noise)
+        markers = sorted(set(points))
+        self._marker_index = {p: i for i, p in enumerate(markers)}
+        angle = unit_rng.uniform(0.0, 2.0 * np.pi, len(markers))
+        bias = float(g.get("marker_bias_m", 0.0)) * scale
+        self.marker_bias = bias * np.column_stack([np.cos(angle), np.sin(angle)])  # (t, n)
+        self.mocap_noise = float(g.get("mocap_noise_m", 0.0)) * scale
+        self.pot_offset = unit_rng.normal(0.0, 1.0, 2) * float(
+            g.get("string_pot_offset_error_m", 0.0)) * scale
+        self.pot_scale = 1.0 + unit_rng.normal(0.0, 1.0, 2) * float(
+            g.get("string_pot_scale_error_ratio", 0.0)) * scale
+        self.imu_bias = unit_rng.normal(0.0, 1.0) * float(g.get("imu_bias_rad", 0.0)) * scale
+        self.grid = rod_grid(self.length, [*points, self.end1, self.end2], PLANT_STEP_M)
         self._node = {float(v): int(np.argmin(np.abs(self.grid - v)))
                       for v in (*points, self.end1, self.end2, self.length)}
         # Actuators: pressure -> stiffness, cable-motor -> tip force, other -> tip moment.
@@ -331,6 +264,7 @@ class LVPCCJoint(Plant):
         self.target = np.zeros(n)
         self.t_command = np.zeros(n)
         self._cache: dict[bytes, np.ndarray] = {}
+        self._ramp = None   # (times (k,), values (k, 3 + T)) solved along the present ramp
         self.solves = 0   # rod solves done (for tests and benchmarks)
         names = [*rig.channel_names, *rig.truth_names]
         self._channels = tuple(WireChannel(n_, rig.channel(n_).unit, WIRE_FORMAT)
@@ -363,6 +297,19 @@ class LVPCCJoint(Plant):
         self.start = current
         self.target = np.asarray(efforts, dtype=float)
         self.t_command = np.full(len(efforts), now)
+        self._plan_ramp()
+
+    def _plan_ramp(self) -> None:
+        """Solve the states along the new ramp at RAMP_STEP_S (and its kinks) in one batch."""
+        moving = self.target != self.start
+        ends = (self.t_command + self.ramp)[moving & (self.ramp > 0)]
+        if not len(ends):
+            self._ramp = None
+            return
+        now, last = self.t, float(ends.max())
+        count = max(2, math.ceil((last - now) / RAMP_STEP_S) + 1)
+        times = np.unique(np.concatenate([np.linspace(now, last, count), ends]))
+        self._ramp = (times, self.shape_values(self.efforts_at(times)))
 
     def speeds(self, values):
         if len(values) != len(self.order):
@@ -397,13 +344,21 @@ class LVPCCJoint(Plant):
         if missing:
             fx, fy, mt, ei = self.loads(unique[missing])
             sol = solve_rod(fx, fy, mt, ei, self.length, self.grid, ripple=self.ripple,
-                            ripple_count=self.ripple_count)
+                            ripple_count=self.ripple_count, weight_n_per_m=self.weight,
+                            tip_weight_n=self.tip_weight)
             self.solves += len(missing)
             node = self._node
             columns = [sol.heading[:, node[self.end1]], sol.heading[:, node[self.end2]],
                        sol.heading[:, node[self.length]]]
             for _, position, is_y in self.truth_points:
-                columns.append((sol.y if is_y else sol.x)[:, node[position]])
+                # the marker: the centre line plus its placement error along (tangent, normal)
+                k = node[position]
+                bt, bn = self.marker_bias[self._marker_index[position]]
+                psi = sol.heading[:, k]
+                if is_y:
+                    columns.append(sol.y[:, k] + bt * np.sin(psi) + bn * np.cos(psi))
+                else:
+                    columns.append(sol.x[:, k] + bt * np.cos(psi) - bn * np.sin(psi))
             values = np.column_stack(columns)
             if len(self._cache) + len(missing) > CACHE_SIZE:
                 self._cache.clear()
@@ -417,16 +372,18 @@ class LVPCCJoint(Plant):
 
     def outputs(self, times: np.ndarray) -> np.ndarray:
         times = np.asarray(times, dtype=float)
-        exact = self.shape_values(self.efforts_at(times))
+        exact = self._states(times)
         self.t = max(self.t, float(times[-1]))
         psi1, psi2, alpha = exact[:, 0], exact[:, 1], exact[:, 2]
         r, h = self.offset, self.length
         readings = {
-            self.base_sensor.name: self.fraction1 * h - r * psi1,
-            self.tip_sensor.name: self.fraction2 * h - r * (alpha - psi2),
+            self.base_sensor.name: (self.fraction1 * h - r * psi1) * self.pot_scale[0]
+            + self.pot_offset[0],
+            self.tip_sensor.name: (self.fraction2 * h - r * (alpha - psi2)) * self.pot_scale[1]
+            + self.pot_offset[1],
         }
         angle_name = next(c.name for c in self.rig.channels if c.kind == "angle")
-        readings[angle_name] = alpha
+        readings[angle_name] = alpha + self.imu_bias
         columns = []
         for c in self.rig.channels:
             value = readings[c.name]
@@ -434,7 +391,26 @@ class LVPCCJoint(Plant):
                 value = value + self.rng.normal(0.0, self.sensor_noise[c.name] * self.noise,
                                                 value.shape)
             columns.append(_quantize(value, self._conversions[c.name]) if self.noise else value)
-        return np.column_stack([*columns, exact[:, 3:]])
+        truth = exact[:, 3:]
+        if self.mocap_noise:
+            truth = truth + self.rng.normal(0.0, self.mocap_noise, truth.shape)
+        return np.column_stack([*columns, truth])
+
+    def _states(self, times: np.ndarray) -> np.ndarray:
+        """Shape values at ``times``: interpolated along a planned ramp, exact when held."""
+        efforts = self.efforts_at(times)
+        out = np.empty((len(times), 3 + len(self.truth_points)))
+        ramp = self._ramp
+        inside = np.zeros(len(times), bool)
+        if ramp is not None:
+            t_ramp, values = ramp
+            inside = (times >= t_ramp[0]) & (times < t_ramp[-1])
+            if inside.any():
+                out[inside] = np.column_stack([np.interp(times[inside], t_ramp, v)
+                                               for v in values.T])
+        if (~inside).any():
+            out[~inside] = self.shape_values(efforts[~inside])
+        return out
 
 
 def _quantize(value: np.ndarray, conversion) -> np.ndarray:
