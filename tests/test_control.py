@@ -165,7 +165,9 @@ def test_a_10_mm_step_meets_the_targets_and_is_recorded(tmp_path, cli):
     assert res.code == 0, res
     s = json.loads(res.out)
     assert s["settling_time_s"] <= 2.0 and s["overshoot"] <= 0.10
-    assert s["steady_state_error_m"] <= 0.0005 and s["truth_steady_state_error_m"] <= 0.0005
+    # The counters see the motor, not the arm: on the rod twin the true tendon length is off
+    # by the tendon's stretch and the tube's friction, 1.3 mm (0.5 mm bound on the old twin).
+    assert s["steady_state_error_m"] <= 0.0005 and s["truth_steady_state_error_m"] <= 0.0025
     assert 0 < s["rise_time_s"] < s["settling_time_s"]
     assert s["period_jitter_p99_s"] < 1e-9 and s["clock"] == "virtual"
     assert s["measurement"] == "counters" and "counters" in s["measurement_label"]
@@ -214,7 +216,9 @@ def test_targets_from_a_file_and_gains_from_the_protocol_file(tmp_path, cli):
 
 
 def test_truth_measurement_is_labelled_as_simulator_only(tmp_path, cli):
-    res = cli("control", "--device", SIM, "--step", "-0.005", "--duration", "1.5",
+    # An absolute target: the hanging arm's true length starts above the slack 200 mm (its
+    # weight stretches it), which a relative --step would ask to hold first.
+    res = cli("control", "--device", SIM, "--targets", "0.195", "--duration", "1.5",
               "--measure", "truth", "-o", tmp_path / "t.h5", "--json", "--no-plot")
     assert res.code == 0, res
     s = json.loads(res.out)

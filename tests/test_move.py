@@ -38,10 +38,12 @@ def test_open_loop_circle_tracks_ground_truth(tmp_path, cli):
     assert res.code == 0, res
     s = json.loads(res.out)
     assert s["targets"] == 12 and s["reached"] == 12 and s["model"] == "cc-tendon"
-    assert s["tracking_rmse_m"] < 0.0015  # counter resolution + the board's dead band
+    # The rod twin (gravity, tendon stretch and friction; issue 14) falls short of the CC
+    # inverse kinematics' circle by ~25 %: 17.6 mm RMSE (0.47 mm on the old CC-exact twin).
+    assert 0.010 < s["tracking_rmse_m"] < 0.025
     assert s["model_residual_m"] < 1e-12 and 0 < s["solve_time_s"] < 0.01
     errors = [p["tracking_error_m"] for p in s["points"]]
-    assert len(errors) == 12 and max(errors) < 0.002
+    assert len(errors) == 12 and max(errors) < 0.03
     summary, rows, events, tx = _read(path)
     assert summary["exit_status"] == "ok" and summary["truth"][:3] == ["tip_x", "tip_y", "tip_z"]
     assert len(rows["t"]) == 12 and np.all(rows["reached"] == 1)
@@ -61,7 +63,8 @@ def test_single_target_move(tmp_path, cli):
               "--json")
     assert res.code == 0, res
     s = json.loads(res.out)
-    assert s["reached"] == 1 and s["tracking_rmse_m"] < 0.0015
+    # 9.1 mm on the rod twin (0.2 mm on the old CC-exact twin): the arm is not CC.
+    assert s["reached"] == 1 and 0.004 < s["tracking_rmse_m"] < 0.015
 
 
 def test_unreachable_target_is_refused_before_any_motion(tmp_path, cli):

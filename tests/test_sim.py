@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from softlab.device import open_device
+from softlab.device.sim import rod
 from softlab.device.sim.sperling_arm import _first_order_lag, _play_operator
-from softlab.models import cc
 from softlab.rigs import load_rig
 
 RIG = load_rig("sperling-arm")
@@ -48,33 +48,55 @@ def test_same_seed_same_samples_other_seed_other_noise_same_truth():
 
 
 def test_pulling_a_tendon_bends_toward_it_and_counts_travel():
-    data = _run("sim://sperling-arm?seed=1&clock=virtual&noise=0",
-                [(("set_speeds", [0.6, 0.0, 0.0]), 1.0), (("set_speeds", [0, 0, 0]), 0.5)])
-    # Tendon 1 sits at 90 degrees: the tip moves toward +y, not x.
-    assert data["tip_y"][-1] > 0.03 and abs(data["tip_x"][-1]) < 1e-9
+    plan = [(("set_speeds", [0.6, 0.0, 0.0]), 1.0), (("set_speeds", [0, 0, 0]), 0.5)]
+    with open_device("sim://sperling-arm?seed=1&clock=virtual&noise=0") as dev:
+        plant = dev.link.transport.board.plant
+        dev.start_stream(100)
+        batches = []
+        for cmd, seconds in plan:
+            dev.set_speeds(cmd[1])
+            t_end = dev.clock.now() + seconds
+            while dev.clock.now() < t_end - 1e-9:
+                batches.append(dev.read_batch(min(0.2, t_end - dev.clock.now())))
+                dev.keepalive()
+        names = dev.channel_names
+        last = dict(zip(names, batches[-1].values[-1], strict=True))
+        tau = plant.last_tensions[-1]
+        felt = plant.friction_state.copy()
+    # Tendon 1 sits at 90 degrees: the tip moves toward +y, not x (tendons 2 and 3 mirror).
+    assert last["tip_y"] > 0.03 and abs(last["tip_x"]) < 1e-9
     # Counts follow the travel: 0.6 * 6 rad/s for 1 s (minus the motor's lag) at 298/rev.
     p = RIG.actuators[0].parameters
     theta = 0.6 * p["max_speed_rad_per_s"] * (1.0 - p["time_constant_s"] * (1 - math.exp(-20)))
     theta += 0.6 * p["max_speed_rad_per_s"] * p["time_constant_s"]  # coasting after the stop
     expected = theta * p["counts_per_rev"] / (2 * math.pi)
-    assert abs(data["count1"][-1] - expected) <= 2
-    assert data["count2"][-1] == 0 and data["count3"][-1] == 0
-    # Ground truth is self-consistent: the tip and the sensor lengths of one CC configuration.
-    travel = data["count1"][-1] * 2 * math.pi * p["spool_radius_m"] / p["counts_per_rev"]
-    lengths = RIG.geometry["length_m"] - np.array([travel, 0.0, 0.0])
-    kappa, phi, ell = cc.config_from_lengths(lengths, [a.radius_m for a in RIG.actuators],
-                                             [a.angle_rad for a in RIG.actuators])
-    tip = cc.tip(kappa, phi, ell)
-    # The counter quantizes the travel by 0.1 mm, so the comparison holds to that.
-    assert np.hypot(tip[0] - data["tip_x"][-1], tip[1] - data["tip_y"][-1]) < 5e-4
+    assert abs(last["count1"] - expected) <= 2
+    assert last["count2"] == 0 and last["count3"] == 0
+    # Ground truth is the rod's: solve the core directly with the plant's tensions (hanging,
+    # gravity along +z) and compare the tip and the sensors' surface curves; the plant
+    # interpolates a table of such solves.
+    g = RIG.geometry
+    radius = g["diameter_m"] / 2
+    e = g["youngs_modulus_pa"]
+    beam = rod.Rod(g["length_m"], e * math.pi * radius**4 / 4, axial_stiffness_n=e * math.pi
+                   * radius**2, mass_per_length_kg_per_m=g["mass_per_length_kg_per_m"])
+    offsets = np.array([[a.radius_m * math.cos(a.angle_rad), a.radius_m * math.sin(a.angle_rad)]
+                        for a in RIG.actuators])
+    shape = rod.solve(beam, tendons=rod.Tendons(offsets), tensions_n=tau,
+                      gravity_m_per_s2=[0, 0, 9.81])
+    np.testing.assert_allclose([last["tip_x"], last["tip_y"], last["tip_z"]], shape.tip,
+                               atol=2e-4)
     sensors = [c for c in RIG.channels if c.kind == "resistance"]
-    s_true = np.array([data[f"sensor_length{i}"][-1] for i in (1, 2, 3)])
-    kappa, phi, ell = cc.config_from_lengths(s_true, [c.radius_m for c in sensors],
-                                             [c.angle_rad for c in sensors])
-    np.testing.assert_allclose(cc.tip(kappa, phi, ell),
-                               [data["tip_x"][-1], data["tip_y"][-1], data["tip_z"][-1]],
-                               atol=2e-5)  # 1 um rounding on the wire, amplified ~10x by
-    #                                          the inverse over a 12 mm sensor radius
+    s_off = [[c.radius_m * math.cos(c.angle_rad), c.radius_m * math.sin(c.angle_rad)]
+             for c in sensors]
+    np.testing.assert_allclose([last[f"sensor_length{i}"] for i in (1, 2, 3)],
+                               rod.curve_length(shape, s_off), atol=2e-5)
+    # The pulled tendon's path is its free length plus its stretch tau / k; the others hold
+    # little more than their share of the hanging arm's weight.
+    k = p["tendon_stiffness_n_per_m"]
+    assert shape.tendon_length[0] == pytest.approx(g["length_m"] - felt[0] + tau[0] / k,
+                                                   abs=1e-4)
+    assert tau[0] > 1.0 and np.all(tau[1:] < 0.1 * tau[0])
 
 
 def test_resistance_rises_with_sensor_length_through_the_divider():

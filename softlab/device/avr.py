@@ -55,7 +55,6 @@ from softlab.device.base import SampleBatch, WireDevice
 from softlab.device.serial import SerialTransport
 from softlab.device.sim.sperling_arm import DRIFT_TIME_S, SperlingArm
 from softlab.errors import BadInput, DeviceError, ProtocolError
-from softlab.models import cc
 from softlab.rigs import Rig, load_rig
 
 FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
@@ -115,16 +114,14 @@ class EmulatedArm(SperlingArm):
         times = np.array([t])
         t_prev = self.t
         travel = self._motor_travel(times)
-        kappa, phi, ell = self.shape(travel)
-        lengths = cc.lengths_from_config(kappa, phi, ell, self.sensor_radius, self.sensor_angles)
+        tip, lengths = self.physics(travel)   # the rod twin's statics, with tendon friction
         strain = np.maximum(lengths / self.sensor_rest - 1.0, 0.0)
         eff = self._effective_strain(strain, np.diff(times, prepend=t_prev)[:, None])
         # The resistance model of SperlingArm.outputs, stopped before the ADC.
         base = self.r0 * (1 + self.drift * (1 - np.exp(-times[:, None] / DRIFT_TIME_S)))
         resistance = base * (1 + self.g1 * eff + self.g2 * eff**2)
         volts = self.v_in * self.r_fixed / (resistance + self.r_fixed)
-        tip = cc.tip(kappa, phi, ell)
-        return volts[0], np.asarray(tip)[0], lengths[0]
+        return volts[0], tip[0], lengths[0]
 
     def hall_position(self) -> np.ndarray:
         """The motors' Hall count positions (integers, from the straight untensioned arm)."""

@@ -6,18 +6,35 @@ Chain, per sample (vectorized over the samples of a batch):
    Target mode (``t``) runs the board's on-board P loop ``u = clip(k·(target − count), ±1)`` at
    1 kHz. Counters: ``floor(θ·counts_per_rev/2π) + offset``. A motor stalls when its tendon
    reaches the arm's full compression.
-2. **Shape.** Tendon i, pulled in by ``d_i = spool_radius·θ_i`` (slack below zero), has length
-   ``ℓ0 − d_i``; constant curvature (thesis ch. 4) gives ``(κ, φ, ℓ)`` from the three tendon
-   lengths, then the tip and the stretch sensors' lengths ``s_j = ℓ(1 − κ r_s cos(α_j − φ))``.
-3. **Stretch sensors** (conductive rubber, thesis ch. 5-6). Strain ``ε = s/L_rest − 1`` (slack
+2. **Friction.** Each tendon runs in a plastic tube through the silicone: Coulomb friction
+   ``friction_force_n`` against a series compliance ``tendon_stiffness_n_per_m`` makes a dead
+   band of ``friction / stiffness`` between the motor's travel ``d_i`` and the travel the arm
+   feels, ``e_i = play(d_i)`` (a pulled tendon must stretch before the arm follows, a released
+   one is held by the tube until the arm's spring-back overcomes it; thesis ch. 6 blames this
+   for the circle's x offset).
+3. **Shape** (:mod:`softlab.device.sim.rod`, the plants' mechanics core). The arm is an
+   extensible Kirchhoff rod (Ecoflex 00-30: ``youngs_modulus_pa``, the body diameter,
+   ``mass_per_length_kg_per_m``) hanging under gravity (``mounting_angle_rad = 0``: base on top)
+   with three straight tendons at ``radius_m`` and ``angle_rad``. Tendon ``i`` is taut with the
+   tension ``tau_i = k softplus(L_i(tau) - (L - e_i))`` (``k``: its stiffness; slack below
+   zero), where ``L_i`` is its path on the deformed rod. The tensions set the bending moment
+   ``|M|``, its direction ``phi`` and the axial load ``F = sum tau``; hanging, the arm is
+   axisymmetric, so one table of rod solves over ``(|M|, F)`` (computed once per process, in one
+   vectorized batch of about 650 solves) gives the centre line's length ``A = int v3 ds``, its
+   bend ``B = int |u| ds`` and the tip; the length of any surface curve at radius ``r`` and angle
+   ``a`` (a tendon, a stretch sensor) is ``A - r cos(a - phi) B`` (the rod's ``curve_length``
+   at that offset: exact for a torsion-free rod, any curvature distribution). Per sample the
+   three tensions come from Newton's method on bicubic splines of that table, vectorized over
+   the samples: fast enough for the 500 Hz stream.
+4. **Stretch sensors** (conductive rubber, thesis ch. 5-6). Strain ``ε = s/L_rest − 1`` (slack
    below 0). The resistance follows a nonlinear curve ``R0(1 + g1 ε + g2 ε²)`` of an *effective*
    strain that carries rate-independent hysteresis (a play operator) and viscoelastic relaxation
    (a first-order lag), scaled by a Mullins factor (softer below the largest strain seen so far,
    and softening with the accumulated strain travel, mostly within the first cycle) and a slow
    upward drift of the base resistance (aging).
-4. **Readout.** Divider with the rig's pull-down at ``v_in``, 10-bit ADC with Gaussian noise
+5. **Readout.** Divider with the rig's pull-down at ``v_in``, 10-bit ADC with Gaussian noise
    (``noise`` × 0.5 LSB rms), and the board's eq 4.1 back to ohms.
-5. **Ground truth.** Tip position and the true sensor lengths, exact, in m.
+6. **Ground truth.** Tip position and the true sensor lengths, exact, in m.
 
 The constitutive constants of each sensor are fixed by the unit number (``unit``), not by the
 noise seed, so a calibration made with one seed applies to a run with another — as for a real
@@ -26,13 +43,16 @@ arm, whose sensors stay the same between runs.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
+from scipy.interpolate import RectBivariateSpline
 from scipy.signal import lfilter
 
+from softlab.device.sim import rod
 from softlab.device.sim.board import Plant, WireChannel
-from softlab.models import cc
+from softlab.errors import RigError
 from softlab.rigs import Rig
 
 PLAY_WIDTH = 0.004       # play-operator half width, strain
@@ -48,6 +68,107 @@ ADC_NOISE_LSB = 0.5      # rms at noise=1
 TARGET_GAIN_PER_COUNT = 1.0 / 15.0  # on-board P loop of the ``t`` command
 TARGET_DEADBAND_COUNTS = 1.0
 STEP_S = 0.001           # integration step of the on-board loop and stall checks
+GRAVITY_M_PER_S2 = 9.81
+TABLE_MOMENT_NODES = 41  # rod solves over the bending moment |M| ...
+TABLE_FORCE_NODES = 16   # ... and the axial load F (one batch)
+TABLE_MOMENT_MAX_NM = 0.4
+TABLE_FORCE_MAX_N = 60.0
+SLACK_WIDTH_M = 5e-5     # softplus width of a tendon going slack
+NEWTON_ITERATIONS = 40
+NEWTON_TOL_N = 1e-7
+
+
+@functools.lru_cache(maxsize=8)
+def _arm_table(length, ei, ea, mass_per_length, tendon_radius):
+    """Splines over (|M|, F) of A = int v3 ds, B / |M| (bend per moment), tip rho / |M|, tip z.
+
+    One batch of rod solves (the arm hanging: gravity along +z of the base frame), computed
+    once per process for each set of parameters; deterministic.
+    """
+    beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass_per_length)
+    moments = np.linspace(0.0, TABLE_MOMENT_MAX_NM, TABLE_MOMENT_NODES)
+    moments[0] = 1e-6 * TABLE_MOMENT_MAX_NM          # B / |M| and rho / |M| stay finite
+    forces = np.linspace(0.0, TABLE_FORCE_MAX_N, TABLE_FORCE_NODES)
+    mm, ff = np.meshgrid(moments, forces, indexing="ij")
+    r = tendon_radius
+    # One tendon at (r, 0) carries the moment, one on the axis the rest of the axial load.
+    shape = rod.solve(beam, tendons=rod.Tendons(np.array([[r, 0.0], [0.0, 0.0]])),
+                      tensions_n=np.stack([mm / r, ff - mm / r], -1),
+                      gravity_m_per_s2=[0.0, 0.0, GRAVITY_M_PER_S2])
+    if not shape.converged.all():
+        raise RuntimeError("the sperling arm's rod table did not converge")
+    axis = rod.curve_length(shape, [0.0, 0.0])
+    bend = (axis - rod.curve_length(shape, [r, 0.0])) / r
+    tip = shape.tip
+
+    def spline(values):
+        return RectBivariateSpline(moments, forces, values, kx=3, ky=3)
+
+    return (spline(axis), spline(bend / mm), spline(tip[..., 0] / mm), spline(tip[..., 2]))
+
+
+class ArmMechanics:
+    """The tendon arm's statics: effective tendon travel (n, 3) -> tensions, tip, lengths."""
+
+    def __init__(self, length, ei, ea, mass_per_length, tendon_radius, tendon_angles,
+                 tendon_stiffness):
+        self.length = float(length)
+        self.radius = float(tendon_radius)
+        self.dirs = np.column_stack([np.cos(tendon_angles), np.sin(tendon_angles)])   # (3, 2)
+        self.k = np.asarray(tendon_stiffness, dtype=float)
+        self._key = (float(length), float(ei), float(ea), float(mass_per_length), self.radius)
+        self._tau = np.zeros(3)
+
+    @property
+    def table(self):
+        return _arm_table(*self._key)
+
+    def _state(self, tau):
+        """(c (n, 2), |M|, F) of tensions (n, 3): c = sum tau_i (cos b_i, sin b_i)."""
+        c = tau @ self.dirs
+        moment = self.radius * np.hypot(c[:, 0], c[:, 1])
+        return c, np.clip(moment, 0.0, TABLE_MOMENT_MAX_NM), np.clip(tau.sum(-1), 0.0,
+                                                                      TABLE_FORCE_MAX_N)
+
+    def curve_lengths(self, tau, offsets):
+        """Lengths (n, C) of the surface curves at body offsets (C, 2) for tensions (n, 3)."""
+        axis, bend, _, _ = self.table
+        c, moment, force = self._state(tau)
+        a = axis.ev(moment, force)
+        b = bend.ev(moment, force) * self.radius      # B / |c|
+        return a[:, None] - (c @ np.asarray(offsets, float).T) * b[:, None]
+
+    def tensions(self, travel):
+        """Tendon tensions (n, 3), N, for effective travels (n, 3), m (pulled in positive)."""
+        travel = np.asarray(travel, dtype=float)
+        n = len(travel)
+        free = self.length - travel                    # the tendons' unstretched lengths
+        offsets = self.radius * self.dirs
+        tau = np.broadcast_to(self._tau, (n, 3)).copy()
+
+        def residual(t):
+            stretch = self.curve_lengths(t, offsets) - free
+            return t - self.k * SLACK_WIDTH_M * np.logaddexp(0.0, stretch / SLACK_WIDTH_M)
+
+        h = 1e-6
+        for _ in range(NEWTON_ITERATIONS):
+            r0 = residual(tau)
+            if np.all(np.abs(r0) < NEWTON_TOL_N):
+                break
+            jac = np.stack([(residual(tau + h * np.eye(3)[j]) - r0) / h for j in range(3)], -1)
+            step = np.linalg.solve(jac, r0[..., None])[..., 0]
+            step = np.clip(step, -5.0, 5.0)
+            tau = np.maximum(tau - step, 0.0)
+        if n:
+            self._tau = tau[-1].copy()
+        return tau
+
+    def tip(self, tau):
+        """Tip position (n, 3), m, for tensions (n, 3)."""
+        _, _, rho, z = self.table
+        c, moment, force = self._state(tau)
+        xy = c * (rho.ev(moment, force) * self.radius)[:, None]
+        return np.column_stack([xy, z.ev(moment, force)])
 
 
 class SperlingArm(Plant):
@@ -75,6 +196,23 @@ class SperlingArm(Plant):
         self.tau = np.array([x["time_constant_s"] for x in p])
         # Tendon travel at which the arm is fully compressed on that side: the motor stalls.
         self.stop_travel = np.array([x.get("stop_travel_m", 0.040) for x in p])
+        stiffness = np.array([x["tendon_stiffness_n_per_m"] for x in p])
+        self.friction_play = np.array([x["friction_force_n"] for x in p]) / stiffness
+        if float(g.get("mounting_angle_rad", 0.0)) != 0.0:
+            raise RigError(f"rig '{rig.name}': the sperling-arm simulator models a hanging arm "
+                           "only (mounting_angle_rad = 0)")
+        radius = float(g["diameter_m"]) / 2
+        ei = float(g["youngs_modulus_pa"]) * math.pi * radius**4 / 4
+        ea = float(g["youngs_modulus_pa"]) * math.pi * radius**2
+        if np.ptp(self.tendon_radius) > 0:
+            raise RigError(f"rig '{rig.name}': the sperling-arm simulator needs its tendons at "
+                           "one radius")
+        self.mechanics = ArmMechanics(self.length0, ei, ea, float(g["mass_per_length_kg_per_m"]),
+                                      float(self.tendon_radius[0]), self.tendon_angles,
+                                      stiffness)
+        self.sensor_offsets = self.sensor_radius[:, None] * np.column_stack(
+            [np.cos(self.sensor_angles), np.sin(self.sensor_angles)])
+        self.friction_state = None        # the arm-side travel behind the friction dead band
         div = [c.conversion for c in stretch]
         self.r_fixed = np.array([d["r_fixed_ohm"] for d in div])
         self.v_in = np.array([d["v_in_v"] for d in div])
@@ -196,10 +334,21 @@ class SperlingArm(Plant):
         return out
 
     # --- shape and sensors ------------------------------------------------------------------
-    def shape(self, travel: np.ndarray):
-        """(kappa, phi, ell) from tendon travel (n, 3); slack tendons do not push."""
-        lengths = self.length0 - np.maximum(travel, 0.0)
-        return cc.config_from_lengths(lengths, self.tendon_radius, self.tendon_angles)
+    def physics(self, travel: np.ndarray):
+        """Tip (n, 3) and sensor lengths (n, 3), m, from the motors' tendon travel (n, 3).
+
+        Advances the friction state (call once per sample, in time order).
+        """
+        travel = np.asarray(travel, dtype=float)
+        if self.friction_state is None:
+            self.friction_state = travel[0].copy()
+        felt = _play_operator(travel, self.friction_state, self.friction_play)
+        self.friction_state = felt[-1].copy()
+        tau = self.mechanics.tensions(felt)
+        self.last_tensions = tau
+        tip = self.mechanics.tip(tau)
+        lengths = self.mechanics.curve_lengths(tau, self.sensor_offsets)
+        return tip, lengths
 
     def _effective_strain(self, strain: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """Hysteresis (play operator + lag) and Mullins factor applied to strain (n, 3)."""
@@ -229,10 +378,7 @@ class SperlingArm(Plant):
         times = np.asarray(times, dtype=float)
         t_prev = self.t
         travel = self._motor_travel(times)
-        kappa, phi, ell = self.shape(travel)
-        tip = cc.tip(kappa, phi, ell)
-        lengths = cc.lengths_from_config(kappa, phi, ell,
-                                         self.sensor_radius, self.sensor_angles)
+        tip, lengths = self.physics(travel)
         strain = np.maximum(lengths / self.sensor_rest - 1.0, 0.0)
         dt = np.diff(times, prepend=t_prev)[:, None]
         eff = self._effective_strain(strain, dt)
@@ -254,7 +400,7 @@ class SperlingArm(Plant):
         return np.floor(theta * self.counts_per_rev / (2 * math.pi) + 1e-9) + self.count_offset
 
 
-def _play_operator(x: np.ndarray, y0: np.ndarray, width: float) -> np.ndarray:
+def _play_operator(x: np.ndarray, y0: np.ndarray, width) -> np.ndarray:
     """Backlash (play) operator y_k = clip(y_{k-1}, x_k − w, x_k + w) along axis 0.
 
     Vectorized over monotone runs of the input: within a rising run y = max(y0, cummax(x − w)),
@@ -262,7 +408,9 @@ def _play_operator(x: np.ndarray, y0: np.ndarray, width: float) -> np.ndarray:
     """
     n, m = x.shape
     out = np.empty_like(x)
+    widths = np.broadcast_to(np.asarray(width, dtype=float), (m,))
     for j in range(m):
+        width = float(widths[j])
         col = x[:, j]
         y = float(y0[j])
         d = np.sign(np.diff(col, prepend=col[0]))
