@@ -56,6 +56,12 @@ def test_open_loop_circle_tracks_ground_truth(tmp_path, cli):
     assert kinds.count("point") == 12 and kinds.count("settled") == 14
     phases = [d["name"] for _, k, d in events if k == "phase"]
     assert phases == ["move", "home", "trajectory"]
+    # Pretension (thesis ch. 4): every stretch sensor stays taut, homing included.
+    with SessionReader(path) as r:
+        truth = r.stream("truth")
+    rest = load_rig("sperling-arm").geometry["sensor_rest_length_m"]
+    for i in (1, 2, 3):
+        assert truth[f"sensor_length{i}"].min() > rest + 0.002
 
 
 def test_single_target_move(tmp_path, cli):

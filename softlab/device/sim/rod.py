@@ -178,14 +178,6 @@ def _quat(r):
     return q / np.linalg.norm(q)
 
 
-def _qdot(q, u):
-    """q' = q (0, u) / 2 for body angular rate u: (B, 4), (B, 3)."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    a, b, c = u[:, 0], u[:, 1], u[:, 2]
-    return 0.5 * np.stack([-x * a - y * b - z * c, w * a + y * c - z * b,
-                           w * b + z * a - x * c, w * c + x * b - y * a], -1)
-
-
 class _Problem:
     """Flattened loads of one batch and the integrator over the grid."""
 
@@ -227,56 +219,67 @@ class _Problem:
                 self.route_d = [(np.asarray(tendons.route(a + h), float)
                                  - np.asarray(tendons.route(a - h), float)) / (2 * h) for a in at]
 
-    # The composite equations at one station: k = which of (start, mid, end) of step i.
-    def _constitutive(self, i, k, rot, n_world, m_world, rows):
-        prof = self.profile[k][i]
-        rt = np.swapaxes(rot, -1, -2)
-        mb = np.einsum("bij,bj->bi", rt, m_world)
-        nb = np.einsum("bij,bj->bi", rt, n_world)
-        ei = self.ei[rows] * prof
-        gj = self.gj[rows] * prof
-        stiff = np.stack([ei, ei, gj], -1)
-        if not self.tcount:
-            u = self.u0 + mb / stiff
-            v3 = 1.0 if self.ea is None else 1.0 + nb[:, 2] / self.ea
-            return u, v3, None
-        tau = self.tensions[rows] * self.active[k][i]              # (B, T)
-        rx, ry = self.route[k][i][:, 0], self.route[k][i][:, 1]       # (T,)
-        dx, dy = self.route_d[k][i][:, 0], self.route_d[k][i][:, 1]
-        tx = np.zeros_like(tau)
-        ty = np.zeros_like(tau)
-        tz = np.ones_like(tau)
-        for _ in range(TENDON_ITERATIONS):
-            # sum tau r x t, r = (rx, ry, 0): (ry tz, -rx tz, rx ty - ry tx); sum tau t
-            mt = np.stack([(tau * tz) @ ry, -((tau * tz) @ rx),
-                           (tau * ty) @ rx - (tau * tx) @ ry], -1)
-            u = self.u0 + (mb - mt) / stiff
-            v3 = (np.ones(len(tau)) if self.ea is None
-                  else 1.0 + (nb[:, 2] - (tau * tz).sum(-1)) / self.ea)
-            ux, uy, uz = u[:, :1], u[:, 1:2], u[:, 2:3]
-            # u x r + v + r'
-            ex = -uz * ry + dx
-            ey = uz * rx + dy
-            ez = ux * ry - uy * rx + v3[:, None]
-            speed = np.sqrt(ex * ex + ey * ey + ez * ez)
-            tx, ty, tz = ex / speed, ey / speed, ez / speed
-        return u, v3, speed
+    # The composite equations at one station, on the transposed state Y (13 + T, B): rows are
+    # p (3), q (4), N (3), M (3), tendon lengths (T); k = which of (start, mid, end) of step i.
+    def _context(self, rows):
+        return {"ei": self.ei[rows], "gj": self.gj[rows], "tau": self.tensions[rows].T,
+                "f": self.f_dist[rows].T, "l": self.l_dist[rows].T}
 
-    def _rhs(self, i, k, y, rows):
-        q = y[:, 3:7]
-        rot = _rot(q)
-        n_world, m_world = y[:, 7:10], y[:, 10:13]
-        u, v3, speed = self._constitutive(i, k, rot, n_world, m_world, rows)
-        dp = rot[:, :, 2] * (v3 if np.ndim(v3) else np.full(len(y), v3))[:, None]
-        dq = _qdot(q, u)
-        dn = -self.f_dist[rows]
-        dm = -np.cross(dp, n_world) - self.l_dist[rows]
-        parts = [dp, dq, dn, dm]
+    def _rhs(self, i, k, y, ctx):
+        """dY/ds (13 + T, B) and the curvature u (3, B), axial stretch v3 (B,)."""
+        w, x, yy, z = y[3], y[4], y[5], y[6]
+        xx, yq, zz = x * x, yy * yy, z * z
+        r00, r11, r22 = 1 - 2 * (yq + zz), 1 - 2 * (xx + zz), 1 - 2 * (xx + yq)
+        r01, r10 = 2 * (x * yy - w * z), 2 * (x * yy + w * z)
+        r02, r20 = 2 * (x * z + w * yy), 2 * (x * z - w * yy)
+        r12, r21 = 2 * (yy * z - w * x), 2 * (yy * z + w * x)
+        n0, n1, n2, m0, m1, m2 = y[7], y[8], y[9], y[10], y[11], y[12]
+        mb0 = r00 * m0 + r10 * m1 + r20 * m2
+        mb1 = r01 * m0 + r11 * m1 + r21 * m2
+        mb2 = r02 * m0 + r12 * m1 + r22 * m2
+        prof = self.profile[k][i]
+        ei = ctx["ei"] * prof
+        gj = ctx["gj"] * prof
+        u00, u01, u02 = self.u0
+        nb2 = (r02 * n0 + r12 * n1 + r22 * n2) if self.ea is not None else None
+        speed = None
+        if not self.tcount:
+            ux, uy, uz = u00 + mb0 / ei, u01 + mb1 / ei, u02 + mb2 / gj
+            v3 = 1.0 + nb2 / self.ea if self.ea is not None else 1.0
+        else:
+            act = self.active[k][i][:, None]                               # (T, 1)
+            tau = ctx["tau"] * act                                         # (T, B)
+            rx, ry = self.route[k][i][:, 0:1], self.route[k][i][:, 1:2]    # (T, 1)
+            dx, dy = self.route_d[k][i][:, 0:1], self.route_d[k][i][:, 1:2]
+            tx = ty = 0.0
+            tz = 1.0
+            for _ in range(TENDON_ITERATIONS):
+                # sum tau r x t with r = (rx, ry, 0): (ry tz, -rx tz, rx ty - ry tx)
+                ttz = tau * tz
+                ux = u00 + (mb0 - (ttz * ry).sum(0)) / ei
+                uy = u01 + (mb1 + (ttz * rx).sum(0)) / ei
+                uz = u02 + (mb2 - (tau * (rx * ty - ry * tx)).sum(0)) / gj
+                v3 = 1.0 + (nb2 - ttz.sum(0)) / self.ea if self.ea is not None else 1.0
+                ex = -uz * ry + dx                                         # u x r + v + r'
+                ey = uz * rx + dy
+                ez = ux * ry - uy * rx + v3
+                speed = np.sqrt(ex * ex + ey * ey + ez * ez)
+                tx, ty, tz = ex / speed, ey / speed, ez / speed
+        dp0, dp1, dp2 = r02 * v3, r12 * v3, r22 * v3
+        out = np.empty_like(y)
+        out[0], out[1], out[2] = dp0, dp1, dp2
+        out[3] = -0.5 * (x * ux + yy * uy + z * uz)
+        out[4] = 0.5 * (w * ux + yy * uz - z * uy)
+        out[5] = 0.5 * (w * uy + z * ux - x * uz)
+        out[6] = 0.5 * (w * uz + x * uy - yy * ux)
+        f, lm = ctx["f"], ctx["l"]
+        out[7], out[8], out[9] = -f[0], -f[1], -f[2]
+        out[10] = -(dp1 * n2 - dp2 * n1) - lm[0]
+        out[11] = -(dp2 * n0 - dp0 * n2) - lm[1]
+        out[12] = -(dp0 * n1 - dp1 * n0) - lm[2]
         if self.tcount:
-            if speed is None:
-                speed = np.zeros((len(y), 0))
-            parts.append(speed * self.active[k][i])
-        return np.concatenate(parts, -1), u, v3
+            out[13:] = speed * act
+        return out, (ux, uy, uz), v3
 
     def initial(self, base_moment, rows):
         """State at s = 0 (B, 13 + T): p = 0, q0, N(0) exactly (world-fixed loads), M(0)."""
@@ -291,30 +294,38 @@ class _Problem:
         return y
 
     def integrate(self, y, rows, store=False):
+        """Integrate the states y (B, 13 + T) from the base to the tip; with ``store``, every
+        node's state (B, G, 13 + T), curvature (B, G, 3) and stretch (B, G)."""
         nodes = self.nodes
+        ctx = self._context(rows)
+        y = np.ascontiguousarray(y.T)
+        b = y.shape[1]
         out = [y] if store else None
-        curv = []
-        stretch = []
+        curv, stretch = [], []
+
+        def keep(u, v3):
+            curv.append(np.stack(np.broadcast_arrays(*u, np.zeros(b))[:3], -1))
+            stretch.append(np.broadcast_to(v3, (b,)))
+
         for i in range(len(nodes) - 1):
             d = nodes[i + 1] - nodes[i]
-            k1, u1, v1 = self._rhs(i, 0, y, rows)
-            k2, _, _ = self._rhs(i, 1, y + 0.5 * d * k1, rows)
-            k3, _, _ = self._rhs(i, 1, y + 0.5 * d * k2, rows)
-            k4, _, _ = self._rhs(i, 2, y + d * k3, rows)
+            k1, u1, v1 = self._rhs(i, 0, y, ctx)
+            k2 = self._rhs(i, 1, y + 0.5 * d * k1, ctx)[0]
+            k3 = self._rhs(i, 1, y + 0.5 * d * k2, ctx)[0]
+            k4 = self._rhs(i, 2, y + d * k3, ctx)[0]
             y = y + d / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
-            y[:, 3:7] /= np.linalg.norm(y[:, 3:7], axis=-1, keepdims=True)
+            y[3:7] /= np.sqrt((y[3:7] ** 2).sum(0))
             if i + 1 in self.point_forces:
-                y[:, 7:10] -= self.point_forces[i + 1][rows]
+                y[7:10] -= self.point_forces[i + 1][rows].T
             if store:
                 out.append(y)
-                curv.append(u1)
-                stretch.append(np.broadcast_to(v1, (len(y),)))
+                keep(u1, v1)
         if store:
-            _, u_end, v_end = self._rhs(len(nodes) - 2, 2, y, rows)
-            curv.append(u_end)
-            stretch.append(np.broadcast_to(v_end, (len(y),)))
-            return np.stack(out, 1), np.stack(curv, 1), np.stack(stretch, 1)
-        return y
+            _, u_end, v_end = self._rhs(len(nodes) - 2, 2, y, ctx)
+            keep(u_end, v_end)
+            return (np.stack(out, 0).transpose(2, 0, 1), np.stack(curv, 1),
+                    np.stack(stretch, 1))
+        return y.T
 
     def residual(self, base_moment, rows):
         """Tip moment mismatch (B, 3) in N m."""
