@@ -30,8 +30,9 @@ Chain, per sample (vectorized over the samples of a batch):
    below 0). The resistance follows a nonlinear curve ``R0(1 + g1 ε + g2 ε²)`` of an *effective*
    strain that carries rate-independent hysteresis (a play operator) and viscoelastic relaxation
    (a first-order lag), scaled by a Mullins factor (softer below the largest strain seen so far,
-   and softening with the accumulated strain travel, mostly within the first cycle) and a slow
-   upward drift of the base resistance (aging).
+   and softening with the accumulated strain travel, mostly within the first cycle), a slow
+   cyclic decay of the sensitivity over many cycles (the thesis's shrinking amplitude, Fig. 6.5)
+   and a slow upward drift of the base resistance (aging).
 5. **Readout.** Divider with the rig's pull-down at ``v_in``, 10-bit ADC with Gaussian noise
    (``noise`` × 0.5 LSB rms), and the board's eq 4.1 back to ohms.
 6. **Ground truth.** Tip position and the true sensor lengths, exact, in m.
@@ -62,6 +63,8 @@ RELAX_SHARE = 0.15       # overshoot share relaxing with that lag
 MULLINS_MAX = 0.12       # sensitivity loss below the largest strain seen (Ogden-Roxburgh-like)
 MULLINS_TRAVEL = 0.08    # loss of sensitivity with accumulated strain travel ...
 MULLINS_TRAVEL_SCALE = 0.25  # ... approached over about this much strain travel (one cycle)
+DECAY_TRAVEL = 0.3       # slow cyclic softening: sensitivity lost over many cycles ...
+DECAY_TRAVEL_SCALE = 2.0 # ... approached over this much strain travel (thesis Fig. 6.5)
 DRIFT_FRACTION = 0.02    # base resistance rise (aging) ...
 DRIFT_TIME_S = 1800.0    # ... with this time constant
 ADC_NOISE_LSB = 0.5      # rms at noise=1
@@ -367,7 +370,8 @@ class SperlingArm(Plant):
         self.travel, self.strain_max, self.last_strain = travel[-1], smax[-1], strain[-1].copy()
         below = np.where(smax > 0, 1.0 - strain / np.where(smax > 0, smax, 1.0), 0.0)
         factor = (1 - MULLINS_MAX * np.clip(below, 0.0, 1.0)) * (
-            1 - MULLINS_TRAVEL * (1 - np.exp(-travel / MULLINS_TRAVEL_SCALE)))
+            1 - MULLINS_TRAVEL * (1 - np.exp(-travel / MULLINS_TRAVEL_SCALE))) * (
+            1 - DECAY_TRAVEL * (1 - np.exp(-travel / DECAY_TRAVEL_SCALE)))
         return np.maximum(eff, 0.0) * factor
 
     def advance(self, t: float) -> None:
