@@ -192,6 +192,7 @@ class _Problem:
         self.l_dist = l_dist                # (B, 3)
         self.point_forces = point_forces    # {node index: (B, 3)}
         self.q0 = q0                        # (4,)
+        self.stored = None                  # the last converged shot's (states, u, v3)
         ei = float(rod.bending_stiffness_nm2) * scale            # (B,)
         self.ei, self.gj = ei, rod.torsional * scale
         self.ea = None if rod.axial_stiffness_n is None else float(rod.axial_stiffness_n)
@@ -263,7 +264,10 @@ class _Problem:
                 ex = -uz * ry + dx                                         # u x r + v + r'
                 ey = uz * rx + dy
                 ez = ux * ry - uy * rx + v3
-                speed = np.sqrt(ex * ex + ey * ey + ez * ez)
+                in_plane = np.any(ex) or np.any(ey)
+                speed = np.sqrt(ex * ex + ey * ey + ez * ez) if in_plane else np.abs(ez)
+                if not in_plane:
+                    break       # t = e3 exactly (straight, no torsion): the first pass is exact
                 tx, ty, tz = ex / speed, ey / speed, ez / speed
         dp0, dp1, dp2 = r02 * v3, r12 * v3, r22 * v3
         out = np.empty_like(y)
@@ -342,11 +346,15 @@ class _Problem:
             h = FD_STEP * scale
             trial = np.concatenate([base_moment] + [base_moment + h[:, None] * np.eye(3)[j]
                                                     for j in range(3)])
-            res = self.residual(trial, np.tile(rows, 4)).reshape(4, b, 3)
+            tiled = np.tile(rows, 4)
+            states, curv, stretch = self.integrate(self.initial(trial, tiled), tiled, store=True)
+            res = (states[:, -1, 10:13] - self.tip_moment[tiled]).reshape(4, b, 3)
             r0 = res[0]
             done = np.all(np.abs(r0) <= NEWTON_TOL * scale[:, None], -1) & np.all(
                 np.isfinite(r0), -1)
             if done.all():
+                # the converged cases' shapes come with the last shot: no final pass
+                self.stored = (states[:b], curv[:b], stretch[:b])
                 break
             jac = np.stack([(res[j + 1] - r0) / h[:, None] for j in range(3)], -1)   # (B,3,3)
             try:
@@ -462,7 +470,10 @@ def solve(rod: Rod, *, tensions_n=None, tendons: Tendons | None = None, tip_forc
          prob.point_forces) = saved
         m0[bad] = m_b
         ok[bad] = good
-    states, curv, stretch = prob.integrate(prob.initial(m0, rows), rows, store=True)
+    if ok.all() and prob.stored is not None and len(prob.stored[0]) == b:
+        states, curv, stretch = prob.stored
+    else:
+        states, curv, stretch = prob.integrate(prob.initial(m0, rows), rows, store=True)
     rot = _rot(states[..., 3:7].reshape(-1, 4)).reshape(b, len(nodes), 3, 3)
 
     def out(a, last):
