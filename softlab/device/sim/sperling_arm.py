@@ -213,6 +213,7 @@ class SperlingArm(Plant):
         self.mechanics = ArmMechanics(self.length0, ei, ea, float(g["mass_per_length_kg_per_m"]),
                                       float(self.tendon_radius[0]), self.tendon_angles,
                                       stiffness)
+        self.mechanics.table   # noqa: B018 -- built now (once per process), not mid-stream
         self.sensor_offsets = self.sensor_radius[:, None] * np.column_stack(
             [np.cos(self.sensor_angles), np.sin(self.sensor_angles)])
         self.friction_state = None        # the arm-side travel behind the friction dead band
