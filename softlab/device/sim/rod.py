@@ -41,10 +41,12 @@ mass_per_length_kg_per_m=0.0, stiffness_profile=None, precurvature_per_m=None)``
     ``offsets_m`` (T, 2) body-frame (x, y) offsets of straight tendons, or ``route(s)`` ->
     (len(s), T, 2) for general routing; ``ends_m`` (T,) where each terminates (default: tip).
 ``solve(rod, *, tensions_n=None, tendons=None, tip_force_n=None, tip_moment_nm=None,
-gravity_m_per_s2=None, distributed_force_n_per_m=None, point_forces=(), stiffness_scale=None,
-base_rotation=None, grid=None, guess=None) -> RodShape``
+gravity_m_per_s2=None, distributed_force_n_per_m=None, distributed_moment_nm_per_m=None,
+point_forces=(), stiffness_scale=None, base_rotation=None, grid_m=None, guess=None) -> RodShape``
     every load broadcasts over a leading batch shape ``(...)`` (vectors end in 3, tensions in T);
-    ``guess``: a previous ``RodShape`` or base moments (..., 3) for a warm start.
+    loads are world-frame and fixed in direction; ``point_forces`` [(s_m, (..., 3))] on grid
+    nodes; ``guess``: a previous ``RodShape`` or base moments (..., 3) for a warm start. Cases
+    that do not converge are marked in ``RodShape.converged`` (no exception).
 ``RodShape``: ``s`` (G,), ``position`` (..., G, 3), ``rotation`` (..., G, 3, 3), ``curvature``
     (..., G, 3) body frame, ``stretch`` (..., G), ``force``/``moment`` (..., G, 3) composite (N, M),
     ``tendon_length`` (..., T), ``base_moment`` (..., 3), ``converged`` (...), ``iterations``.
@@ -53,7 +55,8 @@ base_rotation=None, grid=None, guess=None) -> RodShape``
 ``grid(length_m, points=(), max_step_m=...)`` -> (G,): a grid with a node on every point.
 
 Accuracy: RK4 with ``max_step_m = L/40`` puts a 1 rad arc's tip within ~1e-9 L; the tests check it
-against closed forms. Units SI throughout.
+against closed forms. Units SI throughout. Not modelled: shear (Kirchhoff), follower loads,
+friction along the tendons (a plant adds it), contact, dynamics.
 """
 
 from __future__ import annotations

@@ -121,6 +121,8 @@ class ArmMechanics:
         self.k = np.asarray(tendon_stiffness, dtype=float)
         self._key = (float(length), float(ei), float(ea), float(mass_per_length), self.radius)
         self._tau = np.zeros(3)
+        self._last = None   # (travel (3,), tensions (1, 3)) of the last sample
+        self._jac = None    # its Newton Jacobian (1, 3, 3)
 
     @property
     def table(self):
@@ -145,6 +147,8 @@ class ArmMechanics:
         """Tendon tensions (n, 3), N, for effective travels (n, 3), m (pulled in positive)."""
         travel = np.asarray(travel, dtype=float)
         n = len(travel)
+        if n == 1 and self._last is not None and np.array_equal(travel[0], self._last[0]):
+            return self._last[1].copy()                # held: nothing changed
         free = self.length - travel                    # the tendons' unstretched lengths
         offsets = self.radius * self.dirs
         tau = np.broadcast_to(self._tau, (n, 3)).copy()
@@ -154,16 +158,26 @@ class ArmMechanics:
             return t - self.k * SLACK_WIDTH_M * np.logaddexp(0.0, stretch / SLACK_WIDTH_M)
 
         h = 1e-6
+        # One sample at a time (a plant stepping in real time), the previous sample's Jacobian
+        # serves until it stops converging fast (a chord method); otherwise finite differences.
+        jac = self._jac if n == 1 else None
+        stale = 0
         for _ in range(NEWTON_ITERATIONS):
             r0 = residual(tau)
             if np.all(np.abs(r0) < NEWTON_TOL_N):
                 break
-            jac = np.stack([(residual(tau + h * np.eye(3)[j]) - r0) / h for j in range(3)], -1)
+            if jac is None or stale >= 3:
+                jac = np.stack([(residual(tau + h * np.eye(3)[j]) - r0) / h for j in range(3)],
+                               -1)
+                stale = 0
+            stale += 1
             step = np.linalg.solve(jac, r0[..., None])[..., 0]
             step = np.clip(step, -5.0, 5.0)
             tau = np.maximum(tau - step, 0.0)
         if n:
             self._tau = tau[-1].copy()
+            self._last = (travel[-1].copy(), tau[-1:].copy())
+            self._jac = jac[-1:] if jac is not None else None
         return tau
 
     def tip(self, tau):
@@ -412,8 +426,10 @@ def _play_operator(x: np.ndarray, y0: np.ndarray, width) -> np.ndarray:
     within a falling run y = min(y0, cummin(x + w)). ``x`` shape (n, m), ``y0`` shape (m,).
     """
     n, m = x.shape
-    out = np.empty_like(x)
     widths = np.broadcast_to(np.asarray(width, dtype=float), (m,))
+    if n == 1:   # one sample (the emulated board's plant steps): the clamp itself
+        return np.clip(y0, x[0] - widths, x[0] + widths)[None, :]
+    out = np.empty_like(x)
     for j in range(m):
         width = float(widths[j])
         col = x[:, j]
