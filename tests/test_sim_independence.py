@@ -1,7 +1,8 @@
 """Plants are independent of what they test (issue 14): nothing under softlab/device/sim/, nor the
-emulated board's plant in softlab/device/avr.py, imports softlab.models, softlab.estimators or
-softlab.calibration or anything of softlab.numerics (where the calibration fits live), directly or through the softlab modules it imports (at any level, in
-functions too), read from the source with ``ast`` (nothing is imported to check)."""
+emulated board's plant in softlab/device/avr.py, imports softlab.models, softlab.estimators,
+softlab.calibration or anything of softlab.numerics (where the calibration fits now live),
+directly or through the softlab modules it imports (at any level, in functions too), read from
+the source with ``ast`` (nothing is imported to check)."""
 
 from __future__ import annotations
 

@@ -46,8 +46,8 @@ import numpy as np
 from numpy.polynomial import Polynomial
 
 from softlab.device.sim.board import Plant, WireChannel
-from softlab.numerics.calibration import play
 from softlab.device.sim.filters import first_order_filter
+from softlab.numerics.calibration import play
 from softlab.rigs import Rig
 
 HYSTERESIS = 0.30         # mean relative play width of the unload branch (assumed)
