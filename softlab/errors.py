@@ -52,3 +52,13 @@ class ProtocolError(DeviceError):
 
 class LimitError(BadInput):
     """An actuator command or a planned target lies outside the rig's limits."""
+
+
+class OutputInUse(OutputExists):
+    """The output (or its partial file) is held by another softlab process: never touched."""
+
+
+class DiskFull(SoftlabError):
+    """The disk (or the process's file-size limit) has no room for the session. Exit code 3."""
+
+    exit_code = 3

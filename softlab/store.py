@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
+import fcntl
 import json
 import os
 import platform
@@ -25,7 +27,13 @@ import h5py
 import numpy as np
 
 import softlab
-from softlab.errors import OutputExists, SessionFileError
+from softlab.errors import (
+    DiskFull,
+    OutputExists,
+    OutputInUse,
+    SessionFileError,
+    SoftlabError,
+)
 
 FORMAT = "softlab-session"
 FORMAT_VERSION = 1
@@ -68,17 +76,128 @@ class ColumnSpec:
     dtype: str = "f8"
 
 
-def check_output(path: str | os.PathLike, force: bool) -> Path:
-    """Refuse to overwrite ``path`` unless ``force``; returns it as a Path."""
+#: The partial file beside an output while it is written: ``NAME.h5`` -> ``NAME.h5.part``.
+PART_SUFFIX = ".part"
+_NO_ROOM = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
+#: Paths the running command reads (declared once per command): never an output, even with
+#: --force. :func:`begin_command` resets them; ``replay://`` URLs among the arguments count.
+_INPUTS: list[Path] = []
+
+
+def partial_path(path: str | os.PathLike) -> Path:
+    """Where ``path`` is written until it is complete: ``NAME.h5.part`` beside it."""
     path = Path(path)
-    if path.exists() and not force:
-        raise OutputExists(f"'{path}' already exists: choose another name or pass --force "
-                           "to overwrite it")
+    return path.with_name(path.name + PART_SUFFIX)
+
+
+def url_path(text: str) -> Path | None:
+    """The file a ``replay://FILE`` device URL reads (None for any other text)."""
+    from urllib.parse import unquote, urlsplit
+
+    text = str(text)
+    if "replay://" not in text:
+        return None
+    parts = urlsplit(text[text.index("replay://"):])
+    path = unquote(parts.netloc + parts.path)
+    return Path(path) if path else None
+
+
+def declare_inputs(*paths: str | os.PathLike | None) -> None:
+    """Name the files the running command reads (a ``replay://`` URL names its file).
+
+    Every output check of this command (:func:`check_output`, :func:`atomic_output`,
+    :class:`SessionWriter`) then refuses an output that is one of them, even with --force.
+    """
+    for p in paths:
+        if p is None:
+            continue
+        path = url_path(str(p)) or Path(p)
+        if path not in _INPUTS:
+            _INPUTS.append(path)
+
+
+def begin_command(args: Iterable[str] = ()) -> None:
+    """A new command starts: forget the previous one's inputs; its replay:// URLs are inputs."""
+    _INPUTS.clear()
+    for arg in args:
+        if "replay://" in str(arg):
+            declare_inputs(str(arg))
+
+
+def in_use(path: str | os.PathLike) -> bool:
+    """Whether another softlab writer holds ``path`` (its lock); False if it does not exist."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+    return False
+
+
+def _in_use_error(path: Path) -> OutputInUse:
+    return OutputInUse(f"'{path}' is in use by another softlab process (it is being written): "
+                       "wait for that run to end or choose another name; --force never "
+                       "touches it")
+
+
+def check_output(path: str | os.PathLike, force: bool,
+                 inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
+    """The output rule, checked before anything is opened; returns ``path`` as a Path.
+
+    Refused (BadInput, exit 2): an existing file (or an unfinished run's partial file) without
+    ``force``; with or without it, a file that is one of the command's ``inputs`` or declared
+    inputs (by inode, not by name), and a file another softlab process is writing.
+    """
+    path = Path(path)
     if path.is_dir():
         raise OutputExists(f"'{path}' is a directory")
     if not path.parent.exists():
         raise SessionFileError(f"the folder '{path.parent}' does not exist")
+    for source in [*inputs, *_INPUTS]:
+        src = None if source is None else (url_path(str(source)) or source)
+        if src is not None and (same_file(path, src) or same_file(partial_path(path), src)):
+            raise OutputExists(f"'{path}' is also an input of this command: choose another "
+                               "output name (--force never replaces an input)")
+    part = partial_path(path)
+    if in_use(part) or in_use(path):
+        raise _in_use_error(path)
+    if path.exists() and not force:
+        raise OutputExists(f"'{path}' already exists: choose another name or pass --force "
+                           "to overwrite it")
+    if part.exists() and not force:
+        raise OutputExists(f"'{part}' holds the partial file of a run that did not finish: "
+                           "inspect or rename it, or pass --force to overwrite it")
     return path
+
+
+def check_output_dir(folder: str | os.PathLike, force: bool) -> Path:
+    """A folder a command fills with several outputs: refused if it holds files, unless force."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise OutputExists(f"'{folder}' exists and is not a folder")
+    if folder.is_dir() and any(folder.iterdir()) and not force:
+        raise OutputExists(f"the folder '{folder}' is not empty: its files would be "
+                           "overwritten; choose another folder or pass --force")
+    return folder
+
+
+def distinct_inputs(paths: Iterable[str | os.PathLike], what: str = "file") -> list[Path]:
+    """Input files, refused (BadInput) if one is given twice (by inode, not by name)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        for q in out:
+            if same_file(p, q) or p == q:
+                raise OutputExists(f"the {what} '{p}' is given twice (as '{q}'): each input "
+                                   "counts once; name it once")
+        out.append(p)
+    return out
 
 
 def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
@@ -89,50 +208,148 @@ def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
         return False
 
 
+class PartialOutput:
+    """An output being written: ``NAME.part`` beside the target, locked, renamed when done.
+
+    The lock (``flock`` on the partial file) is what every other softlab process sees: a
+    second writer of the same output is refused, even with --force, and a reader says the file
+    is in use. A process killed mid-write leaves the partial file, unlocked and readable.
+    """
+
+    def __init__(self, target: str | os.PathLike, force: bool = False,
+                 inputs: Iterable[str | os.PathLike | None] = ()):
+        self.target = check_output(target, force, inputs)
+        self.path = partial_path(self.target)
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise SessionFileError(f"cannot create '{self.path}': {exc.strerror}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise _in_use_error(self.target) from None
+        os.ftruncate(fd, 0)
+        self.fd: int | None = fd
+
+    def commit(self) -> Path:
+        """Make the partial file the target (fsynced first); the lock goes with it."""
+        if self.fd is not None:
+            with contextlib.suppress(OSError):
+                os.fsync(self.fd)
+        os.replace(self.path, self.target)
+        with contextlib.suppress(OSError):
+            dfd = os.open(self.target.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        self.release()
+        return self.target
+
+    def abort(self) -> None:
+        """Remove the partial file; the target (if any) is untouched."""
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        self.release()
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, *, force: bool = False,
-                  inputs: Iterable[str | os.PathLike] = ()):
+                  inputs: Iterable[str | os.PathLike | None] = ()):
     """Write a whole output file beside its target, then rename it into place.
 
-    Yields the temporary path to write (in the target's folder, so the rename is atomic). The
-    target is replaced only when the block ends without an exception; otherwise the temporary
-    file is removed and the target (if any) is untouched. An output that is one of ``inputs``
-    (the same file by inode) is refused even with ``force``.
+    Yields the partial path to write (``NAME.part`` in the target's folder, so the rename is
+    atomic). The target is replaced only when the block ends without an exception; otherwise
+    the partial file is removed and the target (if any) is untouched. The output rule of
+    :func:`check_output` applies. The partial file is locked for the block: open it with
+    HDF5's own file locking off (:func:`h5_create`).
     """
-    target = check_output(path, force)
-    for source in inputs:
-        if same_file(target, source):
-            raise OutputExists(f"'{target}' is also an input of this command: choose another "
-                               "output name")
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.part")
+    out = PartialOutput(path, force, inputs)
     try:
-        yield tmp
-        if tmp.exists():
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
-            os.replace(tmp, target)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+        yield out.path
+    except BaseException:
+        out.abort()
+        raise
+    if out.path.exists():
+        out.commit()
+    else:
+        out.release()
+
+
+def h5_create(path: str | os.PathLike, mode: str = "w") -> h5py.File:
+    """An HDF5 file to write at a partial path that :class:`PartialOutput` already locks."""
+    return h5py.File(path, mode, locking=False)
+
+
+def _no_room(exc: BaseException) -> bool:
+    if isinstance(exc, OSError) and exc.errno in _NO_ROOM:
+        return True
+    text = str(exc).lower()
+    return any(w in text for w in ("errno = 28", "errno = 27", "errno = 122", "no space left",
+                                   "file too large", "disk quota"))
 
 
 class SessionWriter:
-    """Creates a session file and appends to it. Use as a context manager or call close()."""
+    """Creates a session file and appends to it. Use as a context manager or call close().
+
+    The file is written as ``NAME.h5.part`` beside ``path`` (locked against every other softlab
+    process) and renamed to ``path`` by :meth:`close`, whatever the exit status. A writer killed
+    with SIGKILL leaves the partial file, which every reader opens as an incomplete run. Disk
+    space is reserved ahead of every write (``posix_fallocate``): when the disk (or the
+    process's file-size limit) has no more room, :class:`~softlab.errors.DiskFull` is raised
+    before HDF5 writes anything, and the file closes with everything written until then.
+    """
+
+    #: Bytes reserved beyond every batch's own need, so the stop record always fits.
+    RESERVE_BYTES = 1 << 20
 
     def __init__(self, path: str | os.PathLike, *, rig_text: str, rig_name: str,
                  device_url: str, device_info: dict[str, Any], protocol: str,
                  params: dict[str, Any], streams: dict[str, list[ColumnSpec]],
                  force: bool = False, wire: bool = True, calibration: str = "",
-                 chunk_rows: int = STREAM_CHUNK):
-        self.path = check_output(path, force)
+                 chunk_rows: int = STREAM_CHUNK,
+                 inputs: Iterable[str | os.PathLike | None] = ()):
+        self._out = PartialOutput(path, force, inputs)
+        self.path = self._out.target
+        self.partial_path = self._out.path
         self.chunk_rows = chunk_rows
+        self._closed = False
+        self._broken: str | None = None   # why writing stopped (disk full, I/O error)
+        self._reserved_to = 0
+        self._can_reserve = True
         try:
             # The default (earliest) file format on purpose: with libver="latest" the superblock
             # carries consistency flags, and a file whose writer crashed then refuses plain
-            # opens (h5py, pandas, HDFView) until `h5clear`. This one opens anywhere.
-            self.file = h5py.File(self.path, "w" if force else "w-")
+            # opens (h5py, pandas, HDFView) until `h5clear`. This one opens anywhere. HDF5's own
+            # lock is off: the partial file's flock (held by self._out) is the lock.
+            self.file = h5py.File(self.partial_path, "w", locking=False)
+            self._reserve(self.RESERVE_BYTES)
+        except DiskFull:
+            self._out.abort()
+            raise
         except OSError as exc:
+            self._out.abort()
             raise SessionFileError(f"cannot create '{self.path}': {exc}") from None
+        try:
+            self._create(rig_text, rig_name, device_url, device_info, protocol, params,
+                         streams, wire, calibration)
+        except BaseException as exc:
+            with contextlib.suppress(Exception):
+                self.file.close()
+            self._out.abort()
+            if isinstance(exc, OSError) and _no_room(exc):
+                raise DiskFull(f"the disk is full: cannot create '{self.path}'") from None
+            raise
+
+    def _create(self, rig_text, rig_name, device_url, device_info, protocol, params, streams,
+                wire, calibration) -> None:
+        chunk_rows = self.chunk_rows
         f = self.file
         a = f.attrs
         a["format"] = FORMAT
@@ -144,6 +361,11 @@ class SessionWriter:
         a["rig_name"] = rig_name
         a["device_url"] = device_url
         a["device"] = json.dumps(device_info)
+        # Whether the link's lines carried checks (protocol 1) or not (protocol 0: values were
+        # only judged by the rig's plausibility limits).
+        a["link_check"] = ("crc16-ccitt" if int(device_info.get("protocol", 1) or 0) >= 1
+                           else "none: protocol 0 lines carry no check; values were judged "
+                           "by the rig's plausibility limits only")
         a["protocol"] = protocol
         a["protocol_params"] = json.dumps(params, default=str)
         a["calibration"] = calibration
@@ -177,9 +399,50 @@ class SessionWriter:
         self._last_write = time.monotonic()
         self._last_flush = time.monotonic()
         self._last_fsync = self._last_flush
-        self._closed = False
         f.flush()
         self._fsync()
+
+    # --- room on the disk --------------------------------------------------------------------
+    def _reserve(self, nbytes: int) -> None:
+        """Make sure ``nbytes`` (plus the reserve) can be written: allocate them now.
+
+        Raises DiskFull when the file system (or RLIMIT_FSIZE) has no room; HDF5 then never
+        meets a failed write, so the file stays whole.
+        """
+        if not self._can_reserve or self._out.fd is None:
+            return
+        size = self.file.id.get_filesize() if hasattr(self, "file") else 0
+        want = size + int(nbytes) + self.RESERVE_BYTES
+        if want <= self._reserved_to:
+            return
+        # Allocate generously (twice the need) so most batches need no system call.
+        length = want - size + int(nbytes) + self.RESERVE_BYTES
+        try:
+            os.posix_fallocate(self._out.fd, size, length)
+        except OSError as exc:
+            if exc.errno in _NO_ROOM:
+                # Room for the stop record: what was reserved before is still allocated.
+                raise self._disk_full(exc) from None
+            self._can_reserve = False  # a file system without fallocate: write unguarded
+            return
+        self._reserved_to = size + length
+
+    def _disk_full(self, exc: BaseException) -> DiskFull:
+        why = "the file-size limit" if getattr(exc, "errno", None) == errno.EFBIG or \
+            "errno = 27" in str(exc) else "the disk"
+        self._broken = f"{why} is full"
+        return DiskFull(f"{why} is full: recording stopped; '{self.path}' keeps every sample "
+                        f"written before ({self.samples_written:,} samples)")
+
+    def _io_error(self, exc: BaseException) -> SoftlabError:
+        if _no_room(exc):
+            return self._disk_full(exc)
+        self._broken = f"write failed: {exc}"
+        return SessionFileError(f"cannot write '{self.path}': {str(exc).splitlines()[0]}")
+
+    @property
+    def samples_written(self) -> int:
+        return self._datasets["samples"][0].shape[0] if "samples" in self._datasets else 0
 
     # --- creation ---------------------------------------------------------------------------
     def _dataset(self, group, name, dtype, unit, chunk, description=""):
@@ -208,13 +471,26 @@ class SessionWriter:
 
     def add_stream(self, group: str, specs: list[ColumnSpec]) -> None:
         """Add a protocol's own stream group (created and flushed before its first row)."""
-        self._create_stream(group, specs)
-        self.file.flush()
+        with self._writing(1 << 16):
+            self._create_stream(group, specs)
+            self.file.flush()
 
     def set_attrs(self, group: str = "/", **attrs: Any) -> None:
-        target = self.file[group]
-        for key, value in attrs.items():
-            target.attrs[key] = json.dumps(value) if isinstance(value, dict | list) else value
+        with self._writing(1 << 16):
+            target = self.file[group]
+            for key, value in attrs.items():
+                target.attrs[key] = json.dumps(value) if isinstance(value, dict | list) else value
+
+    @contextlib.contextmanager
+    def _writing(self, nbytes: int):
+        """Room for ``nbytes`` reserved, then HDF5 calls; a failed write becomes one error."""
+        if self._broken:
+            raise DiskFull(f"'{self.path}' takes no more data: {self._broken}")
+        self._reserve(nbytes)
+        try:
+            yield
+        except (OSError, RuntimeError) as exc:
+            raise self._io_error(exc) from None
 
     # --- appending --------------------------------------------------------------------------
     @staticmethod
@@ -248,32 +524,57 @@ class SessionWriter:
                 self.samples += n
         self.maybe_flush()
 
-    def _write_pending(self) -> None:
+    def _pending_bytes(self) -> int:
+        """Bytes the queued rows and wire chunks can take on disk (whole new chunks)."""
+        total = 0
         for group, parts in self._pending.items():
             if not parts:
                 continue
-            for name, ds in zip(self._columns[group], self._datasets[group], strict=True):
-                self._append(ds, np.concatenate([p[name] for p in parts]))
-            parts.clear()
-        self._pending_rows = 0
+            rows = sum(len(next(iter(p.values()))) for p in parts)
+            for ds in self._datasets[group]:
+                chunk = ds.chunks[0]
+                n = ds.shape[0]
+                new_chunks = -(-(n + rows) // chunk) - (-(-n // chunk))
+                total += (new_chunks + 1) * chunk * ds.dtype.itemsize
         if self.wire:
             w = self.file["wire"]
             for d, chunks in self._wire_pending.items():
-                if not chunks:
+                if chunks:
+                    nbytes = sum(len(c) for _, c in chunks)
+                    total += nbytes + 2 * w[f"{d}_bytes"].chunks[0] + 16 * len(chunks) + 65536
+        return total
+
+    def _write_pending(self) -> None:
+        if self._broken:
+            return
+        with self._writing(self._pending_bytes()):
+            for group, parts in self._pending.items():
+                if not parts:
                     continue
-                data = np.frombuffer(b"".join(c for _, c in chunks), dtype=np.uint8)
-                ends = w[f"{d}_bytes"].shape[0] + np.cumsum([len(c) for _, c in chunks])
-                self._append(w[f"{d}_bytes"], data)
-                self._append(w[f"{d}_t"], np.array([t for t, _ in chunks]))
-                self._append(w[f"{d}_end"], ends)
-                chunks.clear()
+                for name, ds in zip(self._columns[group], self._datasets[group], strict=True):
+                    self._append(ds, np.concatenate([p[name] for p in parts]))
+                parts.clear()
+            self._pending_rows = 0
+            if self.wire:
+                w = self.file["wire"]
+                for d, chunks in self._wire_pending.items():
+                    if not chunks:
+                        continue
+                    data = np.frombuffer(b"".join(c for _, c in chunks), dtype=np.uint8)
+                    ends = w[f"{d}_bytes"].shape[0] + np.cumsum([len(c) for _, c in chunks])
+                    self._append(w[f"{d}_bytes"], data)
+                    self._append(w[f"{d}_t"], np.array([t for t, _ in chunks]))
+                    self._append(w[f"{d}_end"], ends)
+                    chunks.clear()
         self._last_write = time.monotonic()
 
     def event(self, t: float, kind: str, **detail: Any) -> None:
-        ev = self.file["events"]
-        self._append(ev["t"], [t])
-        self._append(ev["kind"], np.array([kind], dtype=object))
-        self._append(ev["detail"], np.array([json.dumps(detail, default=str)], dtype=object))
+        text = json.dumps(detail, default=str)
+        with self._writing(4 * len(text) + 65536):
+            ev = self.file["events"]
+            self._append(ev["t"], [t])
+            self._append(ev["kind"], np.array([kind], dtype=object))
+            self._append(ev["detail"], np.array([text], dtype=object))
 
     def append_wire(self, rx: Iterable[tuple[float, bytes]], tx: Iterable[tuple[float, bytes]],
                     t_offset: float = 0.0) -> None:
@@ -284,8 +585,9 @@ class SessionWriter:
             self._wire_pending[d].extend((t - t_offset, c) for t, c in chunks)
 
     def update_counters(self, lost: int, corrupt: int) -> None:
-        self.file.attrs["lost"] = int(lost)
-        self.file.attrs["corrupt"] = int(corrupt)
+        with self._writing(4096):
+            self.file.attrs["lost"] = int(lost)
+            self.file.attrs["corrupt"] = int(corrupt)
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
@@ -297,7 +599,8 @@ class SessionWriter:
     def flush(self, fsync: bool = False) -> None:
         """Write every queued row and flush the file (and fsync when asked or due)."""
         self._write_pending()
-        self.file.flush()
+        with self._writing(65536):
+            self.file.flush()
         now = time.monotonic()
         self._last_flush = now
         if fsync or now - self._last_fsync >= FSYNC_INTERVAL_S:
@@ -315,21 +618,51 @@ class SessionWriter:
 
     # --- closing ----------------------------------------------------------------------------
     def close(self, exit_status: str = "ok", reason: str = "") -> None:
-        """Write the stop record and close. Safe to call twice."""
+        """Write the stop record, close, and rename the file into place. Safe to call twice.
+
+        Never raises for a full disk: the stop record goes into the space reserved for it, and
+        the file is renamed into place whatever the exit status.
+        """
         if self._closed:
             return
         if exit_status not in EXIT_STATUSES:
             raise ValueError(f"exit status must be one of {EXIT_STATUSES}")
         self._closed = True
-        self._write_pending()
-        a = self.file.attrs
-        a["samples"] = int(self.samples)
-        a["stop_reason"] = reason
-        a["closed_utc"] = _utc_now()
-        a["exit_status"] = exit_status  # written last: its presence marks a complete file
-        self.file.flush()
-        self._fsync()
-        self.file.close()
+        try:
+            with contextlib.suppress(SoftlabError):
+                self._write_pending()
+            if self._broken:  # rows queued after the failure never reach the file
+                for parts in self._pending.values():
+                    parts.clear()
+                reason = reason or self._broken
+                exit_status = "failed" if exit_status == "ok" else exit_status
+            a = self.file.attrs
+            a["samples"] = int(self.samples_written)
+            a["stop_reason"] = reason
+            a["closed_utc"] = _utc_now()
+            a["exit_status"] = exit_status  # written last: its presence marks a complete file
+            self.file.flush()
+            self._fsync()
+        except (OSError, RuntimeError):
+            pass  # the last flush stands: the file reads as an incomplete run
+        finally:
+            with contextlib.suppress(Exception):
+                self.file.close()
+            self._trim()
+            self._out.commit()
+
+    def _trim(self) -> None:
+        """Give back the space reserved beyond the file's end (its superblock's EOF address)."""
+        if self._out.fd is None or not self._reserved_to:
+            return
+        with contextlib.suppress(OSError):
+            head = os.pread(self._out.fd, 48, 0)
+            # Superblock version 0 (the earliest format, which this writer uses): the
+            # end-of-file address is the third 8-byte address, at offset 40.
+            if head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] == 0 and head[13] == 8:
+                end = int.from_bytes(head[40:48], "little")
+                if 0 < end <= os.fstat(self._out.fd).st_size:
+                    os.ftruncate(self._out.fd, end)
 
     def __enter__(self) -> SessionWriter:
         return self
@@ -344,23 +677,52 @@ class SessionWriter:
 
 
 # --- reading --------------------------------------------------------------------------------
-def open_h5(path: str | os.PathLike) -> h5py.File:
-    """Open an HDF5 file read-only, or raise a one-line SessionFileError saying why not."""
+def readable_path(path: str | os.PathLike) -> Path:
+    """The file to read for ``path``: itself, or the partial file a killed writer left.
+
+    Raises a one-line SessionFileError when neither exists, or when another softlab process is
+    still writing it (it is in use, not corrupt).
+    """
     path = Path(path)
+    part = partial_path(path)
     if not path.exists():
-        raise SessionFileError(f"'{path}' does not exist")
+        if not part.exists():
+            raise SessionFileError(f"'{path}' does not exist")
+        if in_use(part):
+            raise SessionFileError(f"'{path}' is in use: another softlab process is writing it "
+                                   f"(as '{part}'); it appears when that run ends")
+        return part  # a run killed before it could close: read what it wrote
     if path.is_dir():
         raise SessionFileError(f"'{path}' is a directory, not a session file")
+    if in_use(path):
+        raise SessionFileError(f"'{path}' is in use: another softlab process is writing it; "
+                               "read it when that run ends")
+    return path
+
+
+def open_h5(path: str | os.PathLike) -> h5py.File:
+    """Open an HDF5 file read-only, or raise a one-line SessionFileError saying why not.
+
+    A missing ``NAME.h5`` whose partial file ``NAME.h5.part`` exists (a writer killed before
+    it closed) opens that file instead.
+    """
+    path = readable_path(path)
     try:
         is_hdf5 = h5py.is_hdf5(path)
     except OSError:
         is_hdf5 = False
     if not is_hdf5:
+        if path.suffix == PART_SUFFIX and path.stat().st_size == 0:
+            raise SessionFileError(f"'{path}' is empty: its writer was killed before it "
+                                   "wrote anything")
         raise SessionFileError(f"'{path}' is not an HDF5 file")
     try:
         return h5py.File(path, "r")
     except OSError as exc:
         msg = str(exc).split("(")[0].strip().rstrip(",") or "unreadable"
+        if "unable to lock" in str(exc).lower():
+            raise SessionFileError(f"'{path}' is in use by another program that is writing "
+                                   "it; read it when that program ends") from None
         raise SessionFileError(f"'{path}' is truncated or corrupt: HDF5 cannot open it "
                                f"({msg})") from None
 
@@ -369,7 +731,7 @@ class SessionReader:
     """Read access to a session file, complete or not."""
 
     def __init__(self, path: str | os.PathLike):
-        self.path = Path(path)
+        self.path = readable_path(path)
         self.file = open_h5(self.path)
         try:
             fmt = self.file.attrs.get("format")

@@ -45,11 +45,13 @@ def spawn(*args: str, **kwargs) -> subprocess.Popen:
 
 
 def wait_for_file(path: Path, then_s: float, timeout_s: float = 20.0) -> None:
-    """Wait until a child process has created ``path``, then ``then_s`` more seconds."""
+    """Wait until a child process has started writing ``path`` (its partial file
+    ``path.part`` or the file itself), then ``then_s`` more seconds."""
+    part = path.with_name(path.name + ".part")
     deadline = time.monotonic() + timeout_s
-    while not path.exists() and time.monotonic() < deadline:
+    while not (path.exists() or part.exists()) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert path.exists(), f"{path} was never created"
+    assert path.exists() or part.exists(), f"{path} was never created"
     time.sleep(then_s)
 
 

@@ -27,6 +27,12 @@ def _writer(path, **kw):
                                               ColumnSpec("b", "ohm", "resistance")]}, **kw)
 
 
+def _die(w):
+    """What a killed writer leaves: the partial file, closed by HDF5 and no longer locked."""
+    w.file.close()
+    w._out.release()
+
+
 def _rows(start, n):
     seq = np.arange(start, start + n)
     return {"t": seq * 0.1, "seq": seq, "board_time": seq * 0.1, "host_time": seq * 0.1,
@@ -61,7 +67,7 @@ def test_file_without_stop_record_reads_as_incomplete(tmp_path):
     w = _writer(path)
     w.append("samples", _rows(0, 10))
     w.flush()
-    w.file.close()  # as if the process died after a flush: no stop record
+    _die(w)  # as if the process died after a flush: no stop record
     with SessionReader(path) as r:
         assert not r.complete and r.exit_status is None
         assert r.summary()["samples"] == 10
@@ -74,7 +80,7 @@ def test_unequal_columns_after_a_crash_read_to_the_common_length(tmp_path):
     w.flush()
     ds = w.file["samples/a"]
     ds.resize((12,))  # one column got further than the others before the crash
-    w.file.close()
+    _die(w)
     with SessionReader(path) as r:
         assert r.stream_length() == 10
         assert len(r.stream()["a"]) == 10
@@ -123,11 +129,16 @@ def test_sigkill_mid_run_loses_at_most_the_last_second(tmp_path, cli):
     path = tmp_path / "killed.h5"
     child = spawn("record", "--device", "sim://sperling-arm?seed=2", "--duration", "30",
                   "--rate", "200", "-o", path)
-    # Wait until the file exists and has been written for a while, then kill -9.
-    wait_for_file(path, then_s=2.5)
+    # Wait until the partial file exists and has been written for a while, then kill -9.
+    part = tmp_path / "killed.h5.part"
+    wait_for_file(part, then_s=2.5)
     killed_at = dt.datetime.now(dt.UTC)
     child.send_signal(signal.SIGKILL)
     child.wait(10)
+    # The killed run leaves its partial file (never renamed into place); every reader opens it,
+    # by its own name or by the name the run was writing.
+    assert part.exists() and not path.exists()
+    assert json.loads(cli("inspect", part, "--json").out)["complete"] is False
     result = cli("inspect", path, "--json")
     assert result.code == 0, result
     summary = json.loads(result.out)

@@ -9,7 +9,7 @@ from typing import Any
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
-from softlab.store import ColumnSpec, SessionWriter
+from softlab.store import ColumnSpec, SessionWriter, same_file
 
 
 def _columns(device: Device, names: list[str]) -> list[ColumnSpec]:
@@ -26,7 +26,8 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
                    calibration: str = "", chunk_rows: int | None = None) -> SessionWriter:
     """A SessionWriter with the device's channels: sensors in ``samples``, tracker in ``truth``."""
     source = getattr(device, "path", None)
-    if source is not None and Path(source).resolve() == Path(path).resolve():
+    if source is not None and (same_file(source, path)
+                               or Path(source).resolve() == Path(path).resolve()):
         raise BadInput(f"the output '{path}' is the file being replayed: choose another name")
     truth = set(device.rig.truth_names)
     names = device.channel_names
@@ -41,7 +42,7 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
     writer = SessionWriter(
         path, rig_text=device.rig.text, rig_name=device.rig.name, device_url=device.url,
         device_info=info, protocol=protocol, params=params, streams=streams, force=force,
-        wire=wire and device.wire.enabled, calibration=calibration,
+        wire=wire and device.wire.enabled, calibration=calibration, inputs=[source],
         **({"chunk_rows": chunk_rows} if chunk_rows else {}))
     writer.set_attrs("/", channel_units=json.dumps(dict(device.channels)))
     return writer
