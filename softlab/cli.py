@@ -17,7 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from softlab import __version__
+from softlab import __version__, signals
 from softlab.errors import SoftlabError
 
 app = typer.Typer(
@@ -242,7 +242,7 @@ def print_result(result, output: Path) -> None:
 
 def finish_run(result) -> None:
     if result.exit_status == "interrupted":
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(signals.exit_code(EXIT_INTERRUPTED))  # 130, 143 (TERM), 129 (HUP)
     if result.exit_status == "failed":
         if isinstance(result.error, SoftlabError):
             raise result.error
@@ -301,6 +301,8 @@ def demo(
     = Path("demo-output"),
     duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
     clock: Annotated[str, typer.Option("--clock", help="real or virtual time.")] = "real",
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the files of an earlier "
+                                        "demo in --output-dir.")] = False,
 ) -> None:
     """The main job on the simulated rigs, end to end: record, calibrate, estimate, move, control.
 
@@ -312,7 +314,9 @@ def demo(
 
     if clock not in ("real", "virtual"):
         raise typer.BadParameter("must be 'real' or 'virtual'", param_hint="--clock")
-    output_dir.mkdir(parents=True, exist_ok=True)
+    from softlab.store import check_output_dir
+
+    check_output_dir(output_dir, force).mkdir(parents=True, exist_ok=True)
     path = output_dir / "record.h5"
     url = f"sim://sperling-arm?seed=1&clock={clock}"
     err.print(f"[bold]softlab demo[/bold]: {duration:g} s from {url} at 100 Hz, pulling and "
@@ -360,13 +364,17 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
     command = typer.main.get_command(app)
+    from softlab.store import begin_command
+
+    begin_command(args)  # this command's replay:// files are inputs: never its outputs
     try:
-        code = command.main(args=args, prog_name="softlab", standalone_mode=False)
+        with signals.installed():  # SIGTERM and SIGHUP stop like Ctrl-C
+            code = command.main(args=args, prog_name="softlab", standalone_mode=False)
         # Without standalone mode, an Exit(code) raised in a command comes back as its code.
         return code if isinstance(code, int) else 0
     except KeyboardInterrupt:
-        print("softlab: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        print(f"softlab: interrupted ({signals.name(signals.last_signal())})", file=sys.stderr)
+        return signals.exit_code(EXIT_INTERRUPTED)
     except SoftlabError as exc:
         if debug:
             raise
@@ -384,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
             return code
         if name == "Abort":
             print("softlab: interrupted", file=sys.stderr)
-            return EXIT_INTERRUPTED
+            return signals.exit_code(EXIT_INTERRUPTED)
         if hasattr(exc, "format_message") and isinstance(code, int):
             ctx = getattr(exc, "ctx", None)
             path = getattr(ctx, "command_path", "softlab") if ctx is not None else "softlab"

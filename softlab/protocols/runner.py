@@ -16,14 +16,13 @@ whole before anything moves (:func:`collect`), dry-run, or run on a simulator or
 
 from __future__ import annotations
 
-import signal
-import threading
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import DeviceError, SoftlabError
+from softlab.signals import StopOnSignals as _Interrupts  # SIGINT, SIGTERM, SIGHUP
 from softlab.store import SessionWriter
 
 BATCH_S = 0.1  # samples are read and written in batches of about this long
@@ -91,35 +90,6 @@ class RunResult:
     lost: int
     corrupt: int
     error: BaseException | None = None
-
-
-class _Interrupts:
-    """SIGINT once: request a stop. Twice: raise KeyboardInterrupt now."""
-
-    def __init__(self, state: RunState):
-        self.state = state
-        self.count = 0
-        self._old = None
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        self.count += 1
-        self.state.stop_requested = True
-        if self.count >= 2:
-            raise KeyboardInterrupt
-
-    def shield(self):
-        """Ignore SIGINT while finalizing."""
-        if self._old is not None:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
 
 
 class Runner:
@@ -275,11 +245,11 @@ class Runner:
                         break
                     self._execute(msg)
                 if self.state.stop_requested and interrupts.count:
-                    status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
+                    status, reason = "interrupted", interrupts.reason()
                 else:
                     reason = self._end_reason or "completed"
             except KeyboardInterrupt:
-                status, reason = "interrupted", "aborted by the user (Ctrl-C twice)"
+                status, reason = "interrupted", interrupts.reason(twice=True)
             except SoftlabError as exc:
                 status, reason, error = "failed", str(exc), exc
             except Exception as exc:  # noqa: BLE001 - recorded, then re-raised by the caller
