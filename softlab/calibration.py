@@ -763,13 +763,12 @@ class Calibration:
 
     def save(self, path: str | os.PathLike, force: bool = False) -> Path:
         """Write a standalone calibration file (root attribute ``format = softlab-calibration``)."""
-        import h5py
 
-        from softlab.store import check_output
+        from softlab.store import atomic_output, h5_create
 
-        path = check_output(path, force)
+        path = Path(path)
         try:
-            with h5py.File(path, "w" if force else "w-") as f:
+            with atomic_output(path, force=force) as tmp, h5_create(tmp) as f:
                 f.attrs["format"] = FORMAT
                 f.attrs["format_version"] = FORMAT_VERSION
                 f.attrs["created_utc"] = self.created_utc

@@ -96,8 +96,8 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     session = session or output.with_name(f"{output.stem}-run{output.suffix or '.h5'}")
     if Path(session).resolve() == Path(output).resolve():
         raise BadInput("--session and --output must be different files")
-    check_output(output, force)
-    check_output(session, force)
+    check_output(output, force, inputs=[device_url])  # a replay:// file is an input
+    check_output(session, force, inputs=[device_url])
     if material is not None:
         proto.params["material"] = material
     with open_device(device_url, rig) as dev:

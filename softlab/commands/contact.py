@@ -344,9 +344,10 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.cli import out
         from softlab.protocols import contact as pc
-        from softlab.store import check_output
+        from softlab.store import check_output, distinct_inputs
 
-        check_output(output, force)
+        files = distinct_inputs(files, "campaign file")  # a trial counts once
+        check_output(output, force, inputs=files)
         result = pc.train(files, classifier, seed)
         pc.save_model(result.model, output, force=force)
         plots = write_plots(plot, result.evaluations, result.chosen) if plot else []
@@ -401,11 +402,11 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols import contact as pc
         from softlab.store import check_output
 
+        if output is not None:
+            check_output(output, force, inputs=[model, device])
         bundle = pc.load_model(model)
         if duration is not None and not duration > 0:
             raise BadInput(f"--duration must be more than 0 s, got {duration:g}")
-        if output is not None:
-            check_output(output, force)
         with tempfile.TemporaryDirectory(prefix="softlab-detect-") as tmp:
             path = output if output is not None else Path(tmp) / "detect.h5"
             with open_device(device, rig) as dev:

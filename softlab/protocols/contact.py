@@ -48,7 +48,7 @@ from softlab.protocols.runner import (
 )
 from softlab.protocols.session import create_session
 from softlab.rigs import Rig
-from softlab.store import SessionReader, check_output
+from softlab.store import SessionReader, atomic_output
 
 PROTOCOL = "record-contact"
 DETECT_PROTOCOL = "detect-contact"
@@ -741,16 +741,12 @@ def save_model(model: dict, path: str | os.PathLike, force: bool = False) -> Pat
     """Write the model dict as a skops file (refuses to overwrite without ``force``)."""
     import skops.io
 
-    path = check_output(path, force)
-    tmp = path.with_name(f".{path.name}.part")
+    path = Path(path)
     try:
-        skops.io.dump(model, tmp)
-        os.replace(tmp, path)
+        with atomic_output(path, force=force) as tmp:  # the output rule (softlab.store)
+            skops.io.dump(model, tmp)
     except OSError as exc:
         raise SessionFileError(f"cannot write '{path}': {exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

@@ -388,7 +388,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
         if output.exists() and input_path.exists() and output.resolve() == input_path.resolve():
             raise BadInput(f"the output '{output}' is the input file: the input is never "
                            "modified, choose another name")
-        check_output(output, force)
+        check_output(output, force, inputs=[input_path])
     with SessionReader(input_path) as reader:
         rig = reader.rig()
         samples, truth, n = _read(reader)
