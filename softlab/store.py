@@ -307,7 +307,8 @@ class SessionWriter:
     """
 
     #: Bytes reserved beyond every batch's own need, so the stop record always fits.
-    RESERVE_BYTES = 1 << 20
+    RESERVE_BYTES = 1 << 19
+    FINAL_BYTES = 1 << 16
 
     def __init__(self, path: str | os.PathLike, *, rig_text: str, rig_name: str,
                  device_url: str, device_info: dict[str, Any], protocol: str,
@@ -322,6 +323,7 @@ class SessionWriter:
         self._closed = False
         self._broken: str | None = None   # why writing stopped (disk full, I/O error)
         self._reserved_to = 0
+        self._unflushed = 0
         self._can_reserve = True
         try:
             # The default (earliest) file format on purpose: with libver="latest" the superblock
@@ -412,11 +414,13 @@ class SessionWriter:
         if not self._can_reserve or self._out.fd is None:
             return
         size = self.file.id.get_filesize() if hasattr(self, "file") else 0
-        want = size + int(nbytes) + self.RESERVE_BYTES
+        # Chunks HDF5 still caches get their file space only when flushed: count every byte
+        # queued since the last flush, not only this batch's.
+        self._unflushed += int(nbytes)
+        want = size + self._unflushed + self.RESERVE_BYTES
         if want <= self._reserved_to:
             return
-        # Allocate generously (twice the need) so most batches need no system call.
-        length = want - size + int(nbytes) + self.RESERVE_BYTES
+        length = want - size
         try:
             os.posix_fallocate(self._out.fd, size, length)
         except OSError as exc:
@@ -428,10 +432,10 @@ class SessionWriter:
         self._reserved_to = size + length
 
     def _disk_full(self, exc: BaseException) -> DiskFull:
-        why = "the file-size limit" if getattr(exc, "errno", None) == errno.EFBIG or \
-            "errno = 27" in str(exc) else "the disk"
-        self._broken = f"{why} is full"
-        return DiskFull(f"{why} is full: recording stopped; '{self.path}' keeps every sample "
+        limit = getattr(exc, "errno", None) == errno.EFBIG or "errno = 27" in str(exc)
+        self._broken = "the disk is full" + (" (the file-size limit, ulimit -f, is reached)"
+                                             if limit else "")
+        return DiskFull(f"{self._broken}: recording stopped; '{self.path}' keeps every sample "
                         f"written before ({self.samples_written:,} samples)")
 
     def _io_error(self, exc: BaseException) -> SoftlabError:
@@ -442,7 +446,8 @@ class SessionWriter:
 
     @property
     def samples_written(self) -> int:
-        return self._datasets["samples"][0].shape[0] if "samples" in self._datasets else 0
+        datasets = getattr(self, "_datasets", {})
+        return datasets["samples"][0].shape[0] if "samples" in datasets else 0
 
     # --- creation ---------------------------------------------------------------------------
     def _dataset(self, group, name, dtype, unit, chunk, description=""):
@@ -485,8 +490,14 @@ class SessionWriter:
     def _writing(self, nbytes: int):
         """Room for ``nbytes`` reserved, then HDF5 calls; a failed write becomes one error."""
         if self._broken:
-            raise DiskFull(f"'{self.path}' takes no more data: {self._broken}")
-        self._reserve(nbytes)
+            # After a failure only small final writes (the stop event, the last wire bytes
+            # with the stop-all) go in, and only into space already allocated, keeping
+            # FINAL_BYTES for the stop record.
+            size = self.file.id.get_filesize()
+            if not self._can_reserve or size + nbytes + self.FINAL_BYTES > self._reserved_to:
+                raise DiskFull(f"'{self.path}' takes no more data: {self._broken}")
+        else:
+            self._reserve(nbytes)
         try:
             yield
         except (OSError, RuntimeError) as exc:
@@ -524,29 +535,36 @@ class SessionWriter:
                 self.samples += n
         self.maybe_flush()
 
+    @staticmethod
+    def _growth(ds, rows: int) -> int:
+        """Bytes appending ``rows`` rows to ``ds`` can allocate: the new chunks, whole."""
+        if rows <= 0:
+            return 0
+        chunk, n = ds.chunks[0], ds.shape[0]
+        new_chunks = -(-(n + rows) // chunk) - (-(-n // chunk))
+        return new_chunks * chunk * ds.dtype.itemsize
+
     def _pending_bytes(self) -> int:
-        """Bytes the queued rows and wire chunks can take on disk (whole new chunks)."""
+        """Bytes the queued rows and wire chunks can take on disk, besides metadata."""
         total = 0
         for group, parts in self._pending.items():
-            if not parts:
-                continue
-            rows = sum(len(next(iter(p.values()))) for p in parts)
-            for ds in self._datasets[group]:
-                chunk = ds.chunks[0]
-                n = ds.shape[0]
-                new_chunks = -(-(n + rows) // chunk) - (-(-n // chunk))
-                total += (new_chunks + 1) * chunk * ds.dtype.itemsize
+            if parts:
+                rows = sum(len(next(iter(p.values()))) for p in parts)
+                total += sum(self._growth(ds, rows) for ds in self._datasets[group])
         if self.wire:
             w = self.file["wire"]
             for d, chunks in self._wire_pending.items():
                 if chunks:
-                    nbytes = sum(len(c) for _, c in chunks)
-                    total += nbytes + 2 * w[f"{d}_bytes"].chunks[0] + 16 * len(chunks) + 65536
+                    total += self._growth(w[f"{d}_bytes"], sum(len(c) for _, c in chunks))
+                    total += self._growth(w[f"{d}_t"], len(chunks))
+                    total += self._growth(w[f"{d}_end"], len(chunks))
         return total
 
     def _write_pending(self) -> None:
-        if self._broken:
-            return
+        if self._broken:  # rows queued after a failure never reach the file
+            for parts in self._pending.values():
+                parts.clear()
+            self._pending_rows = 0
         with self._writing(self._pending_bytes()):
             for group, parts in self._pending.items():
                 if not parts:
@@ -601,6 +619,7 @@ class SessionWriter:
         self._write_pending()
         with self._writing(65536):
             self.file.flush()
+        self._unflushed = 0  # every cached chunk has its space now
         now = time.monotonic()
         self._last_flush = now
         if fsync or now - self._last_fsync >= FSYNC_INTERVAL_S:
@@ -631,10 +650,9 @@ class SessionWriter:
         try:
             with contextlib.suppress(SoftlabError):
                 self._write_pending()
-            if self._broken:  # rows queued after the failure never reach the file
-                for parts in self._pending.values():
-                    parts.clear()
+            if self._broken:
                 reason = reason or self._broken
+                self.samples = self.samples_written  # what the file holds
                 exit_status = "failed" if exit_status == "ok" else exit_status
             a = self.file.attrs
             a["samples"] = int(self.samples_written)

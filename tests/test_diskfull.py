@@ -1,0 +1,101 @@
+"""A full disk while recording: stop-all to the board, exit 3 with one line saying the disk is
+full, and a file that reads with everything written before the failure."""
+
+from __future__ import annotations
+
+import errno
+import os
+import resource
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from softlab.errors import DiskFull
+from softlab.store import ColumnSpec, SessionReader, SessionWriter
+
+from .conftest import ROOT
+
+VSIM = "sim://sperling-arm?seed=1&clock=virtual"
+
+
+def _record(path, preexec=None):
+    args = [sys.executable, "-m", "softlab.cli", "record", "--device", VSIM, "--duration", "60",
+            "--rate", "200", "-o", str(path)]
+    return subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=120,
+                          preexec_fn=preexec, env={**os.environ, "COLUMNS": "120"})
+
+
+def _check_stopped_cleanly(proc, path):
+    assert proc.returncode == 3, proc.stderr
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("softlab: error: the disk is full"), last
+    with SessionReader(path) as r:
+        s = r.summary()
+        seq = r.stream(columns=["seq"])["seq"]
+        tx = b"".join(c for _, c in r.wire_chunks("tx"))
+        kinds = [k for _, k, _ in r.events()]
+    assert s["complete"] and s["exit_status"] == "failed" and "disk is full" in s["stop_reason"]
+    assert s["samples"] == len(seq) > 1000  # everything written before the failure...
+    np.testing.assert_array_equal(seq, np.arange(len(seq)))  # ... contiguous from the start
+    assert tx.rstrip(b"\n").split(b"\n")[-1].startswith(b"x")  # stop-all went to the board
+    assert kinds[-1] == "stop"
+    return s
+
+
+def test_the_file_size_limit_ends_the_recording_cleanly(tmp_path):
+    """RLIMIT_FSIZE (no root needed): the write that would cross it fails with EFBIG."""
+    path = tmp_path / "full.h5"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, 3_000_000))
+
+    proc = _record(path, limit)
+    s = _check_stopped_cleanly(proc, path)
+    assert path.stat().st_size <= 3_000_000
+    assert s["samples"] < 12000  # it did stop early
+
+
+def test_a_full_tmpfs_ends_the_recording_cleanly(tmp_path):
+    """A real ENOSPC on a 3 MB tmpfs (needs mount permission: CI runs as root)."""
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    try:
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)],
+                       check=True, capture_output=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("mounting a tmpfs is not permitted here")
+    try:
+        _check_stopped_cleanly(_record(mnt / "full.h5"), mnt / "full.h5")
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True, timeout=10)
+
+
+def test_no_room_is_found_before_hdf5_writes(tmp_path, monkeypatch):
+    path = tmp_path / "s.h5"
+    w = SessionWriter(path, rig_text="", rig_name="r", device_url="sim://x",
+                      device_info={"protocol": 1}, protocol="record", params={},
+                      streams={"samples": [ColumnSpec("a", "m")]})
+    seq = np.arange(5000)
+    rows = {"t": seq * 1.0, "seq": seq, "board_time": seq * 1.0, "host_time": seq * 1.0,
+            "a": seq * 2.0}
+    w.append("samples", rows)
+    w.flush()
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    big = np.arange(5000, 305000)  # 12 MB: more than the space reserved so far
+    with pytest.raises(DiskFull, match="the disk is full"):
+        w.append("samples", {"t": big * 1.0, "seq": big, "board_time": big * 1.0,
+                             "host_time": big * 1.0, "a": big * 2.0})
+        w.flush()
+    w.event(1.0, "stop", status="failed")  # a small final write still fits
+    w.close("failed", "")
+    with SessionReader(path) as r:
+        assert r.summary()["samples"] == 5000 and r.exit_status == "failed"
+        np.testing.assert_array_equal(r.stream()["a"], seq * 2.0)
+        assert "disk is full" in r.attr("stop_reason")
