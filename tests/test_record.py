@@ -139,7 +139,7 @@ def test_existing_output_is_never_overwritten(tmp_path, cli):
                "--duration", "0.2", "--force").code == 0
     # Replaying a file into itself would destroy it: refused.
     result = cli("record", "--device", f"replay://{path}", "-o", path, "--force")
-    assert_one_line_error(result, 2, "being replayed")
+    assert_one_line_error(result, 2, "input of this command")
 
 
 @pytest.mark.parametrize(("args", "words"), [
