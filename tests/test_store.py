@@ -152,3 +152,28 @@ def test_sigkill_mid_run_loses_at_most_the_last_second(tmp_path, cli):
     missing_s = (killed_at - created).total_seconds() - last_t
     assert missing_s <= 1.2, missing_s
     np.testing.assert_array_equal(np.diff(seq), 1)  # what is there is contiguous
+
+
+def test_a_killed_file_with_streams_of_different_lengths_replays(tmp_path, cli):
+    """After SIGKILL `truth` can end rows before `samples`: replay:// uses each one's length."""
+    src = tmp_path / "full.h5"
+    assert cli("record", "--device", "sim://sperling-arm?seed=3&clock=virtual", "--duration",
+               "2", "--rate", "100", "-o", src).code == 0
+    killed = tmp_path / "killed.h5"
+    with h5py.File(src) as f, h5py.File(killed, "w") as g:
+        for key, value in f.attrs.items():
+            if key not in ("exit_status", "stop_reason", "closed_utc", "samples"):
+                g.attrs[key] = value
+        for name in f:
+            f.copy(name, g)
+        for ds in g["truth"].values():
+            ds.resize((155,))  # truth stopped 45 rows before samples
+        g["samples/stretch1"].resize((190,))  # and one sample column 10 rows early
+    assert json.loads(cli("inspect", killed, "--json").out)["samples"] == 190
+    out = tmp_path / "again.h5"
+    res = cli("record", "--device", f"replay://{killed}?clock=virtual", "--duration", "5",
+              "-o", out)
+    assert res.code == 0, res
+    with SessionReader(out) as r, SessionReader(src) as s:
+        assert r.stream_length("samples") == r.stream_length("truth") == 155
+        np.testing.assert_array_equal(r.stream()["stretch1"], s.stream(stop=155)["stretch1"])

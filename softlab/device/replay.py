@@ -69,8 +69,12 @@ class ReplayDevice(Device):
         with SessionReader(path) as reader:
             self.rig = reader.rig()
             self.info = _stored_identification(reader)
-            samples = reader.stream("samples")
-            n = len(samples["seq"])
+            # Each stream by its own length: after a crash `truth` can end a few rows before
+            # or after `samples` (docs/format.md); a replayed row needs both.
+            n = reader.stream_length("samples")
+            if reader.has_stream("truth"):
+                n = min(n, reader.stream_length("truth"))
+            samples = reader.stream("samples", stop=n)
             truth = reader.stream("truth", stop=n) if reader.has_stream("truth") else {}
             self.source_summary = reader.summary()
         if n == 0:
