@@ -15,8 +15,19 @@ import numpy as np
 
 from softlab.device.codec import Identification
 from softlab.device.link import Clock, Link, WireLog
-from softlab.errors import DeviceError, DeviceLost, EndOfReplay, LimitError, ProtocolError
+from softlab.errors import (
+    BadInput,
+    DeviceError,
+    DeviceLost,
+    EndOfReplay,
+    LimitError,
+    ProtocolError,
+)
 from softlab.rigs import Rig
+
+#: The slowest stream a protocol-1 board runs: ``g<hz>`` takes whole Hz, and g0 means stop.
+MIN_STREAM_HZ = 1
+MAX_STREAM_HZ = 2000
 
 SEQ_WRAP = 2**32
 US_WRAP = 2**32
@@ -124,7 +135,10 @@ class WireDevice(Device):
         self.wire = WireLog(enabled=wire_log)
         self.link = Link(transport, self.wire)
         self.clock = transport.clock
-        self.stats = LinkStats()
+        self._stats = LinkStats()
+        self._own_corrupt = 0  # rejected here (duplicates, implausible polled values)
+        self._tail_bad = 0     # rejected sample lines after the last good sample
+        self._limits: tuple | None = None
         self._rig = rig
         self._last_seq: int | None = None
         self._last_us: int | None = None
@@ -217,8 +231,27 @@ class WireDevice(Device):
                                   f"'{rig.name}' says '{expected}'")
         return rig
 
+    @property
+    def stats(self) -> LinkStats:  # type: ignore[override]
+        """The counters, current: corrupt = every line the link rejected + duplicates +
+        implausible values; lost = sequence gaps + rejected sample lines that no gap shows
+        (before the first good sample, after the last)."""
+        s = self._stats
+        return LinkStats(s.samples, s.lost + self._tail_bad,
+                         self.link.corrupt + self._own_corrupt, list(self.link.alerts))
+
     # --- samples ----------------------------------------------------------------------------
     def start_stream(self, rate_hz: float) -> None:
+        rate_hz = float(rate_hz)
+        if self.info.protocol >= 1 and not (
+                np.isfinite(rate_hz) and MIN_STREAM_HZ <= rate_hz <= MAX_STREAM_HZ
+                and rate_hz == round(rate_hz)):
+            raise BadInput(f"stream rate {rate_hz:g} Hz: the board streams at a whole number "
+                           f"of Hz from {MIN_STREAM_HZ} to {MAX_STREAM_HZ}")
+        if self.info.protocol < 1 and not (np.isfinite(rate_hz) and 0 < rate_hz <= 1000):
+            raise BadInput(f"poll rate {rate_hz:g} Hz: must be more than 0 and at most 1000 Hz")
+        self._stats.lost += self._tail_bad  # a new stream: lines lost at the end of the last
+        self._tail_bad = 0
         self._last_seq = None
         self._last_us = None
         self._us_base = 0
@@ -246,14 +279,16 @@ class WireDevice(Device):
         except EndOfReplay:
             self.exhausted = True
         decoded = link.take_samples()
-        self.stats.corrupt = link.corrupt
-        self.stats.alerts = link.alerts
         return self._accept(decoded.seq, decoded.board_us, decoded.values)
 
     def _accept(self, seq_raw, us_raw, values) -> SampleBatch:
+        """Count and keep the samples of the link's latest decode (``Link.take_samples``)."""
+        lead_bad, tail_bad = self.link.last_edges
+        self.link.last_edges = (0, 0)
         n = len(seq_raw)
         now = self.clock.now()
         if n == 0:
+            self._tail_bad += tail_bad  # every rejected line of this batch
             return SampleBatch.empty(self.link.n_channels)
         seq = _unwrap(seq_raw, self._last_seq, SEQ_WRAP)
         keep = np.ones(n, bool)
@@ -265,16 +300,26 @@ class WireDevice(Device):
             dup |= seq <= prev
         if dup.any():
             keep &= ~dup
-            self.stats.corrupt += int(dup.sum())
+            self._own_corrupt += int(dup.sum())
         seq, us_raw, values = seq[keep], us_raw[keep], values[keep]
         if len(seq) == 0:
+            self._tail_bad += lead_bad + tail_bad
             return SampleBatch.empty(self.link.n_channels)
-        first_expected = int(seq[0]) if prev is None else prev + 1
-        self.stats.lost += int(seq[-1]) - first_expected + 1 - len(seq)
+        if prev is None:
+            # Rejected lines before the stream's first good sample: no gap can show them.
+            first_expected = int(seq[0])
+            lost_before = self._tail_bad + lead_bad
+        else:
+            first_expected = prev + 1  # rejected lines since the last sample lie in the gap
+            lost_before = 0
+        gaps = int(seq[-1]) - first_expected + 1 - len(seq)
+        self._stats.lost += gaps + lost_before
+        self.link.gap_lost += gaps
+        self._tail_bad = tail_bad
         self._last_seq = int(seq[-1])
         us = _unwrap(us_raw.astype(np.int64), self._last_us, US_WRAP)
         self._last_us = int(us[-1])
-        self.stats.samples += len(seq)
+        self._stats.samples += len(seq)
         return SampleBatch(seq, us * 1e-6, np.full(len(seq), now), values)
 
     def _poll_batch(self, wait_s: float) -> SampleBatch:
@@ -294,7 +339,7 @@ class WireDevice(Device):
         n = len(rows)
         seq = np.arange(self._poll_seq, self._poll_seq + n, dtype=np.int64)
         self._poll_seq += n
-        self.stats.samples += n
+        self._stats.samples += n
         t = np.array(times)
         return SampleBatch(seq, t, t.copy(),
                            np.array(rows).reshape(n, self.link.n_channels))
@@ -307,12 +352,29 @@ class WireDevice(Device):
         try:
             values = np.array([float(x) for x in reply[1:].split(b",")])
         except ValueError:
-            self.stats.corrupt += 1
+            self._own_corrupt += 1
             return None
-        if len(values) != self.link.n_channels:
-            self.stats.corrupt += 1
+        if len(values) != self.link.n_channels or not self._plausible(values):
+            self._own_corrupt += 1
             return None
         return values
+
+    def _plausible(self, values: np.ndarray) -> bool:
+        """Without line checks (protocol 0) a garbled reply can still parse: judge every value
+        by what the rig says it can be (the ADC's range through its conversion, whole
+        counts within the counters' range). Protocol-1 lines are judged by their checks."""
+        if self.info.protocol >= 1:
+            return True
+        if self._limits is None:
+            self._limits = _plausibility_limits(self.rig, self.channel_names)
+        lo, hi, integral, nan_ok = self._limits
+        finite = np.isfinite(values)
+        if np.any(~finite & ~(nan_ok & np.isnan(values))):
+            return False
+        v = np.where(finite, values, 0.0)
+        if np.any(finite & ((v < lo) | (v > hi))):
+            return False
+        return not np.any(finite & integral & (v != np.round(v)))
 
     def read_now(self) -> dict[str, float]:
         values = self._read_values()
@@ -380,6 +442,33 @@ class WireDevice(Device):
             self.link.close()
         except Exception:  # noqa: BLE001
             pass
+
+
+def _plausibility_limits(rig: Rig, names: list[str]):
+    """Per channel: (low, high, whole numbers only, NaN allowed) from the rig description."""
+    n = len(names)
+    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    integral, nan_ok = np.zeros(n, bool), np.zeros(n, bool)
+    for i, name in enumerate(names):
+        try:
+            ch = rig.channel(name)
+        except Exception:  # noqa: BLE001 - a channel the rig does not describe: no limits
+            continue
+        conv = ch.conversion or {}
+        bits = conv.get("adc_bits")
+        if conv.get("type") in ("divider", "photocell") and bits and conv.get("r_fixed_ohm"):
+            full = 2.0 ** int(bits) - 1   # ADC readings 1 .. full-1 convert; 0 is sent as nan
+            r = float(conv["r_fixed_ohm"])
+            lo[i], hi[i] = r / (full - 1) * (1 - 1e-6), r * (full - 1) * (1 + 1e-6)
+            nan_ok[i] = True
+        elif ch.kind == "adc" and bits:
+            lo[i], hi[i], integral[i] = 0, 2.0 ** int(bits) - 1, True
+        elif ch.kind == "count":
+            lo[i], hi[i], integral[i] = -(2.0 ** 31), 2.0 ** 31 - 1, True
+        elif ch.kind == "resistance":
+            lo[i] = 0.0
+            nan_ok[i] = True
+    return lo, hi, integral, nan_ok
 
 
 def _unwrap(raw: np.ndarray, last: int | None, wrap: int) -> np.ndarray:

@@ -209,6 +209,10 @@ class DecodedStream:
     values: np.ndarray
     corrupt: int
     others: list[bytes]
+    #: Rejected sample lines before the first good sample / after the last good one (all of
+    #: them when there is no good sample): sequence gaps cannot see these.
+    lead_bad: int = 0
+    tail_bad: int = 0
 
 
 def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> DecodedStream:
@@ -223,7 +227,10 @@ def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> De
     others: list[bytes] = []
     corrupt = 0
     crc = binascii.crc_hqx
+    bad_at: list[int] = []  # for each rejected sample line, how many good samples preceded it
     for line in lines:
+        if corrupt > len(bad_at):
+            bad_at.append(len(samples))
         if line.endswith(b"\r"):
             line = line[:-1]
         star = len(line) - 5
@@ -244,21 +251,36 @@ def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> De
             samples.append(payload[1:])
         elif payload:
             others.append(payload)
+    if corrupt > len(bad_at):
+        bad_at.append(len(samples))
     if not samples:
         empty = np.empty(0)
         return DecodedStream(empty.astype(np.int64), empty, np.empty((0, n_channels)),
-                             corrupt, others)
+                             corrupt, others, 0, corrupt)
     try:
         table = _parse_numbers(samples, n_fields)
+        kept = np.ones(len(samples), bool)
     except ValueError:
         good = []
-        for s in samples:
+        kept = np.zeros(len(samples), bool)
+        for i, s in enumerate(samples):
             try:
                 good.append(_parse_numbers([s], n_fields)[0])
+                kept[i] = True
             except ValueError:
                 corrupt += 1
         table = np.array(good).reshape(-1, n_fields)
-    return DecodedStream(table[:, 0].astype(np.int64), table[:, 1], table[:, 2:], corrupt, others)
+    # Where each rejected line lies relative to the good samples (a malformed number is a
+    # rejected line at its own position).
+    positions = np.concatenate([np.asarray(bad_at, float), np.flatnonzero(~kept) + 0.5])
+    index = np.flatnonzero(kept)
+    if len(index):
+        lead = int(np.count_nonzero(positions <= index[0]))
+        tail = int(np.count_nonzero(positions > index[-1]))
+    else:
+        lead, tail = 0, len(positions)
+    return DecodedStream(table[:, 0].astype(np.int64), table[:, 1], table[:, 2:], corrupt, others,
+                         lead, tail)
 
 
 def _parse_numbers(samples: list[bytes], n_fields: int) -> np.ndarray:

@@ -9,13 +9,21 @@ streams.
 
 from __future__ import annotations
 
+import binascii
 import collections
+import math
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from softlab.device.codec import CorruptLine, decode_line, decode_lines, encode_command
+from softlab.device.codec import (
+    CRC_INIT,
+    CorruptLine,
+    decode_line,
+    decode_lines,
+    encode_command,
+)
 from softlab.errors import DeviceLost, EndOfReplay, ProtocolError
 
 
@@ -79,6 +87,24 @@ class WireLog:
         return rx, tx
 
 
+#: A request is retried until the chance that every try was lost, at the link's observed loss,
+#: is below this; never fewer tries than asked, never more than MAX_TRIES.
+RETRY_TARGET = 1e-6
+MAX_TRIES = 12
+
+
+def tries_for(loss: float, asked: int) -> int:
+    """Tries a request needs at a line-loss fraction ``loss`` (0 <= loss < 1)."""
+    if not loss > 0:
+        return asked
+    if loss >= 0.9:
+        return MAX_TRIES
+    # The command and its reply can each be lost: a try fails with 1 - (1 - loss)^2.
+    fail = 1.0 - (1.0 - loss) ** 2
+    need = math.ceil(math.log(RETRY_TARGET) / math.log(fail))
+    return max(asked, min(MAX_TRIES, need))
+
+
 class Link:
     """Lines over a transport, with routing of samples and replies."""
 
@@ -92,6 +118,11 @@ class Link:
         self._sample_lines: list[bytes] = []
         self._replies: collections.deque[bytes] = collections.deque()
         self.corrupt = 0
+        self.good_lines = 0   # lines that passed their checks (for the observed loss)
+        self.gap_lost = 0     # samples missing from sequence gaps (told by the device)
+        self.missed_replies = 0
+        self.replies = 0
+        self.last_edges = (0, 0)
         self.alerts: list[tuple[float, str]] = []  # unsolicited board errors (watchdog)
         self.skip_partial = True  # the first line after opening is stale: drop it
 
@@ -145,6 +176,7 @@ class Link:
                 except CorruptLine:
                     self.corrupt += 1
                     continue
+                self.good_lines += 1
                 if payload[:1] == b"#":  # board comment/log line
                     continue
                 if payload.startswith(b"E5,"):  # the watchdog: not an answer to a command
@@ -157,6 +189,10 @@ class Link:
         lines, self._sample_lines = self._sample_lines, []
         decoded = decode_lines(lines, self.n_channels, self.require_check)
         self.corrupt += decoded.corrupt
+        self.good_lines += len(decoded.seq)
+        # Rejected sample lines before the first / after the last good sample of this decode,
+        # for the device's lost count (taken by WireDevice._accept, which follows every decode).
+        self.last_edges = (decoded.lead_bad, decoded.tail_bad)
         for payload in decoded.others:  # a reply that looked like a sample? keep it
             self._replies.append(payload)
         return decoded
@@ -182,8 +218,10 @@ class Link:
                 head = payload[:1]
                 if head == b"E":
                     code, _, text = payload[1:].partition(b",")
-                    raise ProtocolError(f"board error {code.decode(errors='replace')}: "
+                    exc = ProtocolError(f"board error {code.decode(errors='replace')}: "
                                         f"{text.decode(errors='replace')}")
+                    exc.code = code.decode(errors="replace")  # type: ignore[attr-defined]
+                    raise exc
                 if payload.startswith(prefixes):
                     return payload
             left = deadline - self.clock.now()
@@ -198,13 +236,44 @@ class Link:
         The reply is ``K<letter>`` (an acknowledgement) unless ``reply`` names another prefix.
         """
         prefixes = (reply if reply is not None else b"K" + letter.encode(),)
-        for _attempt in range(retries + 1):
+        attempt = 0
+        while attempt < tries_for(self.observed_loss(), retries + 1):
+            attempt += 1
             self.send(letter, *args)
-            payload = self.wait_reply(prefixes, timeout)
+            try:
+                payload = self.wait_reply(prefixes, timeout)
+            except ProtocolError as exc:
+                if getattr(exc, "code", "") != "4":
+                    raise
+                payload = None  # E4: our command arrived garbled; send it again
             if payload is not None:
+                self.replies += 1
                 return payload
+            self.missed_replies += 1
         raise DeviceLost(f"no reply to '{letter}' within {timeout:g} s "
-                         f"({retries + 1} tries): the board stopped answering")
+                         f"({attempt} tries): the board stopped answering")
+
+    def observed_loss(self) -> float:
+        """The fraction of lines this link has lost or rejected so far (0 when none).
+
+        Counts rejected lines, samples missing from sequence gaps, missed replies, and the
+        checks of sample lines received but not yet decoded (a stream that runs while a
+        command waits for its answer).
+        """
+        pending_bad = pending = 0
+        if self.require_check and self._sample_lines:
+            crc = binascii.crc_hqx
+            for line in self._sample_lines[-512:]:
+                pending += 1
+                body = line.rstrip(b"\r")
+                if len(body) < 5 or body[-5:-4] != b"*" or \
+                        body[-4:] != b"%04X" % crc(body[:-5], CRC_INIT):
+                    pending_bad += 1
+        good = self.good_lines + self.replies + (pending - pending_bad)
+        if not good:
+            return 0.0  # no line has come through yet: silence is not loss (is it a board?)
+        bad = self.corrupt + self.gap_lost + self.missed_replies + pending_bad
+        return bad / (bad + good)
 
     def close(self) -> None:
         self.transport.close()
