@@ -72,3 +72,48 @@ def test_duplicate_samples_stay_counted_after_the_next_batch():
         assert dev.stats.corrupt == 2
         dev.read_batch(0.2)  # the next batch must not overwrite the count with the link's
         assert dev.stats.corrupt == 2 + dev.link.corrupt
+
+
+# --- protocol 0: no line checks -----------------------------------------------------------------
+def test_without_line_checks_implausible_values_are_rejected_and_the_file_says_so(tmp_path):
+    from softlab.device.sim import board as sim_board
+
+    garbled: list[tuple[bytes, bytes]] = []
+    original = sim_board.SimBoard._garble
+
+    def spy(self, line):
+        out = original(self, line)
+        garbled.append((line, out))
+        return out
+
+    sim_board.SimBoard._garble = spy
+    try:
+        result, _, _, path = _record(tmp_path, "seed=5&protocol=0&corrupt=0.2", rate=50)
+    finally:
+        sim_board.SimBoard._garble = original
+    assert result.exit_status == "ok", result.reason
+    with SessionReader(path) as r:
+        s = r.stream()
+        check = r.attr("link_check")
+        summary = r.summary()
+    assert check.startswith("none")
+    names = ("stretch1", "stretch2", "stretch3", "count1", "count2", "count3")
+    for name in names[:3]:  # a divider of 2 kohm read by a 10-bit ADC: 1.96 ohm .. 2.04 Mohm
+        v = s[name][np.isfinite(s[name])]
+        assert np.all((v > 1.9) & (v < 2.1e6)), name
+    for name in names[3:]:
+        np.testing.assert_array_equal(s[name], np.round(s[name]))
+    replies = [(a, b) for a, b in garbled if a.startswith(b"R")]
+    assert summary["corrupt"] >= 0.9 * len(replies) > 100
+    assert summary["samples"] + summary["lost"] == 1000  # every poll accounted for
+
+    def values(line):
+        try:
+            return tuple(float(x) for x in line.strip()[1:].split(b","))
+        except ValueError:
+            return None
+
+    rows = set(zip(*(s[n] for n in names), strict=True))
+    admitted = {values(b) for a, b in replies if values(b) not in (None, values(a))} & rows
+    # Only a garbled digit that keeps every value plausible gets through (~3 %).
+    assert len(admitted) <= 0.06 * len(replies)

@@ -336,6 +336,8 @@ class WireDevice(Device):
             if values is not None:
                 rows.append(values)
                 times.append(self.clock.now())
+            else:
+                self._stats.lost += 1  # a poll whose reading was rejected
         n = len(rows)
         seq = np.arange(self._poll_seq, self._poll_seq + n, dtype=np.int64)
         self._poll_seq += n

@@ -93,6 +93,10 @@ RETRY_TARGET = 1e-6
 MAX_TRIES = 12
 
 
+def _printable(data: bytes) -> bool:
+    return all(32 <= b < 127 for b in data)
+
+
 def tries_for(loss: float, asked: int) -> int:
     """Tries a request needs at a line-loss fraction ``loss`` (0 <= loss < 1)."""
     if not loss > 0:
@@ -218,12 +222,17 @@ class Link:
                 head = payload[:1]
                 if head == b"E":
                     code, _, text = payload[1:].partition(b",")
+                    if code not in (b"1", b"2", b"3", b"4", b"6") or not _printable(text):
+                        self.corrupt += 1  # no error the protocol knows: a garbled line
+                        continue
                     exc = ProtocolError(f"board error {code.decode(errors='replace')}: "
                                         f"{text.decode(errors='replace')}")
                     exc.code = code.decode(errors="replace")  # type: ignore[attr-defined]
                     raise exc
                 if payload.startswith(prefixes):
                     return payload
+                if not self.require_check and self.n_channels:
+                    self.corrupt += 1  # unchecked (protocol 0) and answering nothing: garbled
             left = deadline - self.clock.now()
             if left <= 0:
                 return None
