@@ -12,7 +12,8 @@
 the sensor noise, default 1), ``unit`` (which physical arm: fixes the sensors' constants),
 ``corrupt`` and ``drop`` (fraction of lines garbled / lost on the wire), ``disconnect_after``
 (s), ``protocol`` (0 emulates the thesis's firmware: plain lines, polled with ``r``).
-``replay://`` options: ``clock`` (real|virtual), ``speed`` (> 0), ``level`` (samples|wire).
+``replay://`` options: ``clock`` (real|virtual), ``speed`` (1e-3 to 1e6), ``level``
+(samples|wire). Each option's range is declared in :data:`SIM_OPTIONS` / :data:`REPLAY_OPTIONS`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from urllib.parse import parse_qs, unquote, urlsplit
 
 from softlab.device.base import Device, SampleBatch, WireDevice
 from softlab.errors import BadInput
+from softlab.params import Param, parse_texts
 from softlab.rigs import Rig, load_rig
 
 DEFAULT_DEVICE = "sim://sperling-arm"
@@ -29,30 +31,44 @@ DEFAULT_BAUDRATE = 500000  # softlab's firmware (firmware/); the rig file's [ser
 _SERIAL_SCHEMES = {"loop", "socket", "rfc2217", "spy", "hwgrep", "alt", "cp2110"}
 
 
-def _options(url: str, query: str, allowed: dict[str, type], ranges: dict) -> dict:
-    out = {}
-    for key, values in parse_qs(query, keep_blank_values=True).items():
-        if key not in allowed:
-            raise BadInput(f"device URL '{url}': unknown option '{key}' "
-                           f"(options: {', '.join(allowed)})")
-        raw = values[-1]
-        kind = allowed[key]
-        try:
-            value = kind(raw)
-        except ValueError:
-            word = "an integer" if kind is int else "a number"
-            raise BadInput(f"device URL '{url}': option '{key}' must be {word}, "
-                           f"got '{raw}'") from None
-        if key in ranges:
-            check, words = ranges[key]
-            if not check(value):
-                raise BadInput(f"device URL '{url}': option '{key}' must be {words}, got '{raw}'")
-        out[key] = value
-    return out
+_SEED = Param(int, 0, doc="noise seed", min=0, max=2**32 - 1)
+_CLOCK = Param(("real", "virtual"), "real", doc="real time, or virtual time (as fast as read)")
+#: Every query option of a device URL, with its range (softlab.params): NaN, infinities,
+#: negatives and zeros are judged before anything is opened or sent.
+SIM_OPTIONS = {
+    "seed": _SEED,
+    "clock": _CLOCK,
+    "noise": Param(float, 1.0, doc="scale of the sensor noise", min=0, max=100),
+    "unit": Param(int, 0, doc="which physical arm (fixes the sensors' constants)", min=0,
+                  max=2**32 - 1),
+    "corrupt": Param(float, 0.0, doc="fraction of lines garbled on the wire", min=0, max=1),
+    "drop": Param(float, 0.0, doc="fraction of lines lost on the wire", min=0, max=1),
+    "disconnect_after": Param(float, None, unit="s", doc="the cable goes after this long",
+                              min=0, min_open=True, max=1e7),
+    "protocol": Param((0, 1), 1, doc="0 emulates the thesis's firmware (no checks, polled)"),
+}
+REPLAY_OPTIONS = {
+    "clock": Param(("real", "virtual"), "real", doc="real (paced by the recorded times) or "
+                   "virtual"),
+    "speed": Param(float, 1.0, doc="playback speed (real clock)", min=1e-3, max=1e6),
+    "level": Param(("samples", "wire"), "samples", doc="replay decoded samples or raw bytes"),
+}
 
 
-_CLOCK = (lambda v: v in ("real", "virtual"), "'real' or 'virtual'")
-_FRACTION = (lambda v: 0.0 <= v <= 1.0, "between 0 and 1")
+def _options(url: str, query: str, schema: dict[str, Param]) -> dict:
+    """The query options of a device URL, each judged by its declared range; or BadInput."""
+    try:
+        pairs = parse_qs(query, keep_blank_values=True, strict_parsing=bool(query),
+                         max_num_fields=64)
+    except ValueError:
+        raise BadInput(f"device URL '{url}': malformed query '{query}' (use key=value&...)") \
+            from None
+    texts = {key: values[-1] for key, values in pairs.items()}
+    opts = parse_texts(texts, schema, f"device URL '{url}'")
+    if opts.get("corrupt", 0.0) + opts.get("drop", 0.0) > 1:
+        raise BadInput(f"device URL '{url}': corrupt + drop must be at most 1 (fractions of "
+                       "the same lines)")
+    return opts
 
 
 def open_device(url: str | None = None, rig: str | Rig | None = None,
@@ -65,13 +81,7 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
     if scheme == "sim":
         from softlab.device.sim import Faults, SimTransport, make_board
 
-        opts = _options(url, parts.query, {
-            "seed": int, "clock": str, "noise": float, "unit": int, "corrupt": float,
-            "drop": float, "disconnect_after": float, "protocol": int,
-        }, {"clock": _CLOCK, "corrupt": _FRACTION, "drop": _FRACTION,
-            "protocol": (lambda v: v in (0, 1), "0 (the thesis's firmware) or 1"),
-            "noise": (lambda v: v >= 0, "0 or more"),
-            "disconnect_after": (lambda v: v > 0, "more than 0 s")})
+        opts = _options(url, parts.query, SIM_OPTIONS)
         name = (parts.netloc + parts.path).strip("/")
         if not name:
             raise BadInput(f"device URL '{url}' names no rig (e.g. sim://sperling-arm)")
@@ -92,9 +102,7 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
     if scheme == "replay":
         from softlab.device.replay import ReplayDevice, ReplayTransport
 
-        opts = _options(url, parts.query, {"clock": str, "speed": float, "level": str}, {
-            "clock": _CLOCK, "speed": (lambda v: v > 0, "more than 0"),
-            "level": (lambda v: v in ("samples", "wire"), "'samples' or 'wire'")})
+        opts = _options(url, parts.query, REPLAY_OPTIONS)
         path = unquote(parts.netloc + parts.path)
         if not path:
             raise BadInput(f"device URL '{url}' names no file (e.g. replay://run1.h5)")

@@ -7,6 +7,7 @@ from collections.abc import Iterable, Iterator
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
+from softlab.params import Param, check
 from softlab.protocols.runner import (
     Msg,
     Runner,
@@ -31,11 +32,15 @@ def plan(duration_s: float, rate_hz: float) -> Iterator[Msg]:
     yield stop_stream()
 
 
+DURATION = Param(float, 10.0, unit="s", doc="recording length", min=0, min_open=True, max=1e7)
+RATE = Param(float, 100.0, unit="Hz", doc="sample rate", min=1, max=MAX_RATE_HZ,
+             check=lambda v: v == round(v), words="a whole number of Hz (g<hz> takes integers)")
+
+
 def check_parameters(duration_s: float, rate_hz: float) -> None:
-    if not duration_s > 0:
-        raise BadInput(f"--duration must be more than 0 s, got {duration_s:g}")
-    if not 0 < rate_hz <= MAX_RATE_HZ:
-        raise BadInput(f"--rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
+    """Judged before anything is opened or sent: finite, in range, a rate the board can run."""
+    check(duration_s, DURATION, "--duration")
+    check(rate_hz, RATE, "--rate")
 
 
 def record(device: Device, output: str | os.PathLike, duration_s: float, rate_hz: float,
