@@ -12,6 +12,7 @@ their types and ranges. The simulated boards and the firmware implement the same
 from __future__ import annotations
 
 import binascii
+import re
 import warnings
 from dataclasses import dataclass
 
@@ -21,6 +22,10 @@ from softlab.errors import ProtocolError
 
 PROTOCOL_VERSION = 1
 CRC_INIT = 0xFFFF
+#: The receive buffer of the Uno (bytes) and the longest command line the firmware takes.
+RX_BUFFER_BYTES = 64
+LINE_MAX = 96
+_INTEGER = re.compile(rb"[+-]?[0-9]{1,12}")
 
 
 def crc16(payload: bytes) -> int:
@@ -144,8 +149,11 @@ def parse_command(payload: bytes) -> tuple[Command, list[float]]:
         if rest:
             raise ValueError(f"'{letter}' takes no argument")
         return cmd, []
+    fields = rest.split(b",") if rest else []
+    if cmd.args in ("int", "int-list") and not all(_INTEGER.fullmatch(x) for x in fields):
+        raise ValueError(f"'{letter}': bad argument (whole numbers only)")
     try:
-        values = [float(x) for x in rest.split(b",")] if rest else []
+        values = [float(x) for x in fields]
     except ValueError:
         raise ValueError(f"'{letter}': bad argument") from None
     if not values or (cmd.args == "int" and len(values) != 1):

@@ -20,7 +20,9 @@ import numpy as np
 
 from softlab.device.codec import (
     ERROR_CODES,
+    LINE_MAX,
     PROTOCOL_VERSION,
+    RX_BUFFER_BYTES,
     CorruptLine,
     Identification,
     decode_line,
@@ -124,6 +126,7 @@ class SimBoard:
         self.t = 0.0
         self.outbox = bytearray()
         self.inbox = bytearray()
+        self.overrun = False
         self.watchdog_s = watchdog_s
         self.last_command_t = 0.0
         self.watchdog_tripped = False
@@ -227,11 +230,24 @@ class SimBoard:
         """Bytes from the host at the board's current time; complete lines are executed."""
         if not self.booted:
             return  # a booting board hears nothing
-        self.inbox += data
-        while b"\n" in self.inbox:
-            line, _, rest = bytes(self.inbox).partition(b"\n")
-            self.inbox = bytearray(rest)
-            self._execute(line)
+        if len(data) >= RX_BUFFER_BYTES - 1:
+            # More than the Uno's receive buffer holds at once (pipelined commands): the bytes
+            # beyond it are lost, and the line they belonged to is answered E6 (as the
+            # firmware does).
+            data = data[:RX_BUFFER_BYTES - 1]
+            self.overrun = True
+        for byte in data:
+            if byte == 0x0A:
+                line, self.inbox = bytes(self.inbox), bytearray()
+                if self.overrun:
+                    self.overrun = False
+                    self._reply(encode_error(6, ERROR_CODES[6]))
+                else:
+                    self._execute(line)
+            elif len(self.inbox) < LINE_MAX:
+                self.inbox.append(byte)
+            else:
+                self.overrun = True  # too long for the line buffer
 
     def _execute(self, line: bytes) -> None:
         line = line.rstrip(b"\r")
