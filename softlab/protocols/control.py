@@ -741,6 +741,13 @@ def step_schedule(initial: np.ndarray, step_m: float | None, length_m: float | N
 
 def check_targets(spec: ControlSpec) -> None:
     """Every target length must lie within the tendon's travel (and counter) limits."""
+    for name, value in [("--duration", spec.duration_s), ("targets", spec.schedule.values),
+                        *vars(spec.gains).items()]:  # NaN and infinities: never a setting
+        if not np.all(np.isfinite(np.asarray(value, float))):
+            shown = value if np.ndim(value) == 0 else "NaN or infinity"
+            raise BadInput(f"{name} must be finite numbers, got {shown}")
+    if spec.duration_s > 1e7:
+        raise BadInput(f"--duration must be at most 1e7 s, got {spec.duration_s:g}")
     arm = spec.arm
     for j, row in enumerate(spec.schedule.values):
         for i, tendon in enumerate(spec.tendons):
