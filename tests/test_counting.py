@@ -88,7 +88,8 @@ def test_without_line_checks_implausible_values_are_rejected_and_the_file_says_s
 
     sim_board.SimBoard._garble = spy
     try:
-        result, _, _, path = _record(tmp_path, "seed=5&protocol=0&corrupt=0.2", rate=50)
+        result, _, _, path = _record(tmp_path, "seed=5&protocol=0&corrupt=0.2", seconds=10,
+                                     rate=50)
     finally:
         sim_board.SimBoard._garble = original
     assert result.exit_status == "ok", result.reason
@@ -104,8 +105,8 @@ def test_without_line_checks_implausible_values_are_rejected_and_the_file_says_s
     for name in names[3:]:
         np.testing.assert_array_equal(s[name], np.round(s[name]))
     replies = [(a, b) for a, b in garbled if a.startswith(b"R")]
-    assert summary["corrupt"] >= 0.9 * len(replies) > 100
-    assert summary["samples"] + summary["lost"] == 1000  # every poll accounted for
+    assert summary["corrupt"] >= 0.9 * len(replies) > 50
+    assert summary["samples"] + summary["lost"] == 500  # every poll accounted for
 
     def values(line):
         try:

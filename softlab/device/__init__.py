@@ -47,6 +47,13 @@ SIM_OPTIONS = {
                               min=0, min_open=True, max=1e7),
     "protocol": Param((0, 1), 1, doc="0 emulates the thesis's firmware (no checks, polled)"),
 }
+AVR_OPTIONS = {
+    "seed": _SEED,
+    "noise": SIM_OPTIONS["noise"],
+    "unit": SIM_OPTIONS["unit"],
+    "speed": Param(float, 1.0, doc="emulation speed (0: free running)", min=0, max=1e6),
+    "truth": Param((0, 1), 1, doc="1: add the plant's ground truth; 0: the board's channels only"),
+}
 REPLAY_OPTIONS = {
     "clock": Param(("real", "virtual"), "real", doc="real (paced by the recorded times) or "
                    "virtual"),
@@ -76,7 +83,10 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
     """Open the device a URL names, identify it, and check it against ``rig``."""
     url = url or DEFAULT_DEVICE
     rig_obj = load_rig(rig) if isinstance(rig, str | os.PathLike) else rig
-    parts = urlsplit(url)
+    try:
+        parts = urlsplit(url)
+    except ValueError as exc:
+        raise BadInput(f"device URL '{url}' is malformed: {exc}") from None
     scheme = parts.scheme.lower()
     if scheme == "sim":
         from softlab.device.sim import Faults, SimTransport, make_board

@@ -419,15 +419,10 @@ class AvrDevice(WireDevice):
 
 def open_avr(url: str, rig: Rig | None = None, wire_log: bool = True) -> WireDevice:
     """Open ``avr://RIG?seed=N&noise=X&unit=K&speed=S&truth=1`` (see the module docstring)."""
-    from softlab.device import _options
+    from softlab.device import AVR_OPTIONS, _options
 
     parts = urlsplit(url)
-    opts = _options(url, parts.query, {"seed": int, "noise": float, "unit": int, "speed": float,
-                                       "truth": int},
-                    {"noise": (lambda v: v >= 0, "0 or more"),
-                     "truth": (lambda v: v in (0, 1), "0 or 1"),
-                     "seed": (lambda v: v >= 0, "0 or more"),
-                     "speed": (lambda v: v >= 0, "0 (free running) or more")})
+    opts = _options(url, parts.query, AVR_OPTIONS)
     name = (parts.netloc + parts.path).strip("/")
     if not name:
         raise BadInput(f"device URL '{url}' names no rig (e.g. avr://sperling-arm)")
