@@ -161,8 +161,12 @@ def check_output(path: str | os.PathLike, force: bool,
     if not path.parent.exists():
         raise SessionFileError(f"the folder '{path.parent}' does not exist")
     for source in [*inputs, *_INPUTS]:
-        src = None if source is None else (url_path(str(source)) or source)
-        if src is not None and (same_file(path, src) or same_file(partial_path(path), src)):
+        if source is None:
+            continue
+        src = Path(url_path(str(source)) or source)
+        # A reader of NAME.h5 may be reading NAME.h5.part (a killed run): both names count.
+        if any(same_file(a, b) for a in (path, partial_path(path))
+               for b in (src, partial_path(src))):
             raise OutputExists(f"'{path}' is also an input of this command: choose another "
                                "output name (--force never replaces an input)")
     part = partial_path(path)

@@ -188,3 +188,16 @@ def test_calibration_files_follow_the_rule(tmp_path):
             raise RuntimeError("boom")
     with h5py.File(path) as f:  # untouched by the failed write
         assert f.attrs["x"] == 1
+
+
+def test_replaying_a_killed_runs_partial_file_never_overwrites_it(tmp_path, cli):
+    killed = tmp_path / "killed.h5"
+    w = _writer(killed)
+    w.append("samples", _rows(0, 20))
+    w.flush()
+    w.file.close()
+    w._out.release()  # killed: only killed.h5.part is left
+    before = _digest(partial_path(killed))
+    res = cli("record", "--device", f"replay://{killed}?clock=virtual", "-o", killed, "--force")
+    assert_one_line_error(res, 2, "input")
+    assert _digest(partial_path(killed)) == before
