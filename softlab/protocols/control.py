@@ -688,8 +688,10 @@ def read_targets_file(path: str | os.PathLike, tendons: int) -> Schedule:
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"targets file '{path}' does not exist")
+    if b"\0" in path.read_bytes()[:4096]:
+        raise BadInput(f"targets file '{path}' is not a CSV text file (an HDF5 file?)")
     rows = []
-    with path.open(newline="", encoding="utf-8") as fh:
+    with path.open(newline="", encoding="utf-8", errors="replace") as fh:
         reader = csv.reader(fh)
         for line_no, row in enumerate(reader, start=1):
             if not row or row[0].strip().startswith("#"):

@@ -1,0 +1,31 @@
+"""Bad input from the issue's hostile session: exit 2, one line, no traceback, nothing written."""
+
+from __future__ import annotations
+
+import pytest
+
+from .conftest import REPLAYS, assert_one_line_error
+
+VSIM = "sim://sperling-arm?seed=2&clock=virtual"
+CONTROL = ["control", "--device", VSIM, "--tendon", "1", "--duration", "0.5"]
+
+
+@pytest.mark.parametrize("args, words", [
+    ([*CONTROL, "--step", "-0.01", "--kp", "nan"], ["kp_per_m", "finite"]),
+    ([*CONTROL, "--step", "-0.01", "--ki", "inf"], ["ki_per_m_s", "finite"]),
+    ([*CONTROL, "--step", "nan"], ["finite"]),
+    (["control", "--device", VSIM, "--step", "-0.01", "--duration", "inf"], ["--duration"]),
+    ([*CONTROL, "--targets-file", REPLAYS / "sperling-arm-idle.h5"], ["not a CSV text file"]),
+    (["record", "--device", VSIM, "--rate", "0.5"], ["--rate"]),
+    (["record", "--device", VSIM, "--duration", "inf"], ["--duration"]),
+    (["record", "--device", "sim://sperling-arm?seed=-1&clock=virtual"], ["'seed'", "-1"]),
+    (["record", "--device", "sim://[bad"], ["malformed"]),
+    (["record", "--device", "avr://sperling-arm?seed=-1"], ["'seed'"]),
+    (["record", "--device", f"replay://{REPLAYS / 'sperling-arm-idle.h5'}?speed=1e-300"],
+     ["'speed'"]),
+])
+def test_bad_input_is_exit_2_one_line_and_writes_nothing(tmp_path, cli, args, words):
+    out = tmp_path / "out.h5"
+    res = cli(*args, "-o", out)
+    assert_one_line_error(res, 2, *words)
+    assert not out.exists() and not out.with_name("out.h5.part").exists()
