@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)  ## create .venv with softlab (editable) and the dev tools
 
 demo: setup  ## the main job on the simulated rig
-	$(VENV)/bin/softlab demo
+	$(VENV)/bin/softlab demo --force  # its own demo-output/: replaced each time
 
 test: setup toolchain  ## the test suite (a few minutes on 2 cores)
 	$(PY) -m pytest
