@@ -246,7 +246,7 @@ class Link:
         """
         prefixes = (reply if reply is not None else b"K" + letter.encode(),)
         attempt = 0
-        while attempt < tries_for(self.observed_loss(), retries + 1):
+        while True:
             attempt += 1
             self.send(letter, *args)
             try:
@@ -259,6 +259,9 @@ class Link:
                 self.replies += 1
                 return payload
             self.missed_replies += 1
+            # Only after a miss: how many tries does this link's loss call for?
+            if attempt >= tries_for(self.observed_loss(), retries + 1):
+                break
         raise DeviceLost(f"no reply to '{letter}' within {timeout:g} s "
                          f"({attempt} tries): the board stopped answering")
 

@@ -129,7 +129,7 @@ def radius_from_signal(vb, vb0, beta_b, r0):
     r0      : float, m               the curve radius at the initial state
     returns : ndarray, shape (...), m
     """
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"):  # a wild signal: inf, not a warning
         return r0 * np.exp(np.power(np.asarray(vb, dtype=float) / vb0, beta_b) - 1.0)
 
 
@@ -154,7 +154,7 @@ def turning_from_signal(vt, vt0, beta_t, alpha0):
     alpha0  : float, rad             the turning angle at the initial state (not 0, see notes)
     returns : ndarray, shape (...), rad
     """
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"):  # a wild signal: inf, not a warning
         return alpha0 * np.exp(np.power(np.asarray(vt, dtype=float) / vt0, beta_t) - 1.0)
 
 
@@ -309,11 +309,12 @@ def disc_centres(radius, turning, length, n_discs: int = 4):
     radius, turning = np.broadcast_arrays(np.asarray(radius, dtype=float),
                                           np.asarray(turning, dtype=float))
     phi = disc_bending_angles(radius, length, n_discs)
-    in_plane = radius[..., None] * 2.0 * np.sin(0.5 * phi) ** 2
     out = np.empty(phi.shape + (3,))
-    out[..., 0] = in_plane * np.cos(turning)[..., None]
-    out[..., 1] = in_plane * np.sin(turning)[..., None]
-    out[..., 2] = radius[..., None] * np.sin(phi)
+    with np.errstate(invalid="ignore"):  # an infinite radius or angle: NaN (flagged), no warning
+        in_plane = radius[..., None] * 2.0 * np.sin(0.5 * phi) ** 2
+        out[..., 0] = in_plane * np.cos(turning)[..., None]
+        out[..., 1] = in_plane * np.sin(turning)[..., None]
+        out[..., 2] = radius[..., None] * np.sin(phi)
     return out
 
 
