@@ -29,3 +29,17 @@ def test_bad_input_is_exit_2_one_line_and_writes_nothing(tmp_path, cli, args, wo
     res = cli(*args, "-o", out)
     assert_one_line_error(res, 2, *words)
     assert not out.exists() and not out.with_name("out.h5.part").exists()
+
+
+def test_wild_signals_reach_no_numpy_warning_to_stderr(tmp_path, cli):
+    """The sensors at their noisiest: estimates may be NaN (flagged), never a RuntimeWarning."""
+    import warnings
+
+    path = tmp_path / "wild.h5"
+    assert cli("record", "--device", "sim://squishy?seed=1&clock=virtual&noise=100",
+               "--duration", "1", "-o", path).code == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        res = cli("estimate", path)
+    assert res.code == 0, res
+    assert "Warning" not in res.err
