@@ -201,3 +201,26 @@ def test_replaying_a_killed_runs_partial_file_never_overwrites_it(tmp_path, cli)
     res = cli("record", "--device", f"replay://{killed}?clock=virtual", "-o", killed, "--force")
     assert_one_line_error(res, 2, "input")
     assert _digest(partial_path(killed)) == before
+
+
+def test_a_second_recorder_process_with_force_leaves_the_first_intact(tmp_path, cli):
+    """The issue's case across processes: `record -o same.h5 --force` while another records."""
+    import signal
+
+    from .conftest import spawn, wait_for_file
+
+    same = tmp_path / "same.h5"
+    first = spawn("record", "--device", "sim://sperling-arm?seed=4", "--duration", "30",
+                  "--rate", "200", "-o", same)
+    wait_for_file(same, then_s=1.0)
+    second = cli("record", "--device", VSIM, "--duration", "0.5", "-o", same, "--force")
+    assert_one_line_error(second, 2, "in use by another softlab process")
+    assert_one_line_error(cli("inspect", same), 2, "in use")
+    first.send_signal(signal.SIGINT)
+    _, err = first.communicate(timeout=30)
+    assert first.returncode == 130, err
+    with SessionReader(same) as r:
+        s = r.summary()
+        seq = r.stream(columns=["seq"])["seq"]
+    assert s["exit_status"] == "interrupted" and s["samples"] == len(seq) > 100
+    np.testing.assert_array_equal(np.diff(seq), 1)
