@@ -43,3 +43,10 @@ def test_wild_signals_reach_no_numpy_warning_to_stderr(tmp_path, cli):
         res = cli("estimate", path)
     assert res.code == 0, res
     assert "Warning" not in res.err
+
+
+@pytest.mark.parametrize("args, words", [(["--seed", "-1", "--duration", "0.1"], ["'--seed'"]),
+                                         (["--duration", "-1"], ["'--duration'"]),
+                                         (["--duration", "inf"], ["finite"])])
+def test_sim_serve_judges_its_options_before_opening_a_port(cli, args, words):
+    assert_one_line_error(cli("sim", "serve", "sperling-arm", *args), 2, *words)

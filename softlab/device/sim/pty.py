@@ -33,6 +33,13 @@ def open_pty() -> tuple[int, str]:
 def serve(rig_name: str, seed: int = 0, link: Path | None = None,
           duration_s: float | None = None,
           announce: Callable[[str], None] = print) -> None:
+    from softlab.device import SIM_OPTIONS
+    from softlab.params import Param, check
+
+    check(seed, SIM_OPTIONS["seed"], "--seed")  # judged before the port opens
+    if duration_s is not None:
+        check(duration_s, Param(float, None, unit="s", min=0, min_open=True, max=1e7),
+              "--duration")
     rig = load_rig(rig_name)
     if link is not None and (link.exists() or link.is_symlink()):
         raise BadInput(f"'{link}' already exists: choose another --link path")
