@@ -686,6 +686,14 @@ class SessionWriter:
                 if 0 < end <= os.fstat(self._out.fd).st_size:
                     os.ftruncate(self._out.fd, end)
 
+    def __del__(self) -> None:
+        # A writer dropped without close() (an error between creation and the run): close it
+        # as failed, so the file is renamed into place and its lock released.
+        out = getattr(self, "_out", None)
+        if getattr(self, "_closed", True) is False and out is not None and out.fd is not None:
+            with contextlib.suppress(Exception):
+                self.close("failed", "the writer was dropped without being closed")
+
     def __enter__(self) -> SessionWriter:
         return self
 
