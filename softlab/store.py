@@ -337,9 +337,15 @@ class SessionWriter:
             self.file = h5py.File(self.partial_path, "w", locking=False)
             self._reserve(self.RESERVE_BYTES)
         except DiskFull:
+            if hasattr(self, "file"):
+                with contextlib.suppress(Exception):
+                    self.file.close()
+            self._closed = True
             self._out.abort()
-            raise
+            raise DiskFull(f"{self._broken}: cannot create '{self.path}' (nothing was "
+                           "recorded)") from None
         except OSError as exc:
+            self._closed = True
             self._out.abort()
             raise SessionFileError(f"cannot create '{self.path}': {exc}") from None
         try:
@@ -348,6 +354,7 @@ class SessionWriter:
         except BaseException as exc:
             with contextlib.suppress(Exception):
                 self.file.close()
+            self._closed = True
             self._out.abort()
             if isinstance(exc, OSError) and _no_room(exc):
                 raise DiskFull(f"the disk is full: cannot create '{self.path}'") from None
