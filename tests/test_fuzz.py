@@ -130,7 +130,12 @@ toml_value = st.sampled_from(["-1", "0", "-0.0", "nan", "inf", "-inf", "1e300", 
 @given(st.sampled_from(sorted(RIG_TEXTS)), st.lists(st.tuples(st.integers(0, 400), toml_value),
                                                     min_size=1, max_size=3))
 def test_rig_files_with_generated_values_load_or_fail_in_one_line(name, picks):
-    _ends_well(lambda: parse_rig(_mutate(RIG_TEXTS[name], picks), source="fuzz.toml"))
+    from softlab.device.base import _plausibility_limits
+
+    rig = _ends_well(lambda: parse_rig(_mutate(RIG_TEXTS[name], picks), source="fuzz.toml"))
+    if not isinstance(rig, SoftlabError):  # what the host derives from a loaded rig never fails
+        lo, hi, _, _ = _plausibility_limits(rig, rig.channel_names)
+        assert not np.any(np.isnan(lo)) and not np.any(np.isnan(hi))
 
 
 # --- protocol files -----------------------------------------------------------------------------

@@ -458,13 +458,16 @@ def _plausibility_limits(rig: Rig, names: list[str]):
             continue
         conv = ch.conversion or {}
         bits = conv.get("adc_bits")
-        if conv.get("type") in ("divider", "photocell") and bits and conv.get("r_fixed_ohm"):
-            full = 2.0 ** int(bits) - 1   # ADC readings 1 .. full-1 convert; 0 is sent as nan
-            r = float(conv["r_fixed_ohm"])
+        bits = min(int(bits), 32) if isinstance(bits, int | float) and bits > 0 else None
+        r = conv.get("r_fixed_ohm")
+        if conv.get("type") in ("divider", "photocell") and bits and bits >= 2 and \
+                isinstance(r, int | float) and r > 0:
+            full = 2.0 ** bits - 1   # ADC readings 1 .. full-1 convert; 0 is sent as nan
+            r = float(r)
             lo[i], hi[i] = r / (full - 1) * (1 - 1e-6), r * (full - 1) * (1 + 1e-6)
             nan_ok[i] = True
         elif ch.kind == "adc" and bits:
-            lo[i], hi[i], integral[i] = 0, 2.0 ** int(bits) - 1, True
+            lo[i], hi[i], integral[i] = 0, 2.0 ** bits - 1, True
         elif ch.kind == "count":
             lo[i], hi[i], integral[i] = -(2.0 ** 31), 2.0 ** 31 - 1, True
         elif ch.kind == "resistance":
