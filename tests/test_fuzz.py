@@ -7,7 +7,9 @@ Deterministic (``derandomize=True``) and small (``max_examples``) so the suite s
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import functools
 import io
 import re
 import shutil
@@ -294,3 +296,40 @@ def test_control_options_end_in_exit_0_2_or_3(option, value):
         code, err = _cli("control", "--device", VSIM, "--tendon", "1",
                          *[x for kv in args.items() for x in kv], "-o", Path(tmp) / "c.h5")
     _check_cli(code, err)
+
+
+# --- crashed files: whatever inspect reads, replay:// replays -----------------------------------
+@fuzz(8)
+@given(st.dictionaries(st.sampled_from(["samples/t", "samples/seq", "samples/stretch2",
+                                        "truth/tip_x", "truth/t", "events/t", "wire/rx_end"]),
+                       st.integers(0, 120), max_size=4),
+       st.integers(0, 3))
+def test_every_file_inspect_reads_also_replays(cut, drop_attrs):
+    import h5py
+
+    with tempfile.TemporaryDirectory() as tmp:
+        crashed = Path(tmp) / "crashed.h5"
+        shutil.copyfile(_crash_source(), crashed)
+        with h5py.File(crashed, "r+") as f:  # a writer that died at an unlucky moment
+            for name, rows in cut.items():
+                f[name].resize((min(rows, f[name].shape[0]),))
+            for key in ("exit_status", "stop_reason", "samples", "closed_utc")[:drop_attrs]:
+                f.attrs.pop(key, None)
+        code, err = _cli("inspect", crashed, "--json")
+        _check_cli(code, err)
+        if code == 0:
+            code, err = _cli("record", "--device", f"replay://{crashed}?clock=virtual",
+                             "--duration", "2", "-o", Path(tmp) / "again.h5")
+            _check_cli(code, err)
+            assert code == 0 or "no samples" in err, err
+
+
+@functools.cache
+def _crash_source() -> Path:
+    """One short recording (made once, removed at exit) for the crashed-file variations."""
+    folder = tempfile.mkdtemp(prefix="softlab-fuzz-")
+    atexit.register(shutil.rmtree, folder, True)
+    path = Path(folder) / "source.h5"
+    code, err = _cli("record", "--device", VSIM, "--duration", "1", "--rate", "100", "-o", path)
+    assert code == 0, err
+    return path
