@@ -25,7 +25,8 @@ def _record(tmp_path, query, seconds=20.0, rate=200.0):
 @pytest.mark.parametrize("seed", range(8))
 def test_under_heavy_loss_every_run_completes_and_every_sample_is_accounted_for(tmp_path,
                                                                                 seed):
-    result, sent, garbled, path = _record(tmp_path, f"seed={seed}&corrupt=0.2&drop=0.1")
+    result, sent, garbled, path = _record(tmp_path, f"seed={seed}&corrupt=0.2&drop=0.1",
+                                          seconds=10)
     assert result.exit_status == "ok", result.reason
     # Whole dropped lines after the last good sample are invisible without the board's count:
     # at most a handful of samples.

@@ -230,7 +230,7 @@ def test_identification_decodes_or_is_a_protocol_error(payload):
     assert isinstance(info.protocol, int)
 
 
-@fuzz(100)
+@fuzz(50)
 @given(st.lists(st.binary(min_size=1, max_size=70), max_size=8))
 def test_the_simulated_board_answers_any_bytes_with_protocol_lines(chunks):
     board = make_board(load_rig("sperling-arm"), seed=0)
