@@ -74,3 +74,15 @@ def test_pipelined_commands_overrun_the_receive_buffer(board):
     assert bytes(board.outbox).startswith(b"E6")
     assert _say(board, "k") == [b"Kk"]  # and the board reads the next line normally
     assert np.isfinite(board.t)
+
+
+@pytest.mark.parametrize("rate", [0.5, 0.0, -1.0, 100.5, 2001.0, float("nan"), float("inf")])
+def test_the_host_never_sends_a_stream_rate_the_board_cannot_run(rate):
+    from softlab.device import open_device
+    from softlab.errors import BadInput
+
+    with open_device("sim://sperling-arm?clock=virtual") as dev:
+        sent_before = len(dev.wire.tx)
+        with pytest.raises(BadInput, match="whole number of Hz"):
+            dev.start_stream(rate)  # 0.5 Hz used to go out as g0: stop, record nothing, "ok"
+        assert len(dev.wire.tx) == sent_before  # nothing sent
