@@ -544,6 +544,8 @@ class SessionWriter:
             self._pending_rows += n
             if group == "samples":
                 self.samples += n
+                if "truth" in self._columns:
+                    return  # its truth rows follow: both reach the file in the same write
         self.maybe_flush()
 
     @staticmethod
