@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from softlab import __version__
+from softlab import __version__, signals
 from softlab.commands import available_modules
 from softlab.commands.ui import EXIT_INTERRUPTED, out
 from softlab.errors import SoftlabError
@@ -56,13 +56,18 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
     command = typer.main.get_command(app)
+    if "softlab.store" in sys.modules or any("replay://" in a for a in args):
+        from softlab.store import begin_command  # h5py only when a command needs it
+
+        begin_command(args)  # this command's replay:// files are inputs: never its outputs
     try:
-        code = command.main(args=args, prog_name="softlab", standalone_mode=False)
+        with signals.installed():  # SIGTERM and SIGHUP stop like Ctrl-C
+            code = command.main(args=args, prog_name="softlab", standalone_mode=False)
         # Without standalone mode, an Exit(code) raised in a command comes back as its code.
         return code if isinstance(code, int) else 0
     except KeyboardInterrupt:
-        print("softlab: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        print(f"softlab: interrupted ({signals.name(signals.last_signal())})", file=sys.stderr)
+        return signals.exit_code(EXIT_INTERRUPTED)
     except SoftlabError as exc:
         if debug:
             raise
@@ -80,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             return code
         if name == "Abort":
             print("softlab: interrupted", file=sys.stderr)
-            return EXIT_INTERRUPTED
+            return signals.exit_code(EXIT_INTERRUPTED)
         if hasattr(exc, "format_message") and isinstance(code, int):
             ctx = getattr(exc, "ctx", None)
             path = getattr(ctx, "command_path", "softlab") if ctx is not None else "softlab"

@@ -178,14 +178,25 @@ def test_existing_output_is_never_overwritten(tmp_path, cli):
                "--duration", "0.2", "--force").code == 0
     # Replaying a file into itself would destroy it: refused.
     result = cli("record", "--device", f"replay://{path}", "-o", path, "--force")
-    assert_one_line_error(result, 2, "being replayed")
+    assert_one_line_error(result, 2, "input of this command")
 
 
 @pytest.mark.parametrize(("args", "words"), [
     (["--device", "ftp://x"], ["unknown device URL scheme 'ftp://'"]),
-    (["--device", "sim://sperling-arm?corrupt=2"], ["'corrupt' must be between 0 and 1"]),
-    (["--device", "sim://sperling-arm?clock=fast"], ["'clock' must be 'real' or 'virtual'"]),
+    (["--device", "sim://sperling-arm?corrupt=2"], ["option 'corrupt': must be between 0 and 1"]),
+    (["--device", "sim://sperling-arm?clock=fast"],
+     ["option 'clock': expected one of 'real', 'virtual'"]),
     (["--device", "sim://sperling-arm?colour=red"], ["unknown option 'colour'"]),
+    (["--device", "sim://sperling-arm?seed=-1"], ["option 'seed'", "got -1"]),
+    (["--device", "sim://sperling-arm?noise=nan"], ["option 'noise'", "finite"]),
+    (["--device", "sim://sperling-arm?disconnect_after=inf"], ["finite"]),
+    (["--device", "replay://data/replays/sperling-arm-idle.h5?speed=1e-300"],
+     ["option 'speed'", "between 0.001"]),
+    (["--duration", "inf"], ["--duration"]),
+    (["--duration", "nan"], ["--duration"]),
+    (["--rate", "0.5"], ["--rate"]),
+    (["--rate", "100.5"], ["--rate"]),
+    (["--rate", "nan"], ["--rate"]),
     (["--device", "sim://"], ["names no rig"]),
     (["--device", "/dev/no-such-port"], ["does not exist"]),
     (["--device", "replay://no-such.h5"], ["does not exist"]),

@@ -102,6 +102,8 @@ def demo(
     = Path("demo-output"),
     duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
     clock: Annotated[str, typer.Option("--clock", help="real or virtual time.")] = "real",
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the files of an earlier "
+                                        "demo in --output-dir.")] = False,
 ) -> None:
     """The main job on the simulated rigs, end to end: record, calibrate, estimate, move, control.
 
@@ -113,7 +115,9 @@ def demo(
 
     if clock not in ("real", "virtual"):
         raise typer.BadParameter("must be 'real' or 'virtual'", param_hint="--clock")
-    output_dir.mkdir(parents=True, exist_ok=True)
+    from softlab.store import check_output_dir
+
+    check_output_dir(output_dir, force).mkdir(parents=True, exist_ok=True)
     path = output_dir / "record.h5"
     url = f"sim://sperling-arm?seed=1&clock={clock}"
     err.print(f"[bold]softlab demo[/bold]: {duration:g} s from {url} at 100 Hz, pulling and "

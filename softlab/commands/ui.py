@@ -86,7 +86,9 @@ def print_result(result, output: Path) -> None:
 
 def finish_run(result) -> None:
     if result.exit_status == "interrupted":
-        raise typer.Exit(EXIT_INTERRUPTED)
+        from softlab import signals
+
+        raise typer.Exit(signals.exit_code(EXIT_INTERRUPTED))  # 130, 143 (TERM), 129 (HUP)
     if result.exit_status == "failed":
         if isinstance(result.error, SoftlabError):
             raise result.error

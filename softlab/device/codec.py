@@ -12,6 +12,7 @@ their types and ranges. The simulated boards and the firmware implement the same
 from __future__ import annotations
 
 import binascii
+import re
 import warnings
 from dataclasses import dataclass
 
@@ -21,6 +22,10 @@ from softlab.errors import ProtocolError
 
 PROTOCOL_VERSION = 1
 CRC_INIT = 0xFFFF
+#: The receive buffer of the Uno (bytes) and the longest command line the firmware takes.
+RX_BUFFER_BYTES = 64
+LINE_MAX = 96
+_INTEGER = re.compile(rb"[+-]?[0-9]{1,12}")
 
 
 def crc16(payload: bytes) -> int:
@@ -144,8 +149,11 @@ def parse_command(payload: bytes) -> tuple[Command, list[float]]:
         if rest:
             raise ValueError(f"'{letter}' takes no argument")
         return cmd, []
+    fields = rest.split(b",") if rest else []
+    if cmd.args in ("int", "int-list") and not all(_INTEGER.fullmatch(x) for x in fields):
+        raise ValueError(f"'{letter}': bad argument (whole numbers only)")
     try:
-        values = [float(x) for x in rest.split(b",")] if rest else []
+        values = [float(x) for x in fields]
     except ValueError:
         raise ValueError(f"'{letter}': bad argument") from None
     if not values or (cmd.args == "int" and len(values) != 1):
@@ -209,6 +217,10 @@ class DecodedStream:
     values: np.ndarray
     corrupt: int
     others: list[bytes]
+    #: Rejected sample lines before the first good sample / after the last good one (all of
+    #: them when there is no good sample): sequence gaps cannot see these.
+    lead_bad: int = 0
+    tail_bad: int = 0
 
 
 def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> DecodedStream:
@@ -223,7 +235,10 @@ def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> De
     others: list[bytes] = []
     corrupt = 0
     crc = binascii.crc_hqx
+    bad_at: list[int] = []  # for each rejected sample line, how many good samples preceded it
     for line in lines:
+        if corrupt > len(bad_at):
+            bad_at.append(len(samples))
         if line.endswith(b"\r"):
             line = line[:-1]
         star = len(line) - 5
@@ -244,21 +259,36 @@ def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> De
             samples.append(payload[1:])
         elif payload:
             others.append(payload)
+    if corrupt > len(bad_at):
+        bad_at.append(len(samples))
     if not samples:
         empty = np.empty(0)
         return DecodedStream(empty.astype(np.int64), empty, np.empty((0, n_channels)),
-                             corrupt, others)
+                             corrupt, others, 0, corrupt)
     try:
         table = _parse_numbers(samples, n_fields)
+        kept = np.ones(len(samples), bool)
     except ValueError:
         good = []
-        for s in samples:
+        kept = np.zeros(len(samples), bool)
+        for i, s in enumerate(samples):
             try:
                 good.append(_parse_numbers([s], n_fields)[0])
+                kept[i] = True
             except ValueError:
                 corrupt += 1
         table = np.array(good).reshape(-1, n_fields)
-    return DecodedStream(table[:, 0].astype(np.int64), table[:, 1], table[:, 2:], corrupt, others)
+    # Where each rejected line lies relative to the good samples (a malformed number is a
+    # rejected line at its own position).
+    positions = np.concatenate([np.asarray(bad_at, float), np.flatnonzero(~kept) + 0.5])
+    index = np.flatnonzero(kept)
+    if len(index):
+        lead = int(np.count_nonzero(positions <= index[0]))
+        tail = int(np.count_nonzero(positions > index[-1]))
+    else:
+        lead, tail = 0, len(positions)
+    return DecodedStream(table[:, 0].astype(np.int64), table[:, 1], table[:, 2:], corrupt, others,
+                         lead, tail)
 
 
 def _parse_numbers(samples: list[bytes], n_fields: int) -> np.ndarray:

@@ -697,8 +697,10 @@ def read_targets_file(path: str | os.PathLike, tendons: int) -> Schedule:
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"targets file '{path}' does not exist")
+    if b"\0" in path.read_bytes()[:4096]:
+        raise BadInput(f"targets file '{path}' is not a CSV text file (an HDF5 file?)")
     rows = []
-    with path.open(newline="", encoding="utf-8") as fh:
+    with path.open(newline="", encoding="utf-8", errors="replace") as fh:
         reader = csv.reader(fh)
         for line_no, row in enumerate(reader, start=1):
             if not row or row[0].strip().startswith("#"):
@@ -758,6 +760,13 @@ def step_schedule(initial: np.ndarray, step_m: float | None, length_m: float | N
 
 def check_targets(spec: ControlSpec) -> None:
     """Every target length must lie within the tendon's travel (and counter) limits."""
+    for name, value in [("--duration", spec.duration_s), ("targets", spec.schedule.values),
+                        *vars(spec.gains).items()]:  # NaN and infinities: never a setting
+        if not np.all(np.isfinite(np.asarray(value, float))):
+            shown = value if np.ndim(value) == 0 else "NaN or infinity"
+            raise BadInput(f"{name} must be finite numbers, got {shown}")
+    if spec.duration_s > 1e7:
+        raise BadInput(f"--duration must be at most 1e7 s, got {spec.duration_s:g}")
     arm = spec.arm
     for j, row in enumerate(spec.schedule.values):
         for i, tendon in enumerate(spec.tendons):

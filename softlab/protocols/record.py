@@ -32,15 +32,14 @@ def plan(duration_s: float, rate_hz: float) -> Iterator[Msg]:
     yield stop_stream()
 
 
-#: The recording's parameters (``softlab record --duration --rate``).
-DURATION = Param(float, 10.0, unit="s", doc="recording length", min=0, min_open=True,
-                 max=30 * 86400)
-RATE = Param(float, 100.0, unit="Hz", doc="sample rate", min=0, min_open=True, max=MAX_RATE_HZ)
+DURATION = Param(float, 10.0, unit="s", doc="recording length", min=0, min_open=True, max=1e7)
+RATE = Param(float, 100.0, unit="Hz", doc="sample rate", min=1, max=MAX_RATE_HZ,
+             check=lambda v: v == round(v), words="a whole number of Hz (g<hz> takes integers)")
 
 
 def check_parameters(duration_s: float, rate_hz: float) -> None:
-    if duration_s != float("inf"):  # inf: record until Ctrl-C, as before
-        check(duration_s, DURATION, "--duration")
+    """Judged before anything is opened or sent: finite, in range, a rate the board can run."""
+    check(duration_s, DURATION, "--duration")
     check(rate_hz, RATE, "--rate")
 
 

@@ -25,8 +25,6 @@ whole before anything moves (:func:`collect`), dry-run, or run on a simulator or
 from __future__ import annotations
 
 import math
-import signal
-import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -36,6 +34,7 @@ import numpy as np
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import DeviceError, SoftlabError
 from softlab.rigs import counter_channels
+from softlab.signals import StopOnSignals  # SIGINT, SIGTERM, SIGHUP
 
 if TYPE_CHECKING:  # the store (h5py) loads when a session is created, not with the runner
     from softlab.store import SessionWriter
@@ -237,39 +236,11 @@ class RunResult:
     error: BaseException | None = None
 
 
-class _Interrupts:
-    """SIGINT once: request a stop. Twice: raise KeyboardInterrupt now."""
-
-    def __init__(self, state: RunState):
-        self.state = state
-        self.count = 0
-        self._old = None
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        self.count += 1
-        self.state.stop_requested = True
-        if self.count >= 2:
-            raise KeyboardInterrupt
-
-    def shield(self):
-        """Ignore SIGINT while finalizing."""
-        if self._old is not None:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-
-
-def install_interrupts(state: RunState) -> _Interrupts:
-    """The run's interrupt handling (SIGINT: once a stop request, twice abort), entered by
-    :meth:`Runner.run` around the plan. The one place a run's signal handling is set up."""
-    return _Interrupts(state)
+def install_interrupts(state: RunState) -> StopOnSignals:
+    """The run's stop-signal handling (SIGINT, SIGTERM, SIGHUP: once a stop request, twice an
+    abort; :mod:`softlab.signals`), entered by :meth:`Runner.run` around the plan. The one
+    place a run's signal handling is set up."""
+    return StopOnSignals(state)
 
 
 class Runner:
@@ -487,11 +458,11 @@ class Runner:
             try:
                 self._drive(plan)
                 if self.state.stop_requested and interrupts.count:
-                    status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
+                    status, reason = "interrupted", interrupts.reason()
                 else:
                     reason = self._end_reason or "completed"
             except KeyboardInterrupt:
-                status, reason = "interrupted", "aborted by the user (Ctrl-C twice)"
+                status, reason = "interrupted", interrupts.reason(twice=True)
             except SoftlabError as exc:
                 status, reason, error = "failed", str(exc), exc
             except Exception as exc:  # noqa: BLE001 - recorded, then re-raised by the caller
