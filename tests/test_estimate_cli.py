@@ -220,8 +220,10 @@ def test_growing_robot_recording_estimated_with_the_continuous_model(cli, tmp_pa
     assert set(models) == {"continuous"}
     m = models["continuous"]
     assert m["points"] == ["tip"] and "counters" in m["source"]
-    # Optitrack-like noise (0.2 mm) and the 120 Hz frames: the model tip within a millimetre.
-    assert m["marker_error_mean_m"] < 1e-3
+    # The twin's body is not the order-2 model (nor eq (4), nor K = 0.10 m/rad): from the
+    # counters the model tip is 22 mm off on average (it was < 1 mm on the old model-exact
+    # twin), 3 % of L0, inside Table I's 1.4-10 % for n = 2.
+    assert 0.005 < m["marker_error_mean_m"] < 0.06
 
 
 def test_demo_step_prints_the_leaderboard(tmp_path):

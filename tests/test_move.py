@@ -197,7 +197,10 @@ def test_growing_robot_move_on_its_simulator(tmp_path, cli):
     s = json.loads(res.out)
     assert s["model"] == "growing" and s["reached"] == 1
     assert s["model_residual_m"] <= 1e-9
-    assert s["tracking_rmse_m"] < 0.001  # encoder quantization only (an exact tracker)
+    # The twin is an inflated-beam elastica, not the IK's order-2 model with eq (4): open loop
+    # it misses the target by 10.7 cm (was < 1 mm on the old model-exact twin); the paper's
+    # own open-loop IK checks missed by 3.2, 8.6 and 3.5 cm (sec. IV-C).
+    assert 0.02 < s["tracking_rmse_m"] < 0.15
     res = cli("move", "--device", "sim://growing-robot?clock=virtual", "--to", "0.3,0.3",
               "-o", tmp_path / "g2.h5")
     assert_one_line_error(res, 2, "off the straight body")

@@ -1,4 +1,4 @@
-"""The simulated growing robot: motors in closed form, seed 004's model, a 120 Hz tracker."""
+"""The simulated growing robot: motors in closed form, an inflated-beam elastica, a tracker."""
 
 from __future__ import annotations
 
@@ -37,20 +37,64 @@ def _stream(url, steps, rate=100):
     return out
 
 
-def _model_pose(steer_counts, length_counts):
-    """Seed 004's chain by hand: counters -> L0, eq (4) -> theta, L(theta), c, tip."""
-    length0 = G["length_at_zero_count_m"] + GROW["growth_per_payout_ratio"] * (
-        length_counts * 2 * math.pi * GROW["spool_radius_m"] / GROW["counts_per_rev"])
-    motor = steer_counts * 2 * math.pi / STEER["counts_per_rev"]
-    gain = (G["cable_pull_gain_quadratic_per_m2"] * length0**2
-            + G["cable_pull_gain_linear_per_m"] * length0 + G["cable_pull_gain_ratio"])
-    theta = np.maximum(motor, 0) / gain
-    length = length0 - G["shortening_slope_m_per_rad"] * theta
-    n = int(G["curvature_order_count"])
-    return continuous.tip(n, math.factorial(n) * theta / length**n, length)
+def _plant(noise=0.0):
+    from softlab.device.sim.growing_robot import GrowingRobot
+
+    return GrowingRobot(RIG, np.random.default_rng(0), noise=noise)
 
 
-def test_growing_then_steering_follows_the_order_n_model_with_eq_4():
+def test_without_friction_the_body_bends_into_the_beam_theory_arc():
+    """No bench or pocket friction, uniform EI: a constant moment T r, a circular arc of tip
+    angle T r L / EI, shortened to L = L0 (1 - T / EA) (Euler-Bernoulli, exact for large angles)."""
+    from softlab.device.sim.growing_robot import BodyParameters, solve_body
+
+    body = BodyParameters(cable_offset=0.03, stiffness=0.05, base_stiffening=0.0,
+                          base_length=0.1, bench_friction=0.0, pocket_friction=0.0,
+                          axial_stiffness=120.0, max_tension=5.0)
+    length0 = np.array([0.5, 1.0])
+    tension = np.linspace(0.0, 3.0, 7)
+    tips, lengths = solve_body(length0, tension, body, nodes=200)
+    length = length0[:, None] * (1.0 - tension / 120.0)
+    np.testing.assert_allclose(lengths, length, rtol=1e-12)
+    theta = tension * 0.03 * length / 0.05
+    np.testing.assert_allclose(tips[..., 2], theta, rtol=1e-6, atol=1e-12)
+    safe = np.where(theta == 0, 1.0, theta)
+    x = np.where(theta == 0, length, length * np.sin(theta) / safe)
+    y = np.where(theta == 0, 0.0, length * (1.0 - np.cos(theta)) / safe)
+    np.testing.assert_allclose(tips[..., 0], x, atol=2e-5 * length.max())
+    np.testing.assert_allclose(tips[..., 1], y, atol=2e-5 * length.max())
+
+
+def _sweep(plant, length0, count=20):
+    """Tip (x, y, theta, L0) of ``count`` cable pulls from straight to 90 deg at a length L0."""
+    grow = (length0 - G["length_at_zero_count_m"]) / (
+        GROW["growth_per_payout_ratio"] * GROW["spool_radius_m"])
+    motor = np.linspace(0.0, 12.0, 400)
+    pose = plant.pose(np.column_stack([motor, np.full(400, grow)]))
+    top = motor[np.argmax(pose[:, 2] >= math.pi / 2)]
+    motor = np.linspace(0.0, top, count)
+    return plant.pose(np.column_stack([motor, np.full(count, grow)]))
+
+
+def test_the_papers_fit_on_the_twin_shows_table_i_best_order_per_length():
+    """Seed 004's method (continuous.fit, orders 1-3, 20 poses from 0 to 90 deg per length):
+    order 1 best at 0.526 m, order 2 at 0.792, 0.987 and 1.23 m (Table I), with the best
+    order's error 1-10 % of L0 (the paper: 2.88, 5.00, 1.42, 3.42 %)."""
+    plant = _plant()
+    best, errors = [], []
+    for length0 in G["test_lengths_m"]:
+        pose = _sweep(plant, length0)
+        assert pose[-1, 2] == pytest.approx(math.pi / 2, abs=0.02)
+        fit = continuous.fit(pose[:, :3], orders=(1, 2, 3))
+        best.append(fit.order)
+        errors.append(fit.relative_error)
+        # the body shortens as it steers, about linearly (Fig. 3 f-i): K > 0
+        assert 0.01 < fit.K < 0.08
+    assert best == [int(n) for n in G["best_order_per_length_count"]]
+    assert all(0.01 < e < 0.10 for e in errors), errors
+
+
+def test_growing_then_steering_the_tracker_shows_the_bodys_pose():
     data = _stream("sim://growing-robot?clock=virtual&noise=0",
                    [("set_speeds", [0.0, 1.0], 3.0), ("set_speeds", [0.6, 0.0], 2.0),
                     ("set_speeds", [0.0, 0.0], 1.0)])
@@ -58,16 +102,15 @@ def test_growing_then_steering_follows_the_order_n_model_with_eq_4():
     theta = GROW["max_speed_rad_per_s"] * 3.0
     expected = theta * GROW["counts_per_rev"] / (2 * math.pi)
     assert data["length_count"][-1] == pytest.approx(expected, abs=3)
-    pose = _model_pose(data["steering_count"][-1], data["length_count"][-1])
-    # Still: the tracker shows the model's pose (to the counters' quantization).
+    counts = np.array([[data["steering_count"][-1], data["length_count"][-1]]])
+    pose = _plant().pose(counts * 2 * math.pi / STEER["counts_per_rev"])[0]
+    # Still: the tracker shows the body's pose (to the counters' quantization).
     assert data["tip_x"][-1] == pytest.approx(pose[0], abs=2e-4)
     assert data["tip_y"][-1] == pytest.approx(pose[1], abs=2e-4)
     assert data["tip_theta"][-1] == pytest.approx(pose[2], abs=1e-3)
-    assert 0.5 < pose[2] < math.pi / 2   # a real bend, within the model's tested 0-90 deg
-    # The body shortens as it steers: L = L0 - K theta (the tip is inside the L0 circle).
-    length0 = G["length_at_zero_count_m"] + GROW["growth_per_payout_ratio"] * GROW[
-        "spool_radius_m"] * data["length_count"][-1] * 2 * math.pi / GROW["counts_per_rev"]
-    assert math.hypot(pose[0], pose[1]) < length0 - G["shortening_slope_m_per_rad"] * pose[2] + 1e-9
+    assert 0.5 < pose[2] < math.pi / 2   # a real bend, within the paper's tested 0-90 deg
+    # The body shortens as it steers: the tip is inside the L0 circle.
+    assert math.hypot(pose[0], pose[1]) < pose[3] - 0.01
 
 
 def test_tracker_frames_arrive_at_120_hz_whatever_the_sample_rate():

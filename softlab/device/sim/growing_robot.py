@@ -1,4 +1,7 @@
-"""Physics of the simulated ``growing-robot`` (seed 004): an everting body steered by one cable.
+"""Physics of the simulated ``growing-robot`` (seed 004): an inflated beam steered by one cable.
+
+The plant is independent of the model it is used to test (``softlab.models.continuous``, the
+paper's order-n curvature): the body is a planar inflated-beam elastica, solved on its own.
 
 Chain, vectorized over the samples of a batch (every motor state is a closed-form function of the
 time since the last command):
@@ -11,11 +14,25 @@ time since the last command):
    ``floor(θ counts_per_rev / 2π) + offset``.
 2. **Length.** The tail reel pays out ``spool_radius θ_length``; the body grows by
    ``growth_per_payout_ratio`` of it: ``L0 = length_at_zero_count_m + growth spool θ_length``.
-3. **Steering** (seed 004 eq 4, read as in the rig file: steering-motor angle per tip angle):
-   ``θ_tip = max(θ_steering, 0) / P'(L0)`` with ``P'(L0) = a L0² + b L0 + c`` (a slack cable,
-   below zero, does not steer).
-4. **Shape** (eqs 1-2): ``L = L0 − K θ_tip``, sharpness ``c = n! θ_tip / L^n``, tip pose
-   :func:`softlab.models.continuous.tip` (Fresnel integrals for n = 2).
+3. **Body** (:func:`solve_body`). A planar Kirchhoff rod of length ``L0`` lying on the bench,
+   clamped at the base, with one cable in a pocket at ``r`` from the centre line, clamped at the
+   tip. A cable parallel to the centre line puts a moment ``T(s) r`` on every cross-section and
+   compresses the body by ``T`` (Rucker & Webster 2011, straight routing); the pocket's friction
+   lowers the tension toward the tip as the cable wraps (capstan, ``T(s) = T e^{−μ θ(s)}``). The
+   bench resists the sliding body with Coulomb friction ``q`` per metre, opposite each point's
+   motion (sections where the cable's moment cannot overcome it stick: no curvature). The
+   bending stiffness of the thin-walled inflated tube is ``EI = (E t) π r³`` (``E t`` the
+   effective, wrinkled membrane stiffness), higher near the base where the everted wall is
+   doubled over the base ring: ``EI (1 + a e^{−s/λ})``. Axially the pressurised body is a spring:
+   ``L = L0 (1 − T / EA)``. The bench friction's moment grows as ``q (L − s)² / 2``, so a short
+   body bends almost uniformly and a long one tip-heavy: the best order of seed 004's model
+   changes with the length (Table I), and the body shortens as it steers (Fig. 3).
+   Solved by continuation in the tension (each step warm-started, friction directions from the
+   previous step's motion, relaxed fixed-point iterations), once per rig into a table over
+   ``(L0, T)`` that the samples interpolate.
+4. **Cable.** The motor pulls ``spool θ_steering`` of cable (a slack cable, below zero, does not
+   pull); the cable's path shortens by ``r θ_tip`` (bending) plus ``L0 − L`` (the body's
+   compression), which fixes the tension.
 5. **Tracker** ("Optitrack at 120 Hz", sec. IV-A): the truth channels report the pose of the
    latest tracker frame (``geometry.truth_rate_hz``) at or before each sample, with each truth
    channel's ``noise`` (rms) drawn once per frame. ``noise=0`` gives exact frames.
@@ -27,16 +44,109 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
 from softlab.device.sim.board import Plant, WireChannel
 from softlab.errors import RigError
-from softlab.models import continuous
 from softlab.rigs import Rig
 
 TARGET_GAIN_PER_S = 8.0        # position loop gain of the ``t`` command (1/s)
 TARGET_DEADBAND_RAD = 1e-3
+BODY_NODES = 80                # cross-sections of the body solve
+TENSION_STEPS = 120            # continuation steps from a slack cable to the largest tension
+LENGTH_STEP_M = 0.02           # the table's spacing in L0
+RELAX = 0.8                    # fixed-point relaxation
+ITERATIONS = 40                # at most, per continuation step (stops at 1e-7 / m)
+
+
+@dataclass(frozen=True)
+class BodyParameters:
+    """The body's physics (SI), from the rig's geometry (docs/simulators.md)."""
+
+    cable_offset: float        # r, m
+    stiffness: float           # EI, N m^2
+    base_stiffening: float     # a
+    base_length: float         # lambda, m
+    bench_friction: float      # q, N/m
+    pocket_friction: float     # mu
+    axial_stiffness: float     # EA, N
+    max_tension: float         # N, the table's range
+
+
+def solve_body(length0, tension, body: BodyParameters, nodes: int = BODY_NODES):
+    """Planar elastica of the steered body by continuation in the cable tension.
+
+    length0 : ndarray, shape (m,), m     straight lengths
+    tension : ndarray, shape (k,), N     increasing, from 0
+    returns : tip (m, k, 3) as (x, y, theta) in m, m, rad; length (m, k), m
+    """
+    length0 = np.asarray(length0, dtype=float)
+    m, u = len(length0), (np.arange(nodes) + 0.5) / nodes
+    tips = np.zeros((m, len(tension), 3))
+    lengths = np.zeros((m, len(tension)))
+    kappa = np.zeros((m, nodes))
+    prev = None
+
+    def distal(a):  # integral from each node's midpoint to the tip
+        return np.cumsum(a[:, ::-1], axis=1)[:, ::-1] - 0.5 * a
+
+    direction = None  # each section's direction of motion over the last step
+    for k, t in enumerate(np.asarray(tension, dtype=float)):
+        length = length0 * (1.0 - t / body.axial_stiffness)
+        ds = (length / nodes)[:, None]
+        s = u[None, :] * length[:, None]
+        stiffness = body.stiffness * (1.0 + body.base_stiffening * np.exp(-s / body.base_length))
+        for _ in range(ITERATIONS):
+            theta, x, y = _integrate(kappa, ds)
+            if direction is None:
+                ux, uy = -np.sin(theta), np.cos(theta)    # before any motion: sideways
+            else:
+                ux, uy = direction
+            fx, fy = -body.bench_friction * ux * ds, -body.bench_friction * uy * ds
+            # moment about each section of the friction beyond it: int (p(σ) − p(s)) × f dσ
+            friction = distal(x * fy - y * fx) - (x * distal(fy) - y * distal(fx))
+            cable = t * body.cable_offset * np.exp(-body.pocket_friction * theta)
+            new = np.maximum(cable + friction, 0.0) / stiffness
+            change = float(np.max(np.abs(new - kappa)))
+            kappa = (1.0 - RELAX) * kappa + RELAX * new
+            if change < 1e-7:
+                break
+        theta, x, y = _integrate(kappa, ds)
+        if prev is not None:
+            # motion of the bent shape; the axial compression crumples the wall in place
+            # rather than sliding it (assumed), so it is left out: shapes compared per unit length
+            dx, dy = x / length[:, None] - prev[0], y / length[:, None] - prev[1]
+            norm = np.hypot(dx, dy)
+            moved = norm > 1e-12
+            safe = np.where(moved, norm, 1.0)
+            old = direction if direction is not None else (-np.sin(theta), np.cos(theta))
+            direction = (np.where(moved, dx / safe, old[0]), np.where(moved, dy / safe, old[1]))
+        end = theta[:, -1] + 0.5 * kappa[:, -1] * ds[:, 0]
+        tips[:, k] = np.column_stack([x[:, -1] + 0.5 * ds[:, 0] * np.cos(end),
+                                      y[:, -1] + 0.5 * ds[:, 0] * np.sin(end), end])
+        lengths[:, k] = length
+        prev = (x / length[:, None], y / length[:, None])
+    return tips, lengths
+
+
+def _integrate(kappa, ds):
+    """Heading and position at the section midpoints of curvatures (m, N), steps ds (m, 1)."""
+    theta = np.cumsum(kappa * ds, axis=1) - 0.5 * kappa * ds
+    c, s = np.cos(theta) * ds, np.sin(theta) * ds
+    return theta, np.cumsum(c, axis=1) - 0.5 * c, np.cumsum(s, axis=1) - 0.5 * s
+
+
+@lru_cache(maxsize=8)
+def _body_table(body: BodyParameters, low: float, high: float):
+    """(L0 grid, tension grid, tips (m, k, 3), cable pulled (m, k)) over the rig's lengths."""
+    count = int(math.ceil((high - low) / LENGTH_STEP_M)) + 1
+    grid = np.linspace(low, high, count)
+    tension = np.linspace(0.0, body.max_tension, TENSION_STEPS + 1)
+    tips, lengths = solve_body(grid, tension, body)
+    pulled = body.cable_offset * tips[..., 2] + (grid[:, None] - lengths)
+    return grid, tension, tips, pulled
 
 
 @dataclass(frozen=True)
@@ -61,10 +171,14 @@ class GrowingRobot(Plant):
         def geo(key):
             return float(rig.geometry_value(key))
 
-        self.order = int(geo("curvature_order_count"))
-        self.shortening = geo("shortening_slope_m_per_rad")
-        self.gain = (geo("cable_pull_gain_quadratic_per_m2"), geo("cable_pull_gain_linear_per_m"),
-                     geo("cable_pull_gain_ratio"))
+        radius = 0.5 * geo("diameter_m")
+        membrane = geo("membrane_stiffness_n_per_m")
+        self.body = BodyParameters(
+            cable_offset=radius, stiffness=membrane * math.pi * radius**3,
+            base_stiffening=geo("base_stiffening_ratio"), base_length=geo("base_stiffening_m"),
+            bench_friction=geo("bench_friction_n_per_m"),
+            pocket_friction=geo("pocket_friction_ratio"),
+            axial_stiffness=geo("axial_stiffness_n"), max_tension=geo("max_cable_tension_n"))
         self.length_zero = geo("length_at_zero_count_m")
         self.frame_hz = geo("truth_rate_hz")
         acts = {a.kind: a for a in rig.actuators}
@@ -87,6 +201,8 @@ class GrowingRobot(Plant):
         lo_hi[self.grow] = [(lengths[0] - self.length_zero) / scale,
                             (lengths[1] - self.length_zero) / scale]
         self.low, self.high = lo_hi[:, 0], lo_hi[:, 1]
+        self.table = _body_table(self.body, float(lengths[0]) - LENGTH_STEP_M,
+                                 float(lengths[1]) + LENGTH_STEP_M)
         self.count_offset = np.zeros(2)
         start = np.clip(np.zeros(2), self.low, self.high)
         self.segments = [_Segment(0.0, start, np.zeros(2), "speed", np.zeros(2))]
@@ -192,15 +308,37 @@ class GrowingRobot(Plant):
 
     # --- shape --------------------------------------------------------------------------------
     def pose(self, angles: np.ndarray) -> np.ndarray:
-        """Tip (x, y, theta) and L0 of motor angles (n, 2): shape (n, 4)."""
+        """Tip (x, y, theta) and L0 of motor angles (n, 2): shape (n, 4).
+
+        The body's table is interpolated linearly in L0 and, along the cable pulled, in the
+        tension: the tension that pulls this much cable at each bracketing L0, then the tip there.
+        """
         length0 = self.length_zero + self.growth * self.spool[self.grow] * angles[:, self.grow]
-        a, b, c = self.gain
-        gain = a * length0**2 + b * length0 + c
-        theta = np.maximum(angles[:, self.steer], 0.0) / gain
-        length = continuous.length_at_angle(theta, length0, self.shortening)
-        sharp = continuous.sharpness(self.order, theta, length)
-        tip = continuous.tip(self.order, sharp, length)
-        return np.column_stack([tip, length0])
+        pulled = self.spool[self.steer] * np.maximum(angles[:, self.steer], 0.0)
+        grid, _tension, tips, table = self.table
+        where = np.clip((length0 - grid[0]) / (grid[1] - grid[0]), 0.0, len(grid) - 1.000001)
+        row = np.floor(where).astype(int)
+        frac = where - row
+        out = np.zeros((len(length0), 3))
+        for side, weight in ((row, 1.0 - frac), (row + 1, frac)):
+            column = self._column(table, side, pulled)
+            lo = np.floor(column).astype(int)
+            hi = np.minimum(lo + 1, table.shape[1] - 1)
+            f = (column - lo)[:, None]
+            out += weight[:, None] * ((1.0 - f) * tips[side, lo] + f * tips[side, hi])
+        return np.column_stack([out, length0])
+
+    @staticmethod
+    def _column(table, rows, pulled):
+        """Fractional tension index where each row of ``table`` (increasing) reaches ``pulled``."""
+        values = table[rows]                                   # (n, k)
+        above = np.sum(values <= pulled[:, None], axis=1)      # first index beyond
+        hi = np.clip(above, 1, values.shape[1] - 1)
+        lo = hi - 1
+        a = np.take_along_axis(values, lo[:, None], axis=1)[:, 0]
+        b = np.take_along_axis(values, hi[:, None], axis=1)[:, 0]
+        f = np.clip((pulled - a) / np.maximum(b - a, 1e-15), 0.0, 1.0)
+        return lo + f
 
     def _tracker(self, times: np.ndarray) -> np.ndarray:
         frames = np.floor(times * self.frame_hz + 1e-9).astype(np.int64)
