@@ -19,7 +19,11 @@ from softlab.models import cc, discs
 from softlab.rigs import load_rig
 
 RIG = load_rig("squishy")
-LAW = discs.PhotocellLaw.from_geometry(RIG.geometry)
+LAW = discs.PhotocellLaw.from_geometry(RIG.geometry)   # fitted on the simulator's sweep
+#: A law with round numbers for the model's own tests: V3 = 1.60 V, V4 = 2.10 V at the initial
+#: state (the rig's constants until the simulator stopped being eqs 5-10).
+SYNTH = discs.PhotocellLaw(r0=0.140, alpha0=math.radians(1.5), vb0=math.exp(1.60 + 2.10),
+                           beta_b=0.5, vt0=math.exp(1.60 + 2.10**1.4), beta_t=3.0)
 L = RIG.geometry["length_m"]
 
 
@@ -84,7 +88,7 @@ def test_disc_functions_broadcast_over_leading_axes():
     assert discs.disc_centres(radius, turning, L).shape == (2, 3, 4, 3)
     assert discs.disc_frames(radius, turning, L, n_discs=6).shape == (2, 3, 6, 4, 4)
     assert discs.disc_bending_angles(radius, L).shape == (2, 3, 4)
-    assert LAW.pcc_from_voltages(np.full((2, 3), 1.6), np.full((2, 3), 2.1))[0].shape == (2, 3)
+    assert SYNTH.pcc_from_voltages(np.full((2, 3), 1.6), np.full((2, 3), 2.1))[0].shape == (2, 3)
 
 
 def test_eqs_5_6_invert_on_their_branch():
@@ -108,37 +112,37 @@ def test_eqs_5_6_invert_on_their_branch():
 def test_eqs_7_to_10_are_exact_inverses_and_match_their_closed_forms():
     rng = np.random.default_rng(5)
     radius, turning = _random_pcc(rng, 500)
-    vb = discs.signal_from_radius(radius, LAW.vb0, LAW.beta_b, LAW.r0)
-    vt = discs.signal_from_turning(turning, LAW.vt0, LAW.beta_t, LAW.alpha0)
+    vb = discs.signal_from_radius(radius, SYNTH.vb0, SYNTH.beta_b, SYNTH.r0)
+    vt = discs.signal_from_turning(turning, SYNTH.vt0, SYNTH.beta_t, SYNTH.alpha0)
     # eq 7 and eq 9 as printed: (V/V0)^beta = ln(x/x0) + 1
-    np.testing.assert_allclose((vb / LAW.vb0) ** LAW.beta_b, np.log(radius / LAW.r0) + 1,
+    np.testing.assert_allclose((vb / SYNTH.vb0) ** SYNTH.beta_b, np.log(radius / SYNTH.r0) + 1,
                                rtol=1e-13)
-    np.testing.assert_allclose((vt / LAW.vt0) ** LAW.beta_t, np.log(turning / LAW.alpha0) + 1,
+    np.testing.assert_allclose((vt / SYNTH.vt0) ** SYNTH.beta_t, np.log(turning / SYNTH.alpha0) + 1,
                                rtol=1e-13)
-    np.testing.assert_allclose(discs.radius_from_signal(vb, LAW.vb0, LAW.beta_b, LAW.r0),
+    np.testing.assert_allclose(discs.radius_from_signal(vb, SYNTH.vb0, SYNTH.beta_b, SYNTH.r0),
                                radius, rtol=1e-13)
-    np.testing.assert_allclose(discs.turning_from_signal(vt, LAW.vt0, LAW.beta_t, LAW.alpha0),
+    np.testing.assert_allclose(discs.turning_from_signal(vt, SYNTH.vt0, SYNTH.beta_t, SYNTH.alpha0),
                                turning, rtol=1e-12)
     # the initial state maps to the initial signals
-    assert discs.signal_from_radius(LAW.r0, LAW.vb0, LAW.beta_b, LAW.r0) == pytest.approx(
-        LAW.vb0)
-    assert discs.turning_from_signal(LAW.vt0, LAW.vt0, LAW.beta_t, LAW.alpha0) == pytest.approx(
-        LAW.alpha0)
+    assert discs.signal_from_radius(SYNTH.r0, SYNTH.vb0, SYNTH.beta_b, SYNTH.r0) == pytest.approx(
+        SYNTH.vb0)
+    assert discs.turning_from_signal(SYNTH.vt0, SYNTH.vt0, SYNTH.beta_t,
+                                     SYNTH.alpha0) == pytest.approx(SYNTH.alpha0)
     # outside eq 7's domain (R <= R0 / e) there is no signal
-    assert np.isnan(discs.signal_from_radius(LAW.r0 / math.e * 0.99, LAW.vb0, LAW.beta_b,
-                                             LAW.r0))
+    assert np.isnan(discs.signal_from_radius(SYNTH.r0 / math.e * 0.99, SYNTH.vb0, SYNTH.beta_b,
+                                             SYNTH.r0))
 
 
 def test_the_photocell_law_round_trips_through_the_voltages():
     rng = np.random.default_rng(6)
     radius, turning = _random_pcc(rng, 300)
-    v3, v4 = LAW.voltages_from_pcc(radius, turning)
+    v3, v4 = SYNTH.voltages_from_pcc(radius, turning)
     assert np.all((v3 > 0) & (v3 < 5) & (v4 > discs.V4_BRANCH) & (v4 < 5))
-    r, a = LAW.pcc_from_voltages(v3, v4)
+    r, a = SYNTH.pcc_from_voltages(v3, v4)
     np.testing.assert_allclose(r, radius, rtol=1e-10)
     np.testing.assert_allclose(a, turning, rtol=1e-9)
-    # the rig's constants put the initial state at V3 = 1.60 V, V4 = 2.10 V
-    v3_0, v4_0 = LAW.voltages_from_pcc(LAW.r0, LAW.alpha0)
+    # these constants put the initial state at V3 = 1.60 V, V4 = 2.10 V
+    v3_0, v4_0 = SYNTH.voltages_from_pcc(SYNTH.r0, SYNTH.alpha0)
     assert (float(v3_0), float(v4_0)) == pytest.approx((1.60, 2.10), abs=1e-12)
 
 
@@ -185,21 +189,27 @@ def _steady(url, pressures, settle=3.0, keep=1.0):
     return {n: values[:, i] for i, n in enumerate(names)}
 
 
-def test_estimator_recovers_the_simulators_pcc_in_the_steady_state():
+def test_estimator_with_the_papers_fit_follows_the_simulated_rod_in_the_steady_state():
+    """The simulator is a rod lit by an LED, not eqs 5-10; with the constants the paper's fit
+    gives on its sweep (the rig's), eqs 5-10 follow it to the errors of a real robot."""
     samples = _steady("sim://squishy?seed=2&clock=virtual&noise=0",
                       [6894.757, 13789.514, 20684.271])
     est = get("discs")(RIG, samples)
     assert est.model == "discs" and est.point_names == ["disc2", "disc3", "disc4"]
     assert est.points.shape == (len(samples["photocell3"]), 3, 3)
     ok = np.isfinite(samples["curve_radius"])
-    # exact but for the 10-bit photocell ADC (4.9 mV steps)
+    # measured: R within 0.5 mm; alpha within 0.5 deg but at 3 psi, 3.3 deg (eq 9's form does
+    # not follow the fabric's twist there); it was exact to the ADC on the eqs-5-10 simulator
     np.testing.assert_allclose(est.params["curve_radius"][ok], samples["curve_radius"][ok],
-                               atol=1.5e-3)
-    np.testing.assert_allclose(est.params["turning_angle"][ok], samples["turning_angle"][ok],
-                               atol=math.radians(0.6))
+                               atol=1.0e-3)
+    turning_error = np.abs(est.params["turning_angle"][ok] - samples["turning_angle"][ok])
+    assert np.all(turning_error < math.radians(4.0))
+    low = samples["chamber_pressure"][ok] < 15000
+    assert np.all(turning_error[low] < math.radians(1.0))
     errors = disc_errors(est, samples)
-    # the backbone sags (not an arc): errors grow toward the tip, a few mm at most
-    assert 0 < errors["disc2"] < errors["disc3"] < errors["disc4"] < 0.004
+    # measured 1.9, 4.7, 4.3 mm (was 0.3-4 mm, growing toward the tip, on the old simulator)
+    assert 0.001 < errors["disc2"] < errors["disc3"] < 0.007
+    assert 0.001 < errors["disc4"] < 0.007
     np.testing.assert_allclose(est.tip, est.points[:, -1])
     np.testing.assert_allclose(est.params["disc_diameter"],
                                discs.disc_diameter(samples["chamber_pressure"]))
@@ -214,7 +224,8 @@ def test_estimator_says_what_it_lacks():
 
 
 def test_estimator_takes_the_constants_of_a_calibration():
-    samples = {"photocell3": np.array([1.6]), "photocell4": np.array([2.1]),
+    v3, v4 = LAW.voltages_from_pcc(LAW.r0, LAW.alpha0)   # the rig's initial state
+    samples = {"photocell3": np.atleast_1d(v3), "photocell4": np.atleast_1d(v4),
                "chamber_pressure": np.array([6894.757])}
     base = estimate(RIG, samples)
     assert base.params["curve_radius"][0] == pytest.approx(LAW.r0)

@@ -60,7 +60,7 @@ def test_same_seed_same_samples_other_seed_other_noise_same_shape():
     assert np.any(a["disc4_y"][-5:] != c["disc4_y"][-5:])  # so does where the push lands
 
 
-def test_free_space_follows_the_pressure_laws_and_the_discs_model():
+def test_free_space_follows_the_tuned_rod_not_quite_the_discs_model():
     data, plant = _run("sim://squishy?seed=1&clock=virtual&noise=0",
                        [(None, 1.0), (wire_targets(RIG, PMAX), 4.0)])
     # boots at the initial state, then the chamber approaches its target (tau = 0.3 s)
@@ -71,16 +71,21 @@ def test_free_space_follows_the_pressure_laws_and_the_discs_model():
     np.testing.assert_allclose((data["chamber_pressure"] + 12500.0) / step,
                                np.round((data["chamber_pressure"] + 12500.0) / step), atol=1e-3)
     r, a = data["curve_radius"], data["turning_angle"]
-    assert r[0] == pytest.approx(plant.law.r0, abs=1e-6)
-    assert a[0] == pytest.approx(plant.law.alpha0, abs=1e-6)
+    # the rod's parameters are tuned to R0 = 0.140 m, alpha0 = 1.5 deg at 1 psi and R = 0.160 m,
+    # alpha = 9.5 deg at 3 psi (the arc from the base through disc 4; the rig file)
+    assert r[0] == pytest.approx(0.140, abs=2e-4) and a[0] == pytest.approx(math.radians(1.5),
+                                                                            abs=2e-4)
     assert r[-1] == pytest.approx(0.160, rel=1e-3) and a[-1] == pytest.approx(math.radians(9.5),
                                                                               rel=1e-3)
-    # the true discs are the PCC discs of (R, alpha) plus a little gravity sag, < 3 mm
+    # the true discs are not the PCC discs of (R, alpha): the weight and the twist bend the
+    # body off the arc by 1-5 mm (the paper's own errors are 1.7-2.4 mm)
     ideal = discs.disc_centres(r, a, L)
+    gaps = []
     for i in range(4):
         true = np.column_stack([data[f"disc{i + 1}_{k}"] for k in "xyz"])
-        gap = np.linalg.norm(true - ideal[:, i], axis=1)
-        assert gap.max() < 0.003
+        gaps.append(np.linalg.norm(true - ideal[:, i], axis=1))
+    gaps = np.array(gaps)
+    assert gaps.max() < 0.005 and gaps[2].min() > 0.002
     assert np.linalg.norm([data["disc1_x"], data["disc1_y"], data["disc1_z"]]) == 0.0
 
 
@@ -99,10 +104,14 @@ def test_the_tracker_reports_at_5_hz():
 
 def test_imus_roll_pitch_stable_yaw_drifts_imu2_pitch_mirrors_imu1_roll():
     data, plant = _run("sim://squishy?seed=3&clock=virtual", [(None, 120.0)], rate=2)
-    # free space: IMU 1's pitch is the tip's bending past 90 deg, its roll 0
-    expected_pitch = L / plant.law.r0 - math.pi / 2
+    # free space: IMU 1's pitch is the tip tangent's elevation (its bending past 90 deg)
+    frames, _, _ = plant.shape(np.array([P0]), np.zeros(1), None)
+    expected_pitch = -math.asin(frames[0, -1, 2, 2])   # the tip tangent's elevation
     assert np.median(data["imu1_pitch"]) == pytest.approx(expected_pitch, abs=math.radians(1.0))
-    assert abs(np.median(data["imu1_roll"])) < math.radians(1.0)
+    # its roll is the cap's twist seen about the tangent (2 deg here), to its mount error
+    _, _, roll = euler_zyx(frames[:, -1] @ plant.imu1_in_tip)
+    assert np.median(data["imu1_roll"]) == pytest.approx(roll[0], abs=math.radians(0.5))
+    assert math.radians(0.5) < abs(roll[0]) < math.radians(4.0)
     # 1/16 deg steps
     lsb = math.pi / 2880
     np.testing.assert_allclose(data["imu1_roll"] / lsb, np.round(data["imu1_roll"] / lsb),
@@ -111,15 +120,17 @@ def test_imus_roll_pitch_stable_yaw_drifts_imu2_pitch_mirrors_imu1_roll():
     span = data["board_time"][-1] - data["board_time"][0]
     rate = abs(np.polyfit(data["board_time"], np.unwrap(data["imu1_yaw"]), 1)[0]) * 60
     assert math.radians(0.3) < rate < math.radians(2.5)
+    # (a fitted trend over 2 min of 0.8-deg noise is 0.18 deg rms: the bound was 0.2 deg at
+    # 0.1-deg noise)
     assert abs(np.polyfit(data["board_time"], data["imu1_pitch"], 1)[0]) * span < math.radians(
-        0.2)
+        0.6)
     # IMU 2 sits 90 deg about IMU 1's z: its pitch reads minus IMU 1's roll (to mount errors)
     pushed, _ = _run("sim://squishy?seed=3&clock=virtual",
                      [(wire_targets(RIG, P0, 2, DIRECTION_ANGLES["E"], 0.009), 3.0)])
     last = slice(-5, None)
     np.testing.assert_allclose(pushed["imu2_pitch"][last], -pushed["imu1_roll"][last],
                                atol=math.radians(1.2))
-    assert abs(pushed["imu1_roll"][-1]) > math.radians(3)
+    assert abs(pushed["imu1_roll"][-1] - roll[0]) > math.radians(3)   # the push rolls the cap
 
 
 def test_a_push_moves_the_disc_toward_its_centre_by_about_the_bending_depth():
@@ -229,3 +240,55 @@ def test_the_plant_is_registered_for_the_rig():
     from softlab.device.sim import plant_class
 
     assert plant_class(RIG.simulator) is Squishy
+
+
+def test_photocell_light_falls_as_the_inverse_square_with_cosine_emission_and_incidence():
+    from softlab.device.sim.squishy import Light, illuminance
+
+    light = Light(exponent=4.8, reference_distance=0.8, ring_radius=0.0, diffuse=0.0,
+                  ambient=0.0, leak=0.0)
+    led, axis = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    frames = np.broadcast_to(np.eye(3), (3, 3, 3))   # the cap faces straight back at the LED
+    points = np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.2], [0.06, 0.0, 0.08]])
+    e = illuminance(light, led, axis, np.zeros(1), frames, points)[:, 0]
+    assert e[0] == pytest.approx((0.8 / 0.1) ** 2, rel=1e-12)
+    assert e[0] / e[1] == pytest.approx(4.0, rel=1e-12)               # twice as far: a quarter
+    cos = 0.08 / 0.1                                                    # 0.1 m away, 36.9 deg off
+    assert e[2] == pytest.approx(64.0 * cos**4.8 * cos, rel=1e-12)     # cos^m out, cos in
+    behind = illuminance(light, led, axis, np.zeros(1), frames[:1], np.array([[0, 0, -0.1]]))
+    assert behind[0, 0] == 0.0
+
+
+def test_photocell_voltage_falls_with_the_leds_distance_on_the_simulated_robot():
+    plant = Squishy(RIG, np.random.default_rng(0), noise=0.0)
+    p = np.full(2, P0)
+    frames, points, dents = plant.shape(p, np.zeros(2), None)
+    points = points.copy()
+    points[1, -1] += 0.02 * frames[1, -1, :, 2]          # the cap 2 cm further along its axis
+    v = plant.photocells(p, p, frames, points, dents, None, np.zeros((2, 5)))
+    assert np.all(v[1] < v[0])
+
+
+def test_the_free_body_is_an_arc_without_weight_and_twist_and_pressure_straightens_it():
+    from dataclasses import replace
+
+    from softlab.device.sim.squishy import pcc_of_tip
+
+    plant = Squishy(RIG, np.random.default_rng(0), noise=0.0)
+    body = replace(plant.body, body_mass=0.0, cap_mass=0.0, twist_low=0.0, twist_high=0.0)
+    p = np.array([0.0, P0, PMAX])
+    u, frames, points = body.curvature(p)
+    area = 0.25 * math.pi * body.diameter(p) ** 2
+    kappa = body.rest_curvature - p * area * body.pressure_arm / (
+        body.stiffness * (1.0 + p / body.stiffening_pa))
+    np.testing.assert_allclose(u[..., 1], np.broadcast_to(kappa[:, None], u[..., 1].shape),
+                               rtol=1e-12)
+    phi = L * kappa
+    tip = np.column_stack([(1.0 - np.cos(phi)) / kappa, np.zeros(3), np.sin(phi) / kappa])
+    np.testing.assert_allclose(points[:, -1], tip, atol=1e-12)
+    radius, turning = pcc_of_tip(points[:, -1])
+    np.testing.assert_allclose(radius, 1.0 / kappa, rtol=1e-9)
+    assert np.all(np.diff(radius) > 0)                    # inflating straightens it
+    # with its weight: bent more near the base (a longer lever) than near the tip
+    u, _, _ = plant.body.curvature(p[1:2])
+    assert u[0, 0, 1] > u[0, -1, 1] > 0

@@ -1,17 +1,20 @@
-"""Physics of the simulated ``squishy`` (seed 001): pressure -> shape -> light, IMUs, contacts.
+"""Physics of the simulated ``squishy`` (seed 001): pressure -> rod -> light, IMUs, contacts.
 
 Chain, per sample (vectorized over the samples of a batch):
 
 1. **Chamber.** The pressure follows its target with a first-order lag (the rig's
    ``time_constant_s``); the bore's wall expands behind it with a slower lag (``WALL_TIME_S``).
    The board boots at the initial state (6.89 kPa, held); stop-all and the watchdog vent it.
-2. **Free-space shape.** Bending radius and turning angle follow the pressure as
-   ``ln(R/R0) = k_R (P - P0)`` and ``ln(alpha/alpha0) = k_alpha (P - P0)``: R0 and alpha0 at the
-   initial state, 0.160 m and 9.5 deg at 20.68 kPa (assumed; the paper's robot turns "around
-   9 deg"). With these, eqs 7 and 9 read ``(V/V0)**beta = 1 + k (P - P0)``. The backbone is not
-   quite an arc: gravity adds a curvature ``(1/R)(1 + s_g (1 - 2 s/L))`` that is larger near the
-   base (``s_g`` falls with pressure, the same mean curvature, so the tip's tangent is still
-   ``L/R``): the paper's PCC model cannot follow it, one source of its pose errors.
+2. **Free-space shape** (:class:`FreeBody`, independent of the paper's eqs 1-10). The chamber is
+   a Kirchhoff rod clamped upright at disc 1: its moulded curvature, straightened by the
+   pressure's moment about the inextensible fabric (``P A(P) e``, ``A`` the bore's area from the
+   measured swelling of eq 11, ``e`` the resultant's offset), bent back by the weight of the body
+   and of the cap, in a wall that stiffens as it inflates (``EI (1 + P / P_s)``, ``EI = E t pi
+   r^3``), and twisted by the fabric's bias (the cap's twist grows with the pressure). Solved by
+   fixed-point iteration of the 3-D shape under its weight, once per rig, into a table over the
+   pressure. The twist turns the bending plane along the body: the "turning" alpha is not a
+   rigid rotation, and the backbone is neither an arc nor planar, so the paper's PCC discs
+   model cannot follow it exactly (one source of its pose errors).
 3. **Contact.** A push at disc i from direction d (the pusher of the rig file, or a person)
    presses the rim point at angle d (+ jitter) of the cross-section at arc position s_i (+ jitter)
    toward the centre, by a depth. Part of the depth dents the wall locally (the soft free
@@ -20,21 +23,25 @@ Chain, per sample (vectorized over the samples of a batch):
    stiffer when the fabric on the West side is stretched than when it is compressed, torsion),
    with the force scaled so the contact point moves by that depth, then the exact kinematics of
    the deformed curvature. Each label thus moves the tip and tilts it in its own way.
-4. **Light.** Photocells 3 and 4 follow eqs 5-10 run backwards from (R, alpha), so the paper's
-   estimator recovers the free-space shape exactly in the steady state; photocells 1 and 2 follow
-   smooth assumed laws of (R, alpha). On top, in log-illuminance: the wall's lag behind the
-   pressure (the transient lags of the paper's Fig. 6), the tip's tilt and twist relative to its
-   free-space frame, and the shadow of a dent (stronger on the photocells facing it, and the
-   nearer the dent is to the cap). Then the GL5528 divider of the rig file, LED flicker, ADC
-   noise and 10-bit quantization.
+4. **Light** (:meth:`Squishy.photocells`, not eqs 5-10). The LED at the base (a little off the
+   disc's centre and tilted, per unit) lights each photocell on the cap directly (inverse square
+   of the distance, ``cos^m`` of the emission angle, cosine of the incidence on the cell), plus
+   the bore's diffuse reflection (its lit wall follows the lagging wall diameter: the transient
+   lags of the paper's Fig. 6), less what leaks through the swelling wall, plus ambient light;
+   the LED and each cell drift (random walks), each cell has its own sensitivity. A push shades
+   the light: the bore's bend near the LED, and the dent (stronger on the photocells facing it,
+   and the nearer the dent is to the cap); the cap's tilt and twist change the direct light's
+   geometry. Then the GL5528 divider of the rig file, LED flicker, ADC noise and 10-bit
+   quantization.
 5. **IMUs.** Two BNO055s in the cap: IMU 1 with x along the tip's tangent and z toward North, so
    in free space its yaw is alpha and its pitch ``L/R - 90 deg``; IMU 2 rotated 90 deg about IMU
    1's z. Fused Euler angles (z-y-x), noise, 1/16 deg steps; each yaw drifts (a per-unit rate of
    0.5-2 deg/min plus a random walk). Gravity-referenced roll and pitch cannot see a rotation
    about the vertical: IMU 2's pitch is, in fact, close to minus IMU 1's roll (docs/contact.md).
 6. **Pressure sensor.** The Honeywell SSC's 0.5-4.5 V output on a 10-bit ADC (122 Pa steps).
-7. **Ground truth.** The disc centres (the Polhemus, exact) and the free-space PCC parameters,
-   at the tracker's 5 Hz: a sample carries them when it is the first of a new 0.2-s tracker frame,
+7. **Ground truth.** The disc centres (the Polhemus, exact) and the PCC parameters of the arc from
+   the base through disc 4 (``pcc_of_tip``), at the tracker's 5 Hz:
+   a sample carries them when it is the first of a new 0.2-s tracker frame,
    and NaN otherwise (so at 5 Hz or slower every sample carries them).
 
 Commands: ``t<pressure Pa>[,<disc>,<angle mrad>,<depth 0.1 mm>]`` (docs/contact.md). ``s``,
@@ -44,29 +51,20 @@ Commands: ``t<pressure Pa>[,<disc>,<angle mrad>,<depth 0.1 mm>]`` (docs/contact.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from softlab.device.sim.board import Plant, WireChannel
-from softlab.models import discs
 from softlab.rigs import Rig
 
 SEGMENTS = 24              # backbone segments of the shape integration (discs at multiples of 8)
-RADIUS_AT_MAX_M = 0.160    # curve radius at the top pressure (assumed)
-TURNING_AT_MAX_RAD = math.radians(9.5)  # turning at the top pressure (assumed; paper ~9 deg)
-SAG_FRACTION = 0.08        # gravity's extra curvature near the base at 0 Pa ... (assumed)
-SAG_PRESSURE_PA = 8000.0   # ... falling with pressure on this scale (assumed)
+PRESSURE_GRID_PA = 500.0   # spacing of the free-shape table in pressure
+GRAVITY_M_PER_S2 = 9.81
+GRAVITY_ITERATIONS = 12    # fixed-point steps of the free shape under its own weight
 WALL_TIME_S = 0.8          # the bore's expansion lags the pressure (assumed)
-WALL_LIGHT = np.array([-0.8, -0.8, -1.5, -1.5])  # log-lux per relative diameter lag, V1..V4
-# Photocells 1 and 2 in free space: V = V0 + a ln(R/R0) + b (alpha - alpha0) (assumed).
-PHOTOCELL12_V0 = np.array([1.35, 1.85])
-PHOTOCELL12_A = np.array([0.9, -0.6])
-PHOTOCELL12_B = np.array([-1.5, -2.5])
 # Contact light effects, log-illuminance (assumed).
-TILT_GAIN = -4.0           # per rad of tip tilt toward a photocell, saturating ...
-TILT_SATURATION_RAD = 0.15  # ... on this scale (the photocell leaves the light cone's core)
-TILT_DARKENING = -6.0      # per rad^2 of tilt, every photocell
-TWIST_GAIN = np.array([0.9, -0.7, 0.4, -0.8])  # per rad of twist about the tangent, V1..V4
 BORE_SHADE = -6.0          # a bend of the bore toward a photocell's side shades it (per rad) ...
 BORE_SHADE_REACH_M = 0.08  # ... the more, the nearer the bend is to the LED at the base
 DENT_UNIFORM = 4.0         # shadow of a dent per unit relative depth (dent / diameter) ...
@@ -92,12 +90,15 @@ ANGLE_JITTER_RAD = math.radians(10.0)
 SPOT_JITTER_M = 0.008
 SPOT_LIMIT_M = 0.020
 TILT_JITTER = 0.15         # axial component of the push direction, rms
+PUSH_TREMOR = 0.05         # a hand's push wavers, sample to sample: relative depth, rms ...
+PUSH_WOBBLE_RAD = math.radians(3.0)  # ... and its direction around the body, rms (assumed)
+AMBIENT_FLICKER = 1.0      # room light (people, screens, mains aliased at 5 Hz), relative rms
 # Sensors.
-PHOTOCELL_NOISE_LSB = 0.8
+PHOTOCELL_NOISE_LSB = 2.5  # divider and ADC noise of the LDRs on their leads (assumed, tuned)
 LED_FLICKER = 0.001        # common relative light noise
 LED_DRIFT = 0.0005         # the LED's slow brightness random walk, log-lux per sqrt(s) ...
 CELL_DRIFT = 0.0003        # ... and each photocell's own (temperature, aging)
-IMU_NOISE_RAD = math.radians(0.1)
+IMU_NOISE_RAD = 0.014      # BNO055 fused roll/pitch under motion, 0.8 deg rms (assumed, tuned)
 IMU_LSB_RAD = math.pi / 2880.0  # BNO055: 1/16 deg
 IMU_MOUNT_ERROR_RAD = math.radians(0.3)
 YAW_DRIFT_RATE_RAD_PER_S = (math.radians(0.5) / 60.0, math.radians(2.0) / 60.0)
@@ -203,6 +204,109 @@ def planar_backbone(curvature, turning, step):
     return frames, points
 
 
+@dataclass(frozen=True)
+class FreeBody:
+    """The chamber as a rod (SI; the rig's geometry keys in docs/simulators.md)."""
+
+    length: float
+    rest_curvature: float      # 1/m, the moulded body's (unpressurised, weightless) curvature
+    pressure_arm: float        # m, offset of the pressure's resultant from the neutral fabric
+    d0: float                  # m, disc diameter vs pressure (eq 11, a measured property) ...
+    d_slope: float             # m/Pa
+    d_curv: float              # m/Pa^2
+    stiffness: float           # N m^2, EI of the unpressurised wall (E t pi r^3) ...
+    stiffening_pa: float       # ... growing as EI (1 + P / this)
+    body_mass: float           # kg, the chamber, spread along it
+    cap_mass: float            # kg, the tip cap with its photocells and IMUs
+    twist_low: float           # rad, the cap's twist about the body at the initial pressure ...
+    twist_high: float          # ... and at the top pressure (the fabric's bias, linear between)
+    p_low: float
+    p_high: float
+
+    def diameter(self, pressure):
+        p = np.asarray(pressure, dtype=float)
+        return self.d0 + self.d_slope * p + self.d_curv * p * p
+
+    def curvature(self, pressure):
+        """Material curvature (n, SEGMENTS, 3) of the free body at pressures (n,), by fixed-point
+        iteration of its shape under its own weight; frames, points of the last shape too."""
+        p = np.asarray(pressure, dtype=float)
+        n, step = len(p), self.length / SEGMENTS
+        stiffness = self.stiffness * (1.0 + p / self.stiffening_pa)
+        area = 0.25 * math.pi * self.diameter(p) ** 2
+        twist = self.twist_low + (self.twist_high - self.twist_low) * (p - self.p_low) / (
+            self.p_high - self.p_low)
+        u = np.zeros((n, SEGMENTS, 3))
+        u[..., 1] = (self.rest_curvature - p * area * self.pressure_arm / stiffness)[:, None]
+        u[..., 2] = (twist / self.length)[:, None]
+        base = np.broadcast_to(np.eye(3), (n, 3, 3))
+        bend0 = u[..., 1].copy()
+        spin0 = u[..., 2].copy()
+        weight = GRAVITY_M_PER_S2 * self.body_mass / SEGMENTS
+        cap = GRAVITY_M_PER_S2 * self.cap_mass
+        for _ in range(GRAVITY_ITERATIONS):
+            frames, points = integrate_backbone(u, base, step)
+            mid = 0.5 * (points[:, 1:] + points[:, :-1])
+            # distal loads' moment about each segment's midpoint, F = -w z: (w dy, -w dx, 0) x -1
+            beyond = np.cumsum(mid[:, ::-1, :2], axis=1)[:, ::-1] - mid[..., :2]
+            count = (SEGMENTS - 1 - np.arange(SEGMENTS))[None, :, None]
+            arm = weight * (beyond - count * mid[..., :2]) + cap * (
+                points[:, -1:, :2] - mid[..., :2])
+            moment = np.zeros_like(mid)
+            moment[..., 0] = -arm[..., 1]
+            moment[..., 1] = arm[..., 0]
+            local = np.einsum("nsji,nsj->nsi", frames[:, :-1], moment)
+            u = np.stack([local[..., 0] / stiffness[:, None],
+                          bend0 + local[..., 1] / stiffness[:, None],
+                          spin0 + local[..., 2] / (STIFF_TORSION * stiffness[:, None])], axis=-1)
+        frames, points = integrate_backbone(u, base, step)
+        return u, frames, points
+
+
+@lru_cache(maxsize=8)
+def free_table(body: FreeBody, p_max: float):
+    """(pressures (k,), curvatures (k, SEGMENTS, 3)) of the free body, 0 to p_max + a step."""
+    pressures = np.arange(0.0, p_max + 2 * PRESSURE_GRID_PA, PRESSURE_GRID_PA)
+    return pressures, body.curvature(pressures)[0]
+
+
+def pcc_of_tip(tip):
+    """(R, alpha) of the arc from the base (tangent z) through the tip points (n, 3): what the
+    tracker's software fits to disc 4."""
+    rho = np.hypot(tip[:, 0], tip[:, 1])
+    return (rho**2 + tip[:, 2] ** 2) / (2.0 * np.maximum(rho, 1e-12)), np.arctan2(tip[:, 1],
+                                                                                 tip[:, 0])
+
+
+@dataclass(frozen=True)
+class Light:
+    """The LED at the base and the photocells on the cap (docs/simulators.md)."""
+
+    exponent: float            # m of the LED's cos^m emission
+    reference_distance: float  # m: on its axis the LED gives the photocells' reference lux here
+    ring_radius: float         # m: the photocells' radius on the cap's inner face
+    diffuse: float             # the bore's diffusely reflected light at d0, / reference lux
+    ambient: float             # room light through the fabric, / reference lux
+    leak: float                # light lost through the wall per unit relative swelling
+
+
+def illuminance(light: Light, led_pos, led_axis, cell_angles, frames, points):
+    """Direct light on each photocell from the LED, / reference lux: shape (n, 4).
+
+    Inverse square in the distance, ``cos^m`` of the emission angle from the LED's axis, cosine
+    of the incidence on the cell (facing back down the bore); 0 where either cosine is negative.
+    led_pos (3,), led_axis (3,): the LED in the base frame; frames (n, 3, 3), points (n, 3): cap.
+    """
+    ring = np.cos(cell_angles)[None, :, None] * frames[:, None, :, 0] + np.sin(
+        cell_angles)[None, :, None] * frames[:, None, :, 1]
+    cells = points[:, None, :] + light.ring_radius * ring            # (n, 4, 3)
+    ray = cells - led_pos
+    distance = np.linalg.norm(ray, axis=-1)
+    emit = np.clip(ray @ led_axis / distance, 0.0, None)
+    accept = np.clip(np.einsum("nci,ni->nc", ray, frames[:, :, 2]) / distance, 0.0, None)
+    return (light.reference_distance / distance) ** 2 * emit**light.exponent * accept
+
+
 def euler_zyx(rotation):
     """(yaw, pitch, roll) of R = Rz(yaw) Ry(pitch) Rx(roll), rotation shape (..., 3, 3)."""
     pitch = -np.arcsin(np.clip(rotation[..., 2, 0], -1.0, 1.0))
@@ -234,16 +338,28 @@ class Squishy(Plant):
         super().__init__(rig, rng, noise)
         g = rig.geometry
         self.length = float(g["length_m"])
-        self.law = discs.PhotocellLaw.from_geometry(g)
         self.p0 = float(g["initial_pressure_pa"])
         chamber = rig.actuator("chamber")
         self.p_max = chamber.limits["pressure_pa"][1]
         self.tau_p = float(chamber.parameter("time_constant_s"))
-        self.k_radius = math.log(RADIUS_AT_MAX_M / self.law.r0) / (self.p_max - self.p0)
-        self.k_turning = math.log(TURNING_AT_MAX_RAD / self.law.alpha0) / (self.p_max - self.p0)
         self.d0 = float(g["disc_diameter_m"])
-        self.d_slope = float(g["disc_diameter_slope_m_per_pa"])
-        self.d_curv = float(g["disc_diameter_curvature_m_per_pa2"])
+        self.body = FreeBody(
+            length=self.length, rest_curvature=float(g["rest_curvature_per_m"]),
+            pressure_arm=float(g["pressure_moment_arm_m"]), d0=self.d0,
+            d_slope=float(g["disc_diameter_slope_m_per_pa"]),
+            d_curv=float(g["disc_diameter_curvature_m_per_pa2"]),
+            stiffness=float(g["wall_membrane_stiffness_n_per_m"]) * math.pi * (0.5 * self.d0) ** 3,
+            stiffening_pa=float(g["inflation_stiffening_pa"]),
+            body_mass=float(g["body_mass_kg"]), cap_mass=float(g["cap_mass_kg"]),
+            twist_low=float(g["twist_at_initial_pressure_rad"]),
+            twist_high=float(g["twist_at_top_pressure_rad"]), p_low=self.p0, p_high=self.p_max)
+        self.table = free_table(self.body, self.p_max)
+        self.light = Light(
+            exponent=float(g["led_emission_exponent_ratio"]),
+            reference_distance=float(g["led_reference_distance_m"]),
+            ring_radius=float(g["photocell_ring_radius_m"]),
+            diffuse=float(g["bore_diffuse_light_ratio"]),
+            ambient=float(g["ambient_light_ratio"]), leak=float(g["wall_leak_ratio"]))
         self.n_discs = int(g["disc_count"])
         self.disc_s = np.asarray(g["disc_positions_m"], dtype=float)
         cells = [rig.channel(f"photocell{k}") for k in (1, 2, 3, 4)]
@@ -265,6 +381,13 @@ class Squishy(Plant):
         unit_rng = np.random.default_rng([unit, 0x5C15])
         lo, hi = YAW_DRIFT_RATE_RAD_PER_S
         self.yaw_rate = unit_rng.uniform(lo, hi, 2) * unit_rng.choice([-1.0, 1.0], 2)
+        # the LED: glued near the base disc's centre, a little off and tilted (assumed errors)
+        offset = float(g["led_mount_error_m"])
+        tilt = float(g["led_tilt_error_rad"])
+        self.led_pos = np.array([*unit_rng.normal(0.0, offset, 2), 0.0])
+        self.led_axis = _small_rotation(np.array([*unit_rng.normal(0.0, tilt, 2), 0.0]))[:, 2]
+        # each photocell's own sensitivity (GL5528 spread, assumed +-10 %)
+        self.cell_gain = np.exp(unit_rng.normal(0.0, 0.1, 4))
         self.mount = [_small_rotation(unit_rng.normal(0, IMU_MOUNT_ERROR_RAD, 3))
                       for _ in range(2)]
         self.imu1_in_tip = _rot_y(-math.pi / 2) @ self.mount[0]
@@ -359,36 +482,44 @@ class Squishy(Plant):
             self._evolve(np.array([t]))
 
     # --- physics ----------------------------------------------------------------------------
+    def free_curvature(self, pressure):
+        """Material curvature (n, SEGMENTS, 3) of the free body, from the table."""
+        grid, table = self.table
+        where = np.clip(np.asarray(pressure, dtype=float) / PRESSURE_GRID_PA, 0.0,
+                        len(grid) - 1.000001)
+        row = np.floor(where).astype(int)
+        frac = (where - row)[:, None, None]
+        return (1.0 - frac) * table[row] + frac * table[row + 1]
+
     def free_pcc(self, pressure):
-        """Free-space (R m, alpha rad) at chamber pressures (Pa), shape (...)."""
-        dp = np.asarray(pressure, dtype=float) - self.p0
-        return (self.law.r0 * np.exp(self.k_radius * dp),
-                self.law.alpha0 * np.exp(self.k_turning * dp))
+        """Free-space (R m, alpha rad) at chamber pressures (Pa): the arc through disc 4."""
+        pressure = np.atleast_1d(np.asarray(pressure, dtype=float))
+        base = np.broadcast_to(np.eye(3), (len(pressure), 3, 3))
+        _, points = integrate_backbone(self.free_curvature(pressure), base, self.step)
+        return pcc_of_tip(points[:, -1])
 
     def diameter(self, pressure):
-        return discs.disc_diameter(pressure, self.d0, self.d_slope, self.d_curv)
+        return self.body.diameter(pressure)
 
-    def shape(self, pressure, depth, contact):
+    def shape(self, pressure, depth, contact, wobble=None):
         """Frames and points of the backbone, shapes (n, N+1, 3, 3) and (n, N+1, 3).
 
         pressure, depth : ndarray (n,)   Pa, m (depth 0: free space)
         contact         : the push (disc, aimed angle, s_c, angle, tilt) or None
+        wobble          : ndarray (n,) or None, rad: the push's direction, sample to sample
         """
-        radius, turning = self.free_pcc(pressure)
-        n = len(radius)
-        sag = SAG_FRACTION * np.exp(-np.asarray(pressure) / SAG_PRESSURE_PA)
-        curvature = np.zeros((n, SEGMENTS, 3))
-        curvature[..., 1] = (1.0 / radius)[:, None] * (
-            1.0 + sag[:, None] * (1.0 - 2.0 * self.s_mid / self.length))
-        base = _rot_z(turning)
-        frames, points = planar_backbone(curvature[..., 1], turning, self.step)
+        n = len(pressure)
+        curvature = self.free_curvature(pressure)
+        base = np.broadcast_to(np.eye(3), (n, 3, 3))
+        frames, points = integrate_backbone(curvature, base, self.step)
         pushed = depth > 1e-7
         if contact is None or not np.any(pushed):
             self._shade = np.zeros((n, 2))
             return frames, points, np.zeros(n)
         idx = np.flatnonzero(pushed)
+        wobble = np.zeros(n) if wobble is None else wobble
         extra, dent = self._contact_curvature(frames[idx], points[idx], pressure[idx],
-                                              depth[idx], contact)
+                                              depth[idx], contact, wobble[idx])
         curvature[idx] += extra
         frames[idx], points[idx] = integrate_backbone(curvature[idx], base[idx], self.step)
         dents = np.zeros(n)
@@ -402,7 +533,7 @@ class Squishy(Plant):
         self._shade = shade
         return frames, points, dents
 
-    def _contact_curvature(self, frames, points, pressure, depth, contact):
+    def _contact_curvature(self, frames, points, pressure, depth, contact, wobble):
         """Curvature change (n, N, 3) of a push by ``depth`` (n,), and the wall's dent (n,)."""
         _disc, _aim, s_c, angle, tilt = contact
         n = len(depth)
@@ -410,7 +541,8 @@ class Squishy(Plant):
         frac = s_c / self.step - j
         at = frames[:, j] if frac < 0.5 else frames[:, j + 1]
         centre = points[:, j] + frac * (points[:, j + 1] - points[:, j])
-        radial = np.cos(angle) * at[:, :, 0] + np.sin(angle) * at[:, :, 1]
+        angle = angle + wobble
+        radial = np.cos(angle)[:, None] * at[:, :, 0] + np.sin(angle)[:, None] * at[:, :, 1]
         rim = centre + 0.5 * self.diameter(pressure)[:, None] * radial
         force = -radial + tilt * at[:, :, 2]
         force /= np.linalg.norm(force, axis=1, keepdims=True)
@@ -452,27 +584,27 @@ class Squishy(Plant):
         resistance = self.r_ref * np.exp(-self.gamma * loglux)
         return self.v_in * self.r_fixed / (resistance + self.r_fixed)
 
-    def photocells(self, pressure, p_wall, frames, dents, contact, drift):
-        """Photocell divider voltages (n, 4) before the ADC; drift (n, 4) in log-lux."""
-        radius, turning = self.free_pcc(pressure)
-        v3, v4 = self.law.voltages_from_pcc(radius, turning)
-        v12 = (PHOTOCELL12_V0 + PHOTOCELL12_A * np.log(radius / self.law.r0)[:, None]
-               + PHOTOCELL12_B * (turning - self.law.alpha0)[:, None])
-        volts = np.column_stack([v12, v3, v4])
-        loglux = self._volts_to_loglux(np.clip(volts, 1e-3, self.v_in - 1e-3))
-        lag = (self.diameter(p_wall) - self.diameter(pressure)) / self.d0
-        loglux += WALL_LIGHT * lag[:, None] + drift
+    def photocells(self, pressure, p_wall, frames, points, dents, contact, drift):
+        """Photocell divider voltages (n, 4) before the ADC; drift (n, 5) in log-lux: the LED's,
+        then each photocell's.
+
+        Light transport from the LED at the base to each photocell on the cap: the direct light
+        (:func:`illuminance`), plus the bore's diffuse reflection (its lit wall grows with the
+        lagging diameter: ``(d0 / D)^2``), both times the LED's output less what leaks through
+        the swelling wall; plus ambient light. A push shades it: the bore's bend near the LED and
+        the dent in the light's path.
+        """
+        light = self.light
+        direct = illuminance(light, self.led_pos, self.led_axis, self.cell_angles,
+                             frames[:, -1], points[:, -1])
+        wall = self.diameter(p_wall)
+        swelling = np.clip(wall / self.d0 - 1.0, 0.0, None)
+        led = np.exp(drift[:, :1]) * (1.0 - light.leak * swelling)[:, None]
+        ambient = light.ambient * np.clip(1.0 + AMBIENT_FLICKER * self.noise * self.rng.normal(
+            0.0, 1.0, (len(wall), 1)), 0.0, None)
+        lux = led * (direct + light.diffuse * (self.d0 / wall)[:, None] ** 2) + ambient
+        loglux = np.log(lux * self.cell_gain) + drift[:, 1:]
         if contact is not None and np.any(dents > 0):
-            free_tip = _rot_z(turning) @ _rot_y(self.length / radius)
-            rel = np.swapaxes(free_tip, -1, -2) @ frames[:, -1]
-            # tilt of the tangent toward the tip's South (x) and West (y) axes, and twist
-            tilt = np.column_stack([rel[:, 0, 2], rel[:, 1, 2]])
-            twist = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
-            toward = tilt[:, :1] * np.cos(self.cell_angles) + tilt[:, 1:] * np.sin(
-                self.cell_angles)
-            loglux += TILT_GAIN * TILT_SATURATION_RAD * np.tanh(toward / TILT_SATURATION_RAD)
-            loglux += TILT_DARKENING * np.sum(tilt**2, axis=1)[:, None]
-            loglux += TWIST_GAIN * twist[:, None]
             shade = self._shade
             loglux += BORE_SHADE * (shade[:, :1] * np.cos(self.cell_angles)
                                     + shade[:, 1:] * np.sin(self.cell_angles))
@@ -488,11 +620,17 @@ class Squishy(Plant):
         n = len(times)
         contact = self.contact
         p, p_wall, depth, drift = self._evolve(times)
-        frames, points, dents = self.shape(p, depth, contact)
         rng, noise = self.rng, self.noise
+        if contact is not None and noise:
+            # a hand's push wavers (tremor, aliased at the sample rate): depth and direction
+            depth = depth * np.clip(1.0 + PUSH_TREMOR * noise * rng.normal(0.0, 1.0, n), 0.0, 2.0)
+            self._wobble = PUSH_WOBBLE_RAD * noise * rng.normal(0.0, 1.0, n)
+        else:
+            self._wobble = np.zeros(n)
+        frames, points, dents = self.shape(p, depth, contact, self._wobble)
         # photocells
-        volts = self.photocells(p, p_wall, frames, dents, contact,
-                                drift[:, 2:3] + drift[:, 3:])
+        volts = self.photocells(p, p_wall, frames,
+                                points, dents, contact, drift[:, 2:])
         volts *= 1.0 + LED_FLICKER * noise * rng.normal(0.0, 1.0, (n, 1))
         counts = volts / self.v_in * self.adc_max
         counts = counts + rng.normal(0.0, PHOTOCELL_NOISE_LSB * noise, counts.shape)
@@ -523,7 +661,7 @@ class Squishy(Plant):
         fresh = frame_index > previous
         self.last_frame = max(self.last_frame, int(frame_index[-1]))
         nodes = points[:, :: SEGMENTS // (self.n_discs - 1)]
-        radius, turning = self.free_pcc(p)
+        radius, turning = pcc_of_tip(nodes[:, -1])
         truth = np.column_stack([nodes.reshape(n, -1), radius, turning])
         truth[~fresh] = np.nan
         return np.column_stack([photocells, *angles, pressure, truth])
