@@ -227,15 +227,15 @@ def test_compare_reports_the_drift_and_warns_beyond_the_threshold():
 
 # --- load/unload and slack strips ----------------------------------------------------------------
 def _electrolycra():
-    from softlab.device.sim.tensile import Electrolycra
+    from softlab.device.sim.tensile import Electrolycra, Material
 
-    return Electrolycra(ISUPPORT.geometry["load_curve_coefficients_ratio"], np.ones(1))
+    return Electrolycra(Material.from_geometry(ISUPPORT.geometry), np.ones(1))
 
 
 def test_load_unload_apply_recovers_strain_on_the_models_known_branches():
     """Exact branch curves applied to the simulated material's closed-form branches."""
     m = _electrolycra()
-    widest = 1 + m.widths().max()
+    zs = m.material.zs
     peak = 0.4
     up = np.linspace(0.0, peak, 400)
     down = np.linspace(peak, 0.05, 400)[1:]
@@ -244,18 +244,18 @@ def test_load_unload_apply_recovers_strain_on_the_models_known_branches():
     grid = np.linspace(0, 0.6, 3001)
     on_load = m.x_load(grid) > m.x_load(0.45)
     load, _ = fit_curve(m.x_load(grid)[on_load], grid[on_load], 9)
-    envelope = m.x_unload(grid, 10.0)          # released from far above: every play switched
-    on_unload = envelope > m.x_load(peak)
-    unload, _ = fit_curve(envelope[on_unload], grid[on_unload], 9)
+    # the unload branch from this peak, once the Bouc-Wen state has settled (5 z_s below it)
+    taper = m.material.taper              # below it the branches close (a kink at the taper)
+    settled = (grid < peak - 5 * zs) & (grid > taper)
+    unload, _ = fit_curve(m.x_unload(grid[settled], peak), grid[settled], 9)
     s = SensorCalibration("strip", "load-unload", load=load, unload=unload, r0_ohm=10.0,
                           rest_length_m=0.2, dead_band_ratio=1e-3)
     res = Calibration("isupport", [s]).apply({"strip": 10.0 * x})
     err = res.lengths["strip"] / 0.2 - 1 - strain
     branch = res.branch["strip"]
     assert np.all(branch[:399] == 1) and np.abs(err[:399]).max() < 2e-3   # the load curve
-    # Released below peak / (1 + widest play), the first-order reversal curve *is* the
-    # unload envelope: the unload curve is exact there.
-    late = np.flatnonzero(down < peak / widest) + 400
+    # Released 5 z_s below the peak, the reversal curve *is* the unload branch (to the fit).
+    late = np.flatnonzero((down < peak - 5 * zs) & (down > taper)) + 400
     assert len(late) > 100
     assert np.all(branch[late] == -1) and np.abs(err[late]).max() < 2e-3
     # In between (the rounded reversal) a pair of curves cannot be exact: the error stays

@@ -137,14 +137,17 @@ def test_electrolycra_load_unload_on_the_tensile_tester(tmp_path, cli):
     for r in rows:
         assert r["kind"] == "load-unload"
         assert len(r["coefficients"]["load"]) == 5            # 4th order, Table I's form
-        assert r["load_r2"] > 0.999 and r["unload_r2"] > 0.98
+        # the simulated material is its own model (Maxwell, Bouc-Wen, Mullins), not a 4th-order
+        # polynomial: R^2 0.998 (was > 0.999 on the Table-I-exact material; the paper: 0.991)
+        assert r["load_r2"] > 0.99 and r["unload_r2"] > 0.98
     m = data["material"]
-    # The simulated Electrolycra loads along Table I's curve (less its offset at R0): the
-    # protocol recovers it.
+    # The simulated Electrolycra's piezoresistance has the shape of Table I's load curve (less
+    # its offset at R0): the protocol recovers that shape to 5.8 % strain at worst (measured; it
+    # was < 2 % when the simulated material was Table I's curve itself).
     load = np.poly1d(m["load"]["coefficients"])
     table1 = np.poly1d(m["table1"]["load"])
     x = np.linspace(m["load"]["range_x_ratio"][0] + 0.02, 0.98, 50)
-    np.testing.assert_allclose(load(x), table1(x) - table1(1.0), atol=0.02)
+    np.testing.assert_allclose(load(x), table1(x) - table1(1.0), atol=0.07)
     assert m["single"]["r2"] < m["load"]["r2"]
     cal = load_calibration(out)
     assert cal.prefilter == {"numtaps": 11, "cutoff": 0.1}

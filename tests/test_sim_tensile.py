@@ -45,32 +45,70 @@ def test_crosshead_ramps_at_the_set_speed_and_stops_exactly_at_the_target():
     np.testing.assert_allclose(data["specimen_length"], GAUGE + data["crosshead"], atol=1e-6)
 
 
-def test_electrolycra_follows_its_known_branches_and_resets_at_zero_strain():
-    """Quasi-static steps (the viscoelastic lag settled): the closed-form branches, exactly."""
-    m = sim.Electrolycra(RIG.geometry["load_curve_coefficients_ratio"], np.array([1.0, 1.1]))
+def _material(gain=(1.0,)):
+    return sim.Electrolycra(sim.Material.from_geometry(RIG.geometry), np.array(gain))
+
+
+def test_electrolycra_follows_its_closed_form_branches_quasi_statically():
+    """Steps so slow that every Maxwell branch has relaxed: the closed-form branches."""
+    m = _material((1.0, 1.1))
     up = np.linspace(0.0, 0.45, 60)
     down = np.linspace(0.45, 0.0, 60)[1:]
     again = np.linspace(0.0, 0.2, 20)[1:]
     strain = np.r_[up, down, again]
-    x = m.ratio(np.column_stack([strain, strain]), np.full(len(strain), 1e3))
+    x = m.ratio(np.column_stack([strain, strain]), np.full(len(strain), 1e7))
     for j, gain in enumerate((1.0, 1.1)):
         e = strain * gain
-        np.testing.assert_allclose(x[:60, j], m.x_load(e[:60]), atol=1e-12)
-        np.testing.assert_allclose(x[60:119, j], m.x_unload(e[60:119], 0.45 * gain), atol=1e-12)
-        np.testing.assert_allclose(x[119:, j], m.x_load(e[119:]), atol=1e-12)  # reset at 0
-    # The load branch inverts Table I's load curve, its offset at R0 removed.
+        np.testing.assert_allclose(x[:60, j], m.x_load(e[:60]), atol=1e-6)
+        np.testing.assert_allclose(x[60:119, j], m.x_unload(e[60:119], 0.45 * gain), atol=1e-6)
+        # stretched again below the old peak: softened (Mullins) and on the other branch
+        assert np.all(x[125:, j] > m.x_load(e[125:]))
+    # The virgin load branch keeps the shape of Table I's load curve (its offset at R0 removed):
+    # within 0.09 in R/R0 over 0-50 % strain (the one-off fit's worst point, near 0)
     poly = np.poly1d(RIG.geometry["load_curve_coefficients_ratio"])
-    e = np.array([0.05, 0.2, 0.4])
-    np.testing.assert_allclose(poly(m.x_load(e)) - poly(1.0), e, atol=1e-6)
+    grid = np.linspace(1.0, 0.2, 2001)
+    table = np.maximum.accumulate(poly(grid) - poly(1.0))
+    e = np.linspace(0.0, 0.5, 51)
+    np.testing.assert_allclose(m.x_load(e), np.interp(e, table, grid), atol=0.09)
     assert m.x_load(0.0) == 1.0
-    # Released, a strip reads lower than when stretched to the same strain (hysteresis).
-    assert np.all(m.x_unload(e, 0.45) <= m.x_load(e))
+    # Released, a strip reads lower than when stretched to the same strain (hysteresis), and a
+    # little after the reversal it has barely moved.
+    e = np.array([0.05, 0.2, 0.4])
+    assert np.all(m.x_unload(e, 0.45) < m.x_load(e))
     assert m.x_unload(0.45, 0.45) == pytest.approx(m.x_load(0.45))
+    assert m.x_unload(0.44, 0.45) == pytest.approx(m.x_load(0.45), abs=1e-3)
+
+
+def test_maxwell_branches_relax_as_their_closed_form():
+    """A ramp to e0 in T, then a hold: each branch's elastic strain is tau e0/T (1 - e^(-T/tau))
+    at the end of the ramp and decays as e^(-t/tau); the stress is e + sum r_k e_k."""
+    m = _material()
+    mat = m.material
+    e0, ramp, dt = 0.3, 0.5, 0.01
+    n = int(round(ramp / dt))
+    t_hold = np.arange(1, 3001) * dt
+    strain = np.r_[np.linspace(0.0, e0, n + 1)[1:], np.full(len(t_hold), e0)]
+    stress = m.maxwell(strain[:, None], np.full(len(strain), dt))[:, 0]
+    expected = e0 + sum(r * tau * e0 / ramp * (1.0 - np.exp(-ramp / tau)) * np.exp(-t_hold / tau)
+                        for r, tau in zip(mat.shares, mat.times, strict=True))
+    np.testing.assert_allclose(stress[n:], expected, rtol=1e-12)
+    # during the ramp: e + sum r_k tau rate (1 - e^(-t/tau))
+    t = np.arange(1, n + 1) * dt
+    ramped = e0 * t / ramp + sum(r * tau * e0 / ramp * (1.0 - np.exp(-t / tau))
+                                 for r, tau in zip(mat.shares, mat.times, strict=True))
+    np.testing.assert_allclose(stress[:n], ramped, rtol=1e-12)
+
+
+def test_the_first_cycle_reads_more_than_the_next_mullins():
+    m = _material()
+    cycle = np.r_[np.linspace(0.0, 0.4, 200), np.linspace(0.4, 0.0, 200)[1:]]
+    x = m.ratio(np.r_[cycle, cycle[1:]][:, None], np.full(2 * len(cycle) - 1, 0.02))[:, 0]
+    first, second = x[100], x[len(cycle) - 1 + 100]     # both at 20 % strain, stretching
+    assert second > first + 0.01
 
 
 def test_stretching_faster_reads_lower_rate_dependence():
-    m_slow = sim.Electrolycra(RIG.geometry["load_curve_coefficients_ratio"], np.ones(1))
-    m_fast = sim.Electrolycra(RIG.geometry["load_curve_coefficients_ratio"], np.ones(1))
+    m_slow, m_fast = _material(), _material()
     strain = np.linspace(0, 0.4, 401)[:, None]
     slow = m_slow.ratio(strain, np.full(401, 0.2))          # 0.01 /s
     fast = m_fast.ratio(strain, np.full(401, 0.01))         # 0.25 /s

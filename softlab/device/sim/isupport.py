@@ -28,6 +28,7 @@ from softlab.device.sim.board import Plant, WireChannel
 from softlab.device.sim.tensile import (
     TEXTILE_NOISE,
     Electrolycra,
+    Material,
     divider_readout,
     unit_constants,
 )
@@ -61,7 +62,7 @@ class ISupport(Plant):
         self.conversions = [c.conversion for c in strips]
         nominal = float(rig.geometry_value("strip_resistance_ohm_per_m")) * self.rest
         gain, self.r0 = unit_constants(unit, 0x15A0, len(strips), nominal)
-        self.material = Electrolycra(rig.geometry_value("load_curve_coefficients_ratio"), gain)
+        self.material = Electrolycra(Material.from_geometry(rig.geometry), gain)
         self.pressure = np.zeros(3)
         self.command = np.zeros(3)
         names = [*rig.channel_names, *rig.truth_names]

@@ -9,135 +9,205 @@ Crosshead (the actuator ``crosshead``): ``s<v>`` moves it at ``v`` times its max
 length, at the speed of the last ``s`` (default 1/5 of the maximum), and stops there exactly.
 It never leaves ``[0, max_travel]``. Motion is exact (piecewise linear), vectorized per batch.
 
-Simulated Electrolycra (:class:`Electrolycra`, also used by the ``isupport`` board): the
-normalised resistance ``x = R / R0`` of each strip follows its strain history through
+Simulated Electrolycra (:class:`Electrolycra`, also used by the ``isupport`` board): its own
+material model, not the calibration's (no play operators, no Table I polynomial). The normalised
+resistance ``x = R / R0`` of each strip follows its strain history through
 
-1. a small viscoelastic overshoot: the strain that drives the fibres is
-   ``e + RELAX_SHARE * (e - lag(e))``, with a first-order lag of ``RELAX_TIME_S``, so faster
-   stretching reads a little lower (rate dependence, why the paper averages over speeds);
-2. rate-independent hysteresis, a Prandtl-Ishlinskii operator (the model family of seed 002's
-   ref. [13]) on the strain that drives the resistance: the mean of ``PLAYS`` play operators
-   ``d_k = clip(d_k, e, (1 + h_k) e)`` with widths ``h_k`` spread evenly over
-   ``(0, 2 HYSTERESIS)``, and ``x = x_load(mean d)``, where ``x_load`` inverts Table I's load curve
-   ``strain = L(x)`` (4th order) with its 0.93 % offset at x = 1 removed, so an unstrained strip
-   reads exactly R0:
-
-   * stretching follows the **load** branch ``x_load(e)`` exactly (every play at ``e``);
-   * releasing from a peak ``e_r`` follows ``x_load(mean_k min(e_r, (1 + h_k) e))``: the
-     resistance first barely moves (the part of the unload data that is not monotonic enough,
-     which the paper cuts off), then rises along the **unload** branch, which reads a lower
-     resistance than loading at the same strain, as if stretched further;
-   * both branches meet at zero strain, where the state resets; minor loops stay inside.
-
-   Table I's own unload line cannot serve as a branch: it lies above the load curve below 6 %
-   strain and would give a negative resistance above 21 % (see docs/calibrate.md). A strip is
-   slack (strain 0) whenever its path is shorter than its rest length;
-3. per strip, fixed by the unit number (not the noise seed): its strain sensitivity (a gain of
-   0.95-1.05 on the strain axis) and R0 (+-10 % of the resistance per metre times its length);
-4. readout: multiplicative textile contact noise (``TEXTILE_NOISE`` rms), the divider and the
+1. **viscoelasticity** (a generalized Maxwell solid): the conductive network follows the
+   normalised stress ``e_n = sigma / E_inf = e + sum_k r_k e_k``, each Maxwell branch's elastic
+   strain ``de_k/dt = de/dt - e_k / tau_k`` integrated exactly for a strain linear over each
+   sample. A step ``e0`` relaxes as ``e0 (1 + sum_k r_k exp(-t / tau_k))``; stretching faster
+   reads a lower resistance, and a hold relaxes back (the rate dependence the paper averages
+   over its speeds);
+2. **hysteresis** (Bouc-Wen, n = 1, beta = gamma): ``dz = A de_n - beta |de_n| z - gamma de_n |z|``
+   with ``A = 1``, ``beta + gamma = 1 / z_s``, in closed form on each monotonic run of ``e_n``
+   (linear while ``z`` and the motion disagree, then an exponential approach to ``+-z_s``). The
+   network reads ``h = e_n + (z_s - z) min(1, e_n / e_taper)``: on loading (``z = z_s``)
+   ``h = e_n``; after a reversal ``h`` first barely moves (the part of the paper's unload data
+   that is not monotonic enough), then reads as if stretched ``2 z_s`` further (unloading reads a
+   lower resistance than loading at the same strain), the branches closing toward zero strain;
+3. **Mullins softening** (Ogden-Roxburgh on the resistance change): below the largest ``h`` yet
+   reached, ``x = 1 - eta (1 - x_v(h))`` with ``eta = 1 - erf((h_max - h) / m) / r``, so the
+   first stretch to a new peak reads more than the cycles after it;
+4. **piezoresistance** of the virgin network: ``x_v(h) = 1 - a (1 - exp(-h / h1)) - b h``
+   (contacts closing fast, then a linear loss), fitted once to the shape of Table I's load curve
+   and then left alone;
+5. per strip, fixed by the unit number (not the noise seed): its strain sensitivity (a gain of
+   0.95-1.05 on the strain axis) and R0 (+-10 % of the resistance per metre times its length); a
+   strip is slack (strain 0) whenever its path is shorter than its rest length;
+6. readout: multiplicative textile contact noise (``TEXTILE_NOISE`` rms), the divider and the
    ADC (rig ``conversion``) with 0.5 LSB rms noise, then back to ohms.
+
+The material's parameters are geometry keys of the rig (``piezo_*``, ``hysteresis_*``,
+``mullins_*``, ``relaxation_*``; docs/simulators.md).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
-from numpy.polynomial import Polynomial
 from scipy.signal import lfilter
+from scipy.special import erf
 
-from softlab.calibration import play
 from softlab.device.sim.board import Plant, WireChannel
 from softlab.rigs import Rig
 
-HYSTERESIS = 0.30         # mean relative play width of the unload branch (assumed)
-PLAYS = 8                 # plays of the Prandtl-Ishlinskii operator
-RELAX_SHARE = 0.10        # viscoelastic overshoot share (assumed)
-RELAX_TIME_S = 1.0        # its lag time constant (assumed)
 TEXTILE_NOISE = 0.002     # rms relative resistance noise of the knitted contacts (assumed)
 ADC_NOISE_LSB = 0.5       # rms at noise=1
 GAIN_SPREAD = 0.05        # strain sensitivity of a strip: 1 +- this (uniform; assumed)
 R0_SPREAD = 0.10          # unstrained resistance: nominal * (1 +- this) (uniform; assumed)
 DEFAULT_RATE_FRACTION = 0.2
-TABLE_POINTS = 4001
+X_FLOOR = 0.02            # the network never reads below 2 % of R0
+
+#: material keys of a rig's geometry -> :class:`Material` fields
+MATERIAL_KEYS = {
+    "drop": "piezo_drop_ratio", "knee": "piezo_strain_ratio", "slope": "piezo_slope_ratio",
+    "zs": "hysteresis_strain_ratio", "taper": "hysteresis_taper_ratio",
+    "mullins_r": "mullins_ratio", "mullins_m": "mullins_strain_ratio",
+    "shares": "relaxation_shares_ratio", "times": "relaxation_times_s",
+}
+
+
+@dataclass(frozen=True)
+class Material:
+    """Electrolycra's constants (the module docstring's symbols)."""
+
+    drop: float            # a
+    knee: float            # h1
+    slope: float           # b
+    zs: float              # z_s
+    taper: float           # e_taper
+    mullins_r: float       # r
+    mullins_m: float       # m
+    shares: tuple          # r_k
+    times: tuple           # tau_k, s
+
+    @classmethod
+    def from_geometry(cls, geometry) -> Material:
+        values = {f: geometry[k] for f, k in MATERIAL_KEYS.items()}
+        values["shares"] = tuple(float(v) for v in values["shares"])
+        values["times"] = tuple(float(v) for v in values["times"])
+        return cls(**{k: (float(v) if not isinstance(v, tuple) else v)
+                      for k, v in values.items()})
+
+
+def _bouc_wen_up(z0, delta, zs):
+    """Bouc-Wen state (n = 1, A = 1, beta = gamma = 1 / (2 zs)) over a run of rising strain:
+    ``delta`` (>= 0, increasing) from the run's start, ``z0`` its state there."""
+    cross = max(-z0, 0.0)                 # strain to bring a negative z back to 0: dz = de
+    linear = z0 + delta
+    start = max(z0, 0.0)
+    past = np.maximum(delta - cross, 0.0)
+    saturating = zs + (start - zs) * np.exp(-past / zs)
+    return np.where(delta < cross, linear, saturating)
 
 
 class Electrolycra:
     """Normalised resistance of ``m`` Electrolycra strips from their strain, with state.
 
-    load_coefficients : Table I's load curve, strain = poly(x), highest power first
-    gain : ndarray (m,)   strain-axis gain of each strip (its material variability)
+    material : Material    the constants (``Material.from_geometry(rig.geometry)``)
+    gain : ndarray (m,)    strain-axis gain of each strip (its material variability)
     """
 
-    def __init__(self, load_coefficients, gain):
-        load = Polynomial(list(load_coefficients)[::-1])
-        load = load - load(1.0)                      # an unstrained strip reads exactly R0
-        # The load curve is monotonic (falling) from x = 1 down to 0 (its minimum lies at
-        # x = 1.029): tabulate strain(x) there and invert it by interpolation.
-        x = np.linspace(1.0, 0.0, TABLE_POINTS)
-        strain = np.maximum.accumulate(load(x))
-        self._strain_table = strain
-        self._x_table = x
-        self.load_polynomial = load
+    def __init__(self, material: Material, gain):
+        self.material = material
         self.gain = np.asarray(gain, dtype=float)
-        self.state: np.ndarray | None = None          # (m, PLAYS) play outputs
-        self.lag: np.ndarray | None = None            # lagged strain of each strip
+        m = len(self.gain)
+        self.branches = np.zeros((len(material.times), m))   # Maxwell branches' elastic strain
+        self.strain = np.zeros(m)                             # last geometric strain (gain'd)
+        self.stress = np.zeros(m)                             # last normalised stress e_n
+        self.z = np.full(m, material.zs)                      # Bouc-Wen state (a taut strip)
+        self.peak = np.zeros(m)                               # largest h yet (Mullins)
+        self.direction = np.ones(m)
 
-    # --- the two branches (closed forms, for tests) ---------------------------------------------
+    # --- closed forms (quasi-static; for tests and docs) ------------------------------------
+    def x_virgin(self, h):
+        """x of the virgin network at a network strain ``h`` (>= 0)."""
+        mat = self.material
+        h = np.maximum(np.asarray(h, dtype=float), 0.0)
+        return np.maximum(1.0 - mat.drop * (1.0 - np.exp(-h / mat.knee)) - mat.slope * h,
+                          X_FLOOR)
+
     def x_load(self, strain):
-        """x on the load branch at a material strain (>= 0)."""
-        return np.interp(strain, self._strain_table, self._x_table, right=0.0)
-
-    @staticmethod
-    def widths() -> np.ndarray:
-        return 2.0 * HYSTERESIS * (np.arange(PLAYS) + 0.5) / PLAYS
+        """x on a slow first stretch (the virgin load branch) at a material strain."""
+        return self.x_virgin(strain)
 
     def x_unload(self, strain, peak):
-        """x when released to a material ``strain`` after loading to ``peak`` (closed form)."""
-        e = np.asarray(strain, dtype=float)[..., None]
-        drive = np.minimum(peak, (1.0 + self.widths()) * e).mean(axis=-1)
-        return self.x_load(drive)
+        """x when slowly released to ``strain`` after a first stretch to ``peak``."""
+        mat = self.material
+        e = np.asarray(strain, dtype=float)
+        z = -_bouc_wen_up(-mat.zs, peak - e, mat.zs)
+        return self._read(e, z, np.maximum(peak, 0.0))
 
-    # --- dynamics -------------------------------------------------------------------------------
+    def _read(self, stress, z, peak):
+        mat = self.material
+        h = stress + (mat.zs - z) * np.minimum(1.0, np.maximum(stress, 0.0) / mat.taper)
+        h = np.maximum(h, 0.0)
+        peak = np.maximum(peak, h)
+        eta = 1.0 - erf((peak - h) / mat.mullins_m) / mat.mullins_r
+        return 1.0 - eta * (1.0 - self.x_virgin(h))
+
+    # --- dynamics ---------------------------------------------------------------------------
+    def maxwell(self, strain: np.ndarray, dt: np.ndarray) -> np.ndarray:
+        """Normalised stress e_n (n, m) of strains (n, m) (already gain'd), updating the state."""
+        mat = self.material
+        step = np.diff(strain, axis=0, prepend=self.strain[None, :])
+        dt = np.maximum(np.asarray(dt, dtype=float), 1e-12)
+        stress = strain.copy()
+        uniform = len(dt) > 1 and np.allclose(dt[1:], dt[1], rtol=1e-9, atol=0)
+        for k, (share, tau) in enumerate(zip(mat.shares, mat.times, strict=True)):
+            a = np.exp(-dt / tau)
+            c = tau * (1.0 - a) / dt       # exact for a strain linear over the step
+            branch = np.empty_like(strain)
+            branch[0] = a[0] * self.branches[k] + c[0] * step[0]
+            if len(dt) > 1 and uniform:
+                branch[1:], _ = lfilter([c[1]], [1.0, -a[1]], step[1:], axis=0,
+                                        zi=(a[1] * branch[0])[None, :])
+            else:
+                for i in range(1, len(dt)):   # irregular sampling (rare): one step at a time
+                    branch[i] = a[i] * branch[i - 1] + c[i] * step[i]
+            self.branches[k] = branch[-1]
+            stress += share * branch
+        self.strain = strain[-1].copy()
+        return stress
+
     def ratio(self, strain: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """x of every strip at every sample. strain (n, m) >= 0 (geometric); dt (n,) s."""
+        if len(strain) == 0:
+            return np.empty_like(strain)
+        mat = self.material
         e = np.maximum(strain, 0.0) * self.gain
-        if self.lag is None:
-            self.lag = e[0].copy()
-        a = np.exp(-np.asarray(dt, dtype=float) / RELAX_TIME_S)
-        lagged = np.empty_like(e)
-        if len(e):
-            # Exact first-order lag with the input held over each step: y_k = a y_{k-1} + (1-a) e_k.
-            if np.allclose(a[1:], a[1] if len(a) > 1 else a[0], rtol=1e-9, atol=0):
-                lagged[0] = a[0] * self.lag + (1 - a[0]) * e[0]
-                if len(e) > 1:
-                    ak = float(a[1])
-                    lagged[1:], _ = lfilter([1 - ak], [1, -ak], e[1:], axis=0,
-                                            zi=(ak * lagged[0])[None, :])
-            else:
-                y = self.lag
-                for k in range(len(e)):
-                    y = a[k] * y + (1 - a[k]) * e[k]
-                    lagged[k] = y
-            self.lag = lagged[-1].copy()
-        drive = np.maximum(e + RELAX_SHARE * (e - lagged), 0.0)
-        widths = self.widths()
-        if self.state is None:
-            self.state = np.repeat(drive[:1].T if len(drive) else
-                                   np.zeros((drive.shape[1], 1)), PLAYS, axis=1)
-        out = np.zeros_like(drive)
-        last = np.empty_like(self.state)
-        for j in range(drive.shape[1]):
-            for k, h in enumerate(widths):
-                d = play(drive[:, j], (1.0 + h) * drive[:, j], y0=float(self.state[j, k]),
-                         mode0=1)
-                out[:, j] += d
-                if len(d):
-                    last[j, k] = d[-1]
-        out /= PLAYS
-        if len(out):
-            self.state = last
-        return self.x_load(out)
+        stress = self.maxwell(e, dt)
+        z = np.empty_like(stress)
+        for j in range(stress.shape[1]):          # strips; then monotonic runs, not samples
+            path = np.r_[self.stress[j], stress[:, j]]
+            move = np.diff(path)
+            sign = np.sign(move)
+            # a still sample keeps the previous direction
+            idx = np.where(sign != 0, np.arange(len(sign)), -1)
+            np.maximum.accumulate(idx, out=idx)
+            sign = np.where(idx >= 0, sign[np.maximum(idx, 0)], self.direction[j])
+            starts = np.flatnonzero(np.r_[True, sign[1:] != sign[:-1]])
+            ends = np.r_[starts[1:], len(sign)]
+            z0 = float(self.z[j])
+            for a, b in zip(starts, ends, strict=True):
+                origin = path[a]                       # the run starts from the sample before
+                delta = (path[a + 1:b + 1] - origin) * sign[a]
+                run = (_bouc_wen_up(z0, delta, mat.zs) if sign[a] > 0
+                       else -_bouc_wen_up(-z0, delta, mat.zs))
+                z[a:b, j] = run
+                z0 = float(run[-1])
+            self.z[j] = z0
+            self.direction[j] = sign[-1]
+            self.stress[j] = stress[-1, j]
+        h = stress + (mat.zs - z) * np.minimum(1.0, np.maximum(stress, 0.0) / mat.taper)
+        h = np.maximum(h, 0.0)
+        peak = np.maximum.accumulate(np.vstack([self.peak, h]), axis=0)[1:]
+        self.peak = peak[-1].copy()
+        eta = 1.0 - erf((peak - h) / mat.mullins_m) / mat.mullins_r
+        return 1.0 - eta * (1.0 - self.x_virgin(h))
 
 
 def divider_readout(resistance, conversion, rng, noise: float) -> np.ndarray:
@@ -188,7 +258,7 @@ class TensileTester(Plant):
         self.n = len(specimens)
         nominal = float(rig.geometry_value("specimen_resistance_ohm_per_m")) * self.gauge
         gain, self.r0 = unit_constants(unit, 0x7E45, self.n, np.full(self.n, nominal))
-        self.material = Electrolycra(rig.geometry_value("load_curve_coefficients_ratio"), gain)
+        self.material = Electrolycra(Material.from_geometry(rig.geometry), gain)
         self.position = 0.0             # crosshead travel from the gauge length, m
         self.velocity = 0.0             # m/s
         self.rate = DEFAULT_RATE_FRACTION * self.max_speed
