@@ -15,9 +15,9 @@ PACKAGE = ROOT / "softlab"
 FORBIDDEN = ("softlab.models", "softlab.estimators", "softlab.calibration")
 PLANTS = sorted(p for p in (PACKAGE / "device" / "sim").glob("*.py"))
 CHECKED = [*PLANTS, PACKAGE / "device" / "avr.py"]
-# Plants another engineer (branch twin-b) is rebuilding; each must start passing, then leave this
-# list (strict: a module that passes while listed fails the run).
-PENDING_TWIN_B = {"squishy.py", "growing_robot.py", "tensile.py", "isupport.py"}
+# Plants being rebuilt on another branch (strict: a module that passes while listed fails the run);
+# twin-b's four (squishy, growing_robot, tensile, isupport) now pass.
+PENDING_TWIN_B: set[str] = set()
 
 
 def _module_name(path: Path) -> str:

@@ -1,5 +1,5 @@
-"""The simulated I-Support board: pressure dynamics, constant-curvature shape against closed
-forms, slack strips, ground truth, the patterns' schedules and limits."""
+"""The simulated I-Support board: pressure dynamics, McKibben forces and the module's shape
+against closed forms, slack strips, ground truth, the patterns' schedules and limits."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import pytest
 
 from softlab.device import open_device
 from softlab.errors import LimitError
-from softlab.models import cc
 from softlab.protocols import calibrate as pc
 from softlab.rigs import load_rig
 
@@ -35,35 +34,34 @@ def _hold(commands, seconds=2.0, url="sim://isupport?seed=1&clock=virtual&noise=
     return out, plant
 
 
-def _expected(pressures):
-    """Independent closed form: three lines at the actuators, lengthened by extension_m * p/p_s."""
-    acts = RIG.actuators
-    lines = np.array([RIG.geometry["length_m"] + a.parameters["extension_m"] * p / P_MAX
-                      for a, p in zip(acts, pressures, strict=True)])
-    # Three lines 120 deg apart at one radius r: ell = mean; kappa and phi from eqs 4.11/4.12.
-    r = acts[0].radius_m
-    ell = lines.mean()
-    a = np.array([x.angle_rad for x in acts])
-    u = -np.sum(lines * np.cos(a)) * 2 / (3 * r)              # ell * kappa * cos(phi)
-    v = -np.sum(lines * np.sin(a)) * 2 / (3 * r)
-    kappa = math.hypot(u, v) / ell
-    phi = math.atan2(v, u)
-    return kappa, phi, ell
+def test_mckibben_force_matches_tondu_lopez_closed_forms():
+    from softlab.device.sim.isupport import mckibben_force
+
+    g = RIG.geometry
+    r0, a0 = g["mckibben_radius_m"], g["mckibben_braid_angle_rad"]
+    p = np.array([1e5, 4e5])
+    # at zero contraction: pi r0^2 P (3 cos^2 a0 - 1) / sin^2 a0 (Chou & Hannaford's form)
+    zero = math.pi * r0**2 * p * (3 * math.cos(a0) ** 2 - 1) / math.sin(a0) ** 2
+    np.testing.assert_allclose(mckibben_force(p, 0.0, r0, a0), zero, rtol=1e-12)
+    assert np.all(zero < 0)                                # a0 > 54.7 deg: an extensor pushes
+    # it stops pushing where the braid reaches 54.7 deg: (1 - c)^2 = 1 / (3 cos^2 a0)
+    free = 1.0 - 1.0 / (math.sqrt(3.0) * math.cos(a0))
+    assert mckibben_force(4e5, free, r0, a0) == pytest.approx(0.0, abs=1e-9)
+    assert mckibben_force(4e5, free / 2, r0, a0) < 0 < mckibben_force(4e5, 0.2, r0, 0.7)
 
 
 def test_one_actuator_bends_the_module_away_from_it_and_all_three_extend_it():
-    (rest, one, all3), _ = _hold([[0, 0, 0], [P_MAX, 0, 0], [P_MAX, P_MAX, P_MAX]], 3.0)
-    assert rest["tip_z"][-1] == pytest.approx(RIG.geometry["length_m"], abs=1e-9)
-    kappa, phi, ell = _expected([P_MAX, 0, 0])
-    tip = cc.tip(kappa, phi, ell)
-    # Actuator 1 sits at 90 degrees: the tip swings toward -y, about 100 mm (Table II's range).
-    assert phi == pytest.approx(-math.pi / 2, abs=1e-9)
-    settled = 1 - math.exp(-2.9 / RIG.actuators[0].parameters["time_constant_s"])
-    assert settled > 1 - 1e-9
-    np.testing.assert_allclose([one[f"tip_{a}"][-1] for a in "xyz"], tip, atol=1e-6)
-    assert -0.11 < one["tip_y"][-1] < -0.09
-    ext = RIG.actuators[0].parameters["extension_m"]
-    assert all3["tip_z"][-1] == pytest.approx(RIG.geometry["length_m"] + ext, abs=1e-6)
+    (rest, one, all3), plant = _hold([[0, 0, 0], [P_MAX, 0, 0], [P_MAX, P_MAX, P_MAX]], 3.0)
+    m = plant.module
+    # at rest it hangs straight, stretched by its weight: z = L (1 + m g L / (2 EA))
+    hang = RIG.geometry["length_m"] * (1 + 9.81 * m.mass * m.length / (2 * m.axial))
+    assert rest["tip_z"][-1] == pytest.approx(hang, abs=1e-6)   # the wire's 1-um steps
+    assert abs(rest["tip_x"][-1]) < 1e-6 and abs(rest["tip_y"][-1]) < 1e-6
+    # Actuator 1 sits at 90 degrees and elongates: the tip swings away, toward -y, about 100 mm
+    # (Table II's range), and not sideways
+    assert -0.11 < one["tip_y"][-1] < -0.08 and abs(one["tip_x"][-1]) < 1e-6
+    # all three extend it, straight
+    assert 0.025 < all3["tip_z"][-1] - RIG.geometry["length_m"] < 0.06
     assert abs(all3["tip_x"][-1]) < 1e-6 and abs(all3["tip_y"][-1]) < 1e-6
 
 
@@ -80,21 +78,21 @@ def test_pressure_follows_its_target_through_the_valve_lag():
                                                       rel=1e-9)
 
 
-def test_truth_paths_are_the_arcs_and_slack_plain_strips_read_unstrained():
+def test_truth_paths_are_the_surface_curves_and_slack_plain_strips_read_unstrained():
     (rest, one), plant = _hold([[0, 0, 0], [P_MAX, 0, 0]], 3.0)
-    kappa, phi, ell = _expected([P_MAX, 0, 0])
-    strips = [c for c in RIG.channels]
-    paths = cc.lengths_from_config(kappa, phi, ell, np.array([c.radius_m for c in strips]),
-                                   np.array([c.angle_rad for c in strips]))
-    for c, path in zip(strips, paths, strict=True):
-        stem = c.name.rstrip("0123456789")
-        assert one[f"{stem}_length{c.name[-1]}"][-1] == pytest.approx(path, abs=1e-6)
+    # three surface curves 120 deg apart at one radius average to the centre line's length
+    plain = np.mean([one[f"plain_strip_length{i}"][-1] for i in (1, 2, 3)])
+    u, stretch, _, points, _ = plant.shape(np.array([[P_MAX, 0.0, 0.0]]))
+    centre = np.sum(np.linalg.norm(np.diff(points[0], axis=0), axis=1))
+    assert plain == pytest.approx(RIG.geometry["length_m"] * stretch[0], abs=1e-6)
+    assert centre == pytest.approx(plain, rel=1e-3)
     # Strips 2 and 3 lie on the concave side: their paths are shorter than the strips ...
     for i in (2, 3):
         assert one[f"plain_strip_length{i}"][-1] < RIG.geometry["plain_rest_length_m"]
-        # ... so they are slack: the resistance stays at R0 (within one ADC step).
-        assert one[f"plain_strip{i}"][-1] == pytest.approx(rest[f"plain_strip{i}"][-1],
-                                                           rel=2e-3)
+        # ... so they are slack: the resistance reads the strip's R0 (within one ADC step; at
+        # rest the module's weight stretches them 0.25 %, 2.6 % below R0)
+        assert one[f"plain_strip{i}"][-1] == pytest.approx(plant.r0[i - 1], rel=2e-3)
+        assert rest[f"plain_strip{i}"][-1] < one[f"plain_strip{i}"][-1]
     # The stretched strip reads lower (Electrolycra's resistance falls as it stretches), and
     # the pre-stretched partners of the slack strips stay taut.
     assert one["plain_strip1"][-1] < 0.7 * rest["plain_strip1"][-1]
