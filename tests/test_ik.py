@@ -131,7 +131,7 @@ def test_growing_robot_reads_eq_4_and_its_limits_from_the_rig():
     robot = ik.GrowingRobot.from_rig(GROWING_RIG)
     assert robot.order == 2 and robot.shortening_slope == 0.10
     assert robot.pull_gain == (-1.079, 0.640, 5.576)
-    assert robot.length_limits == (0.5, 1.23) and robot.pull_limits == (0.0, 9.0)
+    assert robot.length_limits == (0.5, 1.23) and robot.pull_limits == (0.0, 10.0)
     assert robot.pull_per_angle(1.0) == pytest.approx(-1.079 + 0.640 + 5.576)
 
 

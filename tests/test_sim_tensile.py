@@ -61,8 +61,10 @@ def test_electrolycra_follows_its_closed_form_branches_quasi_statically():
         e = strain * gain
         np.testing.assert_allclose(x[:60, j], m.x_load(e[:60]), atol=1e-6)
         np.testing.assert_allclose(x[60:119, j], m.x_unload(e[60:119], 0.45 * gain), atol=1e-6)
-        # stretched again below the old peak: softened (Mullins) and on the other branch
-        assert np.all(x[125:, j] > m.x_load(e[125:]))
+        # stretched again below the old peak, once the Bouc-Wen state has come round (3 z_s):
+        # softened (Mullins), it reads above the virgin curve
+        again_ = slice(119 + int(np.ceil(3 * m.material.zs / (0.2 / 19))), None)
+        assert np.all(x[again_, j] > m.x_load(e[again_]))
     # The virgin load branch keeps the shape of Table I's load curve (its offset at R0 removed):
     # within 0.09 in R/R0 over 0-50 % strain (the one-off fit's worst point, near 0)
     poly = np.poly1d(RIG.geometry["load_curve_coefficients_ratio"])

@@ -56,7 +56,7 @@ from softlab.rigs import Rig
 
 TEXTILE_NOISE = 0.002     # rms relative resistance noise of the knitted contacts (assumed)
 ADC_NOISE_LSB = 0.5       # rms at noise=1
-GAIN_SPREAD = 0.05        # strain sensitivity of a strip: 1 +- this (uniform; assumed)
+GAIN_SPREAD = 0.02        # strain sensitivity of a strip: 1 +- this (uniform; assumed)
 R0_SPREAD = 0.10          # unstrained resistance: nominal * (1 +- this) (uniform; assumed)
 DEFAULT_RATE_FRACTION = 0.2
 X_FLOOR = 0.02            # the network never reads below 2 % of R0
@@ -121,6 +121,7 @@ class Electrolycra:
         self.z = np.full(m, material.zs)                      # Bouc-Wen state (a taut strip)
         self.peak = np.zeros(m)                               # largest h yet (Mullins)
         self.direction = np.ones(m)
+        self.started = False          # the first sample: a strip that has sat at its strain
 
     # --- closed forms (quasi-static; for tests and docs) ------------------------------------
     def x_virgin(self, h):
@@ -179,6 +180,10 @@ class Electrolycra:
             return np.empty_like(strain)
         mat = self.material
         e = np.maximum(strain, 0.0) * self.gain
+        if not self.started:
+            # mounted long before the first sample: relaxed at its strain, conditioned up to it
+            self.strain, self.stress, self.peak = e[0].copy(), e[0].copy(), e[0].copy()
+            self.started = True
         stress = self.maxwell(e, dt)
         z = np.empty_like(stress)
         for j in range(stress.shape[1]):          # strips; then monotonic runs, not samples
