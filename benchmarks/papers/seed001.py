@@ -31,6 +31,7 @@ from softlab.store import SessionReader
 
 PAPER_DISCS_CM = {"disc2": 0.174, "disc3": 0.227, "disc4": 0.237}
 PAPER_RF = 96.0
+TRIALS = 10             # trials per label and pressure, as in the paper
 
 
 def _sweep(seed: int, folder: Path):
@@ -74,7 +75,11 @@ def measure(trials: int = 10) -> dict:
     return {"law": law, "discs": disc, "evals": evals}
 
 
-def rows(trials: int = 10) -> list[dict]:
+def rows() -> list[dict]:
+    return table_rows(TRIALS)
+
+
+def table_rows(trials: int) -> list[dict]:
     """bench_papers.py's rows: figure, paper, unit, method, twin, best_method, best, band."""
     m = measure(trials)
     table = []
@@ -99,5 +104,5 @@ def rows(trials: int = 10) -> list[dict]:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=10)
-    for row in rows(parser.parse_args().trials):
+    for row in table_rows(parser.parse_args().trials):
         print(row)

@@ -24,6 +24,7 @@ from softlab.models import cc
 from softlab.protocols import calibrate as pc
 
 TABLE_II_MM = {"pattern1": (9.9, 6.7, 10.6), "pattern2": (10.0, 11.4, 4.2)}
+REPEATS = 3             # each pattern three times, as in the paper
 
 
 def _calibrate(url, protocol, path, overrides):
@@ -73,7 +74,11 @@ def measure(repeats: int = 3) -> dict:
     return out
 
 
-def rows(repeats: int = 3) -> list[dict]:
+def rows() -> list[dict]:
+    return table_rows(REPEATS)
+
+
+def table_rows(repeats: int) -> list[dict]:
     """bench_papers.py's rows: figure, paper, unit, method, twin, best_method, best, band."""
     measured = measure(repeats)
     table = []
@@ -95,5 +100,5 @@ def rows(repeats: int = 3) -> list[dict]:
 
 
 if __name__ == "__main__":
-    for row in rows(int(sys.argv[1]) if len(sys.argv) > 1 else 3):
+    for row in table_rows(int(sys.argv[1]) if len(sys.argv) > 1 else REPEATS):
         print(row)

@@ -21,6 +21,7 @@ from softlab.rigs import load_rig
 PAPER_BEST = {0.526: 1, 0.792: 2, 0.987: 2, 1.23: 2}
 PAPER_ERROR = {0.526: 2.88, 0.792: 5.00, 0.987: 1.42, 1.23: 3.42}   # % of L0, best order
 POSES = 20
+SEED = 1               # the twin's noise seed
 
 
 def _poses(length0: float, seed: int) -> np.ndarray:
@@ -60,7 +61,11 @@ def _poses(length0: float, seed: int) -> np.ndarray:
     return np.array(rows)
 
 
-def rows(seed: int = 1) -> list[dict]:
+def rows() -> list[dict]:
+    return table_rows(SEED)
+
+
+def table_rows(seed: int) -> list[dict]:
     """bench_papers.py's rows: figure, paper, unit, method, twin, best_method, best, band, note."""
     table = []
     for length0, paper_order in PAPER_BEST.items():
