@@ -452,6 +452,32 @@ class SessionReader:
                                                            *self.channel_names(group)]
         return {name: g[name][start:stop] for name in names}
 
+    def stream_groups(self) -> list[str]:
+        """Paths of every stream group in the file (``samples``, ``truth``, ``move``, ...)."""
+        found: list[str] = []
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Group) and _s(obj.attrs.get("kind", "")) == "stream":
+                found.append(name)
+
+        self.file.visititems(visit)
+        return found
+
+    def attrs(self, path: str = "/") -> dict[str, Any]:
+        """The attributes of a group or dataset as Python values (str, int, float, list)."""
+        if path not in self.file:
+            raise SessionFileError(f"'{self.path}' has no '{path}'")
+        out = {}
+        for key, value in self.file[path].attrs.items():
+            if isinstance(value, bytes):
+                value = value.decode()
+            elif isinstance(value, np.generic):
+                value = value.item()
+            elif isinstance(value, np.ndarray):
+                value = value.tolist()
+            out[key] = value
+        return out
+
     def units(self, group: str = "samples") -> dict[str, str]:
         g = self.file[group]
         return {name: _s(g[name].attrs.get("units", "")) for name in

@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "softlab.commands.calibrate",   # softlab calibrate
     "softlab.commands.contact",     # softlab record-contact, train-contact, detect-contact
     "softlab.commands.motion",      # softlab move, softlab control
+    "softlab.commands.export",      # softlab export (CSV, MATLAB)
 )
 
 
