@@ -51,7 +51,7 @@ def test_sperling_cycles_json_and_files(tmp_path, cli):
         assert row["used"] == (row["cycle"] >= 1)
     assert all(s[0] > s[1] for s in spans.values())
     assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == [
-        "calibration-fit.png", "calibration-process.png"]
+        "calibration-fit.png", "calibration-process.png", "hysteresis-loops.png"]
     # The standalone file and the session's group hold the same calibration.
     session = tmp_path / "cal-run.h5"
     a, b = load_calibration(out), load_calibration(session)

@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "softlab.commands.contact",     # softlab record-contact, train-contact, detect-contact
     "softlab.commands.motion",      # softlab move, softlab control
     "softlab.commands.export",      # softlab export (CSV, MATLAB)
+    "softlab.commands.plot",        # softlab plot (any session over time)
 )
 
 

@@ -250,6 +250,10 @@ def write_plots(directory: Path, outcome) -> list[Path]:
         files.append(directory / "calibration-fit.png")
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
+        from softlab.figures import hysteresis_loops
+
+        loops = hysteresis_loops(cal, directory / "hysteresis-loops.png")
+        files += [loops] if loops is not None else []
     elif cal.protocol == "electrolycra-load-unload":
         m = cal.extras.get("material", {})
         fig, ax = plt.subplots(figsize=(7, 5))

@@ -170,6 +170,9 @@ def register(app: typer.Typer) -> None:
         = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")]
         = False,
+        plot: Annotated[Path | None, typer.Option(
+            "--plot", help="PNG of the targets, reached and tracked tip, in 3-D and over "
+            "time.")] = None,
     ) -> None:
         """Move the tip to a target, or along a trajectory, by inverse kinematics (open loop).
 
@@ -210,12 +213,18 @@ def register(app: typer.Typer) -> None:
             return
         output = output or _default_output("move")
         check_output(output, force)
+        if plot is not None:
+            check_output(plot, force)
         with open_device(device, rig, wire_log=not no_wire) as dev:
             budget = mv.expected_duration(mv.plan_move(dev.rig, tr, _counters_now(dev, tr)))
             with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
                 result = mv.move(dev, output, tr, force=force, wire=not no_wire,
                                  subscribers=[display])
         print_result(result.run, output)
+        if plot is not None and result.points:
+            from softlab.figures import move_figure
+
+            err.print(f"move plot: {move_figure(output, plot, force=force)}")
         if as_json:
             print(json.dumps(json_safe({**result.summary, "session": str(output)}), indent=2))
         else:
@@ -435,10 +444,17 @@ def plot_step_response(result, path: Path) -> Path:
     top.legend(fontsize=8)
     s = spec.results
     if s.get("rise_time_s") is not None:
+        from softlab.figures import value_text
+
+        sse = s.get("steady_state_error_m")
         top.set_title(f"rise {s['rise_time_s']:.2f} s, overshoot "
                       f"{(s['overshoot'] or 0) * 100:.1f} %, settling "
-                      f"{(s['settling_time_s'] or float('nan')):.2f} s, SSE "
-                      f"{(s['steady_state_error_m'] or float('nan')) * 1000:.2f} mm", fontsize=9)
+                      f"{value_text(s.get('settling_time_s'), '{:.2f} s', 'never (not settled)')}"
+                      f", SSE {value_text(None if sse is None else sse * 1000, '{:.2f} mm')}",
+                      fontsize=9)
+    from softlab.figures import guard_text
+
+    guard_text(fig)
     bottom.set_ylabel("speed u")
     bottom.set_xlabel("time (s)")
     bottom.set_ylim(-1.05, 1.05)
