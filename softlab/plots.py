@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from softlab.errors import BadInput
+from softlab.figures import guard_text
 
 #: Line colours per model, the paper's where it has one (CC green, LVPCC black, truth red).
 COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
@@ -77,6 +78,7 @@ def overlay(path, truth, estimates, titles=None, planar=True):
     fig.supxlabel("y (mm)" if planar else "x (mm)", fontsize=9)
     fig.supylabel("x (mm)" if planar else "z (mm)", fontsize=9)
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -97,6 +99,7 @@ def trajectory(path, times, truth, estimates):
     axes[0].legend(fontsize=7)
     axes[-1].set_xlabel("t (s)")
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -118,6 +121,7 @@ def error_per_marker(path, errors, names):
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -143,6 +147,7 @@ def error_histogram(path, errors, bins=40):
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -208,6 +208,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from softlab.figures import guard_text
     from softlab.protocols.calibrate import read_recording
 
     directory.mkdir(parents=True, exist_ok=True)
@@ -227,6 +228,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
             ax.legend(fontsize=7)
         fig.suptitle("calibration process (cf. seed 003 Fig. 6.1)")
         files.append(directory / "calibration-process.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
         fig, ax = plt.subplots(figsize=(7, 5))
@@ -248,6 +250,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
                      "x: discarded first cycle", fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "calibration-fit.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
         from softlab.figures import hysteresis_loops
@@ -272,6 +275,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
                      fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "load-unload.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
     else:
@@ -286,6 +290,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
         axes[0, 0].legend(fontsize=7)
         axes[-1, 0].set_xlabel("time (s)")
         files.append(directory / "strip-lengths.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=110)
         plt.close(fig)
     return files
