@@ -5,6 +5,9 @@ The papers' metrics, vectorized over samples:
 * error per marker (seed 000 Fig. 7): the Euclidean distance of each estimated point from its
   tracked marker, :func:`point_errors`;
 * the error distribution (seed 000 Fig. 8): :func:`error_summary` over every marker and sample;
+* distance of each marker from the estimated centre line (seed 000 Fig. 6: "the distance from
+  each IR marker to the predicted center line"), :func:`curve_distances`: the shortest distance
+  to a polyline through the curve, never more than the point-to-point error of a point on it;
 * median and mean per configuration (seed 000 Fig. 6 and its headline "average median error"):
   :func:`per_configuration`. As the paper does, a configuration's estimates and markers are first
   averaged over its hold window ("the estimated values were averaged across that time"), then
@@ -30,6 +33,7 @@ import numpy as np
 __all__ = [
     "ConfigurationErrors",
     "configuration_labels",
+    "curve_distances",
     "error_summary",
     "normalized_rmse_percent",
     "per_configuration",
@@ -337,3 +341,52 @@ def per_configuration(estimated, truth, labels, count=None) -> ConfigurationErro
     summary = per_configuration_errors(point_errors(est, tru))
     samples = np.bincount(labels[labels >= 0], minlength=count)[:count]
     return summary._replace(samples=samples)
+
+
+def curve_distances(points, curve):
+    """Shortest distance from each point to a curve given as a polyline.
+
+    Parameters
+    ----------
+    points : ndarray, shape (..., M, D), metres
+        Points (markers), D = 2 or 3.
+    curve : ndarray, shape (..., C, D), metres
+        C >= 2 vertices along the curve, in order (e.g. a centre line from the base to the tip);
+        the leading shapes broadcast with ``points``'.
+
+    Returns
+    -------
+    ndarray, shape (..., M), metres
+        Distance to the nearest point of any segment (ends included). NaN for a point that is
+        not finite or a curve without a finite segment; segments with a non-finite vertex are
+        skipped. A polyline through a circular arc of radius R with vertices every angle d
+        lies within ``R (1 - cos(d / 2))`` of the arc: sample the curve densely enough.
+    """
+    points = np.asarray(points, dtype=float)
+    curve = np.asarray(curve, dtype=float)
+    if points.ndim < 2 or curve.ndim < 2 or curve.shape[-2] < 2 \
+            or points.shape[-1] != curve.shape[-1]:
+        raise ValueError(f"points must be (..., M, D) and curve (..., C >= 2, D) with the same D; "
+                         f"got {points.shape} and {curve.shape}")
+    lead = np.broadcast_shapes(points.shape[:-2], curve.shape[:-2])
+    points = np.broadcast_to(points, lead + points.shape[-2:]).reshape((-1,) + points.shape[-2:])
+    curve = np.broadcast_to(curve, lead + curve.shape[-2:]).reshape((-1,) + curve.shape[-2:])
+    start, seg = curve[:, :-1], np.diff(curve, axis=1)          # (S, C-1, D)
+    seg2 = np.einsum("scd,scd->sc", seg, seg)                    # (S, C-1)
+    bad = ~np.isfinite(seg2)
+    out = np.empty(points.shape[:2])
+    block = max(1, (1 << 20) // max(1, points.shape[1] * seg.shape[1]))
+    for lo in range(0, len(points), block):                      # bounded temporaries
+        hi = lo + block
+        rel = points[lo:hi, :, None, :] - start[lo:hi, None, :, :]   # (b, M, C-1, D)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = np.einsum("bmcd,bcd->bmc", rel, seg[lo:hi]) / seg2[lo:hi, None, :]
+        u = np.clip(np.where(np.isfinite(u), u, 0.0), 0.0, 1.0)    # zero-length: the vertex
+        diff = rel - u[..., None] * seg[lo:hi, None, :, :]
+        d2 = np.einsum("bmcd,bmcd->bmc", diff, diff)
+        d2 = np.where(bad[lo:hi, None, :], np.inf, d2)
+        d2 = np.where(np.isnan(d2), np.inf, d2)
+        best = d2.min(axis=-1)
+        out[lo:hi] = np.sqrt(np.where(np.isfinite(best), best, np.nan))
+    out[~np.isfinite(points).all(axis=-1)] = np.nan
+    return out.reshape(lead + out.shape[-1:])

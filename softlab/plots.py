@@ -196,6 +196,12 @@ def write_report_plots(report, folder: Path, panels: int = 6) -> list[Path]:
     path = folder / "error_histogram.png"
     error_histogram(path, {r.model: r.errors[evaluate] for r in done})
     written.append(path)
+    if report.configurations and len(names) > 1:  # seed 000 Fig. 6, both metrics
+        from softlab.configuration_errors import boxplots, configuration_errors
+
+        errors = configuration_errors(report.input, [r.model for r in same],
+                                      calibration=report.calibration)
+        written.append(boxplots(errors, folder / "configuration_boxplots.png"))
     return written
 
 

@@ -104,9 +104,10 @@ def test_plots_are_written(cli, tmp_path):
     folder = tmp_path / "figures"
     report = _json(cli, JOINT_REPLAY, "--plot", folder)
     names = sorted(p.name for p in folder.iterdir())
-    assert names == ["error_histogram.png", "error_per_marker.png", "overlay.png"]
+    assert names == ["configuration_boxplots.png", "error_histogram.png",
+                     "error_per_marker.png", "overlay.png"]
     assert all((folder / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)
-    assert len(report["plots"]) == 3
+    assert len(report["plots"]) == 4
     _json(cli, ARM_REPLAY, "--plot", tmp_path / "arm")
     assert (tmp_path / "arm" / "tip_trajectory.png").exists()
 

@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "softlab.commands.motion",      # softlab move, softlab control
     "softlab.commands.export",      # softlab export (CSV, MATLAB)
     "softlab.commands.plot",        # softlab plot (any session over time)
+    "softlab.commands.configuration_errors",  # softlab configuration-errors (seed 000 Fig. 6)
 )
 
 
