@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "softlab.commands.export",      # softlab export (CSV, MATLAB)
     "softlab.commands.plot",        # softlab plot (any session over time)
     "softlab.commands.configuration_errors",  # softlab configuration-errors (seed 000 Fig. 6)
+    "softlab.commands.growing",     # softlab steer, softlab fit (seed 004)
 )
 
 

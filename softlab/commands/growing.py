@@ -1,0 +1,142 @@
+"""``softlab steer`` and ``softlab fit``: seed 004's static steering and its model fit.
+
+Thin: parse, call :mod:`softlab.growing_steering` / :mod:`softlab.growing_fit`, print Table I
+(percent of L0, the best order per length in bold), K(L0) and eq. (4).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+
+def _orders(text: str) -> tuple[int, ...]:
+    from softlab.errors import BadInput
+
+    try:
+        if "-" in text:
+            lo, hi = (int(v) for v in text.split("-", 1))
+            values = tuple(range(lo, hi + 1))
+        else:
+            values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise BadInput(f"--orders expects 1-5 or 1,2,3, got '{text}'") from None
+    if not values or min(values) < 1:
+        raise BadInput(f"--orders expects orders >= 1, got '{text}'")
+    return values
+
+
+def table_one(result) -> Table:
+    """Table I: error in percent of L0 per length and order, the best per length in bold."""
+    t = Table(title="seed 004 Table I: tip error, % of the initial length L0")
+    t.add_column("L0 (m)", justify="right")
+    for n in result.orders:
+        t.add_column(f"n = {n}", justify="right")
+    t.add_column("K (mm/rad)\nbest n", justify="right")
+    for g in result.groups:
+        best = g.best
+        cells = [f"{g.length0_measured:.3f}"]
+        for n in result.orders:
+            text = f"{g.fits[n].percent:.2f} %"
+            cells.append(f"[bold]{text}[/bold]" if n == best else text)
+        cells.append(f"{g.fits[best].K * 1e3:.1f}")
+        t.add_row(*cells)
+    means = [result.mean_percent(n) for n in result.orders]
+    cells = ["mean"]
+    for n, m in zip(result.orders, means, strict=True):
+        cells.append(f"[bold]{m:.2f} %[/bold]" if n == result.best_overall else f"{m:.2f} %")
+    t.add_row(*cells, "")
+    return t
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``steer`` and ``fit`` to the softlab CLI."""
+
+    @app.command()
+    def steer(
+        protocol: Annotated[Path, typer.Argument(
+            help="A growing-steering protocol, e.g. protocols/growing-steering.toml.")],
+        output: Annotated[Path | None, typer.Option(
+            "--output", "-o", help="Session file to write (.h5).")] = None,
+        device: Annotated[str, typer.Option(
+            "--device", "-d", help="Device URL: sim://growing-robot[?clock=virtual], a "
+            "serial port or a pyserial URL.")] = "sim://growing-robot",
+        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        no_wire: Annotated[bool, typer.Option(
+            "--no-wire", help="Do not keep the raw wire traffic.")] = False,
+        dry_run: Annotated[bool, typer.Option(
+            "--dry-run", help="Check the whole plan against the rig's limits; move nothing.")]
+        = False,
+    ) -> None:
+        """Static steering at several everted lengths (seed 004 sec. IV-B), for softlab fit.
+
+        Example: softlab steer protocols/growing-steering.toml -o steer.h5
+        """
+        from softlab import growing_steering as gs
+        from softlab.cli import LiveDisplay, err, finish_run, out, print_result
+        from softlab.device import open_device
+        from softlab.errors import BadInput
+        from softlab.rigs import load_rig
+        from softlab.store import check_output
+
+        spec = gs.load_spec(protocol)
+        if dry_run:
+            steps = gs.plan(spec, load_rig(spec.rig))
+            poses = sum(1 for m in steps if m.kind == "phase" and m.args["name"] == "pose")
+            out.print(f"{spec.source}: {len(spec.lengths_m)} lengths x {spec.steps} poses = "
+                      f"{poses} poses, {len(steps)} plan steps, at most "
+                      f"{gs.expected_duration(steps):.0f} s; all within the rig's limits (dry "
+                      "run: nothing sent)")
+            return
+        if output is None:
+            raise BadInput("steer needs --output FILE.h5 (or --dry-run)")
+        check_output(output, force)
+        with open_device(device, wire_log=not no_wire) as dev:
+            budget = gs.expected_duration(gs.plan(spec, dev.rig))
+            with LiveDisplay(err, budget, f"steering {dev.rig.name} (at most)") as display:
+                result = gs.run(dev, spec, output, force=force, wire=not no_wire,
+                                subscribers=[display])
+        print_result(result, output)
+        finish_run(result)
+
+    @app.command()
+    def fit(
+        file: Annotated[Path, typer.Argument(help="A growing-steering session (softlab "
+                                             "steer).")],
+        orders: Annotated[str, typer.Option(
+            "--orders", help="Orders n to fit: 1-5 (the paper's search) or 1,2,3.")] = "1-5",
+        plot: Annotated[Path | None, typer.Option(
+            "--plot", help="Folder for Fig. 3 and Fig. 4 (PNG).")] = None,
+        as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
+        = False,
+    ) -> None:
+        """Fit the continuous-curvature model per everted length: order n, L0, K, c, and
+        eq. (4)'s cable pull P(L0, theta) (seed 004 Table I, Fig. 3, Fig. 4).
+
+        Example: softlab fit steer.h5 --plot figs/
+        """
+        from softlab.cli import err, out
+        from softlab.growing_fit import fit_session, write_figures
+
+        result = fit_session(file, _orders(orders))
+        files = write_figures(result, plot, inputs=[file]) if plot is not None else []
+        if as_json:
+            print(json.dumps({**result.to_json(), "plots": [str(p) for p in files]}, indent=2))
+            return
+        out.print(table_one(result))
+        k = result.k_poly
+        terms = " + ".join(f"{c * 1e3:.4g} L0^{len(k) - 1 - i}" for i, c in enumerate(k))
+        out.print(f"best order overall: n = {result.best_overall}; K(L0) = {terms} mm/rad "
+                  "(L0 in m)", highlight=False)
+        p = result.pull_coefficients
+        out.print(f"eq. (4): P(L0, θ) = ({p['a']:.3f} L0² + {p['b']:.3f} L0 + {p['g']:.3f}) θ "
+                  f"(rad; RMS {result.pull_rms_rad:.3f} rad); the paper: (-1.079 L0² + "
+                  "0.640 L0 + 5.576) θ", highlight=False)
+        for note in result.notes:
+            out.print(f"note: {note}", highlight=False)
+        for path in files:
+            err.print(f"plot: {path}")
