@@ -303,7 +303,7 @@ def test_train_contact_json_model_and_plots(cli, tiny, tmp_path):
 
 def test_train_contact_compares_the_six_classifiers(cli, tiny, tmp_path):
     result = cli("train-contact", tiny, "-o", tmp_path / "all.skops", "--classifier", "all",
-                 "--json")
+                 "--save", "best", "--json")
     assert result.code == 0, result
     data = json.loads(result.out)
     assert set(data["comparison"]) == {"lr", "nb", "svm", "knn", "dt", "rf"}

@@ -322,7 +322,22 @@ def register(app: typer.Typer) -> None:
                                              help="Model file to write (.skops).")],
         classifier: Annotated[str, typer.Option(
             "--classifier", "-c", help="rf (random forest, the paper's), lr, nb, svm, knn, dt, "
-            "or all: compare the six and save the best on held-out trials.")] = "rf",
+            "or all: compare the six (and save rf, or --save best).")] = "rf",
+        features: Annotated[str, typer.Option(
+            "--features", help="Feature set: all, photocells, imus, pressure, or groups joined "
+            "by + (photocells+imus).")] = "all",
+        preprocess: Annotated[str, typer.Option(
+            "--preprocess", help="auto (plain rf, dt, nb: the paper's forest; a scaler before "
+            "lr, svm, knn), none, scale, or scale+pca.")] = "auto",
+        save: Annotated[str | None, typer.Option(
+            "--save", help="The classifier to save: one of those trained, or best (the best "
+            "on held-out trials); default the one named, rf with --classifier all.")] = None,
+        with_ablation: Annotated[bool, typer.Option(
+            "--ablation", help="Also compare photocells, imus, pressure and all alone.")]
+        = False,
+        with_importances: Annotated[bool, typer.Option(
+            "--importances", help="Permutation feature importances on held-out trials.")]
+        = False,
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="Folder for confusion.png and classifiers.png.")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and the "
@@ -342,16 +357,20 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab train-contact campaign.h5 -o contact-model.skops --classifier all
         """
+        from softlab import contact_features as cf
         from softlab.cli import out
         from softlab.protocols import contact as pc
         from softlab.store import check_output
 
         check_output(output, force)
-        result = pc.train(files, classifier, seed)
+        result = cf.train(files, classifier, seed, features=features, preprocess=preprocess,
+                          save=save, with_ablation=with_ablation,
+                          with_importances=with_importances)
         pc.save_model(result.model, output, force=force)
         plots = write_plots(plot, result.evaluations, result.chosen) if plot else []
         if as_json:
-            print(json.dumps(train_json(result, output, plots), indent=2))
+            print(json.dumps({**train_json(result, output, plots),
+                              **cf.train_extras_json(result)}, indent=2))
             return
         c = result.campaign
         out.print(f"{len(c.y):,} labelled contact samples of {c.n_trials} trials from "
@@ -359,8 +378,11 @@ def register(app: typer.Typer) -> None:
                   highlight=False)
         out.print(comparison_table(result.evaluations, result.chosen.classifier))
         out.print(confusion_table(result.chosen))
-        out.print(f"saved {result.chosen.classifier} → {output} (fit {result.fit_s:.2f} s)",
-                  highlight=False)
+        for table in cf.extra_tables(result):
+            out.print(table)
+        out.print(f"saved {result.chosen.classifier} → {output} (fit {result.fit_s:.2f} s; "
+                  f"{result.saved_because}; features {result.feature_set}, preprocessing "
+                  f"{result.preprocess})", highlight=False)
         for p in plots:
             out.print(f"plot: {p}", highlight=False)
 
