@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "softlab.commands.plot",        # softlab plot (any session over time)
     "softlab.commands.configuration_errors",  # softlab configuration-errors (seed 000 Fig. 6)
     "softlab.commands.growing",     # softlab steer, softlab fit (seed 004)
+    "softlab.commands.photocells",  # softlab fit-photocells (seed 001 eqs 7-10)
 )
 
 
