@@ -152,8 +152,14 @@ def test_electrolycra_load_unload_on_the_tensile_tester(tmp_path, cli):
 
 
 def test_isupport_babbling_transfers_the_material_curves(tmp_path, cli):
+    # No default material: the user is told to calibrate it first, before anything moves.
     result = cli("calibrate", "-d", "sim://isupport?seed=2&clock=virtual", "-p",
-                 "isupport-babbling", "--duration", "4", "-o", tmp_path / "cal.h5", "--json")
+                 "isupport-babbling", "--duration", "4", "-o", tmp_path / "cal.h5")
+    assert_one_line_error(result, 2, "calibrate the material first", "--material rig")
+    assert not (tmp_path / "cal-run.h5").exists()
+    result = cli("calibrate", "-d", "sim://isupport?seed=2&clock=virtual", "-p",
+                 "isupport-babbling", "--duration", "4", "-o", tmp_path / "cal.h5", "--json",
+                 "--material", "rig")
     assert result.code == 0, result
     data = json.loads(result.out)
     strips = {r["sensor"]: r for r in data["strips"]}

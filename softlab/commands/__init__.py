@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "softlab.commands.configuration_errors",  # softlab configuration-errors (seed 000 Fig. 6)
     "softlab.commands.growing",     # softlab steer, softlab fit (seed 004)
     "softlab.commands.photocells",  # softlab fit-photocells (seed 001 eqs 7-10)
+    "softlab.commands.isupport",    # softlab pattern-errors, generalize (seed 002)
 )
 
 

@@ -120,6 +120,9 @@ def register(app: typer.Typer) -> None:
         calibration: Annotated[Path | None, typer.Option(
             "--calibration", help="A calibration file (softlab calibrate) that turns resistive "
             "sensors into lengths.")] = None,
+        output_filter_hz: Annotated[float | None, typer.Option(
+            "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (seed 002: "
+            "0.5, a 50th-order zero-phase FIR).")] = None,
     ) -> None:
         """Estimate the robot's shape in every sample and compare it with the ground truth.
 
@@ -133,7 +136,8 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols.estimate import estimate_session
 
         report = estimate_session(file, model, output=output, force=force,
-                                  calibration=calibration, plot_dir=plot)
+                                  calibration=calibration, plot_dir=plot,
+                                  output_filter_hz=output_filter_hz)
         if as_json:
             print(json.dumps(report.to_json(), indent=2))
             return

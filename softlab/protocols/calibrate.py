@@ -154,7 +154,8 @@ ISUPPORT_PARAMS: dict[str, Param] = {
     "command_seed": Param(0, int, "babbling: seed of the random commands", *_NONNEG),
     "tare_s": Param(3.0, float, "rest at the start, giving each strip's R0", *_POS),
     "rate_hz": Param(100.0, float, "sample rate", lambda v: 0 < v <= 2000, "in (0, 2000]"),
-    "material": Param("rig", str, "material curves: 'rig' (Table I) or a calibration file"),
+    "material": Param("", str, "material curves: a tensile calibration file (required), or "
+                      "'rig' for Table I"),
     "dead_band_ratio": Param(0.005, float, "change of R/R0 that counts as a reversal", *_NONNEG),
     "slack_band_ratio": Param(0.01, float, "plain strips within this of R0 read as slack",
                               *_NONNEG),
@@ -925,8 +926,18 @@ def _table1(rig: Rig) -> dict[str, Any] | None:
 
 
 # --- I-Support ---------------------------------------------------------------------------------
+#: Why there is no default strip material: Table I's curves ('rig') give 10-16 mm strip errors on
+#: the simulated module (negative R^2 on the prestretched strips), a tensile calibration 1-2 mm.
+MATERIAL_FIRST = ("the strips need the Electrolycra material curves: calibrate the material "
+                  "first (softlab calibrate -d sim://tensile -p electrolycra-load-unload -o "
+                  "material.h5) and pass --material material.h5; --material rig uses the rig's "
+                  "Table I curves instead (about 10x larger strip errors)")
+
+
 def _material_curves(material: str, rig: Rig) -> tuple[Curve, Curve | None, str]:
     """(load, unload, description) of strain(R/R0) from the rig's Table I or a calibration."""
+    if not material:
+        raise BadInput(MATERIAL_FIRST)
     if material == "rig":
         g = rig.geometry
         if "load_curve_coefficients_ratio" not in g:

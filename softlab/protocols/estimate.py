@@ -374,7 +374,8 @@ class _ModelRun:
 def estimate_session(input_path: str | os.PathLike, model: str = "all",
                      output: str | os.PathLike | None = None, force: bool = False,
                      calibration: str | os.PathLike | None = None,
-                     plot_dir: str | os.PathLike | None = None) -> EstimateReport:
+                     plot_dir: str | os.PathLike | None = None,
+                     output_filter_hz: float | None = None) -> EstimateReport:
     """Estimate every sample of a recording with one model or ``all``; see the module docstring.
 
     Raises BadInput (exit 2) for an unknown model, a model that does not apply to the rig (when
@@ -409,9 +410,15 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
     runs: list[_ModelRun] = []
     writer = _OutputWriter(input_path, output, calibration, force) if output is not None else None
     try:
-        first = {k: v[:min(n, BLOCK_ROWS)] for k, v in samples.items()}
+        # The output filter (seed 002's 0.5 Hz step 3) is zero phase: one block, all samples.
+        block_rows = n if output_filter_hz else BLOCK_ROWS
+        first = {k: v[:min(n, block_rows)] for k, v in samples.items()}
         for name in names:
             func = get(name)
+            if output_filter_hz:
+                from softlab.isupport_tables import filtered_estimator
+
+                func = filtered_estimator(func, times, output_filter_hz)
             try:
                 est = func(rig, first, cal.view(0, len(first["t"])) if cal else None)
             except BadInput as exc:
@@ -440,8 +447,8 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
             if finite.any():
                 tip_span = (np.where(finite, chosen, -np.inf).max(axis=0)
                             - np.where(finite, chosen, np.inf).min(axis=0))
-        for lo in range(0, n, BLOCK_ROWS):  # blocks of samples, every model on each
-            hi = min(n, lo + BLOCK_ROWS)
+        for lo in range(0, n, block_rows):  # blocks of samples, every model on each
+            hi = min(n, lo + block_rows)
             block = first if lo == 0 else {k: v[lo:hi] for k, v in samples.items()}
             truth_block = None
             if has_truth:

@@ -1,0 +1,104 @@
+"""``softlab pattern-errors`` and ``softlab generalize``: seed 002's Tables II and III.
+
+Thin: parse, call :mod:`softlab.isupport_tables`, print the tables (mm, %) or JSON (SI).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``pattern-errors`` and ``generalize`` to the softlab CLI."""
+
+    @app.command("pattern-errors")
+    def pattern_errors(
+        sessions: Annotated[list[Path], typer.Argument(
+            help="I-Support sessions (softlab calibrate -p isupport-pattern1, -pattern2, "
+            "-babbling).")],
+        calibration: Annotated[Path | None, typer.Option(
+            "--calibration", help="One calibration for every session (Table III: calibrated "
+            "on other patterns or strips); default each session's own.")] = None,
+        output_filter_hz: Annotated[float, typer.Option(
+            "--output-filter-hz", help="The paper's output low-pass, Hz (0 for none).")] = 0.5,
+        as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
+        = False,
+    ) -> None:
+        """Seed 002 Table II: tip RMSE per axis (mm, eq. 2 %), mean ± std over the repeats.
+
+        Example: softlab pattern-errors pattern1-run.h5 pattern2-run.h5 babbling-run.h5
+        """
+        from softlab.cli import out
+        from softlab.errors import BadInput
+        from softlab.isupport_tables import session_errors, table
+
+        if output_filter_hz < 0:
+            raise BadInput(f"--output-filter-hz must be 0 (none) or more, got "
+                           f"{output_filter_hz:g}")
+        rows = [session_errors(s, calibration, output_filter_hz or None) for s in sessions]
+        if as_json:
+            print(json.dumps([r.to_json() for r in rows], indent=2))
+            return
+        how = f"calibration {calibration}" if calibration else "each session's calibration"
+        filt = f"output low-passed at {output_filter_hz:g} Hz" if output_filter_hz else \
+            "no output filter"
+        out.print(table(rows, f"tip RMSE, mean (± std) over repeats · {how} · {filt}"))
+        out.print("seed 002 Table II: pattern 1 9.9 (±2.1), 6.7 (±1.8), 10.6 (±1.5) mm; "
+                  "pattern 2 10.0 (±0.3), 11.4 (±3.1), 4.2 (±1.0) mm; babbling 8.6, 10.5, "
+                  "5.6 mm", highlight=False)
+
+    @app.command()
+    def generalize(
+        protocol: Annotated[Path, typer.Argument(
+            help="A generalization protocol, e.g. protocols/isupport-generalization.toml.")],
+        output: Annotated[Path, typer.Option(
+            "--output", "-o", help="Folder for the sessions.")],
+        material: Annotated[str, typer.Option(
+            "--material", help="The strips' material curves: a tensile calibration file (or "
+            "rig for Table I).")],
+        device: Annotated[str, typer.Option(
+            "--device", "-d", help="The module to calibrate on.")] = "sim://isupport",
+        test_device: Annotated[str | None, typer.Option(
+            "--test-device", help="The module with the new strips (default: --device).")]
+        = None,
+        duration: Annotated[float | None, typer.Option(
+            "--duration", help="Override the babbling duration, s.")] = None,
+        repeats: Annotated[int | None, typer.Option(
+            "--repeats", help="Override the patterns' repeats.")] = None,
+        force: Annotated[bool, typer.Option("--force", help="Overwrite the sessions.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
+        = False,
+    ) -> None:
+        """Seed 002 Table III: calibrate on one pattern, test on others (new strips).
+
+        Example: softlab generalize protocols/isupport-generalization.toml --material
+        material.h5 -o gen/ --test-device "sim://isupport?seed=4"
+        """
+        from softlab.cli import err, out
+        from softlab.isupport_tables import generalize as run
+        from softlab.isupport_tables import load_generalization, table
+
+        spec = load_generalization(protocol)
+        extra: dict[str, dict] = {}
+        for name in (spec.calibrate_on, *spec.test_on):
+            if repeats is not None and name != "isupport-babbling":
+                extra.setdefault(name, {})["repeats"] = repeats
+            if duration is not None and name == "isupport-babbling":
+                extra.setdefault(name, {})["duration_s"] = duration
+        report = run(spec, device, test_device, output, material, force=force,
+                     overrides=extra,
+                     on_session=lambda tag, name, path: err.print(f"{tag}: {name} → {path}"))
+        if as_json:
+            print(json.dumps(report.to_json(), indent=2))
+            return
+        out.print(table(report.own, "Table III form: each test session with its own "
+                        "calibration (same material curves, fresh tare)"))
+        out.print(table(report.cross, f"calibrated on {report.calibrate_session.name}, "
+                        "tested on each session"))
+        out.print("seed 002 Table III: pattern 1 9.1 (±1.7), 8.7 (±2.9), 9.3 (±2.1) mm; "
+                  "pattern 2 9.9 (±1.1), 16.2 (±1.3), 5.0 (±0.1) mm; babbling 13.1, 13.7, "
+                  "4.8 mm", highlight=False)
