@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "softlab.commands.growing",     # softlab steer, softlab fit (seed 004)
     "softlab.commands.photocells",  # softlab fit-photocells (seed 001 eqs 7-10)
     "softlab.commands.isupport",    # softlab pattern-errors, generalize (seed 002)
+    "softlab.commands.tracking",    # softlab tracking (seed 003 Figs. 6.4-6.5)
 )
 
 

@@ -174,9 +174,25 @@ class ProtocolDef:
     title: str
 
 
+#: sperling-workspace (softlab/workspace_calibration.py): each tendon alone, then in pairs.
+WORKSPACE_PARAMS: dict[str, Param] = {
+    **SPERLING_PARAMS,
+    "cycles": Param(2, int, "passes over every group", lambda v: v >= 2,
+                    "at least 2 (the first is discarded)"),
+    "steps": Param(6, int, "steps from 0 up to c_max (and back)", lambda v: v >= 1,
+                   "at least 1"),
+    "c_max_counts": Param(170.0, float, "the counter a group's tendons are pulled to", *_POS),
+    "groups": Param(["1", "2", "3", "1+2", "2+3", "1+3"], "strings",
+                    "tendons stepped together, one group at a time (1, 2+3, ...)"),
+    "slack_length_m": Param(0.0, float, "reads of a sensor shorter than this are slack and "
+                            "left out (0: the rig's sensor_rest_length_m + 0.5 mm)", *_NONNEG),
+}
+
 PROTOCOLS: dict[str, ProtocolDef] = {
     "sperling-cycles": ProtocolDef("sperling-cycles", SPERLING_PARAMS, "tendon",
                                    "stretch-sensor cycles, 3rd-order fit (seed 003, Alg. 2)"),
+    "sperling-workspace": ProtocolDef("sperling-workspace", WORKSPACE_PARAMS, "tendon",
+                                      "each tendon alone and in pairs: the working space"),
     "electrolycra-load-unload": ProtocolDef(
         "electrolycra-load-unload", TENSILE_PARAMS, "tensile",
         "cyclic tensile load/unload curves (seed 002, Table I)"),
@@ -408,6 +424,10 @@ def plan(protocol: Protocol, rig: Rig) -> Iterator[Msg]:
     name, p = protocol.name, protocol.params
     if name == "sperling-cycles":
         return sperling_plan(p, rig)
+    if name == "sperling-workspace":
+        from softlab.workspace_calibration import workspace_plan
+
+        return workspace_plan(p, rig, len(_tendons(rig)))
     if name == "electrolycra-load-unload":
         return tensile_plan(p, rig)
     return isupport_plan(name, p, rig)
@@ -589,7 +609,7 @@ def analyse(path: Path, protocol: Protocol) -> tuple[Calibration, dict[str, Any]
     rec = read_recording(path)
     if len(rec.t) == 0:
         raise CalibrationError(f"'{path}' holds no samples to calibrate from")
-    if protocol.name == "sperling-cycles":
+    if protocol.name in ("sperling-cycles", "sperling-workspace"):
         cal, report = analyse_sperling(rec, protocol.params)
     elif protocol.name == "electrolycra-load-unload":
         cal, report = analyse_tensile(rec, protocol.params)
@@ -662,7 +682,12 @@ def analyse_sperling(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration,
                     "discard_cycles"]), "r_min_ohm": float(np.min(r_mean[sel])),
                     "r_max_ohm": float(np.max(r_mean[sel])),
                     "r_span_ohm": float(np.ptp(r_mean[sel]))})
-        x, y = r_mean[used], l_mean[used]
+        keep = used
+        if p.get("slack_length_m") is not None:  # sperling-workspace: drop slack-sensor reads
+            from softlab.workspace_calibration import taut_reads
+
+            keep = used & taut_reads(l_mean, p["slack_length_m"], rig)
+        x, y = r_mean[keep], l_mean[keep]
         ok = np.isfinite(x) & np.isfinite(y)
         noise = float(np.nanmedian(r_std[used])) if np.isfinite(r_std[used]).any() else 0.0
         span_l = float(np.ptp(y[ok])) if ok.any() else 0.0

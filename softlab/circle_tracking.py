@@ -1,0 +1,152 @@
+"""The tendon arm's tip during a move, three ways (seed 003 Figs. 6.4-6.5; ``softlab tracking``).
+
+For a ``softlab move`` session (the circle of ``protocols/circle.toml``): the tip from the EM
+tracker (the truth), from the calibrated stretch sensors (the ``cc`` estimator on the calibrated
+lengths) and from the motor counters (the tendon arm's forward model,
+:meth:`softlab.models.ik.TendonArm.tip_from_counts`), over the ``trajectory`` phase; the RMSE
+per axis of each against the tracker, and the share of samples with a slack sensor (a sensor
+shorter than the rig's ``sensor_rest_length_m`` reads a constant resistance: nothing can be
+estimated from it). Figures: the path seen from above with the targets (Fig. 6.4) and each
+coordinate over time (Fig. 6.5).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softlab import metrics
+from softlab.errors import BadInput
+
+
+@dataclass
+class Tracking:
+    path: Path
+    calibration: str
+    t: np.ndarray                  # (n,) s, the trajectory phase
+    truth: np.ndarray              # (n, 3) m
+    stretch: np.ndarray            # (n, 3) m
+    counters: np.ndarray           # (n, 3) m
+    targets: np.ndarray | None     # (M, 3) m
+    slack_fraction: float | None
+
+    def rmse(self) -> dict[str, dict[str, float]]:
+        out = {}
+        for name, tip in (("stretch", self.stretch), ("counters", self.counters)):
+            per = metrics.rmse_per_axis(tip, self.truth)
+            d = np.linalg.norm(tip - self.truth, axis=1)
+            d = d[np.isfinite(d)]
+            out[name] = {"x_m": float(per[0]), "y_m": float(per[1]), "z_m": float(per[2]),
+                         "total_m": float(np.sqrt(np.mean(d**2))) if d.size else math.nan}
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {"session": str(self.path), "calibration": self.calibration,
+                "samples": int(len(self.t)), "rmse": self.rmse(),
+                "slack_fraction": self.slack_fraction}
+
+
+def tracking(path: str | os.PathLike, calibration: str | os.PathLike) -> Tracking:
+    """The three tips of a move session's trajectory phase (module docstring)."""
+    from softlab.calibration import load_calibration
+    from softlab.estimators import get
+    from softlab.models.ik import TendonArm
+    from softlab.protocols.move import counter_channels
+    from softlab.store import SessionReader
+
+    path = Path(path)
+    with SessionReader(path) as reader:
+        rig = reader.rig()
+        if not {"tip_x", "tip_y", "tip_z"} <= set(reader.channel_names("truth")):
+            raise BadInput(f"'{path}' has no tracked tip (truth tip_x, tip_y, tip_z)")
+        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
+        samples = reader.stream("samples", stop=n)
+        truth = reader.stream("truth", stop=n)
+        events = reader.events()
+        move = reader.stream("move") if reader.has_stream("move") else None
+    cal = load_calibration(calibration)
+    cal.check_rig(rig)
+    try:
+        arm = TendonArm.from_rig(rig)
+    except Exception as exc:  # noqa: BLE001 - a rig without tendon motors
+        raise BadInput(f"rig '{rig.name}' is not a tendon arm: {exc}") from None
+    counters = [c for _, c in counter_channels(rig)]
+    stretch = get("cc")(rig, samples, cal).tip
+    counts = np.column_stack([samples[c] for c in counters])
+    from_counts = arm.tip_from_counts(counts)
+    true = np.column_stack([truth[f"tip_{a}"] for a in "xyz"])
+    phases = [(t, info.get("name")) for t, kind, info in events if kind == "phase"]
+    start = next((t for t, name in phases if name == "trajectory"), None)
+    if start is None:
+        raise BadInput(f"'{path}' has no 'trajectory' phase: record it with softlab move "
+                       "--trajectory protocols/circle.toml")
+    sel = samples["t"] >= start
+    slack = None
+    rest = rig.geometry.get("sensor_rest_length_m")
+    refs = [r for r in (s.reference for s in cal.sensors) if r and r in truth]
+    if rest is not None and refs:
+        lengths = np.column_stack([truth[r] for r in refs])[sel]
+        slack = float(np.mean(np.any(lengths < float(rest), axis=1)))
+    targets = None
+    if move is not None and all(f"target_{a}" in move for a in "xyz"):
+        targets = np.column_stack([move[f"target_{a}"] for a in "xyz"])
+    return Tracking(path, str(calibration), samples["t"][sel], true[sel], stretch[sel],
+                    from_counts[sel], targets, slack)
+
+
+def figures(result: Tracking, folder: str | os.PathLike, *, force: bool = True) -> list[Path]:
+    """Fig. 6.4 (the path from above) and Fig. 6.5 (x, y, z over time) as PNG."""
+    from softlab.figures import pyplot, save_png, value_text
+
+    folder = Path(folder)
+    if not folder.exists():
+        if not folder.parent.exists():
+            raise BadInput(f"the folder '{folder.parent}' does not exist")
+        folder.mkdir()
+    plt = pyplot()
+    mm = 1e3
+    rmse = result.rmse()
+    colours = {"EM tracker": "tab:red", "stretch sensors": "tab:blue", "counters": "tab:green"}
+    tips = {"EM tracker": result.truth, "stretch sensors": result.stretch,
+            "counters": result.counters}
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for name, tip in tips.items():
+        ax.plot(tip[:, 0] * mm, tip[:, 1] * mm, lw=1.0, color=colours[name], label=name)
+    if result.targets is not None:
+        ax.plot(result.targets[:, 0] * mm, result.targets[:, 1] * mm, "kx", ms=7,
+                label="targets")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    slack = value_text(None if result.slack_fraction is None else 100 * result.slack_fraction,
+                       "{:.0f} %")
+    ax.set_title(f"tip from above (cf. seed 003 Fig. 6.4): RMSE stretch "
+                 f"{value_text(rmse['stretch']['total_m'] * mm, '{:.1f} mm')}, counters "
+                 f"{value_text(rmse['counters']['total_m'] * mm, '{:.1f} mm')}; a sensor slack "
+                 f"in {slack} of samples", fontsize=8)
+    written = [save_png(fig, folder / "fig6-4-circle-top.png", force=force,
+                        inputs=[result.path])]
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+    for k, ax in enumerate(axes):
+        for name, tip in tips.items():
+            wide = name == "EM tracker"  # drawn wide underneath: the counters often cover it
+            ax.plot(result.t, tip[:, k] * mm, lw=2.6 if wide else 1.0, alpha=0.6 if wide else 1,
+                    color=colours[name], label=name)
+        ax.set_ylabel(f"tip {'xyz'[k]} (mm)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle("tip over time (cf. seed 003 Fig. 6.5)", fontsize=10)
+    written.append(save_png(fig, folder / "fig6-5-circle-time.png", force=force,
+                            inputs=[result.path]))
+    return written
+
+
+__all__ = ["Tracking", "figures", "tracking"]
