@@ -13,6 +13,10 @@ BUILD       ?= build
 MCU     := atmega328p
 F_CPU   := 16000000L
 BAUD    ?= 500000
+# The motor driver's wiring (docs/firmware.md): 0 sign-magnitude (PWM = |v|, direction high for
+# v > 0), 1 the thesis's Algorithm 1 (PWM = v or 5 V + v, direction high for v < 0). The
+# harness is built for the same wiring.
+DRIVER  ?= 0
 SKETCH  := sperling_arm
 ELF     := $(BUILD)/$(SKETCH).elf
 HEX     := $(BUILD)/$(SKETCH).hex
@@ -33,13 +37,15 @@ CORE_CXXFLAGS := $(COMMON) -Wall -Wextra -std=gnu++11 -fpermissive -fno-exceptio
                  -fno-threadsafe-statics -DDECIMAL_DIG=__DECIMAL_DIG__
 CORE_CFLAGS   := $(COMMON) -Wall -Wextra -std=gnu11
 SKETCH_FLAGS  := $(COMMON) -Wall -Wextra -Werror -std=gnu++11 -fno-exceptions \
-                 -fno-threadsafe-statics -DSOFTLAB_BAUD=$(BAUD)UL
+                 -fno-threadsafe-statics -DSOFTLAB_BAUD=$(BAUD)UL \
+                 -DSOFTLAB_MOTOR_DRIVER=$(DRIVER)
 LDFLAGS       := -Os -mmcu=$(MCU) -Wl,--gc-sections
 
 # The harness (a host program): simavr's headers and library, flags passed directly
 # (pkg-config for simavr fails without further -dev packages).
 SIMAVR_INC ?= /usr/include/simavr
-HARNESS_CFLAGS := -O2 -Wall -Wextra -Werror -std=gnu11 -I$(SIMAVR_INC)
+HARNESS_CFLAGS := -O2 -Wall -Wextra -Werror -std=gnu11 -I$(SIMAVR_INC) \
+                  -DSOFTLAB_MOTOR_DRIVER=$(DRIVER)
 HARNESS_LIBS   := -lsimavr -lm -lutil
 
 CORE_C   := $(wildcard $(CORE_DIR)/*.c)
@@ -47,7 +53,7 @@ CORE_CPP := $(wildcard $(CORE_DIR)/*.cpp)
 CORE_S   := $(wildcard $(CORE_DIR)/*.S)
 CORE_OBJ := $(patsubst $(CORE_DIR)/%,$(BUILD)/core/%.o,$(CORE_C) $(CORE_CPP) $(CORE_S))
 
-.PHONY: all firmware harness size flash clean
+.PHONY: all firmware harness size flash clean FORCE
 
 all: firmware harness
 
@@ -76,7 +82,13 @@ $(BUILD)/core.a: $(CORE_OBJ)
 	rm -f $@
 	$(AVR_AR) rcs $@ $^
 
-$(BUILD)/$(SKETCH).o: $(SKETCH)/$(SKETCH).ino Makefile | $(BUILD)
+# Rebuild the sketch and the harness when DRIVER changes.
+$(BUILD)/driver.stamp: FORCE | $(BUILD)
+	@echo $(DRIVER) | cmp -s - $@ || echo $(DRIVER) > $@
+
+FORCE:
+
+$(BUILD)/$(SKETCH).o: $(SKETCH)/$(SKETCH).ino Makefile $(BUILD)/driver.stamp | $(BUILD)
 	$(AVR_CXX) $(SKETCH_FLAGS) -x c++ -c $< -o $@
 
 $(ELF): $(BUILD)/$(SKETCH).o $(BUILD)/core.a
@@ -85,7 +97,7 @@ $(ELF): $(BUILD)/$(SKETCH).o $(BUILD)/core.a
 $(HEX): $(ELF)
 	$(OBJCOPY) -O ihex -R .eeprom $< $@
 
-$(HARNESS): harness/avr_harness.c Makefile | $(BUILD)
+$(HARNESS): harness/avr_harness.c Makefile $(BUILD)/driver.stamp | $(BUILD)
 	$(CC) $(HARNESS_CFLAGS) $< -o $@ $(HARNESS_LIBS)
 
 $(BUILD) $(BUILD)/core:

@@ -355,8 +355,14 @@ static int motor_drive(int m)
 		level = d[p->ocr];  /* hardware PWM: duty OCR / 255 */
 	else
 		level = (d[p->pwm_port] & p->pwm_bit) ? 255 : 0;
-	int forward = (d[p->dir_ddr] & p->dir_bit) && (d[p->dir_port] & p->dir_bit);
-	return forward ? level : -level;
+	int dir_high = (d[p->dir_ddr] & p->dir_bit) && (d[p->dir_port] & p->dir_bit);
+#if SOFTLAB_MOTOR_DRIVER == 1
+	/* Algorithm 1's bridge: the motor sees PWM - DIR (255 when the direction pin is high). */
+	return level - (dir_high ? 255 : 0);
+#else
+	/* sign-magnitude: PWM is the magnitude, the direction pin high drives forward */
+	return dir_high ? level : -level;
+#endif
 }
 
 static int reported_drive[N_MOTORS];

@@ -173,7 +173,15 @@ ISR(ADC_vect) {
 }
 
 // --- motors ----------------------------------------------------------------------------------
-// Thesis Algorithm 1: |v| -> PWM duty, sign -> direction pin.
+// The motor driver's wiring, a build setting (make firmware DRIVER=0|1; docs/firmware.md):
+//  0 (default) sign-magnitude, for a driver with a PWM (enable) and a direction input:
+//    PWM duty = |v|, direction HIGH for v > 0 (pull in);
+//  1 thesis Algorithm 1, for a bridge whose two inputs are the PWM and the direction pin:
+//    v >= 0: PWM = v, direction LOW;  v < 0: PWM = 5 V + v (duty 255 - |v|), direction HIGH,
+//    so the motor sees PWM - DIR = v either way.
+#ifndef SOFTLAB_MOTOR_DRIVER
+#define SOFTLAB_MOTOR_DRIVER 0
+#endif
 static void set_drive(uint8_t motor, int16_t drive) {
   if (drive > 255) drive = 255;
   if (drive < -255) drive = -255;
@@ -181,8 +189,13 @@ static void set_drive(uint8_t motor, int16_t drive) {
   if (drive != 0) {
     g_count_sign[motor] = drive > 0 ? 1 : -1;  // the pulses count in the driven direction
   }
+#if SOFTLAB_MOTOR_DRIVER == 1
+  digitalWrite(DIR_PIN[motor], drive < 0 ? HIGH : LOW);
+  analogWrite(PWM_PIN[motor], drive >= 0 ? drive : 255 + drive);
+#else
   digitalWrite(DIR_PIN[motor], drive > 0 ? HIGH : LOW);
   analogWrite(PWM_PIN[motor], drive >= 0 ? drive : -drive);
+#endif
 }
 
 static void stop_motors() {
