@@ -36,8 +36,9 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Per configuration: point-to-point and marker-to-curve errors of window-averaged
-        estimates, seed 000's average and minimum median error, and its Fig. 6.
+        """Seed 000 per configuration: point-to-point and marker-to-curve errors, Fig. 6.
+
+        Both from window-averaged estimates; prints seed 000's average and minimum median error.
 
         Example: softlab configuration-errors lvpcc-56.h5 --plot fig6.png
         """

@@ -114,8 +114,9 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Fit the continuous-curvature model per everted length: order n, L0, K, c, and
-        eq. (4)'s cable pull P(L0, theta) (seed 004 Table I, Fig. 3, Fig. 4).
+        """Seed 004: fit order n, L0, K, c per everted length; Table I, Fig. 3, eq. (4).
+
+        Also eq. (4)'s cable pull P(L0, theta) over every pose, and K(L0).
 
         Example: softlab fit steer.h5 --plot figs/
         """

@@ -27,8 +27,9 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """The tip during a move from the EM tracker, the stretch sensors and the counters
-        (seed 003 Figs. 6.4-6.5), with each estimate's RMSE against the tracker.
+        """A move's tip from the EM tracker, the stretch sensors and the counters (Figs 6.4-6.5).
+
+        With each estimate's RMSE against the tracker over the trajectory (seed 003).
 
         Example: softlab tracking circle.h5 --calibration ws.h5 --plot figs/
         """
