@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from softlab.errors import BadInput
+from softlab.figures import guard_text
 
 #: Line colours per model, the paper's where it has one (CC green, LVPCC black, truth red).
 COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
@@ -77,6 +78,7 @@ def overlay(path, truth, estimates, titles=None, planar=True):
     fig.supxlabel("y (mm)" if planar else "x (mm)", fontsize=9)
     fig.supylabel("x (mm)" if planar else "z (mm)", fontsize=9)
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -97,6 +99,7 @@ def trajectory(path, times, truth, estimates):
     axes[0].legend(fontsize=7)
     axes[-1].set_xlabel("t (s)")
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -118,6 +121,7 @@ def error_per_marker(path, errors, names):
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -143,6 +147,7 @@ def error_histogram(path, errors, bins=40):
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
+    guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -191,6 +196,12 @@ def write_report_plots(report, folder: Path, panels: int = 6) -> list[Path]:
     path = folder / "error_histogram.png"
     error_histogram(path, {r.model: r.errors[evaluate] for r in done})
     written.append(path)
+    if report.configurations and len(names) > 1:  # seed 000 Fig. 6, both metrics
+        from softlab.configuration_errors import boxplots, configuration_errors
+
+        errors = configuration_errors(report.input, [r.model for r in same],
+                                      calibration=report.calibration)
+        written.append(boxplots(errors, folder / "configuration_boxplots.png"))
     return written
 
 

@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from softlab.calibration import zero_phase_lowpass
 from softlab.device import open_device
+from softlab.formats.calibration import save_calibration
 from softlab.models import cc
+from softlab.numerics.calibration import zero_phase_lowpass
 from softlab.protocols import calibrate as pc
 
 TABLE_II_MM = {"pattern1": (9.9, 6.7, 10.6), "pattern2": (10.0, 11.4, 4.2)}
@@ -60,7 +61,7 @@ def measure(repeats: int = 3) -> dict:
         material = tmp / "electrolycra.h5"
         outcome = _calibrate("sim://tensile?seed=1&clock=virtual", "electrolycra-load-unload",
                              tmp / "tensile-run.h5", {})
-        outcome.calibration.save(material, force=True)
+        save_calibration(outcome.calibration, material, force=True)
         for pattern in TABLE_II_MM:
             runs = {}
             for source in ("tensile", "rig"):

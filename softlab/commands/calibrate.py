@@ -189,6 +189,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from softlab.figures import guard_text
     from softlab.protocols.calibrate import read_recording
 
     directory.mkdir(parents=True, exist_ok=True)
@@ -208,6 +209,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
             ax.legend(fontsize=7)
         fig.suptitle("calibration process (cf. seed 003 Fig. 6.1)")
         files.append(directory / "calibration-process.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
         fig, ax = plt.subplots(figsize=(7, 5))
@@ -229,8 +231,13 @@ def write_plots(directory: Path, outcome) -> list[Path]:
                      "x: discarded first cycle", fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "calibration-fit.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
+        from softlab.figures import hysteresis_loops
+
+        loops = hysteresis_loops(cal, directory / "hysteresis-loops.png")
+        files += [loops] if loops is not None else []
     elif cal.protocol == "electrolycra-load-unload":
         m = cal.extras.get("material", {})
         fig, ax = plt.subplots(figsize=(7, 5))
@@ -249,6 +256,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
                      fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "load-unload.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
     else:
@@ -263,6 +271,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
         axes[0, 0].legend(fontsize=7)
         axes[-1, 0].set_xlabel("time (s)")
         files.append(directory / "strip-lengths.png")
+        guard_text(fig)
         fig.savefig(files[-1], dpi=110)
         plt.close(fig)
     return files

@@ -167,8 +167,8 @@ ISUPPORT_PARAMS: dict[str, Param] = {
                           min=0, max=2**63 - 1),
     "tare_s": _pos(3.0, "s", "rest at the start, giving each strip's R0", max=3600),
     "rate_hz": RATE,
-    "material": Param(str, "rig", doc="material curves: 'rig' (Table I) or a calibration "
-                      "file"),
+    "material": Param(str, "", doc="material curves: a tensile calibration file (required), "
+                      "or 'rig' for Table I"),
     "dead_band_ratio": _nonneg(0.005, "1", "change of R/R0 that counts as a reversal"),
     "slack_band_ratio": _nonneg(0.01, "1", "plain strips within this of R0 read as slack"),
     "filter_numtaps": Param(int, 11, unit="1", doc="FIR taps of the prefilter (1: none)",
@@ -186,9 +186,27 @@ class ProtocolDef:
     title: str
 
 
+#: sperling-workspace (softlab/workspace_calibration.py): each tendon alone, then in pairs.
+WORKSPACE_PARAMS: dict[str, Param] = {
+    **SPERLING_PARAMS,
+    "cycles": Param(int, 2, unit="1", doc="passes over every group (the first is discarded)",
+                    min=2, max=MAX_CYCLES),
+    "steps": Param(int, 6, unit="1", doc="steps from 0 up to c_max (and back)", min=1,
+                   max=MAX_STEPS),
+    "c_max_counts": _pos(170.0, "count", "the counter a group's tendons are pulled to",
+                         max=1e7),
+    "groups": Param("strings", ["1", "2", "3", "1+2", "2+3", "1+3"],
+                    doc="tendons stepped together, one group at a time (1, 2+3, ...)",
+                    min_items=1, max_items=64),
+    "slack_length_m": _nonneg(0.0, "m", "reads of a sensor shorter than this are slack and "
+                              "left out (0: the rig's sensor_rest_length_m + 0.5 mm)", max=10),
+}
+
 PROTOCOLS: dict[str, ProtocolDef] = {
     "sperling-cycles": ProtocolDef("sperling-cycles", SPERLING_PARAMS, "tendon",
                                    "stretch-sensor cycles, 3rd-order fit (seed 003, Alg. 2)"),
+    "sperling-workspace": ProtocolDef("sperling-workspace", WORKSPACE_PARAMS, "tendon",
+                                      "each tendon alone and in pairs: the working space"),
     "electrolycra-load-unload": ProtocolDef(
         "electrolycra-load-unload", TENSILE_PARAMS, "tensile",
         "cyclic tensile load/unload curves (seed 002, Table I)"),
@@ -366,6 +384,10 @@ def plan(protocol: Protocol, rig: Rig) -> Iterator[Msg]:
     name, p = protocol.name, protocol.params
     if name == "sperling-cycles":
         return sperling_plan(p, rig)
+    if name == "sperling-workspace":
+        from softlab.workspace_calibration import workspace_plan
+
+        return workspace_plan(p, rig, len(_tendons(rig)))
     if name == "electrolycra-load-unload":
         return tensile_plan(p, rig)
     return isupport_plan(name, p, rig)
@@ -522,7 +544,7 @@ def analyse(path: Path, protocol: Protocol) -> tuple[Calibration, dict[str, Any]
     rec = read_recording(path)
     if len(rec.t) == 0:
         raise CalibrationError(f"'{path}' holds no samples to calibrate from")
-    if protocol.name == "sperling-cycles":
+    if protocol.name in ("sperling-cycles", "sperling-workspace"):
         cal, report = analyse_sperling(rec, protocol.params)
     elif protocol.name == "electrolycra-load-unload":
         cal, report = analyse_tensile(rec, protocol.params)
@@ -595,7 +617,12 @@ def analyse_sperling(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration,
                     "discard_cycles"]), "r_min_ohm": float(np.min(r_mean[sel])),
                     "r_max_ohm": float(np.max(r_mean[sel])),
                     "r_span_ohm": float(np.ptp(r_mean[sel]))})
-        x, y = r_mean[used], l_mean[used]
+        keep = used
+        if p.get("slack_length_m") is not None:  # sperling-workspace: drop slack-sensor reads
+            from softlab.workspace_calibration import taut_reads
+
+            keep = used & taut_reads(l_mean, p["slack_length_m"], rig)
+        x, y = r_mean[keep], l_mean[keep]
         ok = np.isfinite(x) & np.isfinite(y)
         noise = float(np.nanmedian(r_std[used])) if np.isfinite(r_std[used]).any() else 0.0
         span_l = float(np.ptp(y[ok])) if ok.any() else 0.0
@@ -859,8 +886,18 @@ def _table1(rig: Rig) -> dict[str, Any] | None:
 
 
 # --- I-Support ---------------------------------------------------------------------------------
+#: Why there is no default strip material: Table I's curves ('rig') give 10-16 mm strip errors on
+#: the simulated module (negative R^2 on the prestretched strips), a tensile calibration 1-2 mm.
+MATERIAL_FIRST = ("the strips need the Electrolycra material curves: calibrate the material "
+                  "first (softlab calibrate -d sim://tensile -p electrolycra-load-unload -o "
+                  "material.h5) and pass --material material.h5; --material rig uses the rig's "
+                  "Table I curves instead (about 10x larger strip errors)")
+
+
 def _material_curves(material: str, rig: Rig) -> tuple[Curve, Curve | None, str]:
     """(load, unload, description) of strain(R/R0) from the rig's Table I or a calibration."""
+    if not material:
+        raise BadInput(MATERIAL_FIRST)
     if material == "rig":
         g = rig.geometry
         if "load_curve_coefficients_ratio" not in g:
