@@ -37,6 +37,8 @@ from typing import Any
 import numpy as np
 
 from softlab.errors import BadInput
+from softlab.protocols.runner import MOVING_CHUNK_S, Runner, planned_duration
+from softlab.rigs import counter_channels
 
 PROTOCOL = "growing-steering"
 _KEYS = {"protocol", "rig", "title", "description", "lengths_m", "steps_count",
@@ -144,7 +146,15 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
     """The whole plan (a list of runner steps), checked against the rig's limits."""
     from softlab.models.ik import GrowingRobot
     from softlab.protocols import move as mv
-    from softlab.protocols.runner import acquire, collect, command, phase, stop_stream, stream
+    from softlab.protocols.runner import (
+        acquire,
+        collect,
+        command,
+        phase,
+        settle,
+        stop_stream,
+        stream,
+    )
 
     if spec.rig != rig.name:
         raise BadInput(f"{spec.source} is written for rig '{spec.rig}', not '{rig.name}'")
@@ -157,7 +167,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
 
             raise LimitError(f"{spec.source}: everted length {length0:g} m is outside the "
                              f"length motor's limits [{lo:g}, {hi:g}] m")
-    motion = mv._actuator_motion(rig)
+    motion = mv.actuator_motion(rig)
     start = np.zeros(len(rig.actuators)) if start_counts is None else np.asarray(start_counts,
                                                                                  float)
 
@@ -175,7 +185,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
             for target, label in ((release, f"L0 {length0:g} m: release the cable"),
                                   (straight, f"L0 {length0:g} m: evert")):
                 yield command("targets", *[int(v) for v in target])
-                yield mv.settle(target, spec.tolerance_counts, spec.settle_hold_s,
+                yield settle(target, spec.tolerance_counts, spec.settle_hold_s,
                                 mv.auto_time(np.asarray(target) - previous, motion), label)
                 previous = np.asarray(target, float)
             for k, theta in enumerate(spec.nominal_angles):
@@ -183,7 +193,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
                 target = pose_counts(rig, length0, pull)
                 label = f"L0 {length0:g} m, pose {k}"
                 yield command("targets", *[int(v) for v in target])
-                yield mv.settle(target, spec.tolerance_counts, spec.settle_hold_s,
+                yield settle(target, spec.tolerance_counts, spec.settle_hold_s,
                                 mv.auto_time(target - previous, motion), label)
                 previous = target.astype(float)
                 yield phase("pose", index=index, group=group, length0_m=length0,
@@ -194,7 +204,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
         final = previous.copy()
         final[[i for i, a in enumerate(rig.actuators) if a.kind == "cable-motor"]] = 0
         yield command("targets", *[int(v) for v in final])
-        yield mv.settle(final, spec.tolerance_counts, spec.settle_hold_s,
+        yield settle(final, spec.tolerance_counts, spec.settle_hold_s,
                         mv.auto_time(final - previous, motion), "release the cable")
         yield stop_stream()
 
@@ -205,23 +215,21 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
 
 def expected_duration(steps) -> float:
     """An upper bound of the plan's length, s (acquisitions and settle timeouts)."""
-    return float(sum(m.args["duration_s"] if m.kind == "acquire" else m.args["timeout_s"]
-                     for m in steps if m.kind in ("acquire", "settle")))
+    return planned_duration(steps)
 
 
 def run(device, spec: SteeringSpec, output: str | os.PathLike, *, force: bool = False,
         wire: bool = True, subscribers: Iterable = ()):
     """Plan, check, then run the static-steering experiment on ``device`` into ``output``."""
-    from softlab.protocols import move as mv
     from softlab.protocols.session import create_session
 
     reading = device.read_now()
-    start = [reading[c] for _, c in mv.counter_channels(device.rig) if c in reading]
+    start = [reading[c] for _, c in counter_channels(device.rig) if c in reading]
     steps = plan(spec, device.rig, start)
     session = create_session(device, Path(output), PROTOCOL, spec.params(), force=force,
                              wire=wire)
-    runner = mv.MotionRunner(device, session, subscribers, point_names=("x", "y"),
-                             expected_s=expected_duration(steps))
+    runner = Runner(device, session, subscribers, moving_chunk_s=MOVING_CHUNK_S,
+                    point_names=("x", "y"), expected_s=expected_duration(steps))
     return runner.run(iter(steps))
 
 

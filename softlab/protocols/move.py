@@ -315,7 +315,7 @@ def _solve_timed(solver, points: np.ndarray) -> np.ndarray:
     return times
 
 
-def _actuator_motion(rig: Rig):
+def actuator_motion(rig: Rig):
     """Per counted actuator: (name, travel per count m, max speed m/s, speed limits)."""
     out = []
     for a in rig.actuators:
@@ -342,7 +342,7 @@ def check_plan(steps: list[Msg], rig: Rig, start_counts: Sequence[float],
 
     Raises LimitError naming the step's label (the following ``settle``'s) and the actuator.
     """
-    motion = _actuator_motion(rig)
+    motion = actuator_motion(rig)
     position = np.asarray(start_counts, dtype=float)
     pending: tuple[np.ndarray, int] | None = None
     for k, msg in enumerate(steps):
@@ -420,7 +420,7 @@ def point_times(tr: Trajectory, counts: np.ndarray, start: np.ndarray, rig: Rig,
     """The time allowed for each point: the trajectory's ``point_time_s`` or :func:`auto_time`."""
     if tr.point_time_s is not None:
         return np.full(len(counts), float(tr.point_time_s))
-    motion = _actuator_motion(rig)
+    motion = actuator_motion(rig)
     previous = np.zeros(counts.shape[1]) if homed else np.asarray(start, float)
     out = []
     for c in counts:
