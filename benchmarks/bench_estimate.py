@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -278,8 +279,8 @@ def held_out_set(k: int, seed: int = 2026):
 def held_out_rig(p: float, gravity_angle: float, noise: bool):
     text = joint_rig(p, p).text
     text = text.replace("stiffness_ripple_ratio = 0.1 ", "stiffness_ripple_ratio = 0.0 ")
-    text = text.replace("rod_mass_per_length_kg_per_m = 0.0 ",
-                        f"rod_mass_per_length_kg_per_m = {HELD_OUT_MASS} ")
+    text = re.sub(r"rod_mass_per_length_kg_per_m = [0-9.]+",
+                  f"rod_mass_per_length_kg_per_m = {HELD_OUT_MASS}", text)
     text = text.replace("rod_gravity_angle_rad = 3.141592653589793 ",
                         f"rod_gravity_angle_rad = {gravity_angle!r} ")
     if not noise:   # a rig without noise figures: the rod fits every sample alone

@@ -5,6 +5,7 @@ end to end on the shipped replay."""
 from __future__ import annotations
 
 import json
+import re
 
 import h5py
 import numpy as np
@@ -18,7 +19,20 @@ from softlab.rigs import load_rig, parse_rig
 
 from .conftest import REPLAYS, assert_one_line_error
 
-JOINT = load_rig("lvpcc-joint")
+
+def _test_joint():
+    """The joint with a rod block of known values: no gravity (the shapes below are solved
+    without it, EI / h = 2 N m) and a bellows ripple in the estimator's own keys."""
+    text = load_rig("lvpcc-joint").text
+    text = re.sub(r"rod_mass_per_length_kg_per_m = [0-9.]+", "rod_mass_per_length_kg_per_m = 0.0",
+                  text)
+    text = re.sub(r"rod_unit_bend_moment_nm = [0-9.]+", "rod_unit_bend_moment_nm = 2.0", text)
+    text = text.replace("rod_gravity_angle_rad", "rod_stiffness_ripple_ratio = 0.1\n"
+                        "rod_stiffness_ripple_count = 4.0\nrod_gravity_angle_rad", 1)
+    return parse_rig(text, source="lvpcc-joint (test rod block)")
+
+
+JOINT = _test_joint()
 G = JOINT.geometry
 H, R = G["length_m"], G["sensor_offset_m"]
 P1, P2 = G["sensor1_fraction_ratio"], G["sensor2_fraction_ratio"]
@@ -30,8 +44,8 @@ def _samples(fx, fy, m, repeats=1):
     """Exact readings and marker positions of the simulator's rod (bellows ripple included)."""
     ei = G["rod_unit_bend_moment_nm"] * H
     grid = rod_grid(H, [P1 * H, (1 - P2) * H, *MARKERS], max_step=0.0005)
-    sol = solve_rod(fx, fy, m, ei, H, grid, ripple=G["stiffness_ripple_ratio"],
-                    ripple_count=G["bellows_count"])
+    sol = solve_rod(fx, fy, m, ei, H, grid, ripple=G["rod_stiffness_ripple_ratio"],
+                    ripple_count=G["rod_stiffness_ripple_count"])
 
     def at(v):
         return int(np.argmin(np.abs(grid - v)))

@@ -16,9 +16,12 @@ From the rig file (``data/rigs/lvpcc-joint.toml``, the block "rod estimator"):
 * ``rod_mass_per_length_kg_per_m`` and ``rod_gravity_angle_rad`` (optional, with the stiffness):
   the rod's own weight, ``w / EI = mass_per_length g / EI`` along the gravity direction. 0 or
   absent: no gravity.
-* ``stiffness_ripple_ratio`` and ``bellows_count`` (optional, the simulator's keys): the
-  bending stiffness ripples along the bellows, ``EI(s) = EI (1 + ripple cos(2 pi n s / h))``;
-  the fit uses that profile (loads per unit mean-line ``EI``).
+* ``rod_stiffness_ripple_ratio`` and ``rod_stiffness_ripple_count`` (optional, from a bending
+  test of the joint): the bending stiffness ripples along the bellows,
+  ``EI(s) = EI (1 + ripple cos(2 pi n s / h))``; the fit then uses that profile (loads per unit
+  mean-line ``EI``). Absent: a uniform rod. The estimator never reads the simulator's own keys
+  (``stiffness_ripple_ratio``, ``bellows_count``, ...): what it knows of the joint is what a lab
+  would measure and write in this block.
 * Each channel's ``noise``: a weak Tikhonov term toward zero loads, sized so that a load of
   ``LOAD_SCALE`` (dimensionless ``F h^2 / EI``) costs as much as one noise standard deviation of
   misfit, keeps the fit off the far branches that noise alone would call for (a nearly straight
@@ -70,9 +73,9 @@ def rig_physics(rig) -> dict:
                            "needs rod_unit_bend_moment_nm and rod_gravity_angle_rad")
         out["w_over_ei"] = mass * GRAVITY_M_PER_S2 / out["stiffness"]
         out["gravity_angle"] = float(g["rod_gravity_angle_rad"])
-    ripple = float(g.get("stiffness_ripple_ratio", 0.0) or 0.0)
+    ripple = float(g.get("rod_stiffness_ripple_ratio", 0.0) or 0.0)
     if ripple:
-        count = float(g.get("bellows_count", 4.0))
+        count = float(g.get("rod_stiffness_ripple_count", 4.0))
 
         def profile(sigma, ripple=ripple, count=count):
             return 1.0 + ripple * np.cos(2.0 * np.pi * count * np.asarray(sigma))
