@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from softlab.configuration_errors import CURVE_POINTS, configuration_errors
+from softlab.numerics.configurations import CURVE_POINTS, configuration_errors
 from softlab.numerics.metrics import curve_distances
 
 from .conftest import REPLAYS, assert_one_line_error

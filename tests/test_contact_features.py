@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softlab import contact_features as cf
 from softlab.cli import main
 from softlab.errors import BadInput
 from softlab.numerics import contact
+from softlab.numerics import contact_features as cf
 from softlab.protocols import contact as pc
 
 from .conftest import assert_one_line_error

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.io import loadmat
 
-from softlab.export import csv_header, matlab_name
+from softlab.formats.export import csv_header, matlab_name
 
 from .conftest import REPLAYS, assert_one_line_error
 

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from softlab.figures import clean_text, figure_texts, guard_text, hysteresis_loops, pyplot
+from softlab.plots.figures import clean_text, figure_texts, guard_text, hysteresis_loops, pyplot
 
 from .conftest import REPLAYS, assert_one_line_error
 
@@ -144,7 +144,7 @@ def test_move_plot_draws_targets_reached_and_truth(tmp_path, cli, drawn):
 
 
 def test_move_plot_without_a_tracker_has_no_nan(tmp_path, cli, drawn):
-    from softlab.figures import move_figure
+    from softlab.plots.figures import move_figure
 
     session = tmp_path / "move.h5"
     assert cli("move", "--device", "sim://sperling-arm?seed=3&clock=virtual", "--to",

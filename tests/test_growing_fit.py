@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from softlab.growing_fit import Poses, fit_steering, read_poses
 from softlab.models import continuous
+from softlab.numerics.growing_fit import Poses, fit_steering, read_poses
 
 from .conftest import REPLAYS, assert_one_line_error
 

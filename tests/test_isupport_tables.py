@@ -11,7 +11,7 @@ import pytest
 from scipy.signal import filtfilt, firwin
 
 from softlab.cli import main
-from softlab.isupport_tables import output_filter, repeat_windows
+from softlab.numerics.isupport import output_filter, repeat_windows
 from softlab.protocols import calibrate as pc
 
 from .conftest import ROOT, assert_one_line_error

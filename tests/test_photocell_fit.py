@@ -12,7 +12,7 @@ import pytest
 from softlab.cli import main
 from softlab.formats.calibration import load_calibration
 from softlab.models import discs
-from softlab.photocell_fit import fit_law, pcc_from_tip
+from softlab.numerics.photocell_fit import fit_law, pcc_from_tip
 
 from .conftest import REPLAYS, assert_one_line_error
 

@@ -12,8 +12,8 @@ import pytest
 from softlab.cli import main
 from softlab.errors import BadInput
 from softlab.protocols import calibrate as pc
+from softlab.protocols.calibrate import parse_groups, taut_reads
 from softlab.rigs import load_rig
-from softlab.workspace_calibration import parse_groups, taut_reads
 
 from .conftest import ROOT, assert_one_line_error
 

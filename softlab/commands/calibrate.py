@@ -189,7 +189,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from softlab.figures import guard_text
+    from softlab.plots.figures import guard_text
     from softlab.protocols.calibrate import read_recording
 
     directory.mkdir(parents=True, exist_ok=True)
@@ -234,7 +234,7 @@ def write_plots(directory: Path, outcome) -> list[Path]:
         guard_text(fig)
         fig.savefig(files[-1], dpi=120)
         plt.close(fig)
-        from softlab.figures import hysteresis_loops
+        from softlab.plots.figures import hysteresis_loops
 
         loops = hysteresis_loops(cal, directory / "hysteresis-loops.png")
         files += [loops] if loops is not None else []

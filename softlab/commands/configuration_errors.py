@@ -1,6 +1,6 @@
 """``softlab configuration-errors``: seed 000's per-configuration errors, both metrics, Fig. 6.
 
-Thin: parse, call :mod:`softlab.configuration_errors`, print a table (mm) or JSON (SI).
+Thin: parse, call :mod:`softlab.numerics.configurations`, print a table (mm) or JSON (SI).
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ def register(app: typer.Typer) -> None:
         Example: softlab configuration-errors lvpcc-56.h5 --plot fig6.png
         """
         from softlab.commands.ui import err, out
-        from softlab.configuration_errors import boxplots, configuration_errors
         from softlab.errors import BadInput
+        from softlab.numerics.configurations import boxplots, configuration_errors
         from softlab.store import check_output
 
         models = [m.strip() for m in model.split(",") if m.strip()]

@@ -330,8 +330,8 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab train-contact campaign.h5 -o contact-model.skops --classifier all
         """
-        from softlab import contact_features as cf
         from softlab.commands.ui import out
+        from softlab.numerics import contact_features as cf
         from softlab.protocols import contact as pc
         from softlab.store import check_output, distinct_inputs
 

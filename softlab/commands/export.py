@@ -1,7 +1,7 @@
 """``softlab export``: a session's stream groups as CSV files or one MATLAB file.
 
-Thin: parse, call :func:`softlab.export.export`, print what was written. The formats are
-described in :mod:`softlab.export` and ``docs/format.md``.
+Thin: parse, call :func:`softlab.formats.export.export`, print what was written. The formats are
+described in :mod:`softlab.formats.export` and ``docs/format.md``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab export run1.h5 --format mat -o run1.mat
         """
         from softlab.commands.ui import err
-        from softlab.export import export as run_export
+        from softlab.formats.export import export as run_export
 
         written = run_export(file, fmt, output, force=force)
         for path in written:

@@ -1,7 +1,8 @@
 """``softlab steer`` and ``softlab fit``: seed 004's static steering and its model fit.
 
-Thin: parse, call :mod:`softlab.growing_steering` / :mod:`softlab.growing_fit`, print Table I
-(percent of L0, the best order per length in bold), K(L0) and eq. (4).
+Thin: parse, call :mod:`softlab.protocols.growing_steering` /
+:mod:`softlab.numerics.growing_fit`, print Table I (percent of L0, the best order per length in
+bold), K(L0) and eq. (4).
 """
 
 from __future__ import annotations
@@ -76,10 +77,10 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab steer protocols/growing-steering.toml -o steer.h5
         """
-        from softlab import growing_steering as gs
         from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
         from softlab.errors import BadInput
+        from softlab.protocols import growing_steering as gs
         from softlab.rigs import load_rig
         from softlab.store import check_output
 
@@ -121,7 +122,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab fit steer.h5 --plot figs/
         """
         from softlab.commands.ui import err, out
-        from softlab.growing_fit import fit_session, write_figures
+        from softlab.numerics.growing_fit import fit_session, write_figures
 
         result = fit_session(file, _orders(orders))
         files = write_figures(result, plot, inputs=[file]) if plot is not None else []

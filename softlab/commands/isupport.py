@@ -1,6 +1,6 @@
 """``softlab pattern-errors`` and ``softlab generalize``: seed 002's Tables II and III.
 
-Thin: parse, call :mod:`softlab.isupport_tables`, print the tables (mm, %) or JSON (SI).
+Thin: parse, call :mod:`softlab.numerics.isupport`, print the tables (mm, %) or JSON (SI).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.commands.ui import out
         from softlab.errors import BadInput
-        from softlab.isupport_tables import session_errors, table
+        from softlab.numerics.isupport import session_errors, table
 
         if output_filter_hz < 0:
             raise BadInput(f"--output-filter-hz must be 0 (none) or more, got "
@@ -79,8 +79,8 @@ def register(app: typer.Typer) -> None:
         material.h5 -o gen/ --test-device "sim://isupport?seed=4"
         """
         from softlab.commands.ui import err, out
-        from softlab.isupport_tables import generalize as run
-        from softlab.isupport_tables import load_generalization, table
+        from softlab.numerics.isupport import generalize as run
+        from softlab.numerics.isupport import load_generalization, table
 
         spec = load_generalization(protocol)
         extra: dict[str, dict] = {}

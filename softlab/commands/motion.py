@@ -227,7 +227,7 @@ def register(app: typer.Typer) -> None:
                                  subscribers=[display])
         print_result(result.run, output)
         if plot is not None and result.points:
-            from softlab.figures import move_figure
+            from softlab.plots.figures import move_figure
 
             err.print(f"move plot: {move_figure(output, plot, force=force)}")
         if as_json:
@@ -445,7 +445,7 @@ def plot_step_response(result, path: Path) -> Path:
     top.legend(fontsize=8)
     s = spec.results
     if s.get("rise_time_s") is not None:
-        from softlab.figures import value_text
+        from softlab.plots.figures import value_text
 
         sse = s.get("steady_state_error_m")
         top.set_title(f"rise {s['rise_time_s']:.2f} s, overshoot "
@@ -453,7 +453,7 @@ def plot_step_response(result, path: Path) -> Path:
                       f"{value_text(s.get('settling_time_s'), '{:.2f} s', 'never (not settled)')}"
                       f", SSE {value_text(None if sse is None else sse * 1000, '{:.2f} mm')}",
                       fontsize=9)
-    from softlab.figures import guard_text
+    from softlab.plots.figures import guard_text
 
     guard_text(fig)
     bottom.set_ylabel("speed u")

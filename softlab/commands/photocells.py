@@ -1,6 +1,6 @@
 """``softlab fit-photocells``: seed 001's eqs 7-10 constants from a recording with a tracker.
 
-Thin: parse, call :mod:`softlab.photocell_fit`, print the constants beside the rig's.
+Thin: parse, call :mod:`softlab.numerics.photocell_fit`, print the constants beside the rig's.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.commands.ui import err, out
         from softlab.errors import BadInput
-        from softlab.photocell_fit import fit_session, save_calibration
+        from softlab.numerics.photocell_fit import fit_session, save_calibration
         from softlab.store import SessionReader, check_output
 
         if initial_s is not None and not initial_s > 0:

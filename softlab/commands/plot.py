@@ -1,6 +1,6 @@
 """``softlab plot``: any session's channels over time, as a PNG.
 
-Thin: parse, call :func:`softlab.figures.session_timeseries`, print the file written.
+Thin: parse, call :func:`softlab.plots.figures.session_timeseries`, print the file written.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab plot run1.h5 stretch* truth/tip_z -o run1.png
         """
         from softlab.commands.ui import err
-        from softlab.figures import session_timeseries
+        from softlab.plots.figures import session_timeseries
 
         path = session_timeseries(file, channels or (), output, force=force, start_s=start,
                                   stop_s=stop)

@@ -1,6 +1,6 @@
 """``softlab tracking``: a move's tip from the tracker, the stretch sensors and the counters.
 
-Thin: parse, call :mod:`softlab.circle_tracking`, print RMSE (mm) or JSON (SI).
+Thin: parse, call :mod:`softlab.protocols.tracking`, print RMSE (mm) or JSON (SI).
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab tracking circle.h5 --calibration ws.h5 --plot figs/
         """
-        from softlab.circle_tracking import figures
-        from softlab.circle_tracking import tracking as run
         from softlab.commands.ui import err, out
+        from softlab.protocols.tracking import figures
+        from softlab.protocols.tracking import tracking as run
 
         result = run(file, calibration)
         files = figures(result, plot) if plot is not None else []

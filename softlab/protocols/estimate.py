@@ -420,7 +420,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
         for name in names:
             func = get(name)
             if output_filter_hz:
-                from softlab.isupport_tables import filtered_estimator
+                from softlab.numerics.isupport import filtered_estimator
 
                 func = filtered_estimator(func, times, output_filter_hz)
             try:
@@ -497,7 +497,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
             if r.skipped is None:
                 r.metrics["length_rmse_m"] = dict(report.length_rmse_m)
     if plot_dir is not None:
-        from softlab import plots
+        from softlab.plots import estimates as plots
 
         report.plots = plots.write_report_plots(report, Path(plot_dir))
     return report

@@ -193,7 +193,7 @@ def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: i
     Top: marker-to-curve (the paper's Fig. 6 metric); bottom: point-to-point. Boxes: 25th-75th
     percentile (black), median (cyan), whiskers within 1.5 IQR, outliers as points.
     """
-    from softlab.figures import pyplot, save_png
+    from softlab.plots.figures import pyplot, save_png
 
     plt = pyplot()
     pick = pick_configurations(report.configurations, shown)

@@ -1,6 +1,6 @@
 """Fit the continuous-curvature model to a static-steering session (seed 004, Table I, Fig. 3-4).
 
-Input: a ``growing-steering`` session (:mod:`softlab.growing_steering`): per pose, the tip
+Input: a ``growing-steering`` session (:mod:`softlab.protocols.growing_steering`): per pose, the tip
 ``(x, y, theta)`` from the tracker averaged over the pose's dwell, and the steering motor angle P
 from its counter. Per everted length (one group of poses) and per order ``n = 1..5``
 (:func:`softlab.models.continuous.fit` with that one order):
@@ -228,7 +228,7 @@ def fit_session(path: str | os.PathLike, orders=ORDERS) -> SteeringFit:
 def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool = True,
                   inputs=()) -> list[Path]:
     """Fig. 3 (tip paths, L(theta), c(theta) per length) and Fig. 4 (P vs theta) as PNG."""
-    from softlab.figures import pyplot, save_png
+    from softlab.plots.figures import pyplot, save_png
 
     folder = Path(folder)
     if not folder.exists():

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from softlab.errors import BadInput
-from softlab.figures import guard_text
+from softlab.plots.figures import guard_text
 
 #: Line colours per model, the paper's where it has one (CC green, LVPCC black, truth red).
 COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
@@ -197,7 +197,7 @@ def write_report_plots(report, folder: Path, panels: int = 6) -> list[Path]:
     error_histogram(path, {r.model: r.errors[evaluate] for r in done})
     written.append(path)
     if report.configurations and len(names) > 1:  # seed 000 Fig. 6, both metrics
-        from softlab.configuration_errors import boxplots, configuration_errors
+        from softlab.numerics.configurations import boxplots, configuration_errors
 
         errors = configuration_errors(report.input, [r.model for r in same],
                                       calibration=report.calibration)

@@ -101,7 +101,7 @@ def tracking(path: str | os.PathLike, calibration: str | os.PathLike) -> Trackin
 
 def figures(result: Tracking, folder: str | os.PathLike, *, force: bool = True) -> list[Path]:
     """Fig. 6.4 (the path from above) and Fig. 6.5 (x, y, z over time) as PNG."""
-    from softlab.figures import pyplot, save_png, value_text
+    from softlab.plots.figures import pyplot, save_png, value_text
 
     folder = Path(folder)
     if not folder.exists():

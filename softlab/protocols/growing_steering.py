@@ -4,8 +4,8 @@ The paper's system-identification experiment: the body is everted to each of fou
 (0.5, 0.8, 1.0, 1.2 m), and at each one the steering cable is pulled in steps from a straight
 body to a 90 degree tip angle; at every step the tip position and angle (Optitrack) and the
 steering motor's position are recorded ("twenty sets of tip positions and angles" per length).
-:mod:`softlab.growing_fit` fits the continuous-curvature model to the result (Table I, Fig. 3,
-eq. (4)).
+:mod:`softlab.numerics.growing_fit` fits the continuous-curvature model to the result (Table I,
+Fig. 3, eq. (4)).
 
 A protocol file (``protocols/growing-steering.toml``)::
 
