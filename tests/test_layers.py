@@ -17,7 +17,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "softlab"
-SHARED_PROTOCOL_MODULES = {"runner", "files", "session"}
+SHARED_PROTOCOL_MODULES = {
+    "runner": "the Runner, its steps and handlers, the plan-wide limit check and duration",
+    "files": "finding and reading protocol files",
+    "session": "creating a session for a device; phase windows of a session's events",
+    "motion": "motion limits of counted actuators: check_plan, auto_time (move, growing-steering)",
+}
 
 
 def _module(path: Path) -> str:

@@ -145,7 +145,7 @@ def pose_counts(rig, length0, pull) -> np.ndarray:
 def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
     """The whole plan (a list of runner steps), checked against the rig's limits."""
     from softlab.models.ik import GrowingRobot
-    from softlab.protocols import move as mv
+    from softlab.protocols.motion import actuator_motion, auto_time, check_plan
     from softlab.protocols.runner import (
         acquire,
         collect,
@@ -167,7 +167,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
 
             raise LimitError(f"{spec.source}: everted length {length0:g} m is outside the "
                              f"length motor's limits [{lo:g}, {hi:g}] m")
-    motion = mv.actuator_motion(rig)
+    motion = actuator_motion(rig)
     start = np.zeros(len(rig.actuators)) if start_counts is None else np.asarray(start_counts,
                                                                                  float)
 
@@ -186,7 +186,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
                                   (straight, f"L0 {length0:g} m: evert")):
                 yield command("targets", *[int(v) for v in target])
                 yield settle(target, spec.tolerance_counts, spec.settle_hold_s,
-                                mv.auto_time(np.asarray(target) - previous, motion), label)
+                                auto_time(np.asarray(target) - previous, motion), label)
                 previous = np.asarray(target, float)
             for k, theta in enumerate(spec.nominal_angles):
                 pull = gain * theta
@@ -194,7 +194,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
                 label = f"L0 {length0:g} m, pose {k}"
                 yield command("targets", *[int(v) for v in target])
                 yield settle(target, spec.tolerance_counts, spec.settle_hold_s,
-                                mv.auto_time(target - previous, motion), label)
+                                auto_time(target - previous, motion), label)
                 previous = target.astype(float)
                 yield phase("pose", index=index, group=group, length0_m=length0,
                             pull_rad=pull, nominal_tip_angle_rad=float(theta))
@@ -205,11 +205,11 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
         final[[i for i, a in enumerate(rig.actuators) if a.kind == "cable-motor"]] = 0
         yield command("targets", *[int(v) for v in final])
         yield settle(final, spec.tolerance_counts, spec.settle_hold_s,
-                        mv.auto_time(final - previous, motion), "release the cable")
+                        auto_time(final - previous, motion), "release the cable")
         yield stop_stream()
 
     steps_list = collect(steps())
-    mv.check_plan(steps_list, rig, start)
+    check_plan(steps_list, rig, start)
     return steps_list
 
 
