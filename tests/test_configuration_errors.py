@@ -9,8 +9,9 @@ import h5py
 import numpy as np
 import pytest
 
-from softlab.numerics.configurations import CURVE_POINTS, configuration_errors
+from softlab.numerics.configurations import CURVE_POINTS
 from softlab.numerics.metrics import curve_distances
+from softlab.protocols.estimate import configuration_errors
 
 from .conftest import REPLAYS, assert_one_line_error
 

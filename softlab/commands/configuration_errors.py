@@ -44,7 +44,8 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.commands.ui import err, out
         from softlab.errors import BadInput
-        from softlab.numerics.configurations import boxplots, configuration_errors
+        from softlab.plots.estimates import boxplots
+        from softlab.protocols.estimate import configuration_errors
         from softlab.store import check_output
 
         models = [m.strip() for m in model.split(",") if m.strip()]

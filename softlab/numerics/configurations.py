@@ -24,14 +24,12 @@ the corners of a curved body by at most ``kappa c^2 / 8`` for markers ``c`` apar
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from softlab.errors import BadInput
 from softlab.numerics import metrics
 
 #: vertices of a dense centre line: the polyline then lies within R (1 - cos(d/2)) of an arc of
@@ -73,7 +71,7 @@ class ConfigurationReport:
     truth: np.ndarray | None = None  # (K, M, 3) window-averaged tracked markers, m
 
 
-def _truth_points(rig, names, truth) -> np.ndarray:
+def truth_points(rig, names, truth) -> np.ndarray:
     from softlab.estimators._rig import tracked_points
 
     n = len(next(iter(truth.values())))
@@ -134,97 +132,10 @@ def dense_centre_line(model: str, rig, params: dict[str, np.ndarray], points: np
     return curves, curves[:, np.searchsorted(fractions, at)], source
 
 
-def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
-                         calibration: str | os.PathLike | None = None) -> ConfigurationReport:
-    """Both metrics per configuration for each model of a configurations session."""
-    from softlab.estimators import get
-    from softlab.protocols.configurations import hold_windows
-    from softlab.store import SessionReader
-
-    path = Path(path)
-    with SessionReader(path) as reader:
-        rig = reader.rig()
-        if not reader.has_stream("truth"):
-            raise BadInput(f"'{path}' has no ground truth to measure errors against")
-        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
-        samples = reader.stream("samples", stop=n)
-        truth = reader.stream("truth", reader.channel_names("truth"), stop=n)
-        events = reader.events()
-    windows = hold_windows(events)
-    if not windows:
-        raise BadInput(f"'{path}' holds no configurations (no 'configuration' phases): record "
-                       "one with softlab record-protocol")
-    labels = metrics.configuration_labels(samples["t"], [(a, b) for a, b, _ in windows])
-    count = len(windows)
-    cal = None
-    if calibration is not None:
-        from softlab.formats.calibration import load_calibration
-
-        cal = load_calibration(calibration)
-    report = None
-    for name in models:
-        est = get(name)(rig, samples, cal)
-        if est.points is None:
-            raise BadInput(f"model '{name}' estimates no points to compare with the markers")
-        if report is None:
-            report = ConfigurationReport(path, rig.name, count, list(est.point_names))
-            report.truth = metrics.window_average(_truth_points(rig, est.point_names, truth),
-                                                  labels, count)
-        points = metrics.window_average(est.points, labels, count)
-        params = {k: metrics.window_average(v, labels, count) for k, v in est.params.items()}
-        curves, markers, source = dense_centre_line(name, rig, params, points)
-        report.models.append(ModelConfigurations(
-            name, metrics.point_errors(markers, report.truth),
-            metrics.curve_distances(report.truth, curves), source, curves))
-    if report is None:
-        raise BadInput("no model asked for")
-    return report
-
-
 def pick_configurations(count: int, shown: int = 28) -> np.ndarray:
     """Seed 000 shows 28 of its 56 configurations: evenly spaced indices, all if fewer."""
     return np.unique(np.linspace(0, count - 1, min(shown, count)).round().astype(int))
 
 
-def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: int = 28,
-             force: bool = True) -> Path:
-    """Seed 000 Fig. 6: per configuration, a box per model of its markers' errors.
-
-    Top: marker-to-curve (the paper's Fig. 6 metric); bottom: point-to-point. Boxes: 25th-75th
-    percentile (black), median (cyan), whiskers within 1.5 IQR, outliers as points.
-    """
-    from softlab.plots.figures import pyplot, save_png
-
-    plt = pyplot()
-    pick = pick_configurations(report.configurations, shown)
-    k = len(report.models)
-    width = 0.8 / k
-    fig, axes = plt.subplots(2, 1, figsize=(min(16.0, max(8.0, 0.3 * len(pick) * k + 2)), 7),
-                             sharex=True)
-    for ax, metric, title in ((axes[0], "curve", "distance from each marker to the estimated "
-                               "centre line (seed 000 Fig. 6)"),
-                              (axes[1], "point", "point-to-point error of each marker")):
-        for j, m in enumerate(report.models):
-            errors = getattr(m, metric)[pick] * 1e3
-            data = [row[np.isfinite(row)] for row in errors]
-            pos = np.arange(len(pick)) + (j - (k - 1) / 2) * width
-            colour = {"cc": "tab:green", "lvpcc": "black"}.get(m.model, f"C{j}")
-            ax.boxplot(data, positions=pos, widths=width * 0.85, whis=1.5, manage_ticks=False,
-                       boxprops={"color": colour}, whiskerprops={"color": colour},
-                       capprops={"color": colour}, medianprops={"color": "c", "lw": 1.6},
-                       flierprops={"marker": ".", "markersize": 3,
-                                   "markeredgecolor": colour})
-            ax.plot([], [], color=colour, label=m.model)
-        ax.set_ylabel("error (mm)")
-        ax.set_title(title, fontsize=9)
-        ax.grid(alpha=0.3, axis="y")
-        ax.legend(fontsize=8, loc="upper right")
-    axes[1].set_xticks(np.arange(len(pick)), [str(int(c)) for c in pick], fontsize=7)
-    axes[1].set_xlabel("configuration")
-    fig.suptitle(f"{report.input.name}: {len(pick)} of {report.configurations} configurations, "
-                 "window-averaged estimates", fontsize=10)
-    return save_png(fig, output, force=force, inputs=[report.input])
-
-
-__all__ = ["CURVE_POINTS", "ConfigurationReport", "ModelConfigurations", "boxplots",
-           "configuration_errors", "dense_centre_line", "pick_configurations"]
+__all__ = ["CURVE_POINTS", "DEFAULT_MODELS", "ConfigurationReport", "ModelConfigurations",
+           "dense_centre_line", "pick_configurations", "truth_points"]

@@ -10,25 +10,18 @@ The functions take plain arrays (SI units; the figures label mm) and write one f
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 from softlab.errors import BadInput
-from softlab.plots.figures import guard_text
+from softlab.numerics.configurations import ConfigurationReport, pick_configurations
+from softlab.plots.figures import guard_text, pyplot, save_png
 
 #: Line colours per model, the paper's where it has one (CC green, LVPCC black, truth red).
 COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
            "continuous": "tab:purple", "discs": "tab:orange"}
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _colour(name: str, k: int) -> str:
@@ -51,7 +44,7 @@ def overlay(path, truth, estimates, titles=None, planar=True):
         Draw (y, x) of a planar rig (the joint upright, as seed 000's Fig. 5); otherwise
         (x, z), the spatial rigs' bending plane seen from the side.
     """
-    plt = _pyplot()
+    plt = pyplot()
     k = len(truth)
     cols = min(k, 3)
     rows = int(np.ceil(k / max(cols, 1)))
@@ -88,7 +81,7 @@ def trajectory(path, times, truth, estimates):
 
     truth : ndarray (n, 3) m; estimates : {model: ndarray (n, 3)} m; times : ndarray (n,) s.
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
     for k, ax in enumerate(axes):
         ax.plot(times, truth[:, k] * 1e3, color=COLOURS["truth"], lw=2, label="truth")
@@ -109,7 +102,7 @@ def error_per_marker(path, errors, names):
 
     errors : {model: ndarray (M,)} metres; names : M marker names.
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     x = np.arange(len(names))
     for j, (name, values) in enumerate(errors.items()):
@@ -131,7 +124,7 @@ def error_histogram(path, errors, bins=40):
 
     errors : {model: ndarray, any shape} metres (non-finite values ignored).
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     finite = {k: np.asarray(v, float).reshape(-1) for k, v in errors.items()}
     finite = {k: v[np.isfinite(v)] * 1e3 for k, v in finite.items()}
@@ -152,8 +145,14 @@ def error_histogram(path, errors, bins=40):
     plt.close(fig)
 
 
-def write_report_plots(report, folder: Path, panels: int = 6) -> list[Path]:
-    """The three figures of an estimate report into ``folder``; returns their paths."""
+def write_report_plots(report, folder: Path, panels: int = 6, *,
+                       configuration_errors=None) -> list[Path]:
+    """The three figures of an estimate report into ``folder``; returns their paths.
+
+    ``configuration_errors(path, models, calibration=...)``: the per-configuration errors of a
+    configurations session (:func:`softlab.protocols.estimate.configuration_errors`), drawn as
+    seed 000's Fig. 6 box plots when the report holds configurations.
+    """
     folder = Path(folder)
     done = [r for r in report.results if r.skipped is None and r.errors is not None]
     if not report.has_truth or not done:
@@ -196,13 +195,51 @@ def write_report_plots(report, folder: Path, panels: int = 6) -> list[Path]:
     path = folder / "error_histogram.png"
     error_histogram(path, {r.model: r.errors[evaluate] for r in done})
     written.append(path)
-    if report.configurations and len(names) > 1:  # seed 000 Fig. 6, both metrics
-        from softlab.numerics.configurations import boxplots, configuration_errors
-
+    if report.configurations and len(names) > 1 and configuration_errors is not None:
+        # seed 000 Fig. 6, both metrics
         errors = configuration_errors(report.input, [r.model for r in same],
                                       calibration=report.calibration)
         written.append(boxplots(errors, folder / "configuration_boxplots.png"))
     return written
 
 
-__all__ = ["error_histogram", "error_per_marker", "overlay", "trajectory", "write_report_plots"]
+def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: int = 28,
+             force: bool = True) -> Path:
+    """Seed 000 Fig. 6: per configuration, a box per model of its markers' errors.
+
+    Top: marker-to-curve (the paper's Fig. 6 metric); bottom: point-to-point. Boxes: 25th-75th
+    percentile (black), median (cyan), whiskers within 1.5 IQR, outliers as points.
+    """
+    plt = pyplot()
+    pick = pick_configurations(report.configurations, shown)
+    k = len(report.models)
+    width = 0.8 / k
+    fig, axes = plt.subplots(2, 1, figsize=(min(16.0, max(8.0, 0.3 * len(pick) * k + 2)), 7),
+                             sharex=True)
+    for ax, metric, title in ((axes[0], "curve", "distance from each marker to the estimated "
+                               "centre line (seed 000 Fig. 6)"),
+                              (axes[1], "point", "point-to-point error of each marker")):
+        for j, m in enumerate(report.models):
+            errors = getattr(m, metric)[pick] * 1e3
+            data = [row[np.isfinite(row)] for row in errors]
+            pos = np.arange(len(pick)) + (j - (k - 1) / 2) * width
+            colour = {"cc": "tab:green", "lvpcc": "black"}.get(m.model, f"C{j}")
+            ax.boxplot(data, positions=pos, widths=width * 0.85, whis=1.5, manage_ticks=False,
+                       boxprops={"color": colour}, whiskerprops={"color": colour},
+                       capprops={"color": colour}, medianprops={"color": "c", "lw": 1.6},
+                       flierprops={"marker": ".", "markersize": 3,
+                                   "markeredgecolor": colour})
+            ax.plot([], [], color=colour, label=m.model)
+        ax.set_ylabel("error (mm)")
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=8, loc="upper right")
+    axes[1].set_xticks(np.arange(len(pick)), [str(int(c)) for c in pick], fontsize=7)
+    axes[1].set_xlabel("configuration")
+    fig.suptitle(f"{report.input.name}: {len(pick)} of {report.configurations} configurations, "
+                 "window-averaged estimates", fontsize=10)
+    return save_png(fig, output, force=force, inputs=[report.input])
+
+
+__all__ = ["boxplots", "error_histogram", "error_per_marker", "overlay", "trajectory",
+           "write_report_plots"]

@@ -38,6 +38,13 @@ from softlab.errors import BadInput, SessionFileError
 from softlab.estimators import Estimate, available, get
 from softlab.estimators._rig import tracked_points
 from softlab.numerics import metrics
+from softlab.numerics.configurations import (
+    DEFAULT_MODELS,
+    ConfigurationReport,
+    ModelConfigurations,
+    dense_centre_line,
+    truth_points,
+)
 from softlab.protocols.session import phase_windows
 from softlab.store import SessionReader, check_output, open_h5_update
 
@@ -499,7 +506,8 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
     if plot_dir is not None:
         from softlab.plots import estimates as plots
 
-        report.plots = plots.write_report_plots(report, Path(plot_dir))
+        report.plots = plots.write_report_plots(report, Path(plot_dir),
+                                                configuration_errors=configuration_errors)
     return report
 
 
@@ -593,7 +601,54 @@ class _OutputWriter:
             self.tmp.unlink()
 
 
-__all__ = ["BLOCK_ROWS", "EstimateReport", "ModelResult", "estimate_session", "model_names"]
+def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
+                         calibration: str | os.PathLike | None = None) -> ConfigurationReport:
+    """Both metrics per configuration for each model of a configurations session."""
+    from softlab.estimators import get
+    from softlab.store import SessionReader
+
+    path = Path(path)
+    with SessionReader(path) as reader:
+        rig = reader.rig()
+        if not reader.has_stream("truth"):
+            raise BadInput(f"'{path}' has no ground truth to measure errors against")
+        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
+        samples = reader.stream("samples", stop=n)
+        truth = reader.stream("truth", reader.channel_names("truth"), stop=n)
+        events = reader.events()
+    windows = phase_windows(events, "configuration")
+    if not windows:
+        raise BadInput(f"'{path}' holds no configurations (no 'configuration' phases): record "
+                       "one with softlab record-protocol")
+    labels = metrics.configuration_labels(samples["t"], [(a, b) for a, b, _ in windows])
+    count = len(windows)
+    cal = None
+    if calibration is not None:
+        from softlab.formats.calibration import load_calibration
+
+        cal = load_calibration(calibration)
+    report = None
+    for name in models:
+        est = get(name)(rig, samples, cal)
+        if est.points is None:
+            raise BadInput(f"model '{name}' estimates no points to compare with the markers")
+        if report is None:
+            report = ConfigurationReport(path, rig.name, count, list(est.point_names))
+            report.truth = metrics.window_average(truth_points(rig, est.point_names, truth),
+                                                  labels, count)
+        points = metrics.window_average(est.points, labels, count)
+        params = {k: metrics.window_average(v, labels, count) for k, v in est.params.items()}
+        curves, markers, source = dense_centre_line(name, rig, params, points)
+        report.models.append(ModelConfigurations(
+            name, metrics.point_errors(markers, report.truth),
+            metrics.curve_distances(report.truth, curves), source, curves))
+    if report is None:
+        raise BadInput("no model asked for")
+    return report
+
+
+__all__ = ["BLOCK_ROWS", "EstimateReport", "ModelResult", "configuration_errors",
+           "estimate_session", "model_names"]
 
 
 def _json_floats(values: np.ndarray) -> list[float | None]:
