@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from softlab.models import continuous
-from softlab.numerics.growing_fit import Poses, fit_steering, read_poses
+from softlab.numerics.growing_fit import Poses, fit_steering
+from softlab.protocols.growing_steering import read_poses
 
 from .conftest import REPLAYS, assert_one_line_error
 

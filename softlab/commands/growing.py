@@ -122,7 +122,8 @@ def register(app: typer.Typer) -> None:
         Example: softlab fit steer.h5 --plot figs/
         """
         from softlab.commands.ui import err, out
-        from softlab.numerics.growing_fit import fit_session, write_figures
+        from softlab.plots.growing import write_figures
+        from softlab.protocols.growing_steering import fit_session
 
         result = fit_session(file, _orders(orders))
         files = write_figures(result, plot, inputs=[file]) if plot is not None else []

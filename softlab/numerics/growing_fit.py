@@ -16,14 +16,16 @@ from its counter. Per everted length (one group of poses) and per order ``n = 1.
 Across lengths: ``K(L0)``, a polynomial fit (degree 2, fewer with fewer lengths) of the K of the
 order best on average, and eq. (4), ``P(L0, theta) = (a L0^2 + b L0 + g) theta``, by linear
 least squares over every pose (the reached motor angles against the measured tip angles).
+
+Pure: the poses are read from a session by
+:func:`softlab.protocols.growing_steering.read_poses`, the figures drawn by
+:mod:`softlab.plots.growing`.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -104,53 +106,6 @@ class SteeringFit:
         }
 
 
-# --- reading a session --------------------------------------------------------------------
-def read_poses(path: str | os.PathLike) -> Poses:
-    """Window-averaged tip and steering angle of every ``pose`` phase of a session."""
-    from softlab.numerics import metrics
-    from softlab.store import SessionReader
-
-    path = Path(path)
-    with SessionReader(path) as reader:
-        rig = reader.rig()
-        events = reader.events()
-        truth_names = reader.channel_names("truth")
-        need = ("tip_x", "tip_y", "tip_theta")
-        if not all(c in truth_names for c in need):
-            raise BadInput(f"'{path}' has no tracked tip (truth tip_x, tip_y, tip_theta): the "
-                           "fit needs the tip position and angle")
-        truth = reader.stream("truth", ["t", *need])
-        steering = [a for a in rig.actuators if a.kind == "cable-motor"]
-        counter = f"{steering[0].name}_count" if steering else None
-        samples = (reader.stream("samples", ["t", counter])
-                   if counter in reader.channel_names("samples") else None)
-    poses = [(t, info) for t, kind, info in events if kind == "phase"
-             and info.get("name") == "pose"]
-    if len(poses) < 2:
-        raise BadInput(f"'{path}' has no static-steering poses (no 'pose' phases): record one "
-                       "with softlab steer protocols/growing-steering.toml")
-    later = [t for t, _, _ in events]
-    windows = []
-    for t, _ in poses:
-        after = [u for u in later if u > t]
-        windows.append((t, min(after) if after else math.inf))
-    labels = metrics.configuration_labels(truth["t"], windows)
-    tip = metrics.window_average(np.column_stack([truth[c] for c in need]), labels,
-                                 len(windows))
-    if samples is not None:
-        per_rev = (steering[0].parameters or {}).get("counts_per_rev", math.nan)
-        count = metrics.window_average(samples[counter],
-                                       metrics.configuration_labels(samples["t"], windows),
-                                       len(windows))
-        pull = count * 2 * math.pi / per_rev
-    else:
-        pull = np.array([float(info.get("pull_rad", math.nan)) for _, info in poses])
-    return Poses(group=np.array([int(info.get("group", 0)) for _, info in poses]),
-                 length0_nominal=np.array([float(info.get("length0_m", math.nan))
-                                           for _, info in poses]),
-                 x=tip[:, 0], y=tip[:, 1], theta=tip[:, 2], pull=pull)
-
-
 # --- fitting ------------------------------------------------------------------------------
 def fit_group(xy, theta, pull=None, orders=ORDERS, length0_nominal=math.nan) -> GroupFit:
     """Every order's (L0, K, error) for the poses of one everted length.
@@ -220,85 +175,5 @@ def fit_steering(poses: Poses, orders=ORDERS, source: str = "") -> SteeringFit:
     return SteeringFit(groups, orders, best, k_poly, pull_coef, pull_rms, source, notes)
 
 
-def fit_session(path: str | os.PathLike, orders=ORDERS) -> SteeringFit:
-    return fit_steering(read_poses(path), orders, source=str(path))
-
-
-# --- figures ------------------------------------------------------------------------------
-def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool = True,
-                  inputs=()) -> list[Path]:
-    """Fig. 3 (tip paths, L(theta), c(theta) per length) and Fig. 4 (P vs theta) as PNG."""
-    from softlab.plots.figures import pyplot, save_png
-
-    folder = Path(folder)
-    if not folder.exists():
-        if not folder.parent.exists():
-            raise BadInput(f"the folder '{folder.parent}' does not exist")
-        folder.mkdir()
-    plt = pyplot()
-    groups = result.groups
-    cols = len(groups)
-    fig, axes = plt.subplots(3, cols, figsize=(3.4 * cols, 9.6), squeeze=False)
-    for j, g in enumerate(groups):
-        best = g.best
-        ax = axes[0, j]
-        # The paper's frame: the straight robot hangs down to (0, -L0): (x_fig, y_fig) = (y, -x).
-        ax.plot(g.xy[:, 1], -g.xy[:, 0], "o", color="tab:red", ms=4, label="measured")
-        grid = np.linspace(0, float(g.theta.max()), 60)
-        for n, f in g.fits.items():
-            lengths = f.length0 - f.K * grid
-            tip = continuous.tip(n, continuous.sharpness(n, grid, lengths), lengths)
-            ax.plot(tip[:, 1], -tip[:, 0], "-", lw=2.0 if n == best else 0.8,
-                    color=f"C{n - 1}", label=f"n = {n} ({f.percent:.2f} %)")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"L0 = {g.length0_measured:.3f} m (best n = {best})", fontsize=9)
-        ax.set_xlabel("x (m)", fontsize=8)
-        ax.legend(fontsize=6)
-        ax.grid(alpha=0.3)
-        f = g.fits[best]
-        unit = continuous.tip(best, continuous.sharpness(best, g.theta, 1.0), 1.0)[:, :2]
-        implied = np.linalg.norm(g.xy, axis=1) / np.linalg.norm(unit, axis=1)
-        ax = axes[1, j]
-        ax.plot(np.degrees(g.theta), implied, "o", color="tab:red", ms=4,
-                label="|tip| / |unit tip|")
-        ax.plot(np.degrees(grid), f.length0 - f.K * grid, "-", color="k",
-                label=f"L0 - K θ, K = {f.K * 1e3:.1f} mm/rad")
-        ax.set_xlabel("tip angle θ (°)", fontsize=8)
-        ax.legend(fontsize=6)
-        ax.grid(alpha=0.3)
-        ax = axes[2, j]
-        c = g.sharpness(best)
-        ax.plot(np.degrees(g.theta), c, "o", color="tab:red", ms=4, label="c per pose")
-        if len(g.theta) > 1:
-            slope, icpt = np.polyfit(g.theta, c, 1)
-            ax.plot(np.degrees(grid), slope * grid + icpt, "-", color="k",
-                    label=f"linear: {slope:.3g} θ + {icpt:.3g}")
-        ax.set_xlabel("tip angle θ (°)", fontsize=8)
-        ax.legend(fontsize=6)
-        ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel("y (m), the paper's frame", fontsize=8)
-    axes[1, 0].set_ylabel("body length L (m)", fontsize=8)
-    axes[2, 0].set_ylabel("sharpness c (rad/m^n), best n", fontsize=8)
-    fig.suptitle("seed 004 Fig. 3: tip positions, L(θ) and c(θ) per length", fontsize=10)
-    written = [save_png(fig, folder / "fig3-steering-fit.png", force=force, inputs=inputs)]
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    p = result.pull_coefficients
-    for k, g in enumerate(groups):
-        ax.plot(np.degrees(g.theta), g.pull, "o", ms=4, color=f"C{k}",
-                label=f"L0 = {g.length0_measured:.3f} m")
-        grid = np.linspace(0, float(g.theta.max()), 30)
-        L0 = g.length0_measured
-        ax.plot(np.degrees(grid), (p["a"] * L0**2 + p["b"] * L0 + p["g"]) * grid, "-",
-                color=f"C{k}", lw=1)
-    ax.set_xlabel("tip angle θ (°)")
-    ax.set_ylabel("steering motor angle P (rad)")
-    ax.set_title(f"eq. (4): P = ({p['a']:.3f} L0² + {p['b']:.3f} L0 + {p['g']:.3f}) θ, "
-                 f"RMS {result.pull_rms_rad:.3f} rad", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    written.append(save_png(fig, folder / "fig4-cable-pull.png", force=force, inputs=inputs))
-    return written
-
-
 __all__ = ["ORDERS", "GroupFit", "OrderFit", "Poses", "SteeringFit", "fit_group", "fit_pull",
-           "fit_session", "fit_steering", "read_poses", "write_figures"]
+           "fit_steering"]

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from softlab.errors import BadInput
+from softlab.numerics.growing_fit import ORDERS, Poses, SteeringFit, fit_steering
 from softlab.protocols.runner import MOVING_CHUNK_S, Runner, planned_duration
 from softlab.rigs import counter_channels
 
@@ -233,5 +234,56 @@ def run(device, spec: SteeringSpec, output: str | os.PathLike, *, force: bool = 
     return runner.run(iter(steps))
 
 
-__all__ = ["PROTOCOL", "SteeringSpec", "expected_duration", "load_spec", "plan", "pose_counts",
-           "run"]
+# --- reading a session --------------------------------------------------------------------
+def read_poses(path: str | os.PathLike) -> Poses:
+    """Window-averaged tip and steering angle of every ``pose`` phase of a session."""
+    from softlab.numerics import metrics
+    from softlab.store import SessionReader
+
+    path = Path(path)
+    with SessionReader(path) as reader:
+        rig = reader.rig()
+        events = reader.events()
+        truth_names = reader.channel_names("truth")
+        need = ("tip_x", "tip_y", "tip_theta")
+        if not all(c in truth_names for c in need):
+            raise BadInput(f"'{path}' has no tracked tip (truth tip_x, tip_y, tip_theta): the "
+                           "fit needs the tip position and angle")
+        truth = reader.stream("truth", ["t", *need])
+        steering = [a for a in rig.actuators if a.kind == "cable-motor"]
+        counter = f"{steering[0].name}_count" if steering else None
+        samples = (reader.stream("samples", ["t", counter])
+                   if counter in reader.channel_names("samples") else None)
+    poses = [(t, info) for t, kind, info in events if kind == "phase"
+             and info.get("name") == "pose"]
+    if len(poses) < 2:
+        raise BadInput(f"'{path}' has no static-steering poses (no 'pose' phases): record one "
+                       "with softlab steer protocols/growing-steering.toml")
+    later = [t for t, _, _ in events]
+    windows = []
+    for t, _ in poses:
+        after = [u for u in later if u > t]
+        windows.append((t, min(after) if after else math.inf))
+    labels = metrics.configuration_labels(truth["t"], windows)
+    tip = metrics.window_average(np.column_stack([truth[c] for c in need]), labels,
+                                 len(windows))
+    if samples is not None:
+        per_rev = (steering[0].parameters or {}).get("counts_per_rev", math.nan)
+        count = metrics.window_average(samples[counter],
+                                       metrics.configuration_labels(samples["t"], windows),
+                                       len(windows))
+        pull = count * 2 * math.pi / per_rev
+    else:
+        pull = np.array([float(info.get("pull_rad", math.nan)) for _, info in poses])
+    return Poses(group=np.array([int(info.get("group", 0)) for _, info in poses]),
+                 length0_nominal=np.array([float(info.get("length0_m", math.nan))
+                                           for _, info in poses]),
+                 x=tip[:, 0], y=tip[:, 1], theta=tip[:, 2], pull=pull)
+
+
+def fit_session(path: str | os.PathLike, orders=ORDERS) -> SteeringFit:
+    return fit_steering(read_poses(path), orders, source=str(path))
+
+
+__all__ = ["PROTOCOL", "SteeringSpec", "expected_duration", "fit_session", "load_spec", "plan",
+           "pose_counts", "read_poses", "run"]
