@@ -34,7 +34,7 @@ def register(app: typer.Typer) -> None:
         Example: softlab tracking circle.h5 --calibration ws.h5 --plot figs/
         """
         from softlab.commands.ui import err, out
-        from softlab.protocols.tracking import figures
+        from softlab.plots.tracking import figures
         from softlab.protocols.tracking import tracking as run
 
         result = run(file, calibration)
