@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import tempfile
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.table import Table
@@ -331,20 +331,19 @@ def register(app: typer.Typer) -> None:
         Example: softlab train-contact campaign.h5 -o contact-model.skops --classifier all
         """
         from softlab.commands.ui import out
-        from softlab.numerics import contact_features as cf
         from softlab.protocols import contact as pc
         from softlab.store import check_output, distinct_inputs
 
         files = distinct_inputs(files, "campaign file")  # a trial counts once
         check_output(output, force, inputs=files)
-        result = cf.train(files, classifier, seed, features=features, preprocess=preprocess,
-                          save=save, with_ablation=with_ablation,
-                          with_importances=with_importances)
+        result = pc.train_features(files, classifier, seed, features=features,
+                                   preprocess=preprocess, save=save, with_ablation=with_ablation,
+                                   with_importances=with_importances)
         pc.save_model(result.model, output, force=force)
         plots = write_plots(plot, result.evaluations, result.chosen) if plot else []
         if as_json:
             print(json.dumps({**train_json(result, output, plots),
-                              **cf.train_extras_json(result)}, indent=2))
+                              **train_extras_json(result)}, indent=2))
             return
         c = result.campaign
         out.print(f"{len(c.y):,} labelled contact samples of {c.n_trials} trials from "
@@ -352,7 +351,7 @@ def register(app: typer.Typer) -> None:
                   highlight=False)
         out.print(comparison_table(result.evaluations, result.chosen.classifier))
         out.print(confusion_table(result.chosen))
-        for table in cf.extra_tables(result):
+        for table in extra_tables(result):
             out.print(table)
         out.print(f"saved {result.chosen.classifier} → {output} (fit {result.fit_s:.2f} s; "
                   f"{result.saved_because}; features {result.feature_set}, preprocessing "
@@ -467,3 +466,44 @@ def demo_step(ctx) -> None:
         mark = "✓" if label == event.truth else f"✗ (pushed {event.truth})"
         console.print(f"  contact at {event.pressure * KPA:.2f} kPa: {label} "
                       f"({100 * confidence:.0f} %) {mark}", highlight=False)
+
+
+# --- what train-contact prints --------------------------------------------------------------
+def train_extras_json(result) -> dict[str, Any]:
+    """The keys ``train-contact --json`` adds: saved_because, features, preprocess, ablation,
+    permutation_importance (SI: accuracies as fractions)."""
+    out: dict[str, Any] = {"saved_because": result.saved_because,
+                           "feature_set": result.feature_set,
+                           "features_used": list(result.model["features_used"]),
+                           "preprocess": result.preprocess}
+    if result.ablation:
+        out["ablation"] = result.model["evaluation"]["ablation"]
+    if result.importances is not None:
+        out["permutation_importance"] = result.model["evaluation"]["permutation_importance"]
+    return out
+
+
+def extra_tables(result) -> list:
+    """Rich tables: the ablation (accuracy per feature set) and the importances."""
+    tables = []
+    if result.ablation:
+        t = Table(title=f"feature sets · {result.chosen.classifier} · accuracy (%)")
+        t.add_column("features", style="bold")
+        t.add_column("columns")
+        t.add_column("held-out trials", justify="right")
+        t.add_column("random 80/20", justify="right")
+        for a in result.ablation:
+            t.add_row(a.feature_set, ", ".join(a.features),
+                      f"{100 * a.evaluation.grouped_accuracy:.1f}",
+                      f"{100 * a.evaluation.random_split_accuracy:.1f}")
+        tables.append(t)
+    if result.importances is not None:
+        t = Table(title=f"permutation importance · {result.chosen.classifier} · held-out "
+                        "trials (accuracy drop, points)")
+        t.add_column("feature", style="bold")
+        t.add_column("mean", justify="right")
+        t.add_column("std", justify="right")
+        for f, (m, s) in sorted(result.importances.items(), key=lambda kv: -kv[1][0]):
+            t.add_row(f, f"{100 * m:.1f}", f"{100 * s:.1f}")
+        tables.append(t)
+    return tables

@@ -20,16 +20,18 @@ each sensor group brings. Here (``softlab train-contact --features ... --ablatio
   trials: for each grouped fold the model is fitted on the other trials and each feature column
   of the held-out ones is shuffled ``n_repeats`` times; the importance is the mean drop in
   accuracy, weighted by fold size (a column the set does not use scores exactly 0);
-* **the model saved**: the classifier named with ``--classifier``; with ``all``, the paper's
-  random forest unless ``--save best`` asks for the best grouped accuracy (the JSON and the
-  table say which and why).
+* **the model saved** (by the protocol layer): the classifier named with ``--classifier``;
+  with ``all``, the paper's random forest unless ``--save best`` asks for the best grouped
+  accuracy (the JSON and the table say which and why).
+  :func:`softlab.protocols.contact.train_features` reads the campaign and builds the model
+  file; ``softlab train-contact`` prints the tables.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -160,145 +162,5 @@ def permutation_importances(name: str, X, y, groups, seed: int = 0,
             for k, f in enumerate(contact.FEATURES)}
 
 
-@dataclass
-class FeatureTrainResult:
-    """``pc.TrainResult``'s fields, plus what this module adds."""
-
-    model: dict
-    evaluations: list[contact.Evaluation]
-    chosen: contact.Evaluation
-    campaign: Any
-    fit_s: float
-    feature_set: str = "all"
-    preprocess: str = "auto"
-    saved_because: str = ""
-    ablation: list[Ablation] = field(default_factory=list)
-    importances: dict[str, tuple[float, float]] | None = None
-
-
-def train(paths, classifier: str = "rf", seed: int = 0, features: str = "all",
-          preprocess: str = "auto", save: str | None = None, with_ablation: bool = False,
-          with_importances: bool = False, campaign=None) -> FeatureTrainResult:
-    """Evaluate ``classifier`` (or ``all``) on a feature set, fit and describe the model to save.
-
-    save : a classifier code, ``best`` (the best grouped accuracy) or None: the named classifier,
-        or with ``all`` the random forest (the paper's).
-    """
-    from softlab.protocols import contact as pc
-
-    names = list(contact.CLASSIFIERS) if classifier == "all" else [classifier]
-    for name in names:
-        if name not in contact.CLASSIFIERS:
-            raise BadInput(f"unknown classifier '{name}' (classifiers: "
-                           f"{', '.join(contact.CLASSIFIERS)}, or all)")
-    if save is not None and save != "best" and save not in names:
-        raise BadInput(f"--save {save}: not among the classifiers trained "
-                       f"({', '.join(names)}); name one of them, or best")
-    if preprocess not in PREPROCESS:
-        raise BadInput(f"--preprocess must be one of {', '.join(PREPROCESS)}, got "
-                       f"'{preprocess}'")
-    chosen_features = feature_set(features)
-    data = campaign if campaign is not None else pc.load_campaign(paths)
-    contact.check_dataset(data.y, data.groups)
-    evaluations = [evaluate(n, data.X, data.y, data.groups, seed, chosen_features, preprocess)
-                   for n in names]
-    if save == "best":
-        chosen = max(evaluations, key=lambda e: (e.grouped_accuracy, e.classifier == "rf"))
-        because = "best grouped accuracy (--save best)"
-    else:
-        pick = save or (names[0] if len(names) == 1 else "rf")
-        chosen = next(e for e in evaluations if e.classifier == pick)
-        because = ("named (--save)" if save else "named (--classifier)" if len(names) == 1
-                   else "the paper's random forest (default with --classifier all; --save "
-                        "best saves the best)")
-    start = time.perf_counter()
-    pipeline = make_pipeline(chosen.classifier, seed, chosen_features, preprocess,
-                             probability=True).fit(data.X, data.y)
-    fit_s = time.perf_counter() - start
-    model = {
-        "format": pc.MODEL_FORMAT, "format_version": pc.MODEL_FORMAT_VERSION,
-        "softlab_version": __import__("softlab").__version__, "created_utc": pc._utc_now(),
-        "classifier": chosen.classifier, "pipeline": pipeline,
-        "features": list(contact.FEATURES),          # the pipeline's input columns
-        "feature_set": features, "features_used": list(chosen_features),
-        "preprocess": resolve_preprocess(chosen.classifier, preprocess),
-        "saved_because": because,
-        "labels": [str(c) for c in pipeline.classes_], "rig": data.rig_name,
-        "tip_source": data.tip_source,
-        "spheres": {k: v for k, v in data.spheres.items() if v is not None},
-        "evaluation": {
-            "grouped_accuracy": chosen.grouped_accuracy,
-            "random_split_accuracy": chosen.random_split_accuracy,
-            "confusion_labels": list(chosen.labels), "confusion": chosen.confusion.tolist(),
-            "comparison": {e.classifier: {"grouped_accuracy": e.grouped_accuracy,
-                                          "random_split_accuracy": e.random_split_accuracy}
-                           for e in evaluations},
-            "seed": seed,
-        },
-        "provenance": {"files": data.files, "samples": int(len(data.y)),
-                       "trials": int(data.n_trials), "trained_utc": pc._utc_now()},
-    }
-    result = FeatureTrainResult(model, evaluations, chosen, data, fit_s, features,
-                                model["preprocess"], because)
-    if with_ablation:
-        result.ablation = ablation(chosen.classifier, data.X, data.y, data.groups, seed,
-                                   preprocess)
-        model["evaluation"]["ablation"] = {
-            a.feature_set: {"grouped_accuracy": a.evaluation.grouped_accuracy,
-                            "random_split_accuracy": a.evaluation.random_split_accuracy}
-            for a in result.ablation}
-    if with_importances:
-        result.importances = permutation_importances(chosen.classifier, data.X, data.y,
-                                                     data.groups, seed, chosen_features,
-                                                     preprocess)
-        model["evaluation"]["permutation_importance"] = {
-            f: {"mean": m, "std": s} for f, (m, s) in result.importances.items()}
-    return result
-
-
-# --- what train-contact prints --------------------------------------------------------------
-def train_extras_json(result: FeatureTrainResult) -> dict[str, Any]:
-    """The keys ``train-contact --json`` adds: saved_because, features, preprocess, ablation,
-    permutation_importance (SI: accuracies as fractions)."""
-    out: dict[str, Any] = {"saved_because": result.saved_because,
-                           "feature_set": result.feature_set,
-                           "features_used": list(result.model["features_used"]),
-                           "preprocess": result.preprocess}
-    if result.ablation:
-        out["ablation"] = result.model["evaluation"]["ablation"]
-    if result.importances is not None:
-        out["permutation_importance"] = result.model["evaluation"]["permutation_importance"]
-    return out
-
-
-def extra_tables(result: FeatureTrainResult) -> list:
-    """Rich tables: the ablation (accuracy per feature set) and the importances."""
-    from rich.table import Table
-
-    tables = []
-    if result.ablation:
-        t = Table(title=f"feature sets · {result.chosen.classifier} · accuracy (%)")
-        t.add_column("features", style="bold")
-        t.add_column("columns")
-        t.add_column("held-out trials", justify="right")
-        t.add_column("random 80/20", justify="right")
-        for a in result.ablation:
-            t.add_row(a.feature_set, ", ".join(a.features),
-                      f"{100 * a.evaluation.grouped_accuracy:.1f}",
-                      f"{100 * a.evaluation.random_split_accuracy:.1f}")
-        tables.append(t)
-    if result.importances is not None:
-        t = Table(title=f"permutation importance · {result.chosen.classifier} · held-out "
-                        "trials (accuracy drop, points)")
-        t.add_column("feature", style="bold")
-        t.add_column("mean", justify="right")
-        t.add_column("std", justify="right")
-        for f, (m, s) in sorted(result.importances.items(), key=lambda kv: -kv[1][0]):
-            t.add_row(f, f"{100 * m:.1f}", f"{100 * s:.1f}")
-        tables.append(t)
-    return tables
-
-
-__all__ = ["ABLATION_SETS", "FEATURE_GROUPS", "PREPROCESS", "Ablation", "FeatureTrainResult",
-           "ablation", "evaluate", "extra_tables", "feature_set", "make_pipeline",
-           "permutation_importances", "train", "train_extras_json"]
+__all__ = ["ABLATION_SETS", "FEATURE_GROUPS", "PREPROCESS", "Ablation", "ablation", "evaluate",
+           "feature_set", "make_pipeline", "permutation_importances", "resolve_preprocess"]

@@ -38,6 +38,7 @@ from softlab.formats.contact_model import (
     save_model,
 )
 from softlab.numerics import contact
+from softlab.numerics import contact_features as cf
 from softlab.params import Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
@@ -980,7 +981,105 @@ def detect_contact(device: Device, model: dict, output: str | os.PathLike, force
     return result, detector.report()
 
 
+# --- training by feature set (softlab train-contact --features/--ablation/--importances) ----
+@dataclass
+class FeatureTrainResult:
+    """``TrainResult``'s fields, plus what :func:`train_features` adds."""
+
+    model: dict
+    evaluations: list[contact.Evaluation]
+    chosen: contact.Evaluation
+    campaign: Any
+    fit_s: float
+    feature_set: str = "all"
+    preprocess: str = "auto"
+    saved_because: str = ""
+    ablation: list[cf.Ablation] = field(default_factory=list)
+    importances: dict[str, tuple[float, float]] | None = None
+
+
+def train_features(paths, classifier: str = "rf", seed: int = 0, features: str = "all",
+                   preprocess: str = "auto", save: str | None = None,
+                   with_ablation: bool = False, with_importances: bool = False,
+                   campaign=None) -> FeatureTrainResult:
+    """Evaluate ``classifier`` (or ``all``) on a feature set, fit and describe the model to save.
+
+    save : a classifier code, ``best`` (the best grouped accuracy) or None: the named classifier,
+        or with ``all`` the random forest (the paper's).
+    """
+    import time
+
+    names = list(contact.CLASSIFIERS) if classifier == "all" else [classifier]
+    for name in names:
+        if name not in contact.CLASSIFIERS:
+            raise BadInput(f"unknown classifier '{name}' (classifiers: "
+                           f"{', '.join(contact.CLASSIFIERS)}, or all)")
+    if save is not None and save != "best" and save not in names:
+        raise BadInput(f"--save {save}: not among the classifiers trained "
+                       f"({', '.join(names)}); name one of them, or best")
+    if preprocess not in cf.PREPROCESS:
+        raise BadInput(f"--preprocess must be one of {', '.join(cf.PREPROCESS)}, got "
+                       f"'{preprocess}'")
+    chosen_features = cf.feature_set(features)
+    data = campaign if campaign is not None else load_campaign(paths)
+    contact.check_dataset(data.y, data.groups)
+    evaluations = [cf.evaluate(n, data.X, data.y, data.groups, seed, chosen_features,
+                               preprocess) for n in names]
+    if save == "best":
+        chosen = max(evaluations, key=lambda e: (e.grouped_accuracy, e.classifier == "rf"))
+        because = "best grouped accuracy (--save best)"
+    else:
+        pick = save or (names[0] if len(names) == 1 else "rf")
+        chosen = next(e for e in evaluations if e.classifier == pick)
+        because = ("named (--save)" if save else "named (--classifier)" if len(names) == 1
+                   else "the paper's random forest (default with --classifier all; --save "
+                        "best saves the best)")
+    start = time.perf_counter()
+    pipeline = cf.make_pipeline(chosen.classifier, seed, chosen_features, preprocess,
+                             probability=True).fit(data.X, data.y)
+    fit_s = time.perf_counter() - start
+    model = {
+        "format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION,
+        "softlab_version": softlab.__version__, "created_utc": _utc_now(),
+        "classifier": chosen.classifier, "pipeline": pipeline,
+        "features": list(contact.FEATURES),          # the pipeline's input columns
+        "feature_set": features, "features_used": list(chosen_features),
+        "preprocess": cf.resolve_preprocess(chosen.classifier, preprocess),
+        "saved_because": because,
+        "labels": [str(c) for c in pipeline.classes_], "rig": data.rig_name,
+        "tip_source": data.tip_source,
+        "spheres": {k: v for k, v in data.spheres.items() if v is not None},
+        "evaluation": {
+            "grouped_accuracy": chosen.grouped_accuracy,
+            "random_split_accuracy": chosen.random_split_accuracy,
+            "confusion_labels": list(chosen.labels), "confusion": chosen.confusion.tolist(),
+            "comparison": {e.classifier: {"grouped_accuracy": e.grouped_accuracy,
+                                          "random_split_accuracy": e.random_split_accuracy}
+                           for e in evaluations},
+            "seed": seed,
+        },
+        "provenance": {"files": data.files, "samples": int(len(data.y)),
+                       "trials": int(data.n_trials), "trained_utc": _utc_now()},
+    }
+    result = FeatureTrainResult(model, evaluations, chosen, data, fit_s, features,
+                                model["preprocess"], because)
+    if with_ablation:
+        result.ablation = cf.ablation(chosen.classifier, data.X, data.y, data.groups, seed,
+                                   preprocess)
+        model["evaluation"]["ablation"] = {
+            a.feature_set: {"grouped_accuracy": a.evaluation.grouped_accuracy,
+                            "random_split_accuracy": a.evaluation.random_split_accuracy}
+            for a in result.ablation}
+    if with_importances:
+        result.importances = cf.permutation_importances(chosen.classifier, data.X, data.y,
+                                                     data.groups, seed, chosen_features,
+                                                     preprocess)
+        model["evaluation"]["permutation_importance"] = {
+            f: {"mean": m, "std": s} for f, (m, s) in result.importances.items()}
+    return result
+
+
 __all__ = ["Campaign", "ContactParams", "ContactDetector", "DetectReport", "TipMonitor",
            "TrainResult", "campaign_plan", "check_against_rig", "detect_contact",
            "load_campaign", "load_model", "load_protocol", "record_contact", "save_model",
-           "train", "wire_targets"]
+           "FeatureTrainResult", "train", "train_features", "wire_targets"]
