@@ -1,6 +1,7 @@
 """``softlab fit-photocells``: seed 001's eqs 7-10 constants from a recording with a tracker.
 
-Thin: parse, call :mod:`softlab.numerics.photocell_fit`, print the constants beside the rig's.
+Thin: parse, call :func:`softlab.protocols.contact.fit_photocell_session`, print the constants
+beside the rig's.
 """
 
 from __future__ import annotations
@@ -36,18 +37,18 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.commands.ui import err, out
         from softlab.errors import BadInput
-        from softlab.numerics.photocell_fit import fit_session, save_calibration
+        from softlab.protocols.contact import fit_photocell_session, save_photocell_calibration
         from softlab.store import SessionReader, check_output
 
         if initial_s is not None and not initial_s > 0:
             raise BadInput(f"--initial-s must be more than 0 s, got {initial_s:g}")
         if output is not None:
             check_output(output, force)
-        result = fit_session(file, initial_s)
+        result = fit_photocell_session(file, initial_s)
         if output is not None:
             with SessionReader(file) as reader:
                 rig_name = reader.attr("rig_name", "")
-            save_calibration(result, rig_name, output, file, force=force)
+            save_photocell_calibration(result, rig_name, output, file, force=force)
             err.print(f"wrote {output}")
         if as_json:
             print(json.dumps(result.to_json(), indent=2))

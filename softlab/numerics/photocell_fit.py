@@ -27,9 +27,7 @@ discs --calibration CAL.h5`` uses in place of the rig's constants.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -113,39 +111,15 @@ def fit_law(v3, v4, radius, turning, initial) -> discs.PhotocellLaw:
     return discs.PhotocellLaw(r0, alpha0, vb0, beta_b, vt0, beta_t)
 
 
-def fit_session(path: str | os.PathLike, initial_s: float | None = None) -> PhotocellFit:
-    """Read a recording with photocells 3, 4 and a tracker; fit eqs 7-10 (module docstring)."""
-    from softlab.store import SessionReader
+def fit_recording(samples, radius, turning, phases, geometry, samples_count: int,
+                  truth_source: str, initial_s: float | None = None) -> PhotocellFit:
+    """Eqs 7-10 fitted to one recording's columns (the module docstring).
 
-    path = Path(path)
-    with SessionReader(path) as reader:
-        rig = reader.rig()
-        names = reader.channel_names("samples")
-        truth_names = reader.channel_names("truth")
-        if not {"photocell3", "photocell4"} <= set(names):
-            raise BadInput(f"'{path}' has no photocell3 and photocell4 channels (a Squishy "
-                           "recording has them)")
-        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
-        samples = reader.stream("samples", ["t", "photocell3", "photocell4"], stop=n)
-        disc = int(rig.geometry.get("disc_count", 4))
-        tip_cols = [f"disc{disc}_{a}" for a in "xyz"]
-        base_cols = [f"disc1_{a}" for a in "xyz"]
-        if {"curve_radius", "turning_angle"} <= set(truth_names):
-            truth = reader.stream("truth", ["curve_radius", "turning_angle"], stop=n)
-            radius, turning = truth["curve_radius"], truth["turning_angle"]
-            source = "the truth channels curve_radius, turning_angle"
-        elif set(tip_cols) <= set(truth_names):
-            truth = reader.stream("truth", tip_cols + [c for c in base_cols
-                                                       if c in truth_names], stop=n)
-            tip = np.column_stack([truth[c] for c in tip_cols])
-            if set(base_cols) <= set(truth_names):
-                tip = tip - np.column_stack([truth[c] for c in base_cols])
-            radius, turning = pcc_from_tip(tip, float(rig.geometry_value("length_m")))
-            source = f"disc {disc}'s tracked centre (eqs 1-2 inverted)"
-        else:
-            raise BadInput(f"'{path}' has no tracker truth for the tip disc (disc{disc}_x/y/z) "
-                           "to fit against")
-        phases = [(t, info) for t, kind, info in reader.events() if kind == "phase"]
+    samples : {"t", "photocell3", "photocell4": ndarray (n,)}; radius, turning : ndarray (n,),
+    the tracked R (m) and alpha (rad); phases : [(t, info)] of the session's ``phase`` events
+    (the initial state is the ``settle`` phase, else the first ``initial_s`` s, 1 s by default);
+    geometry : the rig's geometry table (the rig's constants, when it has them).
+    """
     t = samples["t"]
     window = None
     if initial_s is None:
@@ -159,7 +133,7 @@ def fit_session(path: str | os.PathLike, initial_s: float | None = None) -> Phot
     initial = (t >= window[0]) & (t < window[1])
     law = fit_law(samples["photocell3"], samples["photocell4"], radius, turning, initial)
     try:
-        rig_law = discs.PhotocellLaw.from_geometry(rig.geometry)
+        rig_law = discs.PhotocellLaw.from_geometry(geometry)
     except KeyError:
         rig_law = None
     rmse = {}
@@ -170,19 +144,7 @@ def fit_session(path: str | os.PathLike, initial_s: float | None = None) -> Phot
         valid = np.abs(turning) <= VALID_TURNING_RAD
         rmse[name] = {"radius_m": _rmse(r_est, radius),
                       "turning_rad": _rmse(a_est[valid], turning[valid])}
-    return PhotocellFit(law, rig_law, int(n), window, source, rmse)
+    return PhotocellFit(law, rig_law, int(samples_count), window, truth_source, rmse)
 
 
-def save_calibration(result: PhotocellFit, rig_name: str, path: str | os.PathLike,
-                     source: str, force: bool = False) -> Path:
-    """A calibration file (``softlab.calibration``) whose ``params`` are the fitted constants."""
-    from softlab.formats.calibration import save_calibration as save
-    from softlab.numerics.calibration import Calibration
-
-    cal = Calibration(rig=rig_name, sensors=[], protocol="photocell-law",
-                      params=result.params(), source={"session": str(source)},
-                      extras={"photocell_fit": result.to_json()})
-    return save(cal, path, force=force)
-
-
-__all__ = ["PhotocellFit", "fit_law", "fit_session", "pcc_from_tip", "save_calibration"]
+__all__ = ["PhotocellFit", "fit_law", "fit_recording", "pcc_from_tip"]
