@@ -11,8 +11,9 @@ import pytest
 from scipy.signal import filtfilt, firwin
 
 from softlab.cli import main
-from softlab.numerics.isupport import output_filter, repeat_windows
+from softlab.numerics.isupport import output_filter
 from softlab.protocols import calibrate as pc
+from softlab.protocols.calibrate import repeat_windows
 
 from .conftest import ROOT, assert_one_line_error
 

@@ -1,6 +1,7 @@
 """``softlab pattern-errors`` and ``softlab generalize``: seed 002's Tables II and III.
 
-Thin: parse, call :mod:`softlab.numerics.isupport`, print the tables (mm, %) or JSON (SI).
+Thin: parse, call :func:`softlab.protocols.calibrate.session_errors` /
+:func:`~softlab.protocols.calibrate.generalize`, print the tables (mm, %) or JSON (SI).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.commands.ui import out
         from softlab.errors import BadInput
-        from softlab.numerics.isupport import session_errors, table
+        from softlab.protocols.calibrate import session_errors
 
         if output_filter_hz < 0:
             raise BadInput(f"--output-filter-hz must be 0 (none) or more, got "
@@ -79,8 +80,8 @@ def register(app: typer.Typer) -> None:
         material.h5 -o gen/ --test-device "sim://isupport?seed=4"
         """
         from softlab.commands.ui import err, out
-        from softlab.numerics.isupport import generalize as run
-        from softlab.numerics.isupport import load_generalization, table
+        from softlab.protocols.calibrate import generalize as run
+        from softlab.protocols.calibrate import load_generalization
 
         spec = load_generalization(protocol)
         extra: dict[str, dict] = {}
@@ -102,3 +103,30 @@ def register(app: typer.Typer) -> None:
         out.print("seed 002 Table III: pattern 1 9.1 (±1.7), 8.7 (±2.9), 9.3 (±2.1) mm; "
                   "pattern 2 9.9 (±1.1), 16.2 (±1.3), 5.0 (±0.1) mm; babbling 13.1, 13.7, "
                   "4.8 mm", highlight=False)
+
+
+def table(rows: list, title: str):
+    """Tables II / III's form: per session, mean (± std) of RMSE_x,y,z in mm and in %."""
+    import numpy as np
+    from rich.table import Table
+
+    t = Table(title=title)
+    t.add_column("session", style="bold")
+    t.add_column("repeats", justify="right")
+    for head in ("RMSE_x mm", "RMSE_y mm", "RMSE_z mm", "RMSE_x %", "RMSE_y %", "RMSE_z %"):
+        t.add_column(head, justify="right")
+
+    def cell(mean, std, scale, many):
+        if not np.isfinite(mean):
+            return "—"
+        return f"{mean * scale:.1f} (±{std * scale:.1f})" if many else f"{mean * scale:.1f}"
+
+    for r in rows:
+        many = len(r.windows) > 1
+        m, s = r.rmse_m.mean(0), r.rmse_m.std(0)
+        pm, ps = r.nrmse_percent.mean(0), r.nrmse_percent.std(0)
+        label = r.pattern.removeprefix("isupport-") or r.path.name
+        t.add_row(f"{label} ({r.path.name})", str(len(r.windows)),
+                  *(cell(m[k], s[k], 1e3, many) for k in range(3)),
+                  *(cell(pm[k], ps[k], 1.0, many) for k in range(3)))
+    return t
