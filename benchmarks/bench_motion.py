@@ -257,7 +257,7 @@ def bench_stretch(out: Path) -> None:
 
 def _plot(result, path: Path) -> None:
     try:
-        from softlab.commands.motion import plot_step_response
+        from softlab.plots.control import plot_step_response
 
         plot_step_response(result, path)
     except Exception as exc:  # noqa: BLE001 - a plot is a bonus here

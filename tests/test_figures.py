@@ -101,7 +101,7 @@ def test_guard_text_replaces_only_stand_alone_nan_and_inf():
 
 
 def test_step_response_title_says_never_settled_not_nan(tmp_path, drawn):
-    from softlab.commands.motion import plot_step_response
+    from softlab.plots.control import plot_step_response
 
     t = np.linspace(0, 3, 301)
     never = 0.195 - 0.004 * (1 - np.exp(-t))  # heads for 0.191 m, never reaches 0.185 m

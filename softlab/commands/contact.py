@@ -89,55 +89,6 @@ def confusion_table(evaluation) -> Table:
     return table
 
 
-def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
-    """confusion.png (the saved classifier, held-out trials) and classifiers.png."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    from softlab.errors import BadInput
-
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BadInput(f"cannot create the plot folder '{folder}': {exc}") from None
-    paths = []
-    cm = chosen.confusion
-    fig, ax = plt.subplots(figsize=(6.4, 5.6))
-    ax.imshow(cm, cmap="Blues")
-    ax.set_xticks(range(len(chosen.labels)), chosen.labels)
-    ax.set_yticks(range(len(chosen.labels)), chosen.labels)
-    ax.set_xlabel("predicted")
-    ax.set_ylabel("true")
-    for i in range(cm.shape[0]):
-        for j in range(cm.shape[1]):
-            if cm[i, j]:
-                ax.text(j, i, str(cm[i, j]), ha="center", va="center", fontsize=7,
-                        color="white" if cm[i, j] > cm.max() / 2 else "black")
-    ax.set_title(f"{chosen.classifier}: {100 * chosen.grouped_accuracy:.1f} % on held-out trials")
-    fig.tight_layout()
-    paths.append(folder / "confusion.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    names = [e.classifier.upper() for e in evaluations]
-    x = range(len(evaluations))
-    ax.bar([i - 0.2 for i in x], [100 * e.grouped_accuracy for e in evaluations], 0.4,
-           label="held-out trials")
-    ax.bar([i + 0.2 for i in x], [100 * e.random_split_accuracy for e in evaluations], 0.4,
-           label="random 80/20")
-    ax.set_xticks(list(x), names)
-    ax.set_ylabel("accuracy (%)")
-    ax.set_ylim(max(0, min(100 * e.grouped_accuracy for e in evaluations) - 10), 100)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    paths.append(folder / "classifiers.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
-    return paths
-
-
 def train_json(result, output: Path, plots: list[Path]) -> dict:
     e = result.chosen
     return {
@@ -340,6 +291,8 @@ def register(app: typer.Typer) -> None:
                                    preprocess=preprocess, save=save, with_ablation=with_ablation,
                                    with_importances=with_importances)
         pc.save_model(result.model, output, force=force)
+        from softlab.plots.contact import write_plots
+
         plots = write_plots(plot, result.evaluations, result.chosen) if plot else []
         if as_json:
             print(json.dumps({**train_json(result, output, plots),
