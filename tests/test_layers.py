@@ -2,9 +2,14 @@
 
 * h5py is imported only by the store;
 * no command imports ``softlab.cli`` (the app is assembled there, from ``softlab.commands``);
-* no protocol imports another protocol (they share ``runner``, ``files`` and ``session``);
+* no protocol imports another protocol (they share the modules of ``SHARED_PROTOCOL_MODULES``);
 * the numerics (``numerics``, ``models``, ``estimators``) import no device, store, protocol,
-  format or command;
+  format, figure or command;
+* every module of ``softlab/`` sits in a layer: a top-level module or package not in
+  ``TOP_LEVEL`` fails (a new area goes into a layer's package, or is added here with its reason);
+* matplotlib is imported only under ``softlab.plots``, which imports no protocol, command or CLI
+  (a protocol may draw through it: ``protocols/estimate.py``'s ``--plots``); the file formats
+  import no protocol, figure or command;
 * ``import softlab.cli`` loads no numpy, scipy, matplotlib, scikit-learn or h5py (start-up).
 """
 
@@ -17,6 +22,26 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "softlab"
+#: The top level of softlab/: its packages (the layers) and the few modules that are their own
+#: layer, with why each sits there. Anything else under softlab/ belongs inside one of these.
+TOP_LEVEL = {
+    "__init__": "the version",
+    "cli": "assembles the typer app from softlab.commands; errors to one line + exit code",
+    "commands": "the command-line layer: one module per area, ui.py shared",
+    "protocols": "plans, the runner and the session analyses of each protocol",
+    "plots": "all matplotlib output (PNG figures)",
+    "formats": "file formats above the store (calibration files, contact models, CSV/MAT)",
+    "store": "the session file (HDF5) and atomic whole-file outputs; the only h5py user",
+    "device": "devices: link, codec, serial, simulators, replay, emulated firmware",
+    "numerics": "pure computation on arrays (fits, features, classifiers, PI law, metrics)",
+    "models": "robot models, pure functions",
+    "estimators": "shape estimators over a session's columns",
+    "rigs": "rig descriptions (data shared by every layer)",
+    "params": "the one parameter schema (used by rigs, protocols and CLI overrides)",
+    "errors": "SoftlabError and its one-line subclasses (every layer raises them)",
+    "signals": "stop signals (SIGINT, SIGTERM, SIGHUP) for the runner and the commands",
+    "replays": "regenerates data/replays (make replays): a tool over the protocols",
+}
 SHARED_PROTOCOL_MODULES = {
     "runner": "the Runner, its steps and handlers, the plan-wide limit check and duration",
     "files": "finding and reading protocol files",
@@ -74,9 +99,27 @@ def test_no_protocol_imports_another_protocol():
     assert _offenders(("softlab.protocols.",), other_protocol) == []
 
 
+def test_every_module_sits_in_a_layer():
+    found = {p.stem if p.is_file() else p.name for p in PACKAGE.iterdir()
+             if (p.suffix == ".py" and p.is_file()) or (p / "__init__.py").is_file()}
+    assert sorted(found - set(TOP_LEVEL)) == [], "outside the layers (see TOP_LEVEL)"
+
+
+def test_matplotlib_only_in_plots():
+    assert _offenders(("softlab",), lambda m, t: t.split(".")[0] == "matplotlib"
+                      and not m.startswith("softlab.plots")) == []
+
+
+def test_plots_and_formats_import_no_protocol_or_command():
+    above = ("softlab.protocols", "softlab.commands", "softlab.cli")
+    assert _offenders(("softlab.plots",), lambda m, t: t.startswith(above)) == []
+    assert _offenders(("softlab.formats",), lambda m, t: t.startswith(above + (
+        "softlab.plots",))) == []
+
+
 def test_numerics_import_nothing_above_them():
     above = ("softlab.device", "softlab.store", "softlab.protocols", "softlab.formats",
-             "softlab.commands", "softlab.cli")
+             "softlab.plots", "softlab.commands", "softlab.cli")
     assert _offenders(("softlab.numerics", "softlab.models", "softlab.estimators"),
                       lambda m, t: t.startswith(above)) == []
 
