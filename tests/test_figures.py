@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from softlab.figures import clean_text, figure_texts, guard_text, hysteresis_loops, pyplot
+from softlab.plots.figures import clean_text, figure_texts, guard_text, hysteresis_loops, pyplot
 
 from .conftest import REPLAYS, assert_one_line_error
 
@@ -101,7 +101,7 @@ def test_guard_text_replaces_only_stand_alone_nan_and_inf():
 
 
 def test_step_response_title_says_never_settled_not_nan(tmp_path, drawn):
-    from softlab.commands.motion import plot_step_response
+    from softlab.plots.control import plot_step_response
 
     t = np.linspace(0, 3, 301)
     never = 0.195 - 0.004 * (1 - np.exp(-t))  # heads for 0.191 m, never reaches 0.185 m
@@ -144,7 +144,7 @@ def test_move_plot_draws_targets_reached_and_truth(tmp_path, cli, drawn):
 
 
 def test_move_plot_without_a_tracker_has_no_nan(tmp_path, cli, drawn):
-    from softlab.figures import move_figure
+    from softlab.plots.figures import move_figure
 
     session = tmp_path / "move.h5"
     assert cli("move", "--device", "sim://sperling-arm?seed=3&clock=virtual", "--to",

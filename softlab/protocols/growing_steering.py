@@ -4,8 +4,8 @@ The paper's system-identification experiment: the body is everted to each of fou
 (0.5, 0.8, 1.0, 1.2 m), and at each one the steering cable is pulled in steps from a straight
 body to a 90 degree tip angle; at every step the tip position and angle (Optitrack) and the
 steering motor's position are recorded ("twenty sets of tip positions and angles" per length).
-:mod:`softlab.growing_fit` fits the continuous-curvature model to the result (Table I, Fig. 3,
-eq. (4)).
+:mod:`softlab.numerics.growing_fit` fits the continuous-curvature model to the result (Table I,
+Fig. 3, eq. (4)).
 
 A protocol file (``protocols/growing-steering.toml``)::
 
@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from softlab.errors import BadInput
+from softlab.numerics.growing_fit import ORDERS, Poses, SteeringFit, fit_steering
 from softlab.protocols.runner import MOVING_CHUNK_S, Runner, planned_duration
 from softlab.rigs import counter_channels
 
@@ -145,7 +146,7 @@ def pose_counts(rig, length0, pull) -> np.ndarray:
 def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
     """The whole plan (a list of runner steps), checked against the rig's limits."""
     from softlab.models.ik import GrowingRobot
-    from softlab.protocols import move as mv
+    from softlab.protocols.motion import actuator_motion, auto_time, check_plan
     from softlab.protocols.runner import (
         acquire,
         collect,
@@ -167,7 +168,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
 
             raise LimitError(f"{spec.source}: everted length {length0:g} m is outside the "
                              f"length motor's limits [{lo:g}, {hi:g}] m")
-    motion = mv.actuator_motion(rig)
+    motion = actuator_motion(rig)
     start = np.zeros(len(rig.actuators)) if start_counts is None else np.asarray(start_counts,
                                                                                  float)
 
@@ -186,7 +187,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
                                   (straight, f"L0 {length0:g} m: evert")):
                 yield command("targets", *[int(v) for v in target])
                 yield settle(target, spec.tolerance_counts, spec.settle_hold_s,
-                                mv.auto_time(np.asarray(target) - previous, motion), label)
+                                auto_time(np.asarray(target) - previous, motion), label)
                 previous = np.asarray(target, float)
             for k, theta in enumerate(spec.nominal_angles):
                 pull = gain * theta
@@ -194,7 +195,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
                 label = f"L0 {length0:g} m, pose {k}"
                 yield command("targets", *[int(v) for v in target])
                 yield settle(target, spec.tolerance_counts, spec.settle_hold_s,
-                                mv.auto_time(target - previous, motion), label)
+                                auto_time(target - previous, motion), label)
                 previous = target.astype(float)
                 yield phase("pose", index=index, group=group, length0_m=length0,
                             pull_rad=pull, nominal_tip_angle_rad=float(theta))
@@ -205,11 +206,11 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
         final[[i for i, a in enumerate(rig.actuators) if a.kind == "cable-motor"]] = 0
         yield command("targets", *[int(v) for v in final])
         yield settle(final, spec.tolerance_counts, spec.settle_hold_s,
-                        mv.auto_time(final - previous, motion), "release the cable")
+                        auto_time(final - previous, motion), "release the cable")
         yield stop_stream()
 
     steps_list = collect(steps())
-    mv.check_plan(steps_list, rig, start)
+    check_plan(steps_list, rig, start)
     return steps_list
 
 
@@ -233,5 +234,56 @@ def run(device, spec: SteeringSpec, output: str | os.PathLike, *, force: bool = 
     return runner.run(iter(steps))
 
 
-__all__ = ["PROTOCOL", "SteeringSpec", "expected_duration", "load_spec", "plan", "pose_counts",
-           "run"]
+# --- reading a session --------------------------------------------------------------------
+def read_poses(path: str | os.PathLike) -> Poses:
+    """Window-averaged tip and steering angle of every ``pose`` phase of a session."""
+    from softlab.numerics import metrics
+    from softlab.store import SessionReader
+
+    path = Path(path)
+    with SessionReader(path) as reader:
+        rig = reader.rig()
+        events = reader.events()
+        truth_names = reader.channel_names("truth")
+        need = ("tip_x", "tip_y", "tip_theta")
+        if not all(c in truth_names for c in need):
+            raise BadInput(f"'{path}' has no tracked tip (truth tip_x, tip_y, tip_theta): the "
+                           "fit needs the tip position and angle")
+        truth = reader.stream("truth", ["t", *need])
+        steering = [a for a in rig.actuators if a.kind == "cable-motor"]
+        counter = f"{steering[0].name}_count" if steering else None
+        samples = (reader.stream("samples", ["t", counter])
+                   if counter in reader.channel_names("samples") else None)
+    poses = [(t, info) for t, kind, info in events if kind == "phase"
+             and info.get("name") == "pose"]
+    if len(poses) < 2:
+        raise BadInput(f"'{path}' has no static-steering poses (no 'pose' phases): record one "
+                       "with softlab steer protocols/growing-steering.toml")
+    later = [t for t, _, _ in events]
+    windows = []
+    for t, _ in poses:
+        after = [u for u in later if u > t]
+        windows.append((t, min(after) if after else math.inf))
+    labels = metrics.configuration_labels(truth["t"], windows)
+    tip = metrics.window_average(np.column_stack([truth[c] for c in need]), labels,
+                                 len(windows))
+    if samples is not None:
+        per_rev = (steering[0].parameters or {}).get("counts_per_rev", math.nan)
+        count = metrics.window_average(samples[counter],
+                                       metrics.configuration_labels(samples["t"], windows),
+                                       len(windows))
+        pull = count * 2 * math.pi / per_rev
+    else:
+        pull = np.array([float(info.get("pull_rad", math.nan)) for _, info in poses])
+    return Poses(group=np.array([int(info.get("group", 0)) for _, info in poses]),
+                 length0_nominal=np.array([float(info.get("length0_m", math.nan))
+                                           for _, info in poses]),
+                 x=tip[:, 0], y=tip[:, 1], theta=tip[:, 2], pull=pull)
+
+
+def fit_session(path: str | os.PathLike, orders=ORDERS) -> SteeringFit:
+    return fit_steering(read_poses(path), orders, source=str(path))
+
+
+__all__ = ["PROTOCOL", "SteeringSpec", "expected_duration", "fit_session", "load_spec", "plan",
+           "pose_counts", "read_poses", "run"]
