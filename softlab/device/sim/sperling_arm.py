@@ -44,11 +44,15 @@ arm, whose sensors stay the same between runs.
 
 from __future__ import annotations
 
+import bisect
 import functools
+import hashlib
+import json
 import math
+import os
+from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import RectBivariateSpline
 
 from softlab.device.sim import rod
 from softlab.device.sim.board import Plant, WireChannel
@@ -79,20 +83,34 @@ TABLE_FORCE_MAX_N = 60.0
 SLACK_WIDTH_M = 5e-5     # softplus width of a tendon going slack
 NEWTON_ITERATIONS = 40
 NEWTON_TOL_N = 1e-7
+TABLE_FORMAT = 1         # the (|M|, F) table file's layout; bump it when the layout or the grid
+                         # meaning changes (the key also hashes the grid constants above)
+TABLE_PATH = Path(__file__).with_name("sperling_arm_table.npz")  # the built-in rig's, shipped
+SPLINE_NAMES = ("axis", "bend", "rho", "z")
 
 
-@functools.lru_cache(maxsize=8)
-def _arm_table(length, ei, ea, mass_per_length, tendon_radius):
-    """Splines over (|M|, F) of A = int v3 ds, B / |M| (bend per moment), tip rho / |M|, tip z.
+def table_key(length, ei, ea, mass_per_length, tendon_radius) -> str:
+    """The table's key: a hash of exactly :func:`_arm_table`'s inputs (bit for bit), the grid
+    constants and :data:`TABLE_FORMAT`."""
+    spec = {"format": TABLE_FORMAT,
+            "inputs": [float(x).hex() for x in (length, ei, ea, mass_per_length, tendon_radius)],
+            "grid": [TABLE_MOMENT_NODES, TABLE_FORCE_NODES, float(TABLE_MOMENT_MAX_NM).hex(),
+                     float(TABLE_FORCE_MAX_N).hex(), float(GRAVITY_M_PER_S2).hex()]}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
 
-    One batch of rod solves (the arm hanging: gravity along +z of the base frame), computed
-    once per process for each set of parameters; deterministic.
-    """
-    beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass_per_length)
+
+def table_grid() -> tuple[np.ndarray, np.ndarray]:
+    """The table's nodes: moments (|M|, N m) and axial loads (F, N)."""
     moments = np.linspace(0.0, TABLE_MOMENT_MAX_NM, TABLE_MOMENT_NODES)
     moments[0] = 1e-6 * TABLE_MOMENT_MAX_NM          # B / |M| and rho / |M| stay finite
-    forces = np.linspace(0.0, TABLE_FORCE_MAX_N, TABLE_FORCE_NODES)
-    mm, ff = np.meshgrid(moments, forces, indexing="ij")
+    return moments, np.linspace(0.0, TABLE_FORCE_MAX_N, TABLE_FORCE_NODES)
+
+
+def solve_table(length, ei, ea, mass_per_length, tendon_radius, moments, forces):
+    """(A, B / |M|, tip rho / |M|, tip z) at the points (moments, forces) (same shape): one
+    vectorized batch of rod solves, the arm hanging (gravity along +z of the base frame)."""
+    beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass_per_length)
+    mm, ff = np.asarray(moments, float), np.asarray(forces, float)
     r = tendon_radius
     # One tendon at (r, 0) carries the moment, one on the axis the rest of the axial load.
     shape = rod.solve(beam, tendons=rod.Tendons(np.array([[r, 0.0], [0.0, 0.0]])),
@@ -103,11 +121,208 @@ def _arm_table(length, ei, ea, mass_per_length, tendon_radius):
     axis = rod.curve_length(shape, [0.0, 0.0])
     bend = (axis - rod.curve_length(shape, [r, 0.0])) / r
     tip = shape.tip
+    return np.stack([axis, bend / mm, tip[..., 0] / mm, tip[..., 2]])
 
-    def spline(values):
-        return RectBivariateSpline(moments, forces, values, kx=3, ky=3)
 
-    return (spline(axis), spline(bend / mm), spline(tip[..., 0] / mm), spline(tip[..., 2]))
+def compute_table(length, ei, ea, mass_per_length, tendon_radius) -> dict[str, np.ndarray]:
+    """The table file's arrays: the rod solves on the grid (``values`` (4, nM, nF)) and their
+    interpolating bicubic splines (FITPACK's knots ``tx``, ``ty`` and coefficients ``c`` (4, .),
+    as ``scipy.interpolate.RectBivariateSpline`` fits them). About 1-2.5 s."""
+    from scipy.interpolate import RectBivariateSpline
+
+    moments, forces = table_grid()
+    mm, ff = np.meshgrid(moments, forces, indexing="ij")
+    values = solve_table(length, ei, ea, mass_per_length, tendon_radius, mm, ff)
+    tck = [RectBivariateSpline(moments, forces, v, kx=3, ky=3).tck for v in values]
+    return {"key": np.array(table_key(length, ei, ea, mass_per_length, tendon_radius)),
+            "format": np.array(TABLE_FORMAT), "moments": moments, "forces": forces,
+            "values": values, "tx": np.stack([t[0] for t in tck]),
+            "ty": np.stack([t[1] for t in tck]), "c": np.stack([t[2] for t in tck])}
+
+
+def _read_table(path: Path, key: str) -> dict[str, np.ndarray] | None:
+    """The table at ``path`` if it is there, readable and made for ``key``; else None."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {name: f[name] for name in f.files}
+        ok = (str(data["key"]) == key and int(data["format"]) == TABLE_FORMAT
+              and data["c"].shape[0] == len(SPLINE_NAMES))
+    except Exception:  # noqa: BLE001 - missing, unreadable or damaged: compute it instead
+        return None
+    return data if ok else None
+
+
+def _write_table(path: Path, data: dict[str, np.ndarray]) -> bool:
+    """Write atomically (a temporary file beside ``path``, then renamed); False on any OSError."""
+    import tempfile
+
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        os.fchmod(fd, 0o644)                               # mkstemp makes it 0600
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **data)
+        os.replace(tmp, path)
+        return True
+    except OSError:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+        return False
+
+
+def cache_dir() -> Path:
+    """The user's cache folder for computed tables: ``$XDG_CACHE_HOME/softlab`` or
+    ``~/.cache/softlab``."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "softlab"
+
+
+def load_table(length, ei, ea, mass_per_length, tendon_radius) -> dict[str, np.ndarray]:
+    """The table for these parameters: the one shipped with the package (the built-in rig's),
+    else the user's cached one, else computed (and cached when the cache folder is writable)."""
+    key = table_key(length, ei, ea, mass_per_length, tendon_radius)
+    data = _read_table(TABLE_PATH, key)
+    if data is None:
+        cached = cache_dir() / f"sperling-arm-table-{key[:32]}.npz"
+        data = _read_table(cached, key)
+        if data is None:
+            data = compute_table(length, ei, ea, mass_per_length, tendon_radius)
+            _write_table(cached, data)
+    return data
+
+
+def _span_constants(t: np.ndarray) -> np.ndarray:
+    """Per knot span s of a cubic spline's knots t, the knots and knot differences that the
+    de Boor-Cox recurrence (FITPACK's ``fpbspl``) uses at levels j = 1, 2, 3 (i = 1..j):
+    t[s+i] (6), t[s+i-j] (6), t[s+i] - t[s+i-j] (6); rows for s = 3 .. len(t) - 5."""
+    rows = []
+    for span in range(3, len(t) - 4):
+        li = [t[span + i] for j in (1, 2, 3) for i in range(1, j + 1)]
+        lj = [t[span + i - j] for j in (1, 2, 3) for i in range(1, j + 1)]
+        rows.append(li + lj + [a - b for a, b in zip(li, lj, strict=True)])
+    return np.array(rows)
+
+
+class BicubicTable:
+    """The four interpolating bicubic splines over (|M|, F) on one set of knots, evaluated
+    without scipy (whose import costs ~0.4 s at start-up): FITPACK's ``fpbispeu`` (clamp to the
+    knot range, de Boor-Cox basis, the 16 terms summed in its order), so equal to
+    ``RectBivariateSpline.ev`` bit for bit. Plain floats for a few points (one sample at a time,
+    Newton's iterations), numpy for batches."""
+
+    SCALAR_POINTS = 8   # up to this many points, plain floats are faster than numpy here
+
+    def __init__(self, tx, ty, c):
+        if not ((tx == tx[0]).all() and (ty == ty[0]).all()):
+            raise ValueError("the table's splines must share their knots")
+        self.tx, self.ty = np.asarray(tx[0], float), np.asarray(ty[0], float)
+        self.c = np.asarray(c, float)                      # (4, (nx - 4) * (ny - 4))
+        self.nky1 = len(self.ty) - 4
+        px, py = _span_constants(self.tx), _span_constants(self.ty)
+        self._spans = np.concatenate([px, py])             # x spans, then y spans
+        self._first = np.array([[3], [3 - len(px)]])      # row of span s: s - first
+        self._lo = np.array([[self.tx[3]], [self.ty[3]]])
+        self._hi = np.array([[self.tx[-4]], [self.ty[-4]]])
+        self._last = np.array([[len(self.tx) - 5], [len(self.ty) - 5]])
+        self._offsets = (np.arange(4)[:, None] * self.nky1 + np.arange(4)).ravel()   # (16,)
+        self._txl, self._tyl = self.tx.tolist(), self.ty.tolist()
+        self._rows = (px.tolist(), py.tolist())
+        self._cl = self.c.tolist()
+
+    def _basis(self, x, y):
+        """Cubic B-spline values (2, n, 4) at x and y (n,) and each span's first index (2, n)."""
+        arg = np.minimum(np.maximum(np.stack([x, y]), self._lo), self._hi)        # (2, n)
+        span = np.stack([np.searchsorted(self.tx, arg[0], side="right"),
+                         np.searchsorted(self.ty, arg[1], side="right")]) - 1
+        span = np.minimum(np.maximum(span, 3), self._last)
+        g = self._spans[span - self._first]                                       # (2, n, 18)
+        a = arg[..., None]
+        up_all = g[..., 0:6] - a                    # t[s+i] - x
+        down_all = a - g[..., 6:12]                 # x - t[s+i-j]
+        h = None
+        for j, o in ((1, 0), (2, 1), (3, 3)):       # fpbspl, level j: i = 1..j at once
+            f = 1.0 / g[..., 12:13] if h is None else h / g[..., 12 + o:12 + o + j]
+            new = np.zeros(f.shape[:-1] + (j + 1,))
+            new[..., :j] += f * up_all[..., o:o + j]        # h(i) = h(i) + f (t(li) - x)
+            new[..., 1:] += f * down_all[..., o:o + j]      # h(i+1) = f (x - t(lj)): + 0
+            h = new                                 # (no -0.0 arises: the terms are >= +0)
+        return h, span - 3
+
+    def _basis1(self, axis, x):
+        """One point's basis, in plain floats (the same operations, in the same order)."""
+        t = self._txl if axis == 0 else self._tyl
+        n = len(t)
+        arg = min(max(x, t[3]), t[n - 4])
+        span = min(max(bisect.bisect_right(t, arg) - 1, 3), n - 5)
+        g = self._rows[axis][span - 3]
+        h0 = 1.0 / g[12]
+        u, w = h0 * (g[0] - arg), h0 * (arg - g[6])
+        h0, h1 = 0.0 + u, w
+        f0, f1 = h0 / g[13], h1 / g[14]
+        u0, w0, u1, w1 = f0 * (g[1] - arg), f0 * (arg - g[7]), f1 * (g[2] - arg), f1 * (arg - g[8])
+        h0, h1, h2 = 0.0 + u0, w0 + u1, w1
+        f0, f1, f2 = h0 / g[15], h1 / g[16], h2 / g[17]
+        u0, w0 = f0 * (g[3] - arg), f0 * (arg - g[9])
+        u1, w1 = f1 * (g[4] - arg), f1 * (arg - g[10])
+        u2, w2 = f2 * (g[5] - arg), f2 * (arg - g[11])
+        return (0.0 + u0, w0 + u1, w1 + u2, w2), span - 3
+
+    def ev(self, moment, force, which) -> np.ndarray:
+        """Splines ``which`` (indices into :data:`SPLINE_NAMES`) at the points: (len(which), n)."""
+        x = np.asarray(moment, float).ravel()
+        y = np.asarray(force, float).ravel()
+        if len(x) <= self.SCALAR_POINTS:
+            out = np.empty((len(which), len(x)))
+            nky1 = self.nky1
+            for p, (xp, yp) in enumerate(zip(x.tolist(), y.tolist(), strict=True)):
+                wx, lx = self._basis1(0, xp)
+                (wy0, wy1, wy2, wy3), ly = self._basis1(1, yp)
+                base = lx * nky1 + ly
+                for q, w in enumerate(which):
+                    c = self._cl[w]
+                    z = 0.0
+                    for i1 in range(4):
+                        r = base + i1 * nky1
+                        wxi = wx[i1]
+                        z = z + c[r] * wxi * wy0
+                        z = z + c[r + 1] * wxi * wy1
+                        z = z + c[r + 2] * wxi * wy2
+                        z = z + c[r + 3] * wxi * wy3
+                    out[q, p] = z
+            return out
+        (wx, wy), (lx, ly) = self._basis(x, y)
+        idx = (lx * self.nky1 + ly)[:, None] + self._offsets                     # (n, 16)
+        terms = (self.c[list(which)][:, idx].reshape(len(which), len(x), 4, 4)
+                 * wx[:, :, None] * wy[:, None, :])
+        # summed one term after another, as fpbispeu does (np.sum would pair them)
+        return np.cumsum(terms.reshape(len(which), len(x), 16), axis=-1)[..., -1]
+
+
+@functools.lru_cache(maxsize=8)
+def _arm_table(length, ei, ea, mass_per_length, tendon_radius):
+    """Splines over (|M|, F) of A = int v3 ds, B / |M| (bend per moment), tip rho / |M|, tip z.
+
+    One batch of rod solves (the arm hanging: gravity along +z of the base frame), shipped with
+    the package for the built-in rig, else computed once per set of parameters and cached in
+    the user's cache folder (:func:`load_table`); deterministic.
+    """
+    data = load_table(length, ei, ea, mass_per_length, tendon_radius)
+    return BicubicTable(data["tx"], data["ty"], data["c"])
+
+
+def mechanics_inputs(rig: Rig) -> tuple[float, float, float, float, float]:
+    """(length, EI, EA, mass per length, tendon radius) of a rig: :func:`_arm_table`'s inputs."""
+    g = rig.geometry
+    radius = float(g["diameter_m"]) / 2
+    ei = float(g["youngs_modulus_pa"]) * math.pi * radius**4 / 4
+    ea = float(g["youngs_modulus_pa"]) * math.pi * radius**2
+    tendon_radius = [a.radius_m for a in rig.actuators if a.kind == "tendon-motor"]
+    return (float(g["length_m"]), ei, ea, float(g["mass_per_length_kg_per_m"]),
+            float(tendon_radius[0]))
 
 
 class ArmMechanics:
@@ -137,10 +352,9 @@ class ArmMechanics:
 
     def curve_lengths(self, tau, offsets):
         """Lengths (n, C) of the surface curves at body offsets (C, 2) for tensions (n, 3)."""
-        axis, bend, _, _ = self.table
         c, moment, force = self._state(tau)
-        a = axis.ev(moment, force)
-        b = bend.ev(moment, force) * self.radius      # B / |c|
+        a, b = self.table.ev(moment, force, (0, 1))
+        b = b * self.radius                            # B / |c|
         return a[:, None] - (c @ np.asarray(offsets, float).T) * b[:, None]
 
     def tensions(self, travel):
@@ -182,10 +396,10 @@ class ArmMechanics:
 
     def tip(self, tau):
         """Tip position (n, 3), m, for tensions (n, 3)."""
-        _, _, rho, z = self.table
         c, moment, force = self._state(tau)
-        xy = c * (rho.ev(moment, force) * self.radius)[:, None]
-        return np.column_stack([xy, z.ev(moment, force)])
+        rho, z = self.table.ev(moment, force, (2, 3))
+        xy = c * (rho * self.radius)[:, None]
+        return np.column_stack([xy, z])
 
 
 class SperlingArm(Plant):
@@ -218,16 +432,11 @@ class SperlingArm(Plant):
         if float(g.get("mounting_angle_rad", 0.0)) != 0.0:
             raise RigError(f"rig '{rig.name}': the sperling-arm simulator models a hanging arm "
                            "only (mounting_angle_rad = 0)")
-        radius = float(g["diameter_m"]) / 2
-        ei = float(g["youngs_modulus_pa"]) * math.pi * radius**4 / 4
-        ea = float(g["youngs_modulus_pa"]) * math.pi * radius**2
         if np.ptp(self.tendon_radius) > 0:
             raise RigError(f"rig '{rig.name}': the sperling-arm simulator needs its tendons at "
                            "one radius")
-        self.mechanics = ArmMechanics(self.length0, ei, ea, float(g["mass_per_length_kg_per_m"]),
-                                      float(self.tendon_radius[0]), self.tendon_angles,
-                                      stiffness)
-        self.mechanics.table   # noqa: B018 -- built now (once per process), not mid-stream
+        self.mechanics = ArmMechanics(*mechanics_inputs(rig), self.tendon_angles, stiffness)
+        self.mechanics.table   # noqa: B018 -- loaded now (once per process), not mid-stream
         self.sensor_offsets = self.sensor_radius[:, None] * np.column_stack(
             [np.cos(self.sensor_angles), np.sin(self.sensor_angles)])
         self.friction_state = None        # the arm-side travel behind the friction dead band
@@ -475,3 +684,33 @@ def _first_order_lag(x: np.ndarray, y0: np.ndarray, dt: np.ndarray, tau: float) 
     for k in range(1, len(x)):
         out[k] = a[k] * out[k - 1] + (1 - a[k]) * x[k]
     return out
+
+
+def write_table(path: Path = TABLE_PATH) -> Path:
+    """Compute the built-in rig's table and write it (atomically) where the package ships it."""
+    from softlab.rigs import load_rig
+
+    data = compute_table(*mechanics_inputs(load_rig("sperling-arm")))
+    if not _write_table(Path(path), data):
+        raise SystemExit(f"could not write {path}")
+    return Path(path)
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m softlab.device.sim.sperling_arm",
+                                 description="The sperling-arm twin's shipped (|M|, F) table.")
+    ap.add_argument("--write-table", action="store_true",
+                    help=f"recompute the built-in rig's table into {TABLE_PATH.name}")
+    ap.add_argument("-o", "--output", type=Path, default=TABLE_PATH)
+    args = ap.parse_args(argv)
+    if not args.write_table:
+        ap.print_help()
+        return 2
+    print(write_table(args.output))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -1,0 +1,141 @@
+"""The sperling-arm twin's (|M|, F) rod table: shipped for the built-in rig, computed (and cached)
+for any other, evaluated without scipy exactly as scipy's FITPACK does."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from softlab.device.sim import sperling_arm as sa
+from softlab.rigs import load_rig
+
+RIG = load_rig("sperling-arm")
+INPUTS = sa.mechanics_inputs(RIG)
+
+
+@pytest.fixture
+def computed(monkeypatch, tmp_path):
+    """An empty user cache folder, the in-process table cache cleared, and the list of the
+    tables computed (really computed: about 1 s each)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    calls = []
+    real = sa.compute_table
+
+    def counting(*args):
+        calls.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(sa, "compute_table", counting)
+    sa._arm_table.cache_clear()
+    yield calls
+    sa._arm_table.cache_clear()
+
+
+@pytest.fixture
+def faked(computed, monkeypatch):
+    """As ``computed``, but a computation returns the shipped arrays under the asked key."""
+    shipped = dict(np.load(sa.TABLE_PATH))
+
+    def fake(*args):
+        computed.append(args)
+        return {**shipped, "key": np.array(sa.table_key(*args))}
+
+    monkeypatch.setattr(sa, "compute_table", fake)
+    return computed
+
+
+def test_shipped_table_is_the_builtin_rigs():
+    data = sa._read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
+    assert data is not None, "the shipped table's key does not match the built-in rig: run " \
+                             "`make arm-table`"
+    assert data["values"].shape == (4, sa.TABLE_MOMENT_NODES, sa.TABLE_FORCE_NODES)
+
+
+def test_shipped_table_equals_a_fresh_computation():
+    """The rod solves (about 1 s, one batch) and the splines fitted to them, recomputed."""
+    from scipy.interpolate import RectBivariateSpline
+
+    shipped = sa._read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
+    fresh = sa.compute_table(*INPUTS)
+    np.testing.assert_array_equal(fresh["moments"], shipped["moments"])
+    np.testing.assert_array_equal(fresh["forces"], shipped["forces"])
+    np.testing.assert_allclose(fresh["values"], shipped["values"], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(fresh["c"], shipped["c"], rtol=1e-9, atol=1e-12)
+    # The shipped coefficients are the interpolating splines of the shipped values.
+    for v, c in zip(shipped["values"], shipped["c"], strict=True):
+        tck = RectBivariateSpline(shipped["moments"], shipped["forces"], v, kx=3, ky=3).tck
+        np.testing.assert_array_equal(tck[0], shipped["tx"][0])
+        np.testing.assert_allclose(tck[2], c, rtol=1e-12, atol=1e-15)
+
+
+def test_evaluation_equals_scipy_bit_for_bit():
+    """Both paths (plain floats for a few points, numpy for batches), inside and outside the
+    grid (clamped), on the nodes and between them."""
+    from scipy.interpolate import RectBivariateSpline
+
+    data = sa._read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
+    table = sa.BicubicTable(data["tx"], data["ty"], data["c"])
+    ref = [RectBivariateSpline(data["moments"], data["forces"], v, kx=3, ky=3)
+           for v in data["values"]]
+    rng = np.random.default_rng(7)
+    m = np.concatenate([rng.uniform(-0.05, 0.45, 3000), data["moments"], [0.0]])
+    f = np.concatenate([rng.uniform(-5.0, 65.0, 3000), np.resize(data["forces"], 41), [0.0]])
+    for n in (1, 3, table.SCALAR_POINTS, table.SCALAR_POINTS + 1, len(m)):
+        for which in ((0, 1), (2, 3), (0, 1, 2, 3)):
+            got = table.ev(m[:n], f[:n], which)
+            want = np.stack([ref[w].ev(m[:n], f[:n]) for w in which])
+            np.testing.assert_array_equal(got, want)
+
+
+def test_a_user_rig_computes_its_table_once_and_caches_it(computed, tmp_path):
+    """A rig file of the arm's kind with its own geometry: another key, its table computed
+    (the real rod solves) and cached; a new process reads it from the user's cache."""
+    rig = dataclasses.replace(RIG, geometry={**RIG.geometry, "youngs_modulus_pa": 1.2e5})
+    assert sa.table_key(*sa.mechanics_inputs(rig)) != sa.table_key(*INPUTS)
+
+    def run():
+        arm = sa.SperlingArm(rig, np.random.default_rng(0), noise=0.0)
+        arm.speeds([0.5, 0.0, 0.0])
+        return arm.outputs(np.array([0.1, 0.2]))
+
+    first = run()
+    assert np.all(np.isfinite(first)) and len(computed) == 1
+    cached = list((tmp_path / "cache" / "softlab").iterdir())
+    assert [p.suffix for p in cached] == [".npz"]  # no temporary file left beside it
+    sa._arm_table.cache_clear()                  # as in a new process
+    np.testing.assert_array_equal(run(), first)
+    assert len(computed) == 1
+    sa.SperlingArm(RIG, np.random.default_rng(0))  # the built-in rig: the shipped table
+    assert len(computed) == 1
+
+
+def test_a_damaged_or_stale_cache_file_is_recomputed(faked, tmp_path):
+    other = (*INPUTS[:3], INPUTS[3] * 1.1, INPUTS[4])
+    sa._arm_table(*other)
+    (path,) = (tmp_path / "cache" / "softlab").iterdir()
+    sa._arm_table.cache_clear()
+    sa._arm_table(*other)
+    assert len(faked) == 1                       # read back
+    path.write_bytes(b"not a zip file")
+    sa._arm_table.cache_clear()
+    sa._arm_table(*other)
+    assert len(faked) == 2
+    # A file under the right name but made for another key is not used either.
+    data = dict(np.load(path))
+    data["key"] = np.array("0" * 64)
+    np.savez(path, **data)
+    sa._arm_table.cache_clear()
+    sa._arm_table(*other)
+    assert len(faked) == 3
+
+
+def test_an_unwritable_cache_folder_only_means_no_cache(monkeypatch, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))   # mkdir under a file: OSError
+    small = {"key": np.array("k"), "format": np.array(sa.TABLE_FORMAT)}
+    assert sa._write_table(sa.cache_dir() / "t.npz", small) is False
+    assert sa._write_table(tmp_path / "ok" / "t.npz", small) is True
+    assert [p.name for p in (tmp_path / "ok").iterdir()] == ["t.npz"]
