@@ -139,3 +139,16 @@ def test_an_unwritable_cache_folder_only_means_no_cache(monkeypatch, tmp_path):
     assert sa._write_table(sa.cache_dir() / "t.npz", small) is False
     assert sa._write_table(tmp_path / "ok" / "t.npz", small) is True
     assert [p.name for p in (tmp_path / "ok").iterdir()] == ["t.npz"]
+
+
+def test_the_table_ships_as_package_data():
+    """pyproject.toml's package data takes the table into the wheel (tests/test_packaging.py
+    records from the installed wheel; without the file it would compute the table instead)."""
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    pyproject = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml")
+                              .read_text())
+    patterns = pyproject["tool"]["setuptools"]["package-data"].get("softlab.device.sim", [])
+    assert any(fnmatch.fnmatch(sa.TABLE_PATH.name, p) for p in patterns), patterns
