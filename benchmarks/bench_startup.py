@@ -7,7 +7,8 @@
 3. time to the first sample of ``softlab record`` from ``sim://sperling-arm`` (real clock), from
    the process's start to the first sample's arrival (the session's ``created_utc`` plus the
    sample's ``host_time``; target <= 1 s). It includes the simulated board's 0.5 s boot after
-   the port opens (an Uno resets then, and the rig says ``reset_on_open``),
+   the port opens (an Uno resets then, and the rig says ``reset_on_open``) and the
+   sperling-arm twin's rod table (shipped with the package: ``sperling_arm_table.npz``),
    and, for scale, the same process to its exit (a 0.01 s recording: one sample),
 4. ``softlab record --duration 1`` (real clock), start to exit, for scale (1 s of it recording).
 
@@ -32,7 +33,9 @@ SIM_BOOT_S = 0.5  # the simulated board's boot after a reset (device/sim/board.p
 
 def _time(cmd: list[str], cwd: str) -> tuple[float, float]:
     """(seconds to exit, wall-clock start) of one process."""
-    env = {**os.environ, "COLUMNS": "100"}
+    # An empty user cache: a table that is not shipped would be computed in the first run
+    # (and read from this cache after it), never taken from an earlier session's cache.
+    env = {**os.environ, "COLUMNS": "100", "XDG_CACHE_HOME": str(Path(cwd) / "cache")}
     wall = time.time()
     start = time.perf_counter()
     done = subprocess.run(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
@@ -60,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=5)
     args = ap.parse_args(argv)
     softlab = [sys.executable, "-m", "softlab.cli"]
+    load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     with tempfile.TemporaryDirectory() as tmp:
         out = str(Path(tmp) / "run.h5")
         cases = {
@@ -93,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     first = statistics.median(times["record: first sample"])
     print(f"({args.runs} runs each, interleaved; all figures are whole processes; the first "
           f"sample less the simulated board's {SIM_BOOT_S:g} s boot: {first - SIM_BOOT_S:.3f} s)")
+    if hasattr(os, "getloadavg"):  # a shared machine: say how busy it was
+        print("load average before / after: " + " / ".join(
+            ", ".join(f"{x:.2f}" for x in load) for load in (load_before, os.getloadavg())))
     return 0 if ok else 1
 
 
