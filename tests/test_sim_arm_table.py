@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from softlab.device.sim import sperling_arm as sa
+from softlab.device.sim import tables
 from softlab.rigs import load_rig
 
 RIG = load_rig("sperling-arm")
@@ -47,7 +48,7 @@ def faked(computed, monkeypatch):
 
 
 def test_shipped_table_is_the_builtin_rigs():
-    data = sa._read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
+    data = tables.read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
     assert data is not None, "the shipped table's key does not match the built-in rig: run " \
                              "`make arm-table`"
     assert data["values"].shape == (4, sa.TABLE_MOMENT_NODES, sa.TABLE_FORCE_NODES)
@@ -57,7 +58,7 @@ def test_shipped_table_equals_a_fresh_computation():
     """The rod solves (about 1 s, one batch) and the splines fitted to them, recomputed."""
     from scipy.interpolate import RectBivariateSpline
 
-    shipped = sa._read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
+    shipped = tables.read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
     fresh = sa.compute_table(*INPUTS)
     np.testing.assert_array_equal(fresh["moments"], shipped["moments"])
     np.testing.assert_array_equal(fresh["forces"], shipped["forces"])
@@ -75,7 +76,7 @@ def test_evaluation_equals_scipy_bit_for_bit():
     grid (clamped), on the nodes and between them."""
     from scipy.interpolate import RectBivariateSpline
 
-    data = sa._read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
+    data = tables.read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
     table = sa.BicubicTable(data["tx"], data["ty"], data["c"])
     ref = [RectBivariateSpline(data["moments"], data["forces"], v, kx=3, ky=3)
            for v in data["values"]]
@@ -136,8 +137,8 @@ def test_an_unwritable_cache_folder_only_means_no_cache(monkeypatch, tmp_path):
     blocker.write_text("")
     monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))   # mkdir under a file: OSError
     small = {"key": np.array("k"), "format": np.array(sa.TABLE_FORMAT)}
-    assert sa._write_table(sa.cache_dir() / "t.npz", small) is False
-    assert sa._write_table(tmp_path / "ok" / "t.npz", small) is True
+    assert tables.write_table(tables.cache_dir() / "t.npz", small) is False
+    assert tables.write_table(tmp_path / "ok" / "t.npz", small) is True
     assert [p.name for p in (tmp_path / "ok").iterdir()] == ["t.npz"]
 
 

@@ -46,15 +46,12 @@ from __future__ import annotations
 
 import bisect
 import functools
-import hashlib
-import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
-from softlab.device.sim import rod
+from softlab.device.sim import rod, tables
 from softlab.device.sim.board import Plant, WireChannel
 from softlab.device.sim.filters import first_order_filter
 from softlab.errors import RigError
@@ -92,11 +89,10 @@ SPLINE_NAMES = ("axis", "bend", "rho", "z")
 def table_key(length, ei, ea, mass_per_length, tendon_radius) -> str:
     """The table's key: a hash of exactly :func:`_arm_table`'s inputs (bit for bit), the grid
     constants and :data:`TABLE_FORMAT`."""
-    spec = {"format": TABLE_FORMAT,
-            "inputs": [float(x).hex() for x in (length, ei, ea, mass_per_length, tendon_radius)],
-            "grid": [TABLE_MOMENT_NODES, TABLE_FORCE_NODES, float(TABLE_MOMENT_MAX_NM).hex(),
-                     float(TABLE_FORCE_MAX_N).hex(), float(GRAVITY_M_PER_S2).hex()]}
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+    return tables.table_key("sperling-arm", TABLE_FORMAT,
+                            (length, ei, ea, mass_per_length, tendon_radius),
+                            (TABLE_MOMENT_NODES, TABLE_FORCE_NODES, TABLE_MOMENT_MAX_NM,
+                             TABLE_FORCE_MAX_N, GRAVITY_M_PER_S2))
 
 
 def table_grid() -> tuple[np.ndarray, np.ndarray]:
@@ -140,59 +136,12 @@ def compute_table(length, ei, ea, mass_per_length, tendon_radius) -> dict[str, n
             "ty": np.stack([t[1] for t in tck]), "c": np.stack([t[2] for t in tck])}
 
 
-def _read_table(path: Path, key: str) -> dict[str, np.ndarray] | None:
-    """The table at ``path`` if it is there, readable and made for ``key``; else None."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {name: f[name] for name in f.files}
-        ok = (str(data["key"]) == key and int(data["format"]) == TABLE_FORMAT
-              and data["c"].shape[0] == len(SPLINE_NAMES))
-    except Exception:  # noqa: BLE001 - missing, unreadable or damaged: compute it instead
-        return None
-    return data if ok else None
-
-
-def _write_table(path: Path, data: dict[str, np.ndarray]) -> bool:
-    """Write atomically (a temporary file beside ``path``, then renamed); False on any OSError."""
-    import tempfile
-
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        os.fchmod(fd, 0o644)                               # mkstemp makes it 0600
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **data)
-        os.replace(tmp, path)
-        return True
-    except OSError:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-        return False
-
-
-def cache_dir() -> Path:
-    """The user's cache folder for computed tables: ``$XDG_CACHE_HOME/softlab`` or
-    ``~/.cache/softlab``."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "softlab"
-
-
 def load_table(length, ei, ea, mass_per_length, tendon_radius) -> dict[str, np.ndarray]:
     """The table for these parameters: the one shipped with the package (the built-in rig's),
     else the user's cached one, else computed (and cached when the cache folder is writable)."""
     key = table_key(length, ei, ea, mass_per_length, tendon_radius)
-    data = _read_table(TABLE_PATH, key)
-    if data is None:
-        cached = cache_dir() / f"sperling-arm-table-{key[:32]}.npz"
-        data = _read_table(cached, key)
-        if data is None:
-            data = compute_table(length, ei, ea, mass_per_length, tendon_radius)
-            _write_table(cached, data)
-    return data
+    return tables.load_table("sperling-arm", key, TABLE_PATH, lambda: compute_table(
+        length, ei, ea, mass_per_length, tendon_radius))
 
 
 def _span_constants(t: np.ndarray) -> np.ndarray:
@@ -691,7 +640,7 @@ def write_table(path: Path = TABLE_PATH) -> Path:
     from softlab.rigs import load_rig
 
     data = compute_table(*mechanics_inputs(load_rig("sperling-arm")))
-    if not _write_table(Path(path), data):
+    if not tables.write_table(Path(path), data):
         raise SystemExit(f"could not write {path}")
     return Path(path)
 

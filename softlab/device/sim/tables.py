@@ -1,0 +1,85 @@
+"""Precomputed tables of the simulated plants (issue 11, start-up): shipped, cached or computed.
+
+A plant whose construction solves a batch of statics (the sperling-arm's rod table, the growing
+robot's body table) ships the table of its built-in rig as a small ``.npz`` beside its module
+(package data), keyed by a SHA-256 of exactly the inputs of the computation (floats bit for bit,
+as ``float.hex``) and the table's format version. Any other key (a rig file with its own
+geometry) is computed and cached in the user's cache folder (``$XDG_CACHE_HOME/softlab`` or
+``~/.cache/softlab``), written to a temporary file beside the target and renamed; any OSError
+there only means "not cached". A file that is missing, damaged or made for another key is
+recomputed, never an error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+
+def table_key(kind: str, fmt: int, inputs, constants=()) -> str:
+    """SHA-256 of a table's kind, format version, inputs and the module constants it uses."""
+    def exact(x):
+        return float(x).hex() if isinstance(x, float | np.floating) else x
+
+    spec = {"kind": kind, "format": int(fmt), "inputs": [exact(x) for x in inputs],
+            "constants": [exact(x) for x in constants]}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+def read_table(path: Path, key: str) -> dict[str, np.ndarray] | None:
+    """The arrays at ``path`` if the file is there, readable and made for ``key``; else None."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {name: f[name] for name in f.files}
+        ok = str(data["key"]) == key
+    except Exception:  # noqa: BLE001 - missing, unreadable or damaged: compute it instead
+        return None
+    return data if ok else None
+
+
+def write_table(path: Path, data: dict[str, np.ndarray]) -> bool:
+    """Write atomically (a temporary file beside ``path``, then renamed); False on any OSError."""
+    import tempfile
+
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        os.fchmod(fd, 0o644)                               # mkstemp makes it 0600
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **data)
+        os.replace(tmp, path)
+        return True
+    except OSError:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+        return False
+
+
+def cache_dir() -> Path:
+    """The user's cache folder for computed tables: ``$XDG_CACHE_HOME/softlab`` or
+    ``~/.cache/softlab``."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "softlab"
+
+
+def load_table(kind: str, key: str, shipped: Path,
+               compute: Callable[[], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The table for ``key``: the one shipped at ``shipped`` (the built-in rig's), else the
+    user's cached one, else ``compute()`` (with ``key`` stored in it), cached when it can be."""
+    data = read_table(shipped, key)
+    if data is None:
+        cached = cache_dir() / f"{kind}-table-{key[:32]}.npz"
+        data = read_table(cached, key)
+        if data is None:
+            data = {**compute(), "key": np.array(key)}
+            write_table(cached, data)
+    return data
