@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test lint bench replays arm-table clean firmware toolchain
+.PHONY: setup demo test lint bench replays sim-tables clean firmware toolchain
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "softlab needs Python >= 3.11 (set PYTHON=...)")'
@@ -36,8 +36,9 @@ toolchain:  ## install the firmware toolchain (apt, as root) when missing; other
 replays: setup  ## regenerate the small recordings in data/replays used by the tests
 	$(PY) -m softlab.replays
 
-arm-table: setup  ## recompute the sperling-arm twin's shipped rod table (softlab/device/sim/*.npz)
+sim-tables: setup  ## recompute the simulators' shipped tables (softlab/device/sim/*.npz)
 	$(PY) -m softlab.device.sim.sperling_arm --write-table
+	$(PY) -m softlab.device.sim.growing_robot --write-table
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache demo-output firmware/build

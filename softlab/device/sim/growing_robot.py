@@ -43,11 +43,13 @@ The encoder channels carry no noise beyond their quantization (one count).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import astuple, dataclass, replace
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
+from softlab.device.sim import tables
 from softlab.device.sim.board import Plant, WireChannel
 from softlab.errors import RigError
 from softlab.rigs import Rig
@@ -59,6 +61,8 @@ TENSION_STEPS = 120            # continuation steps from a slack cable to the la
 LENGTH_STEP_M = 0.02           # the table's spacing in L0
 RELAX = 0.8                    # fixed-point relaxation
 ITERATIONS = 40                # at most, per continuation step (stops at 1e-7 / m)
+TABLE_FORMAT = 1               # the body table file's layout (the key also hashes the above)
+TABLE_PATH = Path(__file__).with_name("growing_robot_table.npz")  # the built-in rig's, shipped
 
 
 @dataclass(frozen=True)
@@ -138,15 +142,58 @@ def _integrate(kappa, ds):
     return theta, np.cumsum(c, axis=1) - 0.5 * c, np.cumsum(s, axis=1) - 0.5 * s
 
 
-@lru_cache(maxsize=8)
-def _body_table(body: BodyParameters, low: float, high: float):
-    """(L0 grid, tension grid, tips (m, k, 3), cable pulled (m, k)) over the rig's lengths."""
+def body_table_key(body: BodyParameters, low: float, high: float) -> str:
+    """The body table's key: a hash of exactly :func:`_body_table`'s inputs (bit for bit), the
+    solver's constants and :data:`TABLE_FORMAT`."""
+    return tables.table_key("growing-robot", TABLE_FORMAT, (*astuple(body), low, high),
+                            (BODY_NODES, TENSION_STEPS, LENGTH_STEP_M, RELAX, ITERATIONS))
+
+
+def compute_body_table(body: BodyParameters, low: float, high: float) -> dict[str, np.ndarray]:
+    """The body table's arrays (about 1 s): L0 grid, tension grid, tips (m, k, 3), cable pulled
+    (m, k) over the rig's lengths."""
     count = int(math.ceil((high - low) / LENGTH_STEP_M)) + 1
     grid = np.linspace(low, high, count)
     tension = np.linspace(0.0, body.max_tension, TENSION_STEPS + 1)
     tips, lengths = solve_body(grid, tension, body)
     pulled = body.cable_offset * tips[..., 2] + (grid[:, None] - lengths)
-    return grid, tension, tips, pulled
+    return {"key": np.array(body_table_key(body, low, high)), "grid": grid, "tension": tension,
+            "tips": tips, "pulled": pulled}
+
+
+@lru_cache(maxsize=8)
+def _body_table(body: BodyParameters, low: float, high: float):
+    """(L0 grid, tension grid, tips (m, k, 3), cable pulled (m, k)) over the rig's lengths: the
+    built-in rig's shipped with the package, others computed once and cached in the user's
+    cache folder (:mod:`softlab.device.sim.tables`)."""
+    key = body_table_key(body, low, high)
+    data = tables.load_table("growing-robot", key, TABLE_PATH,
+                             lambda: compute_body_table(body, low, high))
+    return data["grid"], data["tension"], data["tips"], data["pulled"]
+
+
+def body_parameters(rig: Rig) -> BodyParameters:
+    """The body's physics from a rig's geometry."""
+    def geo(key):
+        return float(rig.geometry_value(key))
+
+    radius = 0.5 * geo("diameter_m")
+    membrane = geo("membrane_stiffness_n_per_m")
+    return BodyParameters(
+        cable_offset=radius, stiffness=membrane * math.pi * radius**3,
+        base_stiffening=geo("base_stiffening_ratio"), base_length=geo("base_stiffening_m"),
+        bench_friction=geo("bench_friction_n_per_m"),
+        pocket_friction=geo("pocket_friction_ratio"),
+        axial_stiffness=geo("axial_stiffness_n"), max_tension=geo("max_cable_tension_n"))
+
+
+def body_table_inputs(rig: Rig) -> tuple[BodyParameters, float, float]:
+    """:func:`_body_table`'s inputs for a rig: the body and the L0 range (the length-motor's
+    limits, one table step beyond each end)."""
+    (grow,) = [a for a in rig.actuators if a.kind == "length-motor"]
+    lengths = grow.limits["length_m"]
+    return (body_parameters(rig), float(lengths[0]) - LENGTH_STEP_M,
+            float(lengths[1]) + LENGTH_STEP_M)
 
 
 @dataclass(frozen=True)
@@ -171,14 +218,7 @@ class GrowingRobot(Plant):
         def geo(key):
             return float(rig.geometry_value(key))
 
-        radius = 0.5 * geo("diameter_m")
-        membrane = geo("membrane_stiffness_n_per_m")
-        self.body = BodyParameters(
-            cable_offset=radius, stiffness=membrane * math.pi * radius**3,
-            base_stiffening=geo("base_stiffening_ratio"), base_length=geo("base_stiffening_m"),
-            bench_friction=geo("bench_friction_n_per_m"),
-            pocket_friction=geo("pocket_friction_ratio"),
-            axial_stiffness=geo("axial_stiffness_n"), max_tension=geo("max_cable_tension_n"))
+        self.body = body_parameters(rig)
         self.length_zero = geo("length_at_zero_count_m")
         self.frame_hz = geo("truth_rate_hz")
         acts = {a.kind: a for a in rig.actuators}
@@ -201,8 +241,7 @@ class GrowingRobot(Plant):
         lo_hi[self.grow] = [(lengths[0] - self.length_zero) / scale,
                             (lengths[1] - self.length_zero) / scale]
         self.low, self.high = lo_hi[:, 0], lo_hi[:, 1]
-        self.table = _body_table(self.body, float(lengths[0]) - LENGTH_STEP_M,
-                                 float(lengths[1]) + LENGTH_STEP_M)
+        self.table = _body_table(*body_table_inputs(rig))
         self.count_offset = np.zeros(2)
         start = np.clip(np.zeros(2), self.low, self.high)
         self.segments = [_Segment(0.0, start, np.zeros(2), "speed", np.zeros(2))]
@@ -363,3 +402,34 @@ class GrowingRobot(Plant):
 
 
 __all__ = ["GrowingRobot"]
+
+
+def write_table(path: Path = TABLE_PATH) -> Path:
+    """Compute the built-in rig's body table and write it (atomically) where the package ships
+    it."""
+    from softlab.rigs import load_rig
+
+    data = compute_body_table(*body_table_inputs(load_rig("growing-robot")))
+    if not tables.write_table(Path(path), data):
+        raise SystemExit(f"could not write {path}")
+    return Path(path)
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m softlab.device.sim.growing_robot",
+                                 description="The growing-robot twin's shipped body table.")
+    ap.add_argument("--write-table", action="store_true",
+                    help=f"recompute the built-in rig's table into {TABLE_PATH.name}")
+    ap.add_argument("-o", "--output", type=Path, default=TABLE_PATH)
+    args = ap.parse_args(argv)
+    if not args.write_table:
+        ap.print_help()
+        return 2
+    print(write_table(args.output))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())
