@@ -50,7 +50,7 @@ def faked(computed, monkeypatch):
 def test_shipped_table_is_the_builtin_rigs():
     data = tables.read_table(sa.TABLE_PATH, sa.table_key(*INPUTS))
     assert data is not None, "the shipped table's key does not match the built-in rig: run " \
-                             "`make arm-table`"
+                             "`make sim-tables`"
     assert data["values"].shape == (4, sa.TABLE_MOMENT_NODES, sa.TABLE_FORCE_NODES)
 
 
