@@ -24,7 +24,9 @@ import numpy as np
 def table_key(kind: str, fmt: int, inputs, constants=()) -> str:
     """SHA-256 of a table's kind, format version, inputs and the module constants it uses."""
     def exact(x):
-        return float(x).hex() if isinstance(x, float | np.floating) else x
+        if isinstance(x, float | np.floating):
+            return float(x).hex()
+        return int(x) if isinstance(x, np.integer) else x
 
     spec = {"kind": kind, "format": int(fmt), "inputs": [exact(x) for x in inputs],
             "constants": [exact(x) for x in constants]}
@@ -55,13 +57,15 @@ def write_table(path: Path, data: dict[str, np.ndarray]) -> bool:
             np.savez(fh, **data)
         os.replace(tmp, path)
         return True
-    except OSError:
+    except BaseException as exc:
         if tmp is not None:
             try:
                 os.unlink(tmp)
             except OSError:
                 pass
-        return False
+        if isinstance(exc, OSError):
+            return False
+        raise
 
 
 def cache_dir() -> Path:
