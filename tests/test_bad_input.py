@@ -50,3 +50,11 @@ def test_wild_signals_reach_no_numpy_warning_to_stderr(tmp_path, cli):
                                          (["--duration", "inf"], ["finite"])])
 def test_sim_serve_judges_its_options_before_opening_a_port(cli, args, words):
     assert_one_line_error(cli("sim", "serve", "sperling-arm", *args), 2, *words)
+
+
+@pytest.mark.parametrize("duration", ["nan", "-5", "1e9"])
+def test_demo_judges_its_duration_before_making_its_folder(tmp_path, cli, duration):
+    folder = tmp_path / "demo"
+    assert_one_line_error(cli("demo", "--duration", duration, "--output-dir", folder), 2,
+                          "'--duration'")
+    assert not folder.exists()

@@ -117,6 +117,7 @@ def demo(
         raise typer.BadParameter("must be 'real' or 'virtual'", param_hint="--clock")
     from softlab.store import check_output_dir
 
+    rec.check_parameters(duration, 100.0)  # before anything is made: a bad option writes nothing
     check_output_dir(output_dir, force).mkdir(parents=True, exist_ok=True)
     path = output_dir / "record.h5"
     url = f"sim://sperling-arm?seed=1&clock={clock}"

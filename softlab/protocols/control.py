@@ -764,7 +764,8 @@ def check_targets(spec: ControlSpec) -> None:
                         *vars(spec.gains).items()]:  # NaN and infinities: never a setting
         if not np.all(np.isfinite(np.asarray(value, float))):
             shown = value if np.ndim(value) == 0 else "NaN or infinity"
-            raise BadInput(f"{name} must be finite numbers, got {shown}")
+            words = "a finite number" if np.ndim(value) == 0 else "finite numbers"
+            raise BadInput(f"{name} must be {words}, got {shown}")
     if spec.duration_s > 1e7:
         raise BadInput(f"--duration must be at most 1e7 s, got {spec.duration_s:g}")
     arm = spec.arm
