@@ -16,9 +16,6 @@ PACKAGE = ROOT / "softlab"
 FORBIDDEN = ("softlab.models", "softlab.estimators", "softlab.calibration", "softlab.numerics")
 PLANTS = sorted(p for p in (PACKAGE / "device" / "sim").glob("*.py"))
 CHECKED = [*PLANTS, PACKAGE / "device" / "avr.py"]
-# Plants being rebuilt on another branch (strict: a module that passes while listed fails the run);
-# twin-b's four (squishy, growing_robot, tensile, isupport) now pass.
-PENDING_TWIN_B: set[str] = set()
 
 
 def _module_name(path: Path) -> str:
@@ -87,9 +84,7 @@ def _violations(path: Path) -> list[str]:
 
 
 @pytest.mark.parametrize("path", CHECKED, ids=lambda p: p.name)
-def test_plant_does_not_import_the_models_under_test(path, request):
-    if path.name in PENDING_TWIN_B and "device/sim" in path.as_posix():
-        request.applymarker(pytest.mark.xfail(strict=True, reason="twin-b rebuilds this plant"))
+def test_plant_does_not_import_the_models_under_test(path):
     bad = _violations(path)
     assert not bad, f"{path.relative_to(ROOT)} reaches a model under test: {bad[0]}"
 
