@@ -404,31 +404,16 @@ class GrowingRobot(Plant):
 __all__ = ["GrowingRobot"]
 
 
-def write_table(path: Path = TABLE_PATH) -> Path:
-    """Compute the built-in rig's body table and write it (atomically) where the package ships
-    it."""
+def _compute_builtin() -> dict:
     from softlab.rigs import load_rig
 
-    data = compute_body_table(*body_table_inputs(load_rig("growing-robot")))
-    if not tables.write_table(Path(path), data):
-        raise SystemExit(f"could not write {path}")
-    return Path(path)
+    return compute_body_table(*body_table_inputs(load_rig("growing-robot")))
 
 
 def _main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m softlab.device.sim.growing_robot",
-                                 description="The growing-robot twin's shipped body table.")
-    ap.add_argument("--write-table", action="store_true",
-                    help=f"recompute the built-in rig's table into {TABLE_PATH.name}")
-    ap.add_argument("-o", "--output", type=Path, default=TABLE_PATH)
-    args = ap.parse_args(argv)
-    if not args.write_table:
-        ap.print_help()
-        return 2
-    print(write_table(args.output))
-    return 0
+    return tables.table_command("softlab.device.sim.growing_robot",
+                                "The growing-robot twin's shipped body table.", TABLE_PATH,
+                                _compute_builtin, argv)
 
 
 if __name__ == "__main__":

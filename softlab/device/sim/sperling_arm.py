@@ -635,30 +635,16 @@ def _first_order_lag(x: np.ndarray, y0: np.ndarray, dt: np.ndarray, tau: float) 
     return out
 
 
-def write_table(path: Path = TABLE_PATH) -> Path:
-    """Compute the built-in rig's table and write it (atomically) where the package ships it."""
+def _compute_builtin() -> dict:
     from softlab.rigs import load_rig
 
-    data = compute_table(*mechanics_inputs(load_rig("sperling-arm")))
-    if not tables.write_table(Path(path), data):
-        raise SystemExit(f"could not write {path}")
-    return Path(path)
+    return compute_table(*mechanics_inputs(load_rig("sperling-arm")))
 
 
 def _main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m softlab.device.sim.sperling_arm",
-                                 description="The sperling-arm twin's shipped (|M|, F) table.")
-    ap.add_argument("--write-table", action="store_true",
-                    help=f"recompute the built-in rig's table into {TABLE_PATH.name}")
-    ap.add_argument("-o", "--output", type=Path, default=TABLE_PATH)
-    args = ap.parse_args(argv)
-    if not args.write_table:
-        ap.print_help()
-        return 2
-    print(write_table(args.output))
-    return 0
+    return tables.table_command("softlab.device.sim.sperling_arm",
+                                "The sperling-arm twin's shipped (|M|, F) table.", TABLE_PATH,
+                                _compute_builtin, argv)
 
 
 if __name__ == "__main__":

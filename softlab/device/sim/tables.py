@@ -87,3 +87,23 @@ def load_table(kind: str, key: str, shipped: Path,
             data = {**compute(), "key": np.array(key)}
             write_table(cached, data)
     return data
+
+
+def table_command(module: str, description: str, path: Path, compute: Callable[[], dict],
+                  argv: list[str] | None = None) -> int:
+    """``python -m MODULE --write-table [-o PATH]``: recompute a built-in rig's table and write
+    it (atomically) where the package ships it."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog=f"python -m {module}", description=description)
+    ap.add_argument("--write-table", action="store_true",
+                    help=f"recompute the built-in rig's table into {path.name}")
+    ap.add_argument("-o", "--output", type=Path, default=path)
+    args = ap.parse_args(argv)
+    if not args.write_table:
+        ap.print_help()
+        return 2
+    if not write_table(Path(args.output), compute()):
+        raise SystemExit(f"could not write {args.output}")
+    print(args.output)
+    return 0
