@@ -198,6 +198,23 @@ def _flexibility(grid, profile):
     return 1.0 / relative
 
 
+def _rk4_step(rhs, a: float, b: float, y: np.ndarray, fa, fm, fb) -> None:
+    """One classical Runge-Kutta step of ``y' = rhs(s, y, flex)`` from ``a`` to ``b``, in place
+    (``fa``, ``fm``, ``fb``: the stiffness factor at the start, middle and end of the step)."""
+    dt = b - a
+    mid = 0.5 * (a + b)
+    k1 = rhs(a, y, fa)
+    k2 = rhs(mid, y + (0.5 * dt) * k1, fm)
+    k3 = rhs(mid, y + (0.5 * dt) * k2, fm)
+    k4 = rhs(b, y + dt * k3, fb)
+    k2 += k3
+    k2 *= 2.0
+    k1 += k4
+    k1 += k2
+    k1 *= dt / 6.0
+    y += k1
+
+
 def _shoot(u, q, grid, wanted, flex=None, sensitivity=True):
     """RK4 of (psi, k) and, with ``sensitivity``, d(psi, k)/du, in sigma = s / h.
 
@@ -248,18 +265,7 @@ def _shoot(u, q, grid, wanted, flex=None, sensitivity=True):
     for i in range(len(grid) - 1):
         a, b = grid[i], grid[i + 1]
         fa, fm, fb = (1.0, 1.0, 1.0) if flex is None else flex[:, i]
-        dt = b - a
-        mid = 0.5 * (a + b)
-        k1 = rhs(a, y, fa)
-        k2 = rhs(mid, y + (0.5 * dt) * k1, fm)
-        k3 = rhs(mid, y + (0.5 * dt) * k2, fm)
-        k4 = rhs(b, y + dt * k3, fb)
-        k2 += k3
-        k2 *= 2.0
-        k1 += k4
-        k1 += k2
-        k1 *= dt / 6.0
-        y += k1
+        _rk4_step(rhs, a, b, y, fa, fm, fb)
         np.maximum(k_max, y[1] if fb == 1.0 else fb * y[1], out=k_max)
         j = slot.get(i + 1)
         if j is not None:
@@ -628,18 +634,7 @@ def backbone(est: RodEstimate, h, fractions, *, profile=None, steps=STEPS):
     for i in range(len(grid) - 1):
         a, b = grid[i], grid[i + 1]
         fa, fm, fb = (1.0, 1.0, 1.0) if flex is None else flex[:, i]
-        dt = b - a
-        mid = 0.5 * (a + b)
-        k1 = rhs(a, y, fa)
-        k2 = rhs(mid, y + (0.5 * dt) * k1, fm)
-        k3 = rhs(mid, y + (0.5 * dt) * k2, fm)
-        k4 = rhs(b, y + dt * k3, fb)
-        k2 += k3
-        k2 *= 2.0
-        k1 += k4
-        k1 += k2
-        k1 *= dt / 6.0
-        y += k1
+        _rk4_step(rhs, a, b, y, fa, fm, fb)
         hit = wanted == i + 1
         if hit.any():
             out[hit] = y[2:4]
