@@ -43,6 +43,28 @@ def tracked_points(rig: Rig) -> list[TrackedPoint]:
             for name, info in found.items()]
 
 
+
+def truth_points(rig: Rig, names, truth: dict, lo: int = 0, hi: int | None = None) -> np.ndarray:
+    """(hi - lo, M, 3) true positions of the points ``names`` from the truth columns
+    (``NAME_x``...), rows ``lo:hi``; NaN where a point is not tracked, 0 for the axis a planar
+    rig does not have."""
+    if hi is None:
+        hi = len(next(iter(truth.values()))) if truth else 0
+    out = np.full((hi - lo, len(names), 3), np.nan)
+    known = {p.name: p for p in tracked_points(rig)}
+    for j, name in enumerate(names):
+        point = known.get(name)
+        if point is None:
+            continue
+        for k, axis in enumerate("xyz"):
+            column = f"{name}_{axis}"
+            if column in truth:
+                out[:, j, k] = truth[column][lo:hi]
+            elif axis not in point.axes:
+                out[:, j, k] = 0.0   # a planar rig: z = 0 on both sides
+    return out
+
+
 def column(samples: dict, name: str, model: str) -> np.ndarray:
     """A sensor column as float64, or a BadInput naming the missing channel."""
     if name not in samples:

@@ -71,25 +71,6 @@ class ConfigurationReport:
     truth: np.ndarray | None = None  # (K, M, 3) window-averaged tracked markers, m
 
 
-def truth_points(rig, names, truth) -> np.ndarray:
-    from softlab.estimators._rig import tracked_points
-
-    n = len(next(iter(truth.values())))
-    out = np.full((n, len(names), 3), np.nan)
-    known = {p.name: p for p in tracked_points(rig)}
-    for j, name in enumerate(names):
-        point = known.get(name)
-        if point is None:
-            continue
-        for k, axis in enumerate("xyz"):
-            col = f"{name}_{axis}"
-            if col in truth:
-                out[:, j, k] = truth[col]
-            elif axis not in point.axes:
-                out[:, j, k] = 0.0  # planar: z = 0
-    return out
-
-
 def dense_centre_line(model: str, rig, params: dict[str, np.ndarray], points: np.ndarray,
                       count: int = CURVE_POINTS) -> tuple[np.ndarray, np.ndarray, str]:
     """Centre lines of K configurations and the model's markers on them.
@@ -138,4 +119,4 @@ def pick_configurations(count: int, shown: int = 28) -> np.ndarray:
 
 
 __all__ = ["CURVE_POINTS", "DEFAULT_MODELS", "ConfigurationReport", "ModelConfigurations",
-           "dense_centre_line", "pick_configurations", "truth_points"]
+           "dense_centre_line", "pick_configurations"]

@@ -37,13 +37,13 @@ import softlab
 from softlab.errors import BadInput, SessionFileError
 from softlab.estimators import Estimate, available, get
 from softlab.estimators._rig import tracked_points
+from softlab.estimators._rig import truth_points as rig_truth_points
 from softlab.numerics import metrics
 from softlab.numerics.configurations import (
     DEFAULT_MODELS,
     ConfigurationReport,
     ModelConfigurations,
     dense_centre_line,
-    truth_points,
 )
 from softlab.protocols.session import phase_windows
 from softlab.store import SessionReader, check_output, open_h5_update
@@ -204,23 +204,6 @@ def _read(reader: SessionReader):
         truth = reader.stream("truth", columns=reader.channel_names("truth"), stop=n)
     samples = reader.stream("samples", stop=n)
     return samples, truth, n
-
-
-def _truth_points(rig, names: list[str], truth: dict, lo: int, hi: int):
-    """(hi - lo, M, 3) true positions of the points ``names`` (NaN where none is tracked)."""
-    out = np.full((hi - lo, len(names), 3), np.nan)
-    known = {p.name: p for p in tracked_points(rig)}
-    for j, name in enumerate(names):
-        point = known.get(name)
-        if point is None:
-            continue
-        for k, axis in enumerate("xyz"):
-            column = f"{name}_{axis}"
-            if column in truth:
-                out[:, j, k] = truth[column][lo:hi]
-            elif axis not in point.axes:
-                out[:, j, k] = 0.0   # a planar rig: z = 0 on both sides
-    return out
 
 
 def _tip_name(rig) -> str | None:
@@ -450,7 +433,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
             truth_sums = np.zeros((count, len(point_names), 3))
             truth_hits = np.zeros_like(truth_sums)
         truth_picked = np.full((len(picks), len(point_names), 3), np.nan)
-        tip_truth = _truth_points(rig, [tip_name], truth, 0, n)[:, 0] if tip_name else None
+        tip_truth = rig_truth_points(rig, [tip_name], truth, 0, n)[:, 0] if tip_name else None
         tip_span = None
         if tip_truth is not None:
             chosen = tip_truth[evaluate]
@@ -463,7 +446,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
             block = first if lo == 0 else {k: v[lo:hi] for k, v in samples.items()}
             truth_block = None
             if has_truth:
-                truth_block = _truth_points(rig, point_names, truth, lo, hi)
+                truth_block = rig_truth_points(rig, point_names, truth, lo, hi)
                 if count:
                     s, h = metrics.window_sums(truth_block, labels[lo:hi], count)
                     truth_sums += s
@@ -475,7 +458,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
                                                            cal.view(lo, hi) if cal else None)
                 run.pending = None
                 tb = truth_block if est.point_names == point_names or truth_block is None \
-                    else _truth_points(rig, est.point_names, truth, lo, hi)
+                    else rig_truth_points(rig, est.point_names, truth, lo, hi)
                 run.add(lo, hi, est, tb, None if tip_truth is None else tip_truth[lo:hi],
                         labels[lo:hi], evaluate[lo:hi])
         truth_windows = None
@@ -634,7 +617,7 @@ def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
             raise BadInput(f"model '{name}' estimates no points to compare with the markers")
         if report is None:
             report = ConfigurationReport(path, rig.name, count, list(est.point_names))
-            report.truth = metrics.window_average(truth_points(rig, est.point_names, truth),
+            report.truth = metrics.window_average(rig_truth_points(rig, est.point_names, truth),
                                                   labels, count)
         points = metrics.window_average(est.points, labels, count)
         params = {k: metrics.window_average(v, labels, count) for k, v in est.params.items()}
