@@ -692,6 +692,38 @@ def _utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
 
 
+def model_dict(pipeline, data, chosen, evaluations, seed: int, features: list[str],
+               **extra) -> dict:
+    """The contact model file's dict (formats/contact_model.py): the fitted pipeline, what it
+    was trained on, its evaluation and provenance; ``extra`` keys (feature sets) are added."""
+    return {
+        "format": MODEL_FORMAT,
+        "format_version": MODEL_FORMAT_VERSION,
+        "softlab_version": softlab.__version__,
+        "created_utc": _utc_now(),
+        "classifier": chosen.classifier,
+        "pipeline": pipeline,
+        "features": features,
+        **extra,
+        "labels": [str(c) for c in pipeline.classes_],
+        "rig": data.rig_name,
+        "tip_source": data.tip_source,
+        "spheres": {k: v for k, v in data.spheres.items() if v is not None},
+        "evaluation": {
+            "grouped_accuracy": chosen.grouped_accuracy,
+            "random_split_accuracy": chosen.random_split_accuracy,
+            "confusion_labels": list(chosen.labels),
+            "confusion": chosen.confusion.tolist(),
+            "comparison": {e.classifier: {"grouped_accuracy": e.grouped_accuracy,
+                                          "random_split_accuracy": e.random_split_accuracy}
+                           for e in evaluations},
+            "seed": seed,
+        },
+        "provenance": {"files": data.files, "samples": int(len(data.y)),
+                       "trials": int(data.n_trials), "trained_utc": _utc_now()},
+    }
+
+
 def train(paths: Iterable[str | os.PathLike], classifier: str = "rf", seed: int = 0,
           campaign: Campaign | None = None) -> TrainResult:
     """Evaluate one classifier (or ``all``) on campaign files and fit the model to keep."""
@@ -711,31 +743,7 @@ def train(paths: Iterable[str | os.PathLike], classifier: str = "rf", seed: int 
     pipeline = contact.make_pipeline(chosen.classifier, seed, probability=True).fit(data.X,
                                                                                    data.y)
     fit_s = time.perf_counter() - start
-    model = {
-        "format": MODEL_FORMAT,
-        "format_version": MODEL_FORMAT_VERSION,
-        "softlab_version": softlab.__version__,
-        "created_utc": _utc_now(),
-        "classifier": chosen.classifier,
-        "pipeline": pipeline,
-        "features": list(data.features),
-        "labels": [str(c) for c in pipeline.classes_],
-        "rig": data.rig_name,
-        "tip_source": data.tip_source,
-        "spheres": {k: v for k, v in data.spheres.items() if v is not None},
-        "evaluation": {
-            "grouped_accuracy": chosen.grouped_accuracy,
-            "random_split_accuracy": chosen.random_split_accuracy,
-            "confusion_labels": list(chosen.labels),
-            "confusion": chosen.confusion.tolist(),
-            "comparison": {e.classifier: {"grouped_accuracy": e.grouped_accuracy,
-                                          "random_split_accuracy": e.random_split_accuracy}
-                           for e in evaluations},
-            "seed": seed,
-        },
-        "provenance": {"files": data.files, "samples": int(len(data.y)),
-                       "trials": int(data.n_trials), "trained_utc": _utc_now()},
-    }
+    model = model_dict(pipeline, data, chosen, evaluations, seed, list(data.features))
     return TrainResult(model, evaluations, chosen, data, fit_s)
 
 
@@ -1038,29 +1046,11 @@ def train_features(paths, classifier: str = "rf", seed: int = 0, features: str =
     pipeline = cf.make_pipeline(chosen.classifier, seed, chosen_features, preprocess,
                              probability=True).fit(data.X, data.y)
     fit_s = time.perf_counter() - start
-    model = {
-        "format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION,
-        "softlab_version": softlab.__version__, "created_utc": _utc_now(),
-        "classifier": chosen.classifier, "pipeline": pipeline,
-        "features": list(contact.FEATURES),          # the pipeline's input columns
-        "feature_set": features, "features_used": list(chosen_features),
-        "preprocess": cf.resolve_preprocess(chosen.classifier, preprocess),
-        "saved_because": because,
-        "labels": [str(c) for c in pipeline.classes_], "rig": data.rig_name,
-        "tip_source": data.tip_source,
-        "spheres": {k: v for k, v in data.spheres.items() if v is not None},
-        "evaluation": {
-            "grouped_accuracy": chosen.grouped_accuracy,
-            "random_split_accuracy": chosen.random_split_accuracy,
-            "confusion_labels": list(chosen.labels), "confusion": chosen.confusion.tolist(),
-            "comparison": {e.classifier: {"grouped_accuracy": e.grouped_accuracy,
-                                          "random_split_accuracy": e.random_split_accuracy}
-                           for e in evaluations},
-            "seed": seed,
-        },
-        "provenance": {"files": data.files, "samples": int(len(data.y)),
-                       "trials": int(data.n_trials), "trained_utc": _utc_now()},
-    }
+    model = model_dict(pipeline, data, chosen, evaluations, seed,
+                       list(contact.FEATURES),   # the pipeline's input columns
+                       feature_set=features, features_used=list(chosen_features),
+                       preprocess=cf.resolve_preprocess(chosen.classifier, preprocess),
+                       saved_because=because)
     result = FeatureTrainResult(model, evaluations, chosen, data, fit_s, features,
                                 model["preprocess"], because)
     if with_ablation:
