@@ -243,12 +243,8 @@ def load_protocol(spec: str | os.PathLike, overrides: Mapping[str, Any] | None =
     ``overrides`` replace parameters (CLI options); unknown keys or wrong types are BadInput
     naming the file and the key.
     """
-    path, data = protocol_files.read(spec)
-    allowed = {"protocol", "title", "rig", "source", "description", "parameters"}
-    unknown = [k for k in data if k not in allowed]
-    if unknown:
-        raise BadInput(f"{path}: unknown key '{unknown[0]}' "
-                       f"(allowed: {', '.join(sorted(allowed))})")
+    path, data = protocol_files.read(spec, allowed=("protocol", "title", "rig", "source",
+                                                    "description", "parameters"))
     name = data.get("protocol")
     if name not in PROTOCOLS:
         raise BadInput(f"{path}: key 'protocol': expected one of {', '.join(PROTOCOLS)}, "
@@ -1198,14 +1194,8 @@ class GeneralizationSpec:
 
 def load_generalization(path: str | os.PathLike) -> GeneralizationSpec:
     """Read ``protocols/isupport-generalization.toml``; one-line errors name the key."""
-    path, data = protocol_files.read(path)
+    path, data = protocol_files.read(path, protocol=GENERALIZATION, allowed=_GEN_KEYS)
     where = str(path)
-    if data.get("protocol") != GENERALIZATION:
-        raise BadInput(f"{where}: not a {GENERALIZATION} protocol (protocol = "
-                       f"{data.get('protocol')!r})")
-    unknown = sorted(set(data) - _GEN_KEYS)
-    if unknown:
-        raise BadInput(f"{where}: unknown key '{unknown[0]}'")
     patterns = [data.get("calibrate_on"), *(data.get("test_on") or [])]
     if not data.get("test_on") or not isinstance(data["test_on"], list):
         raise BadInput(f"{where}: 'test_on' must list the patterns to test on")

@@ -142,11 +142,8 @@ def _efforts(table, where, key, ranges=True):
 
 def load_spec(path: str | os.PathLike) -> ConfigurationsSpec:
     """Parse and validate a configurations protocol file; errors name the file and the key."""
-    path, data = protocol_files.read(path)
+    path, data = protocol_files.read(path, allowed=_KEYS)
     where = str(path)
-    unknown = sorted(set(data) - _KEYS)
-    if unknown:
-        raise BadInput(f"{where}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(_KEYS))})")
     if data.get("kind") != KIND:
         raise BadInput(f"{where}: this command runs protocols of kind '{KIND}', the file says "
                        f"kind = {data.get('kind')!r}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import tomllib
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -36,12 +37,28 @@ def resolve(spec: str | os.PathLike, what: str = "protocol file") -> Path:
     return path
 
 
-def read(spec: str | os.PathLike, what: str = "protocol file") -> tuple[Path, dict[str, Any]]:
-    """Resolve and parse a protocol file: (its path, its TOML tables)."""
+def read(spec: str | os.PathLike, what: str = "protocol file", *,
+         protocol: str | None = None,
+         allowed: Iterable[str] | None = None) -> tuple[Path, dict[str, Any]]:
+    """Resolve and parse a protocol file: (its path, its TOML tables).
+
+    With ``protocol`` the file's ``protocol`` key must name it; with ``allowed`` every top-level
+    key must be one of them. Either failure is one line naming the file and the key.
+    """
     path = resolve(spec, what)
     try:
-        return path, tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as exc:
         raise BadInput(f"cannot read {what} '{path}': {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"{path}: not valid TOML: {exc}") from None
+    if protocol is not None and data.get("protocol") != protocol:
+        raise BadInput(f"{path}: not a {protocol} protocol (protocol = "
+                       f"{data.get('protocol')!r})")
+    if allowed is not None:
+        known = set(allowed)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise BadInput(f"{path}: unknown key '{unknown[0]}' "
+                           f"(allowed: {', '.join(sorted(known))})")
+    return path, data

@@ -85,14 +85,8 @@ def load_spec(path: str | os.PathLike) -> SteeringSpec:
     """Read a growing-steering protocol file; one-line errors name the file and the key."""
     from softlab.protocols.files import read
 
-    path, data = read(path)
+    path, data = read(path, protocol=PROTOCOL, allowed=_KEYS)
     where = str(path)
-    if data.get("protocol") != PROTOCOL:
-        raise BadInput(f"{where}: not a {PROTOCOL} protocol (protocol = "
-                       f"{data.get('protocol')!r})")
-    unknown = sorted(set(data) - _KEYS)
-    if unknown:
-        raise BadInput(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(sorted(_KEYS))})")
     lengths = data.get("lengths_m")
     if not isinstance(lengths, list) or not lengths:
         raise BadInput(f"{where}: 'lengths_m' must be a list of everted lengths in metres")

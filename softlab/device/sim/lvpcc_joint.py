@@ -98,16 +98,7 @@ def rod_grid(length: float, points=(), max_step: float = ROD_STEP_M) -> np.ndarr
     Each interval between consecutive breakpoints is split into equal steps of at most
     ``max_step``. Returns ndarray (G,), metres, starting at 0 and ending at ``length``.
     """
-    breaks = np.unique(np.concatenate([[0.0, float(length)], np.asarray(points, dtype=float)]))
-    if breaks[0] < 0 or breaks[-1] > length:
-        raise ValueError(f"grid points must lie in [0, {length}]")
-    nodes = [breaks[:1]]
-    for a, b in zip(breaks[:-1], breaks[1:], strict=True):
-        steps = max(1, math.ceil((b - a) / max_step - 1e-9))
-        nodes.append(a + (b - a) * np.arange(1, steps + 1) / steps)
-    out = np.concatenate(nodes)
-    out[-1] = length
-    return out
+    return rod.grid(length, points, max_step)
 
 
 def _relative_stiffness(length, ripple, ripple_count, profile=None):
