@@ -62,8 +62,12 @@ def test_shipped_table_equals_a_fresh_computation():
     fresh = sa.compute_table(*INPUTS)
     np.testing.assert_array_equal(fresh["moments"], shipped["moments"])
     np.testing.assert_array_equal(fresh["forces"], shipped["forces"])
-    np.testing.assert_allclose(fresh["values"], shipped["values"], rtol=1e-12, atol=0)
-    np.testing.assert_allclose(fresh["c"], shipped["c"], rtol=1e-9, atol=1e-12)
+    # The rod solves iterate to a residual (models/rod.py TOLERANCE), so their last bits depend
+    # on the CPU's numpy kernels (sin/cos, summation order): agreement to 1e-7 of each
+    # quantity's range (20 nm on the 0.2 m arm), far inside the twin's 10-bit ADC readout.
+    for name in ("values", "c"):
+        for got, want in zip(fresh[name], shipped[name], strict=True):  # one quantity each
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-7 * np.abs(want).max())
     # The shipped coefficients are the interpolating splines of the shipped values.
     for v, c in zip(shipped["values"], shipped["c"], strict=True):
         tck = RectBivariateSpline(shipped["moments"], shipped["forces"], v, kx=3, ky=3).tck

@@ -14,6 +14,14 @@ from softlab.rigs import load_rig
 RIG = load_rig("growing-robot")
 
 
+#: How close a fresh body table must come to the shipped one: 2 µm (m) and 2 µrad (rad), a
+#: hundredth of the rig's tracker noise (0.2 mm and 0.2° rms per frame, data/rigs). The solver
+#: iterates until a curvature change is below 1e-7 1/m, and which iteration first gets there
+#: depends on the last bits of the CPU's sin/cos/cumsum kernels (an AVX-512 Xeon differs from
+#: the machine that wrote the file by up to 1.4e-7 m), so bit-equality is not what the twin needs.
+TABLE_AGREEMENT = 2e-6
+
+
 def test_shipped_body_table_equals_a_fresh_computation():
     """The built-in rig's key matches the shipped file, whose arrays are the solver's (~1 s)."""
     inputs = gr.body_table_inputs(RIG)
@@ -21,10 +29,12 @@ def test_shipped_body_table_equals_a_fresh_computation():
     assert shipped is not None, "the shipped table's key does not match the built-in rig: " \
                                 "run `make sim-tables`"
     fresh = gr.compute_body_table(*inputs)
-    for name in ("grid", "tension"):
+    for name in ("grid", "tension"):  # the table's inputs: exact
         np.testing.assert_array_equal(fresh[name], shipped[name])
-    for name in ("tips", "pulled"):
-        np.testing.assert_allclose(fresh[name], shipped[name], rtol=1e-12, atol=1e-15)
+    for name in ("tips", "pulled"):  # m (tips: x, y in m, heading in rad)
+        np.testing.assert_allclose(fresh[name], shipped[name], rtol=0, atol=TABLE_AGREEMENT)
+    # Not vacuous: the body bends by centimetres over the table, far beyond the tolerance.
+    assert np.ptp(shipped["tips"][..., 1]) > 1000 * TABLE_AGREEMENT
 
 
 def test_another_body_computes_its_table_once(monkeypatch, tmp_path):
