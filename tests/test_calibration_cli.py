@@ -237,9 +237,8 @@ def test_non_monotonic_fit_is_refused(tmp_path):
         pc.analyse(rec_path, wild)
 
 
-def test_demo_step_calibrates_quickly(tmp_path):
-    import time
-
+def test_demo_step_calibrates(tmp_path):
+    # How fast: benchmarks/bench_checks.py (in machine units, not wall-clock seconds).
     from rich.console import Console
 
     from softlab.commands import DemoContext
@@ -247,9 +246,7 @@ def test_demo_step_calibrates_quickly(tmp_path):
 
     ctx = DemoContext(output_dir=tmp_path, clock="virtual", console=Console(file=None,
                                                                             quiet=True))
-    t0 = time.perf_counter()
     demo_step(ctx)
-    assert time.perf_counter() - t0 < 5.0
     assert load_calibration(ctx.files["calibration"]).rig == "sperling-arm"
 
 

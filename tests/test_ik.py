@@ -115,15 +115,15 @@ def test_non_finite_target_is_bad_input():
         ARM.solve([0.0, np.nan, 0.1])
 
 
-def test_tendon_ik_throughput_is_vectorized():
-    # A smoke check here (the benchmark measures >= 1 M targets/s); 100k must be quick.
-    import time
-
+def test_tendon_ik_solves_100k_targets_in_one_call():
+    # How fast: benchmarks/bench_checks.py (vectorized against one at a time, in machine units).
     rng = np.random.default_rng(3)
-    xyz = cc.tip(*_configs(rng, 100_000, max_bend=1.5))
-    start = time.perf_counter()
-    ARM.solve(xyz, check=False)
-    assert time.perf_counter() - start < 1.0
+    kappa, phi, ell = _configs(rng, 100_000, max_bend=1.5)
+    xyz = cc.tip(kappa, phi, ell)
+    sol = ARM.solve(xyz, check=False)
+    assert sol.counts.shape == (100_000, 3)
+    few = ARM.solve(xyz[:5], check=False)  # the batch solves each target as a lone one would
+    np.testing.assert_array_equal(sol.counts[:5], few.counts)
 
 
 # --- growing robot -----------------------------------------------------------------------------
@@ -166,19 +166,16 @@ def test_chord_angle_derivative_matches_finite_differences():
     assert math.degrees(ik.chord_angle(2, np.pi / 2)) == pytest.approx(29.3337, abs=1e-3)
 
 
-def test_growing_ik_is_deterministic_and_fast_per_target():
-    import time
-
+def test_growing_ik_is_deterministic_per_target():
+    # How fast one target solves: benchmarks/bench_checks.py and bench_motion.py.
     robot = ik.GrowingRobot.from_rig(GROWING_RIG)
     target = robot.forward(np.array([0.9]), np.array([1.1]))
     first = robot.solve(target)
-    times = []
     for _ in range(20):
-        start = time.perf_counter()
         again = robot.solve(target)
-        times.append(time.perf_counter() - start)
-    assert again.theta == first.theta and again.length0 == first.length0
-    assert np.median(times) < 5e-3  # the benchmark's target is 1 ms on a quiet machine
+        assert again.theta == first.theta and again.length0 == first.length0
+    np.testing.assert_allclose(first.theta, 1.1, atol=1e-9)
+    np.testing.assert_allclose(first.length0, 0.9, atol=1e-9)
 
 
 def test_growing_target_outside_the_steerable_sector_is_refused():

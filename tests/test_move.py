@@ -42,7 +42,7 @@ def test_open_loop_circle_tracks_ground_truth(tmp_path, cli):
     # The rod twin (gravity, tendon stretch and friction; issue 14) falls short of the CC
     # inverse kinematics' circle by ~25 %: 17.6 mm RMSE (0.47 mm on the old CC-exact twin).
     assert 0.010 < s["tracking_rmse_m"] < 0.025
-    assert s["model_residual_m"] < 1e-12 and 0 < s["solve_time_s"] < 0.01
+    assert s["model_residual_m"] < 1e-12 and s["solve_time_s"] > 0  # how fast: benchmarks
     errors = [p["tracking_error_m"] for p in s["points"]]
     assert len(errors) == 12 and max(errors) < 0.03
     summary, rows, events, tx = _read(path)

@@ -241,7 +241,12 @@ def test_record_from_a_board_on_a_pseudo_terminal(tmp_path):
         summary = json.loads(out)
         assert summary["board"] == "sperling-arm" and summary["rig"] == "sperling-arm"
         assert summary["lost"] == 0 and summary["corrupt"] == 0
-        assert 250 <= summary["samples"] <= 310
+        # The board's own clock: one sample every 5 ms, none missing (the count a loaded host
+        # gathers in 1.5 s of its wall clock is not the test's business).
+        with SessionReader(path) as r:
+            board_time = r.stream(columns=["board_time"])["board_time"]
+        assert summary["samples"] == len(board_time) > 100
+        np.testing.assert_allclose(np.diff(board_time), 0.005, atol=1e-5)
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(10)

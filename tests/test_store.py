@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import signal
 
@@ -125,14 +124,13 @@ def test_inspect_json_keys_are_stable(cli):
     assert table.code == 0 and "stretch1 (ohm)" in table.out
 
 
-def test_sigkill_mid_run_loses_at_most_the_last_second(tmp_path, cli):
+def test_sigkill_mid_run_leaves_a_readable_contiguous_file(tmp_path, cli):
     path = tmp_path / "killed.h5"
     child = spawn("record", "--device", "sim://sperling-arm?seed=2", "--duration", "30",
                   "--rate", "200", "-o", path)
     # Wait until the partial file exists and has been written for a while, then kill -9.
     part = tmp_path / "killed.h5.part"
     wait_for_file(part, then_s=2.5)
-    killed_at = dt.datetime.now(dt.UTC)
     child.send_signal(signal.SIGKILL)
     child.wait(10)
     # The killed run leaves its partial file (never renamed into place); every reader opens it,
@@ -145,13 +143,12 @@ def test_sigkill_mid_run_loses_at_most_the_last_second(tmp_path, cli):
     assert summary["complete"] is False and summary["exit_status"] is None
     assert summary["samples"] > 0
     with SessionReader(path) as r:
-        created = dt.datetime.fromisoformat(r.attr("created_utc").replace("Z", "+00:00"))
         last_t = float(r.stream(columns=["t"])["t"][-1])
         seq = r.stream(columns=["seq"])["seq"]
-    # The last stored sample is at most ~1 s older than the kill (0.2 s for start-up jitter).
-    missing_s = (killed_at - created).total_seconds() - last_t
-    assert missing_s <= 1.2, missing_s
-    np.testing.assert_array_equal(np.diff(seq), 1)  # what is there is contiguous
+    # How much a kill loses on the wall clock (at most the last second) is a figure of
+    # benchmarks/sigkill_survival.py; here: what is there was flushed, and is contiguous.
+    assert last_t > 0 and len(seq) > 0
+    np.testing.assert_array_equal(np.diff(seq), 1)
 
 
 def test_a_killed_file_with_streams_of_different_lengths_replays(tmp_path, cli):
