@@ -3,6 +3,11 @@
 The real sketch of ``firmware/`` runs in simavr behind a pseudo-terminal; the host talks to it
 through the ordinary serial stack. Skipped, with the reason, where the toolchain (avr-gcc, the
 Arduino core, libsimavr) is missing and cannot be installed: ``make test`` installs it as root.
+
+Every test runs the emulator free on the chip's own clock (``clock=virtual``): each wait,
+duration and rate below is in emulated seconds, so the tests check the firmware's logic
+whatever the host's speed (a loaded machine emulates the Uno slower than real time). The
+real-time path's own promise, saying when it fell behind, is tested at the end.
 """
 
 from __future__ import annotations
@@ -24,22 +29,28 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="the emulated board needs Linux pseudo-terminals")
 
 ROOT = Path(__file__).resolve().parent.parent
-URL = "avr://sperling-arm"
+URL = "avr://sperling-arm?clock=virtual"
 CHANNELS = ["stretch1", "stretch2", "stretch3", "count1", "count2", "count3"]
 TRUTH = ["tip_x", "tip_y", "tip_z", "sensor_length1", "sensor_length2", "sensor_length3"]
 
 
 @pytest.fixture(scope="module")
 def build():
-    """Build the firmware and the harness (cached by make); the build's output."""
-    from softlab.device.avr import missing_toolchain
+    """Build the firmware and the harness (cached by make); the build's output. One build at a
+    time in firmware/build, whatever runs beside this module (pytest-xdist workers)."""
+    import fcntl
+
+    from softlab.device.avr import BUILD_DIR, missing_toolchain
 
     missing = missing_toolchain()
     if missing:
         pytest.skip(f"firmware toolchain missing: {', '.join(missing)} "
                     "(install them, or run `make toolchain` as root)")
-    done = subprocess.run(["make", "-C", str(ROOT / "firmware"), "all"], capture_output=True,
-                          text=True, timeout=300)
+    BUILD_DIR.mkdir(parents=True, exist_ok=True)
+    with open(BUILD_DIR / ".build-lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        done = subprocess.run(["make", "-C", str(ROOT / "firmware"), "all"],
+                              capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     return done.stdout + done.stderr
 
@@ -49,7 +60,7 @@ def board(build):
     """One emulated board for the protocol tests, without ADC noise."""
     from softlab.device import open_device
 
-    device = open_device(URL + "?noise=0")
+    device = open_device(URL + "&noise=0")
     yield device
     device.close()
 
@@ -99,7 +110,7 @@ def test_a_reading_converts_the_divider_with_eq_4_1(board):
     plant = board.emulator.plant
     try:
         plant.sensor_override = [2500.0, 0.0, 5000.0]
-        time.sleep(0.1)  # a plant period and an ADC round
+        board.clock.sleep(0.1)  # a plant period and an ADC round
         reading = board.read_now()
     finally:
         plant.sensor_override = [None] * 3
@@ -107,7 +118,7 @@ def test_a_reading_converts_the_divider_with_eq_4_1(board):
     assert reading["stretch1"] == round(2000 * (1023 / 511 - 1), 1) == 2003.9
     assert np.isnan(reading["stretch2"])  # adc 0: no conversion
     assert reading["stretch3"] == 0.0  # full scale
-    time.sleep(0.1)
+    board.clock.sleep(0.1)
     rest = board.read_now()
     assert all(1000 < rest[f"stretch{i}"] < 10000 for i in (1, 2, 3))
 
@@ -131,20 +142,18 @@ def test_protocol_errors_are_answered_with_their_codes(board):
 
 # --- polling and streaming -------------------------------------------------------------------
 def test_polling_at_100_hz_answers_every_request(board):
+    # The round trips' latency and the rate kept on the wall clock: benchmarks/bench_firmware.py.
     period, n = 0.01, 200
-    latencies = []
-    start = time.monotonic()
+    start = board.clock.now()
+    counts = set()
     for k in range(n):
-        t_next = start + k * period
-        time.sleep(max(0.0, t_next - time.monotonic()))
-        t = time.perf_counter()
-        board.read_now()
-        latencies.append(time.perf_counter() - t)
-    elapsed = time.monotonic() - start
-    assert elapsed < n * period + 0.5  # kept the rate
+        board.clock.sleep(start + k * period - board.clock.now())
+        reading = board.read_now()
+        assert set(reading) == set(CHANNELS + TRUTH)
+        counts.add(reading["count1"])
+    assert board.clock.now() - start >= (n - 1) * period  # 2 s of the chip's time
     assert board.stats.corrupt == 0 and board.link.corrupt == 0
-    # About 2 ms at 500 kbaud: the command, the reply's 35 bytes, the emulator's time slices.
-    assert np.median(latencies) < 0.010, np.percentile(latencies, [50, 90, 99])
+    assert counts == {0}  # nothing moved
 
 
 def test_record_streams_500_hz_from_the_emulated_board(build, cli, tmp_path):
@@ -157,8 +166,9 @@ def test_record_streams_500_hz_from_the_emulated_board(build, cli, tmp_path):
     summary = json.loads(result.out)
     assert summary["board"] == "sperling-arm" and summary["firmware"].startswith("softlab-fw-")
     assert summary["lost"] == 0 and summary["corrupt"] == 0
-    # 3 s at 500 Hz: 1500 samples when the emulator keeps real time (a loaded machine slows it)
-    assert 1000 <= summary["samples"] <= 1560, summary["samples"]
+    # 3 s of the chip's clock at 500 Hz: 1500 samples, and a few more while the stop command
+    # travels (the chip runs on meanwhile: 100 ms of chip time allowed for that round trip)
+    assert 1490 <= summary["samples"] <= 1550, summary["samples"]
     assert summary["channels"] == CHANNELS and summary["truth"] == TRUTH
     with SessionReader(path) as reader:
         data = reader.stream("samples")
@@ -177,17 +187,17 @@ def test_record_streams_500_hz_from_the_emulated_board(build, cli, tmp_path):
 def test_the_watchdog_stops_the_motors_when_the_host_goes_silent(board):
     plant = board.emulator.plant
     board.link.request("w", 400, timeout=0.5)
-    time.sleep(0.05)  # the plant has heard of that line
+    board.clock.sleep(0.05)  # the plant has heard of that line
     try:
         before = plant.state.last_line_t
         board.set_speeds([0.4, 0.0, -0.3])
-        deadline = time.monotonic() + 0.5
+        deadline = time.monotonic() + 5.0  # a timeout only
         while plant.state.last_line_t == before and time.monotonic() < deadline:
             time.sleep(0.001)
         t_command = plant.state.last_line_t  # emulated time the chip got the command
-        time.sleep(0.05)
+        board.clock.sleep(0.05)
         assert plant.state.drives == (102, 0, -77)  # round(0.4 * 255), round(-0.3 * 255)
-        time.sleep(0.6)  # silence
+        board.clock.sleep(0.6)  # silence, on the chip's clock
         with plant.lock:
             log = list(plant.drive_log)
         stops = [(t, d) for t, _, d in log if t > t_command and d == (0, 0, 0)]
@@ -197,7 +207,7 @@ def test_the_watchdog_stops_the_motors_when_the_host_goes_silent(board):
         board.link.pump(0.05)
         assert any(text.startswith("E5,") for _, text in board.link.alerts)
         first = board.read_now()
-        time.sleep(0.2)
+        board.clock.sleep(0.2)
         assert board.read_now()["count1"] == first["count1"]  # really stopped
     finally:
         board.stop_all()
@@ -209,9 +219,9 @@ def test_counters_follow_the_drive_direction_and_targets_are_reached(board):
     board.set_counters(100)
     start = plant.state.pulses.copy()
     board.set_speeds([0.6, -0.6, 0.0])
-    time.sleep(0.3)
+    board.clock.sleep(0.3)
     board.set_speeds([0.0, 0.0, 0.0])
-    time.sleep(0.4)  # coast to a stop (time constant 50 ms)
+    board.clock.sleep(0.4)  # coast to a stop (time constant 50 ms)
     reading = board.read_now()
     pulses = plant.state.pulses - start
     assert reading["count1"] - 100 == pulses[0] > 20  # pulled in: counts up
@@ -219,10 +229,10 @@ def test_counters_follow_the_drive_direction_and_targets_are_reached(board):
     assert reading["count3"] == 100
     target = np.array([reading["count1"] + 40, reading["count2"] + 25, 90])
     board.set_targets(target)
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
+    deadline = board.clock.now() + 2.0
+    while board.clock.now() < deadline:
         reading = board.read_now()  # also feeds the watchdog
-        time.sleep(0.05)
+        board.clock.sleep(0.05)
     counts = np.array([reading["count1"], reading["count2"], reading["count3"]])
     assert np.all(np.abs(counts - target) <= 1), (counts, target)
     board.stop_all()
@@ -231,12 +241,12 @@ def test_counters_follow_the_drive_direction_and_targets_are_reached(board):
 def test_calibrate_pulls_every_tendon_to_its_stop_then_sets_the_counters(board):
     plant = board.emulator.plant
     board.calibrate_counters(500)
-    deadline = time.monotonic() + 6.0
+    deadline = board.clock.now() + 6.0
     while True:
-        time.sleep(0.1)
+        board.clock.sleep(0.1)
         reading = board.read_now()  # also feeds the watchdog
         done = plant.state.drives == (0, 0, 0) and reading["count1"] == 500
-        if done or time.monotonic() > deadline:
+        if done or board.clock.now() > deadline:
             break
     assert [reading[f"count{i}"] for i in (1, 2, 3)] == [500, 500, 500]
     assert plant.state.drives == (0, 0, 0)
@@ -244,7 +254,7 @@ def test_calibrate_pulls_every_tendon_to_its_stop_then_sets_the_counters(board):
     assert np.allclose(travel, 0.040, atol=1e-6)  # every tendon at the arm's full compression
     # Back to a slack arm for whoever uses the board next.
     board.set_speeds([-1.0, -1.0, -1.0])
-    time.sleep(1.4)
+    board.clock.sleep(1.4)
     board.stop_all()
 
 
@@ -271,8 +281,47 @@ def test_calibrate_fits_the_sensors_of_the_emulated_board(build, cli, tmp_path):
 
 
 def test_record_without_the_plants_truth(build, cli, tmp_path):
-    result = cli("record", "--device", URL + "?truth=0", "--duration", "0.5", "-o",
+    result = cli("record", "--device", URL + "&truth=0", "--duration", "0.5", "-o",
                  tmp_path / "bare.h5", "--json")
     assert result.code == 0, result
     summary = json.loads(result.out)
     assert summary["channels"] == CHANNELS and summary["truth"] == []
+
+
+# --- the real-time path: it says when the emulation fell behind --------------------------------
+@pytest.mark.parametrize(("emulated_s", "wall_s", "speed", "behind"), [
+    (9.6, 10.0, 1.0, False),   # 0.96 of real time: within the 5 % tolerance
+    (9.4, 10.0, 1.0, True),    # 0.94: behind
+    (7.5, 10.0, 1.0, True),    # the issue's 75 samples/s of 100
+    (0.5, 0.9, 1.0, False),    # under a second of the host's clock: not judged yet
+    (3.0, 10.0, 0.0, False),   # free running: nothing was asked
+    (19.2, 10.0, 2.0, False),  # twice real time asked, 1.92 achieved
+    (18.0, 10.0, 2.0, True),
+])
+def test_the_lag_judgement(emulated_s, wall_s, speed, behind):
+    from softlab.device.avr import lag_message
+
+    text = lag_message(emulated_s, wall_s, speed, rate_hz=100.0)
+    assert (text is not None) == behind, text
+    if behind:
+        achieved = emulated_s / wall_s
+        assert f"{achieved:.2f} s of chip time per second" in text
+        assert f"{100 * achieved:.0f} of the {100 * speed:g} samples/s asked" in text
+
+
+def test_a_real_time_emulation_that_falls_behind_says_so(build, cli, tmp_path):
+    """Asked a thousand times real time, no host keeps up (a 16 GHz ATmega): the session has
+    the alert and the console the warning, with the achieved rate against the asked one."""
+    from softlab.store import SessionReader
+
+    path = tmp_path / "behind.h5"
+    result = cli("record", "--device", "avr://sperling-arm?speed=1000", "--duration", "1.5",
+                 "--rate", "100", "-o", path)
+    assert result.code == 0, result
+    warning = [line for line in result.err.splitlines() if "fell behind real time" in line]
+    assert len(warning) == 1 and warning[0].startswith("softlab: warning: "), result.err
+    assert "(asked 1000)" in warning[0] and "samples/s asked" in warning[0]
+    with SessionReader(path) as reader:
+        texts = [info["message"] for _, kind, info in reader.events() if kind == "alert"]
+    assert any(t.startswith("over the whole stream, the emulated board fell behind") for t in
+               texts), texts

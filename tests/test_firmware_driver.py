@@ -7,7 +7,6 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -45,16 +44,16 @@ def _drives(monkeypatch, build_dir: Path):
     from softlab.device import avr, open_device
 
     monkeypatch.setattr(avr, "BUILD_DIR", build_dir)
-    with open_device("avr://sperling-arm?noise=0") as board:
+    with open_device("avr://sperling-arm?noise=0&clock=virtual") as board:
         plant = board.emulator.plant
         board.set_counters(100)
         theta = plant.arm.theta.copy()
         board.set_speeds([0.6, -0.6, 0.0])
-        time.sleep(0.3)
+        board.clock.sleep(0.3)  # the chip's seconds: whatever the host's speed
         drives = [d for _, _, d in plant.drive_log if any(d)][-1]
         turned = plant.arm.theta - theta
         board.set_speeds([0.0, 0.0, 0.0])
-        time.sleep(0.2)
+        board.clock.sleep(0.2)
         reading = board.read_now()
         board.stop_all()
     return drives, turned, [reading["count1"] - 100, reading["count2"] - 100]

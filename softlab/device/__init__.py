@@ -52,6 +52,8 @@ AVR_OPTIONS = {
     "noise": SIM_OPTIONS["noise"],
     "unit": SIM_OPTIONS["unit"],
     "speed": Param(float, 1.0, doc="emulation speed (0: free running)", min=0, max=1e6),
+    "clock": Param(("real", "virtual"), "real", doc="real time, or the chip's emulated clock "
+                   "(the emulator runs free)"),
     "truth": Param((0, 1), 1, doc="1: add the plant's ground truth; 0: the board's channels only"),
 }
 REPLAY_OPTIONS = {

@@ -25,8 +25,20 @@ busy host slows the emulation down rather than breaking the loop.
 
 URL options: ``seed`` (ADC noise seed), ``noise`` (scale of the ADC noise, default 1 = 0.5 LSB
 rms), ``unit`` (which physical arm: the sensors' constants), ``speed`` (emulation speed
-relative to real time, default 1; 0 runs free), ``truth`` (1, the default: add the rig's
-ground-truth channels; 0: the board's channels only).
+relative to real time, default 1; 0 runs free), ``clock`` (``real``, the default: the host keeps
+time on its own clock; ``virtual``: the emulator runs free, speed 0 unless given, and the host
+keeps time on the chip's emulated clock, :class:`ChipClock`), ``truth`` (1, the default: add the
+rig's ground-truth channels; 0: the board's channels only).
+
+Two clocks, two promises. With ``clock=virtual`` every duration, rate and wait the host asks
+for is in the chip's seconds, so a session holds the same samples whatever the host's speed
+(what the tests use). With the real clock the chip is throttled to real time (x ``speed``), and
+a busy host can only slow it down: the board then delivers fewer samples per second of the
+host's clock than asked. :class:`AvrDevice` measures the chip's achieved speed against the
+asked one from the stream's start; when it falls short by more than :data:`LAG_TOLERANCE`
+(:func:`lag_message`), it adds an alert to the link (the session records it as an ``alert``
+event, once when first seen and once with the whole stream's figure when the stream stops)
+and prints the final figure as one warning line on the console when the board is closed.
 
 The board's wire carries no ground truth (a real board has none). Like the EM tracker beside a
 real arm, the plant supplies it on the side: :class:`AvrDevice` appends the rig's truth
@@ -63,11 +75,16 @@ BUILD_DIR = Path(os.environ.get("SOFTLAB_FIRMWARE_BUILD", FIRMWARE_DIR / "build"
 HARNESS = "avr-harness"
 FIRMWARES = {"sperling-arm": "sperling_arm.elf"}  # rig -> firmware ELF
 PLANT_PERIOD_US = 10000  # the plant closes the loop at 100 Hz of emulated time
+PLANT_LAG_PERIODS = 4    # the harness runs the chip at most this many periods ahead of the plant
 ADC_NOISE_MV = 0.5 * 5000.0 / 1023.0  # 0.5 LSB rms at noise=1, as the simulator's readout
 START_TIMEOUT_S = 5.0
 TRUTH_NAMES = ("tip_x", "tip_y", "tip_z", "sensor_length1", "sensor_length2", "sensor_length3")
 TRUTH_HISTORY = 4000     # plant steps kept for the truth channels: 40 s
 MICROS_WRAP_S = 2**32 * 1e-6  # the board's micros() wraps after 71.6 min
+#: the chip may run this fraction slower than asked before the session says it fell behind
+LAG_TOLERANCE = 0.05
+LAG_MIN_WALL_S = 1.0     # s of the host's clock before the achieved speed is judged
+CLOCK_STALL_S = 5.0      # s of the host's clock without chip time passing: the emulator is stuck
 
 #: what building and running the emulated board needs: program -> Debian package
 TOOLCHAIN = {
@@ -100,6 +117,60 @@ def built_files(rig_name: str = "sperling-arm") -> tuple[Path, Path]:
         raise DeviceError(f"the emulated board is not built ({elf.name} and {HARNESS} in "
                           f"{BUILD_DIR}): {hint}")
     return elf, harness
+
+
+def lag_message(emulated_s: float, wall_s: float, speed: float,
+                rate_hz: float | None = None) -> str | None:
+    """The judgement of a real-time emulation: ``emulated_s`` of chip time ran in ``wall_s`` of
+    the host's clock, ``speed`` times real time asked (0: free, nothing asked). None while it
+    kept up (within :data:`LAG_TOLERANCE`) or before :data:`LAG_MIN_WALL_S`; else the one-line
+    report, with the samples per second it delivered of ``rate_hz`` asked (a stream)."""
+    if not speed > 0 or not wall_s >= LAG_MIN_WALL_S:
+        return None
+    achieved = emulated_s / wall_s
+    if achieved >= (1.0 - LAG_TOLERANCE) * speed:
+        return None
+    text = (f"the emulated board fell behind real time: {achieved:.2f} s of chip time per "
+            f"second over {wall_s:.1f} s (asked {speed:g})")
+    if rate_hz:
+        text += f", {rate_hz * achieved:.0f} of the {rate_hz * speed:g} samples/s asked"
+    return text + "; use clock=virtual for a session that does not depend on the host's speed"
+
+
+class ChipClock:
+    """The emulated chip's clock (``clock=virtual``): seconds of emulated time. The plant hears
+    it from the harness every plant period (10 ms); between two steps it is carried on at the
+    emulation's recent pace (chip seconds per host second), never past where the harness may
+    have run the chip (:data:`PLANT_LAG_PERIODS` periods ahead of the plant). Each reading is
+    later than the one before: where that would mean running ahead of the chip, ``now`` waits
+    for the next plant step instead, as a host must wait for a slow chip. ``sleep`` waits until
+    that much chip time has passed, however long the host takes to emulate it.
+
+    It is a virtual clock to the protocols (they wait on it rather than on the wall clock),
+    though it advances on its own while the emulator runs.
+    """
+
+    virtual = True
+
+    def __init__(self, emulator: Emulator):
+        self.emulator = emulator
+        self._last = -math.inf
+
+    def now(self) -> float:
+        plant = self.emulator.plant
+        cap = PLANT_LAG_PERIODS * PLANT_PERIOD_US * 1e-6
+        while True:
+            st = plant.state
+            t, wall, pace = st.t, st.wall_at_t, st.pace
+            estimate = t + min(max(time.monotonic() - wall, 0.0) * pace, cap)
+            if estimate > self._last or not plant.is_alive():
+                self._last = max(self._last, estimate)
+                return self._last
+            plant.wait_until(t + 1e-6)  # the next plant step
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self.emulator.plant.wait_until(self.now() + seconds)
 
 
 class EmulatedArm(SperlingArm):
@@ -143,6 +214,8 @@ class PlantState:
     bytes_dropped: int = 0
     plant_wait_s: float = 0.0            # the harness waited this long for the plant
     slip_s: float = 0.0                  # real time the emulation gave up (a loaded machine)
+    wall_at_t: float = 0.0               # the host's monotonic clock when the plant reached t, s
+    pace: float = 0.0                    # chip seconds per host second over the last ~50 steps
 
 
 class Plant(threading.Thread):
@@ -161,10 +234,12 @@ class Plant(threading.Thread):
         #: millivolts to give the ADC instead of the arm's (None: the arm's), per sensor
         self.sensor_override: list[float | None] = [None] * 3
         self.lock = threading.Lock()
+        self.ticked = threading.Condition(self.lock)  # notified at every plant step
         #: (emulated s, truth row) of the recent plant steps; boot_t: the chip's last reset
         self.history: collections.deque = collections.deque(maxlen=TRUTH_HISTORY)
         self.boot_t = 0.0
         self._hall_last = self.arm.hall_position()
+        self._paces: collections.deque[tuple[float, float]] = collections.deque(maxlen=50)
         self._odometer = np.zeros(3, np.int64)
         self._stopping = False
 
@@ -205,6 +280,23 @@ class Plant(threading.Thread):
         cols = [TRUTH_NAMES.index(n) for n in names]
         return np.column_stack([np.interp(t, times, rows[:, c]) for c in cols])
 
+    def wait_until(self, t: float, stall_s: float = CLOCK_STALL_S) -> None:
+        """Block until the plant has stepped to emulated time ``t`` (s); DeviceLost if the
+        emulator stops, or its chip time stands still for ``stall_s`` of the host's clock."""
+        from softlab.errors import DeviceLost
+
+        with self.ticked:
+            seen, since = self.state.t, time.monotonic()
+            while self.state.t < t - 1e-9:
+                if not self.is_alive():
+                    raise DeviceLost("the emulator stopped")
+                self.ticked.wait(0.05)
+                if self.state.t > seen:
+                    seen, since = self.state.t, time.monotonic()
+                elif time.monotonic() - since > stall_s:
+                    raise DeviceLost(f"the emulated chip's clock stood still at {seen:.3f} s "
+                                     f"for {stall_s:g} s")
+
     def step(self, t_us: int, drives: tuple[int, int, int]) -> bytes:
         """Integrate the arm to ``t_us`` under the drives held since the last step, then take
         the new drives; the update for the harness."""
@@ -223,10 +315,16 @@ class Plant(threading.Thread):
             state = self.state
             if drives != state.drives:
                 self.drive_log.append((t, time.monotonic(), drives))
-            state.t, state.drives = t, drives
+            wall = time.monotonic()
+            self._paces.append((t, wall))
+            t_old, wall_old = self._paces[0]
+            if wall - wall_old > 0.05 and t > t_old:  # over the last ~50 steps (bursts even out)
+                state.pace = (t - t_old) / (wall - wall_old)
+            state.t, state.drives, state.wall_at_t = t, drives, wall
             state.pulses = self._odometer.copy()
             state.steps += 1
             self._keep_truth(tip, lengths, t)
+            self.ticked.notify_all()
         return self._update_line(t_us, volts)
 
     def run(self) -> None:
@@ -359,6 +457,8 @@ class Emulator:
                 pipe.close()
         if self.plant is not None and self.plant.is_alive():
             self.plant.join(2.0)
+            with self.plant.ticked:
+                self.plant.ticked.notify_all()  # a ChipClock.sleep sees the plant gone
         if self._stderr is not None:
             with contextlib.suppress(OSError):
                 self._stderr.close()
@@ -368,9 +468,11 @@ class Emulator:
 class EmulatorTransport(SerialTransport):
     """The serial port of an emulated board: closing it also stops the emulator."""
 
-    def __init__(self, emulator: Emulator, baudrate: int):
+    def __init__(self, emulator: Emulator, baudrate: int, chip_clock: bool = False):
         self.emulator = emulator
         super().__init__(emulator.pty, baudrate)
+        if chip_clock:
+            self.clock = ChipClock(emulator)
 
     def close(self) -> None:
         super().close()
@@ -382,6 +484,51 @@ class AvrDevice(WireDevice):
 
     emulator: Emulator
     with_truth = True
+    #: the speed asked of a real-time emulation (0: none asked: free, or the chip's clock)
+    asked_speed = 0.0
+    lag: str | None = None   # the newest judgement of the stream: None while it keeps up
+    _stream: tuple[float, float, float] | None = None  # (chip s, host s, rate Hz) at its start
+    _lag_alerted = False
+
+    def start_stream(self, rate_hz: float) -> None:
+        super().start_stream(rate_hz)
+        self._stream = (self.emulator.plant.state.t, time.monotonic(), float(rate_hz))
+        self._lag_alerted = False
+
+    def stop_stream(self) -> None:
+        self._judge(final=True)
+        self._stream = None
+        super().stop_stream()
+
+    @property
+    def stats(self):  # the runner reads them with every batch it stores
+        self._judge()
+        return super().stats
+
+    def _judge(self, final: bool = False) -> None:
+        """Judge the stream's achieved speed so far; alert when first behind, and at its end."""
+        if self._stream is None or not self.asked_speed > 0:
+            return
+        chip0, wall0, rate = self._stream
+        text = lag_message(self.emulator.plant.state.t - chip0, time.monotonic() - wall0,
+                           self.asked_speed, rate)
+        if text is None:
+            return
+        self.lag = text
+        if final or not self._lag_alerted:
+            self.link.alerts.append((self.clock.now(), ("over the whole stream, " if final
+                                                        else "") + text))
+            self._lag_alerted = True
+
+    def close(self) -> None:
+        if self._stream is not None:
+            self._judge(final=False)
+        super().close()
+        if self.lag is not None:
+            import sys
+
+            print(f"softlab: warning: {self.lag}", file=sys.stderr, flush=True)
+            self.lag = None
 
     @property
     def truth_channels(self) -> list[tuple[str, str]]:
@@ -415,7 +562,8 @@ class AvrDevice(WireDevice):
 
 
 def open_avr(url: str, rig: Rig | None = None, wire_log: bool = True) -> WireDevice:
-    """Open ``avr://RIG?seed=N&noise=X&unit=K&speed=S&truth=1`` (see the module docstring)."""
+    """Open ``avr://RIG?seed=N&noise=X&unit=K&speed=S&clock=real|virtual&truth=1`` (see the
+    module docstring)."""
     from softlab.device import AVR_OPTIONS, _options
 
     parts = urlsplit(url)
@@ -431,17 +579,19 @@ def open_avr(url: str, rig: Rig | None = None, wire_log: bool = True) -> WireDev
         raise BadInput(f"--rig '{rig.name}' does not match the emulated rig '{name}'")
     rig = rig or board_rig
     elf, harness = built_files(name)
+    chip_clock = opts.get("clock", "real") == "virtual"
+    speed = opts.get("speed", 0.0 if chip_clock else 1.0)
     emulator = Emulator(rig, elf, harness, seed=opts.get("seed", 0),
-                        noise=opts.get("noise", 1.0), unit=opts.get("unit", 0),
-                        speed=opts.get("speed", 1.0))
+                        noise=opts.get("noise", 1.0), unit=opts.get("unit", 0), speed=speed)
     emulator.start()
     try:
-        transport = EmulatorTransport(emulator, rig.serial.baudrate)
+        transport = EmulatorTransport(emulator, rig.serial.baudrate, chip_clock=chip_clock)
     except Exception:
         emulator.stop()
         raise
     device = AvrDevice(url, transport, rig, wire_log, kind="avr")
     device.emulator = emulator
+    device.asked_speed = 0.0 if chip_clock else speed
     device.with_truth = bool(opts.get("truth", 1))
     try:
         return device.open()
