@@ -18,8 +18,13 @@ setup: $(STAMP)  ## create .venv with softlab (editable) and the dev tools
 demo: setup  ## the main job on the simulated rig
 	$(VENV)/bin/softlab demo --force  # its own demo-output/: replaced each time
 
-test: setup toolchain  ## the test suite (a few minutes on 2 cores)
-	$(PY) -m pytest
+# The test suite runs on every core (pytest-xdist), one test file per worker at a time: a file's
+# module fixtures (an emulated board, a calibration) are made once. TEST_JOBS=1 runs it serially;
+# PYTEST_ARGS adds options (.ci/run: --durations=15).
+TEST_JOBS   ?= auto
+PYTEST_ARGS ?=
+test: setup toolchain  ## the test suite (under 5 min on 2 cores with one kept busy)
+	$(PY) -m pytest -n $(TEST_JOBS) --dist loadfile $(PYTEST_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check .
