@@ -237,17 +237,6 @@ def test_non_monotonic_fit_is_refused(tmp_path):
         pc.analyse(rec_path, wild)
 
 
-def test_demo_step_calibrates(tmp_path):
-    # How fast: benchmarks/bench_checks.py (in machine units, not wall-clock seconds).
-    from rich.console import Console
-
-    from softlab.commands import DemoContext
-    from softlab.commands.calibrate import demo_step
-
-    ctx = DemoContext(output_dir=tmp_path, clock="virtual", console=Console(file=None,
-                                                                            quiet=True))
-    demo_step(ctx)
-    assert load_calibration(ctx.files["calibration"]).rig == "sperling-arm"
 
 
 def test_a_sensor_that_never_moves_is_refused(tmp_path, sperling_cal):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -440,20 +439,6 @@ def test_record_contact_refuses_a_replay(cli, campaign, tmp_path):
                               tmp_path / "x.h5"), 2, "not a replay")
 
 
-def test_demo_step_records_trains_and_detects(tmp_path):
-    from rich.console import Console
-
-    from softlab.commands import DemoContext
-    from softlab.commands.contact import demo_step
-
-    console = Console(record=True, width=120)
-    demo_step(DemoContext(output_dir=tmp_path, clock="virtual", console=console))
-    text = console.export_text()
-    assert "random forest" in text and text.count("contact at") == 6
-    for name in ("contact-campaign.h5", "contact-model.skops", "contact-detect.h5"):
-        assert (tmp_path / name).exists()
-    assert math.isfinite(pc.load_model(tmp_path / "contact-model.skops")["evaluation"][
-        "grouped_accuracy"])
 
 
 def test_wire_targets_encode_si_values_for_the_t_command():

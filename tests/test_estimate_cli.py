@@ -10,10 +10,7 @@ from types import SimpleNamespace
 import h5py
 import numpy as np
 import pytest
-from rich.console import Console
 
-from softlab.commands import DemoContext
-from softlab.commands.estimate import demo_step
 from softlab.store import SessionReader
 
 from .conftest import REPLAYS, ROOT, assert_one_line_error
@@ -226,11 +223,3 @@ def test_growing_robot_recording_estimated_with_the_continuous_model(cli, tmp_pa
     # twin), 3 % of L0, inside Table I's 1.4-10 % for n = 2.
     assert 0.005 < m["marker_error_mean_m"] < 0.06
 
-
-def test_demo_step_prints_the_leaderboard(tmp_path):
-    console = Console(record=True, width=120)
-    ctx = DemoContext(output_dir=tmp_path, clock="virtual", console=console,
-                      files={"record": ARM_REPLAY})
-    demo_step(ctx)
-    text = console.export_text()
-    assert "cc" in text and "counters" in text and "sperling-arm" in text

@@ -3,7 +3,6 @@ any motion, safe stops (Ctrl-C, lost device, watchdog, exceptions), the growing 
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import signal
@@ -215,17 +214,3 @@ def test_growing_robot_move_on_its_simulator(tmp_path, cli):
               "-o", tmp_path / "g2.h5")
     assert_one_line_error(res, 2, "off the straight body")
 
-
-def test_demo_step_moves_and_controls_in_virtual_time(tmp_path):
-    from rich.console import Console
-
-    from softlab.commands import DemoContext
-    from softlab.commands.motion import demo_step
-
-    console = Console(file=io.StringIO(), width=100)
-    ctx = DemoContext(output_dir=tmp_path, clock="real", console=console)
-    demo_step(ctx)
-    for name in ("move", "control"):
-        with SessionReader(ctx.files[name]) as r:
-            assert r.summary()["exit_status"] == "ok"
-    assert (tmp_path / "control.png").exists()

@@ -284,10 +284,34 @@ def test_ctrl_c_twice_aborts_but_still_closes_the_file(tmp_path):
 
 
 def test_demo_runs_in_virtual_time(tmp_path, cli):
+    """The whole demo once, and what each area's demo step leaves (one run instead of one per
+    area: the steps are the suite's slowest minute otherwise)."""
+    import math
+
+    from softlab.formats.calibration import load_calibration
+    from softlab.protocols import contact as pc
+
     result = cli("demo", "--output-dir", tmp_path, "--duration", "1", "--clock", "virtual")
     assert result.code == 0, result
     with SessionReader(tmp_path / "record.h5") as r:
         assert r.summary()["samples"] == 100 and r.complete
+    text = " ".join((result.out + result.err).split())  # the console's lines, unwrapped
+    # calibrate: a short sperling-cycles calibration
+    assert load_calibration(tmp_path / "calibration.h5").rig == "sperling-arm"
+    # estimate: the leaderboards of the demo's recording and of the shipped LVPCC recording
+    assert "cc" in text and "counters" in text and "sperling-arm" in text
+    assert "lvpcc-joint-configs.h5 --model all" in text
+    # move and control: both sessions complete, the step's figure drawn
+    for name in ("move", "control"):
+        with SessionReader(tmp_path / f"{name}.h5") as r:
+            assert r.summary()["exit_status"] == "ok"
+    assert (tmp_path / "control.png").exists()
+    # contact: a campaign, a random forest trained on it, six detections
+    assert "random forest" in text and text.count("contact at") == 6
+    for name in ("contact-campaign.h5", "contact-model.skops", "contact-detect.h5"):
+        assert (tmp_path / name).exists()
+    assert math.isfinite(pc.load_model(tmp_path / "contact-model.skops")["evaluation"][
+        "grouped_accuracy"])
 
 
 def test_a_port_that_is_no_softlab_board_is_a_clear_device_error(tmp_path, cli):
