@@ -17,6 +17,21 @@ REPLAYS = ROOT / "data" / "replays"
 SOFTLAB = [sys.executable, "-m", "softlab.cli"]
 
 
+#: The files that take longest (most of a minute each on a loaded 2-core machine), run first:
+#: ``make test`` hands whole files to its parallel workers (pytest-xdist, --dist loadfile) in
+#: collection order, so the long ones start at once and the short ones fill in after them.
+SLOW_FILES_FIRST = (
+    "test_firmware.py", "test_record.py", "test_calibration_cli.py", "test_contact.py",
+    "test_estimate_cli.py", "test_packaging.py", "test_move.py", "test_control.py",
+    "test_outputs.py", "test_fuzz.py", "test_signals.py", "test_store.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: else as found
+
+
 class CliResult:
     def __init__(self, code: int, out: str, err: str):
         self.code, self.out, self.err = code, out, err
