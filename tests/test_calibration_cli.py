@@ -19,23 +19,31 @@ SMALL = ["--cycles", "2", "--steps", "3", "--settle", "1.5", "--set", "read_s=0.
 
 
 @pytest.fixture(scope="module")
-def sperling_cal(tmp_path_factory):
-    """One small sperling calibration shared by the tests that only read it."""
+def sperling_run(tmp_path_factory):
+    """One small sperling calibration (protocol given by its file, with --json and --plot),
+    shared by the tests that only read it: (its JSON report, its folder)."""
+    import contextlib
+    import io
+
     from softlab.cli import main
 
     d = tmp_path_factory.mktemp("cal")
-    code = main(["calibrate", "-d", SPERLING, "-p", "sperling-cycles", *SMALL,
-                 "-o", str(d / "cal.h5"), "--json"])
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(["calibrate", "-d", SPERLING, "-p", "protocols/sperling-cycles.toml",
+                     *SMALL, "-o", str(d / "cal.h5"), "--json", "--plot", str(d / "figs")])
     assert code == 0
-    return d / "cal.h5"
+    return json.loads(printed.getvalue()), d
 
 
-def test_sperling_cycles_json_and_files(tmp_path, cli):
+@pytest.fixture(scope="module")
+def sperling_cal(sperling_run):
+    return sperling_run[1] / "cal.h5"
+
+
+def test_sperling_cycles_json_and_files(sperling_run):
+    data, tmp_path = sperling_run
     out = tmp_path / "cal.h5"
-    result = cli("calibrate", "-d", SPERLING, "-p", "protocols/sperling-cycles.toml", *SMALL,
-                 "-o", out, "--json", "--plot", tmp_path / "figs")
-    assert result.code == 0, result
-    data = json.loads(result.out)
     assert [r["sensor"] for r in data["sensors"]] == ["stretch1", "stretch2", "stretch3"]
     for row in data["sensors"]:
         assert {"sensor", "kind", "coefficients", "r2", "residual_rmse_m", "range"} <= set(row)
