@@ -227,24 +227,20 @@ def test_untrustworthy_fits_exit_2_and_keep_the_recording(tmp_path, cli, args, w
         assert r.complete and r.stream_length() > 0
 
 
-def test_non_monotonic_fit_is_refused(tmp_path):
-    from softlab.device import open_device
+def test_non_monotonic_fit_is_refused(sperling_cal):
     from softlab.numerics.calibration import CalibrationError
     from softlab.protocols import calibrate as pc
 
-    rec_path = tmp_path / "run.h5"
-
-    proto = pc.load_protocol("sperling-cycles", {"cycles": 2, "steps": 3, "settle_s": 1.0,
-                                                  "read_s": 0.3})
-    with open_device(SPERLING) as dev:
-        pc.run(dev, proto, rec_path)
+    rec_path = sperling_cal.with_name("cal-run.h5")  # the shared recording (SMALL)
+    proto = pc.load_protocol("sperling-cycles", {"cycles": 2, "steps": 3, "settle_s": 1.5,
+                                                  "read_s": 0.5})
+    cal, _report = pc.analyse(rec_path, proto)  # the protocol's own degree: accepted
+    assert cal.rig == "sperling-arm"
     # A degree as high as the points allow overfits the noise and runs back: refused.
     wild = pc.Protocol("sperling-cycles", {**proto.params, "degree": 5,
                                            "monotonic_tolerance_m": 0.0})
     with pytest.raises(CalibrationError, match="not monotonic"):
         pc.analyse(rec_path, wild)
-
-
 
 
 def test_a_sensor_that_never_moves_is_refused(tmp_path, sperling_cal):
