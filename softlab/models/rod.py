@@ -42,14 +42,27 @@ Solver
 ------
 Shooting: a classical fourth-order Runge-Kutta integration over a fixed grid of ``steps``
 steps per unit ``sigma`` (nodes on both sensor ends), with the variational equations alongside
-(``d/du`` of ``(psi, k)``: 6 more states), so each pass gives the three residuals
-``psi(s_i) - psi_i`` and their 3 x 3 Jacobian. Levenberg-Marquardt on ``u`` (a Newton step
-when the step reduces the residual, more damping when not), all samples of a batch at once
-(arrays of shape ``(8, n)``: no per-sample loop), with the samples that have converged dropped
-from the work set. Start: the cubic heading through the readings (the ``poly`` estimator's
-shape) gives ``kappa(0)`` and, by least squares on the equilibrium equation along the rod, ``f``;
-or a previous estimate (``initial=``). A sample that does not converge from that start is
-restarted from the solution of the sample before it (a stream warm start), then refitted.
+(``d/du`` of ``(psi, k)``: 6 more states) where a Jacobian is wanted, so a pass gives the three
+residuals ``psi(s_i) - psi_i`` and their 3 x 3 Jacobian. Levenberg-Marquardt on ``u`` (a Newton
+step when the step reduces the residual, more damping when not), all samples of a batch at once
+(arrays of shape ``(8, n)``, integrated in cache-sized blocks of ``CHUNK`` samples with
+preallocated stages: no per-sample loop), with the samples that have converged dropped from the
+work set. The Jacobian is refreshed lazily: trial steps are shot without the variational
+equations (a quarter of the work) and the Jacobian is recomputed only after a rejected step,
+when a step at a stale one shrank less than ``REFRESH_RATIO`` times, or to confirm a
+least-squares point. A sample is done at a residual below ``tol`` (an exact fit), at a
+stationary point (gradient, step below ``STEP_TOL``, or a cost that moved less than
+``COST_RTOL`` relatively), or where the step the model promises is below the cost's rounding.
+
+Start: the cubic heading through the readings (the ``poly`` estimator's shape) gives
+``kappa(0)`` and, by least squares on the equilibrium equation along the rod, ``f``; or a
+previous estimate (``initial=``). A stream (a batch of ``2 WARM_SPACING`` samples or more) is
+solved as anchors and followers: every ``WARM_SPACING``-th sample from its cold start, then
+each other sample from its anchor's solution moved by the first-order change of the solution
+with the readings (a Newton step that costs no integration), where its readings lie within
+``WARM_RADIUS`` of the anchor's; a warm-started sample left with a misfit is solved again from
+its cold start and the better fit kept. A sample that does not converge from its start is
+restarted from the solution of the sample before it, then refitted.
 
 Where no elastica matches the readings (noise no rod explains, readings past a fold, loads that
 coil the rod), the result is the least-squares shape that LM stopped at and the sample is flagged
@@ -126,6 +139,12 @@ TOLERANCE = 1e-10       # rad: residual norm of a converged sample
 MAX_CONDITION = 1e7
 MAX_STEP = 4.0          # largest LM step in the dimensionless u per iteration
 RESTART_SWEEPS = 1
+COST_RTOL = 1e-10        # relative cost change below which a least-squares fit is done
+STEP_TOL = 1e-9          # dimensionless u: a least-squares fit whose last step was smaller is done
+WARM_SPACING = 16        # samples: a stream's anchors, solved from their cold start
+WARM_RADIUS = 0.05       # rad: readings this close to the anchor's start from its solution
+REFRESH_RATIO = 10.0     # a step at a stale Jacobian shrinking less than this: refresh it
+CHUNK = 4096            # samples per pass of the integrators: their work arrays stay in cache
 SMOOTHING_WINDOW = 21     # samples (0.2 s at the rig's 100 Hz)
 CHI2_GATE = 11.34         # chi^2 of 3 readings at 99 %: the prior explains the sample
 
@@ -222,8 +241,27 @@ def _shoot(u, q, grid, wanted, flex=None, sensitivity=True):
     ``k`` is the bending moment per unit reference stiffness, times h (the curvature times h
     where the stiffness is the reference one); ``flex`` from :func:`_flexibility`.
     Returns psi at the ``wanted`` node indices (W, n), J (W, 3, n) or None, k at the tip (n,)
-    and the largest curvature times h on the grid (n,).
+    and the largest curvature times h on the grid (n,). The samples go through in blocks of
+    ``CHUNK`` columns, so the integrator's work arrays stay in the cache.
     """
+    n = u.shape[1]
+    out_psi = np.empty((len(wanted), n))
+    out_jac = np.empty((len(wanted), 3, n)) if sensitivity else None
+    k_tip = np.empty(n)
+    k_max = np.empty(n)
+    for lo in range(0, n, CHUNK):
+        hi = min(n, lo + CHUNK)
+        qc = q if q.shape[1] == 1 else q[:, lo:hi]
+        _shoot_block(u[:, lo:hi], qc, grid, wanted, flex, sensitivity, out_psi[:, lo:hi],
+                     None if out_jac is None else out_jac[:, :, lo:hi], k_tip[lo:hi],
+                     k_max[lo:hi])
+    return out_psi, out_jac, k_tip, k_max
+
+
+def _shoot_block(u, q, grid, wanted, flex, sensitivity, out_psi, out_jac, k_tip, k_max):
+    """:func:`_shoot` on one block of columns, into the given outputs; the RK4 stages in
+    preallocated arrays (one ufunc call per stage and state group, no temporaries of the
+    state's size)."""
     n = u.shape[1]
     size = 8 if sensitivity else 2
     y = np.zeros((size, n))
@@ -232,47 +270,93 @@ def _shoot(u, q, grid, wanted, flex=None, sensitivity=True):
         y[5] = 1.0
     fx, fy = u[1], u[2]
     qx, qy = q[0], q[1]
-    out_psi = np.empty((len(wanted), n))
-    out_jac = np.empty((len(wanted), 3, n)) if sensitivity else None
-    k_max = y[1] * (1.0 if flex is None else flex[0, 0])
+    loaded = bool(np.any(q != 0.0))
+    d = np.empty_like(y)        # the stage's derivative
+    acc = np.empty_like(y)      # y + the weighted stages so far
+    stage = np.empty_like(y)    # the next stage's argument
+    nx, ny = np.empty(n), np.empty(n)
+    ca, sa, tmp = np.empty(n), np.empty(n), np.empty(n)
+    np.multiply(y[1], 1.0 if flex is None else flex[0, 0], out=k_max)
     slot = {int(i): j for j, i in enumerate(wanted)}
     if 0 in slot:
         out_psi[slot[0]] = 0.0
         if sensitivity:
             out_jac[slot[0]] = 0.0
 
-    def rhs(sig, y, f):
-        cos, sin = _cos_sin(y[0])
-        rest = 1.0 - sig
-        nx = fx + qx * rest
-        ny = fy + qy * rest
-        d = np.empty_like(y)
-        if f == 1.0:
-            d[0] = y[1]
+    def rhs(sig, z, f):
+        """d = (psi', k', d psi'/du, d k'/du) at ``sig`` of the state ``z``."""
+        # cos, sin from t = tan(psi / 2) (numpy's SIMD tan: see models.cc._cos_sin)
+        np.multiply(z[0], 0.5, out=tmp)
+        np.tan(tmp, out=tmp)
+        np.multiply(tmp, tmp, out=ca)               # t^2
+        np.add(ca, 1.0, out=sa)                     # 1 + t^2
+        np.divide(1.0, sa, out=sa)                  # 1 / (1 + t^2)
+        np.subtract(1.0, ca, out=ca)
+        np.multiply(ca, sa, out=ca)                 # cos
+        np.multiply(tmp, sa, out=sa)
+        np.multiply(sa, 2.0, out=sa)                # sin
+        if loaded:
+            rest = 1.0 - sig
+            np.multiply(qx, rest, out=nx)
+            np.add(nx, fx, out=nx)
+            np.multiply(qy, rest, out=ny)
+            np.add(ny, fy, out=ny)
+            gx, gy = nx, ny
         else:
-            np.multiply(y[1], f, out=d[0])
-        d[1] = nx * sin - ny * cos
+            gx, gy = fx, fy
+        if f == 1.0:
+            d[0] = z[1]
+        else:
+            np.multiply(z[1], f, out=d[0])
+        np.multiply(gx, sa, out=d[1])
+        np.multiply(gy, ca, out=tmp)
+        d[1] -= tmp
         if sensitivity:
             if f == 1.0:
-                d[2:5] = y[5:8]
+                d[2:5] = z[5:8]
             else:
-                np.multiply(y[5:8], f, out=d[2:5])
-            np.multiply(nx * cos + ny * sin, y[2:5], out=d[5:8])
-            d[6] += sin
-            d[7] -= cos
-        return d
+                np.multiply(z[5:8], f, out=d[2:5])
+            np.multiply(gx, ca, out=tmp)
+            np.multiply(gy, sa, out=nx if not loaded else ny)  # gy no longer needed
+            np.add(tmp, nx if not loaded else ny, out=tmp)
+            np.multiply(z[2:5], tmp, out=d[5:8])
+            d[6] += sa
+            d[7] -= ca
 
     for i in range(len(grid) - 1):
         a, b = grid[i], grid[i + 1]
         fa, fm, fb = (1.0, 1.0, 1.0) if flex is None else flex[:, i]
-        _rk4_step(rhs, a, b, y, fa, fm, fb)
-        np.maximum(k_max, y[1] if fb == 1.0 else fb * y[1], out=k_max)
+        dt = b - a
+        mid = 0.5 * (a + b)
+        rhs(a, y, fa)                                   # k1
+        np.multiply(d, dt / 6.0, out=acc)
+        acc += y
+        np.multiply(d, 0.5 * dt, out=stage)
+        stage += y
+        rhs(mid, stage, fm)                             # k2
+        np.multiply(d, dt / 3.0, out=stage)
+        acc += stage
+        np.multiply(d, 0.5 * dt, out=stage)
+        stage += y
+        rhs(mid, stage, fm)                             # k3
+        np.multiply(d, dt / 3.0, out=stage)
+        acc += stage
+        np.multiply(d, dt, out=stage)
+        stage += y
+        rhs(b, stage, fb)                               # k4
+        np.multiply(d, dt / 6.0, out=stage)
+        np.add(acc, stage, out=y)
+        if fb == 1.0:
+            np.maximum(k_max, y[1], out=k_max)
+        else:
+            np.multiply(y[1], fb, out=tmp)
+            np.maximum(k_max, tmp, out=k_max)
         j = slot.get(i + 1)
         if j is not None:
             out_psi[j] = y[0]
             if sensitivity:
                 out_jac[j] = y[2:5]
-    return out_psi, out_jac, y[1].copy(), k_max
+    k_tip[:] = y[1]
 
 
 def _cold_start(target, sig, q):
@@ -324,9 +408,19 @@ def _solve3(a, b):
 
 
 def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
-    """Levenberg-Marquardt on every column of u at once.
+    """Levenberg-Marquardt on every column of u at once, with a lazily refreshed Jacobian.
+
+    A trial step is shot without the variational equations (the heading only, a quarter of the
+    work); the Jacobian is refreshed, by a shot with them, only where it is needed: after a
+    rejected step, when a step made with a stale Jacobian is not ``REFRESH_RATIO`` times
+    smaller than the one before it, and before a stationary point is accepted (checked with
+    the Jacobian there). An exact fit is converged when its residual is below ``tol``,
+    whichever Jacobian led there; a least-squares fit when its cost moved less than
+    ``COST_RTOL`` relatively, or where a rejected step (at a fresh Jacobian) promised a cost
+    reduction below the cost's rounding.
 
     Returns u, residuals r (W, n), J (W, 3, n), k at the tip, the largest k, iterations, cost.
+    J is the last one computed: at the solution or within the last few (small) steps of it.
     """
     n = u.shape[1]
     psi, jac, k_tip, k_max = _shoot(u, q, grid, wanted, flex)
@@ -338,19 +432,37 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
     lam = np.full(n, 1e-10)
     last = np.full(n, np.inf)          # size of each sample's last accepted step
     its = np.zeros(n, np.int64)
+    fresh = np.ones(n, bool)           # J evaluated at the current u
+    refresh = np.zeros(n, bool)        # J to be recomputed before the next step
+    stalled = np.zeros(n, bool)
     eye = np.eye(3)
+    q_cols = q.shape[1] > 1
     active = np.flatnonzero(np.isfinite(cost))
     for _ in range(max_iterations):
-        # Done: an exact fit, or a stationary point of the cost (least squares).
+        # Done: an exact fit, or a stationary point of the cost (least squares), with a
+        # Jacobian at that point.
         g = np.einsum("wpn,wn->pn", jac[:, :, active], r[:, active])
         if prior is not None:
             g += weight**2 * (u[:, active] - prior[:, active])
-        done = (np.sqrt((g * g).sum(0)) <= 1e-3 * tol) | (last[active] <= 1e-3 * tol)
+        stationary = (np.sqrt((g * g).sum(0)) <= 1e-3 * tol) | (last[active] <= STEP_TOL)
         if prior is None:
-            done |= np.sqrt(cost[active]) <= tol
+            exact = np.sqrt(cost[active]) <= tol
+        else:
+            exact = np.zeros(active.size, bool)
+        done = exact | stalled[active] | (stationary & fresh[active])
+        refresh[active[stationary & ~done]] = True
         active = active[~done & (lam[active] < 1e3)]   # 1e3: stalled at a least-squares point
         if active.size == 0:
             break
+        stale = active[refresh[active] & ~fresh[active]]
+        if stale.size:
+            s_psi, s_jac, s_tip, s_max = _shoot(u[:, stale], q[:, stale] if q_cols else q,
+                                                grid, wanted, flex)
+            r[:, stale] = s_psi - target[:, stale]
+            jac[:, :, stale] = s_jac
+            k_tip[stale], k_max[stale] = s_tip, s_max
+            fresh[stale] = True
+        refresh[active] = False
         J = jac[:, :, active]                                        # (W, 3, a)
         ra = r[:, active]
         jtj = np.einsum("wpa,wqa->apq", J, J)                         # (a, 3, 3)
@@ -363,28 +475,104 @@ def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
         size = np.sqrt((step * step).sum(0))
         step *= np.minimum(1.0, MAX_STEP / np.maximum(size, 1e-300))
         size = np.minimum(size, MAX_STEP)
+        # The Gauss-Newton model's cost reduction for this step (>= 0).
+        jstep = np.einsum("apq,qa->pa", jtj, step)
+        promised = -(grad.T * step).sum(0) - 0.5 * (step * jstep).sum(0)
         trial = u[:, active] + step
-        t_psi, t_jac, t_tip, t_max = _shoot(trial, q[:, active] if q.shape[1] > 1 else q,
-                                            grid, wanted, flex)
+        t_psi, _, t_tip, t_max = _shoot(trial, q[:, active] if q_cols else q, grid, wanted,
+                                        flex, sensitivity=False)
         t_r = t_psi - target[:, active]
         t_cost = (t_r * t_r).sum(0)
         if prior is not None:
             d = trial - prior[:, active]
             t_cost = t_cost + weight**2 * (d * d).sum(0)
-        better = np.isfinite(t_cost) & (t_cost < cost[active])
+        old_cost = cost[active]
+        better = np.isfinite(t_cost) & (t_cost < old_cost)
         its[active] += 1
         take = active[better]
         u[:, take] = trial[:, better]
         r[:, take] = t_r[:, better]
-        jac[:, :, take] = t_jac[:, :, better]
         cost[take] = t_cost[better]
         k_tip[take] = t_tip[better]
         k_max[take] = t_max[better]
         lam[take] = np.maximum(lam[take] * 0.1, 1e-16)
+        # A chord step (stale J) that shrank less than REFRESH_RATIO times: refresh J.
+        slow = ~fresh[take] & (size[better] * REFRESH_RATIO > last[take])
+        refresh[take[slow]] = True
         last[take] = size[better]
+        fresh[take] = False
+        # A least-squares fit whose cost no longer moves (relative COST_RTOL) is done.
+        settled = old_cost[better] - t_cost[better] <= COST_RTOL * old_cost[better]
+        stalled[take[settled]] = True
         worse = active[~better]
-        lam[worse] *= 10.0
+        was_fresh = fresh[worse]
+        # A rejected step at a fresh Jacobian: damp more, or stop where the model promised
+        # less than the cost's rounding; at a stale one: refresh it and try again.
+        lam[worse[was_fresh]] *= 10.0
+        tiny = promised[~better] <= 1e-14 * old_cost[~better]
+        stalled[worse[was_fresh & tiny]] = True
+        refresh[worse[~was_fresh]] = True
     return u, r, jac, k_tip, k_max, its, cost
+
+
+def _columns(a, idx):
+    """Columns ``idx`` of a (k, n) array, or the array itself where it is one broadcast column."""
+    return a if a is None or a.shape[1] == 1 else a[:, idx]
+
+
+def _lm_stream(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations, limit,
+               finite):
+    """:func:`_lm` on a stream: solve every ``WARM_SPACING``-th sample (the anchors) from its
+    cold start ``u``, then start each other sample from its anchor's solution moved by the
+    first-order change of the solution with the readings (the anchor's Jacobian: one Newton
+    step for free), where its readings lie within ``WARM_RADIUS`` of the anchor's; the others
+    keep their cold start. A warm-started sample left with a misfit above ``limit`` is solved
+    again from its cold start, and the better fit of the two is kept."""
+    n = u.shape[1]
+    cold = u.copy()
+    anchors = np.arange(0, n, WARM_SPACING)
+    rest = np.flatnonzero(np.arange(n) % WARM_SPACING)
+    a_out = _lm(u[:, anchors], target[:, anchors], _columns(q, anchors), grid, wanted, flex,
+                _columns(prior, anchors), weight, tol, max_iterations)
+    ua, ra, ja = a_out[0], a_out[1], a_out[2]
+    # Solution sensitivity at each anchor: (J^T J + w^2 I) du = J^T dt + w^2 dprior.
+    jtj = np.einsum("wpa,wqa->apq", ja, ja) + weight**2 * np.eye(3)
+    owner = rest // WARM_SPACING                      # index into anchors
+    dt = target[:, rest] - target[:, anchors[owner]]
+    rhs = np.einsum("wpa,wa->ap", ja[:, :, owner], dt)
+    if prior is not None:
+        rhs += weight**2 * (prior[:, rest] - prior[:, anchors[owner]]).T
+    with np.errstate(all="ignore"):
+        ok = np.abs(np.linalg.det(jtj)) > 0
+        du = np.full((rest.size, 3), np.nan)
+        good = ok[owner]
+        du[good] = _solve3(jtj[owner[good]], rhs[good])
+    residual_a = np.sqrt((ra * ra).sum(0))
+    near = (finite[rest] & finite[anchors[owner]] & (residual_a[owner] <= limit)
+            & (np.abs(dt).max(0) <= WARM_RADIUS) & np.isfinite(du).all(1)
+            & (np.sqrt((du * du).sum(1)) <= MAX_STEP))
+    if q.shape[1] > 1:
+        near &= (q[:, rest] == q[:, anchors[owner]]).all(0)
+    start = cold[:, rest]
+    start[:, near] = ua[:, owner[near]] + du[near].T
+    r_out = _lm(start, target[:, rest], _columns(q, rest), grid, wanted, flex,
+                _columns(prior, rest), weight, tol, max_iterations)
+    out = [np.empty((3, n)), np.empty((len(wanted), n)), np.empty((len(wanted), 3, n)),
+           np.empty(n), np.empty(n), np.empty(n, np.int64), np.empty(n)]
+    for full, a_part, r_part in zip(out, a_out, r_out, strict=True):
+        full[..., anchors] = a_part
+        full[..., rest] = r_part
+    # Verify: a warm start left with a misfit is solved again from its cold start.
+    res = out[1][:, rest]
+    again = rest[near & (np.sqrt((res * res).sum(0)) > limit)]
+    if again.size:
+        c_out = _lm(cold[:, again], target[:, again], _columns(q, again), grid, wanted, flex,
+                    _columns(prior, again), weight, tol, max_iterations)
+        win = c_out[6] < out[6][again]
+        for full, part in zip(out, c_out, strict=True):
+            full[..., again[win]] = part[..., win]
+        out[5][again[~win]] += c_out[5][~win]
+    return tuple(out)
 
 
 def readings(M1, M2, alpha, h, r, P1, P2):
@@ -487,10 +675,15 @@ def estimate(M1, M2, alpha, h, r, P1, P2, *, w_over_ei=None, gravity_angle=None,
     if weight > 0.0:
         prior_u = np.zeros((3, n)) if prior is None else to_u(prior)
         prior_u = np.where(np.isfinite(prior_u), prior_u, 0.0)
-    u, res, jac, k_tip, k_max, its, cost = _lm(u, target, q, grid, wanted, flex, prior_u, weight,
-                                               tol, max_iterations)
-    residual = np.sqrt((res * res).sum(0))
     limit = tol if residual_tol is None else max(float(residual_tol), tol)
+    if initial is None and n >= 2 * WARM_SPACING:
+        u, res, jac, k_tip, k_max, its, cost = _lm_stream(u, target, q, grid, wanted, flex,
+                                                          prior_u, weight, tol,
+                                                          max_iterations, limit, finite)
+    else:
+        u, res, jac, k_tip, k_max, its, cost = _lm(u, target, q, grid, wanted, flex, prior_u,
+                                                   weight, tol, max_iterations)
+    residual = np.sqrt((res * res).sum(0))
     flags = np.zeros(n, np.int64)
     # Stream warm start: a sample left with a misfit restarts from its predecessor's solution.
     for _ in range(RESTART_SWEEPS if n > 1 else 0):
@@ -616,26 +809,28 @@ def backbone(est: RodEstimate, h, fractions, *, profile=None, steps=STEPS):
     grid, wanted = _grid(fractions, steps)
     flex = _flexibility(grid, profile)
     out = np.empty((fractions.size, 2, n))
-    y = np.zeros((4, n))       # psi, k, x, y
-    y[1] = u[0]
-    fx, fy = u[1], u[2]
-
-    def rhs(sig, y, f):
-        cos, sin = _cos_sin(y[0])
-        rest = 1.0 - sig
-        d = np.empty_like(y)
-        d[0] = y[1] if f == 1.0 else f * y[1]
-        d[1] = (fx + qx * rest) * sin - (fy + qy * rest) * cos
-        d[2] = cos
-        d[3] = sin
-        return d
-
     out[wanted == 0] = 0.0
-    for i in range(len(grid) - 1):
-        a, b = grid[i], grid[i + 1]
-        fa, fm, fb = (1.0, 1.0, 1.0) if flex is None else flex[:, i]
-        _rk4_step(rhs, a, b, y, fa, fm, fb)
-        hit = wanted == i + 1
-        if hit.any():
-            out[hit] = y[2:4]
+    for lo in range(0, n, CHUNK):     # cache-sized blocks of samples
+        hi = min(n, lo + CHUNK)
+        y = np.zeros((4, hi - lo))       # psi, k, x, y
+        y[1] = u[0, lo:hi]
+        fx, fy, qxc, qyc = u[1, lo:hi], u[2, lo:hi], qx[lo:hi], qy[lo:hi]
+
+        def rhs(sig, y, f, fx=fx, fy=fy, qx=qxc, qy=qyc):
+            cos, sin = _cos_sin(y[0])
+            rest = 1.0 - sig
+            d = np.empty_like(y)
+            d[0] = y[1] if f == 1.0 else f * y[1]
+            d[1] = (fx + qx * rest) * sin - (fy + qy * rest) * cos
+            d[2] = cos
+            d[3] = sin
+            return d
+
+        for i in range(len(grid) - 1):
+            a, b = grid[i], grid[i + 1]
+            fa, fm, fb = (1.0, 1.0, 1.0) if flex is None else flex[:, i]
+            _rk4_step(rhs, a, b, y, fa, fm, fb)
+            hit = wanted == i + 1
+            if hit.any():
+                out[hit, :, lo:hi] = y[2:4]
     return (np.moveaxis(out, -1, 0) * h).reshape(shape + (fractions.size, 2))

@@ -248,3 +248,26 @@ def test_a_noise_sized_load_prior_keeps_noisy_straight_joints_off_far_branches()
                        prior_weight=0.026 / 20, residual_tol=0.078)
     assert np.abs(rod.backbone(est, H, FRACTIONS) - xy).max() < 2e-5
     assert not np.any(est.flags & rod.RESIDUAL)
+
+
+def test_a_stream_is_solved_from_its_anchors_like_sample_by_sample():
+    # A slow load ramp (a stream): followers start from their anchor's solution moved by its
+    # Jacobian, and end where the per-sample cold fit ends, in fewer LM iterations.
+    n = 6 * rod.WARM_SPACING
+    ramp = np.linspace(0.0, 1.0, n)
+    psi1, psi2, alpha, xy = _solve_rod(np.zeros(n), 12.0 * ramp, 1.5 - 2.5 * ramp, 0.75, 0.75)
+    m1, m2 = _lengths(psi1, psi2, alpha, 0.75, 0.75)
+    batch = rod.estimate(m1, m2, alpha, H, R, 0.75, 0.75)
+    assert not np.any(batch.flags & rod.RESIDUAL)
+    assert np.abs(rod.backbone(batch, H, FRACTIONS) - xy).max() < 1e-6
+    followers = np.arange(n) % rod.WARM_SPACING != 0
+    for i in (1, 17, n - 1):
+        one = rod.estimate(m1[i], m2[i], alpha[i], H, R, 0.75, 0.75)
+        assert float(one.fy) == pytest.approx(batch.fy[i], abs=1e-8)
+        assert float(one.m) == pytest.approx(batch.m[i], abs=1e-8)
+    assert batch.iterations[followers].mean() < batch.iterations[~followers].mean()
+    # With the noise-sized prior the followers reach the per-sample least-squares point too.
+    held = rod.estimate(m1, m2, alpha, H, R, 0.75, 0.75, prior_weight=0.026 / 20)
+    for i in (5, n - 2):
+        one = rod.estimate(m1[i], m2[i], alpha[i], H, R, 0.75, 0.75, prior_weight=0.026 / 20)
+        assert float(one.fy) == pytest.approx(held.fy[i], abs=1e-6)
