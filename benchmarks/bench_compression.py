@@ -1,0 +1,107 @@
+"""Session-file compression: record throughput and bytes per sample for each lossless filter.
+
+    python benchmarks/bench_compression.py [--seconds 60] [--rate 500]
+
+For each filter (none, lzf, deflate levels 1-4, each after the byte shuffle) in the same run:
+
+1. ``record`` from ``sim://lvpcc-joint?clock=virtual`` at ``--rate`` Hz for ``--seconds``
+   (simulator, codec, link, parser, store: the whole path), samples/s and its ratio to the
+   uncompressed writer, and the file's bytes per sample (wire bytes, streams, rest);
+2. the SessionWriter alone re-writing that recording's columns in 0.1 s batches (no
+   simulator, best of 3): the filter's own cost, samples/s against the uncompressed writer.
+
+``softlab.store.COMPRESSION`` is what the writer uses; docs/format.md ("Compression") quotes
+this table and says which filter was chosen and why. lzf is measured for scale only: it is an
+h5py plugin that MATLAB and HDFView do not read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+
+from softlab import store
+from softlab.device import open_device
+from softlab.protocols.record import record
+from softlab.store import ColumnSpec, SessionWriter
+
+FILTERS = {"none": None, "lzf": ("lzf", None), "deflate 1": ("gzip", 1),
+           "deflate 2": ("gzip", 2), "deflate 3": ("gzip", 3), "deflate 4": ("gzip", 4)}
+URL = "sim://lvpcc-joint?clock=virtual&seed=3"
+
+
+def _group_bytes(path: Path) -> dict[str, int]:
+    """Stored bytes of each top-level group's datasets."""
+    sizes: dict[str, int] = {}
+    with h5py.File(path, "r") as f:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                top = name.split("/")[0]
+                sizes[top] = sizes.get(top, 0) + obj.id.get_storage_size()
+        f.visititems(visit)
+    return sizes
+
+
+def _rewrite(path: Path, source: Path, batch: int) -> float:
+    """samples/s of the SessionWriter appending ``source``'s streams in batches of rows."""
+    with h5py.File(source, "r") as f:
+        groups = {g: {k: f[g][k][()] for k in f[g]} for g in ("samples", "truth") if g in f}
+    specs = {g: [ColumnSpec(k, "1") for k in cols if k not in store.STREAM_INDEX]
+             for g, cols in groups.items()}
+    n = len(groups["samples"]["t"])
+    start = time.perf_counter()
+    with SessionWriter(path, rig_text="", rig_name="bench", device_url="bench://",
+                       device_info={}, protocol="bench", params={}, streams=specs, force=True,
+                       wire=False) as w:
+        for lo in range(0, n, batch):
+            for g, cols in groups.items():
+                w.append(g, {k: v[lo:lo + batch] for k, v in cols.items()})
+    return n / (time.perf_counter() - start)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=500.0)
+    args = ap.parse_args(argv)
+    chosen = store.COMPRESSION
+    rows = []
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-compression-") as tmp:
+            folder = Path(tmp)
+            for name, setting in FILTERS.items():
+                store.COMPRESSION = setting
+                path = folder / f"{name.replace(' ', '')}.h5"
+                with open_device(URL) as dev:
+                    start = time.perf_counter()
+                    result = record(dev, path, args.seconds, args.rate, force=True)
+                    took = time.perf_counter() - start
+                if result.exit_status != "ok":
+                    raise SystemExit(f"recording failed: {result.reason}")
+                n = result.samples
+                sizes = _group_bytes(path)
+                total = path.stat().st_size
+                writer = max(_rewrite(folder / "rewrite.h5", path, int(args.rate * 0.1))
+                             for _ in range(3))
+                rows.append((name, n / took, total / n, sizes.get("wire", 0) / n,
+                             (sizes.get("samples", 0) + sizes.get("truth", 0)) / n, writer))
+    finally:
+        store.COMPRESSION = chosen
+    base_rec, base_w = rows[0][1], rows[0][5]
+    print(f"record {URL} at {args.rate:g} Hz, {args.seconds:g} s of virtual time "
+          f"({n:,} samples); chosen: {chosen}\n")
+    print(f"{'filter':10} {'record/s':>10} {'x none':>7} {'B/sample':>9} {'wire':>7} "
+          f"{'streams':>8} {'x smaller':>9} {'writer/s':>10} {'x none':>7}")
+    for name, rec, per, wire, streams, writer in rows:
+        print(f"{name:10} {rec:10,.0f} {rec / base_rec:7.2f} {per:9.1f} {wire:7.1f} "
+              f"{streams:8.1f} {rows[0][2] / per:9.2f} {writer:10,.0f} {writer / base_w:7.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
