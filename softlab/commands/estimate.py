@@ -100,10 +100,89 @@ def _print_report(report, console) -> None:
         console.print(f"plot: {p}", highlight=False)
 
 
+def estimate_file(path: Path, model: str = "all", calibration: Path | None = None,
+                  output_filter_hz: float | None = None) -> dict:
+    """One file of ``softlab estimate A.h5 B.h5 ...`` (in a worker): its report as JSON."""
+    from softlab.protocols.estimate import estimate_session
+
+    report = estimate_session(path, model, calibration=calibration,
+                              output_filter_hz=output_filter_hz)
+    return report.to_json()
+
+
+def summary_table(results) -> Table:
+    """One row per file: its samples and each model's mean marker error (mm), or its error."""
+    from rich.markup import escape
+
+    models: list[str] = []
+    for r in results:
+        for m in (r.value or {}).get("models", []):
+            if m["model"] not in models:
+                models.append(m["model"])
+    table = Table(title=f"{len(results)} files · mean marker error in mm")
+    table.add_column("file", no_wrap=True)
+    table.add_column("rig")
+    table.add_column("samples", justify="right")
+    for name in models:
+        table.add_column(name, justify="right")
+    table.add_column("best")
+    table.add_column("s", justify="right")
+    for r in results:
+        if r.value is None:
+            table.add_row(escape(r.path.name), "", "", *[""] * len(models), "[red]error[/red]",
+                          f"{r.seconds:.1f}")
+            continue
+        means = {m["model"]: m.get("marker_error_mean_m") for m in r.value["models"]}
+        scored = {k: v for k, v in means.items() if v is not None}
+        best = min(scored, key=scored.get) if scored else "–"
+        table.add_row(escape(r.path.name), escape(r.value["rig"]), f"{r.value['samples']:,}",
+                      *(_mm(means.get(name)) for name in models), best, f"{r.seconds:.1f}")
+    return table
+
+
+def _estimate_many(files, model, output, plot, calibration, output_filter_hz, jobs, scheduler,
+                   as_json) -> None:
+    """Several files (or a cluster): every file in parallel, one progress bar, one table."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    from softlab.commands import batch
+    from softlab.commands.ui import err, out
+    from softlab.errors import BadInput
+
+    if output is not None or plot is not None:
+        raise BadInput("--output and --plot take one input file; estimate the files one by one "
+                       "to write their outputs or figures")
+    batch.check_jobs(jobs, len(files))
+    with Progress("estimate", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  "{task.description}", console=err, transient=True) as bar:
+        task = bar.add_task("", total=len(files))
+
+        def progress(done, total, result):
+            bar.update(task, completed=done, description=result.path.name)
+
+        results = batch.run_files(estimate_file, files, jobs=jobs, scheduler=scheduler,
+                                  progress=progress, model=model, calibration=calibration,
+                                  output_filter_hz=output_filter_hz)
+    if as_json:
+        print(json.dumps([r.value if r.value is not None else
+                          {"input": str(r.path), "error": r.error} for r in results], indent=2))
+    else:
+        out.print(summary_table(results))
+    for r in results:
+        if r.error:
+            err.print(f"softlab: error: {r.path}: {r.error}", highlight=False, markup=False,
+                      soft_wrap=True)
+    code = batch.exit_code(results)
+    if code:
+        raise typer.Exit(code)
+
+
 def register(app: typer.Typer) -> None:
     @app.command()
     def estimate(
-        file: Annotated[Path, typer.Argument(help="A session file (.h5) to estimate from.")],
+        files: Annotated[list[Path], typer.Argument(
+            help="Session files (.h5) to estimate from; several run in parallel (--jobs) "
+            "with one summary table.", show_default=False)],
         model: Annotated[str, typer.Option(
             "--model", "-m", help="cc, lvpcc, poly, discs, continuous, or all (every model "
             "that applies to the rig, as a leaderboard).")] = "all",
@@ -123,6 +202,12 @@ def register(app: typer.Typer) -> None:
         output_filter_hz: Annotated[float | None, typer.Option(
             "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (seed 002: "
             "0.5, a 50th-order zero-phase FIR).")] = None,
+        jobs: Annotated[int | None, typer.Option(
+            "--jobs", "-j", help="Files estimated at once, each in its own process (default: "
+            "one per CPU).", show_default=False)] = None,
+        scheduler: Annotated[str | None, typer.Option(
+            "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (needs the "
+            "dask extra; each worker reads its own file: a shared file system).")] = None,
     ) -> None:
         """Estimate the robot's shape in every sample and compare it with the ground truth.
 
@@ -130,12 +215,18 @@ def register(app: typer.Typer) -> None:
         tracked markers, seed 000's per-configuration median, tip RMSE per axis and seed 002's
         normalized RMSE. --json prints them in SI units for scripts.
 
-        Example: softlab estimate run.h5 --model all --plot figures/ -o run-estimated.h5
+        Example: softlab estimate run.h5 --model all --plot figures/ -o run-estimated.h5;
+        softlab estimate day1/*.h5 --jobs 4
         """
         from softlab.commands.ui import out
+
+        if len(files) > 1 or scheduler is not None:
+            _estimate_many(files, model, output, plot, calibration, output_filter_hz, jobs,
+                           scheduler, as_json)
+            return
         from softlab.protocols.estimate import estimate_session
 
-        report = estimate_session(file, model, output=output, force=force,
+        report = estimate_session(files[0], model, output=output, force=force,
                                   calibration=calibration, plot_dir=plot,
                                   output_filter_hz=output_filter_hz)
         if as_json:

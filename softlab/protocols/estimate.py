@@ -195,15 +195,25 @@ def model_names(model: str) -> list[str]:
 
 
 def _read(reader: SessionReader):
+    """The samples (every column, whole), the truth's channel names and the common length.
+
+    The truth is read block by block as the estimates go (:func:`_truth`): a long recording's
+    tracker columns (20 of them for ten markers) never sit in memory all at once.
+    """
     n = reader.stream_length("samples")
     if n == 0:
         raise SessionFileError(f"'{reader.path}' has no samples to estimate from")
-    truth = {}
+    truth_names: list[str] = []
     if reader.has_stream("truth"):
         n = min(n, reader.stream_length("truth"))
-        truth = reader.stream("truth", columns=reader.channel_names("truth"), stop=n)
+        truth_names = list(reader.channel_names("truth"))
     samples = reader.stream("samples", stop=n)
-    return samples, truth, n
+    return samples, truth_names, n
+
+
+def _truth(reader: SessionReader, names, lo: int, hi: int) -> dict[str, np.ndarray]:
+    """Rows ``lo:hi`` of the truth columns ``names`` (those the file has)."""
+    return reader.stream("truth", columns=list(names), start=lo, stop=hi) if names else {}
 
 
 def _tip_name(rig) -> str | None:
@@ -234,7 +244,8 @@ class _ModelRun:
     """Accumulates one model's estimates block by block; :meth:`finish` gives its metrics.
 
     Means, RMSEs and window averages are running sums over the blocks; the per-sample point
-    errors are kept (float32, for the median, the percentiles and the plots).
+    errors are kept (float32, for the median, the percentiles and the plots), and the tip
+    (float32, for the plots) and the flags (int32).
     """
 
     def __init__(self, name, func, n, count, has_truth, picks, writer):
@@ -250,8 +261,8 @@ class _ModelRun:
         _check_estimate(est, hi - lo)
         if self.first is None:
             self.first = est
-            self.flags = np.zeros(self.n, np.int64)
-            self.tip = np.empty((self.n, 3))
+            self.flags = np.zeros(self.n, np.int32)      # bitmasks of a few bits
+            self.tip = np.empty((self.n, 3), np.float32)  # for the plots (metrics: per block)
             self.tip_sq = np.zeros(3)
             self.tip_count = np.zeros(3)
             if est.points is not None and self.has_truth:
@@ -384,10 +395,19 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
             raise BadInput(f"the output '{output}' is the input file: the input is never "
                            "modified, choose another name")
         check_output(output, force, inputs=[input_path])
-    with SessionReader(input_path) as reader:
-        rig = reader.rig()
-        samples, truth, n = _read(reader)
-        events = reader.events()
+    reader = SessionReader(input_path)
+    try:
+        return _estimate(reader, input_path, names, model, output, force, calibration,
+                         plot_dir, output_filter_hz)
+    finally:
+        reader.close()
+
+
+def _estimate(reader, input_path, names, model, output, force, calibration, plot_dir,
+              output_filter_hz) -> EstimateReport:
+    rig = reader.rig()
+    samples, truth_names, n = _read(reader)
+    events = reader.events()
     windows = phase_windows(events, "configuration")
     times = np.asarray(samples["t"], dtype=float)
     labels = metrics.configuration_labels(times, [(a, b) for a, b, _ in windows])
@@ -397,7 +417,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
     if calibration is not None:
         cal = _Calibrated(load_calibration(calibration, rig))
         cal.prepare(samples)
-    has_truth = bool(truth)
+    has_truth = bool(truth_names)
     picks = np.unique(np.linspace(0, n - 1, min(PLOT_SAMPLES, n)).round().astype(np.int64))
     # Which models apply: each estimator checks the rig (and the channels) on the first block.
     results: dict[str, ModelResult] = {}
@@ -433,7 +453,11 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
             truth_sums = np.zeros((count, len(point_names), 3))
             truth_hits = np.zeros_like(truth_sums)
         truth_picked = np.full((len(picks), len(point_names), 3), np.nan)
-        tip_truth = rig_truth_points(rig, [tip_name], truth, 0, n)[:, 0] if tip_name else None
+        tip_truth = None
+        if tip_name:
+            tip_columns = [c for c in truth_names if c in {f"{tip_name}_{a}" for a in "xyz"}]
+            tip_truth = rig_truth_points(rig, [tip_name], _truth(reader, tip_columns, 0, n),
+                                         0, n)[:, 0]
         tip_span = None
         if tip_truth is not None:
             chosen = tip_truth[evaluate]
@@ -446,7 +470,8 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
             block = first if lo == 0 else {k: v[lo:hi] for k, v in samples.items()}
             truth_block = None
             if has_truth:
-                truth_block = rig_truth_points(rig, point_names, truth, lo, hi)
+                truth = _truth(reader, truth_names, lo, hi)
+                truth_block = rig_truth_points(rig, point_names, truth, 0, hi - lo)
                 if count:
                     s, h = metrics.window_sums(truth_block, labels[lo:hi], count)
                     truth_sums += s
@@ -458,7 +483,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
                                                            cal.view(lo, hi) if cal else None)
                 run.pending = None
                 tb = truth_block if est.point_names == point_names or truth_block is None \
-                    else rig_truth_points(rig, est.point_names, truth, lo, hi)
+                    else rig_truth_points(rig, est.point_names, truth, 0, hi - lo)
                 run.add(lo, hi, est, tb, None if tip_truth is None else tip_truth[lo:hi],
                         labels[lo:hi], evaluate[lo:hi])
         truth_windows = None
@@ -482,7 +507,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
         truth_picked_points=truth_picked if has_truth else None, truth_tip=tip_truth,
         times=times)
     if cal is not None and has_truth:
-        report.length_rmse_m = _length_rmse(cal.result, truth)
+        report.length_rmse_m = _length_rmse(cal.result, _truth(reader, truth_names, 0, n))
         for r in report.results:
             if r.skipped is None:
                 r.metrics["length_rmse_m"] = dict(report.length_rmse_m)
