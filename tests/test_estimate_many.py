@@ -82,3 +82,20 @@ def test_an_unreachable_scheduler_is_a_run_failure(files, cli, monkeypatch):
     monkeypatch.setattr(batch, "CONNECT_TIMEOUT_S", 1.0)
     assert_one_line_error(cli("estimate", *files, "--scheduler", "tcp://127.0.0.1:9"), 3,
                           "Dask scheduler")
+
+
+def test_configuration_errors_of_several_files_match_each_file_alone(files, cli):
+    many = cli("configuration-errors", *files[:2], "--jobs", "1", "--json")
+    assert many.code == 0, many
+    one = cli("configuration-errors", files[0], "--json")
+    assert json.loads(many.out)[0] == json.loads(one.out)
+    table = cli("configuration-errors", *files[:2], "--jobs", "1")
+    assert table.code == 0 and "a.h5" in table.out and "b.h5" in table.out
+
+
+def test_export_of_several_files_writes_each_beside_its_input(files, cli):
+    result = cli("export", *files, "--format", "mat", "--jobs", "2")
+    assert result.code == 0, result
+    for path in files:
+        assert path.with_suffix(".mat").exists()
+    assert_one_line_error(cli("export", *files, "-o", "x.mat"), 2, "--output")

@@ -123,3 +123,36 @@ def _run_dask(func, paths, kwargs, scheduler: str, finished) -> None:
 def exit_code(results: Sequence[FileResult]) -> int:
     """The command's exit code: 0 when every file succeeded, else the largest file's code."""
     return max((r.exit_code for r in results if r.error), default=0)
+
+
+def run_with_progress(verb: str, paths: Sequence[Path], func: Callable[..., dict], *,
+                      jobs: int | None = None, scheduler: str | None = None,
+                      **kwargs) -> list[FileResult]:
+    """:func:`run_files` under one progress bar on stderr (``verb``, files done / total)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    from softlab.commands.ui import err
+
+    check_jobs(jobs, len(paths))
+    with Progress(verb, BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  "{task.description}", console=err, transient=True) as bar:
+        task = bar.add_task("", total=len(paths))
+
+        def progress(done, total, result):
+            bar.update(task, completed=done, description=result.path.name)
+
+        return run_files(func, paths, jobs=jobs, scheduler=scheduler, progress=progress,
+                         **kwargs)
+
+
+def report_errors(results: Sequence[FileResult], console) -> None:
+    """One line per failed file on ``console``; exit with the worst file's code if any failed."""
+    for r in results:
+        if r.error:
+            console.print(f"softlab: error: {r.path}: {r.error}", highlight=False, markup=False,
+                          soft_wrap=True)
+    code = exit_code(results)
+    if code:
+        import typer
+
+        raise typer.Exit(code)

@@ -143,8 +143,6 @@ def summary_table(results) -> Table:
 def _estimate_many(files, model, output, plot, calibration, output_filter_hz, jobs, scheduler,
                    as_json) -> None:
     """Several files (or a cluster): every file in parallel, one progress bar, one table."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-
     from softlab.commands import batch
     from softlab.commands.ui import err, out
     from softlab.errors import BadInput
@@ -152,29 +150,16 @@ def _estimate_many(files, model, output, plot, calibration, output_filter_hz, jo
     if output is not None or plot is not None:
         raise BadInput("--output and --plot take one input file; estimate the files one by one "
                        "to write their outputs or figures")
-    batch.check_jobs(jobs, len(files))
-    with Progress("estimate", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  "{task.description}", console=err, transient=True) as bar:
-        task = bar.add_task("", total=len(files))
-
-        def progress(done, total, result):
-            bar.update(task, completed=done, description=result.path.name)
-
-        results = batch.run_files(estimate_file, files, jobs=jobs, scheduler=scheduler,
-                                  progress=progress, model=model, calibration=calibration,
-                                  output_filter_hz=output_filter_hz)
+    results = batch.run_with_progress("estimate", files, estimate_file, jobs=jobs,
+                                      scheduler=scheduler, model=model,
+                                      calibration=calibration,
+                                      output_filter_hz=output_filter_hz)
     if as_json:
         print(json.dumps([r.value if r.value is not None else
                           {"input": str(r.path), "error": r.error} for r in results], indent=2))
     else:
         out.print(summary_table(results))
-    for r in results:
-        if r.error:
-            err.print(f"softlab: error: {r.path}: {r.error}", highlight=False, markup=False,
-                      soft_wrap=True)
-    code = batch.exit_code(results)
-    if code:
-        raise typer.Exit(code)
+    batch.report_errors(results, err)
 
 
 def register(app: typer.Typer) -> None:

@@ -12,12 +12,22 @@ from typing import Annotated
 import typer
 
 
+def export_file(path: Path, fmt: str = "csv", force: bool = False) -> dict:
+    """One file of ``softlab export A.h5 B.h5 ...`` (in a worker): what it wrote."""
+    from softlab.formats.export import export as run_export
+
+    return {"input": str(path), "written": [str(p) for p in run_export(path, fmt, None,
+                                                                       force=force)]}
+
+
 def register(app: typer.Typer) -> None:
     """Add ``export`` to the softlab CLI."""
 
     @app.command()
     def export(
-        file: Annotated[Path, typer.Argument(help="A session file (.h5).")],
+        files: Annotated[list[Path], typer.Argument(
+            help="Session files (.h5); several are exported in parallel (--jobs), each "
+            "beside its input.", show_default=False)],
         fmt: Annotated[str, typer.Option(
             "--format", "-f", help="csv (a folder: one file per stream group, units in the "
             "header) or mat (one MATLAB file: a struct per group, attributes kept).")] = "csv",
@@ -26,14 +36,49 @@ def register(app: typer.Typer) -> None:
             "input: RUN-csv/ or RUN.mat.")] = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
         = False,
+        jobs: Annotated[int | None, typer.Option(
+            "--jobs", "-j", help="Files exported at once, each in its own process (default: "
+            "one per CPU).", show_default=False)] = None,
+        scheduler: Annotated[str | None, typer.Option(
+            "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (the dask "
+            "extra; a file system the workers share).")] = None,
     ) -> None:
         """Export a session for analysis without softlab (pandas, MATLAB), SI units.
 
-        Example: softlab export run1.h5 --format mat -o run1.mat
+        Example: softlab export run1.h5 --format mat -o run1.mat; softlab export day1/*.h5 -j 4
         """
         from softlab.commands.ui import err
+
+        if len(files) > 1 or scheduler is not None:
+            _export_many(files, fmt, output, force, jobs, scheduler)
+            return
         from softlab.formats.export import export as run_export
 
-        written = run_export(file, fmt, output, force=force)
+        written = run_export(files[0], fmt, output, force=force)
         for path in written:
             err.print(f"wrote {path}")
+
+
+def _export_many(files, fmt, output, force, jobs, scheduler) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    from softlab.commands import batch
+    from softlab.commands.ui import err, out
+    from softlab.errors import BadInput
+
+    if output is not None:
+        raise BadInput("--output takes one input file; with several, each is exported beside "
+                       "its input")
+    results = batch.run_with_progress("export", files, export_file, jobs=jobs,
+                                      scheduler=scheduler, fmt=fmt, force=force)
+    table = Table(title=f"{len(files)} files exported ({fmt})")
+    table.add_column("file", no_wrap=True)
+    table.add_column("written")
+    table.add_column("s", justify="right")
+    for r in results:
+        written = "[red]error[/red]" if r.value is None else escape(
+            ", ".join(Path(p).name for p in r.value["written"]))
+        table.add_row(escape(r.path.name), written, f"{r.seconds:.1f}")
+    out.print(table)
+    batch.report_errors(results, err)
