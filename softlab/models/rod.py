@@ -403,8 +403,26 @@ def _condition(jac):
 
 
 def _solve3(a, b):
-    """Batched solve of a (n, 3, 3) x = b (n, 3)."""
-    return np.linalg.solve(a, b[..., None])[..., 0]
+    """Batched solve of a (n, 3, 3) x = b (n, 3), by the adjugate (closed form: the batched
+    LAPACK call costs ~10x more for 3 x 3 systems); the matrices here are symmetric positive
+    definite (damped normal equations), inf/NaN where one is singular."""
+    m = np.moveaxis(a, 0, -1)                                         # (3, 3, n)
+    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
+    c01 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
+    c02 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
+    c10 = m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]
+    c11 = m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]
+    c12 = m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]
+    c20 = m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]
+    c21 = m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]
+    c22 = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    det = m[0, 0] * c00 + m[0, 1] * c01 + m[0, 2] * c02
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        return np.stack([(c00 * b0 + c10 * b1 + c20 * b2) * inv,
+                         (c01 * b0 + c11 * b1 + c21 * b2) * inv,
+                         (c02 * b0 + c12 * b1 + c22 * b2) * inv], axis=-1)
 
 
 def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
