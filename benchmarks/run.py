@@ -1,4 +1,6 @@
-"""``make bench``: run every benchmarks/bench_*.py in turn (each prints its own table).
+"""``make bench``: run every benchmarks/bench_*.py in turn (each prints its own table), the
+lab-scale table first (``bench_lab_scale.py``: every figure of docs/performance.md against its
+yardstick, measured in the same run).
 
 Figures are ratios against a baseline measured in the same run: this machine is shared and noisy.
 ``python benchmarks/run.py NAME`` runs only bench_NAME.py (``startup``: ``softlab --help`` and the
@@ -17,7 +19,9 @@ HERE = Path(__file__).resolve().parent
 def main(argv: list[str]) -> int:
     wanted = set(argv)
     failures = 0
-    for path in sorted(HERE.glob("bench_*.py")):
+    # The lab-scale table (issue 23's figures, docs/performance.md) first, then the rest.
+    paths = sorted(HERE.glob("bench_*.py"), key=lambda p: (p.stem != "bench_lab_scale", p.name))
+    for path in paths:
         name = path.stem.removeprefix("bench_")
         if wanted and name not in wanted:
             continue

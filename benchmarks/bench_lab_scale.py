@@ -1,0 +1,212 @@
+"""Issue 23's table ("fast at lab scale"): every figure against its yardstick, in one run.
+
+    python benchmarks/bench_lab_scale.py [--samples 1000000] [--quick]
+
+Each row is measured here, now, beside the yardstick it is judged by (this machine is shared
+and noisy: the ratio in one run is what counts):
+
+* ``estimate big.h5 --model all`` on ``--samples`` samples of the lvpcc-joint (a child
+  process, end to end; peak memory is the child's maximum resident set), against the target;
+* ``models.rod`` estimate + 10-marker backbone, batched over seed 000's noisy session, against
+  the same code one sample per call (the per-sample loop);
+* ``record`` of ``sim://lvpcc-joint?clock=virtual`` at 500 Hz, against real time (500
+  samples/s), and its session's bytes per sample against the uncompressed writer's
+  (``softlab.store.COMPRESSION = None``) on the same recording;
+* ``calibrate -p sperling-cycles`` and ``softlab demo`` on the virtual clock, against real time
+  (the protocol's own duration) and the target;
+* ``softlab --help`` against ``python -c "import typer, rich"``, and ``record --device
+  sim://sperling-arm --duration 0.2`` (real clock) beyond its 0.2 s and the simulated board's
+  0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 3 runs.
+
+Child processes run with ``PYTHONDONTWRITEBYTECODE`` unset (a user's install caches bytecode).
+``--quick``: 100,000 samples and shorter recordings (a smoke run, not the issue's figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+SOFTLAB = [sys.executable, "-m", "softlab.cli"]
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+ENV["COLUMNS"] = "120"
+SIM_BOOT_S = 0.5
+
+
+def child(args: list[str], cwd=ROOT) -> tuple[float, float]:
+    """(wall seconds, peak resident MB) of one child process, which must succeed."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    start = time.perf_counter()
+    done = subprocess.run(args, cwd=cwd, env=ENV, capture_output=True, text=True)
+    took = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, args))} failed: {done.stderr.strip()[-400:]}")
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    # ru_maxrss of the children is the largest so far: only a new maximum is this child's.
+    return took, (peak if peak > before else float("nan")) / 1024.0
+
+
+def median_time(args: list[str], runs: int = 3) -> float:
+    return statistics.median(child(args)[0] for _ in range(runs))
+
+
+def row(rows, what, value, unit, yardstick, ratio, target, ok):
+    rows.append((what, value, unit, yardstick, ratio, target, ok))
+
+
+def estimate_rows(rows, folder: Path, samples: int) -> None:
+    from bench_estimate import big_file
+
+    path = folder / "big.h5"
+    big_file(path, samples)
+    # The peak memory first, from a fresh child (ru_maxrss of the children only grows).
+    took, peak = child([*SOFTLAB, "estimate", str(path), "--model", "all", "--json"])
+    row(rows, f"estimate big.h5 --model all, {samples:,} samples", took, "s", "target 10 s",
+        took / 10.0, "<= 10 s", took <= 10.0)
+    row(rows, "  its peak memory", peak, "MB", "target 500 MB", peak / 500.0, "<= 500 MB",
+        peak <= 500.0)
+
+
+def rod_rows(rows) -> None:
+    from bench_estimate import PROTOCOL, synthetic
+
+    from softlab.device.sim.lvpcc_joint import LVPCCJoint
+    from softlab.models import rod
+    from softlab.protocols import configurations as conf
+    from softlab.rigs import load_rig
+
+    rig = load_rig("lvpcc-joint")
+    plant = LVPCCJoint(rig, np.random.default_rng(0), noise=0)
+    rows_ = plant.shape_values(conf.draw_efforts(conf.load_spec(PROTOCOL), rig))
+    data, _, _ = synthetic(rig, rows_, 200, 1.0)
+    g = rig.geometry
+    h, r, p1, p2 = (g[k] for k in ("length_m", "sensor_offset_m", "sensor1_fraction_ratio",
+                                   "sensor2_fraction_ratio"))
+    fractions = np.array(g["marker_positions_m"]) / h
+    m1, m2, al = data["string_length1"], data["string_length2"], data["tip_angle"]
+    best = np.inf
+    for _ in range(3):
+        start = time.perf_counter()
+        e = rod.estimate(m1, m2, al, h, r, p1, p2)
+        rod.backbone(e, h, fractions)
+        best = min(best, time.perf_counter() - start)
+    batched = len(m1) / best
+    picks = np.linspace(0, len(m1) - 1, 200).astype(int)
+    start = time.perf_counter()
+    for i in picks:
+        rod.backbone(rod.estimate(m1[i], m2[i], al[i], h, r, p1, p2), h, fractions)
+    loop = len(picks) / (time.perf_counter() - start)
+    row(rows, f"models.rod estimate + backbone, batched ({len(m1):,})", batched, "samples/s",
+        f"per-sample loop {loop:,.0f}/s", batched / loop, ">= 200,000/s", batched >= 2e5)
+
+
+def record_rows(rows, folder: Path, seconds: float) -> None:
+    from softlab import store
+    from softlab.device import open_device
+    from softlab.protocols.record import record
+
+    sizes = {}
+    for label, setting in (("none", None), ("chosen", store.COMPRESSION)):
+        chosen = store.COMPRESSION
+        store.COMPRESSION = setting
+        try:
+            path = folder / f"rec-{label}.h5"
+            with open_device("sim://lvpcc-joint?clock=virtual&seed=3") as dev:
+                start = time.perf_counter()
+                result = record(dev, path, seconds, 500.0, force=True)
+                took = time.perf_counter() - start
+        finally:
+            store.COMPRESSION = chosen
+        sizes[label] = (path.stat().st_size / result.samples, result.samples / took)
+    per, rate = sizes["chosen"][0], sizes["chosen"][1]
+    row(rows, f"record sim://lvpcc-joint?clock=virtual, 500 Hz, {seconds:g} s", rate,
+        "samples/s", "real time 500/s", rate / 500.0, ">= 100,000/s", rate >= 1e5)
+    row(rows, "  session size, that recording", per, "B/sample",
+        f"uncompressed {sizes['none'][0]:.0f} B", per / sizes["none"][0], "<= 120 B",
+        per <= 120)
+
+
+def calibrate_row(rows, folder: Path) -> None:
+    out, session = folder / "cal.h5", folder / "cal-session.h5"
+    took, _ = child([*SOFTLAB, "calibrate", "-p", "sperling-cycles", "--device",
+                     "sim://sperling-arm?clock=virtual&seed=1", "-o", str(out), "--session",
+                     str(session), "--force", "--json"])
+    with_json = subprocess.run([*SOFTLAB, "inspect", str(session), "--json"], cwd=ROOT,
+                               env=ENV, capture_output=True, text=True)
+    protocol_s = float("nan")
+    if with_json.returncode == 0:
+        summary = json.loads(with_json.stdout)
+        protocol_s = float(summary.get("duration_s") or np.nan)
+    ratio = protocol_s / took
+    row(rows, "calibrate -p sperling-cycles, virtual clock", took, "s",
+        f"protocol {protocol_s:.0f} s", ratio, ">= 150x real time", ratio >= 150)
+
+
+def demo_row(rows, folder: Path) -> None:
+    took, _ = child([*SOFTLAB, "demo", "--clock", "virtual", "--force"], cwd=folder)
+    row(rows, "softlab demo --clock virtual", took, "s", "target 8 s", took / 8.0, "<= 8 s",
+        took <= 8.0)
+
+
+def startup_rows(rows, folder: Path) -> None:
+    help_s = median_time([*SOFTLAB, "--help"])
+    floor = median_time([sys.executable, "-c", "import typer, rich"])
+    row(rows, "softlab --help", help_s, "s", f"import typer, rich {floor:.3f} s",
+        help_s / floor, "<= 1.5x", help_s / floor <= 1.5)
+    out = folder / "short.h5"
+    rec = median_time([*SOFTLAB, "record", "--device", "sim://sperling-arm", "--duration",
+                       "0.2", "-o", str(out), "--force"])
+    floor2 = median_time([sys.executable, "-c", "import typer, rich, numpy, h5py"])
+    beyond = rec - 0.2 - SIM_BOOT_S
+    row(rows, "record sim://sperling-arm 0.2 s, beyond 0.2 s + 0.5 s boot", beyond, "s",
+        f"import typer, rich, numpy, h5py {floor2:.3f} s", beyond / floor2, "<= 2x",
+        beyond / floor2 <= 2.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=1_000_000)
+    ap.add_argument("--record-seconds", type=float, default=200.0)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.samples, args.record_seconds = 100_000, 20.0
+    load = os.getloadavg()
+    rows: list = []
+    with tempfile.TemporaryDirectory(prefix="bench-lab-scale-") as tmp:
+        folder = Path(tmp)
+        estimate_rows(rows, folder, args.samples)
+        rod_rows(rows)
+        record_rows(rows, folder, args.record_seconds)
+        calibrate_row(rows, folder)
+        demo_row(rows, folder)
+        startup_rows(rows, folder)
+    print(f"{platform.node()}: {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}"
+          f", Python {platform.python_version()}; load average before "
+          f"{', '.join(f'{x:.1f}' for x in load)}, after "
+          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}\n")
+    print("| what | measured | yardstick (same run) | ratio | target | met |\n"
+          "|---|---|---|---|---|---|")
+    for what, value, unit, yardstick, ratio, target, ok in rows:
+        shown = f"{value:,.0f} {unit}" if value >= 100 else f"{value:.3g} {unit}"
+        print(f"| {what} | {shown} | {yardstick} | {ratio:.2f}x | {target} | "
+              f"{'yes' if ok else 'no'} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
