@@ -35,7 +35,10 @@ def _time(cmd: list[str], cwd: str) -> tuple[float, float]:
     """(seconds to exit, wall-clock start) of one process."""
     # An empty user cache: a table that is not shipped would be computed in the first run
     # (and read from this cache after it), never taken from an earlier session's cache.
-    env = {**os.environ, "COLUMNS": "100", "XDG_CACHE_HOME": str(Path(cwd) / "cache")}
+    # PYTHONDONTWRITEBYTECODE off: a user's install caches bytecode (with it, every start
+    # compiles every module: ~0.25 s more for softlab's commands alone).
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"},
+           "COLUMNS": "100", "XDG_CACHE_HOME": str(Path(cwd) / "cache")}
     wall = time.time()
     start = time.perf_counter()
     done = subprocess.run(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
