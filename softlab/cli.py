@@ -50,6 +50,12 @@ for _module in available_modules():
     _module.register(app)
 
 
+def _interrupted() -> int:
+    """A stop signal (or Ctrl-C) ended the command outside a run: one line, 128 + signal."""
+    print(f"softlab: interrupted ({signals.name(signals.last_signal())})", file=sys.stderr)
+    return signals.exit_code(EXIT_INTERRUPTED)
+
+
 # --- entry point ----------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; map errors to one line and an exit code."""
@@ -61,13 +67,17 @@ def main(argv: list[str] | None = None) -> int:
 
         begin_command(args)  # this command's replay:// files are inputs: never its outputs
     try:
-        with signals.installed():  # SIGTERM and SIGHUP stop like Ctrl-C
-            code = command.main(args=args, prog_name="softlab", standalone_mode=False)
-        # Without standalone mode, an Exit(code) raised in a command comes back as its code.
+        # SIGTERM and SIGHUP stop like Ctrl-C; from the command line (argv None) a watchdog
+        # process also ends a command stuck in a C call (softlab.signals).
+        with signals.installed(hard_stop=argv is None):
+            # The command's context, invoked here rather than through typer's main(), which
+            # would turn a KeyboardInterrupt into a silent Exit(130) and a broken pipe into
+            # exit 1 before this function could answer them.
+            with command.make_context("softlab", list(args)) as ctx:
+                code = command.invoke(ctx)
         return code if isinstance(code, int) else 0
     except KeyboardInterrupt:
-        print(f"softlab: interrupted ({signals.name(signals.last_signal())})", file=sys.stderr)
-        return signals.exit_code(EXIT_INTERRUPTED)
+        return _interrupted()
     except SoftlabError as exc:
         if debug:
             raise
@@ -81,11 +91,12 @@ def main(argv: list[str] | None = None) -> int:
         # recognized by shape, so this works whether typer uses click or its own copy of it.
         name = type(exc).__name__
         code = getattr(exc, "exit_code", None)
+        if name in ("Exit", "Abort") and isinstance(exc.__context__, KeyboardInterrupt):
+            return _interrupted()  # typer turns a KeyboardInterrupt into Exit(130)
         if name == "Exit" and isinstance(code, int):
             return code
         if name == "Abort":
-            print("softlab: interrupted", file=sys.stderr)
-            return signals.exit_code(EXIT_INTERRUPTED)
+            return _interrupted()
         if hasattr(exc, "format_message") and isinstance(code, int):
             ctx = getattr(exc, "ctx", None)
             path = getattr(ctx, "command_path", "softlab") if ctx is not None else "softlab"

@@ -51,3 +51,137 @@ def test_a_stop_signal_stops_like_ctrl_c(tmp_path, command, signum, code):
     if command == "control":
         speeds = [i for i, line in enumerate(lines) if line.startswith(b"s")]
         assert speeds and stops[-1] > speeds[-1], "no stop-all after the last speed command"
+
+
+# --- every phase, and a process stuck in C (issue 20, items 8 and 9) ---------------------------
+def _signal_self_in(monkeypatch, owner, attr: str, signum: int) -> None:
+    """Replace ``owner.attr`` by a call that first sends ``signum`` to this process: its
+    handler runs at once, in the middle of that phase."""
+    import os
+
+    original = getattr(owner, attr)
+
+    def hooked(*args, **kwargs):
+        os.kill(os.getpid(), signum)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(owner, attr, hooked)
+
+
+def _phases():
+    from softlab.device.base import WireDevice
+    from softlab.protocols import estimate
+    from softlab.store import SessionReader, SessionWriter
+
+    from .conftest import REPLAYS
+
+    replay = str(REPLAYS / "sperling-arm-pull.h5")
+    return {
+        "reading": (["inspect", replay], SessionReader, "summary"),
+        "device open": (["record", "-d", "sim://sperling-arm?clock=virtual", "--duration", "1"],
+                        WireDevice, "_check_rig"),
+        "just after NAME.h5.part appears": (
+            ["record", "-d", "sim://sperling-arm?clock=virtual", "--duration", "1"],
+            SessionWriter, "_create"),
+        "analysis (estimate --model all)": (["estimate", replay, "--model", "all"], estimate,
+                                            "_check_estimate"),
+    }
+
+
+@pytest.mark.parametrize("phase", ["reading", "device open", "just after NAME.h5.part appears",
+                                   "analysis (estimate --model all)"])
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129),
+                                          (signal.SIGINT, 130)])
+def test_a_stop_signal_in_any_phase_exits_128_plus_signal_with_one_line(cli, monkeypatch,
+                                                                        tmp_path, phase, signum,
+                                                                        code):
+    args, owner, attr = _phases()[phase]
+    out = tmp_path / "out.h5"
+    if args[0] == "record":
+        args = [*args, "-o", str(out)]
+    _signal_self_in(monkeypatch, owner, attr, signum)
+    result = cli(*args)
+    assert result.code == code, result
+    lines = [line for line in result.err.splitlines() if line.startswith("softlab:")]
+    said = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+    assert lines == [f"softlab: interrupted ({said})"], result.err
+    assert "Traceback" not in result.err
+    # What it had: nothing, or an unfinished output's partial file; never an "ok" session.
+    assert not out.exists()
+
+
+def _run_and_stop(argv: list[str], ready: str, signum=signal.SIGTERM, **kwargs):
+    """Start a child, wait for ``ready`` on its stdout, send ``signum``; (returncode, stderr)."""
+    import subprocess
+    import sys
+
+    from .conftest import ROOT
+
+    child = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, cwd=ROOT, **kwargs)
+    try:
+        assert child.stdout.readline().strip() == ready
+        child.send_signal(signum)
+        _, err = child.communicate(timeout=15)  # stuck, it would sleep for 600 s
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    return child.returncode, err
+
+
+def test_a_c_loop_that_holds_the_gil_is_stopped_by_the_watchdog():
+    # sum() over itertools.repeat runs in C for days, never back in the interpreter loop: no
+    # Python handler (and no Python thread) runs, as with HDF5 spinning on a damaged file.
+    code = ("import itertools; from softlab import signals\n"
+            "with signals.installed(hard_stop=True):\n"
+            "    print('ready', flush=True); sum(itertools.repeat(1, 10**14))\n")
+    if not __import__("softlab.signals").signals.hard_stop_supported():
+        pytest.skip("the hard stop needs Linux with glibc")
+    returncode, err = _run_and_stop(["-c", code], "ready")
+    assert returncode == -signal.SIGTERM, err  # ended by SIGTERM itself: the shell sees 143
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("softlab: stopped by SIGTERM"), err
+
+
+def test_a_handled_signal_leaves_the_watchdog_quiet():
+    code = ("import time; from softlab import signals\n"
+            "try:\n"
+            "    with signals.installed(hard_stop=True):\n"
+            "        print('ready', flush=True); time.sleep(600)\n"
+            "except KeyboardInterrupt:\n"
+            "    time.sleep(2 * signals.HANDLER_S); raise SystemExit(signals.exit_code())\n")
+    returncode, err = _run_and_stop(["-c", code], "ready", signal.SIGHUP)
+    assert returncode == 129, err
+    assert err == ""
+
+
+def test_a_damaged_file_that_makes_hdf5_spin_stops_on_sigterm(tmp_path, cli):
+    """64 zeroed bytes at offset 17,897 of a small session made `inspect` spin inside HDF5,
+    deaf to SIGTERM (issue 20, item 8)."""
+    import subprocess
+    import sys
+    import time
+
+    from .conftest import ROOT
+
+    path = tmp_path / "s.h5"
+    assert cli("record", "-d", "sim://sperling-arm?clock=virtual", "--duration", "1", "-o",
+               path).code == 0
+    data = bytearray(path.read_bytes())
+    data[17897:17897 + 64] = bytes(64)
+    path.write_bytes(data)
+    child = subprocess.Popen([sys.executable, "-m", "softlab.cli", "inspect", str(path)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    time.sleep(3.0)  # start-up, then (today's HDF5) spinning
+    child.send_signal(signal.SIGTERM)
+    try:
+        _, err = child.communicate(timeout=15)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    # Refused as damaged (exit 2), or stopped by the signal: one line either way.
+    assert child.returncode in (2, 143, -signal.SIGTERM), err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("softlab: "), err
