@@ -7,6 +7,7 @@ shows the traceback instead. Option errors are reported the same way, in one lin
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from typing import Annotated
@@ -15,7 +16,7 @@ import typer
 
 from softlab import __version__, signals
 from softlab.commands import available_modules
-from softlab.commands.ui import EXIT_INTERRUPTED, out
+from softlab.commands.ui import EXIT_INTERRUPTED, flush_stdout, guard_streams, out
 from softlab.errors import SoftlabError
 
 app = typer.Typer(
@@ -66,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         from softlab.store import begin_command  # h5py only when a command needs it
 
         begin_command(args)  # this command's replay:// files are inputs: never its outputs
+    if argv is None:
+        guard_streams()  # the command line's own streams: closed, full, ascii (commands/ui.py)
     try:
         # SIGTERM and SIGHUP stop like Ctrl-C; from the command line (argv None) a watchdog
         # process also ends a command stuck in a C call (softlab.signals).
@@ -75,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             # exit 1 before this function could answer them.
             with command.make_context("softlab", list(args)) as ctx:
                 code = command.invoke(ctx)
+            flush_stdout()
         return code if isinstance(code, int) else 0
     except KeyboardInterrupt:
         return _interrupted()
@@ -84,8 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"softlab: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
+        # The reader went away (softlab rigs | head -1): what it wanted, it has. Quietly 0;
+        # the rest of the output goes nowhere, so the interpreter's last flush cannot fail.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+        return 0
     except Exception as exc:  # noqa: BLE001
         # typer's command-line errors (its click: Exit, Abort, UsageError and friends) are
         # recognized by shape, so this works whether typer uses click or its own copy of it.

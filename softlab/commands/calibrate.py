@@ -157,7 +157,7 @@ def print_report(console, outcome, output: Path | None) -> None:
     for w in report.get("warnings", []):
         console.print(f"[yellow]warning[/yellow]: {w}")
     if cal is not None and output is not None:
-        console.print(f"calibration → {output}; session → {outcome.session}")
+        console.print(f"calibration → {output}; session → {outcome.session}", markup=False)
 
 
 def print_drift(console, drift, old: Path, threshold_m: float) -> None:

@@ -95,9 +95,9 @@ def _print_report(report, console) -> None:
         text = ", ".join(f"{k} {v * MM:.2f} mm" for k, v in report.length_rmse_m.items())
         console.print(f"  calibrated sensor lengths, RMSE vs truth: {text}", highlight=False)
     if report.output is not None:
-        console.print(f"estimates written to {report.output}", highlight=False)
+        console.print(f"estimates written to {report.output}", highlight=False, markup=False)
     for p in report.plots:
-        console.print(f"plot: {p}", highlight=False)
+        console.print(f"plot: {p}", highlight=False, markup=False)
 
 
 def register(app: typer.Typer) -> None:

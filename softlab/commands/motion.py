@@ -229,7 +229,7 @@ def register(app: typer.Typer) -> None:
         if plot is not None and result.points:
             from softlab.plots.figures import move_figure
 
-            err.print(f"move plot: {move_figure(output, plot, force=force)}")
+            err.print(f"move plot: {move_figure(output, plot, force=force)}", markup=False)
         if as_json:
             print(json.dumps(json_safe({**result.summary, "session": str(output)}), indent=2))
         else:
@@ -419,7 +419,7 @@ def _print_control(console, s: dict[str, Any]) -> None:
                   f"{'—' if jit is None else f'{jit * 1000:.3f} ms'} ({s['clock']} time); "
                   f"measurement: {s['measurement_label']}")
     if s.get("plot"):
-        console.print(f"step response plot: {s['plot']}")
+        console.print(f"step response plot: {s['plot']}", markup=False)
 
 
 def demo_step(ctx) -> None:

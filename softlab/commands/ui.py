@@ -3,16 +3,120 @@ the exit code of a run, the device and rig options. The only module the commands
 
 from __future__ import annotations
 
+import errno
+import os
+import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from softlab.errors import SoftlabError
 
-out = Console()
-err = Console(stderr=True)
+
+class _Console(Console):
+    def on_broken_pipe(self) -> None:
+        # rich would exit 1; the reader went away (``| head -1``): main() ends quietly with 0.
+        raise BrokenPipeError
+
+
+out = _Console()
+err = _Console(stderr=True)
+
+
+# --- the output streams ---------------------------------------------------------------------
+class OutputStreamError(SoftlabError):
+    """Standard output cannot take the results (closed, disk full, an I/O error). Exit 3."""
+
+    exit_code = 3
+
+
+class _Closed:
+    """Standard output as a process without one sees it: every write fails."""
+
+    encoding = "utf-8"
+    errors = "replace"
+
+    def write(self, text: str) -> int:
+        raise OSError(errno.EBADF, "standard output is closed")
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return False
+
+    def fileno(self) -> int:
+        raise OSError(errno.EBADF, "standard output is closed")
+
+
+class _Guarded:
+    """Standard output whose write errors become one line and exit 3 (a broken pipe stays a
+    BrokenPipeError: the reader went away, ``softlab rigs | head -1``)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _failed(self, exc: OSError) -> OutputStreamError:
+        return OutputStreamError(f"cannot write the results to standard output "
+                                 f"({exc.strerror or exc}): they are lost")
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def guard_streams() -> None:
+    """For the command line: a closed standard output or error is held by /dev/null (so no
+    file the command opens gets its number), writing results to a closed or failing standard
+    output is one line and exit 3, and text the terminal's encoding cannot show is replaced
+    (``PYTHONIOENCODING=ascii``), never an internal error."""
+    for fd, name in ((1, "stdout"), (2, "stderr")):
+        try:
+            os.fstat(fd)
+            closed = False
+        except OSError:
+            closed = True
+            null = os.open(os.devnull, os.O_WRONLY)
+            if null != fd:
+                os.dup2(null, fd)
+                os.close(null)
+        stream = getattr(sys, name)
+        if closed or stream is None:
+            stream = _Closed() if name == "stdout" else open(os.devnull, "w")  # noqa: SIM115
+        elif hasattr(stream, "reconfigure"):
+            try:
+                stream.reconfigure(errors="replace")
+            except (OSError, ValueError):
+                pass
+        setattr(sys, name, _Guarded(stream) if name == "stdout" else stream)
+
+
+def flush_stdout() -> None:
+    """The results' last bytes: a failure is an OutputStreamError (exit 3)."""
+    sys.stdout.flush()
+
+
+def text(value) -> str:
+    """A file name, a board's message or any text from outside, safe inside rich markup."""
+    return escape(str(value))
 
 EXIT_INTERRUPTED = 130
 
@@ -80,8 +184,8 @@ class LiveDisplay:
 def print_result(result, output: Path) -> None:
     style = {"ok": "green", "interrupted": "yellow", "failed": "red"}[result.exit_status]
     err.print(f"[{style}]{result.exit_status}[/{style}]: {result.samples:,} samples, "
-              f"{result.lost} lost, {result.corrupt} corrupt → {output} ({result.reason})",
-              soft_wrap=True)
+              f"{result.lost} lost, {result.corrupt} corrupt → {text(output)} "
+              f"({text(result.reason)})", soft_wrap=True)
 
 
 def finish_run(result) -> None:
@@ -95,5 +199,5 @@ def finish_run(result) -> None:
         raise result.error  # an unexpected bug: main() prints it in one line (or --debug)
 
 
-__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "RigOpt", "err", "finish_run", "out",
-           "print_result"]
+__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "OutputStreamError", "RigOpt", "err",
+           "finish_run", "flush_stdout", "guard_streams", "out", "print_result", "text"]
