@@ -2,7 +2,9 @@
 
 ``replay://FILE.h5`` (the default ``level=samples``) plays back the decoded samples: the same
 sequence numbers, board times and values, paced by the recorded host times (``clock=real``,
-scaled by ``speed``) or as fast as they are read (``clock=virtual``). Actuator commands are
+scaled by ``speed``) or as fast as they are read (``clock=virtual``). Either way time is file
+time (:class:`ReplayClock`): ``--duration 1`` is one second of the recording, whatever the
+speed. Actuator commands are
 accepted and ignored, so a protocol runs unchanged on a replay.
 
 ``replay://FILE.h5?level=wire`` plays back the raw received bytes through the real codec and
@@ -24,27 +26,37 @@ from softlab.store import SessionReader
 
 
 class ReplayClock:
-    """The replay's clock: recorded host time. Virtual: moves when read; real: wall × speed."""
+    """The replay's clock: recorded host time, which moves only when the replay waits.
+
+    ``now()`` is always file time, advanced by ``sleep``, so a replay delivers the same samples
+    for the same span of file time at any speed (a slow host never makes file time run ahead).
+    With the real clock (``paced``) each sleep also waits until wall time has caught up with
+    file time / ``speed``; the virtual clock runs as fast as it is read. ``virtual`` is true for
+    both (nothing advances between waits), so loops on this clock sleep rather than spin.
+    """
+
+    virtual = True
 
     def __init__(self, virtual: bool, speed: float, start: float = 0.0):
-        self.virtual = virtual
+        self.paced = not virtual
         self.speed = speed
         self._t = start
-        self._wall0 = time.monotonic()
         self._start = start
+        self._wall0: float | None = None  # wall time at file time `_start`, set by the 1st wait
 
     def now(self) -> float:
-        if self.virtual:
-            return self._t
-        return self._start + (time.monotonic() - self._wall0) * self.speed
+        return self._t
 
     def sleep(self, seconds: float) -> None:
         if seconds <= 0:
             return
-        if self.virtual:
-            self._t += seconds
-        else:
-            time.sleep(seconds / self.speed)
+        self._t += seconds
+        if self.paced:
+            if self._wall0 is None:
+                self._wall0 = time.monotonic() - (self._t - seconds - self._start) / self.speed
+            wait = self._wall0 + (self._t - self._start) / self.speed - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
 
 
 def _stored_identification(reader: SessionReader) -> Identification:
@@ -103,7 +115,7 @@ class ReplayDevice(Device):
     def start_stream(self, rate_hz: float) -> None:
         self.streaming = True
         # The recording's first sample arrives at its recorded host time.
-        if self.clock.virtual and self._pos == 0:
+        if self._pos == 0:
             self.clock._t = min(self.clock._t, float(self._host_time[0]))
 
     def stop_stream(self) -> None:
@@ -112,13 +124,10 @@ class ReplayDevice(Device):
     def read_batch(self, wait_s: float) -> SampleBatch:
         if self.exhausted:
             return SampleBatch.empty(self._values.shape[1])
-        end_t = self.clock.now() + wait_s
-        if self.clock.virtual:
-            self.clock._t = end_t
-        else:
-            next_t = float(self._host_time[self._pos])
-            self.clock.sleep(min(wait_s, max(0.0, next_t - self.clock.now())))
-            end_t = self.clock.now()
+        # Exactly `wait_s` of file time (paced by the real clock): the samples of a span of
+        # file time never depend on the speed or on how fast the host reads.
+        self.clock.sleep(wait_s)
+        end_t = self.clock.now()
         stop = int(np.searchsorted(self._host_time, end_t, side="right"))
         stop = max(stop, self._pos)
         sl = slice(self._pos, stop)
