@@ -186,6 +186,32 @@ def print_result(result, output: Path) -> None:
     err.print(f"[{style}]{result.exit_status}[/{style}]: {result.samples:,} samples, "
               f"{result.lost} lost, {result.corrupt} corrupt → {text(output)} "
               f"({text(result.reason)})", soft_wrap=True)
+    gaps = _gap_alerts(output)
+    if gaps:
+        err.print(f"[yellow]warning[/yellow]: the host stopped reading the link {len(gaps)} "
+                  f"time(s), the longest {max(gaps):.2f} s (SIGSTOP, suspend, overload): "
+                  "samples around it may be late or lost; the session's events say when",
+                  soft_wrap=True)
+
+
+def _gap_alerts(output: Path) -> list[float]:
+    """The host gaps (s) a run recorded as ``alert`` events (``gap: ...``), if any."""
+    try:
+        from softlab.store import SessionReader
+
+        with SessionReader(output) as reader:
+            messages = [d.get("message", "") for _, kind, d in reader.events()
+                        if kind == "alert"]
+    except Exception:  # noqa: BLE001 - a summary line never fails a run
+        return []
+    gaps = []
+    for m in messages:
+        if isinstance(m, str) and m.startswith("gap:"):
+            try:
+                gaps.append(float(m.split(" for ", 1)[1].split(" s", 1)[0]))
+            except (IndexError, ValueError):
+                gaps.append(float("nan"))
+    return gaps
 
 
 def finish_run(result) -> None:

@@ -11,7 +11,8 @@
 ``sim://`` options: ``seed`` (int), ``clock`` (real|virtual, default real), ``noise`` (scale of
 the sensor noise, default 1), ``unit`` (which physical arm: fixes the sensors' constants),
 ``corrupt`` and ``drop`` (fraction of lines garbled / lost on the wire), ``disconnect_after``
-(s), ``protocol`` (0 emulates the thesis's firmware: plain lines, polled with ``r``).
+(s), ``protocol`` (0 emulates the thesis's firmware: plain lines, polled with ``r``),
+``reset_after`` (s) and ``reset`` (banner|sequence: how the board resets).
 ``replay://`` options: ``clock`` (real|virtual), ``speed`` (1e-3 to 1e6), ``level``
 (samples|wire). Each option's range is declared in :data:`SIM_OPTIONS` / :data:`REPLAY_OPTIONS`.
 """
@@ -46,6 +47,10 @@ SIM_OPTIONS = {
     "disconnect_after": Param(float, None, unit="s", doc="the cable goes after this long",
                               min=0, min_open=True, max=1e7),
     "protocol": Param((0, 1), 1, doc="0 emulates the thesis's firmware (no checks, polled)"),
+    "reset_after": Param(float, None, unit="s", doc="the board resets after this long",
+                         min=0, min_open=True, max=1e7),
+    "reset": Param(("banner", "sequence"), "banner", doc="banner: it reboots (banner, then "
+                   "silence); sequence: its sequence and clock restart while it streams"),
 }
 AVR_OPTIONS = {
     "seed": _SEED,
@@ -102,7 +107,8 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
                            noise=opts.get("noise", 1.0), unit=opts.get("unit", 0),
                            protocol=opts.get("protocol", 1),
                            faults=Faults(opts.get("corrupt", 0.0), opts.get("drop", 0.0),
-                                         opts.get("disconnect_after")))
+                                         opts.get("disconnect_after"), opts.get("reset_after"),
+                                         opts.get("reset", "banner")))
         transport = SimTransport(board, clock=opts.get("clock", "real"))
         return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim").open()
     if scheme == "avr":

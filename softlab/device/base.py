@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from softlab.device.codec import Identification
+from softlab.device.codec import Identification, plausible_values
 from softlab.device.link import Clock, Link, WireLog
 from softlab.errors import (
     BadInput,
@@ -31,6 +31,11 @@ MAX_STREAM_HZ = 2000
 
 SEQ_WRAP = 2**32
 US_WRAP = 2**32
+#: A sequence number this far behind the newest one is not a duplicate: the board restarted.
+SEQ_REORDER = 16
+#: A host that did not read the link for this long (s, real clocks; SIGSTOP, suspend,
+#: overload) records a ``gap`` alert: the board's samples queued or were lost meanwhile.
+HOST_GAP_S = 1.0
 
 
 @dataclass
@@ -157,6 +162,12 @@ class WireDevice(Device):
         self._poll_seq = 0
         self._moved = False
         self._closed = False
+        self._stream_hz = 0.0
+        self._stream_t = 0.0
+        self._last_accept_t: float | None = None  # host time of the last accepted sample
+        self._last_read_t: float | None = None    # host time the last read_batch returned
+        self._reset: str | None = None            # why the board is taken to have reset
+        self._held: SampleBatch | None = None     # samples before a reset, not yet handed over
 
     # --- opening ----------------------------------------------------------------------------
     def open(self) -> WireDevice:
@@ -192,6 +203,7 @@ class WireDevice(Device):
         self.rig = self._check_rig(info)
         self.link.require_check = info.protocol >= 1
         self.link.n_channels = len(info.channels)
+        self.link.identified = True
         if info.protocol >= 1:
             self.link.request("w", int(round(self.rig.serial.watchdog_s * 1000)),
                               timeout=reply_timeout)
@@ -264,6 +276,9 @@ class WireDevice(Device):
         self._last_seq = None
         self._last_us = None
         self._us_base = 0
+        self._stream_hz = rate_hz
+        self._stream_t = self.clock.now()
+        self._last_accept_t = None
         if self.info.protocol >= 1:
             self.link.request("g", int(round(rate_hz)), timeout=self.reply_timeout)
         else:
@@ -279,21 +294,87 @@ class WireDevice(Device):
         if self._poll_hz:
             return self._poll_batch(wait_s)
         link = self.link
-        deadline = self.clock.now() + wait_s
+        self._check_reset()
+        start = self.clock.now()
+        if not self.clock.virtual and self._last_read_t is not None:
+            self._check_gap(self._last_read_t, start)
+        deadline = start + wait_s
         try:
             while True:
-                link.pump(max(0.0, min(wait_s, deadline - self.clock.now())))
-                if self.clock.now() >= deadline:
+                before = self.clock.now()
+                link.pump(max(0.0, min(wait_s, deadline - before)))
+                now = self.clock.now()
+                if not self.clock.virtual:
+                    self._check_gap(before, now, wait_s)
+                if now >= deadline:
                     break
         except EndOfReplay:
             self.exhausted = True
-        return self.take_pending()
+        batch = self.take_pending()
+        self._last_read_t = self.clock.now()
+        if self._reset is None and self.link.resets:
+            self._reset = self.link.resets[0][1]
+        if self._reset is not None:
+            self._held = batch  # handed over by take_pending after the failure
+            self._check_reset()
+        return batch
+
+    def _check_gap(self, since: float, now: float, expected_s: float = 0.0) -> None:
+        """A host that did not read the link for longer than HOST_GAP_S: an alert (event)."""
+        if now - since - expected_s > HOST_GAP_S:
+            self.link.alerts.append((now, f"gap: the host did not read the link for "
+                                          f"{now - since:.2f} s (stopped, suspended or "
+                                          "overloaded)"))
+
+    def _check_reset(self) -> None:
+        """A reset board (banner again, sequence or clock back, an impossible jump) ends the
+        run: what came before it is kept, nothing after it."""
+        if self._reset is None and self.link.resets:
+            self._reset = self.link.resets[0][1]
+        if self._reset is None:
+            return
+        if not any(text.startswith("reset:") for _, text in self.link.alerts):
+            self.link.alerts.append((self.clock.now(), f"reset: {self._reset}"))
+        raise DeviceError(f"the board at {self.url} reset mid-run ({self._reset}); the "
+                          "samples before it are kept")
 
     def take_pending(self) -> SampleBatch:
         """The samples the link has decoded but not yet handed over (also after a stop or an
         error), checked and counted like any batch."""
-        decoded = self.link.take_samples()
+        if self._held is not None:
+            batch, self._held = self._held, None
+            return batch
+        decoded = self.link.take_samples()  # after a banner the link keeps no more lines
+        if self._reset is not None:
+            return SampleBatch.empty(self.link.n_channels)  # after a reset: nothing
         return self._accept(decoded.seq, decoded.board_us, decoded.values)
+
+    def _reset_at(self, seq: np.ndarray, us: np.ndarray) -> int | None:
+        """The first sample (index) that shows the board restarted, or None: its sequence far
+        behind the newest one, its clock going back, or a sequence jump larger than the stream
+        could have sent since the last accepted sample."""
+        prev = self._last_seq if self._last_seq is not None else int(seq[0]) - 1
+        newest = np.maximum.accumulate(np.r_[prev, seq])[:-1]
+        hz = self._stream_hz or 0.0
+        since = self._last_accept_t if self._last_accept_t is not None else self._stream_t
+        elapsed = self.clock.now() - since
+        most = hz * (elapsed + 1.0) + SEQ_REORDER
+        bad = (newest - seq > SEQ_REORDER) | (seq - newest - 1 > most)
+        last_us = np.maximum.accumulate(np.r_[self._last_us if self._last_us is not None
+                                              else us[0], us])[:-1]
+        bad |= (us < last_us - 1000) & (seq > newest)  # clock back, not a duplicate
+        at = np.flatnonzero(bad)
+        if not len(at):
+            return None
+        i = int(at[0])
+        if newest[i] - seq[i] > SEQ_REORDER:
+            self._reset = f"sequence number {int(seq[i])} after {int(newest[i])}"
+        elif seq[i] > newest[i] + 1 + most:
+            self._reset = (f"sequence number jumped from {int(newest[i])} to {int(seq[i])}, "
+                           f"more than the link can lose in {elapsed + 1.0:.1f} s")
+        else:
+            self._reset = "the board's clock went back"
+        return i
 
     def _accept(self, seq_raw, us_raw, values) -> SampleBatch:
         """Count and keep the samples of the link's latest decode (``Link.take_samples``)."""
@@ -305,6 +386,11 @@ class WireDevice(Device):
             self._tail_bad += tail_bad  # every rejected line of this batch
             return SampleBatch.empty(self.link.n_channels)
         seq = _unwrap(seq_raw, self._last_seq, SEQ_WRAP)
+        cut = self._reset_at(seq, _unwrap(us_raw.astype(np.int64), self._last_us, US_WRAP))
+        if cut is not None:  # keep what came before the reset; tail_bad is moot after it
+            seq, us_raw, values, n, tail_bad = seq[:cut], us_raw[:cut], values[:cut], cut, 0
+            if n == 0:
+                return SampleBatch.empty(self.link.n_channels)
         keep = np.ones(n, bool)
         prev = self._last_seq
         # Drop duplicates / reordered samples (never expected; counted as corrupt).
@@ -333,6 +419,7 @@ class WireDevice(Device):
         self._last_seq = int(seq[-1])
         us = _unwrap(us_raw.astype(np.int64), self._last_us, US_WRAP)
         self._last_us = int(us[-1])
+        self._last_accept_t = now
         self._stats.samples += len(seq)
         return SampleBatch(seq, us * 1e-6, np.full(len(seq), now), values)
 
@@ -379,6 +466,8 @@ class WireDevice(Device):
         """Without line checks (protocol 0) a garbled reply can still parse: judge every value
         by what the rig says it can be (the ADC's range through its conversion, whole
         counts within the counters' range). Protocol-1 lines are judged by their checks."""
+        if not np.all(plausible_values(values)):  # inf, 1e300: whatever the line's check
+            return False
         if self.info.protocol >= 1:
             return True
         if self._limits is None:

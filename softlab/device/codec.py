@@ -226,8 +226,9 @@ class DecodedStream:
 def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> DecodedStream:
     """Check and split raw lines: ``D`` samples parsed in bulk, other payloads returned as is.
 
-    A line that fails its check, a sample with the wrong number of fields or a non-numeric
-    field is counted in ``corrupt`` and dropped: no value of it reaches the caller.
+    A line that fails its check, a sample with the wrong number of fields, a non-numeric field,
+    an infinite or absurd value (:data:`ABSURD`) or a sequence number or board time outside
+    0 .. 2**32 - 1 is counted in ``corrupt`` and dropped: no value of it reaches the caller.
     """
     n_fields = n_channels + 2
     n_commas = n_fields - 1
@@ -300,9 +301,26 @@ def _parse_numbers(samples: list[bytes], n_fields: int) -> np.ndarray:
         raise ValueError("malformed number in a sample")
     table = table.reshape(-1, n_fields)
     seq_and_time = table[:, :2]
-    if np.any(seq_and_time < 0) or np.any(seq_and_time != np.floor(seq_and_time)):
-        raise ValueError("sequence and time must be non-negative integers")
+    if np.any(seq_and_time < 0) or np.any(seq_and_time != np.floor(seq_and_time)) or \
+            np.any(seq_and_time >= COUNTER_WRAP):
+        raise ValueError("sequence and time must be integers from 0 to 2**32 - 1")
+    if not np.all(plausible_values(table[:, 2:])):
+        raise ValueError("a value is infinite or absurdly large")
     return table
+
+
+#: The board's sequence number and microsecond clock wrap at 2**32 (docs/protocol.md).
+COUNTER_WRAP = 2**32
+#: No channel of any rig comes near this in SI units (counters are 32-bit, resistances are
+#: below 1e10 ohm): a larger value, or an infinity, is a corrupt line whatever its check says.
+ABSURD = 1e12
+
+
+def plausible_values(values: np.ndarray) -> np.ndarray:
+    """Per value: finite and within :data:`ABSURD` (NaN, the board's "no reading", passes)."""
+    values = np.asarray(values, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.isnan(values) | (np.abs(values) <= ABSURD)
 
 
 def encode_samples(seq: np.ndarray, board_us: np.ndarray, values: np.ndarray,

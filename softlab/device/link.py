@@ -129,6 +129,10 @@ class Link:
         self.last_edges = (0, 0)
         self.alerts: list[tuple[float, str]] = []  # unsolicited board errors (watchdog)
         self.skip_partial = True  # the first line after opening is stale: drop it
+        #: Set once the board is identified: a banner (``I`` line) after that means the board
+        #: reset (power, brown-out, its own watchdog); ``resets`` says when and how.
+        self.identified = False
+        self.resets: list[tuple[float, str]] = []
 
     # --- bytes ------------------------------------------------------------------------------
     def send_raw(self, data: bytes) -> None:
@@ -173,7 +177,8 @@ class Link:
         for line in lines:
             # Sample lines are decoded later in bulk; replies are decoded now.
             if line[:1] == b"D":
-                samples.append(line)
+                if not self.resets:  # after the board reset, no sample belongs to this run
+                    samples.append(line)
             elif line.strip():
                 try:
                     payload = decode_line(line, self.require_check)
@@ -185,6 +190,9 @@ class Link:
                     continue
                 if payload.startswith(b"E5,"):  # the watchdog: not an answer to a command
                     self.alerts.append((self.clock.now(), payload.decode(errors="replace")))
+                    continue
+                if payload[:1] == b"I" and self.identified:  # nobody asked: a reboot
+                    self.resets.append((self.clock.now(), "the board sent its banner again"))
                     continue
                 self._replies.append(payload)
 

@@ -99,6 +99,11 @@ class Faults:
     corrupt: float = 0.0
     drop: float = 0.0
     disconnect_after: float | None = None
+    #: The board resets at this time (s): ``banner`` reboots it (boot delay, banner again, no
+    #: streaming, sequence from 0); ``sequence`` restarts its sequence and clock while it goes
+    #: on streaming (a firmware that resumes by itself, without a banner).
+    reset_after: float | None = None
+    reset_kind: str = "banner"
 
 
 @dataclass
@@ -147,6 +152,23 @@ class SimBoard:
         self.outbox += b"7.0,1023,5*1F2\n"  # the tail of a line from before the reset
         self.booted = False
 
+    _was_reset = False
+
+    def _reset_now(self) -> None:
+        """The injected reset (Faults.reset_after)."""
+        self.seq = 0
+        if self.faults.reset_kind == "sequence":
+            self.stream_t0, self.stream_k = self.t, 0  # clock and sequence from 0, streaming
+            self._clock_base = self.t
+            return
+        self.plant.stop()
+        self.stream_hz = 0
+        self.booted = False
+        self.boot_s = self.t + type(self).boot_s
+        self._clock_base = self.t
+
+    _clock_base = 0.0  # board time 0 (s of simulated time): the last reset
+
     def next_event(self) -> float:
         if not self.booted:
             return self.boot_s
@@ -158,6 +180,13 @@ class SimBoard:
         """Run the board until ``t_end`` (s): boot, stream samples, watchdog."""
         if t_end <= self.t:
             return
+        at = self.faults.reset_after
+        if at is not None and not self._was_reset and t_end > at >= self.t:
+            self.advance_to(at)
+            self._was_reset = True
+            self._reset_now()
+            if t_end <= self.t:
+                return
         if not self.booted and t_end >= self.boot_s:
             self.t = max(self.t, self.boot_s)
             self.booted = True
@@ -191,7 +220,7 @@ class SimBoard:
         n = len(times)
         seq = (self.seq + np.arange(n)) % SEQ_WRAP
         self.seq = (self.seq + n) % SEQ_WRAP
-        board_us = np.round(times * 1e6).astype(np.int64) % US_WRAP
+        board_us = np.round((times - self._clock_base) * 1e6).astype(np.int64) % US_WRAP
         lines = encode_samples(seq, board_us, values, self.formats, check=True)
         self._emit(lines, samples=True)
 
