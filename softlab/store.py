@@ -28,6 +28,7 @@ import numpy as np
 
 import softlab
 from softlab.errors import (
+    BadInput,
     DiskFull,
     OutputExists,
     OutputInUse,
@@ -160,6 +161,10 @@ def check_output(path: str | os.PathLike, force: bool,
         raise OutputExists(f"'{path}' is a directory")
     if not path.parent.exists():
         raise SessionFileError(f"the folder '{path.parent}' does not exist")
+    longest = _name_max(path.parent)
+    if len(os.fsencode(partial_path(path).name)) > longest:
+        raise BadInput(f"the output name '{path.name[:40]}...' is too long: with its partial "
+                       f"file's '{PART_SUFFIX}' it must fit in {longest} bytes")
     for source in [*inputs, *_INPUTS]:
         if source is None:
             continue
@@ -179,6 +184,14 @@ def check_output(path: str | os.PathLike, force: bool,
         raise OutputExists(f"'{part}' holds the partial file of a run that did not finish: "
                            "inspect or rename it, or pass --force to overwrite it")
     return path
+
+
+def _name_max(folder: Path) -> int:
+    """The longest file name the folder's file system takes (bytes; 255 if it does not say)."""
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return 255
 
 
 def check_output_dir(folder: str | os.PathLike, force: bool) -> Path:

@@ -21,8 +21,14 @@ DEFAULT_DEVICE = "sim://sperling-arm"
 
 
 def _default_output(protocol: str) -> Path:
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path(f"{protocol}-{stamp}.h5")
+    """``PROTOCOL-DATE-TIME-MICROSECONDS.h5``: two runs in the same second never share it (a
+    name already taken, or its partial file, gets ``-2``, ``-3``, ...)."""
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    path, k = Path(f"{protocol}-{stamp}.h5"), 1
+    while path.exists() or path.with_name(path.name + ".part").exists():
+        k += 1
+        path = Path(f"{protocol}-{stamp}-{k}.h5")
+    return path
 
 
 def _floats(text: str, option: str, count: tuple[int, ...] | None = None) -> list[float]:
@@ -281,7 +287,7 @@ def register(app: typer.Typer) -> None:
             "--measure", help="stretch (needs --calibration), counters (the default without "
             "one) or truth (simulator only).")] = None,
         output: Annotated[Path | None, typer.Option(
-            "--output", "-o", help="Session file to write (default control-DATE-TIME.h5).")]
+            "--output", "-o", help="Session file to write (default control-DATE-TIME-US.h5).")]
         = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
         plot: Annotated[Path | None, typer.Option(
@@ -345,6 +351,7 @@ def register(app: typer.Typer) -> None:
         if plot is not None and not no_plot and not plot.parent.exists():
             raise BadInput(f"--plot: the folder '{plot.parent}' does not exist")
         with open_device(device, rig, wire_log=not no_wire) as dev:
+            pc.check_protocol_rig(proto, dev.rig)
             arm = ik.TendonArm.from_rig(dev.rig)
             cal = None
             if calibration is not None:

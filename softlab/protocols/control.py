@@ -689,6 +689,14 @@ def load_protocol(path: str | os.PathLike) -> ControlProtocol:
     return ControlProtocol(out["controller"], out["target"], source, top.get("rig"))
 
 
+def check_protocol_rig(proto: ControlProtocol | None, rig: Rig) -> None:
+    """A protocol file written for one rig is refused on another (its gains and targets are
+    that rig's): one line naming both."""
+    if proto is not None and proto.rig is not None and proto.rig != rig.name:
+        raise BadInput(f"{proto.source}: this protocol is for rig '{proto.rig}', but the "
+                       f"device is a '{rig.name}'")
+
+
 def read_targets_file(path: str | os.PathLike, tendons: int) -> Schedule:
     """Targets from a CSV file: a header, then rows ``t_s, length_m[, length_m, ...]``.
 
