@@ -82,3 +82,20 @@ def test_board_text_that_looks_like_markup_is_printed_as_it_is(capsys):
     print_result(RunResult("failed", reason, 5, 0, 0), ROOT / "r[/].h5")
     err = capsys.readouterr().err
     assert reason in " ".join(err.split()) and "r[/].h5" in err
+
+
+def test_a_progress_title_that_looks_like_markup_or_a_format_is_shown_as_it_is():
+    import io
+
+    from rich.console import Console
+
+    from softlab.commands.ui import LiveDisplay
+    from softlab.protocols.runner import RunState
+
+    buffer = io.StringIO()
+    console = Console(file=buffer, width=120, force_terminal=False)
+    with LiveDisplay(console, 1.0, "rig [/]{task} x") as display:
+        display(None, RunState(elapsed_s=0.5, samples=3))
+        display.prompt("pull [/] tendon {1}")
+    shown = buffer.getvalue()
+    assert "rig [/]{task} x" in shown and "pull [/] tendon {1}" in shown

@@ -57,7 +57,7 @@ def register(app: typer.Typer) -> None:
             check_output(plot, force)
         report = configuration_errors(file, models, calibration=calibration)
         if plot is not None:
-            err.print(f"plot: {boxplots(report, plot, shown=shown, force=force)}")
+            err.print(f"plot: {boxplots(report, plot, shown=shown, force=force)}", markup=False)
         if as_json:
             from softlab.commands.motion import json_safe
             from softlab.numerics.metrics import per_configuration_errors

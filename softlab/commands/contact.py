@@ -308,9 +308,9 @@ def register(app: typer.Typer) -> None:
             out.print(table)
         out.print(f"saved {result.chosen.classifier} → {output} (fit {result.fit_s:.2f} s; "
                   f"{result.saved_because}; features {result.feature_set}, preprocessing "
-                  f"{result.preprocess})", highlight=False)
+                  f"{result.preprocess})", highlight=False, markup=False)
         for p in plots:
-            out.print(f"plot: {p}", highlight=False)
+            out.print(f"plot: {p}", highlight=False, markup=False)
 
     @app.command("detect-contact")
     def detect_contact(

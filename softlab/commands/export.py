@@ -36,4 +36,4 @@ def register(app: typer.Typer) -> None:
 
         written = run_export(file, fmt, output, force=force)
         for path in written:
-            err.print(f"wrote {path}")
+            err.print(f"wrote {path}", markup=False)

@@ -142,4 +142,4 @@ def register(app: typer.Typer) -> None:
         for note in result.notes:
             out.print(f"note: {note}", highlight=False)
         for path in files:
-            err.print(f"plot: {path}")
+            err.print(f"plot: {path}", markup=False)

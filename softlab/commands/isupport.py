@@ -92,7 +92,8 @@ def register(app: typer.Typer) -> None:
                 extra.setdefault(name, {})["duration_s"] = duration
         report = run(spec, device, test_device, output, material, force=force,
                      overrides=extra,
-                     on_session=lambda tag, name, path: err.print(f"{tag}: {name} → {path}"))
+                     on_session=lambda tag, name, path: err.print(f"{tag}: {name} → {path}",
+                                                                      markup=False))
         if as_json:
             print(json.dumps(report.to_json(), indent=2))
             return

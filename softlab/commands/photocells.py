@@ -49,7 +49,7 @@ def register(app: typer.Typer) -> None:
             with SessionReader(file) as reader:
                 rig_name = reader.attr("rig_name", "")
             save_photocell_calibration(result, rig_name, output, file, force=force)
-            err.print(f"wrote {output}")
+            err.print(f"wrote {output}", markup=False)
         if as_json:
             print(json.dumps(result.to_json(), indent=2))
             return

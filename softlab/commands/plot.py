@@ -40,4 +40,4 @@ def register(app: typer.Typer) -> None:
 
         path = session_timeseries(file, channels or (), output, force=force, start_s=start,
                                   stop_s=stop)
-        err.print(f"wrote {path}")
+        err.print(f"wrote {path}", markup=False)

@@ -55,4 +55,4 @@ def register(app: typer.Typer) -> None:
                       f"{100 * result.slack_fraction:.0f} % of the samples: its resistance then "
                       "says nothing about its length", highlight=False)
         for p in files:
-            err.print(f"plot: {p}")
+            err.print(f"plot: {p}", markup=False)

@@ -114,6 +114,11 @@ def flush_stdout() -> None:
     sys.stdout.flush()
 
 
+def _braces(value: str) -> str:
+    """Text inside a rich progress column's format string (which str.format() reads)."""
+    return value.replace("{", "{{").replace("}", "}}")
+
+
 def text(value) -> str:
     """A file name, a board's message or any text from outside, safe inside rich markup."""
     return escape(str(value))
@@ -147,7 +152,7 @@ class LiveDisplay:
         self.total = float(duration_s)
         self.detail = detail
         self.progress = Progress(
-            TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
+            TextColumn(f"[bold]{_braces(text(title))}[/bold]"), BarColumn(),
             TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
             TextColumn("{task.fields[phase]}"),
             TextColumn("{task.fields[samples]:>9,} samples"),
@@ -178,7 +183,7 @@ class LiveDisplay:
 
     def prompt(self, text: str) -> None:
         """An instruction for the operator (a real rig), printed above the progress bar."""
-        self.progress.console.print(f"[bold yellow]→ {text}[/bold yellow]")
+        self.progress.console.print(f"[bold yellow]→ {escape(text)}[/bold yellow]")
 
 
 def print_result(result, output: Path) -> None:
