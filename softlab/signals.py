@@ -78,7 +78,7 @@ def _main_thread() -> bool:
 _SA_RESETHAND = 0x80000000
 #: glibc's struct sigaction (x86-64, aarch64): handler (8 bytes), sa_mask (128), sa_flags (int).
 _SIGACTION_SIZE, _FLAGS_AT = 152, 136
-_hard: dict[str, object] = {"libc": None, "ack": None}
+_hard: dict[str, object] = {"libc": None, "ack": None, "proc": None}
 
 
 def _libc():
@@ -226,8 +226,8 @@ def installed(hard_stop: bool = False):
             for fd in watchdog[0]:
                 with contextlib.suppress(OSError):
                     os.close(fd)  # the watchdog reads the end of its pipes and exits
-            with contextlib.suppress(Exception):
-                watchdog[1].wait(timeout=1.0)
+            _hard["proc"] = watchdog[1]  # not waited for (that would cost its start-up): it
+            # ends by itself at the end of its pipes, and whoever outlives it reaps it
 
 
 def _raise_stopped(signum, frame):
