@@ -57,6 +57,14 @@ def _interrupted() -> int:
     return signals.exit_code(EXIT_INTERRUPTED)
 
 
+def _reader_gone() -> int:
+    """The reader went away (``softlab rigs | head -1``): what it wanted, it has. Quietly 0;
+    the rest of the output goes nowhere, so the interpreter's last flush cannot fail."""
+    with contextlib.suppress(OSError, ValueError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+    return 0
+
+
 # --- entry point ----------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; map errors to one line and an exit code."""
@@ -88,11 +96,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"softlab: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except BrokenPipeError:
-        # The reader went away (softlab rigs | head -1): what it wanted, it has. Quietly 0;
-        # the rest of the output goes nowhere, so the interpreter's last flush cannot fail.
-        with contextlib.suppress(OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
-        return 0
+        return _reader_gone()
+    except SystemExit as exc:
+        if isinstance(exc.__context__, BrokenPipeError):  # rich's own console (typer's help)
+            return _reader_gone()
+        raise
     except Exception as exc:  # noqa: BLE001
         # typer's command-line errors (its click: Exit, Abort, UsageError and friends) are
         # recognized by shape, so this works whether typer uses click or its own copy of it.

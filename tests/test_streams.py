@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from softlab.commands.ui import print_result
 from softlab.protocols.runner import RunResult
 
@@ -22,15 +24,18 @@ def _softlab(*args: str, **kwargs) -> subprocess.CompletedProcess:
                           timeout=60, **kwargs)
 
 
-def test_a_reader_that_goes_away_ends_the_command_quietly_with_0():
-    # `softlab rigs | head -1`: rich's own handler exited 1.
-    reader = subprocess.Popen(["head", "-c", "1"], stdin=subprocess.PIPE,
-                              stdout=subprocess.DEVNULL)
-    done = subprocess.run([sys.executable, "-m", "softlab.cli", "rigs"], cwd=ROOT,
-                          stdout=reader.stdin, stderr=subprocess.PIPE, text=True, timeout=60,
-                          env={**os.environ, "COLUMNS": "100"})
-    reader.stdin.close()
-    reader.wait()
+@pytest.mark.parametrize("args", [["rigs"], ["--help"]])
+def test_a_reader_that_goes_away_ends_the_command_quietly_with_0(args):
+    # `softlab rigs | head -1`: rich's own handler exited 1. Here the reader is gone before the
+    # first byte: every write meets a broken pipe.
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        done = subprocess.run([sys.executable, "-m", "softlab.cli", *args], cwd=ROOT,
+                              stdout=w, stderr=subprocess.PIPE, text=True, timeout=60,
+                              env={**os.environ, "COLUMNS": "100"})
+    finally:
+        os.close(w)
     assert done.returncode == 0, done.stderr
     assert done.stderr == ""
 
