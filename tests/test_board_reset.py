@@ -81,7 +81,8 @@ class _Stalling:
 def test_a_host_gap_is_recorded_as_an_alert():
     with open_device(V) as dev:
         dev.start_stream(100)
-        clock = dev.clock = _Stalling(dev.clock)
+        clock = dev.clock = dev.link.clock = _Stalling(dev.clock)
+        dev.link.watch_gaps(True)  # as for a real clock
         dev.read_batch(0.1)
         dev.read_batch(0.1)
         assert not dev.stats.alerts
@@ -89,6 +90,11 @@ def test_a_host_gap_is_recorded_as_an_alert():
         dev.read_batch(0.1)
         alerts = [text for _, text in dev.stats.alerts]
         assert len(alerts) == 1 and alerts[0].startswith("gap:") and "3.0" in alerts[0]
+        dev.stop_stream()
+        clock.offset += 3.0  # no stream, nothing to lose: no gap
+        dev.start_stream(100)
+        dev.read_batch(0.1)
+        assert len(dev.stats.alerts) == 1
 
 
 def test_a_host_gap_is_reported_after_the_run(tmp_path, capsys):

@@ -33,9 +33,6 @@ SEQ_WRAP = 2**32
 US_WRAP = 2**32
 #: A sequence number this far behind the newest one is not a duplicate: the board restarted.
 SEQ_REORDER = 16
-#: A host that did not read the link for this long (s, real clocks; SIGSTOP, suspend,
-#: overload) records a ``gap`` alert: the board's samples queued or were lost meanwhile.
-HOST_GAP_S = 1.0
 
 
 @dataclass
@@ -165,7 +162,6 @@ class WireDevice(Device):
         self._stream_hz = 0.0
         self._stream_t = 0.0
         self._last_accept_t: float | None = None  # host time of the last accepted sample
-        self._last_read_t: float | None = None    # host time the last read_batch returned
         self._reset: str | None = None            # why the board is taken to have reset
         self._held: SampleBatch | None = None     # samples before a reset, not yet handed over
 
@@ -279,6 +275,7 @@ class WireDevice(Device):
         self._stream_hz = rate_hz
         self._stream_t = self.clock.now()
         self._last_accept_t = None
+        self.link.watch_gaps(not self.clock.virtual)  # a stream runs: a silent host loses it
         if self.info.protocol >= 1:
             self.link.request("g", int(round(rate_hz)), timeout=self.reply_timeout)
         else:
@@ -289,42 +286,28 @@ class WireDevice(Device):
         if self.info.protocol >= 1:
             self.link.request("g", 0, timeout=self.reply_timeout)
         self._poll_hz = 0.0
+        self.link.watch_gaps(False)
 
     def read_batch(self, wait_s: float) -> SampleBatch:
         if self._poll_hz:
             return self._poll_batch(wait_s)
         link = self.link
         self._check_reset()
-        start = self.clock.now()
-        if not self.clock.virtual and self._last_read_t is not None:
-            self._check_gap(self._last_read_t, start)
-        deadline = start + wait_s
+        deadline = self.clock.now() + wait_s
         try:
             while True:
-                before = self.clock.now()
-                link.pump(max(0.0, min(wait_s, deadline - before)))
-                now = self.clock.now()
-                if not self.clock.virtual:
-                    self._check_gap(before, now, wait_s)
-                if now >= deadline:
+                link.pump(max(0.0, min(wait_s, deadline - self.clock.now())))
+                if self.clock.now() >= deadline:
                     break
         except EndOfReplay:
             self.exhausted = True
         batch = self.take_pending()
-        self._last_read_t = self.clock.now()
         if self._reset is None and self.link.resets:
             self._reset = self.link.resets[0][1]
         if self._reset is not None:
             self._held = batch  # handed over by take_pending after the failure
             self._check_reset()
         return batch
-
-    def _check_gap(self, since: float, now: float, expected_s: float = 0.0) -> None:
-        """A host that did not read the link for longer than HOST_GAP_S: an alert (event)."""
-        if now - since - expected_s > HOST_GAP_S:
-            self.link.alerts.append((now, f"gap: the host did not read the link for "
-                                          f"{now - since:.2f} s (stopped, suspended or "
-                                          "overloaded)"))
 
     def _check_reset(self) -> None:
         """A reset board (banner again, sequence or clock back, an impossible jump) ends the

@@ -87,6 +87,10 @@ class WireLog:
         return rx, tx
 
 
+#: A host that did not read the link for this long (s) while a stream runs (real clocks:
+#: SIGSTOP, suspend, overload) records a ``gap: ...`` alert: samples queued or were lost.
+HOST_GAP_S = 1.0
+
 #: A request is retried until the chance that every try was lost, at the link's observed loss,
 #: is below this; never fewer tries than asked, never more than MAX_TRIES.
 RETRY_TARGET = 1e-6
@@ -133,6 +137,8 @@ class Link:
         #: reset (power, brown-out, its own watchdog); ``resets`` says when and how.
         self.identified = False
         self.resets: list[tuple[float, str]] = []
+        self._watch_gaps = False
+        self._read_t: float | None = None  # when the link was last read (gaps watched)
 
     # --- bytes ------------------------------------------------------------------------------
     def send_raw(self, data: bytes) -> None:
@@ -145,14 +151,32 @@ class Link:
     def send(self, letter: str, *args: float) -> None:
         self.send_raw(encode_command(letter, *args, check=self.require_check))
 
+    def watch_gaps(self, on: bool) -> None:
+        """Record host gaps (HOST_GAP_S) from now on, or stop recording them."""
+        self._watch_gaps = on
+        self._read_t = None
+
+    def _gap(self, since: float, now: float, expected: float) -> None:
+        if self._watch_gaps and since is not None and now - since - expected > HOST_GAP_S:
+            self.alerts.append((now, f"gap: the host did not read the link for "
+                                     f"{now - since:.2f} s (stopped, suspended or overloaded)"))
+
     def pump(self, timeout: float) -> int:
-        """Read what arrives within ``timeout`` and route complete lines; returns bytes read."""
+        """Read what arrives within ``timeout`` and route complete lines; returns bytes read.
+
+        While gaps are watched, a read that starts more than HOST_GAP_S after the last one
+        ended, or that took that much longer than ``timeout``, records a ``gap`` alert."""
+        start = self.clock.now()
+        self._gap(self._read_t, start, 0.0)
         try:
             data = self.transport.read(timeout)
         except EndOfReplay:
             raise
         except (OSError, DeviceLost) as exc:
             raise DeviceLost(f"lost the device: {exc}") from None
+        if self._watch_gaps:
+            self._read_t = self.clock.now()
+            self._gap(start, self._read_t, timeout)
         if not data:
             return 0
         self.wire.add("rx", self.clock.now(), data)
