@@ -7,6 +7,7 @@ shows the traceback instead. Option errors are reported the same way, in one lin
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from typing import Annotated
@@ -15,7 +16,7 @@ import typer
 
 from softlab import __version__, signals
 from softlab.commands import available_modules
-from softlab.commands.ui import EXIT_INTERRUPTED, out
+from softlab.commands.ui import EXIT_INTERRUPTED, flush_stdout, guard_streams, out
 from softlab.errors import SoftlabError
 
 app = typer.Typer(
@@ -50,6 +51,20 @@ for _module in available_modules():
     _module.register(app)
 
 
+def _interrupted() -> int:
+    """A stop signal (or Ctrl-C) ended the command outside a run: one line, 128 + signal."""
+    print(f"softlab: interrupted ({signals.name(signals.last_signal())})", file=sys.stderr)
+    return signals.exit_code(EXIT_INTERRUPTED)
+
+
+def _reader_gone() -> int:
+    """The reader went away (``softlab rigs | head -1``): what it wanted, it has. Quietly 0;
+    the rest of the output goes nowhere, so the interpreter's last flush cannot fail."""
+    with contextlib.suppress(OSError, ValueError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+    return 0
+
+
 # --- entry point ----------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; map errors to one line and an exit code."""
@@ -60,32 +75,43 @@ def main(argv: list[str] | None = None) -> int:
         from softlab.store import begin_command  # h5py only when a command needs it
 
         begin_command(args)  # this command's replay:// files are inputs: never its outputs
+    if argv is None:
+        guard_streams()  # the command line's own streams: closed, full, ascii (commands/ui.py)
     try:
-        with signals.installed():  # SIGTERM and SIGHUP stop like Ctrl-C
-            code = command.main(args=args, prog_name="softlab", standalone_mode=False)
-        # Without standalone mode, an Exit(code) raised in a command comes back as its code.
+        # SIGTERM and SIGHUP stop like Ctrl-C; from the command line (argv None) a watchdog
+        # process also ends a command stuck in a C call (softlab.signals).
+        with signals.installed(hard_stop=argv is None):
+            # The command's context, invoked here rather than through typer's main(), which
+            # would turn a KeyboardInterrupt into a silent Exit(130) and a broken pipe into
+            # exit 1 before this function could answer them.
+            with command.make_context("softlab", list(args)) as ctx:
+                code = command.invoke(ctx)
+            flush_stdout()
         return code if isinstance(code, int) else 0
     except KeyboardInterrupt:
-        print(f"softlab: interrupted ({signals.name(signals.last_signal())})", file=sys.stderr)
-        return signals.exit_code(EXIT_INTERRUPTED)
+        return _interrupted()
     except SoftlabError as exc:
         if debug:
             raise
         print(f"softlab: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
+        return _reader_gone()
+    except SystemExit as exc:
+        if isinstance(exc.__context__, BrokenPipeError):  # rich's own console (typer's help)
+            return _reader_gone()
+        raise
     except Exception as exc:  # noqa: BLE001
         # typer's command-line errors (its click: Exit, Abort, UsageError and friends) are
         # recognized by shape, so this works whether typer uses click or its own copy of it.
         name = type(exc).__name__
         code = getattr(exc, "exit_code", None)
+        if name in ("Exit", "Abort") and isinstance(exc.__context__, KeyboardInterrupt):
+            return _interrupted()  # typer turns a KeyboardInterrupt into Exit(130)
         if name == "Exit" and isinstance(code, int):
             return code
         if name == "Abort":
-            print("softlab: interrupted", file=sys.stderr)
-            return signals.exit_code(EXIT_INTERRUPTED)
+            return _interrupted()
         if hasattr(exc, "format_message") and isinstance(code, int):
             ctx = getattr(exc, "ctx", None)
             path = getattr(ctx, "command_path", "softlab") if ctx is not None else "softlab"

@@ -126,7 +126,7 @@ def register(app: typer.Typer) -> None:
             check_output(plot, force)
         report = configuration_errors(file, models, calibration=calibration)
         if plot is not None:
-            err.print(f"plot: {boxplots(report, plot, shown=shown, force=force)}")
+            err.print(f"plot: {boxplots(report, plot, shown=shown, force=force)}", markup=False)
         if as_json:
             print(json.dumps(report_json(file, models, report=report), indent=2))
             return

@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
 
         written = run_export(files[0], fmt, output, force=force)
         for path in written:
-            err.print(f"wrote {path}")
+            err.print(f"wrote {path}", markup=False)
 
 
 def _export_many(files, fmt, output, force, jobs, scheduler) -> None:
