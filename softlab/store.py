@@ -17,6 +17,8 @@ import fcntl
 import json
 import os
 import platform
+import shutil
+import stat
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -125,9 +127,13 @@ def begin_command(args: Iterable[str] = ()) -> None:
 
 
 def in_use(path: str | os.PathLike) -> bool:
-    """Whether another softlab writer holds ``path`` (its lock); False if it does not exist."""
+    """Whether another softlab writer holds ``path`` (its lock); False if it does not exist.
+
+    Only a regular file is probed (never a FIFO or a device: opening one can block or act)."""
     try:
-        fd = os.open(path, os.O_RDONLY)
+        if not stat.S_ISREG(os.lstat(path).st_mode):
+            return False
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | _NOFOLLOW)
     except OSError:
         return False
     try:
@@ -139,6 +145,44 @@ def in_use(path: str | os.PathLike) -> bool:
     finally:
         os.close(fd)
     return False
+
+
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_FILE_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"),
+               (stat.S_ISDIR, "a directory"))
+
+
+def _kind(mode: int) -> str:
+    return next((name for test, name in _FILE_KINDS if test(mode)), "not a regular file")
+
+
+def regular_input(path: str | os.PathLike, what: str = "file") -> Path:
+    """``path`` if it is a regular file (a symbolic link to one counts); otherwise a one-line
+    SessionFileError. A FIFO or a device is never opened: reading one could block forever."""
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise SessionFileError(f"the {what} '{path}' does not exist") from None
+    except OSError as exc:
+        raise SessionFileError(f"cannot read the {what} '{path}': {exc.strerror}") from None
+    if not stat.S_ISREG(mode):
+        raise SessionFileError(f"the {what} '{path}' is {_kind(mode)}, not a regular file: "
+                               "softlab reads only regular files")
+    return path
+
+
+def _regular_output(path: Path) -> None:
+    """Refuse an existing output name that is neither a regular file nor a symbolic link (a
+    link is replaced, never followed): a FIFO, a device node, a socket."""
+    try:
+        mode = os.lstat(path).st_mode
+    except OSError:
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
+        raise OutputExists(f"'{path}' is {_kind(mode)}, not a regular file: softlab writes only "
+                           "regular files (--force never replaces it); choose another name")
 
 
 def _in_use_error(path: Path) -> OutputInUse:
@@ -160,6 +204,8 @@ def check_output(path: str | os.PathLike, force: bool,
         raise OutputExists(f"'{path}' is a directory")
     if not path.parent.exists():
         raise SessionFileError(f"the folder '{path.parent}' does not exist")
+    _regular_output(path)
+    _regular_output(partial_path(path))
     for source in [*inputs, *_INPUTS]:
         if source is None:
             continue
@@ -215,32 +261,119 @@ def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
 class PartialOutput:
     """An output being written: ``NAME.part`` beside the target, locked, renamed when done.
 
-    The lock (``flock`` on the partial file) is what every other softlab process sees: a
-    second writer of the same output is refused, even with --force, and a reader says the file
-    is in use. A process killed mid-write leaves the partial file, unlocked and readable.
+    The partial file is created exclusively and never through a link (``O_CREAT | O_EXCL |
+    O_NOFOLLOW``): a name planted beforehand (a symbolic link to another file, a file of
+    another user) is never written through. With ``force`` a stale partial file (one no
+    process holds) is removed first; without it, it is refused by :func:`check_output`. The
+    lock (``flock`` on the partial file) is what every other softlab process sees: a second
+    writer of the same output is refused, even with --force, and a reader says the file is
+    in use. Renaming and removing check the name still holds this process's file (its inode),
+    so a writer never publishes nor deletes another's work. A process killed mid-write leaves
+    the partial file, unlocked and readable. Write it through :attr:`write_path` (the file
+    itself, not its name) or :attr:`fd`.
     """
+
+    _FLAGS = os.O_RDWR | os.O_CREAT | os.O_EXCL | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
 
     def __init__(self, target: str | os.PathLike, force: bool = False,
                  inputs: Iterable[str | os.PathLike | None] = ()):
         self.target = check_output(target, force, inputs)
         self.path = partial_path(self.target)
+        self.fd: int | None = None
         try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = os.open(self.path, self._FLAGS, 0o644)
+        except FileExistsError:
+            if not force:
+                raise OutputExists(f"'{self.path}' already exists: pass --force to replace "
+                                   "it") from None
+            self._remove_stale()
+            fd = self._create()
         except OSError as exc:
-            raise SessionFileError(f"cannot create '{self.path}': {exc.strerror}") from None
+            raise self._create_error(exc) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
             raise _in_use_error(self.target) from None
-        os.ftruncate(fd, 0)
-        self.fd: int | None = fd
+        self.fd = fd
+        self._id = self._identity(os.fstat(fd))
+        if not self._ours():  # replaced between creating and locking: another writer's now
+            self.fd = None
+            os.close(fd)
+            raise _in_use_error(self.target)
+
+    def _create(self) -> int:
+        try:
+            return os.open(self.path, self._FLAGS, 0o644)
+        except FileExistsError:
+            raise _in_use_error(self.target) from None
+        except OSError as exc:
+            raise self._create_error(exc) from None
+
+    def _create_error(self, exc: OSError) -> SoftlabError:
+        if exc.errno in _NO_ROOM:
+            return DiskFull(f"the disk is full: cannot create '{self.path}'")
+        return SessionFileError(f"cannot create '{self.path}': {exc.strerror}")
+
+    def _remove_stale(self) -> None:
+        """--force: remove a partial file no softlab process holds (a link itself, never its
+        target). One held by a writer is refused, even with --force."""
+        try:
+            mode = os.lstat(self.path).st_mode
+        except FileNotFoundError:
+            return
+        if stat.S_ISREG(mode):
+            try:
+                fd = os.open(self.path, os.O_RDONLY | os.O_NONBLOCK | _NOFOLLOW)
+            except FileNotFoundError:
+                return
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise _in_use_error(self.target) from None
+            else:
+                if self._identity(os.fstat(fd)) == self._name_identity():
+                    os.unlink(self.path)
+            finally:
+                os.close(fd)
+        elif stat.S_ISLNK(mode):
+            os.unlink(self.path)
+        else:
+            raise OutputExists(f"'{self.path}' is {_kind(mode)}, not a regular file: "
+                               "remove it yourself; --force never replaces it")
+
+    @staticmethod
+    def _identity(st: os.stat_result) -> tuple[int, int]:
+        return (st.st_dev, st.st_ino)
+
+    def _name_identity(self) -> tuple[int, int] | None:
+        try:
+            st = os.lstat(self.path)
+        except OSError:
+            return None
+        return self._identity(st) if stat.S_ISREG(st.st_mode) else None
+
+    def _ours(self) -> bool:
+        """Whether the partial name still holds this writer's file."""
+        return self.fd is not None and self._name_identity() == self._id
+
+    @property
+    def write_path(self) -> Path:
+        """A name that opens this writer's very file (``/proc/self/fd/N`` where the system has
+        it), so a library that opens by name (HDF5, matplotlib, skops) never follows a link
+        planted after the file was created."""
+        if self.fd is not None and os.path.isdir("/proc/self/fd"):
+            return Path(f"/proc/self/fd/{self.fd}")
+        return self.path
 
     def commit(self) -> Path:
         """Make the partial file the target (fsynced first); the lock goes with it."""
-        if self.fd is not None:
-            with contextlib.suppress(OSError):
-                os.fsync(self.fd)
+        if not self._ours():
+            self.release()
+            raise SessionFileError(f"'{self.path}' was replaced or removed while it was written: "
+                                   f"'{self.target}' is left as it was")
+        with contextlib.suppress(OSError):
+            os.fsync(self.fd)
         os.replace(self.path, self.target)
         with contextlib.suppress(OSError):
             dfd = os.open(self.target.parent, os.O_RDONLY)
@@ -252,9 +385,10 @@ class PartialOutput:
         return self.target
 
     def abort(self) -> None:
-        """Remove the partial file; the target (if any) is untouched."""
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        """Remove the partial file (only this writer's own); the target is untouched."""
+        if self._ours():
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()
         self.release()
 
     def release(self) -> None:
@@ -268,22 +402,19 @@ def atomic_output(path: str | os.PathLike, *, force: bool = False,
                   inputs: Iterable[str | os.PathLike | None] = ()):
     """Write a whole output file beside its target, then rename it into place.
 
-    Yields the partial path to write (``NAME.part`` in the target's folder, so the rename is
-    atomic). The target is replaced only when the block ends without an exception; otherwise
-    the partial file is removed and the target (if any) is untouched. The output rule of
-    :func:`check_output` applies. The partial file is locked for the block: open it with
-    HDF5's own file locking off (:func:`create_h5`).
+    Yields a path that opens the partial file (``NAME.part`` in the target's folder, so the
+    rename is atomic; :attr:`PartialOutput.write_path`). The target is replaced only when the
+    block ends without an exception; otherwise the partial file is removed and the target (if
+    any) is untouched. The output rule of :func:`check_output` applies. The partial file is
+    locked for the block: open it with HDF5's own file locking off (:func:`create_h5`).
     """
     out = PartialOutput(path, force, inputs)
     try:
-        yield out.path
+        yield out.write_path
     except BaseException:
         out.abort()
         raise
-    if out.path.exists():
-        out.commit()
-    else:
-        out.release()
+    out.commit()
 
 
 def _no_room(exc: BaseException) -> bool:
@@ -329,7 +460,7 @@ class SessionWriter:
             # carries consistency flags, and a file whose writer crashed then refuses plain
             # opens (h5py, pandas, HDFView) until `h5clear`. This one opens anywhere. HDF5's own
             # lock is off: the partial file's flock (held by self._out) is the lock.
-            self.file = h5py.File(self.partial_path, "w", locking=False)
+            self.file = h5py.File(self._out.write_path, "w", locking=False)
             self._reserve(self.RESERVE_BYTES)
         except DiskFull:
             if hasattr(self, "file"):
@@ -714,31 +845,119 @@ class SessionWriter:
 def readable_path(path: str | os.PathLike) -> Path:
     """The file to read for ``path``: itself, or the partial file a killed writer left.
 
-    Raises a one-line SessionFileError when neither exists, or when another softlab process is
-    still writing it (it is in use, not corrupt).
+    Raises a one-line SessionFileError when neither exists, when it is not a regular file (a
+    FIFO or a device is never opened), or when another softlab process is still writing it (it
+    is in use, not corrupt).
     """
     path = Path(path)
     part = partial_path(path)
     if not path.exists():
         if not part.exists():
             raise SessionFileError(f"'{path}' does not exist")
+        regular_input(part)
         if in_use(part):
             raise SessionFileError(f"'{path}' is in use: another softlab process is writing it "
                                    f"(as '{part}'); it appears when that run ends")
         return part  # a run killed before it could close: read what it wrote
     if path.is_dir():
         raise SessionFileError(f"'{path}' is a directory, not a session file")
+    regular_input(path)
     if in_use(path):
         raise SessionFileError(f"'{path}' is in use: another softlab process is writing it; "
                                "read it when that run ends")
     return path
 
 
+#: A softlab file is shallow: groups nest at most this deep (sessions use 3, estimates 4).
+MAX_DEPTH = 16
+#: ... and holds at most this many objects (a session holds a few dozen).
+MAX_OBJECTS = 100_000
+#: Longest name of a group, dataset or attribute (bytes): names become file names on export.
+MAX_NAME_BYTES = 128
+
+
+def _hdf5_message(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text.split("(")[0].strip().rstrip(",") or type(exc).__name__
+
+
+def check_self_contained(f: h5py.File, path: str | os.PathLike) -> None:
+    """Refuse (one-line SessionFileError) an HDF5 file that is not self-contained or not
+    shaped like a softlab file: an external link, a soft link that does not resolve inside the
+    file, a dataset stored outside the file (external storage) or made of other datasets
+    (virtual), groups nested deeper than :data:`MAX_DEPTH`, more than :data:`MAX_OBJECTS`
+    objects, a name longer than :data:`MAX_NAME_BYTES` bytes or with control characters. Every
+    link is looked at without being followed; each object is visited once (hard-link cycles
+    end). HDF5 errors met on the way (a damaged file) are refused the same way."""
+    where = "/"
+    try:
+        seen: set[Any] = set()
+        stack: list[tuple[h5py.Group, str, int]] = [(f, "", 0)]
+        while stack:
+            group, prefix, depth = stack.pop()
+            for name in group:
+                where = f"{prefix}/{name}"
+                _check_name(name, where, path)
+                link = group.get(name, getlink=True)
+                if isinstance(link, h5py.ExternalLink):
+                    raise SessionFileError(
+                        f"'{path}' links '{where}' to another file ('{link.filename}'): softlab "
+                        "files are self-contained; not read")
+                if isinstance(link, h5py.SoftLink):
+                    target = group.get(name, getlink=False, default=None)
+                    if target is None:
+                        raise SessionFileError(f"'{path}' has a soft link '{where}' to "
+                                               f"'{link.path}', which is not in the file")
+                    continue  # the object itself is visited through its hard link
+                obj = group.get(name)
+                info = h5py.h5o.get_info(obj.id)
+                key = getattr(info, "addr", None)
+                key = hash(obj.id) if key is None else key
+                if key in seen:
+                    continue
+                seen.add(key)
+                if len(seen) > MAX_OBJECTS:
+                    raise SessionFileError(f"'{path}' holds more than {MAX_OBJECTS:,} objects: "
+                                           "not a softlab file")
+                for attr in obj.attrs:
+                    _check_name(attr, f"{where} (attribute)", path)
+                if isinstance(obj, h5py.Dataset):
+                    dcpl = obj.id.get_create_plist()
+                    if dcpl.get_external_count():
+                        raise SessionFileError(
+                            f"'{path}' stores the data of '{where}' in another file "
+                            "(external storage): softlab files are self-contained; not read")
+                    if dcpl.get_layout() == h5py.h5d.VIRTUAL:
+                        raise SessionFileError(
+                            f"'{path}' has a virtual dataset '{where}' (made of other files' "
+                            "data): softlab files are self-contained; not read")
+                elif isinstance(obj, h5py.Group):
+                    if depth + 1 >= MAX_DEPTH:
+                        raise SessionFileError(f"'{path}' nests groups more than {MAX_DEPTH} "
+                                               f"deep (at '{where[:80]}...'): not a softlab file")
+                    stack.append((obj, where, depth + 1))
+    except SessionFileError:
+        raise
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
+        raise SessionFileError(f"'{path}' is damaged: HDF5 cannot read '{where[:80]}' "
+                               f"({_hdf5_message(exc)})") from None
+
+
+def _check_name(name: str, where: str, path) -> None:
+    if len(name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
+        raise SessionFileError(f"'{path}' has a name longer than {MAX_NAME_BYTES} bytes "
+                               f"('{where[:60]}...'): not a softlab file")
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        raise SessionFileError(f"'{path}' has a name with control characters "
+                               f"({where!r}): not a softlab file")
+
+
 def open_h5(path: str | os.PathLike) -> h5py.File:
     """Open an HDF5 file read-only, or raise a one-line SessionFileError saying why not.
 
     A missing ``NAME.h5`` whose partial file ``NAME.h5.part`` exists (a writer killed before
-    it closed) opens that file instead.
+    it closed) opens that file instead. Only a self-contained file is opened
+    (:func:`check_self_contained`).
     """
     path = readable_path(path)
     try:
@@ -751,14 +970,20 @@ def open_h5(path: str | os.PathLike) -> h5py.File:
                                    "wrote anything")
         raise SessionFileError(f"'{path}' is not an HDF5 file")
     try:
-        return h5py.File(path, "r")
+        f = h5py.File(path, "r")
     except OSError as exc:
-        msg = str(exc).split("(")[0].strip().rstrip(",") or "unreadable"
+        msg = _hdf5_message(exc)
         if "unable to lock" in str(exc).lower():
             raise SessionFileError(f"'{path}' is in use by another program that is writing "
                                    "it; read it when that program ends") from None
         raise SessionFileError(f"'{path}' is truncated or corrupt: HDF5 cannot open it "
                                f"({msg})") from None
+    try:
+        check_self_contained(f, path)
+    except BaseException:
+        f.close()
+        raise
+    return f
 
 
 def open_h5_update(path: str | os.PathLike) -> h5py.File:
@@ -769,6 +994,32 @@ def open_h5_update(path: str | os.PathLike) -> h5py.File:
         return h5py.File(path, "r+")
     except OSError as exc:
         raise SessionFileError(f"cannot write '{path}': {exc}") from None
+
+
+def update_copy(out: PartialOutput, source: str | os.PathLike) -> h5py.File:
+    """Copy the HDF5 file ``source`` into the partial file ``out`` and open the copy to add to
+    it (the copy is checked like any file read: :func:`check_self_contained`). The copy is
+    written through the partial file's own descriptor, never by name."""
+    source = readable_path(source)
+    try:
+        with open(source, "rb") as src, os.fdopen(os.dup(out.fd), "wb") as dst:
+            dst.truncate(0)
+            shutil.copyfileobj(src, dst, 1 << 20)
+            dst.flush()
+    except OSError as exc:
+        if exc.errno in _NO_ROOM:
+            raise DiskFull(f"the disk is full: cannot write '{out.target}'") from None
+        raise SessionFileError(f"cannot write '{out.target}': {exc.strerror}") from None
+    try:
+        f = h5py.File(out.write_path, "r+", locking=False)
+    except OSError as exc:
+        raise SessionFileError(f"cannot write '{out.target}': {_hdf5_message(exc)}") from None
+    try:
+        check_self_contained(f, source)
+    except BaseException:
+        f.close()
+        raise
+    return f
 
 
 def create_h5(path: str | os.PathLike) -> h5py.File:
@@ -794,13 +1045,108 @@ class SessionReader:
             if fmt != FORMAT:
                 raise SessionFileError(f"'{self.path}' is an HDF5 file but not a softlab session "
                                        "(no 'format' attribute saying softlab-session)")
-            version = int(self.file.attrs.get("format_version", 0))
+            version = self.file.attrs.get("format_version")
+            if isinstance(version, bool | np.bool_) or not isinstance(version, int | np.integer):
+                raise SessionFileError(f"'{self.path}' has format_version {_show(version)}: "
+                                       "not a whole number; not a softlab session")
             if version > FORMAT_VERSION:
                 raise SessionFileError(f"'{self.path}' has format version {version}; this "
                                        f"softlab reads up to {FORMAT_VERSION}: upgrade softlab")
-        except Exception:
+            if version < 1:
+                raise SessionFileError(f"'{self.path}' has format version {version}: versions "
+                                       "start at 1; not a softlab session")
+            self._check_structure()
+        except SessionFileError:
             self.file.close()
             raise
+        except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
+            self.file.close()
+            raise SessionFileError(f"'{self.path}' is damaged: HDF5 cannot read it "
+                                   f"({_hdf5_message(exc)})") from None
+        except BaseException:
+            self.file.close()
+            raise
+
+    def _bad(self, what: str) -> SessionFileError:
+        return SessionFileError(f"'{self.path}' is not a valid softlab session: {what}")
+
+    def _column(self, group: h5py.Group, gpath: str, name: str, kinds: str) -> None:
+        if name not in group:
+            raise self._bad(f"the stream '{gpath}' lists the channel '{name}' but has no "
+                            "such dataset")
+        ds = group.get(name)
+        if not isinstance(ds, h5py.Dataset):
+            raise self._bad(f"'{gpath}/{name}' is a group, not a dataset")
+        if ds.ndim != 1:
+            raise self._bad(f"'{gpath}/{name}' has shape {ds.shape}, not one value per row")
+        if ds.dtype.kind not in kinds:
+            raise self._bad(f"'{gpath}/{name}' holds {ds.dtype} values, not numbers")
+
+    def _check_structure(self) -> None:
+        """The structure every reader relies on (docs/format.md): stream groups, their
+        ``channels`` attribute and columns, the event log and the wire bytes."""
+        f = self.file
+        for name in ("samples", "truth", "events", "wire", "estimates"):
+            if name in f and not isinstance(f.get(name), h5py.Group):
+                raise self._bad(f"'{name}' is a dataset, not a group")
+        groups: list[tuple[str, h5py.Group]] = []
+        stack: list[tuple[str, h5py.Group]] = [("", f)]
+        while stack:  # hard links only (check_self_contained bounded the depth and count)
+            prefix, g = stack.pop()
+            for name in g:
+                if not isinstance(g.get(name, getlink=True), h5py.HardLink):
+                    continue
+                obj = g.get(name)
+                if isinstance(obj, h5py.Group):
+                    path = f"{prefix}{name}"
+                    groups.append((path, obj))
+                    stack.append((path + "/", obj))
+        for gpath, g in groups:
+            if _s(g.attrs.get("kind", "")) != "stream":
+                continue
+            if gpath == "events" or gpath == "wire":
+                raise self._bad(f"'{gpath}' is marked as a stream; the name is the "
+                                f"{'event log' if gpath == 'events' else 'wire record'}'s")
+            raw = g.attrs.get("channels")
+            try:
+                channels = json.loads(_s(raw)) if raw is not None else None
+            except ValueError:
+                channels = None
+            if not isinstance(channels, list) or not all(isinstance(c, str) for c in channels):
+                raise self._bad(f"the 'channels' attribute of '{gpath}' is {_show(raw)}, not a "
+                                "JSON list of channel names")
+            if len(set(channels)) != len(channels):
+                raise self._bad(f"the 'channels' attribute of '{gpath}' names a channel twice")
+            for name in channels:
+                if name in STREAM_INDEX:
+                    raise self._bad(f"the stream '{gpath}' lists '{name}' as a channel; it "
+                                    "is an index column")
+            self._column(g, gpath, "t", "f")
+            self._column(g, gpath, "seq", "iu")
+            self._column(g, gpath, "board_time", "fiu")
+            self._column(g, gpath, "host_time", "fiu")
+            for name in channels:
+                self._column(g, gpath, name, "fiub")
+        if "events" in f:
+            ev = f["events"]
+            for name, kinds in (("t", "fiu"), ("kind", "OSU"), ("detail", "OSU")):
+                if name not in ev or not isinstance(ev.get(name), h5py.Dataset):
+                    raise self._bad(f"the event log has no '{name}' dataset")
+                ds = ev[name]
+                if ds.ndim != 1 or ds.dtype.kind not in kinds:
+                    raise self._bad(f"the event log's '{name}' is {ds.dtype} of shape "
+                                    f"{ds.shape}, not one "
+                                    f"{'time' if name == 't' else 'text'} per event")
+        if "wire" in f:
+            w = f["wire"]
+            for d in ("rx", "tx"):
+                for part in ("bytes", "t", "end"):
+                    name = f"{d}_{part}"
+                    if name in w:
+                        ds = w.get(name)
+                        if not isinstance(ds, h5py.Dataset) or ds.ndim != 1 \
+                                or ds.dtype.kind not in "fiu":
+                            raise self._bad(f"'wire/{name}' is not a column of numbers")
 
     def __enter__(self) -> SessionReader:
         return self
@@ -960,4 +1306,31 @@ class SessionReader:
 
 
 def _s(value: Any) -> str:
-    return value.decode() if isinstance(value, bytes) else str(value)
+    return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+
+
+def _show(value: Any) -> str:
+    """A short, printable rendering of an attribute value for an error message."""
+    text = repr(value.decode("utf-8", "replace") if isinstance(value, bytes) else value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _guarded(method):
+    """A reader method whose HDF5 errors (a damaged file) become one SessionFileError."""
+    import functools
+
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except SoftlabError:
+            raise
+        except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
+            raise SessionFileError(f"'{self.path}' is damaged: HDF5 cannot read it "
+                                   f"({_hdf5_message(exc)})") from None
+    return run
+
+
+for _name in ("attr", "json_attr", "channel_names", "stream_length", "stream", "stream_groups",
+              "attrs", "units", "events", "wire_chunks", "summary", "rig"):
+    setattr(SessionReader, _name, _guarded(getattr(SessionReader, _name)))

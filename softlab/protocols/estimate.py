@@ -25,7 +25,6 @@ import datetime as _dt
 import json
 import math
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -46,7 +45,7 @@ from softlab.numerics.configurations import (
     dense_centre_line,
 )
 from softlab.protocols.session import phase_windows
-from softlab.store import SessionReader, check_output, open_h5_update
+from softlab.store import PartialOutput, SessionReader, check_output, update_copy
 
 #: Units of the estimators' parameters, by name (others are written without a unit).
 PARAM_UNITS = {
@@ -509,18 +508,18 @@ def _utc_now() -> str:
 
 class _OutputWriter:
     """A copy of the input at ``output`` with ``estimates/<model>/`` groups, filled block by
-    block; written to a temporary file beside it and renamed into place by :meth:`close`."""
+    block; written to the output's partial file (the store's one mechanism: created
+    exclusively, locked, renamed into place by :meth:`close`)."""
 
     def __init__(self, input_path: Path, output: Path, calibration, force: bool):
-        check_output(output, force)
         self.input_path, self.output, self.calibration = input_path, output, calibration
-        self.tmp = output.with_name(f".{output.name}.part")
+        self._out = PartialOutput(output, force, inputs=[input_path, calibration])
+        self.tmp = self._out.path
         try:
-            shutil.copyfile(input_path, self.tmp)
-            self.file = open_h5_update(self.tmp)
-        except (OSError, SessionFileError) as exc:
-            self.abort()
-            raise SessionFileError(f"cannot write '{output}': {exc}") from None
+            self.file = update_copy(self._out, input_path)
+        except BaseException:
+            self._out.abort()
+            raise
         group = self.file.require_group("estimates")
         group.attrs["description"] = ("shape estimates per model (softlab estimate; "
                                       "docs/estimate.md)")
@@ -572,16 +571,15 @@ class _OutputWriter:
     def close(self) -> None:
         try:
             self.file.close()
-            os.replace(self.tmp, self.output)
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:
             self.abort()
             raise SessionFileError(f"cannot write '{self.output}': {exc}") from None
+        self._out.commit()
 
     def abort(self) -> None:
         with contextlib.suppress(Exception):
             self.file.close()
-        with contextlib.suppress(OSError):
-            self.tmp.unlink()
+        self._out.abort()
 
 
 def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
