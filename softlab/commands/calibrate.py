@@ -16,6 +16,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_option, output_option, rig_option
 from softlab.errors import BadInput
 
 DEFAULT_DRIFT_MM = 1.0
@@ -190,14 +191,14 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], "
             "replay://FILE.h5, /dev/ttyACM0 or a pyserial URL.")] = "sim://sperling-arm",
-        output: Annotated[Path, typer.Option(
+        output: Annotated[Path, output_option(
             "--output", "-o", help="Standalone calibration file to write (.h5).")]
         = Path("calibration.h5"),
-        session: Annotated[Path | None, typer.Option(
+        session: Annotated[Path | None, output_option(
             "--session", help="Session file of the run (default: OUTPUT-run.h5).")] = None,
-        rig: Annotated[str | None, typer.Option(
+        rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or file; by default the board's identification.")] = None,
-        compare: Annotated[Path | None, typer.Option(
+        compare: Annotated[Path | None, input_option(
             "--compare", help="An earlier calibration (.h5): report the drift against it.")]
         = None,
         drift_threshold: Annotated[float, typer.Option(
@@ -205,7 +206,7 @@ def register(app: typer.Typer) -> None:
         = DEFAULT_DRIFT_MM,
         as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")]
         = False,
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Write PNG figures into this folder.")] = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
         = False,
@@ -263,7 +264,8 @@ def register(app: typer.Typer) -> None:
             from softlab.plots.calibration import write_plots
             from softlab.protocols.calibrate import read_recording
 
-            for f in write_plots(plot, outcome.calibration, read_recording(outcome.session)):
+            for f in write_plots(plot, outcome.calibration, read_recording(outcome.session),
+                                 force=force):
                 err.print(f"figure → {f}")
         if as_json:
             data = {**outcome.report, "output": str(output), "device": device}

@@ -12,6 +12,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_argument, input_option, output_option
+
 
 def _mm(value) -> str:
     return "—" if value is None else f"{value * 1e3:.2f}"
@@ -22,15 +24,15 @@ def register(app: typer.Typer) -> None:
 
     @app.command("configuration-errors")
     def configuration_errors_command(
-        file: Annotated[Path, typer.Argument(help="A configurations session (softlab "
+        file: Annotated[Path, input_argument(help="A configurations session (softlab "
                                              "record-protocol), with ground truth.")],
         model: Annotated[str, typer.Option(
             "--model", "-m", help="Comma-separated models (default cc,lvpcc).")] = "cc,lvpcc",
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Fig. 6 box plots (PNG): per configuration, both metrics.")] = None,
         shown: Annotated[int, typer.Option(
             "--shown", help="Configurations in the figure (seed 000 shows 28 of 56).")] = 28,
-        calibration: Annotated[Path | None, typer.Option(
+        calibration: Annotated[Path | None, input_option(
             "--calibration", help="A calibration file for resistive sensors.")] = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite the plot.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]

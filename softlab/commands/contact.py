@@ -18,6 +18,8 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_argument, input_option, output_option, rig_option
+
 KPA = 1e-3
 
 
@@ -182,18 +184,18 @@ def detect_json(result, report, device: str) -> dict:
 def register(app: typer.Typer) -> None:
     @app.command("record-contact")
     def record_contact(
-        output: Annotated[Path, typer.Option("--output", "-o",
+        output: Annotated[Path, output_option("--output", "-o",
                                              help="Session file to write (.h5).")],
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://squishy[?seed=N&clock=virtual] (the "
             "simulated pusher does the pushing), a serial port (you push, prompted), ...")]
         = "sim://squishy",
-        rig: Annotated[str | None, typer.Option(
+        rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
         trials: Annotated[int | None, typer.Option(
             "--trials", help="Trials per label and pressure (the paper: 10).")] = None,
-        protocol: Annotated[Path | None, typer.Option(
+        protocol: Annotated[Path | None, input_option(
             "--protocol", help="Campaign file (default protocols/squishy-contact.toml).")]
         = None,
         seed: Annotated[int | None, typer.Option(
@@ -241,8 +243,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("train-contact")
     def train_contact(
-        files: Annotated[list[Path], typer.Argument(help="Contact campaign files (.h5).")],
-        output: Annotated[Path, typer.Option("--output", "-o",
+        files: Annotated[list[Path], input_argument(help="Contact campaign files (.h5).")],
+        output: Annotated[Path, output_option("--output", "-o",
                                              help="Model file to write (.skops).")],
         classifier: Annotated[str, typer.Option(
             "--classifier", "-c", help="rf (random forest, the paper's), lr, nb, svm, knn, dt, "
@@ -262,7 +264,7 @@ def register(app: typer.Typer) -> None:
         with_importances: Annotated[bool, typer.Option(
             "--importances", help="Permutation feature importances on held-out trials.")]
         = False,
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Folder for confusion.png and classifiers.png.")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and the "
                                           "classifiers.")] = 0,
@@ -293,7 +295,8 @@ def register(app: typer.Typer) -> None:
         pc.save_model(result.model, output, force=force)
         from softlab.plots.contact import write_plots
 
-        plots = write_plots(plot, result.evaluations, result.chosen) if plot else []
+        plots = (write_plots(plot, result.evaluations, result.chosen, force=force) if plot
+                 else [])
         if as_json:
             print(json.dumps({**train_json(result, output, plots),
                               **train_extras_json(result)}, indent=2))
@@ -314,19 +317,19 @@ def register(app: typer.Typer) -> None:
 
     @app.command("detect-contact")
     def detect_contact(
-        model: Annotated[Path, typer.Option("--model", "-m",
+        model: Annotated[Path, input_option("--model", "-m",
                                             help="A model file from train-contact.")],
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://squishy (random simulated pushes), "
             "replay://campaign.h5?clock=virtual, a serial port (you push).")]
         = "sim://squishy",
-        rig: Annotated[str | None, typer.Option("--rig", help="Rig name or rig file.")] = None,
+        rig: Annotated[str | None, rig_option("--rig", help="Rig name or rig file.")] = None,
         pushes: Annotated[int | None, typer.Option(
             "--pushes", help="Simulator only: this many random pushes (default 12).")] = None,
         duration: Annotated[float | None, typer.Option(
             "--duration", help="Stop after this many seconds (default: until the replay ends "
             "or Ctrl-C).")] = None,
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Also keep the session with its detections (.h5).")]
         = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated pushes.")] = 0,

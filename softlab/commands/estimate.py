@@ -15,6 +15,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_argument, input_option, output_option
+
 MM = 1e3
 
 
@@ -103,21 +105,21 @@ def _print_report(report, console) -> None:
 def register(app: typer.Typer) -> None:
     @app.command()
     def estimate(
-        file: Annotated[Path, typer.Argument(help="A session file (.h5) to estimate from.")],
+        file: Annotated[Path, input_argument(help="A session file (.h5) to estimate from.")],
         model: Annotated[str, typer.Option(
             "--model", "-m", help="cc, lvpcc, poly, discs, continuous, or all (every model "
             "that applies to the rig, as a leaderboard).")] = "all",
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Write a copy of the input with the estimates added "
             "(estimates/<model>/...). The input is never modified.")] = None,
         force: Annotated[bool, typer.Option("--force",
                                             help="Overwrite an existing output.")] = False,
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Folder for PNG figures: overlays, error per marker, "
             "histogram.")] = None,
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the metrics as JSON.")] = False,
-        calibration: Annotated[Path | None, typer.Option(
+        calibration: Annotated[Path | None, input_option(
             "--calibration", help="A calibration file (softlab calibrate) that turns resistive "
             "sensors into lengths.")] = None,
         output_filter_hz: Annotated[float | None, typer.Option(
@@ -145,9 +147,9 @@ def register(app: typer.Typer) -> None:
 
     @app.command("record-protocol")
     def record_protocol(
-        protocol: Annotated[Path, typer.Argument(
+        protocol: Annotated[Path, input_argument(
             help="A configurations protocol file, e.g. protocols/lvpcc-56.toml.")],
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (.h5).")] = None,
         device: Annotated[str | None, typer.Option(
             "--device", "-d", help="Device URL; by default the protocol's (e.g. "

@@ -11,17 +11,19 @@ from typing import Annotated
 
 import typer
 
+from softlab.commands.ui import input_argument, output_option
+
 
 def register(app: typer.Typer) -> None:
     """Add ``export`` to the softlab CLI."""
 
     @app.command()
     def export(
-        file: Annotated[Path, typer.Argument(help="A session file (.h5).")],
+        file: Annotated[Path, input_argument(help="A session file (.h5).")],
         fmt: Annotated[str, typer.Option(
             "--format", "-f", help="csv (a folder: one file per stream group, units in the "
             "header) or mat (one MATLAB file: a struct per group, attributes kept).")] = "csv",
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Folder (csv) or .mat file to write; default beside the "
             "input: RUN-csv/ or RUN.mat.")] = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]

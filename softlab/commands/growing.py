@@ -14,6 +14,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_argument, output_option
+
 
 def _orders(text: str) -> tuple[int, ...]:
     from softlab.errors import BadInput
@@ -59,9 +61,9 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def steer(
-        protocol: Annotated[Path, typer.Argument(
+        protocol: Annotated[Path, input_argument(
             help="A growing-steering protocol, e.g. protocols/growing-steering.toml.")],
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (.h5).")] = None,
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://growing-robot[?clock=virtual], a "
@@ -106,12 +108,13 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def fit(
-        file: Annotated[Path, typer.Argument(help="A growing-steering session (softlab "
+        file: Annotated[Path, input_argument(help="A growing-steering session (softlab "
                                              "steer).")],
         orders: Annotated[str, typer.Option(
             "--orders", help="Orders n to fit: 1-5 (the paper's search) or 1,2,3.")] = "1-5",
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Folder for Fig. 3 and Fig. 4 (PNG).")] = None,
+        force: Annotated[bool, typer.Option("--force", help="Overwrite the figures.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
@@ -126,7 +129,8 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols.growing_steering import fit_session
 
         result = fit_session(file, _orders(orders))
-        files = write_figures(result, plot, inputs=[file]) if plot is not None else []
+        files = (write_figures(result, plot, force=force, inputs=[file]) if plot is not None
+                 else [])
         if as_json:
             print(json.dumps({**result.to_json(), "plots": [str(p) for p in files]}, indent=2))
             return

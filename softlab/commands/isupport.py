@@ -12,16 +12,18 @@ from typing import Annotated
 
 import typer
 
+from softlab.commands.ui import input_argument, input_option, output_option
+
 
 def register(app: typer.Typer) -> None:
     """Add ``pattern-errors`` and ``generalize`` to the softlab CLI."""
 
     @app.command("pattern-errors")
     def pattern_errors(
-        sessions: Annotated[list[Path], typer.Argument(
+        sessions: Annotated[list[Path], input_argument(
             help="I-Support sessions (softlab calibrate -p isupport-pattern1, -pattern2, "
             "-babbling).")],
-        calibration: Annotated[Path | None, typer.Option(
+        calibration: Annotated[Path | None, input_option(
             "--calibration", help="One calibration for every session (Table III: calibrated "
             "on other patterns or strips); default each session's own.")] = None,
         output_filter_hz: Annotated[float, typer.Option(
@@ -54,9 +56,9 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def generalize(
-        protocol: Annotated[Path, typer.Argument(
+        protocol: Annotated[Path, input_argument(
             help="A generalization protocol, e.g. protocols/isupport-generalization.toml.")],
-        output: Annotated[Path, typer.Option(
+        output: Annotated[Path, output_option(
             "--output", "-o", help="Folder for the sessions.")],
         material: Annotated[str, typer.Option(
             "--material", help="The strips' material curves: a tensile calibration file (or "

@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_option, output_option, rig_option
 from softlab.errors import BadInput
 
 DEFAULT_DEVICE = "sim://sperling-arm"
@@ -151,18 +152,18 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
             "port or a pyserial URL.")] = DEFAULT_DEVICE,
-        rig: Annotated[str | None, typer.Option(
+        rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
         to: Annotated[str | None, typer.Option(
             "--to", help="One target: X,Y,Z in metres (tendon arm) or X,Y (growing robot).")]
         = None,
-        trajectory: Annotated[Path | None, typer.Option(
+        trajectory: Annotated[Path | None, input_option(
             "--trajectory", help="A move protocol file, e.g. protocols/circle.toml.")] = None,
         home: Annotated[bool | None, typer.Option(
             "--home/--no-home", help="Home first (pull every tendon to its stop, release). "
             "Default: as the trajectory file says; off for --to.")] = None,
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (default move-DATE-TIME.h5).")]
         = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
@@ -173,7 +174,7 @@ def register(app: typer.Typer) -> None:
         = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")]
         = False,
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="PNG of the targets, reached and tracked tip, in 3-D and over "
             "time.")] = None,
     ) -> None:
@@ -241,7 +242,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
             "port or a pyserial URL.")] = DEFAULT_DEVICE,
-        rig: Annotated[str | None, typer.Option(
+        rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
         tendon: Annotated[str | None, typer.Option(
@@ -257,13 +258,13 @@ def register(app: typer.Typer) -> None:
             "seconds.")] = None,
         hold: Annotated[float, typer.Option("--hold", help="Seconds per --targets entry.")]
         = 2.0,
-        targets_file: Annotated[Path | None, typer.Option(
+        targets_file: Annotated[Path | None, input_option(
             "--targets-file", help="CSV of targets: t_s, length_m[, length_m ...].")] = None,
         step_at: Annotated[float | None, typer.Option(
             "--step-at", help="Seconds of holding before the step (default 0.5).")] = None,
         duration: Annotated[float | None, typer.Option(
             "--duration", help="Length of the control loop, s.")] = None,
-        protocol: Annotated[Path | None, typer.Option(
+        protocol: Annotated[Path | None, input_option(
             "--protocol", help="A control protocol file (gains, targets), e.g. "
             "protocols/pi-step.toml; options override it.")] = None,
         kp: Annotated[float | None, typer.Option(
@@ -274,17 +275,17 @@ def register(app: typer.Typer) -> None:
             "--filter", help="Moving-average window, samples.")] = None,
         rate: Annotated[float | None, typer.Option(
             "--rate", help="Control loop rate, Hz (default 100).")] = None,
-        calibration: Annotated[Path | None, typer.Option(
+        calibration: Annotated[Path | None, input_option(
             "--calibration", help="Stretch-sensor calibration (softlab calibrate): measure "
             "the tendon length from the stretch sensors.")] = None,
         measure: Annotated[str | None, typer.Option(
             "--measure", help="stretch (needs --calibration), counters (the default without "
             "one) or truth (simulator only).")] = None,
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (default control-DATE-TIME.h5).")]
         = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Step-response plot (PNG); default: beside the session.")] = None,
         no_plot: Annotated[bool, typer.Option("--no-plot", help="Write no plot.")] = False,
         no_wire: Annotated[bool, typer.Option(
@@ -344,6 +345,8 @@ def register(app: typer.Typer) -> None:
         check_output(output, force)
         if plot is not None and not no_plot and not plot.parent.exists():
             raise BadInput(f"--plot: the folder '{plot.parent}' does not exist")
+        if not no_plot:  # the figure is an output too: refused now, not after the run
+            check_output(plot or output.with_suffix(".png"), force)
         with open_device(device, rig, wire_log=not no_wire) as dev:
             arm = ik.TendonArm.from_rig(dev.rig)
             cal = None
@@ -378,7 +381,7 @@ def register(app: typer.Typer) -> None:
             from softlab.plots.control import plot_step_response
 
             plot_path = plot or output.with_suffix(".png")
-            plot_step_response(result, plot_path)
+            plot_step_response(result, plot_path, force=force)
             summary["plot"] = str(plot_path)
         if as_json:
             print(json.dumps(json_safe(summary), indent=2))
@@ -456,5 +459,5 @@ def demo_step(ctx) -> None:
                   f"{s['steady_state_error_m'] * 1000:.2f} mm → {path}")
     from softlab.plots.control import plot_step_response
 
-    plot_step_response(result, ctx.output_dir / "control.png")
+    plot_step_response(result, ctx.output_dir / "control.png", force=True)  # demo-output/
     ctx.files["control"] = path

@@ -13,15 +13,17 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_argument, output_option
+
 
 def register(app: typer.Typer) -> None:
     """Add ``fit-photocells`` to the softlab CLI."""
 
     @app.command("fit-photocells")
     def fit_photocells(
-        file: Annotated[Path, typer.Argument(help="A Squishy recording with a tracker, e.g. "
+        file: Annotated[Path, input_argument(help="A Squishy recording with a tracker, e.g. "
                                              "softlab record-contact --sweep-only.")],
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Calibration file to write (.h5), for softlab estimate "
             "--model discs --calibration.")] = None,
         initial_s: Annotated[float | None, typer.Option(

@@ -10,17 +10,19 @@ from typing import Annotated
 
 import typer
 
+from softlab.commands.ui import input_argument, output_option
+
 
 def register(app: typer.Typer) -> None:
     """Add ``plot`` to the softlab CLI."""
 
     @app.command()
     def plot(
-        file: Annotated[Path, typer.Argument(help="A session file (.h5).")],
+        file: Annotated[Path, input_argument(help="A session file (.h5).")],
         channels: Annotated[list[str] | None, typer.Argument(
             help="Channels: NAME, GROUP/NAME, a whole GROUP or a glob (stretch*, truth/tip_*); "
             "default every samples and truth channel.")] = None,
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="PNG to write (default RUN-plot.png beside the input).")]
         = None,
         start: Annotated[float | None, typer.Option("--start", help="From this time, s.")]

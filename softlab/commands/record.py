@@ -10,13 +10,24 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import DeviceOpt, LiveDisplay, RigOpt, err, finish_run, out, print_result
+from softlab.commands.ui import (
+    DeviceOpt,
+    LiveDisplay,
+    RigOpt,
+    err,
+    finish_run,
+    input_argument,
+    input_option,
+    out,
+    output_option,
+    print_result,
+)
 
 sim_app = typer.Typer(help="Simulated boards.", no_args_is_help=True)
 
 
 def inspect(
-    file: Annotated[Path, typer.Argument(help="A session file (.h5).")],
+    file: Annotated[Path, input_argument(help="A session file (.h5).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the stable JSON summary.")] = False,
 ) -> None:
     """Summarize a session file: rig, device, samples, losses, completeness.
@@ -54,7 +65,7 @@ def inspect(
 
 
 def record(
-    output: Annotated[Path, typer.Option("--output", "-o", help="Session file to write (.h5).")],
+    output: Annotated[Path, output_option("--output", "-o", help="Session file to write (.h5).")],
     device: DeviceOpt = "sim://sperling-arm",
     rig: RigOpt = None,
     duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
@@ -64,7 +75,7 @@ def record(
                                           help="Do not keep the raw wire traffic.")] = False,
     as_json: Annotated[bool, typer.Option("--json",
                                           help="Print the file's summary as JSON.")] = False,
-    calibration: Annotated[Path | None, typer.Option(
+    calibration: Annotated[Path | None, input_option(
         "--calibration", help="A calibration (softlab calibrate): also store calibrated "
         "lengths.")] = None,
 ) -> None:

@@ -12,18 +12,21 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_argument, input_option, output_option
+
 
 def register(app: typer.Typer) -> None:
     """Add ``tracking`` to the softlab CLI."""
 
     @app.command()
     def tracking(
-        file: Annotated[Path, typer.Argument(help="A move session (softlab move "
+        file: Annotated[Path, input_argument(help="A move session (softlab move "
                                              "--trajectory protocols/circle.toml).")],
-        calibration: Annotated[Path, typer.Option(
+        calibration: Annotated[Path, input_option(
             "--calibration", help="The stretch-sensor calibration (softlab calibrate).")],
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Folder for Figs. 6.4 and 6.5 (PNG).")] = None,
+        force: Annotated[bool, typer.Option("--force", help="Overwrite the figures.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
@@ -38,7 +41,7 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols.tracking import tracking as run
 
         result = run(file, calibration)
-        files = figures(result, plot) if plot is not None else []
+        files = figures(result, plot, force=force) if plot is not None else []
         if as_json:
             print(json.dumps({**result.to_json(), "plots": [str(p) for p in files]}, indent=2))
             return

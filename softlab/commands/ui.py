@@ -1,26 +1,97 @@
 """What every command shares: the consoles, the one live progress display, the run summary and
-the exit code of a run, the device and rig options. The only module the commands share."""
+the exit code of a run, the device and rig options, and the declarations of the files a command
+reads and writes (:func:`input_argument`, :func:`input_option`, :func:`output_option`). The only
+module the commands share."""
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 
-from softlab.errors import SoftlabError
+from softlab.errors import BadInput, SoftlabError
 
 out = Console()
 err = Console(stderr=True)
 
 EXIT_INTERRUPTED = 130
 
+
+# --- the files a command reads and writes ---------------------------------------------------
+# Every file a command reads is declared where its option is: input_argument / input_option
+# declare it to the store (softlab.store.declare_inputs) as the command line is parsed, so every
+# output check of the command (check_output, atomic_output, the session writer, the figures)
+# refuses it as an output, even with --force, by inode (hard and symbolic links included). A
+# FIFO, a device or a socket given as a file is refused at once, never opened.
+def _regular(path: Path, what: str, follow: bool) -> None:
+    try:
+        mode = (os.stat if follow else os.lstat)(path).st_mode
+    except OSError:
+        return  # a missing file: the command says so in its own words
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode) or (not follow and stat.S_ISLNK(mode)):
+        return
+    kind = ("a FIFO" if stat.S_ISFIFO(mode) else "a device" if stat.S_ISCHR(mode)
+            or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+    raise BadInput(f"the {what} '{path}' is {kind}, not a regular file: softlab "
+                   f"{'reads' if follow else 'writes'} only regular files")
+
+
+def _declare_inputs(value: Any) -> Any:
+    if value is None:
+        return value
+    paths = [Path(v) for v in (value if isinstance(value, list | tuple) else [value])]
+    for path in paths:
+        _regular(path, "input", follow=True)
+    if paths:
+        from softlab.store import declare_inputs
+
+        declare_inputs(*paths)
+    return value
+
+
+def _declare_rig(value: Any) -> Any:
+    """A rig option names a built-in rig or a rig file: a file is an input."""
+    if value is not None and os.path.exists(value):
+        _declare_inputs(Path(value))
+    return value
+
+
+def _check_output(value: Any) -> Any:
+    if value is not None:
+        _regular(Path(value), "output", follow=False)
+    return value
+
+
+def input_argument(**kwargs: Any) -> Any:
+    """A ``typer.Argument`` for file(s) the command reads: declared as inputs when parsed."""
+    return typer.Argument(callback=_declare_inputs, **kwargs)
+
+
+def input_option(*names: str, **kwargs: Any) -> Any:
+    """A ``typer.Option`` for a file the command reads: declared as an input when parsed."""
+    return typer.Option(*names, callback=_declare_inputs, **kwargs)
+
+
+def rig_option(*names: str, **kwargs: Any) -> Any:
+    """A ``typer.Option`` naming a rig or a rig file (a file is declared as an input)."""
+    return typer.Option(*names, callback=_declare_rig, **kwargs)
+
+
+def output_option(*names: str, **kwargs: Any) -> Any:
+    """A ``typer.Option`` for a file or folder the command writes: a FIFO, a device or a socket
+    is refused when parsed (the output rule itself is :func:`softlab.store.check_output`)."""
+    return typer.Option(*names, callback=_check_output, **kwargs)
+
+
 # --- record ---------------------------------------------------------------------------------
 DeviceOpt = Annotated[str, typer.Option(
     "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], replay://FILE.h5, "
     "/dev/ttyACM0 or a pyserial URL.")]
-RigOpt = Annotated[str | None, typer.Option(
+RigOpt = Annotated[str | None, rig_option(
     "--rig", help="Rig name or rig file; by default the board's identification picks it.")]
 
 
@@ -95,5 +166,5 @@ def finish_run(result) -> None:
         raise result.error  # an unexpected bug: main() prints it in one line (or --debug)
 
 
-__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "RigOpt", "err", "finish_run", "out",
-           "print_result"]
+__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "RigOpt", "err", "finish_run",
+           "input_argument", "input_option", "out", "output_option", "print_result", "rig_option"]

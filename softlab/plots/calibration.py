@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 
-def write_plots(directory: Path, cal, rec) -> list[Path]:
+def write_plots(directory: Path, cal, rec, *, force: bool = False) -> list[Path]:
     """PNG figures of the calibration (Fig. 6.1 / 6.2 of seed 003; Fig. 4 of seed 002).
 
     cal : the Calibration; rec : its session's recording
@@ -19,7 +19,7 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from softlab.plots.figures import guard_text
+    from softlab.plots.figures import save_png
 
     directory.mkdir(parents=True, exist_ok=True)
     files = []
@@ -36,9 +36,7 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
             ax.legend(fontsize=7)
         fig.suptitle("calibration process (cf. seed 003 Fig. 6.1)")
         files.append(directory / "calibration-process.png")
-        guard_text(fig)
-        fig.savefig(files[-1], dpi=120)
-        plt.close(fig)
+        save_png(fig, files[-1], force=force, dpi=120)
         fig, ax = plt.subplots(figsize=(7, 5))
         for s in cal.sensors:
             pts = cal.points.get(s.sensor, {})
@@ -58,12 +56,10 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
                      "x: discarded first cycle", fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "calibration-fit.png")
-        guard_text(fig)
-        fig.savefig(files[-1], dpi=120)
-        plt.close(fig)
+        save_png(fig, files[-1], force=force, dpi=120)
         from softlab.plots.figures import hysteresis_loops
 
-        loops = hysteresis_loops(cal, directory / "hysteresis-loops.png")
+        loops = hysteresis_loops(cal, directory / "hysteresis-loops.png", force=force)
         files += [loops] if loops is not None else []
     elif cal.protocol == "electrolycra-load-unload":
         m = cal.extras.get("material", {})
@@ -83,9 +79,7 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
                      fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "load-unload.png")
-        guard_text(fig)
-        fig.savefig(files[-1], dpi=120)
-        plt.close(fig)
+        save_png(fig, files[-1], force=force, dpi=120)
     else:
         res = cal.apply(rec.columns)
         fig, axes = plt.subplots(len(cal.sensors), 1, figsize=(9, 1.6 * len(cal.sensors)),
@@ -98,9 +92,7 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
         axes[0, 0].legend(fontsize=7)
         axes[-1, 0].set_xlabel("time (s)")
         files.append(directory / "strip-lengths.png")
-        guard_text(fig)
-        fig.savefig(files[-1], dpi=110)
-        plt.close(fig)
+        save_png(fig, files[-1], force=force, dpi=110)
     return files
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
+def write_plots(folder: Path, evaluations, chosen, *, force: bool = False) -> list[Path]:
     """confusion.png (the saved classifier, held-out trials) and classifiers.png."""
     import matplotlib
 
@@ -14,6 +14,7 @@ def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
     import matplotlib.pyplot as plt
 
     from softlab.errors import BadInput
+    from softlab.plots.figures import save_png
 
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -33,10 +34,7 @@ def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
                 ax.text(j, i, str(cm[i, j]), ha="center", va="center", fontsize=7,
                         color="white" if cm[i, j] > cm.max() / 2 else "black")
     ax.set_title(f"{chosen.classifier}: {100 * chosen.grouped_accuracy:.1f} % on held-out trials")
-    fig.tight_layout()
-    paths.append(folder / "confusion.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(save_png(fig, folder / "confusion.png", force=force, dpi=120))
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
     names = [e.classifier.upper() for e in evaluations]
     x = range(len(evaluations))
@@ -48,10 +46,7 @@ def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
     ax.set_ylabel("accuracy (%)")
     ax.set_ylim(max(0, min(100 * e.grouped_accuracy for e in evaluations) - 10), 100)
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    paths.append(folder / "classifiers.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(save_png(fig, folder / "classifiers.png", force=force, dpi=120))
     return paths
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def plot_step_response(result, path: Path) -> Path:
+def plot_step_response(result, path: Path, *, force: bool = False) -> Path:
     """Fig. 6.8-like plot: target, measured (and true) tendon length, and the speed command."""
     import matplotlib
 
@@ -38,16 +38,12 @@ def plot_step_response(result, path: Path) -> Path:
                       f"{value_text(s.get('settling_time_s'), '{:.2f} s', 'never (not settled)')}"
                       f", SSE {value_text(None if sse is None else sse * 1000, '{:.2f} mm')}",
                       fontsize=9)
-    from softlab.plots.figures import guard_text
-
-    guard_text(fig)
     bottom.set_ylabel("speed u")
     bottom.set_xlabel("time (s)")
     bottom.set_ylim(-1.05, 1.05)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from softlab.plots.figures import save_png
+
+    return save_png(fig, path, force=force, dpi=110)
 
 
 __all__ = ["plot_step_response"]

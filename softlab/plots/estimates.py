@@ -17,7 +17,7 @@ import numpy as np
 
 from softlab.errors import BadInput
 from softlab.numerics.configurations import ConfigurationReport, pick_configurations
-from softlab.plots.figures import guard_text, pyplot, save_png
+from softlab.plots.figures import pyplot, save_png
 
 #: Line colours per model, the paper's where it has one (CC green, LVPCC black, truth red).
 COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
@@ -28,7 +28,7 @@ def _colour(name: str, k: int) -> str:
     return COLOURS.get(name, f"C{k % 10}")
 
 
-def overlay(path, truth, estimates, titles=None, planar=True):
+def overlay(path, truth, estimates, titles=None, planar=True, *, force=False):
     """Estimated centre lines against the tracked markers, one panel per configuration.
 
     Parameters
@@ -70,13 +70,10 @@ def overlay(path, truth, estimates, titles=None, planar=True):
     axes.flat[0].legend(fontsize=7, loc="best")
     fig.supxlabel("y (mm)" if planar else "x (mm)", fontsize=9)
     fig.supylabel("x (mm)" if planar else "z (mm)", fontsize=9)
-    fig.tight_layout()
-    guard_text(fig)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path, force=force, dpi=110)
 
 
-def trajectory(path, times, truth, estimates):
+def trajectory(path, times, truth, estimates, *, force=False):
     """Tip coordinates over time, estimated and true (rigs that track only the tip).
 
     truth : ndarray (n, 3) m; estimates : {model: ndarray (n, 3)} m; times : ndarray (n,) s.
@@ -91,13 +88,10 @@ def trajectory(path, times, truth, estimates):
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     axes[-1].set_xlabel("t (s)")
-    fig.tight_layout()
-    guard_text(fig)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path, force=force, dpi=110)
 
 
-def error_per_marker(path, errors, names):
+def error_per_marker(path, errors, names, *, force=False):
     """Mean error of each marker per model (seed 000 Fig. 7).
 
     errors : {model: ndarray (M,)} metres; names : M marker names.
@@ -113,13 +107,10 @@ def error_per_marker(path, errors, names):
     ax.set_yscale("log")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    guard_text(fig)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path, force=force, dpi=110)
 
 
-def error_histogram(path, errors, bins=40):
+def error_histogram(path, errors, bins=40, *, force=False):
     """Distribution of the errors of every marker and sample per model (seed 000 Fig. 8).
 
     errors : {model: ndarray, any shape} metres (non-finite values ignored).
@@ -139,14 +130,11 @@ def error_histogram(path, errors, bins=40):
     ax.set_ylabel("count")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    guard_text(fig)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path, force=force, dpi=110)
 
 
-def write_report_plots(report, folder: Path, panels: int = 6, *,
-                       configuration_errors=None) -> list[Path]:
+def write_report_plots(report, folder: Path, panels: int = 6, *, configuration_errors=None,
+                       force: bool = False) -> list[Path]:
     """The three figures of an estimate report into ``folder``; returns their paths.
 
     ``configuration_errors(path, models, calibration=...)``: the per-configuration errors of a
@@ -176,12 +164,12 @@ def write_report_plots(report, folder: Path, panels: int = 6, *,
             ests = {r.model: r.picked_points for r in same}
             titles = [f"sample {k}" for k in report.picks]
         path = folder / "overlay.png"
-        overlay(path, truth, ests, titles, planar=report.planar)
+        overlay(path, truth, ests, titles, planar=report.planar, force=force)
         written.append(path)
     elif report.truth_tip is not None:
         path = folder / "tip_trajectory.png"
         trajectory(path, report.times - report.times[0], report.truth_tip,
-                   {r.model: r.tip for r in done})
+                   {r.model: r.tip for r in done}, force=force)
         written.append(path)
     evaluate = report.evaluate
     per_marker = {}
@@ -190,21 +178,21 @@ def write_report_plots(report, folder: Path, panels: int = 6, *,
         ok = np.isfinite(e)
         per_marker[r.model] = np.where(ok, e, 0).sum(0) / np.maximum(ok.sum(0), 1)
     path = folder / "error_per_marker.png"
-    error_per_marker(path, per_marker, names)
+    error_per_marker(path, per_marker, names, force=force)
     written.append(path)
     path = folder / "error_histogram.png"
-    error_histogram(path, {r.model: r.errors[evaluate] for r in done})
+    error_histogram(path, {r.model: r.errors[evaluate] for r in done}, force=force)
     written.append(path)
     if report.configurations and len(names) > 1 and configuration_errors is not None:
         # seed 000 Fig. 6, both metrics
         errors = configuration_errors(report.input, [r.model for r in same],
                                       calibration=report.calibration)
-        written.append(boxplots(errors, folder / "configuration_boxplots.png"))
+        written.append(boxplots(errors, folder / "configuration_boxplots.png", force=force))
     return written
 
 
 def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: int = 28,
-             force: bool = True) -> Path:
+             force: bool = False) -> Path:
     """Seed 000 Fig. 6: per configuration, a box per model of its markers' errors.
 
     Top: marker-to-curve (the paper's Fig. 6 metric); bottom: point-to-point. Boxes: 25th-75th

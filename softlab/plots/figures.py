@@ -82,9 +82,12 @@ def guard_text(fig) -> int:
     return fixed
 
 
-def save_png(fig, path: str | os.PathLike, *, force: bool = True,
+def save_png(fig, path: str | os.PathLike, *, force: bool = False,
              inputs: Iterable[str | os.PathLike] = (), dpi: int = 110) -> Path:
-    """Guard the figure's text, write it as PNG (atomically) and close it."""
+    """Guard the figure's text, write it as PNG and close it: the output rule of every file
+    (:func:`softlab.store.atomic_output`: an existing file only with ``force``, never an input
+    of the command, a link replaced and never followed, written to the partial file created
+    exclusively and renamed into place)."""
     plt = pyplot()
     path = Path(path)
     try:
@@ -279,7 +282,7 @@ def move_figure(path: str | os.PathLike, output: str | os.PathLike, *,
 
 
 # --- calibration hysteresis ------------------------------------------------------------------
-def hysteresis_loops(cal, output: str | os.PathLike, *, force: bool = True) -> Path | None:
+def hysteresis_loops(cal, output: str | os.PathLike, *, force: bool = False) -> Path | None:
     """A calibration's reading against reference length, one loop per cycle and sensor.
 
     ``cal`` is a :class:`softlab.calibration.Calibration` whose ``points`` hold, per sensor,

@@ -15,7 +15,7 @@ from softlab.plots.figures import pyplot, save_png
 
 
 # --- figures ------------------------------------------------------------------------------
-def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool = True,
+def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool = False,
                   inputs=()) -> list[Path]:
     """Fig. 3 (tip paths, L(theta), c(theta) per length) and Fig. 4 (P vs theta) as PNG."""
     folder = Path(folder)

@@ -11,7 +11,7 @@ from softlab.errors import BadInput
 from softlab.plots.figures import pyplot, save_png, value_text
 
 
-def figures(result, folder: str | os.PathLike, *, force: bool = True) -> list[Path]:
+def figures(result, folder: str | os.PathLike, *, force: bool = False) -> list[Path]:
     """Fig. 6.4 (the path from above) and Fig. 6.5 (x, y, z over time) as PNG."""
     folder = Path(folder)
     if not folder.exists():

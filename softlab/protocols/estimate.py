@@ -489,7 +489,8 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
         from softlab.plots import estimates as plots
 
         report.plots = plots.write_report_plots(report, Path(plot_dir),
-                                                configuration_errors=configuration_errors)
+                                                configuration_errors=configuration_errors,
+                                                force=force)
     return report
 
 
