@@ -13,6 +13,8 @@ Everything inside is SI. Free-form numeric tables (``geometry``, actuator ``limi
 
 from __future__ import annotations
 
+import difflib
+import functools
 import os
 import re
 import tomllib
@@ -92,9 +94,13 @@ _BITS = _bits()
 
 #: Ranges of the keys of free-form numeric tables (geometry, actuator parameters), by pattern;
 #: a key matching none is any finite number (new keys stay welcome).
+#: Physical sizes lie between a micrometre and a kilometre (``length_m = 1e-300`` is a typo).
+SIZE_RANGE_M = (1e-6, 1e3)
 NUMBER_RULES: tuple[tuple[re.Pattern, Param], ...] = (
-    (re.compile(r"^(.*_)?(length|radius|diameter)_m$"), _positive("m", "a size")),
-    (re.compile(r"^(.*_)?rate_hz$"), _positive("Hz", "a rate")),
+    (re.compile(r"^(.*_)?(length|radius|diameter)_m$"),
+     Param(float, None, unit="m", doc="a size", min=SIZE_RANGE_M[0], max=SIZE_RANGE_M[1])),
+    (re.compile(r"^(.*_)?rate_hz$"), Param(float, None, unit="Hz", doc="a rate", min=0,
+                                          min_open=True, max=1e6)),
     (re.compile(r"^counts_per_rev$"), _positive("count/rev")),
     (re.compile(r"^(.*_)?count$"), _at_least_0("count", "a number of parts")),
     (re.compile(r"^(time_constant|ramp)_s$"), _at_least_0("s")),
@@ -152,8 +158,9 @@ _CHANNEL_SPEC: dict[str, Any] = {
     "unit": Param(UNITS),
     "description": Param(str, ""),
     "angle_rad": Param(float, None, unit="rad"),
-    "radius_m": _at_least_0("m", "distance from the centre line"),
-    "position_m": Param(float, None, unit="m"),
+    "radius_m": Param(float, None, unit="m", doc="distance from the centre line", min=0,
+                      max=SIZE_RANGE_M[1]),
+    "position_m": Param(float, None, unit="m", min=-SIZE_RANGE_M[1], max=SIZE_RANGE_M[1]),
     "noise": _at_least_0("", "the simulator's noise, in the channel's unit"),
     "conversion": _Nested("conversion", False),
 }
@@ -163,7 +170,8 @@ _ACTUATOR_SPEC: dict[str, Any] = {
     "kind": Param(ACTUATOR_KINDS),
     "description": Param(str, ""),
     "angle_rad": Param(float, None, unit="rad"),
-    "radius_m": _at_least_0("m", "distance from the centre line"),
+    "radius_m": Param(float, None, unit="m", doc="distance from the centre line", min=0,
+                      max=SIZE_RANGE_M[1]),
     "limits": _Nested("limits"),
     "parameters": _Nested(_ANY_NUMBERS, False),
 }
@@ -226,8 +234,8 @@ class _Validator:
         for key in data:
             if key not in spec:
                 allowed = ", ".join(spec)
-                raise RigError(f"{self.source}: unknown key '{_join(where, key)}' "
-                               f"(allowed here: {allowed})")
+                raise RigError(f"{self.source}: unknown key '{_join(where, key)}'"
+                               f"{_did_you_mean(key, spec)} (allowed here: {allowed})")
         for key, field_spec in spec.items():
             path = _join(where, key)
             if key not in data:
@@ -291,6 +299,9 @@ class _Validator:
             if not _NAME_RE.match(key) or not key.endswith(UNIT_SUFFIXES):
                 self.fail(sub, "a snake_case name ending in its unit (e.g. length_m, "
                           "pressure_pa, counts_per_rev)")
+            typo = _typo_of(key, known_number_keys())
+            if typo is not None:  # a new key is welcome; a known one misspelt is not
+                raise RigError(f"{self.source}: unknown key '{sub}' (did you mean '{typo}'?)")
             rule = _number_rule(key) if ranged else _FLOAT
             if rule.kind is int:  # free tables hold numbers; 10.0 bits is 10 bits
                 rule = Param(float, None, unit=rule.unit, min=rule.min, max=rule.max,
@@ -323,6 +334,62 @@ class _Validator:
 
 def _join(where: str, key: str) -> str:
     return f"{where}.{key}" if where else key
+
+
+def _did_you_mean(key: str, known) -> str:
+    near = difflib.get_close_matches(key, list(known), n=1, cutoff=0.6)
+    return f" (did you mean '{near[0]}'?)" if near else ""
+
+
+def _typo_of(key: str, known) -> str | None:
+    """The known key ``key`` misspells: two adjacent letters swapped, or one letter missing or
+    doubled (``lenght_m``, ``lengh_m``, ``lenggth_m`` for ``length_m``). A key one letter
+    *different* from a known one may be a new key (``mid_length_m`` beside ``min_length_m``)."""
+    if key in known:
+        return None
+    for k in sorted(known):
+        if len(k) == len(key):
+            diff = [i for i in range(len(k)) if k[i] != key[i]]
+            if (len(diff) == 2 and diff[1] == diff[0] + 1 and k[diff[0]] == key[diff[1]]
+                    and k[diff[1]] == key[diff[0]]):
+                return k
+        elif abs(len(k) - len(key)) == 1:
+            short, long = sorted((k, key), key=len)
+            if any(long[:i] + long[i + 1:] == short for i in range(len(long))) \
+                    and long[:-1].rstrip("0123456789") != short.rstrip("0123456789"):
+                return k
+    return None
+
+
+@functools.cache
+def known_number_keys() -> frozenset[str]:
+    """The keys of the free numeric tables (geometry, actuator limits and parameters) that the
+    built-in rigs use: a key close to one of them but not it is a typo (``lenght_m``)."""
+    keys: set[str] = set()
+    for path in RIGS_DIR.glob("*.toml"):
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        keys.update(data.get("geometry", {}))
+        for a in data.get("actuators", ()):
+            keys.update(a.get("limits", {}))
+            keys.update(a.get("parameters", {}))
+    return frozenset(keys)
+
+
+class Geometry(dict):
+    """A rig's geometry table: a missing key is a one-line RigError naming the rig and the key
+    (with the nearest key it has), never a KeyError."""
+
+    rig = ""
+
+    def __missing__(self, key: str):
+        raise RigError(f"rig '{self.rig}' has no geometry key '{key}'"
+                       f"{_did_you_mean(key, self)}")
+
+#: Names a channel may not take: the index columns of every stream (docs/format.md).
+RESERVED_CHANNELS = ("t", "seq", "board_time", "host_time")
 
 
 # --- the rig model -------------------------------------------------------------------------
@@ -421,6 +488,8 @@ def parse_rig(text: str, source: str = "<rig>", path: Path | None = None) -> Rig
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RigError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise RigError(f"{source}: tables or arrays nested too deep: not a rig file") from None
     v = _Validator(source)
     doc = v.table(data, _RIG_SPEC, "")
     if not _RIG_NAME_RE.match(doc["name"]):
@@ -435,14 +504,21 @@ def parse_rig(text: str, source: str = "<rig>", path: Path | None = None) -> Rig
                    "a snake_case name (lower-case letters, digits, '_')", name)
         if name in names[:i]:
             v.fail("channels", f"unique channel names ('{name}' appears twice)")
+        if name in RESERVED_CHANNELS:
+            v.fail(f"channels[{i}].name" if i < len(channels) else
+                   f"truth[{i - len(channels)}].name",
+                   f"a channel name other than {', '.join(RESERVED_CHANNELS)} (every stream's "
+                   "index columns)", name)
     actuators = tuple(Actuator(**a) for a in doc["actuators"])
     act_names = [a.name for a in actuators]
     if len(set(act_names)) != len(act_names):
         v.fail("actuators", "unique actuator names")
+    geometry = Geometry(doc["geometry"])
+    geometry.rig = doc["name"]
     return Rig(
         name=doc["name"], title=doc["title"], source=doc["source"],
         description=doc["description"].strip(), simulator=doc["simulator"],
-        geometry=doc["geometry"], serial=SerialSettings(**doc["serial"]),
+        geometry=geometry, serial=SerialSettings(**doc["serial"]),
         channels=channels, truth=truth, actuators=actuators, path=path, text=text,
     )
 

@@ -112,7 +112,7 @@ def test_parse_rejects_bad_rig_name():
 
 @pytest.mark.parametrize(("edit", "words"), [
     (lambda t: t.replace("length_m = 0.200", "length_m = -0.200", 1),
-     ["key 'geometry.length_m'", "must be more than 0 m", "-0.2"]),
+     ["key 'geometry.length_m'", "must be between 1e-06 and 1000 m", "-0.2"]),
     (lambda t: t.replace("spool_radius_m = 0.005", "spool_radius_m = 0.0", 1),
      ["spool_radius_m", "must be more than 0 m", "got 0"]),
     (lambda t: t.replace("adc_bits = 10", "adc_bits = 4000", 1),

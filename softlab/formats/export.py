@@ -1,7 +1,8 @@
 """Export a session file to CSV or MATLAB, for analysis without softlab (``softlab export``).
 
 * **CSV**: one file per stream group (``samples.csv``, ``truth.csv``, ``move.csv``, ...; a
-  nested group ``a/b`` becomes ``a__b.csv``) and ``events.csv``, in a folder. The header row names
+  nested group ``a/b`` becomes ``a__b.csv``; a name another group took already gets ``~2``:
+  :func:`csv_names`) and ``events.csv``, in a folder. The header row names
   every column with its unit in brackets (``t [s]``, ``stretch1 [ohm]``); values are SI, written
   as the shortest text that reads back to the same float64 (``repr``), ``nan`` where unknown.
   ``pandas.read_csv(path)`` or MATLAB's ``readtable`` read them with no options.
@@ -46,6 +47,30 @@ def default_output(path: str | os.PathLike, fmt: str) -> Path:
 def csv_name(group: str) -> str:
     """A stream group's CSV file name: ``samples.csv``; a nested ``a/b`` gives ``a__b.csv``."""
     return group.replace("/", "__") + ".csv"
+
+
+#: Longest CSV file name written (bytes; file systems allow 255).
+CSV_NAME_MAX = 200
+
+
+def csv_names(groups: list[str]) -> list[str]:
+    """One distinct file name per group, in order: :func:`csv_name`, except that a name taken
+    already (``a/b`` and ``a__b`` both give ``a__b.csv``; ``events.csv`` is the events'; names
+    differing only in case clash on some file systems) gets ``~2``, ``~3``, ... before
+    ``.csv``, and a name longer than :data:`CSV_NAME_MAX` bytes is cut (then numbered the same
+    way). No group is ever lost to another's file."""
+    taken = {"events.csv"}
+    out = []
+    for group in groups:
+        stem = csv_name(group)[:-4]
+        while len(stem.encode("utf-8")) > CSV_NAME_MAX - 12:
+            stem = stem[:-1]
+        name, k = f"{stem}.csv", 2
+        while name.lower() in taken:
+            name, k = f"{stem}~{k}.csv", k + 1
+        taken.add(name.lower())
+        out.append(name)
+    return out
 
 
 def csv_header(names, units) -> str:
@@ -128,7 +153,7 @@ def export_csv(path: str | os.PathLike, folder: str | os.PathLike, *,
             if not folder.parent.exists():
                 raise BadInput(f"the folder '{folder.parent}' does not exist")
             folder.mkdir()
-        targets = [folder / csv_name(g) for g in groups] + [folder / "events.csv"]
+        targets = [folder / name for name in csv_names(groups)] + [folder / "events.csv"]
         for target in targets:
             check_output(target, force)
         written = []
@@ -210,5 +235,5 @@ def export(path: str | os.PathLike, fmt: str, output: str | os.PathLike | None =
     return [export_mat(path, output, force=force)]
 
 
-__all__ = ["FORMATS", "csv_header", "csv_name", "default_output", "export", "export_csv",
-           "export_mat", "mat_contents", "matlab_name"]
+__all__ = ["FORMATS", "csv_header", "csv_name", "csv_names", "default_output", "export",
+           "export_csv", "export_mat", "mat_contents", "matlab_name"]
