@@ -896,7 +896,7 @@ def check_self_contained(f: h5py.File, path: str | os.PathLike) -> None:
         while stack:
             group, prefix, depth = stack.pop()
             for name in group:
-                where = f"{prefix}/{name}"
+                where = f"{prefix}/{name}" if prefix else name
                 _check_name(name, where, path)
                 link = group.get(name, getlink=True)
                 if isinstance(link, h5py.ExternalLink):

@@ -225,7 +225,7 @@ def register(app: typer.Typer) -> None:
         = None,
         rate: Annotated[float | None, typer.Option("--rate", help="Override the sample rate, Hz.")]
         = None,
-        material: Annotated[str | None, typer.Option(
+        material: Annotated[str | None, rig_option(
             "--material", help="I-Support: material curves, 'rig' (Table I) or a file made by "
             "electrolycra-load-unload.")] = None,
         set_: Annotated[list[str] | None, typer.Option(
@@ -241,9 +241,13 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.commands.ui import err, finish_run, out, print_result
         from softlab.formats.calibration import load_calibration
+        from softlab.store import check_output
 
         if not drift_threshold >= 0:
             raise BadInput(f"--drift-threshold must be 0 mm or more, got {drift_threshold:g}")
+        for path in (output, session):  # the output rule before any input is read
+            if path is not None:
+                check_output(path, force)
         old = load_calibration(compare) if compare is not None else None
         named = {"cycles": cycles, "steps": steps, "c_max_counts": c_max, "settle_s": settle,
                  "duration_s": duration, "rate_hz": rate}

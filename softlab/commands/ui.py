@@ -54,7 +54,7 @@ def _declare_inputs(value: Any) -> Any:
 
 
 def _declare_rig(value: Any) -> Any:
-    """A rig option names a built-in rig or a rig file: a file is an input."""
+    """An option naming a built-in rig (material, ...) or a file: a file is an input."""
     if value is not None and os.path.exists(value):
         _declare_inputs(Path(value))
     return value
@@ -77,7 +77,8 @@ def input_option(*names: str, **kwargs: Any) -> Any:
 
 
 def rig_option(*names: str, **kwargs: Any) -> Any:
-    """A ``typer.Option`` naming a rig or a rig file (a file is declared as an input)."""
+    """A ``typer.Option`` naming a rig or a rig file, or anything built in or a file (the
+    I-Support ``--material``): a file is declared as an input."""
     return typer.Option(*names, callback=_declare_rig, **kwargs)
 
 
