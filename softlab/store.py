@@ -21,7 +21,7 @@ import shutil
 import stat
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -881,48 +881,69 @@ def _hdf5_message(exc: BaseException) -> str:
     return text.split("(")[0].strip().rstrip(",") or type(exc).__name__
 
 
-def check_self_contained(f: h5py.File, path: str | os.PathLike) -> None:
+@dataclass(frozen=True)
+class Entry:
+    """One object of a checked file, as :func:`check_self_contained` found it."""
+
+    kind: str                      # "group" or "dataset"
+    shape: tuple[int, ...] = ()    # a dataset's
+    dtype_kind: str = ""           # a dataset's numpy kind: f, i, u, b, S, O, U, V, ...
+    oid: Any = field(default=None, compare=False, repr=False)  # a group's low-level id
+
+
+#: HDF5 type classes as numpy kinds (what the structure checks compare; cheaper than a dtype).
+_H5T_KINDS = {h5py.h5t.INTEGER: "i", h5py.h5t.FLOAT: "f", h5py.h5t.STRING: "S",
+              h5py.h5t.ENUM: "b", h5py.h5t.BITFIELD: "u"}
+
+
+def check_self_contained(f: h5py.File, path: str | os.PathLike) -> dict[str, Entry]:
     """Refuse (one-line SessionFileError) an HDF5 file that is not self-contained or not
     shaped like a softlab file: an external link, a soft link that does not resolve inside the
     file, a dataset stored outside the file (external storage) or made of other datasets
     (virtual), groups nested deeper than :data:`MAX_DEPTH`, more than :data:`MAX_OBJECTS`
     objects, a name longer than :data:`MAX_NAME_BYTES` bytes or with control characters. Every
-    link is looked at without being followed; each object is visited once (hard-link cycles
-    end). HDF5 errors met on the way (a damaged file) are refused the same way."""
+    link is looked at without being followed; each group is visited once (hard-link cycles
+    end). HDF5 errors met on the way (a damaged file) are refused the same way. Returns every
+    object reached by hard links, by path (HDF5's low-level calls: a session's few dozen
+    objects take about a millisecond)."""
     where = "/"
+    index: dict[str, Entry] = {}
     try:
         seen: set[Any] = set()
-        stack: list[tuple[h5py.Group, str, int]] = [(f, "", 0)]
+        stack: list[tuple[Any, str, int]] = [(f.id, "", 0)]
         while stack:
-            group, prefix, depth = stack.pop()
-            for name in group:
+            gid, prefix, depth = stack.pop()
+            links: list[tuple[bytes, int]] = []
+            gid.links.iterate(lambda name, info, out=links: out.append((name, info.type)),
+                              info=True)
+            for raw, kind in links:
+                name = raw.decode("utf-8", "surrogateescape")
                 where = f"{prefix}/{name}" if prefix else name
                 _check_name(name, where, path)
-                link = group.get(name, getlink=True)
-                if isinstance(link, h5py.ExternalLink):
+                if kind == h5py.h5l.TYPE_EXTERNAL:
+                    target = gid.links.get_val(raw)[0].decode("utf-8", "replace")
                     raise SessionFileError(
-                        f"'{path}' links '{where}' to another file ('{link.filename}'): softlab "
+                        f"'{path}' links '{where}' to another file ('{target}'): softlab "
                         "files are self-contained; not read")
-                if isinstance(link, h5py.SoftLink):
-                    target = group.get(name, getlink=False, default=None)
-                    if target is None:
+                if kind == h5py.h5l.TYPE_SOFT:
+                    target = gid.links.get_val(raw).decode("utf-8", "replace")
+                    try:
+                        h5py.h5o.open(gid, raw)
+                    except (KeyError, RuntimeError, OSError, ValueError):
                         raise SessionFileError(f"'{path}' has a soft link '{where}' to "
-                                               f"'{link.path}', which is not in the file")
-                    continue  # the object itself is visited through its hard link
-                obj = group.get(name)
-                info = h5py.h5o.get_info(obj.id)
-                key = getattr(info, "addr", None)
-                key = hash(obj.id) if key is None else key
-                if key in seen:
-                    continue
-                seen.add(key)
-                if len(seen) > MAX_OBJECTS:
+                                               f"'{target}', which is not in the file") from None
+                    continue  # the object itself is reached through its hard link
+                if kind != h5py.h5l.TYPE_HARD:
+                    raise SessionFileError(f"'{path}' has a link '{where}' of a kind softlab "
+                                           "files never hold (user-defined): not read")
+                obj = h5py.h5o.open(gid, raw)
+                if len(index) >= MAX_OBJECTS:
                     raise SessionFileError(f"'{path}' holds more than {MAX_OBJECTS:,} objects: "
                                            "not a softlab file")
-                for attr in obj.attrs:
-                    _check_name(attr, f"{where} (attribute)", path)
-                if isinstance(obj, h5py.Dataset):
-                    dcpl = obj.id.get_create_plist()
+                h5py.h5a.iterate(obj, lambda a, where=where: _check_name(
+                    a.decode("utf-8", "surrogateescape"), f"{where} (attribute)", path))
+                if isinstance(obj, h5py.h5d.DatasetID):
+                    dcpl = obj.get_create_plist()
                     if dcpl.get_external_count():
                         raise SessionFileError(
                             f"'{path}' stores the data of '{where}' in another file "
@@ -931,16 +952,25 @@ def check_self_contained(f: h5py.File, path: str | os.PathLike) -> None:
                         raise SessionFileError(
                             f"'{path}' has a virtual dataset '{where}' (made of other files' "
                             "data): softlab files are self-contained; not read")
-                elif isinstance(obj, h5py.Group):
+                    space = obj.get_space()
+                    index[where] = Entry("dataset", tuple(space.get_simple_extent_dims()),
+                                         _H5T_KINDS.get(obj.get_type().get_class(), "V"))
+                elif isinstance(obj, h5py.h5g.GroupID):
+                    key = h5py.h5o.get_info(obj).addr
+                    if key in seen:
+                        continue
+                    seen.add(key)
                     if depth + 1 >= MAX_DEPTH:
                         raise SessionFileError(f"'{path}' nests groups more than {MAX_DEPTH} "
                                                f"deep (at '{where[:80]}...'): not a softlab file")
+                    index[where] = Entry("group", oid=obj)
                     stack.append((obj, where, depth + 1))
     except SessionFileError:
         raise
     except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
         raise SessionFileError(f"'{path}' is damaged: HDF5 cannot read '{where[:80]}' "
                                f"({_hdf5_message(exc)})") from None
+    return index
 
 
 def _check_name(name: str, where: str, path) -> None:
@@ -959,6 +989,11 @@ def open_h5(path: str | os.PathLike) -> h5py.File:
     it closed) opens that file instead. Only a self-contained file is opened
     (:func:`check_self_contained`).
     """
+    return _open_checked(path)[0]
+
+
+def _open_checked(path: str | os.PathLike) -> tuple[h5py.File, dict[str, Entry]]:
+    """:func:`open_h5`, with the objects :func:`check_self_contained` found."""
     path = readable_path(path)
     try:
         is_hdf5 = h5py.is_hdf5(path)
@@ -979,11 +1014,11 @@ def open_h5(path: str | os.PathLike) -> h5py.File:
         raise SessionFileError(f"'{path}' is truncated or corrupt: HDF5 cannot open it "
                                f"({msg})") from None
     try:
-        check_self_contained(f, path)
+        index = check_self_contained(f, path)
     except BaseException:
         f.close()
         raise
-    return f
+    return f, index
 
 
 def open_h5_update(path: str | os.PathLike) -> h5py.File:
@@ -1037,7 +1072,7 @@ class SessionReader:
 
     def __init__(self, path: str | os.PathLike):
         self.path = readable_path(path)
-        self.file = open_h5(self.path)
+        self.file, index = _open_checked(self.path)
         try:
             fmt = self.file.attrs.get("format")
             if isinstance(fmt, bytes):
@@ -1055,7 +1090,7 @@ class SessionReader:
             if version < 1:
                 raise SessionFileError(f"'{self.path}' has format version {version}: versions "
                                        "start at 1; not a softlab session")
-            self._check_structure()
+            self._check_structure(index)
         except SessionFileError:
             self.file.close()
             raise
@@ -1070,37 +1105,26 @@ class SessionReader:
     def _bad(self, what: str) -> SessionFileError:
         return SessionFileError(f"'{self.path}' is not a valid softlab session: {what}")
 
-    def _column(self, group: h5py.Group, gpath: str, name: str, kinds: str) -> None:
-        if name not in group:
+    def _column(self, index: dict[str, Entry], gpath: str, name: str, kinds: str) -> None:
+        entry = index.get(f"{gpath}/{name}")
+        if entry is None:
             raise self._bad(f"the stream '{gpath}' lists the channel '{name}' but has no "
                             "such dataset")
-        ds = group.get(name)
-        if not isinstance(ds, h5py.Dataset):
+        if entry.kind != "dataset":
             raise self._bad(f"'{gpath}/{name}' is a group, not a dataset")
-        if ds.ndim != 1:
-            raise self._bad(f"'{gpath}/{name}' has shape {ds.shape}, not one value per row")
-        if ds.dtype.kind not in kinds:
-            raise self._bad(f"'{gpath}/{name}' holds {ds.dtype} values, not numbers")
+        if len(entry.shape) != 1:
+            raise self._bad(f"'{gpath}/{name}' has shape {entry.shape}, not one value per row")
+        if entry.dtype_kind not in kinds:
+            raise self._bad(f"'{gpath}/{name}' holds values of kind '{entry.dtype_kind}', "
+                            "not numbers")
 
-    def _check_structure(self) -> None:
+    def _check_structure(self, index: dict[str, Entry]) -> None:
         """The structure every reader relies on (docs/format.md): stream groups, their
         ``channels`` attribute and columns, the event log and the wire bytes."""
-        f = self.file
         for name in ("samples", "truth", "events", "wire", "estimates"):
-            if name in f and not isinstance(f.get(name), h5py.Group):
+            if name in index and index[name].kind != "group":
                 raise self._bad(f"'{name}' is a dataset, not a group")
-        groups: list[tuple[str, h5py.Group]] = []
-        stack: list[tuple[str, h5py.Group]] = [("", f)]
-        while stack:  # hard links only (check_self_contained bounded the depth and count)
-            prefix, g = stack.pop()
-            for name in g:
-                if not isinstance(g.get(name, getlink=True), h5py.HardLink):
-                    continue
-                obj = g.get(name)
-                if isinstance(obj, h5py.Group):
-                    path = f"{prefix}{name}"
-                    groups.append((path, obj))
-                    stack.append((path + "/", obj))
+        groups = [(p, h5py.Group(e.oid)) for p, e in index.items() if e.kind == "group"]
         for gpath, g in groups:
             if _s(g.attrs.get("kind", "")) != "stream":
                 continue
@@ -1121,32 +1145,27 @@ class SessionReader:
                 if name in STREAM_INDEX:
                     raise self._bad(f"the stream '{gpath}' lists '{name}' as a channel; it "
                                     "is an index column")
-            self._column(g, gpath, "t", "f")
-            self._column(g, gpath, "seq", "iu")
-            self._column(g, gpath, "board_time", "fiu")
-            self._column(g, gpath, "host_time", "fiu")
+            self._column(index, gpath, "t", "f")
+            self._column(index, gpath, "seq", "iu")
+            self._column(index, gpath, "board_time", "fiu")
+            self._column(index, gpath, "host_time", "fiu")
             for name in channels:
-                self._column(g, gpath, name, "fiub")
-        if "events" in f:
-            ev = f["events"]
+                self._column(index, gpath, name, "fiub")
+        if "events" in index:
             for name, kinds in (("t", "fiu"), ("kind", "OSU"), ("detail", "OSU")):
-                if name not in ev or not isinstance(ev.get(name), h5py.Dataset):
+                entry = index.get(f"events/{name}")
+                if entry is None or entry.kind != "dataset":
                     raise self._bad(f"the event log has no '{name}' dataset")
-                ds = ev[name]
-                if ds.ndim != 1 or ds.dtype.kind not in kinds:
-                    raise self._bad(f"the event log's '{name}' is {ds.dtype} of shape "
-                                    f"{ds.shape}, not one "
+                if len(entry.shape) != 1 or entry.dtype_kind not in kinds:
+                    raise self._bad(f"the event log's '{name}' has shape {entry.shape} and "
+                                    f"kind '{entry.dtype_kind}', not one "
                                     f"{'time' if name == 't' else 'text'} per event")
-        if "wire" in f:
-            w = f["wire"]
-            for d in ("rx", "tx"):
-                for part in ("bytes", "t", "end"):
-                    name = f"{d}_{part}"
-                    if name in w:
-                        ds = w.get(name)
-                        if not isinstance(ds, h5py.Dataset) or ds.ndim != 1 \
-                                or ds.dtype.kind not in "fiu":
-                            raise self._bad(f"'wire/{name}' is not a column of numbers")
+        for d in ("rx", "tx"):
+            for part in ("bytes", "t", "end"):
+                entry = index.get(f"wire/{d}_{part}")
+                if entry is not None and (entry.kind != "dataset" or len(entry.shape) != 1
+                                          or entry.dtype_kind not in "fiu"):
+                    raise self._bad(f"'wire/{d}_{part}' is not a column of numbers")
 
     def __enter__(self) -> SessionReader:
         return self
