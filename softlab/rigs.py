@@ -553,6 +553,8 @@ def load_rig(spec: str | os.PathLike) -> Rig:
     spec_str = os.fspath(spec)
     if _looks_like_path(spec_str):
         path = Path(spec_str)
+        if path.exists() and not path.is_file():  # a FIFO or a device: never opened
+            raise RigError(f"rig file '{path}' is not a regular file")
         if not path.is_file():
             raise RigError(f"rig file '{path}' does not exist")
     else:
