@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"softlab: internal error: {name}: {exc} "
               "(run with --debug for the traceback, and please report it)", file=sys.stderr)
         return 1
+    finally:
+        if "softlab.store" in sys.modules:  # the declared inputs were this command's only
+            sys.modules["softlab.store"].begin_command()
 
 
 if __name__ == "__main__":  # pragma: no cover

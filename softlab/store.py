@@ -129,11 +129,12 @@ def begin_command(args: Iterable[str] = ()) -> None:
 def in_use(path: str | os.PathLike) -> bool:
     """Whether another softlab writer holds ``path`` (its lock); False if it does not exist.
 
-    Only a regular file is probed (never a FIFO or a device: opening one can block or act)."""
+    Only a regular file (or a link to one) is probed: never a FIFO or a device, whose opening
+    can block or act."""
     try:
-        if not stat.S_ISREG(os.lstat(path).st_mode):
+        if not stat.S_ISREG(os.stat(path).st_mode):
             return False
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | _NOFOLLOW)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError:
         return False
     try:

@@ -431,3 +431,16 @@ def test_groups_whose_csv_names_collide_each_get_their_own_file(tmp_path, cli, r
         return np.array([float(row[k]) for row in rows[1:]])
     got = {column("a__b.csv")[1], column("a__b~2.csv")[1]}
     assert got == {want["a/b"][1], want["a__b"][1]}  # both groups, bit for bit
+
+
+def test_a_commands_inputs_are_forgotten_when_it_ends(tmp_path, cli, run):
+    """Declared inputs belong to one command: after it, the same process may write that file."""
+    from softlab.store import ColumnSpec, SessionWriter
+
+    assert cli("inspect", run).code == 0
+    w = SessionWriter(run, rig_text="", rig_name="r", device_url="sim://x",
+                      device_info={"protocol": 1}, protocol="record", params={},
+                      streams={"samples": [ColumnSpec("a", "m")]}, force=True)
+    w.close("ok")
+    with SessionReader(run) as r:
+        assert r.attr("rig_name") == "r"
