@@ -7,8 +7,8 @@
   bare ``h5py.File(path, "r")`` of the same file, for the shipped replays;
 * loading a trained random-forest contact model with its internals validated against skops'
   load alone;
-* a partial file created exclusively (``O_EXCL | O_NOFOLLOW``, locked, inode checked at
-  rename) against a plain ``open(..., "w")`` + ``os.replace``.
+* a partial file created exclusively (``O_EXCL | O_NOFOLLOW``, locked, inode checked before
+  it is removed) against a plain ``open(..., "w")``, write, close and unlink.
 """
 
 from __future__ import annotations
@@ -84,26 +84,32 @@ def model() -> None:
 
 
 def partial_files() -> None:
+    """Creating, writing and removing a partial file: the store's (O_EXCL | O_NOFOLLOW, flock,
+    the inode checked before the removal) against a plain open/write/close/unlink. The commit's
+    fsyncs are left out of both: they are the disk's time, not the mechanism's."""
     with tempfile.TemporaryDirectory() as tmp:
         target = Path(tmp) / "out.bin"
+        data = b"x" * 4096
 
         def plain():
             part = target.with_name(target.name + ".tmp")
             with open(part, "wb") as fh:
-                fh.write(b"x" * 4096)
-            os.replace(part, target)
+                fh.write(data)
+            part.unlink()
 
         def exclusive():
-            out = PartialOutput(target, force=True)
-            os.write(out.fd, b"x" * 4096)
-            out.commit()
+            out = PartialOutput(target)
+            os.write(out.fd, data)
+            out.abort()
 
-        p, e = _best(plain), _best(exclusive)
-        print(f"partial file 4 KiB: plain {p * 1e6:.0f} us, exclusive+locked+checked "
-              f"{e * 1e6:.0f} us, ratio {e / p:.1f} (the fsyncs of commit included)")
+        p, e = _best(plain, number=200), _best(exclusive, number=200)
+        print(f"partial file 4 KiB (create, write, remove): plain {p * 1e6:.0f} us, "
+              f"exclusive+locked+checked {e * 1e6:.0f} us, ratio {e / p:.1f}")
 
 
 if __name__ == "__main__":
-    sessions()
-    model()
-    partial_files()
+    import sys
+
+    parts = {"sessions": sessions, "model": model, "partial": partial_files}
+    for name in sys.argv[1:] or parts:
+        parts[name]()
