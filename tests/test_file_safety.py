@@ -97,9 +97,10 @@ def test_figures_are_replaced_only_with_force_and_links_are_replaced_not_followe
     figs.mkdir()
     old = figs / "error_histogram.png"
     old.write_bytes(b"an older figure")
-    result = cli("estimate", run, "--model", "cc", "--plot", figs)
+    result = cli("estimate", run, "--model", "cc", "--plot", figs, "-o", tmp_path / "est.h5")
     assert_one_line_error(result, 2, "already exists", "--force")
     assert old.read_bytes() == b"an older figure"
+    assert not (tmp_path / "est.h5").exists()  # refused before the work, not after it
     victim = tmp_path / "victim.txt"
     victim.write_bytes(b"not a figure")
     old.unlink()
@@ -108,6 +109,20 @@ def test_figures_are_replaced_only_with_force_and_links_are_replaced_not_followe
     assert victim.read_bytes() == b"not a figure"
     assert not old.is_symlink() and old.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(figs.glob("*.part"))
+
+
+def test_calibrate_and_train_contact_refuse_existing_figures_before_they_run(tmp_path, cli, run):
+    figs = tmp_path / "figs"
+    figs.mkdir()
+    (figs / "calibration-fit.png").write_bytes(b"old")
+    (figs / "confusion.png").write_bytes(b"old")
+    result = cli("calibrate", "-d", VSIM, "-p", "sperling-cycles", "-o", tmp_path / "cal.h5",
+                 "--plot", figs)
+    assert_one_line_error(result, 2, "calibration-fit.png", "already exists")
+    assert not (tmp_path / "cal.h5").exists() and not (tmp_path / "cal-run.h5").exists()
+    result = cli("train-contact", run, "-o", tmp_path / "m.skops", "--plot", figs)
+    assert_one_line_error(result, 2, "confusion.png", "already exists")
+    assert {p.read_bytes() for p in figs.iterdir()} == {b"old"}
 
 
 def test_control_refuses_its_existing_figure_before_it_runs(tmp_path, cli):

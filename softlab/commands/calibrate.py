@@ -248,6 +248,11 @@ def register(app: typer.Typer) -> None:
         for path in (output, session):  # the output rule before any input is read
             if path is not None:
                 check_output(path, force)
+        if plot is not None:
+            from softlab.plots.calibration import FIGURES
+            from softlab.plots.figures import check_figures
+
+            check_figures(plot, FIGURES, force)
         old = load_calibration(compare) if compare is not None else None
         named = {"cycles": cycles, "steps": steps, "c_max_counts": c_max, "settle_s": settle,
                  "duration_s": duration, "rate_hz": rate}

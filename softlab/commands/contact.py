@@ -289,6 +289,11 @@ def register(app: typer.Typer) -> None:
 
         files = distinct_inputs(files, "campaign file")  # a trial counts once
         check_output(output, force, inputs=files)
+        if plot is not None:
+            from softlab.plots.contact import FIGURES
+            from softlab.plots.figures import check_figures
+
+            check_figures(plot, FIGURES, force)
         result = pc.train_features(files, classifier, seed, features=features,
                                    preprocess=preprocess, save=save, with_ablation=with_ablation,
                                    with_importances=with_importances)

@@ -6,6 +6,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+#: The files :func:`write_plots` may write (which ones depends on the calibration).
+FIGURES = ("calibration-process.png", "calibration-fit.png", "hysteresis-loops.png",
+           "load-unload.png", "strip-lengths.png")
+
 
 def write_plots(directory: Path, cal, rec, *, force: bool = False) -> list[Path]:
     """PNG figures of the calibration (Fig. 6.1 / 6.2 of seed 003; Fig. 4 of seed 002).
@@ -96,4 +100,4 @@ def write_plots(directory: Path, cal, rec, *, force: bool = False) -> list[Path]
     return files
 
 
-__all__ = ["write_plots"]
+__all__ = ["FIGURES", "write_plots"]

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+#: The files :func:`write_plots` writes.
+FIGURES = ("confusion.png", "classifiers.png")
+
 
 def write_plots(folder: Path, evaluations, chosen, *, force: bool = False) -> list[Path]:
     """confusion.png (the saved classifier, held-out trials) and classifiers.png."""
@@ -50,4 +53,4 @@ def write_plots(folder: Path, evaluations, chosen, *, force: bool = False) -> li
     return paths
 
 
-__all__ = ["write_plots"]
+__all__ = ["FIGURES", "write_plots"]

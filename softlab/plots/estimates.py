@@ -24,6 +24,11 @@ COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab
            "continuous": "tab:purple", "discs": "tab:orange"}
 
 
+#: The files :func:`write_report_plots` may write (which ones depends on the report).
+REPORT_FIGURES = ("overlay.png", "tip_trajectory.png", "error_per_marker.png",
+                  "error_histogram.png", "configuration_boxplots.png")
+
+
 def _colour(name: str, k: int) -> str:
     return COLOURS.get(name, f"C{k % 10}")
 
@@ -229,5 +234,5 @@ def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: i
     return save_png(fig, output, force=force, inputs=[report.input])
 
 
-__all__ = ["boxplots", "error_histogram", "error_per_marker", "overlay", "trajectory",
-           "write_report_plots"]
+__all__ = ["REPORT_FIGURES", "boxplots", "error_histogram", "error_per_marker", "overlay",
+           "trajectory", "write_report_plots"]

@@ -100,6 +100,17 @@ def save_png(fig, path: str | os.PathLike, *, force: bool = False,
     return path
 
 
+def check_figures(folder: str | os.PathLike, names: Iterable[str], force: bool) -> None:
+    """The output rule for the figures a command will write into ``folder``, checked before
+    its work starts (so a run is not lost to a figure refused at its end)."""
+    from softlab.store import check_output
+
+    folder = Path(folder)
+    if folder.is_dir():
+        for name in names:
+            check_output(folder / name, force)
+
+
 def _display(unit: str) -> tuple[float, str]:
     return DISPLAY_UNITS.get(unit, (1.0, unit))
 

@@ -377,6 +377,11 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
     """
     input_path = Path(input_path)
     names = model_names(model)
+    if plot_dir is not None:  # the figures' output rule before the work, not after it
+        from softlab.plots.estimates import REPORT_FIGURES
+        from softlab.plots.figures import check_figures
+
+        check_figures(plot_dir, REPORT_FIGURES, force)
     if output is not None:
         output = Path(output)
         if output.exists() and input_path.exists() and output.resolve() == input_path.resolve():
