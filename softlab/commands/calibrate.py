@@ -16,6 +16,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import input_option, output_option, rig_option
 from softlab.errors import BadInput
 
 DEFAULT_DRIFT_MM = 1.0
@@ -190,14 +191,14 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], "
             "replay://FILE.h5, /dev/ttyACM0 or a pyserial URL.")] = "sim://sperling-arm",
-        output: Annotated[Path, typer.Option(
+        output: Annotated[Path, output_option(
             "--output", "-o", help="Standalone calibration file to write (.h5).")]
         = Path("calibration.h5"),
-        session: Annotated[Path | None, typer.Option(
+        session: Annotated[Path | None, output_option(
             "--session", help="Session file of the run (default: OUTPUT-run.h5).")] = None,
-        rig: Annotated[str | None, typer.Option(
+        rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or file; by default the board's identification.")] = None,
-        compare: Annotated[Path | None, typer.Option(
+        compare: Annotated[Path | None, input_option(
             "--compare", help="An earlier calibration (.h5): report the drift against it.")]
         = None,
         drift_threshold: Annotated[float, typer.Option(
@@ -205,7 +206,7 @@ def register(app: typer.Typer) -> None:
         = DEFAULT_DRIFT_MM,
         as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")]
         = False,
-        plot: Annotated[Path | None, typer.Option(
+        plot: Annotated[Path | None, output_option(
             "--plot", help="Write PNG figures into this folder.")] = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
         = False,
@@ -224,7 +225,7 @@ def register(app: typer.Typer) -> None:
         = None,
         rate: Annotated[float | None, typer.Option("--rate", help="Override the sample rate, Hz.")]
         = None,
-        material: Annotated[str | None, typer.Option(
+        material: Annotated[str | None, rig_option(
             "--material", help="I-Support: material curves, 'rig' (Table I) or a file made by "
             "electrolycra-load-unload.")] = None,
         set_: Annotated[list[str] | None, typer.Option(
@@ -240,9 +241,18 @@ def register(app: typer.Typer) -> None:
         """
         from softlab.commands.ui import err, finish_run, out, print_result
         from softlab.formats.calibration import load_calibration
+        from softlab.store import check_output
 
         if not drift_threshold >= 0:
             raise BadInput(f"--drift-threshold must be 0 mm or more, got {drift_threshold:g}")
+        for path in (output, session):  # the output rule before any input is read
+            if path is not None:
+                check_output(path, force)
+        if plot is not None:
+            from softlab.plots.calibration import FIGURES
+            from softlab.plots.figures import check_figures
+
+            check_figures(plot, FIGURES, force)
         old = load_calibration(compare) if compare is not None else None
         named = {"cycles": cycles, "steps": steps, "c_max_counts": c_max, "settle_s": settle,
                  "duration_s": duration, "rate_hz": rate}
@@ -263,7 +273,8 @@ def register(app: typer.Typer) -> None:
             from softlab.plots.calibration import write_plots
             from softlab.protocols.calibrate import read_recording
 
-            for f in write_plots(plot, outcome.calibration, read_recording(outcome.session)):
+            for f in write_plots(plot, outcome.calibration, read_recording(outcome.session),
+                                 force=force):
                 err.print(f"figure → {f}")
         if as_json:
             data = {**outcome.report, "output": str(output), "device": device}

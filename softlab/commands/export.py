@@ -11,6 +11,8 @@ from typing import Annotated
 
 import typer
 
+from softlab.commands.ui import input_argument, output_option
+
 
 def export_file(path: Path, fmt: str = "csv", force: bool = False) -> dict:
     """One file of ``softlab export A.h5 B.h5 ...`` (in a worker): what it wrote."""
@@ -25,13 +27,13 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def export(
-        files: Annotated[list[Path], typer.Argument(
+        files: Annotated[list[Path], input_argument(
             help="Session files (.h5); several are exported in parallel (--jobs), each "
             "beside its input.", show_default=False)],
         fmt: Annotated[str, typer.Option(
             "--format", "-f", help="csv (a folder: one file per stream group, units in the "
             "header) or mat (one MATLAB file: a struct per group, attributes kept).")] = "csv",
-        output: Annotated[Path | None, typer.Option(
+        output: Annotated[Path | None, output_option(
             "--output", "-o", help="Folder (csv) or .mat file to write; default beside the "
             "input: RUN-csv/ or RUN.mat.")] = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
