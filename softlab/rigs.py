@@ -158,6 +158,19 @@ _CHANNEL_SPEC: dict[str, Any] = {
     "conversion": _Nested("conversion", False),
 }
 
+#: Where a truth channel comes from: a ``tracker`` (motion capture, EM tracker: a lab has it) or
+#: the ``simulator`` alone (exact strip lengths, exact curvatures: for scoring in tests only).
+TRUTH_SOURCES = ("tracker", "simulator")
+#: The tracker coordinate a truth channel takes from its body or marker.
+TRUTH_AXES = ("x", "y", "z", "qx", "qy", "qz", "qw", "yaw")
+_TRUTH_SPEC: dict[str, Any] = {
+    **_CHANNEL_SPEC,
+    "source": Param(TRUTH_SOURCES, "tracker", doc="a tracker or the simulator alone"),
+    "body": Param(str, None, doc="the tracker's rigid body, sensor or marker (default: the "
+                  "name before the last '_')"),
+    "axis": Param(TRUTH_AXES, None, doc="its coordinate (default: the name after the last '_')"),
+}
+
 _ACTUATOR_SPEC: dict[str, Any] = {
     "name": Param(str),
     "kind": Param(ACTUATOR_KINDS),
@@ -186,7 +199,7 @@ _RIG_SPEC: dict[str, Any] = {
     "geometry": _Nested(_ANY_NUMBERS),
     "serial": _Nested(_SERIAL_SPEC),
     "channels": _Nested([_CHANNEL_SPEC]),
-    "truth": _Nested([_CHANNEL_SPEC], False, ()),
+    "truth": _Nested([_TRUTH_SPEC], False, ()),
     "actuators": _Nested([_ACTUATOR_SPEC], False, ()),
 }
 
@@ -339,6 +352,19 @@ class Channel:
     position_m: float | None = None
     noise: float | None = None
     conversion: dict[str, Any] | None = None
+    source: str = "tracker"   # truth channels: "tracker" or "simulator" (TRUTH_SOURCES)
+    body: str | None = None   # truth channels: the tracker body / marker that feeds it
+    axis: str | None = None   # truth channels: its coordinate (TRUTH_AXES)
+
+    @property
+    def feed(self) -> tuple[str, str] | None:
+        """(body, axis) of the tracker that feeds this truth channel; None for a channel only
+        a simulator has, or a name that says neither (``tip_x`` -> ("tip", "x"))."""
+        if self.source != "tracker":
+            return None
+        body, _, axis = self.name.rpartition("_")
+        body, axis = self.body or body, self.axis or axis
+        return (body, axis) if body and axis in TRUTH_AXES else None
 
 
 @dataclass(frozen=True)
@@ -393,6 +419,16 @@ class Rig:
     @property
     def truth_names(self) -> list[str]:
         return [c.name for c in self.truth]
+
+    @property
+    def tracker_truth(self) -> list[Channel]:
+        """The truth channels a tracker feeds (a lab has them), in the file's order."""
+        return [c for c in self.truth if c.feed is not None]
+
+    @property
+    def simulator_truth_names(self) -> list[str]:
+        """Truth channels only a simulator has: for scoring in tests, never for a protocol."""
+        return [c.name for c in self.truth if c.feed is None]
 
     def channel(self, name: str) -> Channel:
         for c in (*self.channels, *self.truth):

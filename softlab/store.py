@@ -868,6 +868,31 @@ class SessionReader:
                                                            *self.channel_names(group)]
         return {name: g[name][start:stop] for name in names}
 
+    def truth_on_samples(self, columns: Iterable[str] | None = None,
+                         stop: int | None = None) -> dict[str, np.ndarray]:
+        """Truth channels at the board's sample times (the first ``stop`` samples).
+
+        The one place truth meets the samples. A ``truth`` group kept row for row with the
+        samples (a twin's truth on the side: ``clock = "samples"`` or no clock) is sliced; a
+        tracker's own stream (``clock = "tracker"``) is interpolated linearly at each sample's
+        ``t``, NaN outside the frames' span and across a gap of more than 3 frame periods; its
+        frames' times are then the tracker's own clock plus the offset measured over the whole
+        run (``clock_offset_s``), where the file has one.
+        """
+        if not self.has_stream("truth"):
+            raise SessionFileError(f"'{self.path}' has no 'truth' stream")
+        names = list(columns) if columns is not None else self.channel_names("truth")
+        n = self.stream_length("samples")
+        stop = n if stop is None else min(stop, n)
+        if _s(self.file["truth"].attrs.get("clock", "samples")) != "tracker":
+            stop = min(stop, self.stream_length("truth"))
+            return self.stream("truth", names, stop=stop)
+        t = self.file["samples"]["t"][:stop]
+        truth = self.stream("truth", ["t", "board_time", *names])
+        offset = self.file["truth"].attrs.get("clock_offset_s", np.nan)
+        frame_t = truth["board_time"] + offset if np.isfinite(offset) else truth["t"]
+        return interpolate_frames(frame_t, {k: truth[k] for k in names}, t)
+
     def stream_groups(self) -> list[str]:
         """Paths of every stream group in the file (``samples``, ``truth``, ``move``, ...)."""
         found: list[str] = []
@@ -957,6 +982,34 @@ class SessionReader:
             "stop_reason": self.attr("stop_reason") if self.complete else None,
             "created_utc": self.attr("created_utc"),
         }
+
+
+def interpolate_frames(frame_t: np.ndarray, values: dict[str, np.ndarray], t: np.ndarray,
+                       max_gap_periods: float = 3.0) -> dict[str, np.ndarray]:
+    """Tracker frames (times ``frame_t``, s) at times ``t`` (s): linear, NaN outside the
+    frames' span or inside a gap longer than ``max_gap_periods`` median frame periods. The
+    returned dict also has ``t``."""
+    frame_t = np.asarray(frame_t, float)
+    t = np.asarray(t, float)
+    out: dict[str, np.ndarray] = {"t": t}
+    keep = np.isfinite(frame_t)
+    frame_t = frame_t[keep]
+    if len(frame_t) < 2:
+        return {**out, **{k: np.full(len(t), np.nan) for k in values}}
+    order = np.argsort(frame_t, kind="stable")
+    frame_t = frame_t[order]
+    period = float(np.median(np.diff(frame_t)))
+    right = np.clip(np.searchsorted(frame_t, t), 1, len(frame_t) - 1)
+    gap = frame_t[right] - frame_t[right - 1]
+    bad = (t < frame_t[0]) | (t > frame_t[-1]) | (gap > max_gap_periods * max(period, 0.0))
+    for name, v in values.items():
+        v = np.asarray(v, float)[keep][order]
+        ok = np.isfinite(v)
+        col = (np.interp(t, frame_t[ok], v[ok]) if ok.sum() >= 2
+               else np.full(len(t), np.nan))
+        col[bad] = np.nan
+        out[name] = col
+    return out
 
 
 def _s(value: Any) -> str:

@@ -33,6 +33,7 @@ TOP_LEVEL = {
     "formats": "file formats above the store (calibration files, contact models, CSV/MAT)",
     "store": "the session file (HDF5) and atomic whole-file outputs; the only h5py user",
     "device": "devices: link, codec, serial, simulators, replay, emulated firmware",
+    "trackers": "trackers beside the board (sim, NatNet, ...) and tracker files (C3D, CSV)",
     "numerics": "pure computation on arrays (fits, features, classifiers, PI law, metrics)",
     "models": "robot models, pure functions",
     "estimators": "shape estimators over a session's columns",

@@ -155,6 +155,47 @@ def sim_serve(
     serve(rig, seed=seed, link=link, duration_s=duration, announce=lambda p: print(p, flush=True))
 
 
+@sim_app.command("tracker")
+def sim_tracker(
+    rig: Annotated[str, typer.Argument(help="Simulated rig, e.g. sperling-arm.")],
+    port: Annotated[int, typer.Option("--port", help="UDP command port on 127.0.0.1 (0: any "
+                                      "free port).")] = 1510,
+    rate: Annotated[float, typer.Option("--rate", help="Frame rate, Hz.")] = 100.0,
+    seed: Annotated[int, typer.Option("--seed", help="The twin's seed.")] = 0,
+    duration: Annotated[float | None, typer.Option(
+        "--duration", help="Stop after this many seconds (default: until Ctrl-C).")] = None,
+) -> None:
+    """Serve a simulated rig's tracker over NatNet 3.1 (Motive's unicast mode), loopback only.
+
+    The twin moves by itself (each actuator pulls and releases in turn); its tracked bodies
+    (the rig's [[truth]] bodies: the sperling arm's `tip`, positions in metres) go out as
+    rigid bodies. Prints the tracker URL; record beside it with
+    softlab record --device avr://sperling-arm --tracker natnet://127.0.0.1:1510 -o run.h5
+    """
+    from softlab.errors import BadInput
+    from softlab.params import Param, check
+    from softlab.rigs import load_rig
+    from softlab.trackers.natnet import NatNetServer
+    from softlab.trackers.sim import SIM_TRACKER_OPTIONS, twin_motion
+
+    check(port, Param(int, 1510, min=0, max=65535), "--port")
+    check(rate, SIM_TRACKER_OPTIONS["rate"], "--rate")
+    check(seed, SIM_TRACKER_OPTIONS["seed"], "--seed")
+    if duration is not None:
+        check(duration, Param(float, None, unit="s", min=0, min_open=True, max=1e7),
+              "--duration")
+    the_rig = load_rig(rig)
+    if the_rig.simulator is None:
+        raise BadInput(f"rig '{rig}' has no simulator")
+    bodies, source = twin_motion(the_rig, seed=seed)
+    server = NatNetServer(bodies, {}, source, rate_hz=rate, port=port)
+    print(server.url, flush=True)
+    try:
+        server.serve(duration)
+    except KeyboardInterrupt:
+        pass
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(sim_app, name="sim")
     app.command()(inspect)

@@ -79,8 +79,23 @@ def _options(url: str, query: str, schema: dict[str, Param]) -> dict:
 
 
 def open_device(url: str | None = None, rig: str | Rig | None = None,
-                wire_log: bool = True) -> Device:
-    """Open the device a URL names, identify it, and check it against ``rig``."""
+                wire_log: bool = True, tracker: str | None = None) -> Device:
+    """Open the device a URL names, identify it, and check it against ``rig``; with
+    ``tracker`` (a tracker URL, :mod:`softlab.trackers`) also open that tracker beside it, for
+    the device's rig (``device.tracker``, closed with the device)."""
+    device = _open_board(url, rig, wire_log)
+    if tracker:
+        from softlab.trackers import open_tracker
+
+        try:
+            device.tracker = open_tracker(tracker, device.rig, device)
+        except BaseException:
+            device.close()
+            raise
+    return device
+
+
+def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Device:
     url = url or DEFAULT_DEVICE
     rig_obj = load_rig(rig) if isinstance(rig, str | os.PathLike) else rig
     try:

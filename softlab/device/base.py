@@ -71,6 +71,8 @@ class Device:
     stats: LinkStats
     wire: WireLog
     exhausted = False  # a replay that has no more samples
+    #: The tracker opened beside the board (``--tracker``; softlab.trackers), closed with it.
+    tracker = None
 
     @property
     def channels(self) -> list[tuple[str, str]]:
@@ -89,7 +91,11 @@ class Device:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        try:
+            self.close()
+        finally:
+            if self.tracker is not None:
+                self.tracker.close()
 
     def start_stream(self, rate_hz: float) -> None:
         raise NotImplementedError

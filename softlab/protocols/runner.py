@@ -297,6 +297,11 @@ class Runner:
         self._last_change = 0.0
         self._last_counts: np.ndarray | None = None
         self._dwell: list[np.ndarray] | None = None  # samples since the last settle
+        #: A tracker beside the board (``--tracker``): its frames go to ``truth`` at its own
+        #: times, the board's own truth columns (a twin's exact values) to ``simulator``.
+        self.tracker = getattr(device, "tracker", None)
+        self.truth_offset: float | None = None
+        self._truth_dwell: list[np.ndarray] | None = None
         self._step: list[SampleBatch] | None = None  # samples of a step that asked for them
 
     def register(self, kind: str, handler: Handler) -> None:
@@ -342,8 +347,12 @@ class Runner:
             s.append("samples", {**index, **{self._names[i]: batch.values[:, i]
                                              for i in self._sample_cols}})
             if self._truth_cols:
-                s.append("truth", {**index, **{self._names[i]: batch.values[:, i]
-                                               for i in self._truth_cols}})
+                s.append("simulator" if self.tracker is not None else "truth",
+                         {**index, **{self._names[i]: batch.values[:, i]
+                                      for i in self._truth_cols}})
+        if self.tracker is not None:
+            self._store_frames()
+            s.maybe_flush()  # the samples' write no longer waits on truth rows of its own
         s.append_wire(rx, tx, t_offset=self.t0)
         stats = self.device.stats
         s.update_counters(stats.lost, stats.corrupt)
@@ -365,6 +374,30 @@ class Runner:
                               "for longer than the rig's watchdog_s")
 
     _alerts_seen = 0
+
+    def _store_frames(self) -> None:
+        """The tracker's frames since the last batch, into ``truth`` at the tracker's times.
+
+        ``t`` = the tracker's own time + the clock offset of the first frames (their
+        least-delayed one, less the latency the tracker reports): the moment each frame was
+        taken, on the session's clock, as the board's first batch aligns the samples. The
+        offset measured over every frame (``clock_offset_s``) and the arrival delays are
+        stored at the end; the analyses use it (``SessionReader.truth_on_samples``).
+        """
+        frames = self.tracker.read()
+        if not len(frames):
+            return
+        host = frames.host_time - self.t0
+        if self.truth_offset is None:
+            latency = self.tracker.latency_s or 0.0
+            self.truth_offset = float(np.min(host - frames.tracker_time)) - latency
+        columns = {"t": frames.tracker_time + self.truth_offset, "seq": frames.frame,
+                   "board_time": frames.tracker_time, "host_time": host}
+        columns.update({name: frames.values[:, i]
+                        for i, name in enumerate(self.tracker.channels)})
+        self.session.append("truth", columns)
+        if self._truth_dwell is not None:
+            self._truth_dwell.append(frames.values)
 
     def _track(self, batch: SampleBatch) -> None:
         """The newest readings, the samples since the last settle, the last counter change."""
@@ -456,6 +489,8 @@ class Runner:
         interrupts = install_interrupts(self.state)
         with interrupts:
             try:
+                if self.tracker is not None:
+                    self.tracker.start()
                 self._drive(plan)
                 if self.state.stop_requested and interrupts.count:
                     status, reason = "interrupted", interrupts.reason()
@@ -485,6 +520,12 @@ class Runner:
                 pass
         try:
             self._store_tail()
+            if self.tracker is not None:
+                info = self.tracker.describe()  # its offset is against the device's clock
+                info["clock_offset_s"] -= self.t0 + (self.tracker.latency_s or 0.0)
+                info["t_offset_s"] = (float("nan") if self.truth_offset is None
+                                      else self.truth_offset)
+                self.session.set_attrs("truth", **info)
             self.session.event(self.now(), "stop", status=status, reason=reason)
         except Exception:  # noqa: BLE001 - the stop record matters more
             pass
@@ -593,6 +634,7 @@ def _settle(runner: Runner, targets, tolerance_counts, hold_s, timeout_s, label)
     runner.settles.append(info)
     runner.session.event(runner.now(), "settled", **info)
     runner._dwell = []
+    runner._truth_dwell = [] if runner.tracker is not None else None
     return info
 
 
@@ -606,9 +648,15 @@ def _mark(runner: Runner, index, label, target, counts) -> dict:
     runner._dwell = None
     point_names = runner.point_names
     truth = np.full(len(point_names), np.nan)
+    tracked = runner._truth_dwell
+    runner._truth_dwell = None
     for i, axis in enumerate(point_names):
         name = f"tip_{axis}"
-        if name in names:
+        if runner.tracker is not None and name in runner.tracker.channels:
+            if tracked:  # the tracker's frames over the dwell, not the board's twin
+                frames = np.concatenate(tracked)
+                truth[i] = float(np.mean(frames[:, runner.tracker.channels.index(name)]))
+        elif name in names:
             truth[i] = float(np.mean(held[:, names.index(name)]))
     model = (np.asarray(runner.forward(reached_counts), dtype=float)
              if runner.forward is not None and np.all(np.isfinite(reached_counts))

@@ -40,7 +40,14 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
     names = device.channel_names
     streams = {"samples": _columns(device, [n for n in names if n not in truth])}
     truth_names = [n for n in names if n in truth]
-    if truth_names:
+    tracker = getattr(device, "tracker", None)
+    if tracker is not None:
+        # The tracker's frames at its own times; what the board's twin adds on the side (its
+        # exact values) goes beside them, row for row with the samples, for scoring only.
+        streams["truth"] = _columns(device, tracker.channels)
+        if truth_names:
+            streams["simulator"] = _columns(device, truth_names)
+    elif truth_names:
         streams["truth"] = _columns(device, truth_names)
     info = {
         "kind": device.kind, "board": device.info.board, "firmware": device.info.firmware,
@@ -52,6 +59,17 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
         wire=wire and device.wire.enabled, calibration=calibration, inputs=[source],
         **({"chunk_rows": chunk_rows} if chunk_rows else {}))
     writer.set_attrs("/", channel_units=json.dumps(dict(device.channels)))
+    if tracker is not None:
+        writer.set_attrs("truth", clock="tracker", tracker_url=tracker.url,
+                         description="the tracker's frames at its own times: t on the "
+                         "session's clock, seq its frame number, board_time its own clock")
+        if truth_names:
+            writer.set_attrs("simulator", clock="samples", source="simulator",
+                             description="the twin's exact values, row for row with samples: "
+                             "for scoring in tests only, never read by a protocol")
+    elif truth_names:
+        writer.set_attrs("truth", clock="samples", description="ground truth row for row "
+                         "with samples (the board's twin adds it on the side)")
     return writer
 
 
