@@ -116,3 +116,50 @@ def _replay(tmp_path):
     with open_device(BOARD) as dev:
         rec.record(dev, path, 0.2, 100.0)
     return path
+
+
+def _commands_with(option: str) -> set[str]:
+    import typer.main
+
+    from softlab.cli import app
+
+    group = typer.main.get_command(app)
+    found = set()
+
+    def walk(cmd, prefix):
+        for name, sub in getattr(cmd, "commands", {}).items():
+            walk(sub, f"{prefix}{name} ")
+        if any(option in p.opts for p in getattr(cmd, "params", [])):
+            found.add(prefix.strip())
+
+    walk(group, "")
+    return found
+
+
+def test_every_command_that_opens_a_board_takes_a_tracker():
+    recording = {"record", "calibrate", "record-protocol", "record-contact", "detect-contact",
+                 "move", "control", "steer"}
+    assert recording <= _commands_with("--tracker")
+    # the commands with --device and no --tracker open no recording beside a board of theirs
+    # (generalize runs its protocol's own calibrations: its sessions are the protocol's)
+    assert _commands_with("--device") - _commands_with("--tracker") <= {"estimate",
+                                                                          "generalize"}
+
+
+def test_record_cli_with_a_tracker(cli, tmp_path):
+    out = tmp_path / "run.h5"
+    res = cli("record", "-d", BOARD, "--tracker", "sim://sperling-arm?rate=50", "--duration",
+              "1", "--rate", "200", "-o", out)
+    assert res.code == 0, res
+    with SessionReader(out) as r:
+        assert r.attrs("truth")["rate_hz"] == 50.0
+        assert r.stream_length("truth") == pytest.approx(50, abs=1)
+        assert r.stream_length("samples") == pytest.approx(200, abs=1)
+
+
+def test_record_cli_bad_tracker_is_one_line(cli, tmp_path):
+    from tests.conftest import assert_one_line_error
+
+    res = cli("record", "-d", BOARD, "--tracker", "vicon://x", "-o", tmp_path / "x.h5")
+    assert_one_line_error(res, 2, "unknown tracker URL")
+    assert not (tmp_path / "x.h5").exists()

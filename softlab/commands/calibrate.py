@@ -16,6 +16,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import TrackerOpt
 from softlab.errors import BadInput
 
 DEFAULT_DRIFT_MM = 1.0
@@ -61,7 +62,8 @@ def _overrides(sets: list[str] | None, named: dict[str, Any]) -> dict[str, Any]:
 def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
                     session: Path | None = None, rig: str | None = None,
                     overrides: dict[str, Any] | None = None, force: bool = False,
-                    wire: bool = True, material: str | None = None, display: bool = True):
+                    wire: bool = True, material: str | None = None, display: bool = True,
+                    tracker: str | None = None):
     """Load the protocol, run it on the device, save the standalone file. Returns the Outcome.
 
     Raises the calibration's error (exit 2) after the session has been written, so the
@@ -81,7 +83,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     check_output(session, force, inputs=[device_url])
     if material is not None:
         proto.params["material"] = material
-    with open_device(device_url, rig) as dev:
+    with open_device(device_url, rig, tracker=tracker) as dev:
         pc.check_rig_for(proto, dev.rig)
         steps = collect(pc.plan(proto, dev.rig))
         pc.check_plan(steps, dev.rig)
@@ -190,6 +192,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], "
             "replay://FILE.h5, /dev/ttyACM0 or a pyserial URL.")] = "sim://sperling-arm",
+        tracker: TrackerOpt = None,
         output: Annotated[Path, typer.Option(
             "--output", "-o", help="Standalone calibration file to write (.h5).")]
         = Path("calibration.h5"),
@@ -249,7 +252,7 @@ def register(app: typer.Typer) -> None:
         _proto, outcome = run_calibration(
             device, protocol, output, session=session, rig=rig,
             overrides=_overrides(set_, named), force=force, wire=not no_wire,
-            material=material)
+            material=material, tracker=tracker)
         print_result(outcome.result, outcome.session)
         finish_run(outcome.result)
         if outcome.error is not None:

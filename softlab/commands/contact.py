@@ -18,6 +18,8 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import TrackerOpt
+
 KPA = 1e-3
 
 
@@ -188,6 +190,7 @@ def register(app: typer.Typer) -> None:
             "--device", "-d", help="Device URL: sim://squishy[?seed=N&clock=virtual] (the "
             "simulated pusher does the pushing), a serial port (you push, prompted), ...")]
         = "sim://squishy",
+        tracker: TrackerOpt = None,
         rig: Annotated[str | None, typer.Option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
@@ -224,7 +227,7 @@ def register(app: typer.Typer) -> None:
         params = pc.load_protocol(protocol, trials=trials, seed=seed,
                                   sweep=False if no_sweep else None)
         check_output(output, force)
-        with open_device(device, rig) as dev:
+        with open_device(device, rig, tracker=tracker) as dev:
             mode = pc.campaign_mode(dev)
             total = params.sweep_duration_s + params.settle_s if sweep_only else \
                 params.duration_s()
@@ -330,6 +333,7 @@ def register(app: typer.Typer) -> None:
             "--output", "-o", help="Also keep the session with its detections (.h5).")]
         = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated pushes.")] = 0,
+        tracker: TrackerOpt = None,
         force: Annotated[bool, typer.Option("--force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
@@ -356,7 +360,7 @@ def register(app: typer.Typer) -> None:
             raise BadInput(f"--duration must be more than 0 s, got {duration:g}")
         with tempfile.TemporaryDirectory(prefix="softlab-detect-") as tmp:
             path = output if output is not None else Path(tmp) / "detect.h5"
-            with open_device(device, rig) as dev:
+            with open_device(device, rig, tracker=tracker) as dev:
                 n = pushes
                 if n is None and dev.simulated and pc.has_pusher(dev.rig):
                     n = 12

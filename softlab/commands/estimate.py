@@ -15,6 +15,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import TrackerOpt
+
 MM = 1e3
 
 
@@ -153,6 +155,7 @@ def register(app: typer.Typer) -> None:
             "--device", "-d", help="Device URL; by default the protocol's (e.g. "
             "sim://lvpcc-joint). Add ?noise=0 for exact simulated sensors, "
             "&clock=virtual to run as fast as possible.")] = None,
+        tracker: TrackerOpt = None,
         seed: Annotated[int | None, typer.Option(
             "--seed", help="Draw other random configurations.")] = None,
         configurations: Annotated[int | None, typer.Option(
@@ -204,7 +207,7 @@ def register(app: typer.Typer) -> None:
         url = device or spec.device
         if not url:
             raise BadInput(f"protocol '{spec.name}' names no device: pass --device")
-        with open_device(url) as dev:
+        with open_device(url, tracker=tracker) as dev:
             conf.prepare(spec, dev.rig)  # refuse before the file exists
             with LiveDisplay(err, spec.duration_s, f"{spec.name} on {dev.rig.name}") as display:
                 result = conf.run(dev, spec, output, force=force, wire=not no_wire,

@@ -14,6 +14,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import TrackerOpt
+
 
 def _orders(text: str) -> tuple[int, ...]:
     from softlab.errors import BadInput
@@ -66,6 +68,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://growing-robot[?clock=virtual], a "
             "serial port or a pyserial URL.")] = "sim://growing-robot",
+        tracker: TrackerOpt = None,
         force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
         no_wire: Annotated[bool, typer.Option(
             "--no-wire", help="Do not keep the raw wire traffic.")] = False,
@@ -96,7 +99,7 @@ def register(app: typer.Typer) -> None:
         if output is None:
             raise BadInput("steer needs --output FILE.h5 (or --dry-run)")
         check_output(output, force)
-        with open_device(device, wire_log=not no_wire) as dev:
+        with open_device(device, wire_log=not no_wire, tracker=tracker) as dev:
             budget = gs.expected_duration(gs.plan(spec, dev.rig))
             with LiveDisplay(err, budget, f"steering {dev.rig.name} (at most)") as display:
                 result = gs.run(dev, spec, output, force=force, wire=not no_wire,

@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import TrackerOpt
 from softlab.errors import BadInput
 
 DEFAULT_DEVICE = "sim://sperling-arm"
@@ -151,6 +152,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
             "port or a pyserial URL.")] = DEFAULT_DEVICE,
+        tracker: TrackerOpt = None,
         rig: Annotated[str | None, typer.Option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
@@ -220,7 +222,7 @@ def register(app: typer.Typer) -> None:
         check_output(output, force)
         if plot is not None:
             check_output(plot, force)
-        with open_device(device, rig, wire_log=not no_wire) as dev:
+        with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
             budget = mv.expected_duration(mv.plan_move(dev.rig, tr, _counters_now(dev, tr)))
             with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
                 result = mv.move(dev, output, tr, force=force, wire=not no_wire,
@@ -241,6 +243,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
             "port or a pyserial URL.")] = DEFAULT_DEVICE,
+        tracker: TrackerOpt = None,
         rig: Annotated[str | None, typer.Option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
@@ -344,7 +347,7 @@ def register(app: typer.Typer) -> None:
         check_output(output, force)
         if plot is not None and not no_plot and not plot.parent.exists():
             raise BadInput(f"--plot: the folder '{plot.parent}' does not exist")
-        with open_device(device, rig, wire_log=not no_wire) as dev:
+        with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
             arm = ik.TendonArm.from_rig(dev.rig)
             cal = None
             if calibration is not None:

@@ -10,7 +10,16 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import DeviceOpt, LiveDisplay, RigOpt, err, finish_run, out, print_result
+from softlab.commands.ui import (
+    DeviceOpt,
+    LiveDisplay,
+    RigOpt,
+    TrackerOpt,
+    err,
+    finish_run,
+    out,
+    print_result,
+)
 
 sim_app = typer.Typer(help="Simulated boards.", no_args_is_help=True)
 
@@ -57,6 +66,7 @@ def record(
     output: Annotated[Path, typer.Option("--output", "-o", help="Session file to write (.h5).")],
     device: DeviceOpt = "sim://sperling-arm",
     rig: RigOpt = None,
+    tracker: TrackerOpt = None,
     duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
     rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz (1-2000).")] = 100.0,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")] = False,
@@ -85,7 +95,7 @@ def record(
         from softlab.formats.calibration import load_calibration
 
         cal = load_calibration(calibration)
-    with open_device(device, rig, wire_log=not no_wire) as dev:
+    with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
         display = LiveDisplay(err, duration, f"recording {dev.rig.name}")
         with display:
             result = rec.record(dev, output, duration, rate, force=force, wire=not no_wire,

@@ -22,6 +22,12 @@ DeviceOpt = Annotated[str, typer.Option(
     "/dev/ttyACM0 or a pyserial URL.")]
 RigOpt = Annotated[str | None, typer.Option(
     "--rig", help="Rig name or rig file; by default the board's identification picks it.")]
+#: The one --tracker option of every command that records (docs/trackers.md): the device and
+#: its tracker are opened together by softlab.device.open_device(..., tracker=URL).
+TrackerOpt = Annotated[str | None, typer.Option(
+    "--tracker", help="Tracker URL beside the board: natnet://HOST[:PORT] (OptiTrack Motive), "
+    "sim://RIG[?rate=HZ&latency=S&noise=M] (a sim:// board's own twin tracker). Its frames "
+    "go to the session's truth at the tracker's own times.")]
 
 
 class LiveDisplay:
@@ -95,5 +101,5 @@ def finish_run(result) -> None:
         raise result.error  # an unexpected bug: main() prints it in one line (or --debug)
 
 
-__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "RigOpt", "err", "finish_run", "out",
-           "print_result"]
+__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "RigOpt", "TrackerOpt", "err",
+           "finish_run", "out", "print_result"]
