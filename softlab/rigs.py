@@ -427,8 +427,9 @@ class Rig:
 
     @property
     def simulator_truth_names(self) -> list[str]:
-        """Truth channels only a simulator has: for scoring in tests, never for a protocol."""
-        return [c.name for c in self.truth if c.feed is None]
+        """Truth channels only a simulator has (``source = "simulator"``): for scoring in
+        tests, never for a protocol."""
+        return [c.name for c in self.truth if c.source == "simulator"]
 
     def channel(self, name: str) -> Channel:
         for c in (*self.channels, *self.truth):

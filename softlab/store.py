@@ -28,6 +28,7 @@ import numpy as np
 
 import softlab
 from softlab.errors import (
+    BadInput,
     DiskFull,
     OutputExists,
     OutputInUse,
@@ -881,7 +882,17 @@ class SessionReader:
         """
         if not self.has_stream("truth"):
             raise SessionFileError(f"'{self.path}' has no 'truth' stream")
-        names = list(columns) if columns is not None else self.channel_names("truth")
+        stored = self.channel_names("truth")
+        only_sim = set(self.rig().simulator_truth_names)
+        if columns is None:  # what a lab's tracker gives: never a simulator-only channel
+            names = [c for c in stored if c not in only_sim]
+        else:
+            names = list(columns)
+            sim = [c for c in names if c in only_sim]
+            if sim:
+                raise BadInput(f"'{sim[0]}' is a channel only the simulator has (source = "
+                               "\"simulator\" in the rig): no analysis reads it; it is for "
+                               "scoring in tests")
         n = self.stream_length("samples")
         stop = n if stop is None else min(stop, n)
         if _s(self.file["truth"].attrs.get("clock", "samples")) != "tracker":
@@ -891,7 +902,8 @@ class SessionReader:
         truth = self.stream("truth", ["t", "board_time", *names])
         offset = self.file["truth"].attrs.get("clock_offset_s", np.nan)
         frame_t = truth["board_time"] + offset if np.isfinite(offset) else truth["t"]
-        return interpolate_frames(frame_t, {k: truth[k] for k in names}, t)
+        at = interpolate_frames(frame_t, {k: truth[k] for k in names}, t)
+        return {k: at[k] for k in names}
 
     def stream_groups(self) -> list[str]:
         """Paths of every stream group in the file (``samples``, ``truth``, ``move``, ...)."""

@@ -46,7 +46,8 @@ def test_sperling_cycles_json_and_files(tmp_path, cli):
         # c_max = 120 counts .. straight; on the rod twin (tendon stretch, friction, the arm's
         # weight) the sensors shorten less than on the old CC-exact twin (0.186-0.189, 0.199)
         assert 0.186 < lo < 0.192 and 0.196 < hi < 0.2015   # friction: not quite straight
-        assert row["reference"] == f"sensor_length{row['sensor'][-1]}"
+        # the thesis's reference: the EM tracker's tip through the kinematics (sec. 6.1)
+        assert row["reference"] == f"{row['sensor']}_reference_length"
     # Fig. 6.1: every sensor's resistance range shrinks after the first (discarded) cycle.
     spans = {}
     for row in data["cycles"]:

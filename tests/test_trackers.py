@@ -90,9 +90,11 @@ def test_default_sim_board_keeps_its_truth_row_for_row(tmp_path):
         assert "simulator" not in r.stream_groups()
         assert r.attrs("truth")["clock"] == "samples"
         assert r.stream_length("truth") == r.stream_length("samples")
-        on = r.truth_on_samples(["sensor_length1"])
-        np.testing.assert_array_equal(on["sensor_length1"],
-                                      r.stream("truth", ["sensor_length1"])["sensor_length1"])
+        on = r.truth_on_samples()
+        assert list(on) == TIP  # a protocol's view: the tracker's channels only
+        np.testing.assert_array_equal(on["tip_x"], r.stream("truth", ["tip_x"])["tip_x"])
+        with pytest.raises(BadInput, match="only the simulator has"):
+            r.truth_on_samples(["sensor_length1"])
 
 
 @pytest.mark.parametrize("url, words", [

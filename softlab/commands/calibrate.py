@@ -107,8 +107,8 @@ def print_report(console, outcome, output: Path | None) -> None:
     report = outcome.report
     cal = outcome.calibration
     t = Table(title=f"calibration of {report.get('rig')} ({report.get('protocol')})")
-    for col in ("sensor", "kind", "R²", "fit RMSE mm", "sample RMSE mm", "R range Ω",
-                "length range mm", "reference"):
+    for col in ("sensor", "kind", "R²", "fit RMSE mm", "sample RMSE mm", "held-out RMSE mm",
+                "R range Ω", "length range mm", "reference"):
         t.add_column(col)
     for row in report["sensors"]:
         rr = row["range"].get("resistance_ohm", [math.nan, math.nan])
@@ -116,7 +116,8 @@ def print_report(console, outcome, output: Path | None) -> None:
         r2 = row.get("r2")
         t.add_row(row["sensor"], row["kind"], "—" if r2 is None else f"{r2:.5f}",
                   _mm(row.get("residual_rmse_m")), _mm(row.get("sample_rmse_m")),
-                  f"{rr[0]:.4g} – {rr[1]:.4g}", f"{lr[0] * 1000:.2f} – {lr[1] * 1000:.2f}",
+                  _mm(row.get("heldout_rmse_m")), f"{rr[0]:.4g} – {rr[1]:.4g}",
+                  f"{lr[0] * 1000:.2f} – {lr[1] * 1000:.2f}",
                   row.get("reference") or "—")
     console.print(t)
     if report.get("cycles"):

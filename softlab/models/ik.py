@@ -64,6 +64,7 @@ from softlab.rigs import Rig
 
 __all__ = [
     "tendon_lengths_from_tip",
+    "sensor_lengths_from_tracker",
     "counts_from_travel",
     "travel_from_counts",
     "TendonArm",
@@ -121,6 +122,49 @@ def tendon_lengths_from_tip(xyz, radius, angles):
     """
     kappa, phi, ell = cc.config_from_tip(xyz)
     return kappa, phi, ell, cc.lengths_from_config(kappa, phi, ell, radius, angles)
+
+
+def sensor_lengths_from_tracker(tip, radius, angles, base=None, base_quat=None):
+    """Each sensor's length from a tracker's tip (and base) pose: seed 003 sec. 6.1, where the
+    calibration reads "the robot length using the EM sensor" (Algorithm 2, line 5).
+
+    The tip is put into the base frame (``R_base^T (tip - base)``; without a base sensor the
+    base frame is the tracker's), the constant-curvature arc through it is solved (the thesis's
+    inverse kinematics, appendix A eqs A.13-A.16: :func:`cc.config_from_tip`), and each
+    sensor's length is that arc's at the sensor's angle and radius (eqs A.17-A.18, the same as
+    ``l_i = ell (1 - kappa r_i cos(a_i - phi))``). Where the arm is not a constant-curvature arc
+    (gravity, friction, a twin's rod), this carries the model's error.
+
+    Parameters
+    ----------
+    tip : ndarray, shape (n, 3), metres
+    radius, angles : ndarray, shape (N,), metres and rad: the sensors' positions
+    base : ndarray, shape (n, 3) or (3,), metres, optional: the base sensor's position
+    base_quat : ndarray, shape (n, 4) or (4,), x y z w, optional: its orientation
+
+    Returns
+    -------
+    ndarray, shape (n, N), metres; NaN where the tip (or base) is not finite.
+    """
+    p = np.asarray(tip, dtype=float)
+    if base is not None:
+        p = p - np.asarray(base, dtype=float)
+    if base_quat is not None:
+        q = np.broadcast_to(np.asarray(base_quat, dtype=float), p.shape[:-1] + (4,))
+        p = _rotate_inverse(q, p)
+    bad = ~np.all(np.isfinite(p), axis=-1)
+    _, _, _, lengths = tendon_lengths_from_tip(np.where(bad[..., None], 0.0, p), radius,
+                                               angles)
+    lengths[bad] = np.nan
+    return lengths
+
+
+def _rotate_inverse(q, v):
+    """``R(q)^T v`` for unit quaternions ``q`` (..., 4) as x, y, z, w and vectors (..., 3)."""
+    xyz, w = q[..., :3], q[..., 3:4]
+    # R^T v = v - 2 w (u x v) + 2 u x (u x v), with u the vector part
+    t = np.cross(xyz, v)
+    return v - 2.0 * w * t + 2.0 * np.cross(xyz, t)
 
 
 def counts_from_travel(travel, spool_radius, counts_per_rev):

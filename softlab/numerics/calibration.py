@@ -184,6 +184,31 @@ def fit_curve(x, y, degree: int, what: str = "the curve") -> tuple[Curve, FitQua
     return curve, quality(curve(x), y)
 
 
+def holdout_rmse(x, y, groups, degree: int) -> float:
+    """Leave-one-group-out error of a degree-``degree`` fit ``y(x)``, same unit as ``y``.
+
+    Each group (a calibration cycle) is predicted by the curve fitted to all the others
+    (clipped to that curve's range, as a calibration is used); the rms over every held-out
+    point. NaN with fewer than two groups, or where a fit has too few points.
+    """
+    x, y, groups = (np.asarray(a).ravel() for a in (x, y, groups))
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y, groups = x[ok], y[ok].astype(float), groups[ok]
+    labels = np.unique(groups)
+    if len(labels) < 2:
+        return float("nan")
+    residuals = []
+    for g in labels:
+        test = groups == g
+        try:
+            curve, _ = fit_curve(x[~test], y[~test], degree)
+        except CalibrationError:
+            return float("nan")
+        residuals.append(y[test] - curve.clipped(x[test]))
+    r = np.concatenate(residuals)
+    return float(np.sqrt(np.mean(r**2)))
+
+
 def quality(predicted, observed) -> FitQuality:
     predicted = np.asarray(predicted, dtype=float)
     observed = np.asarray(observed, dtype=float)

@@ -54,6 +54,7 @@ from softlab.numerics.calibration import (
     SensorCalibration,
     channel_fingerprint,
     fit_curve,
+    holdout_rmse,
     monotonic_span,
     quality,
     zero_phase_lowpass,
@@ -599,21 +600,24 @@ def read_recording(path: Path) -> Recording:
         samples = reader.stream("samples")
         n = len(samples["t"])
         columns = dict(samples)
-        if reader.has_stream("truth"):
-            truth = reader.stream("truth", stop=n)
-            m = min(n, len(truth["t"]))
+        if reader.has_stream("truth"):  # the tracker's channels, at the samples' times
+            truth = reader.truth_on_samples(stop=n)
+            m = min([n, *(len(v) for v in truth.values())])
             columns = {k: v[:m] for k, v in columns.items()}
-            columns.update({k: v[:m] for k, v in truth.items()
-                            if k not in ("t", "seq", "board_time", "host_time")})
+            columns.update({k: v[:m] for k, v in truth.items()})
         events = reader.events()
         url = reader.attr("device_url", "")
-    return Recording(rig, columns["t"], columns, events, url)
+    rec = Recording(rig, columns["t"], columns, events, url)
+    tracker_reference_lengths(rec, [c.name for c in rig.channels if c.kind == "resistance"
+                                    and c.radius_m is not None and c.angle_rad is not None])
+    return rec
 
 
 def _reference(rig: Rig, sensors: list[str], params: Mapping[str, Any],
                recording: Recording) -> dict[str, str | None]:
     given = dict(params.get("reference") or {})
-    lengths = [c.name for c in rig.truth if c.kind == "length"]
+    only_sim = set(rig.simulator_truth_names)
+    lengths = [c.name for c in rig.truth if c.kind == "length" and c.name not in only_sim]
     out: dict[str, str | None] = {}
     for i, s in enumerate(sensors):
         ref = given.get(s)
@@ -621,10 +625,44 @@ def _reference(rig: Rig, sensors: list[str], params: Mapping[str, Any],
             ref = lengths[i]
         elif ref is None and len(lengths) == 1:
             ref = lengths[0]
+        if ref in rig.simulator_truth_names:
+            raise CalibrationError(f"reference '{ref}' for sensor '{s}' is a channel only the "
+                                   "simulator has (source = \"simulator\" in the rig): leave "
+                                   "'reference' out to use the tracker")
         if ref is not None and ref not in recording.columns:
             raise CalibrationError(f"reference channel '{ref}' for sensor '{s}' is not in the "
                                    "recording")
         out[s] = ref
+    return out
+
+
+#: What a sensor's reference length is called when it comes from the tracker's tip.
+TIP_REFERENCE = "tracker tip, constant-curvature kinematics"
+
+
+def tracker_reference_lengths(rec: Recording, sensors: list[str]) -> dict[str, str]:
+    """Each sensor's length from the tracked tip (and base, where the rig tracks one) through
+    the arm's kinematics (seed 003 sec. 6.1; :func:`softlab.models.ik.sensor_lengths_from_tracker`),
+    added to the recording's columns; {sensor: its column}. Empty without a tracked tip."""
+    from softlab.models.ik import sensor_lengths_from_tracker
+
+    cols = rec.columns
+    if not all(f"tip_{a}" in cols for a in "xyz"):
+        return {}
+    tip = np.column_stack([cols[f"tip_{a}"] for a in "xyz"])
+    base = (np.column_stack([cols[f"base_{a}"] for a in "xyz"])
+            if all(f"base_{a}" in cols for a in "xyz") else None)
+    quat = (np.column_stack([cols[f"base_{a}"] for a in ("qx", "qy", "qz", "qw")])
+            if all(f"base_{a}" in cols for a in ("qx", "qy", "qz", "qw")) else None)
+    chans = [rec.rig.channel(s) for s in sensors]
+    if any(c.radius_m is None or c.angle_rad is None for c in chans):
+        return {}
+    lengths = sensor_lengths_from_tracker(tip, np.array([c.radius_m for c in chans]),
+                                          np.array([c.angle_rad for c in chans]), base, quat)
+    out = {}
+    for i, s in enumerate(sensors):
+        cols[f"{s}_reference_length"] = lengths[:, i]
+        out[s] = f"{s}_reference_length"
     return out
 
 
@@ -663,11 +701,14 @@ def analyse_sperling(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration,
     rig = rec.rig
     sensors = _sensors(rig, p)
     refs = _reference(rig, sensors, p, rec)
+    if not p.get("reference"):  # the thesis's way: the EM tracker's tip through the kinematics
+        refs.update(tracker_reference_lengths(rec, sensors))
     missing = [s for s, r in refs.items() if r is None]
     if missing:
-        raise CalibrationError(f"sensor(s) {', '.join(missing)} have no reference length "
-                               "(no EM tracker / truth channel): name them in the protocol's "
-                               "'reference' table")
+        raise CalibrationError(f"sensor(s) {', '.join(missing)} have no reference length: "
+                               "the session has no tracked tip (truth tip_x, tip_y, tip_z: "
+                               "record with --tracker) and the protocol's 'reference' table "
+                               "names none")
     reads = rec.phases("read")
     if not reads:
         raise CalibrationError("the recording has no 'read' phases: was it made by the "
@@ -733,12 +774,14 @@ def analyse_sperling(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration,
             warnings.append(f"sensor '{s}': the fit runs back {back * 1e6:.1f} um near an end "
                             "of its range (within tolerance)")
         sample_q = quality(curve.clipped(r[all_used_windows]), ref[all_used_windows])
+        heldout = holdout_rmse(x, y, cycle[keep], p["degree"])  # each cycle left out in turn
         lo_l, hi_l = curve.range_of_values()
         sens.append(SensorCalibration(
             sensor=s, kind="poly", reference=refs[s], curve=curve,
             range_tolerance=2.0 * noise,
             quality={**q.to_dict("_m"), "sample_rmse_m": sample_q.rmse,
-                     "noise_ohm": noise, "monotonic_backrun_m": back},
+                     "heldout_rmse_m": heldout, "noise_ohm": noise,
+                     "monotonic_backrun_m": back},
             range={"resistance_ohm": list(curve.domain), "length_m": [lo_l, hi_l]}))
     first = {r["sensor"]: r["r_span_ohm"] for r in cycles_report if r["cycle"] == 0}
     for row in cycles_report:
@@ -1027,7 +1070,8 @@ def analyse_isupport(rec: Recording, name: str, p: Mapping[str, Any]
     pre_rest = float(rig.geometry_value("prestretched_rest_length_m"))
     prestretch = float(rig.geometry_value("prestretch_ratio"))
     x_pre = float(load.inverse(prestretch))
-    truth = {c.name for c in rig.truth}
+    # a strip's length only a simulator knows is no reference (scored in the tests instead)
+    truth = {c.name for c in rig.truth if c.source != "simulator"}
     sens = []
     rows = []
     pattern = rec.phases("pattern")
