@@ -869,6 +869,16 @@ class SessionReader:
                                                            *self.channel_names(group)]
         return {name: g[name][start:stop] for name in names}
 
+    def truth_rows(self) -> int:
+        """How many of the samples have truth beside them: all of them for a tracker's own
+        stream (interpolated, NaN where it has no frames), else the rows both groups hold."""
+        n = self.stream_length("samples")
+        if not self.has_stream("truth"):
+            return 0
+        if _s(self.file["truth"].attrs.get("clock", "samples")) == "tracker":
+            return n
+        return min(n, self.stream_length("truth"))
+
     def truth_on_samples(self, columns: Iterable[str] | None = None,
                          stop: int | None = None) -> dict[str, np.ndarray]:
         """Truth channels at the board's sample times (the first ``stop`` samples).

@@ -56,12 +56,14 @@ def test_workspace_calibration_reaches_lengths_the_straight_cycles_cannot(worksp
     rest = load_rig("sperling-arm").geometry["sensor_rest_length_m"]
     for s in cal.sensors:
         lo, hi = s.range["length_m"]
-        # Measured on the rod twin (seed 1): 182.5-201.4, 183.8-199.6, 182.9-200.6 mm, R²
-        # 0.967-0.986 with the test's short settle (the Mullins decay between the two passes).
-        assert hi > 0.1995          # the outer sensors of a bent arm reach the straight arm's
+        # Measured on the rod twin (seed 1), the reference lengths from the tracked tip through
+        # the CC kinematics (as the thesis): 182.7-200.9, 184.0-199.2, 183.1-199.9 mm, R²
+        # 0.959-0.975 with the test's short settle (against the twin's exact lengths, which no
+        # protocol reads: 182.5-201.4, 183.8-199.6, 182.9-200.6 mm, R² 0.967-0.986).
+        assert hi > 0.199           # the outer sensors of a bent arm reach the straight arm's
         assert lo < 0.1855          # the inner ones: shorter than the straight cycles' 186 mm
         assert lo > rest + 0.0005   # and no slack reads in the fit
-        assert s.quality["r2"] > 0.96
+        assert s.quality["r2"] > 0.95
 
 
 def test_tracking_the_taut_circle_and_the_wide_one(workspace_cal, tmp_path, cli):

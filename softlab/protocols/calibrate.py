@@ -1196,9 +1196,9 @@ def session_errors(path: str | os.PathLike, calibration: str | os.PathLike | Non
         events = reader.events()
         if not {"tip_x", "tip_y", "tip_z"} <= set(reader.channel_names("truth")):
             raise BadInput(f"'{path}' has no tracked tip (truth tip_x, tip_y, tip_z)")
-        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
+        n = reader.truth_rows()
         samples = reader.stream("samples", stop=n)
-        truth = reader.stream("truth", ["tip_x", "tip_y", "tip_z"], stop=n)
+        truth = reader.truth_on_samples(["tip_x", "tip_y", "tip_z"], stop=n)
     source = calibration if calibration is not None else path
     cal = load_calibration(source)
     cal.check_rig(rig)

@@ -589,9 +589,9 @@ def _read_campaign_file(path: Path, index: int):
         n = reader.stream_length("samples")
         samples = reader.stream("samples", stop=n)
         truth = {}
-        if reader.has_stream("truth"):
-            n = min(n, reader.stream_length("truth"))
-            truth = reader.stream("truth", columns=reader.channel_names("truth"), stop=n)
+        if reader.has_stream("truth"):  # the tracker's channels at the samples' times
+            truth = reader.truth_on_samples(stop=n)
+            n = min([n, *(len(v) for v in truth.values())])
             samples = {k: v[:n] for k, v in samples.items()}
         events = reader.events()
         summary = reader.summary()
@@ -1084,18 +1084,18 @@ def fit_photocell_session(path: str | os.PathLike, initial_s: float | None = Non
         if not {"photocell3", "photocell4"} <= set(names):
             raise BadInput(f"'{path}' has no photocell3 and photocell4 channels (a Squishy "
                            "recording has them)")
-        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
+        n = reader.truth_rows()
         samples = reader.stream("samples", ["t", "photocell3", "photocell4"], stop=n)
         disc = int(rig.geometry.get("disc_count", 4))
         tip_cols = [f"disc{disc}_{a}" for a in "xyz"]
         base_cols = [f"disc1_{a}" for a in "xyz"]
         if {"curve_radius", "turning_angle"} <= set(truth_names):
-            truth = reader.stream("truth", ["curve_radius", "turning_angle"], stop=n)
+            truth = reader.truth_on_samples(["curve_radius", "turning_angle"], stop=n)
             radius, turning = truth["curve_radius"], truth["turning_angle"]
             source = "the truth channels curve_radius, turning_angle"
         elif set(tip_cols) <= set(truth_names):
-            truth = reader.stream("truth", tip_cols + [c for c in base_cols
-                                                       if c in truth_names], stop=n)
+            truth = reader.truth_on_samples(tip_cols + [c for c in base_cols
+                                                        if c in truth_names], stop=n)
             tip = np.column_stack([truth[c] for c in tip_cols])
             if set(base_cols) <= set(truth_names):
                 tip = tip - np.column_stack([truth[c] for c in base_cols])

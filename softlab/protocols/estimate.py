@@ -199,9 +199,9 @@ def _read(reader: SessionReader):
     if n == 0:
         raise SessionFileError(f"'{reader.path}' has no samples to estimate from")
     truth = {}
-    if reader.has_stream("truth"):
-        n = min(n, reader.stream_length("truth"))
-        truth = reader.stream("truth", columns=reader.channel_names("truth"), stop=n)
+    if reader.has_stream("truth"):  # the tracker's channels at the samples' times
+        truth = reader.truth_on_samples(stop=n)
+        n = min([n, *(len(v) for v in truth.values())])
     samples = reader.stream("samples", stop=n)
     return samples, truth, n
 
@@ -595,9 +595,10 @@ def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
         rig = reader.rig()
         if not reader.has_stream("truth"):
             raise BadInput(f"'{path}' has no ground truth to measure errors against")
-        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
+        truth = reader.truth_on_samples()  # the tracker's channels at the samples' times
+        n = min([reader.stream_length("samples"), *(len(v) for v in truth.values())])
         samples = reader.stream("samples", stop=n)
-        truth = reader.stream("truth", reader.channel_names("truth"), stop=n)
+        truth = {k: v[:n] for k, v in truth.items()}
         events = reader.events()
     windows = phase_windows(events, "configuration")
     if not windows:

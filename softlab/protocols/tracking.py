@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from softlab.errors import BadInput
+from softlab.models.ik import sensor_lengths_from_tracker
 from softlab.numerics import metrics
 
 
@@ -64,9 +65,9 @@ def tracking(path: str | os.PathLike, calibration: str | os.PathLike) -> Trackin
         rig = reader.rig()
         if not {"tip_x", "tip_y", "tip_z"} <= set(reader.channel_names("truth")):
             raise BadInput(f"'{path}' has no tracked tip (truth tip_x, tip_y, tip_z)")
-        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
+        n = reader.truth_rows()
         samples = reader.stream("samples", stop=n)
-        truth = reader.stream("truth", stop=n)
+        truth = reader.truth_on_samples(stop=n)  # the tracker's, at the samples' times
         events = reader.events()
         move = reader.stream("move") if reader.has_stream("move") else None
     cal = load_calibration(calibration)
@@ -88,9 +89,12 @@ def tracking(path: str | os.PathLike, calibration: str | os.PathLike) -> Trackin
     sel = samples["t"] >= start
     slack = None
     rest = rig.geometry.get("sensor_rest_length_m")
-    refs = [r for r in (s.reference for s in cal.sensors) if r and r in truth]
-    if rest is not None and refs:
-        lengths = np.column_stack([truth[r] for r in refs])[sel]
+    chans = [rig.channel(s.sensor) for s in cal.sensors]
+    if rest is not None and chans and all(c.radius_m is not None and c.angle_rad is not None
+                                          for c in chans):
+        # each sensor's length from the tracked tip through the kinematics (seed 003 sec. 6.1)
+        lengths = sensor_lengths_from_tracker(true[sel], np.array([c.radius_m for c in chans]),
+                                              np.array([c.angle_rad for c in chans]))
         slack = float(np.mean(np.any(lengths < float(rest), axis=1)))
     targets = None
     if move is not None and all(f"target_{a}" in move for a in "xyz"):
