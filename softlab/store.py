@@ -1006,6 +1006,53 @@ class SessionReader:
         }
 
 
+def copy_with_truth(session: str | os.PathLike, output: str | os.PathLike, t: np.ndarray,
+                    frame: np.ndarray, tracker_time: np.ndarray,
+                    channels: dict[str, np.ndarray], units: dict[str, str],
+                    info: dict[str, Any], *, force: bool = False,
+                    inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
+    """Write ``output``: a copy of ``session`` whose ``truth`` stream is a tracker's frames
+    (``t`` on the session's clock, ``seq`` its frame numbers, ``board_time`` its own clock,
+    no host times: a file has none), with ``info`` as the group's attributes. A ``truth`` the
+    session already had is kept beside it as ``truth_replaced``. The session is never
+    modified; the output appears whole or not at all (:func:`atomic_output`)."""
+    import shutil
+
+    source = readable_path(session)
+    with atomic_output(output, force=force, inputs=[session, *inputs]) as part:
+        shutil.copyfile(source, part)
+        try:
+            f = h5py.File(part, "r+", locking=False)
+        except OSError as exc:
+            raise SessionFileError(f"cannot write '{output}': {exc}") from None
+        with f:
+            if "truth" in f:
+                if "truth_replaced" in f:
+                    del f["truth_replaced"]
+                f.move("truth", "truth_replaced")
+            g = f.create_group("truth")
+            g.attrs["kind"] = "stream"
+            n = len(t)
+            host = np.full(n, np.nan)
+            for name, values in (("t", t), ("seq", frame), ("board_time", tracker_time),
+                                 ("host_time", host)):
+                unit, desc = STREAM_INDEX[name]
+                ds = g.create_dataset(name, data=np.asarray(values,
+                                                            "i8" if name == "seq" else "f8"),
+                                      maxshape=(None,), chunks=(min(max(n, 1), STREAM_CHUNK),))
+                ds.attrs["units"] = unit
+                ds.attrs["description"] = desc
+            for name, values in channels.items():
+                ds = g.create_dataset(name, data=np.asarray(values, "f8"), maxshape=(None,),
+                                      chunks=(min(max(n, 1), STREAM_CHUNK),))
+                ds.attrs["units"] = units.get(name, "")
+                ds.attrs["kind"] = "position"
+            g.attrs["channels"] = json.dumps(list(channels))
+            for key, value in info.items():
+                g.attrs[key] = json.dumps(value) if isinstance(value, dict | list) else value
+    return Path(output)
+
+
 def interpolate_frames(frame_t: np.ndarray, values: dict[str, np.ndarray], t: np.ndarray,
                        max_gap_periods: float = 3.0) -> dict[str, np.ndarray]:
     """Tracker frames (times ``frame_t``, s) at times ``t`` (s): linear, NaN outside the

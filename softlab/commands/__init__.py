@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "softlab.commands.photocells",  # softlab fit-photocells (seed 001 eqs 7-10)
     "softlab.commands.isupport",    # softlab pattern-errors, generalize (seed 002)
     "softlab.commands.tracking",    # softlab tracking (seed 003 Figs. 6.4-6.5)
+    "softlab.commands.trackers",    # softlab attach-truth (C3D, CSV tracker exports)
 )
 
 
