@@ -190,6 +190,16 @@ _SERIAL_SPEC: dict[str, Any] = {
     "watchdog_s": Param(float, 1.0, unit="s", min=0, min_open=True, max=60),
 }
 
+#: A board that prints plain delimited lines (``csv://PORT``): what each printed column is.
+_CSV_SPEC: dict[str, Any] = {
+    "columns": Param("strings", doc="the printed columns in order: a channel's name, the time "
+                     "column's name, or '-' for a column to skip", min_items=1, max_items=256),
+    "delimiter": Param(str, ",", doc="the separator: ',', ';', tab or ' '"),
+    "time_column": Param(str, None, doc="the column holding the sketch's clock (e.g. millis())"),
+    "time_unit_s": Param(float, 1.0, unit="s", doc="seconds per unit of the time column "
+                         "(0.001 for millis())", min=0, min_open=True, max=3600),
+}
+
 _RIG_SPEC: dict[str, Any] = {
     "name": Param(str),
     "title": Param(str),
@@ -201,6 +211,7 @@ _RIG_SPEC: dict[str, Any] = {
     "channels": _Nested([_CHANNEL_SPEC]),
     "truth": _Nested([_TRUTH_SPEC], False, ()),
     "actuators": _Nested([_ACTUATOR_SPEC], False, ()),
+    "csv": _Nested(_CSV_SPEC, False, None),
 }
 
 _FLOAT = Param(float)
@@ -409,6 +420,7 @@ class Rig:
     actuators: tuple[Actuator, ...] = ()
     description: str = ""
     simulator: str | None = None
+    csv: dict[str, Any] | None = None  # a delimited-line board's columns (csv://)
     path: Path | None = None
     text: str = field(default="", repr=False)
 
@@ -481,6 +493,7 @@ def parse_rig(text: str, source: str = "<rig>", path: Path | None = None) -> Rig
         description=doc["description"].strip(), simulator=doc["simulator"],
         geometry=doc["geometry"], serial=SerialSettings(**doc["serial"]),
         channels=channels, truth=truth, actuators=actuators, path=path, text=text,
+        csv=doc["csv"],
     )
 
 

@@ -15,9 +15,10 @@ SPERLING = (RIGS_DIR / "sperling-arm.toml").read_text()
 
 
 def test_the_five_rigs_of_the_papers_are_built_in():
-    # ... and the tensile tester that characterizes the I-Support's Electrolycra strips.
-    assert builtin_rig_names() == ["growing-robot", "isupport", "lvpcc-joint", "sperling-arm",
-                                   "squishy", "tensile"]
+    # ... the tensile tester that characterizes the I-Support's Electrolycra strips, and an
+    # example lab sketch printing a,b,c lines (csv://, no simulator).
+    assert builtin_rig_names() == ["arduino-csv", "growing-robot", "isupport", "lvpcc-joint",
+                                   "sperling-arm", "squishy", "tensile"]
     for name in builtin_rig_names():
         rig = load_rig(name)
         assert rig.name == name

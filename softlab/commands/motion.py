@@ -135,6 +135,14 @@ def _print_points(console, result) -> None:
                   f"({plan.model})")
 
 
+def _require_actuators(dev) -> None:
+    """Refuse, before any file exists, a board that takes no commands (csv://)."""
+    if not dev.can_actuate:
+        from softlab.device.csvboard import REFUSE_ACTUATORS
+
+        raise BadInput(REFUSE_ACTUATORS)
+
+
 def _counters_now(dev, tr):
     if tr.home is not None:
         return None
@@ -223,6 +231,7 @@ def register(app: typer.Typer) -> None:
         if plot is not None:
             check_output(plot, force)
         with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
+            _require_actuators(dev)
             budget = mv.expected_duration(mv.plan_move(dev.rig, tr, _counters_now(dev, tr)))
             with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
                 result = mv.move(dev, output, tr, force=force, wire=not no_wire,
@@ -348,6 +357,7 @@ def register(app: typer.Typer) -> None:
         if plot is not None and not no_plot and not plot.parent.exists():
             raise BadInput(f"--plot: the folder '{plot.parent}' does not exist")
         with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
+            _require_actuators(dev)
             arm = ik.TendonArm.from_rig(dev.rig)
             cal = None
             if calibration is not None:

@@ -6,6 +6,8 @@
 ``/dev/ttyACM0``, ``COM3``           a real serial port
 ``loop://``, ``socket://h:p``, ...   any pyserial URL
 ``avr://sperling-arm``               the real firmware on an emulated ATmega328P (simavr)
+``csv:///dev/ttyACM0?baud=115200``   a lab's own sketch printing delimited lines (--rig names
+                                     its columns: data/rigs/arduino-csv.toml)
 ===================================  ==========================================================
 
 ``sim://`` options: ``seed`` (int), ``clock`` (real|virtual, default real), ``noise`` (scale of
@@ -120,6 +122,10 @@ def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Devic
                                          opts.get("disconnect_after")))
         transport = SimTransport(board, clock=opts.get("clock", "real"))
         return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim").open()
+    if scheme == "csv":
+        from softlab.device.csvboard import open_csv
+
+        return open_csv(url, rig_obj, wire_log)
     if scheme == "avr":
         from softlab.device.avr import open_avr
 

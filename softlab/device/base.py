@@ -73,6 +73,8 @@ class Device:
     exhausted = False  # a replay that has no more samples
     #: The tracker opened beside the board (``--tracker``; softlab.trackers), closed with it.
     tracker = None
+    #: Whether the board takes actuator commands (a csv:// board only prints readings).
+    can_actuate = True
 
     @property
     def channels(self) -> list[tuple[str, str]]:

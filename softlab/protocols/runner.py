@@ -600,6 +600,11 @@ def _command(runner: Runner, name: str, values: list) -> None:
     if name not in _COMMANDS:
         raise ValueError(f"unknown command step '{name}'")
     call, moves = _COMMANDS[name]
+    if not runner.device.can_actuate and name != "stop_all":
+        from softlab.device.csvboard import REFUSE_ACTUATORS
+        from softlab.errors import BadInput
+
+        raise BadInput(REFUSE_ACTUATORS)
     if moves:
         runner.moved = True
     call(runner.device, values)
