@@ -32,6 +32,7 @@ COMMAND_MODULES = (
     "softlab.commands.isupport",    # softlab pattern-errors, generalize (seed 002)
     "softlab.commands.tracking",    # softlab tracking (seed 003 Figs. 6.4-6.5)
     "softlab.commands.trackers",    # softlab attach-truth (C3D, CSV tracker exports)
+    "softlab.commands.firmware",    # softlab firmware export (the sketch, from the package)
 )
 
 

@@ -57,7 +57,12 @@ from softlab.device.sim.sperling_arm import DRIFT_TIME_S, SperlingArm
 from softlab.errors import BadInput, DeviceError, ProtocolError
 from softlab.rigs import Rig, load_rig
 
-FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
+#: The firmware's sources: the checkout's firmware/ (an editable install), else the copy shipped
+#: in the package (softlab._firmware, a wheel), which ``softlab firmware export DIR`` writes out.
+CHECKOUT_FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
+IN_CHECKOUT = (CHECKOUT_FIRMWARE / "Makefile").is_file() and (
+    CHECKOUT_FIRMWARE.parent / "pyproject.toml").is_file()
+FIRMWARE_DIR = CHECKOUT_FIRMWARE
 #: where ``make firmware`` puts the ELF and the harness (override: SOFTLAB_FIRMWARE_BUILD)
 BUILD_DIR = Path(os.environ.get("SOFTLAB_FIRMWARE_BUILD", FIRMWARE_DIR / "build"))
 HARNESS = "avr-harness"
@@ -95,8 +100,12 @@ def built_files(rig_name: str = "sperling-arm") -> tuple[Path, Path]:
     harness = BUILD_DIR / HARNESS
     if not (elf.exists() and harness.exists()):
         missing = missing_toolchain()
-        hint = (f"install {', '.join(missing)} and run `make firmware`" if missing
-                else "run `make firmware`")
+        apt = f"apt-get install {' '.join(missing)}, then " if missing else ""
+        if IN_CHECKOUT and "SOFTLAB_FIRMWARE_BUILD" not in os.environ:
+            hint = f"{apt}run `make firmware` in the checkout"
+        else:  # a wheel: its sources are in the package, the build goes wherever you say
+            hint = (f"{apt}run `softlab firmware export DIR && make -C DIR` and set "
+                    "SOFTLAB_FIRMWARE_BUILD=DIR/build")
         raise DeviceError(f"the emulated board is not built ({elf.name} and {HARNESS} in "
                           f"{BUILD_DIR}): {hint}")
     return elf, harness
