@@ -70,6 +70,8 @@ def installed(tmp_path_factory) -> tuple[Path, Path]:
     shutil.copytree(ROOT / "softlab", src / "softlab", ignore=ignore)
     shutil.copytree(ROOT / "data" / "rigs", src / "data" / "rigs", ignore=ignore)
     shutil.copytree(ROOT / "protocols", src / "protocols", ignore=ignore)
+    shutil.copytree(ROOT / "firmware", src / "firmware",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "build"))
     wheels = tmp / "wheels"
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "SOFTLAB_DATA")}
     run = dict(capture_output=True, text=True, env=env, timeout=120)
@@ -81,6 +83,8 @@ def installed(tmp_path_factory) -> tuple[Path, Path]:
     names = zipfile.ZipFile(wheel).namelist()
     assert "softlab/_rigs/sperling-arm.toml" in names, names
     assert "softlab/_protocols/sperling-cycles.toml" in names, names
+    assert "softlab/_firmware/sperling_arm/sperling_arm.ino" in names, names
+    assert "softlab/_firmware/Makefile" in names, names
 
     venv = tmp / "venv"
     made = subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], **run)
@@ -116,6 +120,17 @@ def test_installed_rigs_lists_the_builtin_rigs(installed):
     assert res.returncode == 0, res.stderr
     for name in ("sperling-arm", "squishy", "lvpcc-joint", "isupport", "tensile"):
         assert name in res.stdout
+
+
+def test_installed_firmware_export_and_the_avr_hint(installed):
+    res = _softlab(installed, "firmware", "export", "fw")
+    assert res.returncode == 0, res.stderr
+    assert "sperling_arm.ino" in res.stdout and "Makefile" in res.stdout
+    res = _softlab(installed, "record", "-d", "avr://sperling-arm", "--duration", "1", "-o",
+                   "fw.h5")
+    assert res.returncode == 3, res.stderr
+    assert "softlab firmware export DIR && make -C DIR" in res.stderr, res.stderr
+    assert "SOFTLAB_FIRMWARE_BUILD=DIR/build" in res.stderr
 
 
 def test_installed_record_one_second(installed):
