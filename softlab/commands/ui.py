@@ -26,8 +26,8 @@ RigOpt = Annotated[str | None, typer.Option(
 #: its tracker are opened together by softlab.device.open_device(..., tracker=URL).
 TrackerOpt = Annotated[str | None, typer.Option(
     "--tracker", help="Tracker URL beside the board: natnet://HOST[:PORT] (OptiTrack Motive), "
-    "sim://RIG[?rate=HZ&latency=S&noise=M] (a sim:// board's own twin tracker). Its frames "
-    "go to the session's truth at the tracker's own times.")]
+    "ndi://PORT (NDI Aurora/Polaris), sim://RIG[?rate=HZ&latency=S&noise=M] (a sim:// "
+    "board's own twin tracker). Its frames go to the session's truth at its own times.")]
 
 
 class LiveDisplay:

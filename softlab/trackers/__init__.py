@@ -5,6 +5,8 @@
 ``natnet://HOST[:PORT]``               OptiTrack Motive's NatNet 3.x stream, unicast (the
                                        ``natnet`` client package); PORT is the command port
                                        (default 1510)
+``ndi:///dev/ttyUSB0?rate=40&tip=0A``  NDI Aurora / Polaris over its serial API (pyserial);
+                                       bodies onto port handles by name or in order
 =====================================  ========================================================
 
 Tracker recordings exported from Vicon Nexus, Motive or Qualisys (C3D, CSV) are attached after
@@ -59,7 +61,15 @@ def open_tracker(url: str, rig: Rig, device=None) -> Tracker:
         return NatNetTracker(url, rig, host, port, clock=clock,
                              timeout_s=opts.get("timeout", 3.0),
                              clock_hz=opts.get("clock_hz")).open()
-    raise BadInput(f"unknown tracker URL '{url}' (use sim://RIG or natnet://HOST[:PORT]; a "
+    if scheme == "ndi":
+        from urllib.parse import unquote
+
+        from softlab.trackers.ndi import open_ndi
+
+        return open_ndi(url, rig, parts.query, unquote(parts.netloc + parts.path),
+                        getattr(device, "clock", None))
+    raise BadInput(f"unknown tracker URL '{url}' (use sim://RIG, natnet://HOST[:PORT] or "
+                   "ndi://PORT; a "
                    "C3D or CSV export is attached afterwards with `softlab attach-truth`)")
 
 
