@@ -165,6 +165,19 @@ _CHANNEL_SPEC: dict[str, Any] = {
     "conversion": _Nested("conversion", False),
 }
 
+#: Where a truth channel comes from: a ``tracker`` (motion capture, EM tracker: a lab has it) or
+#: the ``simulator`` alone (exact strip lengths, exact curvatures: for scoring in tests only).
+TRUTH_SOURCES = ("tracker", "simulator")
+#: The tracker coordinate a truth channel takes from its body or marker.
+TRUTH_AXES = ("x", "y", "z", "qx", "qy", "qz", "qw", "yaw")
+_TRUTH_SPEC: dict[str, Any] = {
+    **_CHANNEL_SPEC,
+    "source": Param(TRUTH_SOURCES, "tracker", doc="a tracker or the simulator alone"),
+    "body": Param(str, None, doc="the tracker's rigid body, sensor or marker (default: the "
+                  "name before the last '_')"),
+    "axis": Param(TRUTH_AXES, None, doc="its coordinate (default: the name after the last '_')"),
+}
+
 _ACTUATOR_SPEC: dict[str, Any] = {
     "name": Param(str),
     "kind": Param(ACTUATOR_KINDS),
@@ -185,6 +198,16 @@ _SERIAL_SPEC: dict[str, Any] = {
     "watchdog_s": Param(float, 1.0, unit="s", min=0, min_open=True, max=60),
 }
 
+#: A board that prints plain delimited lines (``csv://PORT``): what each printed column is.
+_CSV_SPEC: dict[str, Any] = {
+    "columns": Param("strings", doc="the printed columns in order: a channel's name, the time "
+                     "column's name, or '-' for a column to skip", min_items=1, max_items=256),
+    "delimiter": Param(str, ",", doc="the separator: ',', ';', tab or ' '"),
+    "time_column": Param(str, None, doc="the column holding the sketch's clock (e.g. millis())"),
+    "time_unit_s": Param(float, 1.0, unit="s", doc="seconds per unit of the time column "
+                         "(0.001 for millis())", min=0, min_open=True, max=3600),
+}
+
 _RIG_SPEC: dict[str, Any] = {
     "name": Param(str),
     "title": Param(str),
@@ -194,8 +217,9 @@ _RIG_SPEC: dict[str, Any] = {
     "geometry": _Nested(_ANY_NUMBERS),
     "serial": _Nested(_SERIAL_SPEC),
     "channels": _Nested([_CHANNEL_SPEC]),
-    "truth": _Nested([_CHANNEL_SPEC], False, ()),
+    "truth": _Nested([_TRUTH_SPEC], False, ()),
     "actuators": _Nested([_ACTUATOR_SPEC], False, ()),
+    "csv": _Nested(_CSV_SPEC, False, None),
 }
 
 _FLOAT = Param(float)
@@ -406,6 +430,19 @@ class Channel:
     position_m: float | None = None
     noise: float | None = None
     conversion: dict[str, Any] | None = None
+    source: str = "tracker"   # truth channels: "tracker" or "simulator" (TRUTH_SOURCES)
+    body: str | None = None   # truth channels: the tracker body / marker that feeds it
+    axis: str | None = None   # truth channels: its coordinate (TRUTH_AXES)
+
+    @property
+    def feed(self) -> tuple[str, str] | None:
+        """(body, axis) of the tracker that feeds this truth channel; None for a channel only
+        a simulator has, or a name that says neither (``tip_x`` -> ("tip", "x"))."""
+        if self.source != "tracker":
+            return None
+        body, _, axis = self.name.rpartition("_")
+        body, axis = self.body or body, self.axis or axis
+        return (body, axis) if body and axis in TRUTH_AXES else None
 
 
 @dataclass(frozen=True)
@@ -450,6 +487,7 @@ class Rig:
     actuators: tuple[Actuator, ...] = ()
     description: str = ""
     simulator: str | None = None
+    csv: dict[str, Any] | None = None  # a delimited-line board's columns (csv://)
     path: Path | None = None
     text: str = field(default="", repr=False)
 
@@ -460,6 +498,17 @@ class Rig:
     @property
     def truth_names(self) -> list[str]:
         return [c.name for c in self.truth]
+
+    @property
+    def tracker_truth(self) -> list[Channel]:
+        """The truth channels a tracker feeds (a lab has them), in the file's order."""
+        return [c for c in self.truth if c.feed is not None]
+
+    @property
+    def simulator_truth_names(self) -> list[str]:
+        """Truth channels only a simulator has (``source = "simulator"``): for scoring in
+        tests, never for a protocol."""
+        return [c.name for c in self.truth if c.source == "simulator"]
 
     def channel(self, name: str) -> Channel:
         for c in (*self.channels, *self.truth):
@@ -520,6 +569,7 @@ def parse_rig(text: str, source: str = "<rig>", path: Path | None = None) -> Rig
         description=doc["description"].strip(), simulator=doc["simulator"],
         geometry=geometry, serial=SerialSettings(**doc["serial"]),
         channels=channels, truth=truth, actuators=actuators, path=path, text=text,
+        csv=doc["csv"],
     )
 
 

@@ -1259,6 +1259,52 @@ class SessionReader:
                                                            *self.channel_names(group)]
         return {name: g[name][start:stop] for name in names}
 
+    def truth_rows(self) -> int:
+        """How many of the samples have truth beside them: all of them for a tracker's own
+        stream (interpolated, NaN where it has no frames), else the rows both groups hold."""
+        n = self.stream_length("samples")
+        if not self.has_stream("truth"):
+            return 0
+        if _s(self.file["truth"].attrs.get("clock", "samples")) == "tracker":
+            return n
+        return min(n, self.stream_length("truth"))
+
+    def truth_on_samples(self, columns: Iterable[str] | None = None, stop: int | None = None,
+                         start: int = 0) -> dict[str, np.ndarray]:
+        """Truth channels at the board's sample times (samples ``start`` to ``stop``).
+
+        The one place truth meets the samples. A ``truth`` group kept row for row with the
+        samples (a twin's truth on the side: ``clock = "samples"`` or no clock) is sliced; a
+        tracker's own stream (``clock = "tracker"``) is interpolated linearly at each sample's
+        ``t``, NaN outside the frames' span and across a gap of more than 3 frame periods; its
+        frames' times are then the tracker's own clock plus the offset measured over the whole
+        run (``clock_offset_s``), where the file has one.
+        """
+        if not self.has_stream("truth"):
+            raise SessionFileError(f"'{self.path}' has no 'truth' stream")
+        stored = self.channel_names("truth")
+        only_sim = set(self.rig().simulator_truth_names)
+        if columns is None:  # what a lab's tracker gives: never a simulator-only channel
+            names = [c for c in stored if c not in only_sim]
+        else:
+            names = list(columns)
+            sim = [c for c in names if c in only_sim]
+            if sim:
+                raise BadInput(f"'{sim[0]}' is a channel only the simulator has (source = "
+                               "\"simulator\" in the rig): no analysis reads it; it is for "
+                               "scoring in tests")
+        n = self.stream_length("samples")
+        stop = n if stop is None else min(stop, n)
+        if _s(self.file["truth"].attrs.get("clock", "samples")) != "tracker":
+            stop = min(stop, self.stream_length("truth"))
+            return self.stream("truth", names, start=min(start, stop), stop=stop)
+        t = self.file["samples"]["t"][start:stop]
+        truth = self.stream("truth", ["t", "board_time", *names])
+        offset = self.file["truth"].attrs.get("clock_offset_s", np.nan)
+        frame_t = truth["board_time"] + offset if np.isfinite(offset) else truth["t"]
+        at = interpolate_frames(frame_t, {k: truth[k] for k in names}, t)
+        return {k: at[k] for k in names}
+
     def stream_groups(self) -> list[str]:
         """Paths of every stream group in the file (``samples``, ``truth``, ``move``, ...)."""
         found: list[str] = []
@@ -1348,6 +1394,81 @@ class SessionReader:
             "stop_reason": self.attr("stop_reason") if self.complete else None,
             "created_utc": self.attr("created_utc"),
         }
+
+
+def copy_with_truth(session: str | os.PathLike, output: str | os.PathLike, t: np.ndarray,
+                    frame: np.ndarray, tracker_time: np.ndarray,
+                    channels: dict[str, np.ndarray], units: dict[str, str],
+                    info: dict[str, Any], *, force: bool = False,
+                    inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
+    """Write ``output``: a copy of ``session`` whose ``truth`` stream is a tracker's frames
+    (``t`` on the session's clock, ``seq`` its frame numbers, ``board_time`` its own clock,
+    no host times: a file has none), with ``info`` as the group's attributes. A ``truth`` the
+    session already had is kept beside it as ``truth_replaced``. The session is never
+    modified; the output appears whole or not at all (:func:`atomic_output`)."""
+    import shutil
+
+    source = readable_path(session)
+    with atomic_output(output, force=force, inputs=[session, *inputs]) as part:
+        shutil.copyfile(source, part)
+        try:
+            f = h5py.File(part, "r+", locking=False)
+        except OSError as exc:
+            raise SessionFileError(f"cannot write '{output}': {exc}") from None
+        with f:
+            if "truth" in f:
+                if "truth_replaced" in f:
+                    del f["truth_replaced"]
+                f.move("truth", "truth_replaced")
+            g = f.create_group("truth")
+            g.attrs["kind"] = "stream"
+            n = len(t)
+            host = np.full(n, np.nan)
+            for name, values in (("t", t), ("seq", frame), ("board_time", tracker_time),
+                                 ("host_time", host)):
+                unit, desc = STREAM_INDEX[name]
+                ds = g.create_dataset(name, data=np.asarray(values,
+                                                            "i8" if name == "seq" else "f8"),
+                                      maxshape=(None,), chunks=(min(max(n, 1), STREAM_CHUNK),))
+                ds.attrs["units"] = unit
+                ds.attrs["description"] = desc
+            for name, values in channels.items():
+                ds = g.create_dataset(name, data=np.asarray(values, "f8"), maxshape=(None,),
+                                      chunks=(min(max(n, 1), STREAM_CHUNK),))
+                ds.attrs["units"] = units.get(name, "")
+                ds.attrs["kind"] = "position"
+            g.attrs["channels"] = json.dumps(list(channels))
+            for key, value in info.items():
+                g.attrs[key] = json.dumps(value) if isinstance(value, dict | list) else value
+    return Path(output)
+
+
+def interpolate_frames(frame_t: np.ndarray, values: dict[str, np.ndarray], t: np.ndarray,
+                       max_gap_periods: float = 3.0) -> dict[str, np.ndarray]:
+    """Tracker frames (times ``frame_t``, s) at times ``t`` (s): linear, NaN outside the
+    frames' span or inside a gap longer than ``max_gap_periods`` median frame periods. The
+    returned dict also has ``t``."""
+    frame_t = np.asarray(frame_t, float)
+    t = np.asarray(t, float)
+    out: dict[str, np.ndarray] = {"t": t}
+    keep = np.isfinite(frame_t)
+    frame_t = frame_t[keep]
+    if len(frame_t) < 2:
+        return {**out, **{k: np.full(len(t), np.nan) for k in values}}
+    order = np.argsort(frame_t, kind="stable")
+    frame_t = frame_t[order]
+    period = float(np.median(np.diff(frame_t)))
+    right = np.clip(np.searchsorted(frame_t, t), 1, len(frame_t) - 1)
+    gap = frame_t[right] - frame_t[right - 1]
+    bad = (t < frame_t[0]) | (t > frame_t[-1]) | (gap > max_gap_periods * max(period, 0.0))
+    for name, v in values.items():
+        v = np.asarray(v, float)[keep][order]
+        ok = np.isfinite(v)
+        col = (np.interp(t, frame_t[ok], v[ok]) if ok.sum() >= 2
+               else np.full(len(t), np.nan))
+        col[bad] = np.nan
+        out[name] = col
+    return out
 
 
 def _s(value: Any) -> str:

@@ -16,7 +16,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import input_option, output_option, rig_option
+from softlab.commands.ui import TrackerOpt, input_option, output_option, rig_option
 from softlab.errors import BadInput
 
 DEFAULT_DRIFT_MM = 1.0
@@ -62,7 +62,8 @@ def _overrides(sets: list[str] | None, named: dict[str, Any]) -> dict[str, Any]:
 def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
                     session: Path | None = None, rig: str | None = None,
                     overrides: dict[str, Any] | None = None, force: bool = False,
-                    wire: bool = True, material: str | None = None, display: bool = True):
+                    wire: bool = True, material: str | None = None, display: bool = True,
+                    tracker: str | None = None):
     """Load the protocol, run it on the device, save the standalone file. Returns the Outcome.
 
     Raises the calibration's error (exit 2) after the session has been written, so the
@@ -82,7 +83,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     check_output(session, force, inputs=[device_url])
     if material is not None:
         proto.params["material"] = material
-    with open_device(device_url, rig) as dev:
+    with open_device(device_url, rig, tracker=tracker) as dev:
         pc.check_rig_for(proto, dev.rig)
         steps = collect(pc.plan(proto, dev.rig))
         pc.check_plan(steps, dev.rig)
@@ -106,8 +107,8 @@ def print_report(console, outcome, output: Path | None) -> None:
     report = outcome.report
     cal = outcome.calibration
     t = Table(title=f"calibration of {report.get('rig')} ({report.get('protocol')})")
-    for col in ("sensor", "kind", "R²", "fit RMSE mm", "sample RMSE mm", "R range Ω",
-                "length range mm", "reference"):
+    for col in ("sensor", "kind", "R²", "fit RMSE mm", "sample RMSE mm", "held-out RMSE mm",
+                "R range Ω", "length range mm", "reference"):
         t.add_column(col)
     for row in report["sensors"]:
         rr = row["range"].get("resistance_ohm", [math.nan, math.nan])
@@ -115,7 +116,8 @@ def print_report(console, outcome, output: Path | None) -> None:
         r2 = row.get("r2")
         t.add_row(row["sensor"], row["kind"], "—" if r2 is None else f"{r2:.5f}",
                   _mm(row.get("residual_rmse_m")), _mm(row.get("sample_rmse_m")),
-                  f"{rr[0]:.4g} – {rr[1]:.4g}", f"{lr[0] * 1000:.2f} – {lr[1] * 1000:.2f}",
+                  _mm(row.get("heldout_rmse_m")), f"{rr[0]:.4g} – {rr[1]:.4g}",
+                  f"{lr[0] * 1000:.2f} – {lr[1] * 1000:.2f}",
                   row.get("reference") or "—")
     console.print(t)
     if report.get("cycles"):
@@ -191,6 +193,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], "
             "replay://FILE.h5, /dev/ttyACM0 or a pyserial URL.")] = "sim://sperling-arm",
+        tracker: TrackerOpt = None,
         output: Annotated[Path, output_option(
             "--output", "-o", help="Standalone calibration file to write (.h5).")]
         = Path("calibration.h5"),
@@ -259,7 +262,7 @@ def register(app: typer.Typer) -> None:
         _proto, outcome = run_calibration(
             device, protocol, output, session=session, rig=rig,
             overrides=_overrides(set_, named), force=force, wire=not no_wire,
-            material=material)
+            material=material, tracker=tracker)
         print_result(outcome.result, outcome.session)
         finish_run(outcome.result)
         if outcome.error is not None:

@@ -15,7 +15,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import input_option, output_option, rig_option
+from softlab.commands.ui import TrackerOpt, input_option, output_option, rig_option
 from softlab.errors import BadInput
 
 DEFAULT_DEVICE = "sim://sperling-arm"
@@ -141,6 +141,14 @@ def _print_points(console, result) -> None:
                   f"({plan.model})")
 
 
+def _require_actuators(dev) -> None:
+    """Refuse, before any file exists, a board that takes no commands (csv://)."""
+    if not dev.can_actuate:
+        from softlab.device.csvboard import REFUSE_ACTUATORS
+
+        raise BadInput(REFUSE_ACTUATORS)
+
+
 def _counters_now(dev, tr):
     if tr.home is not None:
         return None
@@ -158,6 +166,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
             "port or a pyserial URL.")] = DEFAULT_DEVICE,
+        tracker: TrackerOpt = None,
         rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
@@ -227,7 +236,8 @@ def register(app: typer.Typer) -> None:
         check_output(output, force)
         if plot is not None:
             check_output(plot, force)
-        with open_device(device, rig, wire_log=not no_wire) as dev:
+        with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
+            _require_actuators(dev)
             budget = mv.expected_duration(mv.plan_move(dev.rig, tr, _counters_now(dev, tr)))
             with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
                 result = mv.move(dev, output, tr, force=force, wire=not no_wire,
@@ -248,6 +258,7 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
             "port or a pyserial URL.")] = DEFAULT_DEVICE,
+        tracker: TrackerOpt = None,
         rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
@@ -353,7 +364,8 @@ def register(app: typer.Typer) -> None:
             raise BadInput(f"--plot: the folder '{plot.parent}' does not exist")
         if not no_plot:  # the figure is an output too: refused now, not after the run
             check_output(plot or output.with_suffix(".png"), force)
-        with open_device(device, rig, wire_log=not no_wire) as dev:
+        with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
+            _require_actuators(dev)
             pc.check_protocol_rig(proto, dev.rig)
             arm = ik.TendonArm.from_rig(dev.rig)
             cal = None

@@ -6,6 +6,8 @@
 ``/dev/ttyACM0``, ``COM3``           a real serial port
 ``loop://``, ``socket://h:p``, ...   any pyserial URL
 ``avr://sperling-arm``               the real firmware on an emulated ATmega328P (simavr)
+``csv:///dev/ttyACM0?baud=115200``   a lab's own sketch printing delimited lines (--rig names
+                                     its columns: data/rigs/arduino-csv.toml)
 ===================================  ==========================================================
 
 ``sim://`` options: ``seed`` (int), ``clock`` (real|virtual, default real), ``noise`` (scale of
@@ -86,8 +88,23 @@ def _options(url: str, query: str, schema: dict[str, Param]) -> dict:
 
 
 def open_device(url: str | None = None, rig: str | Rig | None = None,
-                wire_log: bool = True) -> Device:
-    """Open the device a URL names, identify it, and check it against ``rig``."""
+                wire_log: bool = True, tracker: str | None = None) -> Device:
+    """Open the device a URL names, identify it, and check it against ``rig``; with
+    ``tracker`` (a tracker URL, :mod:`softlab.trackers`) also open that tracker beside it, for
+    the device's rig (``device.tracker``, closed with the device)."""
+    device = _open_board(url, rig, wire_log)
+    if tracker:
+        from softlab.trackers import open_tracker
+
+        try:
+            device.tracker = open_tracker(tracker, device.rig, device)
+        except BaseException:
+            device.close()
+            raise
+    return device
+
+
+def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Device:
     url = url or DEFAULT_DEVICE
     rig_obj = load_rig(rig) if isinstance(rig, str | os.PathLike) else rig
     try:
@@ -113,6 +130,10 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
                                          opts.get("reset", "banner")))
         transport = SimTransport(board, clock=opts.get("clock", "real"))
         return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim").open()
+    if scheme == "csv":
+        from softlab.device.csvboard import open_csv
+
+        return open_csv(url, rig_obj, wire_log)
     if scheme == "avr":
         from softlab.device.avr import open_avr
 

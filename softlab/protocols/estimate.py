@@ -203,16 +203,16 @@ def _read(reader: SessionReader):
     if n == 0:
         raise SessionFileError(f"'{reader.path}' has no samples to estimate from")
     truth_names: list[str] = []
-    if reader.has_stream("truth"):
-        n = min(n, reader.stream_length("truth"))
-        truth_names = list(reader.channel_names("truth"))
+    if reader.has_stream("truth"):  # the tracker's channels (never a simulator-only one)
+        n = min(n, reader.truth_rows())
+        truth_names = list(reader.truth_on_samples(stop=0))
     samples = reader.stream("samples", stop=n)
     return samples, truth_names, n
 
 
 def _truth(reader: SessionReader, names, lo: int, hi: int) -> dict[str, np.ndarray]:
     """Rows ``lo:hi`` of the truth columns ``names`` (those the file has)."""
-    return reader.stream("truth", columns=list(names), start=lo, stop=hi) if names else {}
+    return reader.truth_on_samples(list(names), start=lo, stop=hi) if names else {}
 
 
 def _tip_name(rig) -> str | None:
@@ -624,9 +624,10 @@ def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
         rig = reader.rig()
         if not reader.has_stream("truth"):
             raise BadInput(f"'{path}' has no ground truth to measure errors against")
-        n = min(reader.stream_length("samples"), reader.stream_length("truth"))
+        truth = reader.truth_on_samples()  # the tracker's channels at the samples' times
+        n = min([reader.stream_length("samples"), *(len(v) for v in truth.values())])
         samples = reader.stream("samples", stop=n)
-        truth = reader.stream("truth", reader.channel_names("truth"), stop=n)
+        truth = {k: v[:n] for k, v in truth.items()}
         events = reader.events()
     windows = phase_windows(events, "configuration")
     if not windows:
