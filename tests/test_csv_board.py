@@ -91,9 +91,13 @@ def test_lost_lines_are_judged_from_the_sketchs_clock(tmp_path):
     with SessionReader(out) as r:
         s = r.stream("samples")
     np.testing.assert_allclose(np.diff(s["board_time"])[np.diff(s["seq"]) == 1], 0.01)
+    # the lost lines the recording spans (how many lines it sees depends on the host's pace)
+    k = np.round(s["board_time"] / 0.01).astype(int)
+    lost = [run for run in ([100, 101, 102], [200]) if k[0] < run[0] and run[-1] < k[-1]]
+    assert lost, "the recording ended before the first lost line"
     gaps = np.diff(s["seq"])
-    assert sorted(gaps[gaps > 1].tolist()) == [2, 4]
-    assert result.lost == 4
+    assert sorted(gaps[gaps > 1].tolist()) == sorted(len(run) + 1 for run in lost)
+    assert result.lost == sum(len(run) for run in lost)
 
 
 def test_control_on_a_csv_board_is_refused_in_one_line(tmp_path, cli):
