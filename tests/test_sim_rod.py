@@ -139,3 +139,34 @@ def test_bad_shapes_are_one_line_errors():
         rod.solve(rod.Rod(L, EI), tendons=rod.Tendons(np.zeros((2, 2))), tensions_n=[1.0])
     with pytest.raises(ValueError, match="not on a grid node"):
         rod.solve(rod.Rod(L, EI), point_forces=[(0.1234567, [1, 0, 0])], grid_m=rod.grid(L))
+
+
+def test_negative_tensions_are_refused_unless_the_tendons_push():
+    tendons = rod.Tendons(np.array([[0.01, 0.0], [0.0, 0.01]]))
+    with pytest.raises(ValueError, match="tensions_n must be >= 0 .* -0.5 N"):
+        rod.solve(rod.Rod(L, EI), tendons=tendons, tensions_n=[[1.0, 0.0], [0.0, -0.5]])
+    with pytest.raises(ValueError, match="finite"):
+        rod.solve(rod.Rod(L, EI), tendons=tendons, tensions_n=[1.0, np.nan])
+    # a push rod at +x pushing by 2 N is the pure moment -T r: the arc of curvature -T r / EI
+    shape = rod.solve(rod.Rod(L, EI), tendons=tendons, tensions_n=[-2.0, 0.0], pushing=True)
+    kappa = -2.0 * 0.01 / EI
+    assert shape.tip[0] == pytest.approx((1 - np.cos(kappa * L)) / kappa, rel=1e-7)
+
+
+def test_a_tendon_between_two_points_bends_only_its_span():
+    # A string anchored at s0 and s1 (a string pot's) with tension T at offset r: the pure moment
+    # T r between its anchors only, so the curvature is T r / EI on [s0, s1] and 0 elsewhere; the
+    # heading at the tip is T r (s1 - s0) / EI; its own length (s1 - s0)(1 - kappa r).
+    s0, s1, r, tension = 0.06, 0.19, 0.02, 3.0
+    tendons = rod.Tendons(np.array([[r, 0.0]]), ends_m=np.array([s1]), starts_m=np.array([s0]))
+    shape = rod.solve(rod.Rod(L, EI), tendons=tendons, tensions_n=[tension],
+                      grid_m=rod.grid(L, [s0, s1]))
+    kappa = tension * r / EI
+    s = shape.s
+    inside = (s > s0 + 1e-9) & (s < s1 - 1e-9)
+    outside = (s < s0 - 1e-9) | (s > s1 + 1e-9)
+    np.testing.assert_allclose(shape.curvature[inside, 1], kappa, rtol=1e-9)
+    np.testing.assert_allclose(shape.curvature[outside, 1], 0.0, atol=1e-9)
+    tangent = shape.rotation[-1, :, 2]
+    assert np.arctan2(tangent[0], tangent[2]) == pytest.approx(kappa * (s1 - s0), rel=1e-9)
+    assert shape.tendon_length[0] == pytest.approx((s1 - s0) * (1 - kappa * r), rel=1e-9)

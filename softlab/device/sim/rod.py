@@ -37,13 +37,18 @@ API (stable; other plants build on it)
 ``Rod(length_m, bending_stiffness_nm2, torsional_stiffness_nm2=None, axial_stiffness_n=None,
 mass_per_length_kg_per_m=0.0, stiffness_profile=None, precurvature_per_m=None)``
     the rod; ``None`` axial stiffness = inextensible; ``stiffness_profile(s)`` -> relative EI.
-``Tendons(offsets_m, ends_m=None, route=None)``
+``Tendons(offsets_m, ends_m=None, route=None, starts_m=None)``
     ``offsets_m`` (T, 2) body-frame (x, y) offsets of straight tendons, or ``route(s)`` ->
-    (len(s), T, 2) for general routing; ``ends_m`` (T,) where each terminates (default: tip).
+    (len(s), T, 2) for general routing; ``ends_m`` (T,) where each terminates (default: tip),
+    ``starts_m`` (T,) where each is anchored (default: the base; e.g. a string pot's string
+    between two points of the body).
 ``solve(rod, *, tensions_n=None, tendons=None, tip_force_n=None, tip_moment_nm=None,
 gravity_m_per_s2=None, distributed_force_n_per_m=None, distributed_moment_nm_per_m=None,
-point_forces=(), stiffness_scale=None, base_rotation=None, grid_m=None, guess=None) -> RodShape``
+point_forces=(), stiffness_scale=None, base_rotation=None, grid_m=None, guess=None,
+pushing=False) -> RodShape``
     every load broadcasts over a leading batch shape ``(...)`` (vectors end in 3, tensions in T);
+    tensions must be >= 0 (a tendon cannot push: ValueError otherwise) unless ``pushing`` says
+    the "tendons" are push rods (negative tension: compression of the rod's element);
     loads are world-frame and fixed in direction; ``point_forces`` [(s_m, (..., 3))] on grid
     nodes; ``guess``: a previous ``RodShape`` or base moments (..., 3) for a warm start. Cases
     that do not converge are marked in ``RodShape.converged`` (no exception).
@@ -113,11 +118,13 @@ class Tendons:
     ends_m : (T,) | None           arc length where each terminates (default: the tip)
     route : callable | None        route(s) -> (len(s), T, 2) offsets for general routing
                                    (then ``offsets_m`` gives T and is the base's offset)
+    starts_m : (T,) | None         arc length where each is anchored (default: the base)
     """
 
     offsets_m: np.ndarray
     ends_m: np.ndarray | None = None
     route: Callable[[np.ndarray], np.ndarray] | None = None
+    starts_m: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -213,7 +220,10 @@ class _Problem:
             base = np.asarray(tendons.offsets_m, float).reshape(-1, 2)
             ends = (np.full(tcount, rod.length_m) if tendons.ends_m is None
                     else np.asarray(tendons.ends_m, float))
-            self.active = [(a[:, None] < ends[None, :]).astype(float) for a in at]
+            starts = (np.zeros(tcount) if tendons.starts_m is None
+                      else np.asarray(tendons.starts_m, float))
+            self.active = [((a[:, None] < ends[None, :]) & (a[:, None] > starts[None, :]))
+                           .astype(float) for a in at]
             if tendons.route is None:
                 self.route = [np.broadcast_to(base, (len(a), tcount, 2)) for a in at]
                 self.route_d = [np.zeros((len(a), tcount, 2)) for a in at]
@@ -383,7 +393,8 @@ def _vector(a, batch, name):
 def solve(rod: Rod, *, tensions_n=None, tendons: Tendons | None = None, tip_force_n=None,
           tip_moment_nm=None, gravity_m_per_s2=None, distributed_force_n_per_m=None,
           distributed_moment_nm_per_m=None, point_forces: Sequence[tuple[float, object]] = (),
-          stiffness_scale=None, base_rotation=None, grid_m=None, guess=None) -> RodShape:
+          stiffness_scale=None, base_rotation=None, grid_m=None, guess=None,
+          pushing: bool = False) -> RodShape:
     """Static shape of a clamped rod under tendons and external loads.
 
     Parameters
@@ -399,6 +410,8 @@ def solve(rod: Rod, *, tensions_n=None, tendons: Tendons | None = None, tip_forc
     base_rotation : (3, 3)                      R(0), world from body
     grid_m : (G,)                               nodes (see :func:`grid`); default L/40 steps
     guess : RodShape or (..., 3)                a previous solution's base moment (warm start)
+    pushing : bool                              the tendons are push rods: negative tensions
+                                                (compression) allowed; otherwise ValueError
 
     Returns
     -------
@@ -409,6 +422,11 @@ def solve(rod: Rod, *, tensions_n=None, tendons: Tendons | None = None, tip_forc
     if tens.shape[-1:] != (nt,):
         raise ValueError(f"tensions_n must end in an axis of {nt} (one per tendon), got "
                          f"shape {tens.shape}")
+    if not np.all(np.isfinite(tens)):
+        raise ValueError("tensions_n must be finite")
+    if not pushing and np.any(tens < 0):
+        raise ValueError(f"tensions_n must be >= 0 (a tendon cannot push; the most negative is "
+                         f"{float(tens.min()):.6g} N); pushing=True for push rods")
     f_tip = _vector(tip_force_n, None, "tip_force_n")
     m_tip = _vector(tip_moment_nm, None, "tip_moment_nm")
     g = _vector(gravity_m_per_s2, None, "gravity_m_per_s2")

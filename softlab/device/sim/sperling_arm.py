@@ -108,10 +108,12 @@ def solve_table(length, ei, ea, mass_per_length, tendon_radius, moments, forces)
     beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass_per_length)
     mm, ff = np.asarray(moments, float), np.asarray(forces, float)
     r = tendon_radius
-    # One tendon at (r, 0) carries the moment, one on the axis the rest of the axial load.
+    # One tendon at (r, 0) carries the moment, one on the axis the rest of the axial load: a
+    # push rod where F < |M| / r (no state of the arm's tendons, whose F >= |M| / r, is there:
+    # those nodes only complete the splines' grid).
     shape = rod.solve(beam, tendons=rod.Tendons(np.array([[r, 0.0], [0.0, 0.0]])),
                       tensions_n=np.stack([mm / r, ff - mm / r], -1),
-                      gravity_m_per_s2=[0.0, 0.0, GRAVITY_M_PER_S2])
+                      gravity_m_per_s2=[0.0, 0.0, GRAVITY_M_PER_S2], pushing=True)
     if not shape.converged.all():
         raise RuntimeError("the sperling arm's rod table did not converge")
     axis = rod.curve_length(shape, [0.0, 0.0])
