@@ -3,14 +3,16 @@ the sensors against the offset-curve geometry, loads, limits, watchdog, determin
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_bvp, solve_ivp
 
 from softlab.device import open_device
-from softlab.device.sim.lvpcc_joint import rod_grid, solve_rod
+from softlab.device.sim.lvpcc_joint import LVPCCJoint, rod_grid, solve_rod
 from softlab.errors import LimitError
-from softlab.rigs import load_rig
+from softlab.rigs import load_rig, rig_from_text
 
 RIG = load_rig("lvpcc-joint")
 H = 0.25
@@ -138,7 +140,7 @@ def test_exact_sensors_measure_the_offset_curves_of_the_true_shape():
     sol = solve_rod(fx, fy, m, ei, H, rod_grid(H, [s1, s2, *g["marker_positions_m"]]),
                     ripple=g["stiffness_ripple_ratio"], ripple_count=g["bellows_count"],
                     weight_n_per_m=9.81 * g["mass_per_length_kg_per_m"],
-                    tip_weight_n=9.81 * g["top_plate_mass_kg"])
+                    tip_weight_n=9.81 * g["top_plate_mass_kg"], strings=plant.strings)
 
     def at(a, s):
         return float(np.interp(s, sol.s, a[0]))
@@ -187,8 +189,39 @@ def test_watchdog_releases_the_loads_but_keeps_the_pressure():
                           [([0.4, 1.0, 0.5], 0.8, True), (None, 2.5, False)])
     loaded = data["tip_angle"][data["t"] < 0.8].max()
     assert loaded > 0.5
-    assert abs(data["tip_angle"][-1]) < 1e-6        # released after the host went quiet
+    # released after the host went quiet: the joint at rest under the string pots' springs
+    # and its weight at the held pressure
+    rest = plant.shape_values(np.array([[0.4, 0.0, 0.0]]))[0, 2]
+    assert data["tip_angle"][-1] == pytest.approx(rest, abs=1e-6)
     assert plant.target[0] == pytest.approx(0.4)    # the bellows stay inflated
+
+
+def test_the_string_pots_springs_bend_the_unloaded_joint_toward_them():
+    # Hand calculation: a string at offset r under the constant tension T between two anchors is
+    # the pure moment T r on the sections it spans (docs/simulators.md). Without weight or
+    # ripple, the unloaded joint's curvature is k = T r / EI0 on M1's span [0, P1 h] plus k on
+    # M2's [(1 - P2) h, h]: psi(x) = k (min(x, P1 h) + max(0, x - (1 - P2) h)).
+    text = RIG.text
+    for key in ("mass_per_length_kg_per_m", "top_plate_mass_kg", "stiffness_ripple_ratio"):
+        text = re.sub(rf"^{key} = [0-9.]+", f"{key} = 0.0", text, flags=re.M)
+    rig = rig_from_text(text)
+    plant = LVPCCJoint(rig, np.random.default_rng(0), noise=0.0)
+    g = rig.geometry
+    tension, r = g["string_pot_spring_force_n"], g["sensor_offset_m"]
+    p1, p2 = g["sensor1_fraction_ratio"], g["sensor2_fraction_ratio"]
+    k = tension * r / (g["unit_bend_moment_nm"] * H)
+    assert tension * r == pytest.approx(0.22)        # the issue's 0.22 N m per pot
+
+    def psi(x):
+        return k * (min(x, p1 * H) + max(0.0, x - (1 - p2) * H))
+
+    psi1, psi2, alpha = plant.shape_values(np.zeros((1, 3)))[0, :3]
+    assert psi1 == pytest.approx(psi(p1 * H), rel=1e-6)
+    assert psi2 == pytest.approx(psi((1 - p2) * H), rel=1e-6)
+    assert alpha == pytest.approx(k * (p1 + p2) * H, rel=1e-6)    # 0.275 rad on this rig
+    # the sensors read the bent joint: M1 = P1 h - r psi(P1 h)
+    out = plant.outputs(np.array([0.0]))
+    assert out[0, 0] == pytest.approx(p1 * H - r * psi(p1 * H), abs=1e-9)
 
 
 def test_a_cable_cannot_push_the_host_refuses_negative_winch_effort():

@@ -51,7 +51,11 @@ rig: exact sensors and markers on the centre line (wire rounding only, 0.1 um).
 While the loads ramp, the states are solved at ``RAMP_STEP_S`` when the command arrives and
 interpolated linearly in time; a held state is solved exactly, once.
 
-Not modelled: the string pots' 2.2 N spring, bellows inflation dynamics beyond the ramp, contact
+The string pots' return springs (``string_pot_spring_force_n``, 2.2 N: about 0.22 N m each at
+``r`` = 100 mm) load the joint: each string is a tendon of the core anchored at its two ends (the
+pure moment ``T r`` toward the pots on the sections it spans, twice that where they overlap).
+
+Not modelled: bellows inflation dynamics beyond the ramp, contact
 with the backstop (the deflection stays in the plane by construction), markers shifting on the
 skin between configurations.
 """
@@ -113,8 +117,8 @@ def _relative_stiffness(length, ripple, ripple_count, profile=None):
 
 
 def solve_rod(force_x, force_y, moment, stiffness, length, grid=None, *, ripple=0.0,
-              ripple_count=4.0, profile=None, weight_n_per_m=0.0, tip_weight_n=0.0
-              ) -> RodSolution:
+              ripple_count=4.0, profile=None, weight_n_per_m=0.0, tip_weight_n=0.0,
+              strings=()) -> RodSolution:
     """Static planar rod, clamped at the base, loaded by a tip force and moment and its weight.
 
     The joint's plane of the mechanics core (:mod:`softlab.device.sim.rod`): this frame's x is
@@ -143,6 +147,11 @@ def solve_rod(force_x, force_y, moment, stiffness, length, grid=None, *, ripple=
         ``EI0`` (and the ripple). Put the profile's jumps on grid nodes.
     weight_n_per_m, tip_weight_n : float, N/m and N
         The joint's own weight and its top plate's, along -x (an upright joint).
+    strings : sequence of (start_m, end_m, offset_m, tension_n)
+        Strings under a constant tension along the offset curve at ``offset_m`` (+y side)
+        between two arc lengths (grid nodes): the string pots' return springs. Each is a
+        tendon of the core anchored at both ends: the pure moment ``tension offset`` (toward
+        +y) on the sections between its anchors.
 
     Returns
     -------
@@ -162,11 +171,18 @@ def solve_rod(force_x, force_y, moment, stiffness, length, grid=None, *, ripple=
     zero = np.zeros_like(force_x)
     beam = rod.Rod(float(length), 1.0, torsional_stiffness_nm2=1.0,
                    stiffness_profile=_relative_stiffness(length, ripple, ripple_count, profile))
+    tendons, tensions = None, None
+    if strings:
+        spans = np.asarray(strings, dtype=float).reshape(-1, 4)
+        tendons = rod.Tendons(np.column_stack([spans[:, 2], np.zeros(len(spans))]),
+                              ends_m=spans[:, 1], starts_m=spans[:, 0])
+        tensions = spans[:, 3]
     shape = rod.solve(
         beam, stiffness_scale=stiffness, grid_m=grid,
         tip_force_n=np.stack([force_y, zero, force_x - tip_weight_n], -1),
         tip_moment_nm=np.stack([zero, moment, zero], -1),
-        distributed_force_n_per_m=np.array([0.0, 0.0, -float(weight_n_per_m)]))
+        distributed_force_n_per_m=np.array([0.0, 0.0, -float(weight_n_per_m)]),
+        tendons=tendons, tensions_n=tensions)
     if not shape.converged.all():
         raise RuntimeError("the rod's shooting did not converge (a load past buckling?)")
     tangent = shape.rotation[..., :, 2]
@@ -200,6 +216,9 @@ class LVPCCJoint(Plant):
         self.ripple_count = float(g.get("bellows_count", 4.0))
         self.weight = float(g.get("mass_per_length_kg_per_m", 0.0)) * GRAVITY_M_PER_S2
         self.tip_weight = float(g.get("top_plate_mass_kg", 0.0)) * GRAVITY_M_PER_S2
+        # The string pots' return springs pull their strings along the offset curves: M1's from
+        # the base to P1 h, M2's from (1 - P2) h to the tip (0 N: not modelled).
+        self.pot_tension = float(g.get("string_pot_spring_force_n", 0.0))
         # Sensors: two length channels (at the base and at the tip) and the tip angle.
         lengths = [c for c in rig.channels if c.kind == "length"]
         angles = [c for c in rig.channels if c.kind == "angle"]
@@ -234,6 +253,9 @@ class LVPCCJoint(Plant):
             g.get("string_pot_scale_error_ratio", 0.0)) * scale
         self.imu_bias = unit_rng.normal(0.0, 1.0) * float(g.get("imu_bias_rad", 0.0)) * scale
         self.grid = rod_grid(self.length, [*points, self.end1, self.end2], PLANT_STEP_M)
+        self.strings = ((0.0, self.end1, self.offset, self.pot_tension),
+                        (self.end2, self.length, self.offset, self.pot_tension)
+                        ) if self.pot_tension else ()
         self._node = {float(v): int(np.argmin(np.abs(self.grid - v)))
                       for v in (*points, self.end1, self.end2, self.length)}
         # Actuators: pressure -> stiffness, cable-motor -> tip force, other -> tip moment.
@@ -336,7 +358,7 @@ class LVPCCJoint(Plant):
             fx, fy, mt, ei = self.loads(unique[missing])
             sol = solve_rod(fx, fy, mt, ei, self.length, self.grid, ripple=self.ripple,
                             ripple_count=self.ripple_count, weight_n_per_m=self.weight,
-                            tip_weight_n=self.tip_weight)
+                            tip_weight_n=self.tip_weight, strings=self.strings)
             self.solves += len(missing)
             node = self._node
             columns = [sol.heading[:, node[self.end1]], sol.heading[:, node[self.end2]],
