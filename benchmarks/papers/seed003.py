@@ -82,7 +82,7 @@ def _direction_and_amplitude(truth, points, estimate):
 
 def measure() -> dict:
     rig = load_rig("sperling-arm")
-    frictionless = parse_rig(re.sub(r"friction_force_n = [0-9.]+", "friction_force_n = 0.0",
+    frictionless = parse_rig(re.sub(r"tube_friction_ratio = [0-9.]+", "tube_friction_ratio = 0.0",
                                     rig.text), source="sperling-arm without tube friction")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

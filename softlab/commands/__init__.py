@@ -20,6 +20,7 @@ from rich.console import Console
 COMMAND_MODULES = (
     "softlab.commands.rigs",        # softlab rigs, softlab rigs show
     "softlab.commands.record",      # softlab sim serve, inspect, record, demo
+    "softlab.commands.sim",         # softlab sim describe (a simulated unit's own geometry)
     "softlab.commands.estimate",    # softlab estimate (shape estimation)
     "softlab.commands.calibrate",   # softlab calibrate
     "softlab.commands.contact",     # softlab record-contact, train-contact, detect-contact

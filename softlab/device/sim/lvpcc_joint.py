@@ -37,8 +37,10 @@ joint stands upright, gravity along -x: assumed, the paper does not say).
 
 Sensors: the string potentiometers measure the offset curves at ``r`` on the +y side, exactly
 ``M1 = P1 h - r psi(P1 h)`` and ``M2 = P2 h - r (alpha - psi((1 - P2) h))`` for any shape
-without folds (``r |kappa| < 1``), each read through its own offset and scale error (fixed by the
-unit: ``string_pot_offset_error_m``, ``string_pot_scale_error_ratio``), with Gaussian noise of the
+without folds (``r |kappa| < 1``), with the unit's own P1 h, P2 h (each inner anchor within
+``unit_placement_error_m``) and r (within ``unit_radius_error_ratio``), each read through
+its own offset and scale error (fixed by the unit: ``string_pot_offset_error_m``,
+``string_pot_scale_error_ratio``), with Gaussian noise of the
 channel's ``noise`` (0.5 mm) and the string-pot conversion's ADC quantization; the tip IMU reports
 ``alpha = psi(h)`` with a bias (``imu_bias_rad``) and its noise (1 deg). Ground truth is what the
 motion capture sees: every ``[[truth]]`` channel named ``<point>_x`` / ``<point>_y`` with a
@@ -205,11 +207,19 @@ class LVPCCJoint(Plant):
             return float(rig.geometry_value(key))
 
         self.length = geo("length_m")
-        self.offset = geo("sensor_offset_m")
         self.fraction1 = geo("sensor1_fraction_ratio")
         self.fraction2 = geo("sensor2_fraction_ratio")
-        self.end1 = self.fraction1 * self.length           # inner end of M1, from the base
-        self.end2 = (1.0 - self.fraction2) * self.length   # inner end of M2
+        # The unit's geometry (known to the plant only; the estimators read the rig's nominal
+        # P1, P2 and r): each pot's inner anchor off by up to unit_placement_error_m, the
+        # strings' offset by up to unit_radius_error_ratio (uniform; 0 with noise=0).
+        geo_rng = np.random.default_rng([unit, 0x1CC1])
+        placement = geo_rng.uniform(-1.0, 1.0, 2) * float(
+            g.get("unit_placement_error_m", 0.0)) * float(noise)
+        self.offset_nominal = geo("sensor_offset_m")
+        self.offset = self.offset_nominal * (1.0 + geo_rng.uniform(-1.0, 1.0) * float(
+            g.get("unit_radius_error_ratio", 0.0)) * float(noise))
+        self.end1 = self.fraction1 * self.length + placement[0]          # inner end of M1
+        self.end2 = (1.0 - self.fraction2) * self.length - placement[1]  # inner end of M2
         self.stiffness0 = geo("unit_bend_moment_nm") * self.length   # EI0 = M(1 rad) h
         self.stiffen_pa = geo("stiffening_pressure_pa")
         self.ripple = float(g.get("stiffness_ripple_ratio", 0.0))
@@ -284,6 +294,24 @@ class LVPCCJoint(Plant):
                                for n_ in names)
         self._conversions = {c.name: c.conversion for c in rig.channels}
 
+
+    def describe(self) -> dict[str, tuple[np.ndarray, np.ndarray, str]]:
+        """The unit against its rig file: name -> (nominal, actual, unit)."""
+        h = self.length
+        return {
+            "P1 h, P2 h (string pots' spans)": (
+                np.array([self.fraction1 * h, self.fraction2 * h]),
+                np.array([self.end1, h - self.end2]), "m"),
+            "r (strings' offset)": (np.array([self.offset_nominal]), np.array([self.offset]),
+                                    "m"),
+            "string pots' zero": (np.zeros(2), self.pot_offset, "m"),
+            "string pots' scale": (np.ones(2), self.pot_scale, "ratio"),
+            "tip IMU bias": (np.zeros(1), np.array([self.imu_bias]), "rad"),
+            "marker placement along the body": (
+                np.zeros(len(self.marker_bias)), self.marker_bias[:, 0], "m"),
+            "marker placement across the body": (
+                np.zeros(len(self.marker_bias)), self.marker_bias[:, 1], "m"),
+        }
 
     # --- loads ------------------------------------------------------------------------------
     def efforts_at(self, times: np.ndarray) -> np.ndarray:
@@ -390,9 +418,9 @@ class LVPCCJoint(Plant):
         psi1, psi2, alpha = exact[:, 0], exact[:, 1], exact[:, 2]
         r, h = self.offset, self.length
         readings = {
-            self.base_sensor.name: (self.fraction1 * h - r * psi1) * self.pot_scale[0]
+            self.base_sensor.name: (self.end1 - r * psi1) * self.pot_scale[0]
             + self.pot_offset[0],
-            self.tip_sensor.name: (self.fraction2 * h - r * (alpha - psi2)) * self.pot_scale[1]
+            self.tip_sensor.name: (h - self.end2 - r * (alpha - psi2)) * self.pot_scale[1]
             + self.pot_offset[1],
         }
         angle_name = next(c.name for c in self.rig.channels if c.kind == "angle")

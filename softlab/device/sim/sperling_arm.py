@@ -6,12 +6,15 @@ Chain, per sample (vectorized over the samples of a batch):
    Target mode (``t``) runs the board's on-board P loop ``u = clip(k·(target − count), ±1)`` at
    1 kHz. Counters: ``floor(θ·counts_per_rev/2π) + offset``. A motor stalls when its tendon
    reaches the arm's full compression.
-2. **Friction.** Each tendon runs in a plastic tube through the silicone: Coulomb friction
-   ``friction_force_n`` against a series compliance ``tendon_stiffness_n_per_m`` makes a dead
-   band of ``friction / stiffness`` between the motor's travel ``d_i`` and the travel the arm
-   feels, ``e_i = play(d_i)`` (a pulled tendon must stretch before the arm follows, a released
-   one is held by the tube until the arm's spring-back overcomes it; thesis ch. 6 blames this
-   for the circle's x offset).
+2. **Friction.** Each tendon runs in a plastic tube through the silicone: capstan friction
+   ``tau (e^{mu theta} - 1)`` (``tube_friction_ratio`` mu, the wrap angle theta = the tube's own
+   bends ``tube_wrap_angle_rad`` + the arm's bend) against a series compliance
+   ``tendon_stiffness_n_per_m`` makes a dead band of ``friction / stiffness``, growing with the
+   tension, between the motor's travel ``d_i`` and the travel the arm feels, ``e_i = play(d_i)``
+   (a pulled tendon must stretch before the arm follows, a released one is held by the tube
+   until the arm's spring-back overcomes it; thesis ch. 6 blames this for the circle's x
+   offset). The widths come from the previous sample's tensions, then, in a second short solve,
+   from the batch's own.
 3. **Shape** (:mod:`softlab.device.sim.rod`, the plants' mechanics core). The arm is an
    extensible Kirchhoff rod (Ecoflex 00-30: ``youngs_modulus_pa``, the body diameter,
    ``mass_per_length_kg_per_m``) hanging under gravity (``mounting_angle_rad = 0``: base on top)
@@ -37,9 +40,11 @@ Chain, per sample (vectorized over the samples of a batch):
    (``noise`` × 0.5 LSB rms), and the board's eq 4.1 back to ohms.
 6. **Ground truth.** Tip position and the true sensor lengths, exact, in m.
 
-The constitutive constants of each sensor are fixed by the unit number (``unit``), not by the
-noise seed, so a calibration made with one seed applies to a run with another — as for a real
-arm, whose sensors stay the same between runs.
+The constitutive constants of each sensor, and the unit's geometry errors (each sensor's and
+tendon's angle, radius, rest length or anchor, within the rig's ``unit_*`` sizes:
+:func:`unit_geometry_errors`, known to the plant only; ``softlab sim describe``), are fixed by
+the unit number (``unit``), not by the noise seed, so a calibration made with one seed applies to
+a run with another — as for a real arm, whose sensors stay the same between runs.
 """
 
 from __future__ import annotations
@@ -277,46 +282,65 @@ def mechanics_inputs(rig: Rig) -> tuple[float, float, float, float, float]:
 
 
 class ArmMechanics:
-    """The tendon arm's statics: effective tendon travel (n, 3) -> tensions, tip, lengths."""
+    """The tendon arm's statics: effective tendon travel (n, 3) -> tensions, tip, lengths.
+
+    ``tendon_radius`` is the table's (the rig's nominal radius: the table's solves do not
+    depend on it); ``radii`` and ``tendon_angles`` are each tendon's own (a unit's, with its
+    errors), ``anchor_errors`` (3,) m each tendon's unstretched length beyond the nominal.
+    """
 
     def __init__(self, length, ei, ea, mass_per_length, tendon_radius, tendon_angles,
-                 tendon_stiffness):
+                 tendon_stiffness, radii=None, anchor_errors=None):
         self.length = float(length)
         self.radius = float(tendon_radius)
+        count = len(tendon_angles)
+        radii = np.full(count, self.radius) if radii is None else np.asarray(radii, float)
         self.dirs = np.column_stack([np.cos(tendon_angles), np.sin(tendon_angles)])   # (3, 2)
+        self.offsets = radii[:, None] * self.dirs                                     # (3, 2)
+        self.anchor = (np.zeros(count) if anchor_errors is None
+                       else np.asarray(anchor_errors, float))
         self.k = np.asarray(tendon_stiffness, dtype=float)
         self._key = (float(length), float(ei), float(ea), float(mass_per_length), self.radius)
-        self._tau = np.zeros(3)
+        self._tau = np.zeros(count)
         self._last = None   # (travel (3,), tensions (1, 3)) of the last sample
         self._jac = None    # its Newton Jacobian (1, 3, 3)
+        self._batch_jac = None   # the last batch's (n, 3, 3), for a second solve near it
 
     @property
     def table(self):
         return _arm_table(*self._key)
 
     def _state(self, tau):
-        """(c (n, 2), |M|, F) of tensions (n, 3): c = sum tau_i (cos b_i, sin b_i)."""
-        c = tau @ self.dirs
-        moment = self.radius * np.hypot(c[:, 0], c[:, 1])
-        return c, np.clip(moment, 0.0, TABLE_MOMENT_MAX_NM), np.clip(tau.sum(-1), 0.0,
+        """(m (n, 2), |M|, F) of tensions (n, 3): the moment vector m = sum tau_i r_i (its
+        direction is the bending's), its norm (N m) and the axial load."""
+        m = tau @ self.offsets
+        moment = np.hypot(m[:, 0], m[:, 1])
+        return m, np.clip(moment, 0.0, TABLE_MOMENT_MAX_NM), np.clip(tau.sum(-1), 0.0,
                                                                       TABLE_FORCE_MAX_N)
 
     def curve_lengths(self, tau, offsets):
         """Lengths (n, C) of the surface curves at body offsets (C, 2) for tensions (n, 3)."""
-        c, moment, force = self._state(tau)
-        a, b = self.table.ev(moment, force, (0, 1))
-        b = b * self.radius                            # B / |c|
-        return a[:, None] - (c @ np.asarray(offsets, float).T) * b[:, None]
+        m, moment, force = self._state(tau)
+        a, b = self.table.ev(moment, force, (0, 1))    # A, B / |M|
+        return a[:, None] - (m @ np.asarray(offsets, float).T) * b[:, None]
 
-    def tensions(self, travel):
-        """Tendon tensions (n, 3), N, for effective travels (n, 3), m (pulled in positive)."""
+    def bend(self, tau):
+        """The arm's total bend B = int |u| ds (n,), rad: the tubes' wrap along the arm."""
+        _, moment, force = self._state(tau)
+        return self.table.ev(moment, force, (1,))[0] * moment
+
+    def tensions(self, travel, guess=None):
+        """Tendon tensions (n, 3), N, for effective travels (n, 3), m (pulled in positive);
+        ``guess`` (n, 3): a start near the solution (e.g. for a slightly different travel)."""
         travel = np.asarray(travel, dtype=float)
         n = len(travel)
         if n == 1 and self._last is not None and np.array_equal(travel[0], self._last[0]):
             return self._last[1].copy()                # held: nothing changed
-        free = self.length - travel                    # the tendons' unstretched lengths
-        offsets = self.radius * self.dirs
-        tau = np.broadcast_to(self._tau, (n, 3)).copy()
+        free = self.length + self.anchor - travel      # the tendons' unstretched lengths
+        offsets = self.offsets
+        count = len(self._tau)
+        tau = (np.broadcast_to(self._tau, (n, count)).copy() if guess is None
+               else np.array(guess, dtype=float))
 
         def residual(t):
             stretch = self.curve_lengths(t, offsets) - free
@@ -325,15 +349,15 @@ class ArmMechanics:
         h = 1e-6
         # One sample at a time (a plant stepping in real time), the previous sample's Jacobian
         # serves until it stops converging fast (a chord method); otherwise finite differences.
-        jac = self._jac if n == 1 else None
+        jac = self._jac if n == 1 else self._batch_jac if guess is not None else None
         stale = 0
         for _ in range(NEWTON_ITERATIONS):
             r0 = residual(tau)
             if np.all(np.abs(r0) < NEWTON_TOL_N):
                 break
             if jac is None or stale >= 3:
-                jac = np.stack([(residual(tau + h * np.eye(3)[j]) - r0) / h for j in range(3)],
-                               -1)
+                jac = np.stack([(residual(tau + h * np.eye(count)[j]) - r0) / h
+                                for j in range(count)], -1)
                 stale = 0
             stale += 1
             step = np.linalg.solve(jac, r0[..., None])[..., 0]
@@ -343,14 +367,37 @@ class ArmMechanics:
             self._tau = tau[-1].copy()
             self._last = (travel[-1].copy(), tau[-1:].copy())
             self._jac = jac[-1:] if jac is not None else None
+        self._batch_jac = jac if jac is not None and len(jac) == n else None
         return tau
 
     def tip(self, tau):
         """Tip position (n, 3), m, for tensions (n, 3)."""
-        c, moment, force = self._state(tau)
-        rho, z = self.table.ev(moment, force, (2, 3))
-        xy = c * (rho * self.radius)[:, None]
-        return np.column_stack([xy, z])
+        m, moment, force = self._state(tau)
+        rho, z = self.table.ev(moment, force, (2, 3))   # tip rho / |M|, tip z
+        return np.column_stack([m * rho[:, None], z])
+
+
+#: The unit-to-unit errors of a tendon arm: name -> (the rig's size key, how many, kind). Each
+#: is drawn uniformly in +- its size (a lab's measuring tolerance) from the unit number.
+UNIT_ERRORS = {
+    "sensor_angle_error_rad": ("unit_angle_error_rad", "sensor"),
+    "sensor_radius_error_ratio": ("unit_radius_error_ratio", "sensor"),
+    "sensor_rest_length_error_m": ("unit_placement_error_m", "sensor"),
+    "tendon_angle_error_rad": ("unit_angle_error_rad", "tendon"),
+    "tendon_radius_error_ratio": ("unit_radius_error_ratio", "tendon"),
+    "tendon_anchor_error_m": ("unit_placement_error_m", "tendon"),
+}
+
+
+def unit_geometry_errors(rig: Rig, unit: int, noise: float = 1.0) -> dict[str, np.ndarray]:
+    """One unit's geometry errors (one per sensor or tendon), uniform in +- the rig's sizes
+    (``unit_*`` keys of its geometry; 0 when absent), drawn from the unit number, x ``noise``."""
+    rng = np.random.default_rng([unit, 0x6E0E])
+    g = rig.geometry
+    count = {"sensor": len([c for c in rig.channels if c.kind == "resistance"]),
+             "tendon": len([a for a in rig.actuators if a.kind == "tendon-motor"])}
+    return {name: rng.uniform(-1.0, 1.0, count[kind]) * float(g.get(size, 0.0)) * float(noise)
+            for name, (size, kind) in UNIT_ERRORS.items()}
 
 
 class SperlingArm(Plant):
@@ -360,13 +407,15 @@ class SperlingArm(Plant):
         super().__init__(rig, rng, noise)
         g = rig.geometry
         self.length0 = float(g["length_m"])
-        self.sensor_rest = float(g["sensor_rest_length_m"])
+        self.sensor_rest_nominal = float(g["sensor_rest_length_m"])
         tendons = [a for a in rig.actuators if a.kind == "tendon-motor"]
         stretch = [c for c in rig.channels if c.kind == "resistance"]
         counts = [c for c in rig.channels if c.kind == "count"]
-        if len(tendons) != 3 or len(stretch) != 3 or len(counts) != 3:
-            raise ValueError("the sperling-arm simulator needs 3 tendons, 3 stretch sensors and "
-                             "3 counters")
+        if len(tendons) < 2 or not stretch or len(counts) != len(tendons):
+            raise RigError(f"rig '{rig.name}': the {rig.simulator} simulator needs 2 or more "
+                           "tendon-motor actuators, a counter channel for each and one or more "
+                           "resistance (stretch sensor) channels")
+        self.n_tendons, self.n_sensors = nt, ns = len(tendons), len(stretch)
         self.tendon_angles = np.array([a.angle_rad for a in tendons])
         self.tendon_radius = np.array([a.radius_m for a in tendons])
         self.sensor_angles = np.array([c.angle_rad for c in stretch])
@@ -379,61 +428,97 @@ class SperlingArm(Plant):
         # Tendon travel at which the arm is fully compressed on that side: the motor stalls.
         self.stop_travel = np.array([x.get("stop_travel_m", 0.040) for x in p])
         stiffness = np.array([x["tendon_stiffness_n_per_m"] for x in p])
-        self.friction_play = np.array([x["friction_force_n"] for x in p]) / stiffness
+        self.stiffness = stiffness
+        # Capstan friction in each tube: mu over the wrap angle (the tube's own bends, plus the
+        # arm's bend it follows).
+        self.tube_friction = np.array([a.parameter("tube_friction_ratio") for a in tendons])
+        self.tube_wrap = np.array([a.parameter("tube_wrap_angle_rad") for a in tendons])
         if float(g.get("mounting_angle_rad", 0.0)) != 0.0:
             raise RigError(f"rig '{rig.name}': the sperling-arm simulator models a hanging arm "
                            "only (mounting_angle_rad = 0)")
         if np.ptp(self.tendon_radius) > 0:
             raise RigError(f"rig '{rig.name}': the sperling-arm simulator needs its tendons at "
                            "one radius")
-        self.mechanics = ArmMechanics(*mechanics_inputs(rig), self.tendon_angles, stiffness)
+        # The unit's geometry: every arm is a little different from its rig file, which the
+        # estimators read (sizes in the rig: unit_*_error_*; scaled by noise, 0 with noise=0).
+        self.unit_errors = unit_geometry_errors(rig, unit, noise)
+        e = self.unit_errors
+        self.sensor_rest = self.sensor_rest_nominal + e["sensor_rest_length_error_m"]
+        true_sensor_angles = self.sensor_angles + e["sensor_angle_error_rad"]
+        true_sensor_radius = self.sensor_radius * (1 + e["sensor_radius_error_ratio"])
+        self.mechanics = ArmMechanics(
+            *mechanics_inputs(rig), self.tendon_angles + e["tendon_angle_error_rad"], stiffness,
+            radii=self.tendon_radius * (1 + e["tendon_radius_error_ratio"]),
+            anchor_errors=e["tendon_anchor_error_m"])
         self.mechanics.table   # noqa: B018 -- loaded now (once per process), not mid-stream
-        self.sensor_offsets = self.sensor_radius[:, None] * np.column_stack(
-            [np.cos(self.sensor_angles), np.sin(self.sensor_angles)])
+        self.sensor_offsets = true_sensor_radius[:, None] * np.column_stack(
+            [np.cos(true_sensor_angles), np.sin(true_sensor_angles)])
         self.friction_state = None        # the arm-side travel behind the friction dead band
+        self.last_tensions = None
         div = [c.conversion for c in stretch]
         self.r_fixed = np.array([d["r_fixed_ohm"] for d in div])
         self.v_in = np.array([d["v_in_v"] for d in div])
         self.adc_max = np.array([2 ** d["adc_bits"] - 1 for d in div], dtype=float)
         # Sensor constants fixed by the unit (the physical arm), not by the noise seed.
         unit_rng = np.random.default_rng([unit, 0x5E45])
-        ohm_per_m = 350.0 / 0.0254  # conductive rubber cord, about 350 ohm per inch
-        self.r0 = ohm_per_m * self.sensor_rest * unit_rng.uniform(0.85, 1.15, 3)
-        self.g1 = 2.4 * unit_rng.uniform(0.9, 1.1, 3)
-        self.g2 = 3.0 * unit_rng.uniform(0.8, 1.2, 3)
-        self.drift = DRIFT_FRACTION * unit_rng.uniform(0.5, 1.5, 3)
+        ohm_per_m, g1, g2 = self.sensor_material(rig)
+        self.r0 = ohm_per_m * self.sensor_rest * unit_rng.uniform(0.85, 1.15, ns)
+        self.g1 = g1 * unit_rng.uniform(0.9, 1.1, ns)
+        self.g2 = g2 * unit_rng.uniform(0.8, 1.2, ns)
+        self.drift = DRIFT_FRACTION * unit_rng.uniform(0.5, 1.5, ns)
         # Motor state.
-        self.theta = np.zeros(3)          # spool angle from the straight, untensioned arm, rad
-        self.omega = np.zeros(3)          # rad/s
-        self.u = np.zeros(3)              # speed command in [-1, 1]
+        self.theta = np.zeros(nt)         # spool angle from the straight, untensioned arm, rad
+        self.omega = np.zeros(nt)         # rad/s
+        self.u = np.zeros(nt)             # speed command in [-1, 1]
         self.mode = "speed"               # speed | target | calibrate
-        self.target = np.zeros(3)
-        self.count_offset = np.zeros(3)
+        self.target = np.zeros(nt)
+        self.count_offset = np.zeros(nt)
         self.calibrate_value = 0.0
         self.calibrate_hold = 0.0
         # Sensor state (carried across batches).
         self.play = None                  # play-operator output, strain
         self.lag = None                   # viscoelastic lag state, strain
-        self.strain_max = np.zeros(3)
-        self.travel = np.zeros(3)
+        self.strain_max = np.zeros(ns)
+        self.travel = np.zeros(ns)
         self.last_strain = None
-        formats = ["%.1f"] * 3 + ["%d"] * 3 + ["%.6f"] * 6
+        # outputs() computes [resistances, counts, tip x y z, sensor lengths]; the wire sends
+        # the rig's channels, then its truth, in the rig file's order.
+        tips = [c for c in rig.truth if c.kind == "position"]
+        truth_lengths = [c for c in rig.truth if c.kind == "length"]
+        if (len(tips) != 3 or len(truth_lengths) != ns
+                or len(rig.truth) != 3 + ns or len(rig.channels) != ns + nt):
+            raise RigError(f"rig '{rig.name}': the {rig.simulator} simulator sends its "
+                           "resistance and count channels and, as ground truth, the tip "
+                           "(three position channels x, y, z) and one length channel per "
+                           "stretch sensor, in the sensors' order")
+        computed = [c.name for c in (*stretch, *counts, *tips, *truth_lengths)]
+        formats = dict(zip(computed, ["%.1f"] * ns + ["%d"] * nt + ["%.6f"] * (3 + ns),
+                           strict=True))
         names = [*rig.channel_names, *rig.truth_names]
+        self._order = [computed.index(n) for n in names]
+        self._identity = self._order == list(range(len(names)))
         units = [rig.channel(n).unit for n in names]
-        self._channels = tuple(WireChannel(n, u, f) for n, u, f in zip(names, units, formats,
-                                                                         strict=True))
+        self._channels = tuple(WireChannel(n, u, formats[n]) for n, u in zip(names, units,
+                                                                              strict=True))
 
+
+    @staticmethod
+    def sensor_material(rig: Rig) -> tuple[float, float, float]:
+        """The stretch sensors' material: resistance per length (ohm/m) and the quadratic
+        gauge coefficients g1, g2 of R0 (1 + g1 e + g2 e^2). The thesis's conductive rubber
+        cord (about 350 ohm per inch; g1, g2 assumed); the generic twin reads its rig's."""
+        return 350.0 / 0.0254, 2.4, 3.0
 
     # --- commands ---------------------------------------------------------------------------
     def speeds(self, values):
-        if len(values) != 3:
+        if len(values) != self.n_tendons:
             return 2
         self.mode = "speed"
         self.u = np.clip(np.asarray(values, dtype=float), -1.0, 1.0)
         return None
 
     def targets(self, values):
-        if len(values) != 3:
+        if len(values) != self.n_tendons:
             return 2
         self.mode = "target"
         self.target = np.asarray(values, dtype=float)
@@ -447,13 +532,13 @@ class SperlingArm(Plant):
         self.mode = "calibrate"
         self.calibrate_value = float(value)
         self.calibrate_hold = 0.0
-        self.u = np.ones(3)
+        self.u = np.ones(self.n_tendons)
         return None
 
     def stop(self):
         self.mode = "speed"
-        self.u = np.zeros(3)
-        self.omega = np.zeros(3)
+        self.u = np.zeros(self.n_tendons)
+        self.omega = np.zeros(self.n_tendons)
 
     @property
     def moving(self) -> bool:
@@ -493,7 +578,7 @@ class SperlingArm(Plant):
     def _motor_travel(self, times: np.ndarray) -> np.ndarray:
         """Tendon travel (m, pulled in positive) at each time, shape (n, 3)."""
         n = len(times)
-        out = np.empty((n, 3))
+        out = np.empty((n, self.n_tendons))
         idle = not self.moving or self._settled_on_target()
         if idle:
             out[:] = self.spool_radius * self.theta
@@ -520,13 +605,46 @@ class SperlingArm(Plant):
         travel = np.asarray(travel, dtype=float)
         if self.friction_state is None:
             self.friction_state = travel[0].copy()
-        felt = _play_operator(travel, self.friction_state, self.friction_play)
-        self.friction_state = felt[-1].copy()
+        # Capstan friction: the play's half width is the friction force over the tendon's
+        # stiffness, tau (e^{mu theta} - 1) / k, with the tension it carries. First with the
+        # previous sample's tensions, then with this batch's (a second, short solve near it).
+        prev = (np.zeros((1, self.n_tendons)) if self.last_tensions is None
+                else self.last_tensions[-1:])
+        felt = _play_operator(travel, self.friction_state, self.friction_width(prev))
         tau = self.mechanics.tensions(felt)
+        if np.any(self.tube_friction):
+            felt = _play_operator(travel, self.friction_state, self.friction_width(tau))
+            tau = self.mechanics.tensions(felt, guess=tau)
+        self.friction_state = felt[-1].copy()
         self.last_tensions = tau
         tip = self.mechanics.tip(tau)
         lengths = self.mechanics.curve_lengths(tau, self.sensor_offsets)
         return tip, lengths
+
+    def friction_width(self, tau: np.ndarray) -> np.ndarray:
+        """Half width (n, 3), m, of each tendon's friction dead band at tensions (n, 3): the
+        capstan friction ``tau (e^{mu theta} - 1)`` over the tendon's stiffness, with the wrap
+        angle ``theta`` = the tube's own bends + the arm's bend."""
+        theta = self.tube_wrap + self.mechanics.bend(tau)[:, None]
+        return tau * np.expm1(self.tube_friction * theta) / self.stiffness
+
+    def describe(self) -> dict[str, tuple[np.ndarray, np.ndarray, str]]:
+        """The unit's geometry against its rig file: name -> (nominal, actual, unit)."""
+        e = self.unit_errors
+        tendons = self.tendon_angles, self.tendon_radius
+        return {
+            "sensor angle": (self.sensor_angles, self.sensor_angles
+                              + e["sensor_angle_error_rad"], "rad"),
+            "sensor radius": (self.sensor_radius, self.sensor_radius
+                             * (1 + e["sensor_radius_error_ratio"]), "m"),
+            "sensor rest length": (np.full(self.n_sensors, self.sensor_rest_nominal),
+                                   self.sensor_rest, "m"),
+            "tendon angle": (tendons[0], tendons[0] + e["tendon_angle_error_rad"], "rad"),
+            "tendon radius": (tendons[1], tendons[1] * (1 + e["tendon_radius_error_ratio"]),
+                             "m"),
+            "tendon free length": (np.full(self.n_tendons, self.length0), self.length0
+                                    + e["tendon_anchor_error_m"], "m"),
+        }
 
     def _effective_strain(self, strain: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """Hysteresis (play operator + lag) and Mullins factor applied to strain (n, 3)."""
@@ -572,7 +690,8 @@ class SperlingArm(Plant):
         adc = np.clip(np.round(adc), 1.0, self.adc_max)
         reported = self.r_fixed * (self.adc_max / adc - 1.0)  # the board's eq 4.1
         counts = self.counts_at(travel)
-        return np.column_stack([reported, counts, tip, lengths])
+        values = np.column_stack([reported, counts, tip, lengths])
+        return values if self._identity else values[:, self._order]
 
     def counts_at(self, travel: np.ndarray) -> np.ndarray:
         theta = travel / self.spool_radius
@@ -583,9 +702,15 @@ def _play_operator(x: np.ndarray, y0: np.ndarray, width) -> np.ndarray:
     """Backlash (play) operator y_k = clip(y_{k-1}, x_k − w, x_k + w) along axis 0.
 
     Vectorized over monotone runs of the input: within a rising run y = max(y0, cummax(x − w)),
-    within a falling run y = min(y0, cummin(x + w)). ``x`` shape (n, m), ``y0`` shape (m,).
+    within a falling run y = min(y0, cummin(x + w)). ``x`` shape (n, m), ``y0`` shape (m,);
+    ``width`` a scalar, (m,), or (n, m) for a width that changes sample to sample
+    (:func:`_play_operator_varying`).
     """
     n, m = x.shape
+    if np.ndim(width) == 2 and n > 1:
+        return _play_operator_varying(x, y0, np.asarray(width, dtype=float))
+    if np.ndim(width) == 2:
+        width = np.asarray(width, dtype=float)[0]
     widths = np.broadcast_to(np.asarray(width, dtype=float), (m,))
     if n == 1:   # one sample (the emulated board's plant steps): the clamp itself
         return np.clip(y0, x[0] - widths, x[0] + widths)[None, :]
@@ -613,6 +738,28 @@ def _play_operator(x: np.ndarray, y0: np.ndarray, width) -> np.ndarray:
             out[a:b, j] = ys
             y = float(ys[-1])
     return out
+
+
+def _play_operator_varying(x: np.ndarray, y0: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """The play operator with a width (n, m) per sample, as a parallel prefix scan.
+
+    Each step is a clamp ``f_k(y) = clip(y, lo_k, hi_k)``, and clamps compose into clamps:
+    ``f_k(clip(y, a, b)) = clip(y, clip(a, lo_k, hi_k), clip(b, lo_k, hi_k))``. Doubling
+    (Hillis-Steele) gives every prefix composition in log2(n) vectorized passes; then
+    ``y_k = clip(y0, A_k, B_k)``. Exact (only comparisons): equal to the loop bit for bit.
+    """
+    lo, hi = x - width, x + width
+    step = 1
+    n = len(x)
+    while step < n:
+        a_prev, b_prev = lo[:-step], hi[:-step]
+        lo_k, hi_k = lo[step:], hi[step:]
+        new_lo = np.minimum(np.maximum(a_prev, lo_k), hi_k)
+        new_hi = np.minimum(np.maximum(b_prev, lo_k), hi_k)
+        lo = np.concatenate([lo[:step], new_lo])
+        hi = np.concatenate([hi[:step], new_hi])
+        step *= 2
+    return np.minimum(np.maximum(y0, lo), hi)
 
 
 def _first_order_lag(x: np.ndarray, y0: np.ndarray, dt: np.ndarray, tau: float) -> np.ndarray:
