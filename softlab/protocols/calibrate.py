@@ -485,7 +485,7 @@ def plan(protocol: Protocol, rig: Rig) -> Iterator[Msg]:
 def check_rig_for(protocol: Protocol, rig: Rig) -> None:
     """BadInput unless the rig offers what the protocol drives and reads."""
     kind = protocol.definition.rig_kind
-    if protocol.rig and protocol.rig != rig.name:
+    if protocol.rig and protocol.rig != rig.name and not _tendon_rig_like(protocol, rig):
         raise BadInput(f"protocol '{protocol.name}' ({protocol.path}) is written for rig "
                        f"'{protocol.rig}', and the device is a '{rig.name}'")
     if kind == "tendon" and not _tendons(rig):
@@ -501,6 +501,17 @@ def check_rig_for(protocol: Protocol, rig: Rig) -> None:
             raise BadInput(f"protocol '{protocol.name}' drives three pressure actuators; rig "
                            f"'{rig.name}' does not have them")
     _sensors(rig, protocol.params)
+
+
+def _tendon_rig_like(protocol: Protocol, rig: Rig) -> bool:
+    """A tendon protocol written for another rig runs on any tendon rig with every channel it
+    names (a lab's own arm, e.g. the generic tendon-rod twin: docs/rigs.md)."""
+    if protocol.definition.rig_kind != "tendon" or not _tendons(rig):
+        return False
+    named = dict(protocol.params.get("reference") or {})
+    names = set(rig.channel_names) | set(rig.truth_names)
+    return all(n in names for n in (*named, *named.values(), *(protocol.params.get("sensors")
+                                                                or ())))
 
 
 #: The plan-wide limit check (one for every protocol: softlab.protocols.runner).

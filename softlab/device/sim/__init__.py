@@ -21,6 +21,7 @@ PLANTS = {
     "squishy": "softlab.device.sim.squishy:Squishy",
     "lvpcc-joint": "softlab.device.sim.lvpcc_joint:LVPCCJoint",
     "growing-robot": "softlab.device.sim.growing_robot:GrowingRobot",
+    "tendon-rod": "softlab.device.sim.tendon_rod:TendonRod",   # any tendon arm's rig file
 }
 
 
