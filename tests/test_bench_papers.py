@@ -22,12 +22,25 @@ def test_table_gives_ratio_and_band_and_says_missed_plainly():
         {"figure": "seed 9: shape", "paper": "bends", "unit": "", "method": "cc", "twin": 0.5,
          "best_method": "", "best": None, "band": (0.0, 1.0), "note": "context"},
     ]
-    text = _bench().render([("seed009", rows, 0.0)])
+    rows[0]["miss"] = "the twin's markers sit off the centre line"
+    tuned = {"figure": "seed 9: tuned error", "paper": 4.0, "unit": "mm", "method": "cc",
+             "twin": 9.0, "best_method": "", "best": None, "band": (3.0, 5.0), "kind": "tuned",
+             "tuned": "stiffness_pa"}
+    text = _bench().render([("seed009", [tuned, *rows], 0.0)])
     lines = text.splitlines()
-    assert "paper's method on the twin" in lines[0] and "ratio" in lines[0]
-    assert "cc 3 mm" in lines[2] and "poly 1 mm" in lines[2] and "1.50" in lines[2]
-    assert "MISSED [1.3, 2.7]" in lines[2]
-    assert "in [0, 1]" in lines[3] and lines[4].strip().startswith("context")
+    assert lines[0].startswith("TUNED TO")
+    assert "paper's method on the twin" in lines[2] and "parameter set from it" in lines[2]
+    # a tuned row shows the parameter it set, never a band verdict (it is no evidence)
+    assert "cc 9 mm" in lines[4] and "stiffness_pa" in lines[4] and "MISSED" not in lines[4]
+    start = next(i for i, line in enumerate(lines) if line.startswith("PREDICTED"))
+    head = lines[start + 2]
+    assert "ratio" in head and "band" in head
+    first = lines[start + 4]
+    assert "cc 3 mm" in first and "poly 1 mm" in first and "1.50" in first
+    assert "MISSED [1.3, 2.7]" in first
+    assert lines[start + 5].split("|")[0].strip() == ("missed: the twin's markers sit off the "
+                                                      "centre line")
+    assert "in [0, 1]" in lines[start + 6] and lines[start + 7].strip().startswith("context")
 
 
 def test_every_paper_module_has_rows():

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from softlab.device import open_device
 from softlab.protocols import configurations as conf
-from softlab.protocols.estimate import estimate_session
+from softlab.protocols.estimate import configuration_errors, estimate_session
 
 ROOT = Path(__file__).resolve().parents[2]
 PROTOCOL = ROOT / "protocols" / "lvpcc-56.toml"
@@ -23,8 +23,10 @@ MM = 1e3
 BAND = 0.35   # issue 14: each within +-35 %
 
 
-def measure() -> dict[str, dict]:
-    """Metrics of every applicable model on one recording of the 56 configurations."""
+def measure() -> tuple[dict[str, dict], dict[str, dict]]:
+    """Metrics of every applicable model on one recording of the 56 configurations, and the
+    configuration summaries of both metrics (the paper's: each marker's distance to the
+    estimated centre line; and point to point)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "lvpcc-56.h5"
         with open_device(DEVICE) as dev:
@@ -32,7 +34,9 @@ def measure() -> dict[str, dict]:
         if result.exit_status != "ok":
             raise RuntimeError(f"recording lvpcc-56 failed: {result.reason}")
         report = estimate_session(path, "all")
-    return {r.model: r.metrics for r in report.results if r.skipped is None}
+        models = {r.model: r.metrics for r in report.results if r.skipped is None}
+        curves = configuration_errors(path, models=tuple(models))
+    return models, {m.model: m.summary() for m in curves.models}
 
 
 def _value(metrics: dict, what: str) -> float:
@@ -46,33 +50,65 @@ def _value(metrics: dict, what: str) -> float:
     return metrics["marker_error_per_marker_m"][what] * MM
 
 
+#: Why a predicted row may miss its band (docs/simulators.md, written before the run).
+WHY = {
+    "floor": "every marker sits 2.2 mm off the centre line (marker_bias_m): a floor no "
+             "estimate can go below, where the paper's proximal CC error is 1.05 mm",
+    "tip": "the twin's tip-force shapes are less two-arc than the real joint's, so LVPCC's two "
+           "arcs fit its distal part worse",
+}
+
+# (figure, paper value, the paper's method, what, kind, tuned parameter or miss reason)
+SPEC = [
+    ("seed 000 sec. VI: CC average median error, 56 configurations (marker to centre line)",
+     16.61, "cc", "curve", "tuned", "unit_bend_moment_nm (0.8 -> 0.6)"),
+    ("seed 000 sec. VI: LVPCC average median error, 56 configurations (marker to centre "
+     "line)", 2.35, "lvpcc", "curve", "predicted", "tip"),
+    ("seed 000 Fig. 8: CC mean error, all markers and configurations", 17.05, "cc",
+     "window_mean", "predicted", "floor"),
+    ("seed 000 Fig. 8: CC median error, all markers and configurations", 12.81, "cc",
+     "window_median", "predicted", "floor"),
+    ("seed 000 Fig. 8: LVPCC mean error, all markers and configurations", 2.55, "lvpcc",
+     "window_mean", "predicted", "tip"),
+    ("seed 000 Fig. 8: LVPCC median error, all markers and configurations", 2.28, "lvpcc",
+     "window_median", "predicted", "tip"),
+    ("seed 000 Fig. 7: CC error at marker 0 (proximal)", 1.05, "cc", "marker0", "predicted",
+     "floor"),
+    ("seed 000 Fig. 7: CC error at marker 9 (distal)", 33.69, "cc", "marker9", "predicted",
+     "floor"),
+    ("seed 000 Fig. 7: LVPCC error at marker 0 (proximal)", 2.43, "lvpcc", "marker0", "tuned",
+     "marker_bias_m (2.2 mm, from Fig. 7's flat 2.43-2.6 mm)"),
+    ("seed 000 Fig. 7: LVPCC error at marker 9 (distal)", 2.6, "lvpcc", "marker9", "predicted",
+     "tip"),
+    ("seed 000 Fig. 7: LVPCC profile along the joint, marker 9 / marker 0", 2.6 / 2.43,
+     "lvpcc", "profile", "predicted", "tip"),
+]
+
+
 def rows() -> list[dict]:
-    models = measure()
+    models, summaries = measure()
     out = []
-    spec = [
-        ("seed 000 sec. VI: CC average median error, 56 configurations", 16.61, "cc",
-         "config_median", True),
-        ("seed 000 sec. VI: LVPCC average median error, 56 configurations", 2.35, "lvpcc",
-         "config_median", True),
-        ("seed 000 Fig. 8: CC mean error, all markers and configurations", 17.05, "cc",
-         "window_mean", False),
-        ("seed 000 Fig. 8: CC median error, all markers and configurations", 12.81, "cc",
-         "window_median", False),
-        ("seed 000 Fig. 8: LVPCC mean error, all markers and configurations", 2.55, "lvpcc",
-         "window_mean", False),
-        ("seed 000 Fig. 8: LVPCC median error, all markers and configurations", 2.28, "lvpcc",
-         "window_median", False),
-        ("seed 000 Fig. 7: CC error at marker 0 (proximal)", 1.05, "cc", "marker0", False),
-        ("seed 000 Fig. 7: CC error at marker 9 (distal)", 33.69, "cc", "marker9", False),
-        ("seed 000 Fig. 7: LVPCC error at marker 0 (proximal)", 2.43, "lvpcc", "marker0", False),
-        ("seed 000 Fig. 7: LVPCC error at marker 9 (distal)", 2.6, "lvpcc", "marker9", False),
-    ]
-    for figure, paper, method, what, banded in spec:
-        values = {name: _value(m, what) for name, m in models.items()}
-        best = min(values, key=values.get)
-        out.append({
-            "figure": figure, "paper": paper, "unit": "mm", "method": method,
-            "twin": values[method], "best_method": best, "best": values[best],
-            "band": (paper * (1 - BAND), paper * (1 + BAND)) if banded else None,
-        })
+    for figure, paper, method, what, kind, why in SPEC:
+        if what == "curve":
+            values = {name: summaries[name]["curve_average_median_m"] * MM
+                      for name in summaries if summaries[name]["curve_average_median_m"]}
+            point = {name: _value(m, "config_median") for name, m in models.items()}
+            note = (f"point to point: {method} {point[method]:.3g} mm (best "
+                    f"{min(point, key=point.get)} {min(point.values()):.3g} mm)")
+        elif what == "profile":
+            values = {name: _value(m, "marker9") / _value(m, "marker0")
+                      for name, m in models.items()}
+            note = ""
+        else:
+            values = {name: _value(m, what) for name, m in models.items()}
+            note = ""
+        best = min(values, key=values.get) if what != "profile" else ""
+        row = {"figure": figure, "paper": paper, "unit": "" if what == "profile" else "mm",
+               "method": method, "twin": values[method], "best_method": best,
+               "best": values[best] if best else None,
+               "band": (paper * (1 - BAND), paper * (1 + BAND)), "kind": kind}
+        row["tuned" if kind == "tuned" else "miss"] = why if kind == "tuned" else WHY[why]
+        if note:
+            row["note"] = note
+        out.append(row)
     return out

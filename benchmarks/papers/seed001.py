@@ -88,7 +88,9 @@ def table_rows(trials: int) -> list[dict]:
         table.append({"figure": f"seed 001 Fig. 8: {name} mean position error",
                       "paper": paper, "unit": "cm", "method": "eqs 5-10, fitted on a sweep",
                       "twin": round(got, 3), "best_method": "", "best": None,
-                      "band": (0.1, 0.4)})
+                      "band": (0.1, 0.4), "kind": "predicted",
+                      "miss": "the body's sag and twist are largest mid-body, where the "
+                              "paper's PCC discs fit least"})
     rf = m["evals"]["rf"]
     best = max(m["evals"].values(), key=lambda e: e.grouped_accuracy)
     table.append({"figure": "seed 001 sec. IV: contact accuracy, random forest",
@@ -96,8 +98,16 @@ def table_rows(trials: int) -> list[dict]:
                   "twin": round(100 * rf.random_split_accuracy, 2),
                   "best_method": f"{best.classifier}, held-out trials",
                   "best": round(100 * best.grouped_accuracy, 2), "band": (90.0, 98.0),
+                  "kind": "tuned", "tuned": "IMU_NOISE_RAD, PHOTOCELL_NOISE_LSB",
                   "note": "held-out trials (grouped 5-fold) is the fairer split; the paper's "
                           "random split lets samples of one push sit in train and test"})
+    table.append({"figure": "seed 001 sec. IV: contact accuracy, rf on held-out trials",
+                  "paper": PAPER_RF, "unit": "%", "method": "rf, grouped 5-fold",
+                  "twin": round(100 * rf.grouped_accuracy, 2),
+                  "best_method": f"{best.classifier}, held-out trials",
+                  "best": round(100 * best.grouped_accuracy, 2), "band": (85.0, 98.0),
+                  "kind": "predicted",
+                  "miss": "the paper's 96 % is a random split; held-out pushes are harder"})
     return table
 
 

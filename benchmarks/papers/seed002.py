@@ -95,7 +95,9 @@ def table_rows(repeats: int) -> list[dict]:
                 "method": "cc on load/unload strips (tensile curves), FIR",
                 "twin": round(float(method[i]), 2),
                 "best_method": f"cc ({best})", "best": round(float(options[best][i]), 2),
-                "band": (p / 2, 2 * p),
+                "band": (p / 2, 2 * p), "kind": "predicted",
+                "miss": "the twin's actuator swing was set from the paper's amplitudes, not "
+                        "its errors; the strips' material is the tensile twin's",
             })
     return table
 

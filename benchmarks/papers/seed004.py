@@ -1,7 +1,8 @@
 """Seed 004 (continuous-curvature growing robot) on its twin: Table I.
 
 The paper's method: at each of Table I's lengths, the body is steered from straight to about
-90 deg in twenty static poses (the steering counter stepped, each pose held and read from the
+90 deg (the count found through the device, steering up until the tracker reads 90 deg) in
+twenty static poses (the steering counter stepped, each pose held and read from the
 120 Hz tracker, with its noise), and ``softlab.models.continuous.fit`` (orders 1-3 as in Table I;
 the tip angle as ground truth, linear least squares in L0 and K) picks the order with the lowest
 RMS tip error / L0. "Best" is the same fit searching orders 1-5 (the paper's search range).
@@ -32,21 +33,16 @@ def _poses(length0: float, seed: int) -> np.ndarray:
         "growth_per_payout_ratio"]
     length_count = round((length0 - g["length_at_zero_count_m"]) / per_count)
     url = f"sim://growing-robot?seed={seed}&clock=virtual"
+    limit = rig.actuator("steering").limits["motor_angle_rad"][1] * steer["counts_per_rev"] / (
+        2 * math.pi)
     with open_device(url) as dev:
-        plant = dev.link.transport.board.plant
-        # the steering count that reaches 90 deg at this length (found on the plant, as an
-        # operator would by steering until the tracker reads 90 deg)
-        motor = np.linspace(0.0, rig.actuator("steering").limits["motor_angle_rad"][1], 901)
-        angle = plant.pose(np.column_stack([motor, np.full(901, length_count * 2 * math.pi
-                                                              / grow["counts_per_rev"])]))[:, 2]
-        top = motor[int(np.argmax(angle >= math.pi / 2))] if np.any(angle >= math.pi / 2) \
-            else motor[-1]
-        counts = np.linspace(0, top * steer["counts_per_rev"] / (2 * math.pi), POSES)
         dev.start_stream(120)
         dev.set_targets([0, length_count])          # grow to L0 first (0.06 m/s at most)
         for _ in range(100):
             dev.read_batch(0.2)
             dev.keepalive()
+        top = _count_for_tip_angle(dev, length_count, limit, math.pi / 2)
+        counts = np.linspace(0, top, POSES)
         rows = []
         for c in counts:
             dev.set_targets([int(round(c)), length_count])
@@ -59,6 +55,33 @@ def _poses(length0: float, seed: int) -> np.ndarray:
             rows.append([values[names.index(k)] for k in ("tip_x", "tip_y", "tip_theta")])
         dev.stop_all()
     return np.array(rows)
+
+
+def _settled_tip_angle(dev, targets) -> float:
+    """Steer to ``targets``, wait 1.6 s, and read the tracker's tip angle (its last frames)."""
+    dev.set_targets(targets)
+    for _ in range(8):
+        batch = dev.read_batch(0.2)
+        dev.keepalive()
+    theta = batch.values[-12:, dev.channel_names.index("tip_theta")]
+    return float(np.nanmean(theta))
+
+
+def _count_for_tip_angle(dev, length_count: int, limit_counts: float, angle: float) -> float:
+    """The steering count that reaches ``angle`` at this length, found as an operator would,
+    through the device only: step the steering up until the tracker reads the angle,
+    interpolate between the last two steps, then release the cable."""
+    previous = (0.0, _settled_tip_angle(dev, [0, length_count]))
+    top = limit_counts
+    for c in np.linspace(0.0, limit_counts, 25)[1:]:
+        theta = _settled_tip_angle(dev, [int(round(c)), length_count])
+        if theta >= angle:
+            c0, t0 = previous
+            top = c0 + (c - c0) * (angle - t0) / (theta - t0)
+            break
+        previous = (c, theta)
+    _settled_tip_angle(dev, [0, length_count])
+    return top
 
 
 def rows() -> list[dict]:
@@ -79,12 +102,16 @@ def table_rows(seed: int) -> list[dict]:
             "paper": paper_order, "unit": "", "method": "continuous.fit n=1-3",
             "twin": fit.order, "best_method": "continuous.fit n=1-5", "best": wide.order,
             "band": (paper_order, paper_order), "note": f"tip error / L0 by order: {by_order}",
+            "kind": "tuned", "tuned": "membrane_stiffness_n_per_m, bench_friction_n_per_m, "
+                                      "base_stiffening_*",
         })
         table.append({
             "figure": f"seed 004 Table I: best order's tip error / L0 at L0 = {length0} m",
             "paper": PAPER_ERROR[length0], "unit": "%", "method": "continuous.fit n=1-3",
             "twin": round(100 * fit.relative_error, 2), "best_method": "continuous.fit n=1-5",
             "best": round(100 * wide.relative_error, 2), "band": (1.0, 10.0),
+            "kind": "predicted",
+            "miss": "the parameters were set for the best order, not its error",
         })
     return table
 
