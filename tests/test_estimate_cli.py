@@ -50,8 +50,10 @@ def test_replay_of_the_loaded_joint_ranks_the_models(cli):
         assert m["points"] == [f"marker{i}" for i in range(10)]
         assert m["configurations"]["count"] == 4
     # Noisy sensors (0.5 mm, 1 deg): LVPCC well below CC, the quadratic curvature below both.
+    # (LVPCC 3.9 mm on this unit, was 2.2: its own P1 h, P2 h and r differ from the rig's by up
+    # to 1 mm and 2 %, and the string pots' springs load the joint; issue 21.)
     cc, lv, poly = (models[k]["marker_error_mean_m"] for k in ("cc", "lvpcc", "poly"))
-    assert lv < 2.5e-3 and lv < cc / 4 and poly < lv
+    assert lv < 4.5e-3 and lv < cc / 4 and poly < lv
     assert models["lvpcc"]["flags"]["nominal"] + models["lvpcc"]["flags"]["boundary"] >= 300
     per = models["lvpcc"]["marker_error_per_marker_m"]
     assert per["marker0"] < per["marker9"]
@@ -62,8 +64,12 @@ def test_replay_of_the_arm_estimates_cc_from_the_motor_counters(cli):
     report = _json(cli, ARM_REPLAY, "--model", "cc")
     (m,) = report["models"]
     assert "counters" in m["source"]
-    assert m["marker_error_mean_m"] < 1e-3          # encoder quantization, 0.1 mm of travel
-    assert m["tip_rmse_m"]["y"] < 1e-3 and m["tip_nrmse_percent"]["y"] < 1.0
+    # CC from the counters reads the rig file's nominal tendons: on this unit (anchors +-1 mm,
+    # angles +-2 deg, radii +-2 %) behind the capstan friction's dead band it errs by ~10 mm
+    # (it was < 1 mm, encoder quantization, on the twin whose geometry was the rig file's).
+    assert m["marker_error_mean_m"] < 15e-3
+    assert m["tip_rmse_m"]["y"] < 20e-3 and m["tip_nrmse_percent"]["y"] < 25.0
+    assert m["tip_rmse_m"]["x"] < 2e-3               # tendon 1 (90 deg) bends it in y only
     assert m["flags"]["nominal"] == m["samples"] == report["samples"]
 
 
