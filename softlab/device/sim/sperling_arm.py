@@ -329,9 +329,11 @@ class ArmMechanics:
         _, moment, force = self._state(tau)
         return self.table.ev(moment, force, (1,))[0] * moment
 
-    def tensions(self, travel, guess=None):
+    def tensions(self, travel, guess=None, chord_steps=None):
         """Tendon tensions (n, 3), N, for effective travels (n, 3), m (pulled in positive);
-        ``guess`` (n, 3): a start near the solution (e.g. for a slightly different travel)."""
+        ``guess`` (n, 3): a start near the solution (e.g. for a slightly different travel);
+        ``chord_steps``: that many steps with the last batch's Jacobian from ``guess``, no more
+        (its error is second order in the travel's change)."""
         travel = np.asarray(travel, dtype=float)
         n = len(travel)
         if n == 1 and self._last is not None and np.array_equal(travel[0], self._last[0]):
@@ -351,9 +353,10 @@ class ArmMechanics:
         # serves until it stops converging fast (a chord method); otherwise finite differences.
         jac = self._jac if n == 1 else self._batch_jac if guess is not None else None
         stale = 0
-        for _ in range(NEWTON_ITERATIONS):
+        chord = chord_steps is not None and jac is not None
+        for _ in range(chord_steps if chord else NEWTON_ITERATIONS):
             r0 = residual(tau)
-            if np.all(np.abs(r0) < NEWTON_TOL_N):
+            if not chord and np.all(np.abs(r0) < NEWTON_TOL_N):
                 break
             if jac is None or stale >= 3:
                 jac = np.stack([(residual(tau + h * np.eye(count)[j]) - r0) / h
@@ -614,7 +617,7 @@ class SperlingArm(Plant):
         tau = self.mechanics.tensions(felt)
         if np.any(self.tube_friction):
             felt = _play_operator(travel, self.friction_state, self.friction_width(tau))
-            tau = self.mechanics.tensions(felt, guess=tau)
+            tau = self.mechanics.tensions(felt, guess=tau, chord_steps=1)
         self.friction_state = felt[-1].copy()
         self.last_tensions = tau
         tip = self.mechanics.tip(tau)
