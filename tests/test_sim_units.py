@@ -135,3 +135,13 @@ def test_sim_describe_reports_the_units_errors(cli):
     assert abs(offset["actual"][0] / offset["nominal"][0] - 1) <= 0.02
     assert_one_line_error(cli("sim", "describe", "sperling-arm?unit=-1"), 2, "unit")
     assert_one_line_error(cli("sim", "describe", "replay://x.h5"), 2, "not a simulated rig")
+
+
+@pytest.mark.parametrize("rig", ["squishy", "isupport", "tensile"])
+def test_sim_describe_reports_the_other_twins_unit_constants(cli, rig):
+    a = json.loads(cli("sim", "describe", f"{rig}?unit=1", "--json").out)["quantities"]
+    b = json.loads(cli("sim", "describe", f"{rig}?unit=2", "--json").out)["quantities"]
+    assert a and a.keys() == b.keys()
+    assert any(a[k]["actual"] != b[k]["actual"] for k in a)     # per unit
+    for row in a.values():
+        assert len(row["nominal"]) == len(row["actual"])

@@ -66,8 +66,7 @@ def sim_describe(
     out.print(f"[bold]{rig.name}[/bold] unit {unit} (seed {seed}: the run's noise; noise "
               f"{noise:g})")
     if not table:
-        out.print(f"the {rig.simulator} simulator does not report its unit's errors (sim "
-                  "describe covers the sperling-arm, lvpcc-joint and tendon-rod twins)")
+        out.print(f"the {rig.simulator} simulator draws no unit-to-unit errors")
         return
     t = Table(title="this unit against its rig file (the estimators read the nominal values)")
     for col in ("quantity", "unit", "nominal", "this unit", "error"):

@@ -101,6 +101,8 @@ class ISupport(Plant):
         self.conversions = [c.conversion for c in strips]
         nominal = float(rig.geometry_value("strip_resistance_ohm_per_m")) * self.rest
         gain, self.r0 = unit_constants(unit, 0x15A0, len(strips), nominal)
+        self.unit_constants = {"strip strain gain": (np.ones(len(strips)), gain, "ratio"),
+                               "strip R0": (np.asarray(nominal, float), self.r0, "ohm")}
         self.material = Electrolycra(Material.from_geometry(rig.geometry), gain)
         modulus = float(g["module_modulus_pa"]) * float(g["module_section_fraction_ratio"])
         diameter = float(g["diameter_m"])
@@ -127,6 +129,11 @@ class ISupport(Plant):
 
 
     # --- commands -------------------------------------------------------------------------------
+
+    def describe(self) -> dict:
+        """The unit's own constants against the rig file: name -> (nominal, actual, unit)."""
+        return dict(self.unit_constants)
+
     def targets(self, values):
         if len(values) != 3:
             return 2

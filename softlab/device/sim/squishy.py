@@ -412,6 +412,18 @@ class Squishy(Plant):
 
 
     # --- commands ---------------------------------------------------------------------------
+
+    def describe(self) -> dict:
+        """The unit's own constants (its LED, photocells and IMUs; fixed by ``unit``):
+        name -> (nominal, actual, unit)."""
+        tilt = np.arccos(np.clip(self.led_axis[2], -1.0, 1.0))
+        return {
+            "LED offset from the disc's centre (x, y)": (np.zeros(2), self.led_pos[:2], "m"),
+            "LED tilt": (np.zeros(1), np.array([tilt]), "rad"),
+            "photocell gain": (np.ones(4), self.cell_gain, "ratio"),
+            "IMU yaw drift": (np.zeros(2), self.yaw_rate, "rad/s"),
+        }
+
     def targets(self, values):
         if len(values) not in (1, 4):
             return 2

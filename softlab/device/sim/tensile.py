@@ -264,6 +264,8 @@ class TensileTester(Plant):
         self.n = len(specimens)
         nominal = float(rig.geometry_value("specimen_resistance_ohm_per_m")) * self.gauge
         gain, self.r0 = unit_constants(unit, 0x7E45, self.n, np.full(self.n, nominal))
+        self.unit_constants = {"specimen strain gain": (np.ones(self.n), gain, "ratio"),
+                               "specimen R0": (np.full(self.n, nominal), self.r0, "ohm")}
         self.material = Electrolycra(Material.from_geometry(rig.geometry), gain)
         self.position = 0.0             # crosshead travel from the gauge length, m
         self.velocity = 0.0             # m/s
@@ -278,6 +280,11 @@ class TensileTester(Plant):
 
 
     # --- commands -------------------------------------------------------------------------------
+
+    def describe(self) -> dict:
+        """The unit's own constants against the rig file: name -> (nominal, actual, unit)."""
+        return dict(self.unit_constants)
+
     def speeds(self, values):
         if len(values) != 1:
             return 2
