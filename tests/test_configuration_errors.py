@@ -95,7 +95,7 @@ def test_cc_marker_to_curve_on_the_replay_is_the_distance_to_its_circle():
                             np.linalg.norm(markers - tip, axis=-1))
         assert np.all(swept >= 0) and (swept <= span).sum() >= 8
         sagitta = (1 - np.cos(span / (CURVE_POINTS - 1) / 2)) / abs(kappa)  # polyline vs arc
-        assert sagitta < 1e-8
+        assert sagitta < 2e-8   # 1.0e-8 on the joint replay of issue 21 (more bent: pot springs)
         np.testing.assert_allclose(cc.curve[k], expected, rtol=0, atol=sagitta + 1e-12)
     for m in (cc, lvpcc):
         assert np.all(m.curve <= m.point + 1e-15)  # a marker's own point lies on the curve

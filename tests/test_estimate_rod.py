@@ -159,7 +159,9 @@ def test_softlab_estimate_model_rod_on_the_replay(cli, tmp_path):
     both = json.loads(cli("estimate", JOINT_REPLAY, "--model", "all", "--json").out)
     err = {x["model"]: x["marker_error_mean_m"] for x in both["models"]}
     assert err["rod"] < err["poly"] < err["lvpcc"]
-    assert err["rod"] < 1e-3
+    # 2.4 mm: the replay (regenerated in issue 21; it was from 2026-12-12) now carries the
+    # markers' 2.2 mm placement error, the twin's since twin-a, which no estimate goes below.
+    assert err["rod"] < 3e-3
     out = tmp_path / "rod.h5"
     assert cli("estimate", JOINT_REPLAY, "--model", "rod", "-o", out).code == 0
     with h5py.File(out) as f:
