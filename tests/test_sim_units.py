@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from softlab.device import open_device
-from softlab.device.sim import rod
+from softlab.device.sim import make_board, rod
 from softlab.device.sim.sperling_arm import (
     UNIT_ERRORS,
     _play_operator,
@@ -145,3 +145,16 @@ def test_sim_describe_reports_the_other_twins_unit_constants(cli, rig):
     assert any(a[k]["actual"] != b[k]["actual"] for k in a)     # per unit
     for row in a.values():
         assert len(row["nominal"]) == len(row["actual"])
+
+
+def test_the_growing_robots_unit_has_its_own_length_at_count_zero():
+    # L0 = the unit's length at count 0 + growth x payout: a straight body's tip x is that L0
+    rig = load_rig("growing-robot")
+    board = make_board(rig, unit=4)
+    plant = board.plant
+    nominal, actual, _ = plant.describe()["body length at count 0"]
+    assert 0 < abs(actual[0] - nominal[0]) <= rig.geometry["unit_length_error_m"]
+    pose = plant.pose(np.array([[0.0, 0.0]]))
+    assert pose[0, 3] == pytest.approx(actual[0], abs=1e-12)
+    assert make_board(rig, unit=4, noise=0.0).plant.pose(np.zeros((1, 2)))[0, 3] == \
+        pytest.approx(nominal[0], abs=1e-12)

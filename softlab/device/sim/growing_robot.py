@@ -13,7 +13,9 @@ time since the last command):
    limits, the length motor where the body reaches the ``length_m`` limits. Counters:
    ``floor(θ counts_per_rev / 2π) + offset``.
 2. **Length.** The tail reel pays out ``spool_radius θ_length``; the body grows by
-   ``growth_per_payout_ratio`` of it: ``L0 = length_at_zero_count_m + growth spool θ_length``.
+   ``growth_per_payout_ratio`` of it: ``L0 = length_at_zero_count_m + growth spool θ_length``,
+   with the unit's own ``length_at_zero_count_m`` (within ``unit_length_error_m`` of the rig
+   file's, drawn from ``unit``; the estimators read the rig file's).
 3. **Body** (:func:`solve_body`). A planar Kirchhoff rod of length ``L0`` lying on the bench,
    clamped at the base, with one cable in a pocket at ``r`` from the centre line, clamped at the
    tip. A cable parallel to the centre line puts a moment ``T(s) r`` on every cross-section and
@@ -212,14 +214,19 @@ class GrowingRobot(Plant):
 
     firmware = "sim-growing-robot-1.0.0"
 
-    def __init__(self, rig: Rig, rng: np.random.Generator, noise: float = 1.0):
+    def __init__(self, rig: Rig, rng: np.random.Generator, noise: float = 1.0, unit: int = 0):
         super().__init__(rig, rng, noise)
 
         def geo(key):
             return float(rig.geometry_value(key))
 
         self.body = body_parameters(rig)
-        self.length_zero = geo("length_at_zero_count_m")
+        # The unit's body length at count 0 differs from the rig file's (which the estimators
+        # read) by up to unit_length_error_m (uniform, drawn from the unit; 0 with noise=0).
+        self.length_zero_nominal = geo("length_at_zero_count_m")
+        self.length_zero = self.length_zero_nominal + np.random.default_rng(
+            [unit, 0x6A0E]).uniform(-1.0, 1.0) * float(
+            rig.geometry.get("unit_length_error_m", 0.0)) * float(noise)
         self.frame_hz = geo("truth_rate_hz")
         acts = {a.kind: a for a in rig.actuators}
         if sorted(acts) != ["cable-motor", "length-motor"] or len(rig.actuators) != 2:
@@ -257,6 +264,11 @@ class GrowingRobot(Plant):
         names = [*rig.channel_names, *rig.truth_names]
         self._channels = tuple(WireChannel(n, rig.channel(n).unit, f)
                                for n, f in zip(names, formats, strict=True))
+
+    def describe(self) -> dict:
+        """The unit against its rig file: name -> (nominal, actual, unit)."""
+        return {"body length at count 0": (np.array([self.length_zero_nominal]),
+                                           np.array([self.length_zero]), "m")}
 
     def _actuator_for(self, channel):
         for a in self.actuators:
