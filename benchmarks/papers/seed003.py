@@ -82,7 +82,7 @@ def _direction_and_amplitude(truth, points, estimate):
 
 def measure() -> dict:
     rig = load_rig("sperling-arm")
-    frictionless = parse_rig(re.sub(r"friction_force_n = [0-9.]+", "friction_force_n = 0.0",
+    frictionless = parse_rig(re.sub(r"tube_friction_ratio = [0-9.]+", "tube_friction_ratio = 0.0",
                                     rig.text), source="sperling-arm without tube friction")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -119,21 +119,26 @@ def rows() -> list[dict]:
     return [
         {"figure": "seed 003 Fig. 6.4: open-loop circle, reached / commanded x amplitude",
          "paper": "x falls short", "unit": "", "method": "cc-tendon IK, open loop", "twin": ax,
-         "best_method": "", "best": None, "band": None,
+         "best_method": "", "best": None, "band": None, "kind": "tuned",
+         "tuned": "tendon 2's tube_wrap_angle_rad (3 pi / 2)",
          "note": f"y amplitude {ay:.3f}; without tube friction x {ax0:.3f}, y {ay0:.3f}"},
         {"figure": "seed 003 ch. 6: x shortfall beyond y's (x / y amplitude; friction)",
          "paper": "x short (friction)", "unit": "", "method": "cc-tendon IK, open loop",
          "twin": ax / ay, "best_method": "", "best": None, "band": (0.0, 0.97),
+         "kind": "tuned", "tuned": "tendon 2's tube_wrap_angle_rad (3 pi / 2)",
          "note": f"without tube friction x / y = {ax0 / ay0:.3f}"},
         {"figure": "seed 003 Figs 6.4-6.5: bending direction from the stretch sensors, rms error",
          "paper": "matches", "unit": "deg", "method": "cc from stretch (3rd order)",
          "twin": rms(d_stretch), "best_method": best_dir,
          "best": min(rms(d_stretch), rms(d_count)), "band": (0.0, 10.0),
+         "kind": "predicted",
+         "miss": "the unit's sensor angle errors (+-2 deg) and the sensors' hysteresis",
          "note": f"cc from counters {rms(d_count):.2f} deg"},
         {"figure": f"seed 003 Fig. 6.5: stretch-sensor amplitude, turn {TURNS} / turn 1",
          "paper": "shrinks over time", "unit": "", "method": "cc from stretch (3rd order)",
          "twin": shrink(a_stretch), "best_method": "cc from counters",
-         "best": shrink(a_count), "band": (0.0, 0.99),
+         "best": shrink(a_count), "band": (0.0, 0.99), "kind": "tuned",
+         "tuned": "DECAY_TRAVEL (0.3 over 2.0 strain travel)",
          "note": f"|estimate| / |true| turn 1 {a_stretch[:n].mean():.3f}, "
                  f"turn {TURNS} {a_stretch[-n:].mean():.3f}"},
     ]
