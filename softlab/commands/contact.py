@@ -358,10 +358,10 @@ def register(app: typer.Typer) -> None:
             path = output if output is not None else Path(tmp) / "detect.h5"
             with open_device(device, rig) as dev:
                 n = pushes
-                if n is None and dev.simulated and pc.has_pusher(dev.rig):
+                if n is None and dev.can_push:
                     n = 12
                 pc.check_detect(dev, bundle, n)
-                show_truth = n is not None or dev.kind == "replay"
+                show_truth = n is not None or dev.source_file is not None
                 classes = [str(c) for c in bundle["pipeline"].classes_]
                 with DetectDisplay(err, classes, show_truth) as display:
                     result, report = pc.detect_contact(

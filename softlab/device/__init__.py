@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 from urllib.parse import parse_qs, unquote, urlsplit
 
-from softlab.device.base import Device, SampleBatch, WireDevice
+from softlab.device.base import Device, SampleBatch, WireDevice, rig_has_pusher
 from softlab.errors import BadInput
 from softlab.params import Param, parse_texts
 from softlab.rigs import Rig, load_rig
@@ -104,7 +104,8 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
                            faults=Faults(opts.get("corrupt", 0.0), opts.get("drop", 0.0),
                                          opts.get("disconnect_after")))
         transport = SimTransport(board, clock=opts.get("clock", "real"))
-        return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim").open()
+        return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim",
+                          can_push=rig_has_pusher(rig_obj or sim_rig)).open()
     if scheme == "avr":
         from softlab.device.avr import open_avr
 
@@ -122,7 +123,8 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
 
             with SessionReader(path) as reader:
                 stored = reader.rig()
-            return WireDevice(url, transport, rig_obj or stored, wire_log, kind="replay").open()
+            return WireDevice(url, transport, rig_obj or stored, wire_log, kind="replay",
+                              source_file=path).open()
         device = ReplayDevice(url, path, opts.get("clock", "real"), opts.get("speed", 1.0))
         if rig_obj is not None and rig_obj.name != device.rig.name:
             raise BadInput(f"--rig '{rig_obj.name}' does not match the recording's rig "

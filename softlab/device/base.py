@@ -29,8 +29,17 @@ from softlab.rigs import Rig
 MIN_STREAM_HZ = 1
 MAX_STREAM_HZ = 2000
 
+#: The actuators of a simulated pusher (data/rigs/squishy.toml): a simulated board whose rig has
+#: them can push (:attr:`Device.can_push`).
+PUSHER_ACTUATORS = frozenset({"pusher_disc", "pusher_angle", "pusher_depth"})
+
 SEQ_WRAP = 2**32
 US_WRAP = 2**32
+
+
+def rig_has_pusher(rig: Rig) -> bool:
+    """Whether ``rig`` declares the pusher's actuators (a simulator of it can push)."""
+    return PUSHER_ACTUATORS <= {a.name for a in rig.actuators}
 
 
 @dataclass
@@ -63,23 +72,33 @@ class LinkStats:
 class Device:
     """Base class: what every backend provides. Subclasses fill in the methods."""
 
-    kind = "device"
+    kind = "device"  # recorded in the session's device info; protocols ask capabilities
     url: str
     rig: Rig
     info: Identification
     clock: Clock
     stats: LinkStats
     wire: WireLog
-    exhausted = False  # a replay that has no more samples
+
+    # --- capabilities: what a protocol asks of a device instead of its kind -----------------
+    #: The device moves the plant where a person would otherwise (the simulated contact
+    #: pusher): a plan may command the push; on a device that cannot, the operator is prompted.
+    can_push = False
+    #: The session file the device plays back (a replay), else None: a protocol that must not
+    #: overwrite it, or that reads its labels, asks this.
+    source_file: str | None = None
+    #: The device's source has run out (a replay with no more samples); a live one never does.
+    exhausted = False
+
+    @property
+    def realtime(self) -> bool:
+        """True when the device's clock is the wall clock (a board, a simulator or a replay at
+        its own pace); False in virtual time, where nothing waits and runs are repeatable."""
+        return not self.clock.virtual
 
     @property
     def channels(self) -> list[tuple[str, str]]:
         return list(self.info.channels)
-
-    @property
-    def simulated(self) -> bool:
-        """True for a simulated board (its plant can be driven by a plan: a pusher, say)."""
-        return self.kind == "sim"
 
     @property
     def channel_names(self) -> list[str]:
@@ -138,9 +157,12 @@ class WireDevice(Device):
     kind = "wire"
 
     def __init__(self, url: str, transport, rig: Rig | None, wire_log: bool = True,
-                 kind: str = "serial"):
+                 kind: str = "serial", *, can_push: bool = False,
+                 source_file: str | None = None):
         self.url = url
         self.kind = kind
+        self.can_push = can_push
+        self.source_file = source_file
         self.wire = WireLog(enabled=wire_log)
         self.link = Link(transport, self.wire)
         self.clock = transport.clock

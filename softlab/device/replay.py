@@ -66,6 +66,7 @@ class ReplayDevice(Device):
     def __init__(self, url: str, path: str, clock: str = "real", speed: float = 1.0):
         self.url = url
         self.path = path
+        self.source_file = path
         with SessionReader(path) as reader:
             self.rig = reader.rig()
             self.info = _stored_identification(reader)

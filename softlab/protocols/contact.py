@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 import softlab
-from softlab.device.base import Device, SampleBatch
+from softlab.device.base import Device, SampleBatch, rig_has_pusher
 from softlab.errors import BadInput, LimitError
 from softlab.formats.contact_model import (
     MODEL_FORMAT,
@@ -229,8 +229,7 @@ def check_params(params: ContactParams, where: str = "contact protocol") -> None
 
 # --- the rig's actuators: SI <-> the t command ---------------------------------------------
 def has_pusher(rig: Rig) -> bool:
-    names = {a.name for a in rig.actuators}
-    return {"pusher_disc", "pusher_angle", "pusher_depth"} <= names
+    return rig_has_pusher(rig)
 
 
 def wire_targets(rig: Rig, pressure_pa: float, disc: int = 0, angle_rad: float = 0.0,
@@ -492,10 +491,11 @@ def _operator_trial(params: ContactParams, monitor: TipMonitor, info: dict,
 
 
 def campaign_mode(device: Device) -> str:
-    if device.kind == "replay":
+    """``pusher`` where the device pushes the plant itself, else ``operator`` (prompted)."""
+    if device.source_file is not None:
         raise BadInput("record-contact needs a rig or a simulator, not a replay (to classify "
                        "a recording: softlab detect-contact --device replay://FILE.h5)")
-    return "pusher" if device.simulated and has_pusher(device.rig) else "operator"
+    return "pusher" if device.can_push else "operator"
 
 
 def record_contact(device: Device, output: str | os.PathLike, params: ContactParams,
@@ -949,7 +949,7 @@ def check_detect(device: Device, model: dict, pushes: int | None,
     """Everything detect-contact can check before it starts (BadInput, exit 2)."""
     rig = device.rig
     check_model_rig(model, rig, device.channel_names, f"the device {device.url}")
-    if pushes is not None and not (device.simulated and has_pusher(rig)):
+    if pushes is not None and not device.can_push:
         raise BadInput("--pushes needs a simulated rig with a pusher (sim://squishy)")
     if pushes is not None and pushes < 1:
         raise BadInput(f"--pushes must be at least 1, got {pushes}")
@@ -970,8 +970,8 @@ def detect_contact(device: Device, model: dict, output: str | os.PathLike, force
     params = params or load_protocol()
     check_detect(device, model, pushes, params)
     windows: list[tuple[float, float, str]] = []
-    if device.kind == "replay" and getattr(device, "path", None):
-        windows, _offset = replay_truth(device.path)
+    if device.source_file is not None:
+        windows, _offset = replay_truth(device.source_file)
     session = create_session(device, output, DETECT_PROTOCOL,
                              {"model_rig": model.get("rig"), "classifier": model["classifier"],
                               "pushes": pushes, "duration_s": duration_s, "seed": seed},

@@ -32,7 +32,7 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
     """A SessionWriter with the device's channels: sensors in ``samples``, tracker in ``truth``."""
     from softlab.store import SessionWriter, same_file
 
-    source = getattr(device, "path", None)
+    source = device.source_file
     if source is not None and (same_file(source, path)
                                or Path(source).resolve() == Path(path).resolve()):
         raise BadInput(f"the output '{path}' is the file being replayed: choose another name")
