@@ -305,6 +305,39 @@ def _first_stop_after(tx, t0):
     return min(t for t, chunk in tx if chunk.startswith(b"x") and t >= t0)
 
 
+def test_the_control_steps_result_comes_back_as_its_reply(tmp_path):
+    """The plan gets the loop's log and figures from the step's reply; the run's result is the
+    same, and the runner keeps none of it."""
+    from softlab.protocols.runner import Runner
+    from softlab.protocols.session import create_session
+
+    with open_device(SIM) as dev:
+        arm = ik.TendonArm.from_rig(dev.rig)
+        meas = pc.make_measurement("counters", dev.rig, arm)
+        spec = pc.make_spec(dev.rig, [0], pc.step_schedule(
+            pc.initial_lengths(dev, meas, [0]), -0.005, None, 0.2), duration_s=1.0,
+            gains=pc.Gains(), measurement=meas, arm=arm)
+        replies = []
+
+        def plan():
+            for msg in pc.plan(spec):
+                reply = yield msg
+                if msg.kind == "control":
+                    replies.append(reply)
+
+        session = create_session(dev, tmp_path / "r.h5", "control", spec.describe())
+        session.add_stream("control", pc.control_stream_specs(spec.names))
+        runner = Runner(dev, session)
+        loop = pc.ControlLoop().install(runner)
+        assert runner.run(plan()).exit_status == "ok"
+        assert not hasattr(runner, "outputs")
+    (reply,) = replies
+    assert reply["results"] == loop.results and reply["results"]["ticks"] == 100
+    np.testing.assert_array_equal(reply["log"]["t"], loop.log["t"])
+    with SessionReader(tmp_path / "r.h5") as r:
+        assert len(r.stream("control")["t"]) == len(loop.log["t"]) == 100  # 1 s at 100 Hz
+
+
 def test_ctrl_c_stops_the_motors_within_100_ms(tmp_path):
     fired = {}
 

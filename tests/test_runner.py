@@ -75,7 +75,7 @@ def test_a_registered_step_and_labels(tmp_path):
     with open_device(SIM) as dev:
         session = create_session(dev, tmp_path / "h.h5", "test", {})
         runner = Runner(dev, session)
-        runner.register("hello", hello)  # this runner only; register() adds to every runner
+        runner.register("hello", hello)  # this runner only: there is no global table
         result = runner.run(plan())
         other = create_session(dev, tmp_path / "i.h5", "test", {})
         assert "hello" not in Runner(dev, other).handlers and "settle" in runner.handlers
@@ -83,6 +83,23 @@ def test_a_registered_step_and_labels(tmp_path):
     assert result.exit_status == "ok", result
     assert calls == [("hi", "3W"), "HI"]
     assert runner.state.labels == {}
+
+
+def test_the_runner_holds_no_protocols_handlers_or_state(tmp_path):
+    import softlab.protocols.control
+    import softlab.protocols.move  # noqa: F401 - importing a protocol registers nothing
+    from softlab.protocols import runner as r
+
+    assert not hasattr(r, "register") and not hasattr(r, "_HANDLERS")
+    assert set(r.BUILTIN_HANDLERS) == {"phase", "stream", "stop_stream", "acquire", "command",
+                                       "checkpoint", "label", "settle"}
+    with open_device(SIM) as dev:
+        session = create_session(dev, tmp_path / "n.h5", "test", {})
+        runner = Runner(dev, session)
+        session.close("ok", "unused")
+    for name in ("marks", "settles", "outputs", "forward", "point_names", "_dwell"):
+        assert not hasattr(runner, name), name
+    assert set(runner.handlers) == set(r.BUILTIN_HANDLERS)
 
 
 def test_whole_plan_checks_and_duration():

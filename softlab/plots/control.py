@@ -28,7 +28,7 @@ def plot_step_response(result, path: Path) -> Path:
         bottom.plot(t, log["speed"][:, i], color=f"C{i}")
     top.set_ylabel("tendon length (mm)")
     top.legend(fontsize=8)
-    s = spec.results
+    s = result.results
     if s.get("rise_time_s") is not None:
         from softlab.plots.figures import value_text
 

@@ -65,7 +65,6 @@ from softlab.protocols.runner import (
     acquire,
     command,
     phase,
-    register,
     stop_stream,
     stream,
 )
@@ -146,6 +145,15 @@ class TruthMeasurement(_SensorLengths):
             raise BadInput(f"rig '{rig.name}' has no ground-truth sensor lengths: --measure "
                            "truth works on a simulator (sim://sperling-arm) only")
         self.channels = names
+
+    @staticmethod
+    def available(rig: Rig, channel_names: Sequence[str]) -> bool:
+        """Whether the device streams a true length for each of the rig's stretch sensors."""
+        stretch = [c for c in rig.channels if c.kind == "resistance"]
+        names = [c.name for c in rig.truth if c.kind == "length"]
+        return (len(stretch) >= 3 and len(names) == len(stretch)
+                and all(c.radius_m is not None and c.angle_rad is not None for c in stretch)
+                and set(names) <= set(channel_names))
 
     def __call__(self, columns):
         return self.tendons_from_sensors(columns)
@@ -238,7 +246,6 @@ class ControlSpec:
     measurement: Measurement
     arm: ik.TendonArm
     u_limits: np.ndarray           # (K, 2)
-    results: dict[str, Any] = field(default_factory=dict)
 
     def describe(self) -> dict[str, Any]:
         g = self.gains
@@ -353,11 +360,11 @@ class _Inline:
         pass
 
 
-def _wait_until(clock, due: float) -> None:
+def _wait_until(clock, due: float, realtime: bool) -> None:
     left = due - clock.now()
     if left <= 0:
         return
-    if clock.virtual:
+    if not realtime:
         clock.sleep(left)
         return
     if left > SPIN_S:
@@ -366,11 +373,28 @@ def _wait_until(clock, due: float) -> None:
         pass
 
 
-@register("control")
-def control_loop(runner: Runner, spec: ControlSpec) -> dict[str, np.ndarray]:
+class ControlLoop:
+    """The ``control`` step's handler on one runner (:meth:`install`): keeps the loop's ``log``
+    (also after an error) and its ``results`` (the step response's figures) for the protocol
+    that ran it; the step replies with both."""
+
+    def __init__(self) -> None:
+        self.log: dict[str, np.ndarray] = {}
+        self.results: dict[str, Any] = {}
+
+    def install(self, runner: Runner) -> ControlLoop:
+        runner.register("control", self)
+        return self
+
+    def __call__(self, runner: Runner, spec: ControlSpec) -> dict[str, Any]:
+        return control_loop(runner, spec, self)
+
+
+def control_loop(runner: Runner, spec: ControlSpec,
+                 keep: ControlLoop | None = None) -> dict[str, Any]:
     """The ``control`` step: the fixed-rate loop (measure, :class:`softlab.numerics.control.PILaw`,
-    send the speeds) for ``spec.duration_s``; replies with the loop's log (also left in
-    ``runner.outputs["control"]``, after an error too)."""
+    send the speeds) for ``spec.duration_s``; replies ``{"log": the loop's log, "results": its
+    figures}`` (``keep`` gets the log also after an error)."""
     d = runner.device
     names = d.channel_names
     g = spec.gains
@@ -379,19 +403,17 @@ def control_loop(runner: Runner, spec: ControlSpec) -> dict[str, np.ndarray]:
     meas_cols = [names.index(c) for c in spec.measurement.channels]
     count_cols = runner.count_cols
     truth_meas = None
-    if spec.measurement.kind != "truth":
-        try:
-            truth_meas = TruthMeasurement(d.rig, spec.arm)
-            truth_cols = [names.index(c) for c in truth_meas.channels]
-        except (BadInput, ValueError):
-            truth_meas = None
+    if spec.measurement.kind != "truth" and TruthMeasurement.available(d.rig, names):
+        # The rig streams the sensors' true lengths (a simulator): the report compares.
+        truth_meas = TruthMeasurement(d.rig, spec.arm)
+        truth_cols = [names.index(c) for c in truth_meas.channels]
     law = ctl.PILaw(g.kp_per_m, g.ki_per_m_s, period, spec.u_limits[:, 0], spec.u_limits[:, 1],
                     window=g.filter_samples, tendons=spec.tendons, actuators=n_act, sign=-1.0,
                     integral_band=g.integral_band_m)
     runner.session.event(runner.now(), "control", **spec.describe())
     c_lo, c_hi = spec.arm.count_limits[:, 0], spec.arm.count_limits[:, 1]
     clock = d.clock
-    realtime = not clock.virtual
+    realtime = d.realtime
     switch = sys.getswitchinterval()
     gc_was_enabled = gc.isenabled()
     if realtime:
@@ -417,7 +439,7 @@ def control_loop(runner: Runner, spec: ControlSpec) -> dict[str, np.ndarray]:
             due = start + k * period
             if due - start >= spec.duration_s - 1e-9:
                 break
-            _wait_until(clock, due)
+            _wait_until(clock, due, realtime)
             tick = clock.now()
             batch = d.read_batch(0.0)
             if len(batch):
@@ -474,15 +496,18 @@ def control_loop(runner: Runner, spec: ControlSpec) -> dict[str, np.ndarray]:
             sys.setswitchinterval(switch)
             if gc_was_enabled:
                 gc.enable()
-        runner.outputs["control"] = log.arrays(truth_t, truth_v)
+        arrays = log.arrays(truth_t, truth_v)
+        if keep is not None:
+            keep.log = arrays
     keeper.check()
-    result = runner.outputs["control"]
-    spec.results = analyse(spec, result, virtual=clock.virtual)
+    results = analyse(spec, arrays, virtual=not realtime)
+    if keep is not None:
+        keep.results = results
     runner.session.set_attrs("control", **{k: (json.dumps(v) if isinstance(v, dict | list)
                                                else _attr(v))
-                                           for k, v in spec.results.items()})
-    runner.session.event(runner.now(), "control_result", **spec.results)
-    return result
+                                           for k, v in results.items()})
+    runner.session.event(runner.now(), "control_result", **results)
+    return {"log": arrays, "results": results}
 
 
 class _LoopLog:
@@ -833,10 +858,11 @@ class ControlResult:
     run: RunResult
     spec: ControlSpec
     log: dict[str, np.ndarray]
+    results: dict[str, Any] = field(default_factory=dict)
 
     @property
     def summary(self) -> dict[str, Any]:
-        out = dict(self.spec.results)
+        out = dict(self.results)
         out["exit_status"] = self.run.exit_status
         out["tendons"] = self.spec.names
         return out
@@ -876,8 +902,9 @@ def run_control(device: Device, output: str | os.PathLike, spec: ControlSpec, *,
     except Exception:
         session.close("failed", "could not create the control group")
         raise
+    loop = ControlLoop().install(runner)
     result = runner.run(plan(spec))
-    log = runner.outputs.get("control", {})
-    if not spec.results and len(log.get("t", ())):
-        spec.results = analyse(spec, log, virtual=device.clock.virtual)
-    return ControlResult(result, spec, log)
+    log, results = loop.log, loop.results
+    if not results and len(log.get("t", ())):  # stopped inside the loop: its log so far
+        results = analyse(spec, log, virtual=not device.realtime)
+    return ControlResult(result, spec, log, results)

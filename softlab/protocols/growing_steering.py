@@ -224,7 +224,7 @@ def run(device, spec: SteeringSpec, output: str | os.PathLike, *, force: bool = 
     session = create_session(device, Path(output), PROTOCOL, spec.params(), force=force,
                              wire=wire)
     runner = Runner(device, session, subscribers, moving_chunk_s=MOVING_CHUNK_S,
-                    point_names=("x", "y"), expected_s=expected_duration(steps))
+                    expected_s=expected_duration(steps))
     return runner.run(iter(steps))
 
 

@@ -12,7 +12,9 @@ Safety: every target is solved and the *whole* plan is checked against the rig's
 created or anything moves; one bad point refuses the whole move with a message naming it.
 The :class:`~softlab.protocols.runner.Runner` gives a moving protocol what it needs:
 acquisition in short chunks (``moving_chunk_s``: a Ctrl-C stops the motors within ~50 ms), the
-``settle`` and ``mark`` steps, and a board watchdog alert (``E5``) turned into a failure.
+``settle`` step, and a board watchdog alert (``E5``) turned into a failure; the ``mark`` step
+and its state (the points, the dwell's samples) are this module's :class:`PointMarks`,
+registered on the move's runner.
 Ctrl-C, an exception, a lost device or a watchdog trip send stop-all and close the session
 ``interrupted`` or ``failed`` (the Runner's finalization).
 """
@@ -43,7 +45,6 @@ from softlab.protocols.runner import (
     acquire,
     collect,
     command,
-    mark,
     phase,
     planned_duration,
     settle,
@@ -58,6 +59,91 @@ from softlab.store import ColumnSpec, SessionWriter
 def add_stream(session: SessionWriter, group: str, specs: list[ColumnSpec]) -> None:
     """Add a stream group to a session before its first sample."""
     session.add_stream(group, specs)
+
+
+def mark(index: int, label: str, target: Sequence[float], counts: Sequence[int]) -> Msg:
+    """Record point ``index`` in the session's ``move`` group: its target, commanded counts,
+    the state reached, the errors (replies with the row; :class:`PointMarks`)."""
+    return Msg("mark", {"index": int(index), "label": label,
+                        "target": [float(v) for v in target],
+                        "counts": [int(c) for c in counts]})
+
+
+class PointMarks:
+    """The move protocol's ``mark`` step and its state, registered on one runner.
+
+    It wraps the runner's ``settle`` to keep the last settle record and to start collecting the
+    dwell (the samples stored after it, seen as a subscriber); ``mark`` averages the tracker's
+    tip over the dwell, evaluates ``forward`` (reached counters (N,) -> the model's tip) and
+    appends one row to the session's ``move`` group. ``rows`` holds every point's row.
+    """
+
+    def __init__(self, forward: Callable[[np.ndarray], np.ndarray] | None,
+                 point_names: Sequence[str]):
+        self.forward = forward
+        self.point_names = tuple(point_names)
+        self.rows: list[dict[str, Any]] = []
+        self._settled: dict[str, Any] = {"reached": False, "after_s": 0.0}
+        self._dwell: list[np.ndarray] | None = None
+
+    def install(self, runner: Runner) -> PointMarks:
+        settle_step = runner.handlers["settle"]
+
+        def settled(runner: Runner, **args: Any) -> dict[str, Any]:
+            info = settle_step(runner, **args)
+            self._settled, self._dwell = info, []
+            return info
+
+        runner.register("settle", settled)
+        runner.register("mark", self.mark)
+        runner.subscribers.insert(0, self._collect)
+        return self
+
+    def _collect(self, batch, _state) -> None:
+        if self._dwell is not None and len(batch):
+            self._dwell.append(batch.values)
+
+    def mark(self, runner: Runner, index, label, target, counts) -> dict[str, Any]:
+        names = runner.device.channel_names
+        reached_counts = runner.counts
+        settled = self._settled
+        # The tracker's tip, averaged over the dwell (the samples since the settle ended).
+        held = np.concatenate(self._dwell) if self._dwell else runner.latest[None, :]
+        self._dwell = None
+        point_names = self.point_names
+        truth = np.full(len(point_names), np.nan)
+        for i, axis in enumerate(point_names):
+            name = f"tip_{axis}"
+            if name in names:
+                truth[i] = float(np.mean(held[:, names.index(name)]))
+        model = (np.asarray(self.forward(reached_counts), dtype=float)
+                 if self.forward is not None and np.all(np.isfinite(reached_counts))
+                 else np.full(len(point_names), np.nan))
+        target = np.asarray(target, dtype=float)
+        row = {
+            "index": index, "label": label, "target": target.tolist(), "counts": counts,
+            "reached_counts": reached_counts.tolist(), "reached": bool(settled["reached"]),
+            "settle_time_s": float(settled["after_s"]), "truth": truth.tolist(),
+            "model": model.tolist(),
+            "tracking_error_m": float(np.linalg.norm(truth - target)),
+            "model_error_m": float(np.linalg.norm(model - target)),
+        }
+        self.rows.append(row)
+        now = runner.now()
+        columns = {"t": [now], "seq": [index], "board_time": [runner.latest_t],
+                   "host_time": [now], "reached": [float(row["reached"])],
+                   "settle_time": [row["settle_time_s"]], "error": [row["tracking_error_m"]],
+                   "model_error": [row["model_error_m"]]}
+        for i, axis in enumerate(point_names):
+            columns[f"target_{axis}"] = [target[i]]
+            columns[f"tip_{axis}"] = [truth[i]]
+            columns[f"model_{axis}"] = [model[i]]
+        for i, act in enumerate(runner.actuators):
+            columns[f"commanded_{act}"] = [float(counts[i])]
+            columns[f"reached_{act}"] = [float(reached_counts[i])]
+        runner.session.append("move", columns)
+        runner.session.event(now, "point", **dict(row))
+        return row
 
 
 def move_stream_specs(point_names: Sequence[str], actuators: Sequence[str]) -> list[ColumnSpec]:
@@ -509,8 +595,8 @@ def move(device: Device, output: str | os.PathLike, trajectory: Trajectory, *,
               **trajectory.params}
     session = create_session(device, output, "move", params, force=force, wire=wire)
     runner = Runner(device, session, subscribers, moving_chunk_s=MOVING_CHUNK_S,
-                    forward=plan.forward, point_names=plan.point_names,
                     expected_s=expected_duration(plan))
+    marks = PointMarks(plan.forward, plan.point_names).install(runner)
     try:
         add_stream(session, "move", move_stream_specs(plan.point_names, runner.actuators))
         session.set_attrs("move", description="one row per target point: target, commanded "
@@ -519,4 +605,4 @@ def move(device: Device, output: str | os.PathLike, trajectory: Trajectory, *,
         session.close("failed", "could not create the move group")
         raise
     result = runner.run(iter(plan.steps))
-    return MoveResult(result, plan, runner.marks)
+    return MoveResult(result, plan, marks.rows)

@@ -2,10 +2,11 @@
 
 A protocol is a *plan*: a generator of small :class:`Msg` steps ("phase", "stream", "acquire",
 "command", "settle", "mark", ...). The :class:`Runner` executes them against a Device and a
-SessionWriter, each step by the handler registered for its kind (:func:`register`: a protocol
-that needs a step of its own registers it, as ``control`` does, instead of subclassing the
-runner), and sends each step's reply back into the plan, so a plan that reacts to readings does
-it through the runner::
+SessionWriter, each step by the handler in its own table (the built-in steps of
+:data:`BUILTIN_HANDLERS`; a protocol that needs a step of its own registers it on its runner,
+:meth:`Runner.register`, as ``control`` and ``move`` do, instead of subclassing the runner), and
+sends each step's reply back into the plan, so a plan that reacts to readings does it through
+the runner::
 
     reading = yield acquire(0.5)          # a Reading: the newest value of every channel
     if reading["tip_z"] < 0.1: ...
@@ -99,14 +100,6 @@ def settle(targets: Sequence[float], tolerance_counts: float, hold_s: float, tim
                           "timeout_s": float(timeout_s), "label": label})
 
 
-def mark(index: int, label: str, target: Sequence[float], counts: Sequence[int]) -> Msg:
-    """Record point ``index`` in the session's ``move`` group: its target, commanded counts,
-    the state reached, the errors (replies with the row)."""
-    return Msg("mark", {"index": int(index), "label": label,
-                        "target": [float(v) for v in target],
-                        "counts": [int(c) for c in counts]})
-
-
 #: The most steps a plan checked whole may have (a few hundred bytes each): a protocol file that
 #: asks for more is refused before it allocates an absurd plan.
 MAX_PLAN_STEPS = 200_000
@@ -174,23 +167,9 @@ def check_limits(steps: Iterable[Msg], rig) -> int:
 
 Subscriber = Callable[[SampleBatch, "RunState"], None]
 #: A step handler: ``handler(runner, **msg.args) -> reply`` (the reply goes back into the plan).
+#: It may use the runner's public interface (:meth:`Runner.hold`, :meth:`Runner.store`,
+#: :meth:`Runner.commanded`, ``latest``, ``counts``, ``session``, ``device``, ``state``).
 Handler = Callable[..., Any]
-
-_HANDLERS: dict[str, Handler] = {}
-
-
-def register(kind: str, handler: Handler | None = None):
-    """Register the handler of a plan step ``kind`` for every Runner (usable as a decorator).
-
-    A handler gets the runner and the step's arguments, may use the runner's public interface
-    (:meth:`Runner.hold`, :meth:`Runner.store`, :meth:`Runner.commanded`, ``latest``,
-    ``counts``, ``session``, ``device``, ``state``) and returns the step's reply.
-    """
-    def add(fn: Handler) -> Handler:
-        _HANDLERS[kind] = fn
-        return fn
-
-    return add if handler is None else add(handler)
 
 
 @dataclass
@@ -246,29 +225,27 @@ def install_interrupts(state: RunState) -> StopOnSignals:
 class Runner:
     """Executes a plan on a device, writing to a session.
 
-    Every step is executed by the handler registered for its kind (:func:`register`); its reply
-    is sent back into the plan. The timed loop (:meth:`hold`: read, store, keepalive, honour a
-    stop request, end of replay) serves every acquiring step. Once anything may move it reads in
+    Every step is executed by the handler of its kind in this runner's table (the built-in
+    steps, plus what :meth:`register` adds); its reply is sent back into the plan. The timed
+    loop (:meth:`hold`: read, store, keepalive, honour a stop request, end of replay) serves
+    every acquiring step. Once anything may move it reads in
     chunks of at most ``moving_chunk_s`` (when given) and the board's watchdog period, and a
     watchdog alert (``E5``) fails the run. It keeps the newest value of every channel
-    (``latest``) and of every counter (``counts``), for ``settle``, ``mark`` and the plans.
-    ``forward`` maps reached counters (N,) to the model's tip (for ``mark``); ``point_names``
-    names the target coordinates; ``expected_s`` is the whole plan's planned length (the
-    display's bar), else each acquiring step's own.
+    (``latest``) and of every counter (``counts``), for ``settle`` and the plans; it holds no
+    protocol's state (a protocol's handler object keeps its own). ``expected_s`` is the whole
+    plan's planned length (the display's bar), else each acquiring step's own.
     """
 
     def __init__(self, device: Device, session: SessionWriter,
                  subscribers: Iterable[Subscriber] = (), batch_s: float = BATCH_S, *,
                  moving_chunk_s: float | None = None,
-                 forward: Callable[[np.ndarray], np.ndarray] | None = None,
-                 point_names: Sequence[str] = ("x", "y", "z"),
                  expected_s: float | None = None):
         self.device = device
         self.session = session
         self.subscribers = list(subscribers)
         self.batch_s = batch_s
         self.moving_chunk_s = moving_chunk_s
-        self.handlers: dict[str, Handler] = dict(_HANDLERS)
+        self.handlers: dict[str, Handler] = dict(BUILTIN_HANDLERS)
         self.state = RunState()
         self.truth_names = set(device.rig.truth_names)
         names = device.channel_names
@@ -287,20 +264,14 @@ class Runner:
         self.count_cols = [names.index(c) for _, c in pairs]
         self.latest = np.full(len(names), np.nan)
         self.latest_t = math.nan
-        self.forward = forward
-        self.point_names = tuple(point_names)
-        self.marks: list[dict[str, Any]] = []
-        self.settles: list[dict[str, Any]] = []
-        #: What step handlers leave for the protocol that ran them (``control``: its log).
-        self.outputs: dict[str, Any] = {}
         self.last_command = 0.0
         self._last_change = 0.0
         self._last_counts: np.ndarray | None = None
-        self._dwell: list[np.ndarray] | None = None  # samples since the last settle
         self._step: list[SampleBatch] | None = None  # samples of a step that asked for them
 
     def register(self, kind: str, handler: Handler) -> None:
-        """Register a step handler for this runner only."""
+        """Register the handler of step ``kind`` for this runner (as Bluesky's
+        ``RunEngine.register_command``); it replaces a built-in one of that kind."""
         self.handlers[kind] = handler
 
     # --- time -------------------------------------------------------------------------------
@@ -367,11 +338,9 @@ class Runner:
     _alerts_seen = 0
 
     def _track(self, batch: SampleBatch) -> None:
-        """The newest readings, the samples since the last settle, the last counter change."""
+        """The newest readings, the samples a step asked for, the last counter change."""
         self.latest = batch.values[-1].copy()
         self.latest_t = float(batch.board_time[-1])
-        if self._dwell is not None:
-            self._dwell.append(batch.values)
         if self._step is not None:
             self._step.append(batch)
         if not self.count_cols:
@@ -398,7 +367,7 @@ class Runner:
             if left <= 1e-9:
                 return False
             # In virtual time nothing waits: read longer stretches, fewer calls.
-            step = self.batch_s * (10 if self.device.clock.virtual else 1)
+            step = self.batch_s * (1 if self.device.realtime else 10)
             if self.moved:
                 step = min(step, self.keepalive_s)
                 if self.moving_chunk_s is not None:
@@ -500,7 +469,6 @@ class Runner:
 
 
 # --- the built-in steps ---------------------------------------------------------------------
-@register("phase")
 def _phase(runner: Runner, name: str, **info: Any) -> None:
     runner.state.phase = name
     runner.state.phase_info = dict(info)
@@ -510,7 +478,6 @@ def _phase(runner: Runner, name: str, **info: Any) -> None:
     runner.session.flush(fsync=runner.session.since_fsync() >= 1.0)
 
 
-@register("stream")
 def _stream(runner: Runner, rate_hz: float) -> None:
     runner.device.start_stream(rate_hz)
     runner._streaming = True
@@ -518,14 +485,12 @@ def _stream(runner: Runner, rate_hz: float) -> None:
     runner.session.event(runner.now(), "stream", rate_hz=rate_hz)
 
 
-@register("stop_stream")
 def _stop_stream(runner: Runner) -> None:
     runner.device.stop_stream()
     runner._streaming = False
     runner.session.event(runner.now(), "stop_stream")
 
 
-@register("acquire")
 def _acquire(runner: Runner, duration_s: float, samples: bool = False) -> Reading:
     if not samples:
         runner.hold(duration_s)
@@ -552,7 +517,6 @@ _COMMANDS: dict[str, tuple[Callable[[Device, list], None], bool]] = {
 }
 
 
-@register("command")
 def _command(runner: Runner, name: str, values: list) -> None:
     runner.last_command = runner.now()
     runner.session.event(runner.now(), "command", name=name, values=values)
@@ -564,12 +528,10 @@ def _command(runner: Runner, name: str, values: list) -> None:
     call(runner.device, values)
 
 
-@register("checkpoint")
 def _checkpoint(runner: Runner) -> None:
     runner.session.flush()
 
 
-@register("label")
 def _label(runner: Runner, **info: Any) -> None:
     if info:
         runner.state.labels.update(info)
@@ -577,7 +539,6 @@ def _label(runner: Runner, **info: Any) -> None:
         runner.state.labels.clear()
 
 
-@register("settle")
 def _settle(runner: Runner, targets, tolerance_counts, hold_s, timeout_s, label) -> dict:
     targets = np.asarray(targets, dtype=float)
     start = runner.now()
@@ -590,56 +551,18 @@ def _settle(runner: Runner, targets, tolerance_counts, hold_s, timeout_s, label)
     reached = runner.hold(timeout_s, until=arrived) or arrived()
     info = {"label": label, "reached": reached, "after_s": runner.now() - start,
             "counts": runner.counts.tolist(), "targets": targets.tolist()}
-    runner.settles.append(info)
     runner.session.event(runner.now(), "settled", **info)
-    runner._dwell = []
     return info
 
 
-@register("mark")
-def _mark(runner: Runner, index, label, target, counts) -> dict:
-    names = runner.device.channel_names
-    reached_counts = runner.counts
-    settled = runner.settles[-1] if runner.settles else {"reached": False, "after_s": 0.0}
-    # The tracker's tip, averaged over the dwell (the samples since the settle ended).
-    held = np.concatenate(runner._dwell) if runner._dwell else runner.latest[None, :]
-    runner._dwell = None
-    point_names = runner.point_names
-    truth = np.full(len(point_names), np.nan)
-    for i, axis in enumerate(point_names):
-        name = f"tip_{axis}"
-        if name in names:
-            truth[i] = float(np.mean(held[:, names.index(name)]))
-    model = (np.asarray(runner.forward(reached_counts), dtype=float)
-             if runner.forward is not None and np.all(np.isfinite(reached_counts))
-             else np.full(len(point_names), np.nan))
-    target = np.asarray(target, dtype=float)
-    row = {
-        "index": index, "label": label, "target": target.tolist(), "counts": counts,
-        "reached_counts": reached_counts.tolist(), "reached": bool(settled["reached"]),
-        "settle_time_s": float(settled["after_s"]), "truth": truth.tolist(),
-        "model": model.tolist(),
-        "tracking_error_m": float(np.linalg.norm(truth - target)),
-        "model_error_m": float(np.linalg.norm(model - target)),
-    }
-    runner.marks.append(row)
-    now = runner.now()
-    columns = {"t": [now], "seq": [index], "board_time": [runner.latest_t],
-               "host_time": [now], "reached": [float(row["reached"])],
-               "settle_time": [row["settle_time_s"]], "error": [row["tracking_error_m"]],
-               "model_error": [row["model_error_m"]]}
-    for i, axis in enumerate(point_names):
-        columns[f"target_{axis}"] = [target[i]]
-        columns[f"tip_{axis}"] = [truth[i]]
-        columns[f"model_{axis}"] = [model[i]]
-    for i, act in enumerate(runner.actuators):
-        columns[f"commanded_{act}"] = [float(counts[i])]
-        columns[f"reached_{act}"] = [float(reached_counts[i])]
-    runner.session.append("move", columns)
-    runner.session.event(now, "point", **dict(row))
-    return row
+#: The steps every runner executes; a protocol adds its own per runner (:meth:`Runner.register`).
+BUILTIN_HANDLERS: dict[str, Handler] = {
+    "phase": _phase, "stream": _stream, "stop_stream": _stop_stream, "acquire": _acquire,
+    "command": _command, "checkpoint": _checkpoint, "label": _label, "settle": _settle,
+}
 
 
-__all__ = ["MOVING_CHUNK_S", "Msg", "Reading", "Runner", "RunResult", "RunState", "acquire",
-           "check_limits", "checkpoint", "collect", "command", "install_interrupts", "label",
-           "mark", "phase", "planned_duration", "register", "settle", "stop_stream", "stream"]
+__all__ = ["BUILTIN_HANDLERS", "MOVING_CHUNK_S", "Msg", "Reading", "Runner", "RunResult",
+           "RunState", "acquire", "check_limits", "checkpoint", "collect", "command",
+           "install_interrupts", "label", "phase", "planned_duration", "settle", "stop_stream",
+           "stream"]
