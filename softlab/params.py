@@ -61,7 +61,9 @@ class Param:
     values. ``min``/``max`` bound numbers
     (every element of a list), inclusive unless ``min_open``/``max_open``; ``min_items`` and
     ``max_items`` bound a list's length. ``check``/``words`` add a rule that a range cannot say
-    (``words`` completes "must be ...").
+    (``words`` completes "must be ..."). ``section`` is the table of a protocol file the value
+    sits in ("" for the top level) and ``key`` its name there when that differs from the
+    parameter's name (``[sweep] enabled`` for ``sweep``): :func:`softlab.protocols.files.load`.
     """
 
     kind: Any = float
@@ -76,6 +78,8 @@ class Param:
     max_items: int | None = None
     check: Callable[[Any], bool] | None = None
     words: str = ""
+    section: str = ""
+    key: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.kind, tuple) and self.kind not in KINDS:
@@ -267,9 +271,20 @@ def parse_texts(texts: Mapping[str, str], schema: Mapping[str, Param], where: st
     return out
 
 
+def whole_hz(value: float) -> bool:
+    return float(value).is_integer()
+
+
+#: The sample stream's rate, the one declaration every protocol shares: a protocol-1 board
+#: streams a whole number of Hz from 1 to 2000 (``g<hz>``, docs/protocol.md), so a file asking
+#: for 100.5 Hz is refused when it is read, not after its session exists.
+STREAM_RATE = Param(float, 100.0, unit="Hz", doc="sample stream rate", min=0, min_open=True,
+                    max=2000, check=whole_hz, words="a whole number of Hz from 1 to 2000")
+
+
 def check(value: Any, param: Param, name: str) -> Any:
     """A CLI option's value checked against its Param: ``option '--rate': must be ...``."""
     return param.coerce(value, f"option '{name}'")
 
 
-__all__ = ["Param", "REQUIRED", "validate", "parse_texts", "parse_value", "check"]
+__all__ = ["Param", "REQUIRED", "STREAM_RATE", "validate", "parse_texts", "parse_value", "check"]

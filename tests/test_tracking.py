@@ -13,6 +13,7 @@ from softlab.cli import main
 from softlab.errors import BadInput
 from softlab.protocols import calibrate as pc
 from softlab.protocols.calibrate import parse_groups, taut_reads
+from softlab.protocols.runner import check_limits
 from softlab.rigs import load_rig
 
 from .conftest import ROOT, assert_one_line_error
@@ -36,7 +37,7 @@ def test_groups_and_the_plan_step_tendons_alone_and_in_pairs():
     rig = load_rig("sperling-arm")
     proto = pc.load_protocol("sperling-workspace", {"steps": 2})
     steps = list(pc.plan(proto, rig))
-    pc.check_plan(steps, rig)
+    check_limits(steps, rig)  # the one plan-wide limit check (runner)
     targets = [tuple(m.args["values"]) for m in steps
                if m.kind == "command" and m.args["name"] == "targets"]
     # Group 2+3 of the first cycle: 0, 85, 170 counts up, then 85, 0 back, tendon 1 released.

@@ -70,7 +70,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     from softlab.device import open_device
     from softlab.formats.calibration import save_calibration
     from softlab.protocols import calibrate as pc
-    from softlab.protocols.runner import collect, planned_duration
+    from softlab.protocols.runner import check_limits, collect, planned_duration
     from softlab.store import check_output
 
     proto = pc.load_protocol(protocol_spec, overrides)
@@ -84,7 +84,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     with open_device(device_url, rig) as dev:
         pc.check_rig_for(proto, dev.rig)
         steps = collect(pc.plan(proto, dev.rig))
-        pc.check_plan(steps, dev.rig)
+        check_limits(steps, dev.rig)
         subscribers = []
         live = None
         if display:

@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import SetOption, protocol_sets
 from softlab.errors import BadInput
 
 DEFAULT_DEVICE = "sim://sperling-arm"
@@ -274,6 +275,7 @@ def register(app: typer.Typer) -> None:
             "--filter", help="Moving-average window, samples.")] = None,
         rate: Annotated[float | None, typer.Option(
             "--rate", help="Control loop rate, Hz (default 100).")] = None,
+        sets: SetOption = None,
         calibration: Annotated[Path | None, typer.Option(
             "--calibration", help="Stretch-sensor calibration (softlab calibrate): measure "
             "the tendon length from the stretch sensors.")] = None,
@@ -309,19 +311,11 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols import control as pc
         from softlab.store import check_output
 
-        proto = pc.load_protocol(protocol) if protocol is not None else None
-        pg = proto.gains if proto else {}
-        pt = proto.target if proto else {}
-        defaults = pc.Gains()
-        gains = pc.Gains(
-            kp_per_m=kp if kp is not None else pg.get("kp_per_m", defaults.kp_per_m),
-            ki_per_m_s=ki if ki is not None else pg.get("ki_per_m_s", defaults.ki_per_m_s),
-            filter_samples=filter_samples if filter_samples is not None else int(
-                pg.get("filter_samples", defaults.filter_samples)),
-            rate_hz=rate if rate is not None else pg.get("rate_hz", defaults.rate_hz),
-            stream_rate_hz=pg.get("stream_rate_hz", defaults.stream_rate_hz),
-            max_speed_fraction=pg.get("max_speed_fraction", defaults.max_speed_fraction),
-            integral_band_m=pg.get("integral_band_m", defaults.integral_band_m))
+        proto = pc.load_protocol(protocol, {
+            **protocol_sets(sets), "kp_per_m": kp, "ki_per_m_s": ki,
+            "filter_samples": filter_samples, "rate_hz": rate})
+        gains = pc.Gains(**proto.gains)
+        pt = proto.target
         given = [x is not None for x in (step, target, targets, targets_file)]
         if sum(given) > 1:
             raise BadInput("give only one of --step, --target, --targets, --targets-file")

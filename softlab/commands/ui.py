@@ -23,6 +23,20 @@ DeviceOpt = Annotated[str, typer.Option(
 RigOpt = Annotated[str | None, typer.Option(
     "--rig", help="Rig name or rig file; by default the board's identification picks it.")]
 
+# --- protocol options: the ones every protocol command has ---------------------------------
+#: ``--set KEY=VALUE`` (repeatable): any parameter of the protocol, by its declared name, in
+#: TOML syntax; checked by the parameter's declaration like the file's own values.
+SetOption = Annotated[list[str] | None, typer.Option(
+    "--set", metavar="KEY=VALUE", help="Set any parameter of the protocol by its name (TOML "
+    "value syntax, SI units); repeatable; it wins over the file, a named option over it.")]
+
+
+def protocol_sets(sets: list[str] | None) -> dict[str, str]:
+    """The ``--set`` options as {name: value text} (BadInput for one without ``=``)."""
+    from softlab.protocols.files import parse_sets
+
+    return parse_sets(sets or [])
+
 
 class LiveDisplay:
     """A rich live panel that subscribes to the sample stream (never inside the loop).

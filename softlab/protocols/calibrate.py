@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +59,7 @@ from softlab.numerics.calibration import (
     zero_phase_lowpass,
 )
 from softlab.numerics.isupport import OUTPUT_FILTER_HZ, filter_estimate, sample_rate
-from softlab.params import Param, parse_value
+from softlab.params import STREAM_RATE, Param, parse_value
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
@@ -84,7 +84,7 @@ MM_PER_MIN = 1.0 / 60000.0  # m/s
 #: Counts are bounded so that no protocol file can ask for an absurd plan (memory, hours).
 MAX_CYCLES = 1000
 MAX_STEPS = 10_000
-RATE = Param(float, 100.0, unit="Hz", doc="sample rate", min=0, min_open=True, max=2000)
+RATE = STREAM_RATE
 
 
 def _pos(default, unit: str, doc: str, max: float | None = None) -> Param:
@@ -181,11 +181,18 @@ ISUPPORT_PARAMS: dict[str, Param] = {
 
 
 @dataclass(frozen=True)
-class ProtocolDef:
-    name: str
-    params: dict[str, Param]
-    rig_kind: str          # what the rig must offer: "tendon", "tensile", "isupport"
-    title: str
+class ProtocolDef(protocol_files.ProtocolSpec):
+    """A calibration protocol: its declaration (parameters in the file's ``[parameters]``),
+    what the rig must offer (``rig_kind``: "tendon", "tensile", "isupport"), its plan
+    ``plan(params, rig)`` and its fit ``analyse(recording, params)``."""
+
+    rig_kind: str = ""
+
+
+def _declared(name: str, params: Mapping[str, Param], rig_kind: str, title: str, plan_,
+              analyse_) -> ProtocolDef:
+    return ProtocolDef(name, {k: replace(p, section="parameters") for k, p in params.items()},
+                       title, plan_, analyse_, rig_kind=rig_kind)
 
 
 #: sperling-workspace (workspace_plan, below): each tendon alone, then in pairs.
@@ -203,23 +210,6 @@ WORKSPACE_PARAMS: dict[str, Param] = {
     "slack_length_m": _nonneg(0.0, "m", "reads of a sensor shorter than this are slack and "
                               "left out (0: the rig's sensor_rest_length_m + 0.5 mm)", max=10),
 }
-
-PROTOCOLS: dict[str, ProtocolDef] = {
-    "sperling-cycles": ProtocolDef("sperling-cycles", SPERLING_PARAMS, "tendon",
-                                   "stretch-sensor cycles, 3rd-order fit (seed 003, Alg. 2)"),
-    "sperling-workspace": ProtocolDef("sperling-workspace", WORKSPACE_PARAMS, "tendon",
-                                      "each tendon alone and in pairs: the working space"),
-    "electrolycra-load-unload": ProtocolDef(
-        "electrolycra-load-unload", TENSILE_PARAMS, "tensile",
-        "cyclic tensile load/unload curves (seed 002, Table I)"),
-    "isupport-pattern1": ProtocolDef("isupport-pattern1", ISUPPORT_PARAMS, "isupport",
-                                     "I-Support pattern 1 (seed 002 §II.C)"),
-    "isupport-pattern2": ProtocolDef("isupport-pattern2", ISUPPORT_PARAMS, "isupport",
-                                     "I-Support pattern 2 (seed 002 §II.C)"),
-    "isupport-babbling": ProtocolDef("isupport-babbling", ISUPPORT_PARAMS, "isupport",
-                                     "I-Support babbling (seed 002 §II.C)"),
-}
-
 
 @dataclass
 class Protocol:
@@ -243,25 +233,8 @@ def load_protocol(spec: str | os.PathLike, overrides: Mapping[str, Any] | None =
     ``overrides`` replace parameters (CLI options); unknown keys or wrong types are BadInput
     naming the file and the key.
     """
-    path, data = protocol_files.read(spec, allowed=("protocol", "title", "rig", "source",
-                                                    "description", "parameters"))
-    name = data.get("protocol")
-    if name not in PROTOCOLS:
-        raise BadInput(f"{path}: key 'protocol': expected one of {', '.join(PROTOCOLS)}, "
-                       f"got {name!r}")
-    definition = PROTOCOLS[name]
-    raw = data.get("parameters", {})
-    if not isinstance(raw, dict):
-        raise BadInput(f"{path}: key 'parameters': expected a table")
-    params = {k: p.default for k, p in definition.params.items()}
-    for source, values in ((str(path), raw), ("option", dict(overrides or {}))):
-        for key, value in values.items():
-            if key not in definition.params:
-                raise BadInput(f"{source}: unknown parameter '{key}' for protocol '{name}' "
-                               f"(parameters: {', '.join(definition.params)})")
-            params[key] = definition.params[key].coerce(value, f"{source}: parameter '{key}'")
-    return Protocol(name, params, data.get("rig"), str(data.get("title", definition.title)),
-                    path)
+    loaded = protocol_files.load(PROTOCOLS, spec, overrides)
+    return Protocol(loaded.name, loaded.values, loaded.rig, loaded.title, loaded.path)
 
 
 # --- plans ----------------------------------------------------------------------------------
@@ -472,14 +445,7 @@ def taut_reads(lengths, slack_length_m: float, rig) -> Any:
 
 def plan(protocol: Protocol, rig: Rig) -> Iterator[Msg]:
     """The protocol's plan for ``rig``."""
-    name, p = protocol.name, protocol.params
-    if name == "sperling-cycles":
-        return sperling_plan(p, rig)
-    if name == "sperling-workspace":
-        return workspace_plan(p, rig, len(_tendons(rig)))
-    if name == "electrolycra-load-unload":
-        return tensile_plan(p, rig)
-    return isupport_plan(name, p, rig)
+    return protocol.definition.plan(protocol.params, rig)
 
 
 def check_rig_for(protocol: Protocol, rig: Rig) -> None:
@@ -501,10 +467,6 @@ def check_rig_for(protocol: Protocol, rig: Rig) -> None:
             raise BadInput(f"protocol '{protocol.name}' drives three pressure actuators; rig "
                            f"'{rig.name}' does not have them")
     _sensors(rig, protocol.params)
-
-
-#: The plan-wide limit check (one for every protocol: softlab.protocols.runner).
-check_plan = check_limits
 
 
 # --- running ----------------------------------------------------------------------------------
@@ -531,7 +493,7 @@ def run(device: Device, protocol: Protocol, session_path: str | os.PathLike,
     rig = device.rig
     check_rig_for(protocol, rig)
     steps = collect(plan(protocol, rig))
-    check_plan(steps, rig)
+    check_limits(steps, rig)
     params = dict(protocol.params)
     if material is not None:
         params["material"] = material
@@ -633,12 +595,7 @@ def analyse(path: Path, protocol: Protocol) -> tuple[Calibration, dict[str, Any]
     rec = read_recording(path)
     if len(rec.t) == 0:
         raise CalibrationError(f"'{path}' holds no samples to calibrate from")
-    if protocol.name in ("sperling-cycles", "sperling-workspace"):
-        cal, report = analyse_sperling(rec, protocol.params)
-    elif protocol.name == "electrolycra-load-unload":
-        cal, report = analyse_tensile(rec, protocol.params)
-    else:
-        cal, report = analyse_isupport(rec, protocol.name, protocol.params)
+    cal, report = protocol.definition.analyse(rec, protocol.params)
     cal.protocol = protocol.name
     cal.params = dict(protocol.params)
     cal.source = {"device": rec.url, "session": str(path)}
@@ -1176,6 +1133,29 @@ def session_errors(path: str | os.PathLike, calibration: str | os.PathLike | Non
 
 
 # --- the generalization protocol ----------------------------------------------------------
+def _isupport(name: str, title: str) -> ProtocolDef:
+    return _declared(name, ISUPPORT_PARAMS, "isupport", title,
+                     lambda p, rig: isupport_plan(name, p, rig),
+                     lambda rec, p: analyse_isupport(rec, name, p))
+
+
+#: The calibration protocols, declared (``softlab calibrate -p NAME``).
+PROTOCOLS: dict[str, ProtocolDef] = {d.name: d for d in (
+    _declared("sperling-cycles", SPERLING_PARAMS, "tendon",
+              "stretch-sensor cycles, 3rd-order fit (seed 003, Alg. 2)", sperling_plan,
+              analyse_sperling),
+    _declared("sperling-workspace", WORKSPACE_PARAMS, "tendon",
+              "each tendon alone and in pairs: the working space",
+              lambda p, rig: workspace_plan(p, rig, len(_tendons(rig))), analyse_sperling),
+    _declared("electrolycra-load-unload", TENSILE_PARAMS, "tensile",
+              "cyclic tensile load/unload curves (seed 002, Table I)", tensile_plan,
+              analyse_tensile),
+    _isupport("isupport-pattern1", "I-Support pattern 1 (seed 002 §II.C)"),
+    _isupport("isupport-pattern2", "I-Support pattern 2 (seed 002 §II.C)"),
+    _isupport("isupport-babbling", "I-Support babbling (seed 002 §II.C)"),
+)}
+
+
 GENERALIZATION = "isupport-generalization"
 
 
@@ -1263,7 +1243,7 @@ def generalize(spec: GeneralizationSpec, device: str, test_device: str | None,
 
 
 __all__ = ["DEFAULT_GROUPS", "PROTOCOLS", "SLACK_MARGIN_M", "Outcome", "Protocol", "analyse",
-           "check_plan", "load_protocol", "parse_groups", "parse_value", "plan", "run",
+           "load_protocol", "parse_groups", "parse_value", "plan", "run",
            "sensor_rows", "taut_reads", "workspace_levels", "workspace_plan", "GENERALIZATION",
            "GeneralizationReport", "GeneralizationSpec", "SessionErrors", "generalize",
            "load_generalization", "repeat_windows", "session_errors"]

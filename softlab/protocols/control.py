@@ -44,7 +44,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +54,7 @@ from softlab.device.base import Device
 from softlab.errors import BadInput, DeviceError, LimitError
 from softlab.models import cc, ik
 from softlab.numerics import control as ctl
-from softlab.params import Param
+from softlab.params import STREAM_RATE, Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     MOVING_CHUNK_S,
@@ -210,16 +210,58 @@ def load_calibration_file(path: str | os.PathLike, rig: Rig):
     return cal
 
 
+# --- the protocol, declared -----------------------------------------------------------------
+#: The controller's parameters with their defaults, units and ranges: a protocol file's
+#: [controller], the CLI options, and Gains before a run (:func:`check_targets`).
+GAINS: dict[str, Param] = {
+    "kp_per_m": Param(float, 200.0, unit="1/m", doc="speed fraction per metre of error", min=0,
+                      max=1e6, section="controller"),
+    "ki_per_m_s": Param(float, 20.0, unit="1/(m s)", doc="speed fraction per metre-second",
+                        min=0, max=1e6, section="controller"),
+    "filter_samples": Param(int, 4, unit="1", doc="moving-average window, samples of the "
+                            "stream", min=1, max=10_000, section="controller"),
+    "rate_hz": Param(float, 100.0, unit="Hz", doc="control loop rate", min=0, min_open=True,
+                     max=1000, section="controller"),
+    "stream_rate_hz": replace(STREAM_RATE, default=200.0, section="controller"),
+    "max_speed_fraction": Param(float, 1.0, unit="1", doc="|u| limit (inside the rig's "
+                                "speed_fraction limits)", min=0, min_open=True, max=1,
+                                section="controller"),
+    "integral_band_m": Param(float, 0.002, unit="m", doc="integrate only while |error| <= "
+                             "this (integral separation)", min=0, max=1,
+                             section="controller"),
+}
+#: The targets of a protocol file's [target] (the command's target options override them).
+TARGET: dict[str, Param] = {
+    "tendons": Param("ints", [1], unit="1", doc="tendons controlled, numbered from 1", min=1,
+                     max=64, min_items=1, max_items=64, section="target"),
+    "step_m": Param(float, None, unit="m", doc="step of the tendon length", min=-1, max=1,
+                    section="target"),
+    "length_m": Param(float, None, unit="m", doc="target tendon length", min=0, min_open=True,
+                      max=10, section="target"),
+    "step_at_s": Param(float, 0.5, unit="s", doc="when the step comes", min=0, max=86400,
+                       section="target"),
+    "duration_s": Param(float, None, unit="s", doc="length of the control phase", min=0,
+                        min_open=True, max=86400, section="target"),
+    "sequence": Param("rows", None, doc="[[t_s, length_m, ...], ...]: targets from each time",
+                      min_items=1, max_items=100_000, section="target"),
+    "measure": Param(str, None, doc="stretch, counters or truth", section="target"),
+}
+CONTROL = protocol_files.ProtocolSpec("control", {**GAINS, **TARGET},
+                                      "PI control of tendon lengths (seed 003, sec. 6.3)")
+
+
 # --- the controller specification -----------------------------------------------------------
 @dataclass(frozen=True)
 class Gains:
-    kp_per_m: float = 200.0          # speed fraction per metre of tendon-length error
-    ki_per_m_s: float = 20.0         # speed fraction per metre-second
-    filter_samples: int = 4          # moving-average window, samples of the stream
-    rate_hz: float = 100.0           # control loop rate
-    stream_rate_hz: float = 200.0    # sample stream rate
-    max_speed_fraction: float = 1.0  # |u| limit (inside the rig's speed_fraction limits)
-    integral_band_m: float = 0.002   # integrate only while |error| <= this (integral separation)
+    """The controller's gains (defaults, units and ranges: :data:`GAINS`)."""
+
+    kp_per_m: float = GAINS["kp_per_m"].default
+    ki_per_m_s: float = GAINS["ki_per_m_s"].default
+    filter_samples: int = GAINS["filter_samples"].default
+    rate_hz: float = GAINS["rate_hz"].default
+    stream_rate_hz: float = GAINS["stream_rate_hz"].default
+    max_speed_fraction: float = GAINS["max_speed_fraction"].default
+    integral_band_m: float = GAINS["integral_band_m"].default
 
 
 @dataclass(frozen=True)
@@ -639,45 +681,10 @@ def analyse(spec: ControlSpec, log: dict[str, np.ndarray], virtual: bool = False
 
 
 # --- protocol file and targets ---------------------------------------------------------------
-#: The controller's parameters with their units and ranges (a protocol file's [controller],
-#: the CLI options, and Gains before a run: :func:`check_targets`).
-GAINS: dict[str, Param] = {
-    "kp_per_m": Param(float, unit="1/m", doc="speed fraction per metre of error", min=0,
-                      max=1e6),
-    "ki_per_m_s": Param(float, unit="1/(m s)", doc="speed fraction per metre-second", min=0,
-                        max=1e6),
-    "filter_samples": Param(int, unit="1", doc="moving-average window, samples", min=1,
-                            max=10_000),
-    "rate_hz": Param(float, unit="Hz", doc="control loop rate", min=0, min_open=True,
-                     max=1000),
-    "stream_rate_hz": Param(float, unit="Hz", doc="sample stream rate", min=0, min_open=True,
-                            max=2000),
-    "max_speed_fraction": Param(float, unit="1", doc="|u| limit", min=0, min_open=True, max=1),
-    "integral_band_m": Param(float, unit="m", doc="integrate only while |error| <= this",
-                             min=0, max=1),
-}
-_SCHEMA: dict[str, dict[str, Param]] = {
-    "": {k: Param(str, None) for k in ("protocol", "rig", "title", "description")},
-    "controller": GAINS,
-    "target": {
-        "tendons": Param("ints", unit="1", doc="tendons controlled, numbered from 1", min=1,
-                         max=64, min_items=1, max_items=64),
-        "step_m": Param(float, unit="m", doc="step of the tendon length", min=-1, max=1),
-        "length_m": Param(float, unit="m", doc="target tendon length", min=0, min_open=True,
-                          max=10),
-        "step_at_s": Param(float, unit="s", doc="when the step comes", min=0, max=86400),
-        "duration_s": Param(float, unit="s", doc="length of the control phase", min=0,
-                            min_open=True, max=86400),
-        "sequence": Param("rows", doc="[[t_s, length_m, ...], ...]: targets from each time",
-                          min_items=1, max_items=100_000),
-        "measure": Param(str, doc="stretch, counters or truth"),
-    },
-}
-
-
 @dataclass(frozen=True)
 class ControlProtocol:
-    """A control protocol file (``protocols/pi-step.toml``), every field optional."""
+    """A control protocol file (``protocols/pi-step.toml``): the gains (every one, defaults
+    filled in) and the targets the file (or ``--set``) gives."""
 
     gains: dict[str, Any]
     target: dict[str, Any]
@@ -685,33 +692,17 @@ class ControlProtocol:
     rig: str | None = None
 
 
-def load_protocol(path: str | os.PathLike) -> ControlProtocol:
-    """Read a control protocol file; unknown keys and wrong types name the file and key."""
-    path, data = protocol_files.read(path)
-    source = str(path)
-    out: dict[str, dict[str, Any]] = {"": {}, "controller": {}, "target": {}}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            if key not in _SCHEMA or key == "":
-                raise BadInput(f"{source}: unknown table '{key}' (tables: controller, target)")
-            table = value
-            where = key
-        else:
-            table = {key: value}
-            where = ""
-        for k2, v2 in table.items():
-            spec = _SCHEMA[where]
-            full = f"{where}.{k2}" if where else k2
-            if k2 not in spec:
-                raise BadInput(f"{source}: unknown key '{full}' (allowed here: "
-                               f"{', '.join(spec)})")
-            value = spec[k2].coerce(v2, f"{source}: key '{full}'")
-            out[where][k2] = value
-    top = out[""]
-    if top.get("protocol") not in (None, "control"):
-        raise BadInput(f"{source}: key 'protocol': this is a '{top['protocol']}' protocol "
-                       "file, not a 'control' one")
-    return ControlProtocol(out["controller"], out["target"], source, top.get("rig"))
+def load_protocol(path: str | os.PathLike | None,
+                  overrides: dict[str, Any] | None = None) -> ControlProtocol:
+    """Read a control protocol file (None: the declared defaults) with ``overrides`` (``--set``
+    and the named options); unknown keys and wrong types name the file and key."""
+    loaded = (protocol_files.load(CONTROL, path, overrides, default_name=CONTROL.name)
+              if path is not None
+              else protocol_files.declared(CONTROL, overrides))
+    values = loaded.values
+    return ControlProtocol({k: values[k] for k in GAINS},
+                           {k: values[k] for k in TARGET if k in loaded.given},
+                           loaded.where, loaded.rig)
 
 
 def read_targets_file(path: str | os.PathLike, tendons: int) -> Schedule:

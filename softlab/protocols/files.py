@@ -1,17 +1,27 @@
-"""Protocol files (TOML in ``protocols/``): finding them and reading them, with one-line errors.
+"""Protocols as declared objects, and their files (TOML in ``protocols/``): the one loader.
 
-Each protocol module validates its own keys; this is the part they share.
+A protocol is a :class:`ProtocolSpec`, as PyMeasure's ``Procedure`` is: its name, one
+``{name: Param}`` table (kind, default, unit, range, doc and the file's ``section``),
+``plan(values, rig)`` and ``analyse(session)``. Every protocol file has the same header
+(:data:`HEADER`: ``protocol``, ``title``, ``rig``, ``source``, ``description``) and its
+parameters in the tables the Params name; :func:`load` reads any of them, fills in the
+defaults and applies the overrides (the command's named options and ``--set KEY=VALUE``),
+each checked by its Param, so every failure is one line naming the file (or the option) and the
+key. A protocol may also declare ``free`` sections, tables of keys it names itself (a rig's
+actuators, a disc's number), each value checked by one Param.
 """
 
 from __future__ import annotations
 
 import os
 import tomllib
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from softlab.errors import BadInput
+from softlab.params import Param
 from softlab.rigs import package_dir
 
 #: The protocol files shipped with softlab (``protocols/`` at the project's root, packaged as
@@ -62,3 +72,192 @@ def read(spec: str | os.PathLike, what: str = "protocol file", *,
             raise BadInput(f"{path}: unknown key '{unknown[0]}' "
                            f"(allowed: {', '.join(sorted(known))})")
     return path, data
+
+
+#: The header every protocol file has: its top-level keys besides its parameters.
+HEADER: dict[str, Param] = {
+    "protocol": Param(str, doc="the protocol the file is for (ProtocolSpec.name)"),
+    "title": Param(str, "", doc="one line for people"),
+    "rig": Param(str, "", doc="the rig it is written for: checked against the device's"),
+    "source": Param(str, "", doc="where it comes from (a paper's section)"),
+    "description": Param(str, "", doc="what it does, longer than the title"),
+}
+
+
+@dataclass(frozen=True)
+class ProtocolSpec:
+    """A protocol, declared: name, parameters, plan and analysis.
+
+    ``params`` is the one declaration of every parameter (:class:`~softlab.params.Param`, with
+    the file's ``section``); ``free`` maps a section whose keys the protocol names itself to
+    the Param each of its values must meet. ``plan(values, rig)`` gives the plan's steps;
+    ``analyse(session_path, values)`` what the session shows (either may be None where a
+    protocol's module runs them its own way).
+    """
+
+    name: str
+    params: Mapping[str, Param]
+    title: str = ""
+    plan: Callable[..., Any] | None = None
+    analyse: Callable[..., Any] | None = None
+    free: Mapping[str, Param] = field(default_factory=dict)
+
+    def file_key(self, name: str) -> str:
+        """Where parameter ``name`` sits in a file: ``section.key`` or ``key``."""
+        p = self.params[name]
+        key = p.key or name
+        return f"{p.section}.{key}" if p.section else key
+
+    def layout(self) -> dict[str, dict[str, str]]:
+        """{section: {key in the file: parameter name}} ("" is the top level)."""
+        out: dict[str, dict[str, str]] = {}
+        for name, p in self.params.items():
+            out.setdefault(p.section, {})[p.key or name] = name
+        return out
+
+    def defaults(self) -> dict[str, Any]:
+        """Every parameter's default (REQUIRED where it has none)."""
+        return {name: p.default for name, p in self.params.items()}
+
+
+@dataclass(frozen=True)
+class Loaded:
+    """A protocol file read by :func:`load`: the spec, every parameter's value, the header."""
+
+    spec: ProtocolSpec
+    values: dict[str, Any]
+    header: dict[str, Any]
+    path: Path | None = None
+    given: frozenset[str] = frozenset()          # parameters the file or an override set
+    free: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def rig(self) -> str | None:
+        return self.header.get("rig") or None
+
+    @property
+    def title(self) -> str:
+        return self.header.get("title") or self.spec.title
+
+    @property
+    def where(self) -> str:
+        return str(self.path) if self.path is not None else self.spec.name
+
+
+def _key_words(section: str, key: str) -> str:
+    """How an error names a key: ``key 'controller.kp'``; in a file's one ``[parameters]``
+    table, ``parameter 'cycles'``."""
+    if section == "parameters":
+        return f"parameter '{key}'"
+    return f"key '{section}.{key}'" if section else f"key '{key}'"
+
+
+def _spec_for(specs: ProtocolSpec | Mapping[str, ProtocolSpec], name: Any, where: str
+              ) -> ProtocolSpec:
+    if isinstance(specs, ProtocolSpec):
+        if name != specs.name:
+            raise BadInput(f"{where}: key 'protocol': this command runs '{specs.name}' "
+                           f"protocols, the file says protocol = {name!r}")
+        return specs
+    if name not in specs:
+        raise BadInput(f"{where}: key 'protocol': expected one of {', '.join(specs)}, "
+                       f"got {name!r}")
+    return specs[name]
+
+
+def check_values(spec: ProtocolSpec, values: Mapping[str, Any], source: str = "option",
+                 what: str = "parameter") -> dict[str, Any]:
+    """Values given by name (named options, ``--set``), each checked by its Param; a text
+    value of a non-text parameter is parsed (``--set steps=3``); None means not given."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if value is None:
+            continue
+        if key not in spec.params:
+            raise BadInput(f"{source}: unknown {what} '{key}' for protocol '{spec.name}' "
+                           f"({what}s: {', '.join(spec.params)})")
+        p = spec.params[key]
+        at = f"{source}: {what} '{key}'"
+        out[key] = (p.parse(value, at) if isinstance(value, str) and p.kind is not str
+                    else p.coerce(value, at))
+    return out
+
+
+def parse_sets(texts: Iterable[str]) -> dict[str, str]:
+    """``--set KEY=VALUE`` options as {KEY: VALUE text}; BadInput for one without ``=``."""
+    out: dict[str, str] = {}
+    for text in texts or ():
+        key, sep, value = text.partition("=")
+        if not sep or not key.strip():
+            raise BadInput(f"--set expects KEY=VALUE, got '{text}'")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def declared(spec: ProtocolSpec, overrides: Mapping[str, Any] | None = None) -> Loaded:
+    """A protocol run without a file: its declared defaults, then ``overrides``."""
+    changed = check_values(spec, dict(overrides or {}))
+    values = {**spec.defaults(), **changed}
+    for key, p in spec.params.items():
+        if p.required and key not in changed:
+            raise BadInput(f"{spec.name}: parameter '{key}' is required ({p.kind_words()})")
+    return Loaded(spec, values, {"protocol": spec.name}, None, frozenset(changed))
+
+
+def load(specs: ProtocolSpec | Mapping[str, ProtocolSpec], name_or_path: str | os.PathLike,
+         overrides: Mapping[str, Any] | None = None, *, what: str = "protocol file",
+         default_name: str | None = None) -> Loaded:
+    """Read a protocol file (a path, or a built-in name) for one of ``specs``: the header, the
+    sections, the defaults, then ``overrides`` (named options and ``--set``; None = not given).
+
+    Unknown keys and sections, wrong types, values out of range and missing required values
+    are BadInput naming the file (or the option) and the key. ``default_name`` is the protocol
+    of a file without a ``protocol`` key (the older files of one command).
+    """
+    path, data = read(name_or_path, what)
+    where = str(path)
+    name = data.get("protocol", default_name)
+    spec = _spec_for(specs, name, where)
+    header: dict[str, Any] = {}
+    values: dict[str, Any] = {}
+    free: dict[str, dict[str, Any]] = {section: {} for section in spec.free}
+    layout = spec.layout()
+    top = layout.get("", {})
+    for key, value in data.items():
+        if key in HEADER:
+            header[key] = HEADER[key].coerce(value, f"{where}: key '{key}'")
+        elif key in top:
+            values[top[key]] = spec.params[top[key]].coerce(value, f"{where}: key '{key}'")
+        elif key in spec.free or (key in layout and key):
+            if not isinstance(value, dict):
+                raise BadInput(f"{where}: '{key}' must be a table ([{key}])")
+            for k2, v2 in value.items():
+                at = f"{where}: {_key_words(key, k2)}"
+                if key in spec.free:
+                    free[key][k2] = spec.free[key].coerce(v2, at)
+                    continue
+                if k2 not in layout[key]:
+                    raise BadInput(f"{where}: unknown {_key_words(key, k2)} (allowed here: "
+                                   f"{', '.join(layout[key])})")
+                values[layout[key][k2]] = spec.params[layout[key][k2]].coerce(v2, at)
+        else:
+            allowed = [*HEADER, *top, *(f"[{s}]" for s in layout if s), *(f"[{s}]" for s in
+                                                                           spec.free)]
+            raise BadInput(f"{where}: unknown key '{key}' (allowed: {', '.join(allowed)})")
+    given = set(values)
+    changed = check_values(spec, dict(overrides or {}))
+    values.update(changed)
+    given |= set(changed)
+    for key, p in spec.params.items():
+        if key in values:
+            continue
+        if p.required:
+            raise BadInput(f"{where}: {_key_words(p.section, p.key or key)} is required "
+                           f"({p.kind_words()})")
+        values[key] = p.default
+    header.setdefault("protocol", spec.name)
+    return Loaded(spec, values, header, path, frozenset(given), free)

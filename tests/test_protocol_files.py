@@ -1,0 +1,66 @@
+"""The one protocol loader (softlab/protocols/files.py): header, sections, defaults, --set and
+free sections, each checked by its declared Param; and every protocol declared once."""
+
+from __future__ import annotations
+
+import pytest
+
+from softlab.errors import BadInput
+from softlab.params import STREAM_RATE, Param
+from softlab.protocols import files
+
+SPEC = files.ProtocolSpec("demo", {
+    "rate_hz": STREAM_RATE,
+    "count": Param(int, 3, unit="1", min=1, max=10),
+    "gain": Param(float, section="controller"),                       # required
+    "sweep": Param(bool, True, section="sweep", key="enabled"),
+}, free={"efforts": Param("floats", min=-1, max=1, max_items=2)})
+
+
+def _file(tmp_path, text, name="p.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_header_sections_defaults_free_and_overrides(tmp_path):
+    path = _file(tmp_path, 'protocol = "demo"\ntitle = "a demo"\nrig = "sperling-arm"\n'
+                 "count = 4\n[controller]\ngain = 2\n[sweep]\nenabled = false\n"
+                 "[efforts]\nwinch = [0.0, 1.0]\nhand = 0.5\n")
+    loaded = files.load(SPEC, path, {"rate_hz": "200", "count": None})
+    assert loaded.values == {"rate_hz": 200.0, "count": 4, "gain": 2.0, "sweep": False}
+    assert loaded.given == {"rate_hz", "count", "gain", "sweep"}
+    assert (loaded.rig, loaded.title, loaded.name) == ("sperling-arm", "a demo", "demo")
+    assert loaded.free == {"efforts": {"winch": [0.0, 1.0], "hand": [0.5]}}
+    assert files.load(SPEC, _file(tmp_path, 'protocol = "demo"\n[controller]\ngain = 1\n')
+                      ).values == {"rate_hz": 100.0, "count": 3, "gain": 1.0, "sweep": True}
+
+
+@pytest.mark.parametrize("text, overrides, words", [
+    ('protocol = "demo"\n[controller]\ngain = 1\nkp = 2\n', {}, "unknown key 'controller.kp'"),
+    ('protocol = "demo"\ncolour = 2\n[controller]\ngain = 1\n', {}, "unknown key 'colour'"),
+    ('protocol = "demo"\n[controller]\ngain = 1\n[timing]\nx = 1\n', {}, "unknown key 'timing'"),
+    ('protocol = "demo"\n', {}, "key 'controller.gain' is required"),
+    ('protocol = "other"\n[controller]\ngain = 1\n', {}, "protocol = 'other'"),
+    ('protocol = "demo"\n[controller]\ngain = "fast"\n', {}, "controller.gain"),
+    ('protocol = "demo"\nrate_hz = 100.5\n[controller]\ngain = 1\n', {}, "whole number of Hz"),
+    ('protocol = "demo"\n[controller]\ngain = 1\n', {"colour": "3"}, "unknown parameter 'colour'"),
+    ('protocol = "demo"\n[controller]\ngain = 1\n', {"count": "many"}, "expected an integer"),
+    ('protocol = "demo"\n[controller]\ngain = 1\n', {"count": "11"}, "between 1 and 10"),
+    ('protocol = "demo"\n[controller]\ngain = 1\n[efforts]\nhand = 2.0\n', {}, "efforts.hand"),
+    ('protocol = "demo"\ntitle = 3\n[controller]\ngain = 1\n', {}, "key 'title'"),
+])
+def test_every_failure_is_one_line_naming_the_file_or_option_and_the_key(tmp_path, text,
+                                                                         overrides, words):
+    with pytest.raises(BadInput) as info:
+        files.load(SPEC, _file(tmp_path, text), overrides)
+    assert words in str(info.value) and "\n" not in str(info.value)
+
+
+def test_declared_runs_without_a_file_and_parse_sets():
+    assert files.declared(SPEC, {"gain": 0.5}).values["count"] == 3
+    with pytest.raises(BadInput, match="'gain' is required"):
+        files.declared(SPEC)
+    assert files.parse_sets(["a=1", " b = [1, 2] "]) == {"a": "1", "b": "[1, 2]"}
+    with pytest.raises(BadInput, match="KEY=VALUE"):
+        files.parse_sets(["a"])
