@@ -163,6 +163,7 @@ def register(app: typer.Typer) -> None:
         home: Annotated[bool | None, typer.Option(
             "--home/--no-home", help="Home first (pull every tendon to its stop, release). "
             "Default: as the trajectory file says; off for --to.")] = None,
+        sets: SetOption = None,
         output: Annotated[Path | None, typer.Option(
             "--output", "-o", help="Session file to write (default move-DATE-TIME.h5).")]
         = None,
@@ -196,11 +197,12 @@ def register(app: typer.Typer) -> None:
         if (to is None) == (trajectory is None):
             raise BadInput("give one of --to X,Y,Z or --trajectory FILE")
         if trajectory is not None:
-            tr = mv.load_trajectory(trajectory)
+            tr = mv.load_trajectory(trajectory, protocol_sets(sets))
             if home is not None:
                 tr = replace(tr, home=(tr.home or mv.Homing()) if home else None)
         else:
-            tr = mv.single_target(_floats(to, "--to", (2, 3)), home=bool(home))
+            tr = mv.single_target(_floats(to, "--to", (2, 3)), home=bool(home),
+                                  **mv.target_settings(protocol_sets(sets)))
         if dry_run:
             import numpy as np
 

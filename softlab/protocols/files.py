@@ -90,7 +90,8 @@ class ProtocolSpec:
 
     ``params`` is the one declaration of every parameter (:class:`~softlab.params.Param`, with
     the file's ``section``); ``free`` maps a section whose keys the protocol names itself to
-    the Param each of its values must meet. ``plan(values, rig)`` gives the plan's steps;
+    the Param each of its values must meet; ``rows`` maps an array of tables (``[[points]]``)
+    to the schema of each of its rows. ``plan(values, rig)`` gives the plan's steps;
     ``analyse(session_path, values)`` what the session shows (either may be None where a
     protocol's module runs them its own way).
     """
@@ -101,6 +102,8 @@ class ProtocolSpec:
     plan: Callable[..., Any] | None = None
     analyse: Callable[..., Any] | None = None
     free: Mapping[str, Param] = field(default_factory=dict)
+    rows: Mapping[str, Mapping[str, Param]] = field(default_factory=dict)
+    max_rows: int = 100_000
 
     def file_key(self, name: str) -> str:
         """Where parameter ``name`` sits in a file: ``section.key`` or ``key``."""
@@ -130,6 +133,12 @@ class Loaded:
     path: Path | None = None
     given: frozenset[str] = frozenset()          # parameters the file or an override set
     free: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rows: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+
+    def section(self, name: str, given_only: bool = False) -> dict[str, Any]:
+        """The values of one of the file's tables, by their keys there."""
+        return {p.key or key: self.values[key] for key, p in self.spec.params.items()
+                if p.section == name and (not given_only or key in self.given)}
 
     @property
     def name(self) -> str:
@@ -225,6 +234,7 @@ def load(specs: ProtocolSpec | Mapping[str, ProtocolSpec], name_or_path: str | o
     header: dict[str, Any] = {}
     values: dict[str, Any] = {}
     free: dict[str, dict[str, Any]] = {section: {} for section in spec.free}
+    rows: dict[str, list[dict[str, Any]]] = {}
     layout = spec.layout()
     top = layout.get("", {})
     for key, value in data.items():
@@ -232,6 +242,8 @@ def load(specs: ProtocolSpec | Mapping[str, ProtocolSpec], name_or_path: str | o
             header[key] = HEADER[key].coerce(value, f"{where}: key '{key}'")
         elif key in top:
             values[top[key]] = spec.params[top[key]].coerce(value, f"{where}: key '{key}'")
+        elif key in spec.rows:
+            rows[key] = _rows(spec, key, value, where)
         elif key in spec.free or (key in layout and key):
             if not isinstance(value, dict):
                 raise BadInput(f"{where}: '{key}' must be a table ([{key}])")
@@ -245,8 +257,8 @@ def load(specs: ProtocolSpec | Mapping[str, ProtocolSpec], name_or_path: str | o
                                    f"{', '.join(layout[key])})")
                 values[layout[key][k2]] = spec.params[layout[key][k2]].coerce(v2, at)
         else:
-            allowed = [*HEADER, *top, *(f"[{s}]" for s in layout if s), *(f"[{s}]" for s in
-                                                                           spec.free)]
+            allowed = [*HEADER, *top, *(f"[{s}]" for s in [*layout, *spec.free] if s),
+                       *(f"[[{s}]]" for s in spec.rows)]
             raise BadInput(f"{where}: unknown key '{key}' (allowed: {', '.join(allowed)})")
     given = set(values)
     changed = check_values(spec, dict(overrides or {}))
@@ -260,4 +272,28 @@ def load(specs: ProtocolSpec | Mapping[str, ProtocolSpec], name_or_path: str | o
                            f"({p.kind_words()})")
         values[key] = p.default
     header.setdefault("protocol", spec.name)
-    return Loaded(spec, values, header, path, frozenset(given), free)
+    return Loaded(spec, values, header, path, frozenset(given), free, rows)
+
+
+def _rows(spec: ProtocolSpec, key: str, value: Any, where: str) -> list[dict[str, Any]]:
+    """An array of tables (``[[points]]``): every row checked, defaults filled in."""
+    if not isinstance(value, list) or not value or not all(isinstance(r, dict) for r in value):
+        raise BadInput(f"{where}: key '{key}': expected [[{key}]] tables")
+    if len(value) > spec.max_rows:
+        raise BadInput(f"{where}: at most {spec.max_rows} [[{key}]] tables, got {len(value)}")
+    schema = spec.rows[key]
+    out = []
+    for i, row in enumerate(value):
+        checked = {}
+        for k2, v2 in row.items():
+            if k2 not in schema:
+                raise BadInput(f"{where}: unknown key '{key}[{i}].{k2}' (allowed here: "
+                               f"{', '.join(schema)})")
+            checked[k2] = schema[k2].coerce(v2, f"{where}: key '{key}[{i}].{k2}'")
+        for k2, p in schema.items():
+            if k2 not in checked:
+                if p.required:
+                    raise BadInput(f"{where}: key '{key}[{i}].{k2}' is required")
+                checked[k2] = p.default
+        out.append(checked)
+    return out

@@ -33,7 +33,7 @@ import numpy as np
 from softlab.device.base import Device
 from softlab.errors import BadInput
 from softlab.models import ik
-from softlab.params import Param
+from softlab.params import STREAM_RATE, Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.motion import actuator_motion, auto_time, check_plan
 from softlab.protocols.runner import (
@@ -173,6 +173,61 @@ def move_stream_specs(point_names: Sequence[str], actuators: Sequence[str]) -> l
 
 
 # --- the protocol file ----------------------------------------------------------------------
+#: At most this many target points in one move (the plan is solved and checked whole).
+MAX_POINTS = 100_000
+
+
+def _in(section: str, params: dict[str, Param]) -> dict[str, Param]:
+    return {name: replace(p, section=section) for name, p in params.items()}
+
+
+#: The move protocol, declared: every parameter of a move file ([stream], [home], [motion],
+#: [circle]) and the schema of each [[points]] table.
+MOVE = protocol_files.ProtocolSpec("move", {
+    "rate_hz": replace(STREAM_RATE, section="stream"),
+    "home": Param(bool, True, doc="home before the move", section="home", key="enabled"),
+    **_in("home", {
+        "stop_travel_m": Param(float, 0.040, unit="m", doc="tendon travel at the stop", min=0,
+                               max=1),
+        "home_hold_s": Param(float, 0.5, unit="s", doc="counters still this long: arrived",
+                             min=0, max=60, key="hold_s"),
+        "home_timeout_s": Param(float, 6.0, unit="s", doc="longest wait for each homing move",
+                                min=0, min_open=True, max=600, key="timeout_s"),
+    }),
+    **_in("motion", {
+        "point_time_s": Param(float, None, unit="s", doc="time per point (default: what the "
+                              "slowest actuator needs)", min=0, min_open=True, max=3600),
+        "dwell_s": Param(float, 0.3, unit="s", doc="recorded dwell at each point", min=0,
+                         max=3600),
+        "tolerance_counts": Param(float, 2.0, unit="count", doc="arrived within this", min=0,
+                                  max=1e6),
+        "settle_hold_s": Param(float, 0.1, unit="s", doc="counters still this long: arrived",
+                               min=0, max=60),
+        "max_travel_m": Param(float, None, unit="m", doc="tendon travel limit", min=0,
+                              min_open=True, max=10),
+        "length_at_zero_count_m": Param(float, None, unit="m", doc="growing robot: length at "
+                                        "counter 0", min=0, min_open=True, max=100),
+    }),
+    **_in("circle", {
+        "centre_m": Param("floats", [0.0, 0.0], unit="m", doc="[x, y] of the circle's centre",
+                          min=-10, max=10, min_items=2, max_items=2),
+        "radius_m": Param(float, None, unit="m", doc="circle radius", min=0, max=10),
+        "height_m": Param(float, None, unit="m", doc="height of the circle", min=-10, max=10),
+        "points_count": Param(int, None, unit="1", doc="points on the circle", min=1,
+                              max=MAX_POINTS),
+        "start_angle_rad": Param(float, 0.0, unit="rad", doc="angle of the first point"),
+        "turns_count": Param(float, 1.0, unit="1", doc="turns around the circle", min=0,
+                             min_open=True, max=1000),
+    }),
+}, "open-loop IK move through target points (seed 003, sec. 6.2)", rows={"points": {
+    "xyz_m": Param("floats", None, unit="m", doc="tendon arm: tip target x, y, z", min=-10,
+                   max=10),
+    "xy_m": Param("floats", None, unit="m", doc="growing robot: tip target x, y", min=-10,
+                  max=10),
+    "label": Param(str, None, doc="the point's name"),
+}}, max_rows=MAX_POINTS)
+
+
 @dataclass(frozen=True)
 class Homing:
     """Pull every tendon to its stop (``c``), then release to ``release_counts`` (thesis 6.2).
@@ -181,9 +236,9 @@ class Homing:
     there (one value for all, as ``c<n>`` does).
     """
 
-    stop_travel_m: float = 0.040
-    hold_s: float = 0.5
-    timeout_s: float = 6.0
+    stop_travel_m: float = MOVE.params["stop_travel_m"].default
+    hold_s: float = MOVE.params["home_hold_s"].default
+    timeout_s: float = MOVE.params["home_timeout_s"].default
 
 
 @dataclass(frozen=True)
@@ -196,11 +251,11 @@ class Trajectory:
     points: np.ndarray
     labels: tuple[str, ...]
     home: Homing | None = None
-    rate_hz: float = 100.0
+    rate_hz: float = MOVE.params["rate_hz"].default
     point_time_s: float | None = None   # None: what the slowest actuator needs (auto_time)
-    dwell_s: float = 0.3
-    tolerance_counts: float = 2.0
-    settle_hold_s: float = 0.1
+    dwell_s: float = MOVE.params["dwell_s"].default
+    tolerance_counts: float = MOVE.params["tolerance_counts"].default
+    settle_hold_s: float = MOVE.params["settle_hold_s"].default
     max_travel_m: float | None = None
     length_at_zero_count_m: float | None = None
     source: str = "command line"
@@ -217,112 +272,29 @@ def circle_points(centre, radius_m: float, height_m: float, points: int,
                             np.full(points, float(height_m))])
 
 
-#: At most this many target points in one move (the plan is solved and checked whole).
-MAX_POINTS = 100_000
-
-_SCHEMA: dict[str, dict[str, Param]] = {
-    "": {k: Param(str, None) for k in ("protocol", "rig", "title", "description")},
-    "stream": {"rate_hz": Param(float, 100.0, unit="Hz", doc="sample rate", min=0,
-                                min_open=True, max=2000)},
-    "home": {
-        "enabled": Param(bool, True, doc="home before the move"),
-        "stop_travel_m": Param(float, 0.040, unit="m", doc="tendon travel at the stop", min=0,
-                               max=1),
-        "hold_s": Param(float, 0.5, unit="s", doc="counters still this long: arrived", min=0,
-                        max=60),
-        "timeout_s": Param(float, 6.0, unit="s", doc="longest wait for each homing move",
-                           min=0, min_open=True, max=600),
-    },
-    "motion": {
-        "point_time_s": Param(float, None, unit="s", doc="time per point (default: what the "
-                              "slowest actuator needs)", min=0, min_open=True, max=3600),
-        "dwell_s": Param(float, 0.3, unit="s", doc="recorded dwell at each point", min=0,
-                         max=3600),
-        "tolerance_counts": Param(float, 2.0, unit="count", doc="arrived within this", min=0,
-                                  max=1e6),
-        "settle_hold_s": Param(float, 0.1, unit="s", doc="counters still this long: arrived",
-                               min=0, max=60),
-        "max_travel_m": Param(float, None, unit="m", doc="tendon travel limit", min=0,
-                              min_open=True, max=10),
-        "length_at_zero_count_m": Param(float, None, unit="m", doc="growing robot: length at "
-                                        "counter 0", min=0, min_open=True, max=100),
-    },
-    "circle": {
-        "centre_m": Param("floats", [0.0, 0.0], unit="m", doc="[x, y] of the circle's centre",
-                          min=-10, max=10),
-        "radius_m": Param(float, None, unit="m", doc="circle radius", min=0, max=10),
-        "height_m": Param(float, None, unit="m", doc="height of the circle", min=-10, max=10),
-        "points_count": Param(int, None, unit="1", doc="points on the circle", min=1,
-                              max=MAX_POINTS),
-        "start_angle_rad": Param(float, 0.0, unit="rad", doc="angle of the first point"),
-        "turns_count": Param(float, 1.0, unit="1", doc="turns around the circle", min=0,
-                             min_open=True, max=1000),
-    },
-    "points": {
-        "xyz_m": Param("floats", None, unit="m", doc="tendon arm: tip target x, y, z",
-                       min=-10, max=10),
-        "xy_m": Param("floats", None, unit="m", doc="growing robot: tip target x, y", min=-10,
-                      max=10),
-        "label": Param(str, None),
-    },
-}
-
-
-def _table(source: str, data: Any, where: str) -> dict[str, Any]:
-    spec = _SCHEMA[where]
-    if not isinstance(data, dict):
-        raise BadInput(f"{source}: key '{where}': expected a table")
-    out = {}
-    for key, value in data.items():
-        full = f"{where + '.' if where else ''}{key}"
-        if key not in spec:
-            raise BadInput(f"{source}: unknown key '{full}' (allowed here: {', '.join(spec)})")
-        out[key] = spec[key].coerce(value, f"{source}: key '{full}'")
-    for key, param in spec.items():
-        out.setdefault(key, param.default)
-    return out
-
-
-def load_trajectory(path: str | os.PathLike) -> Trajectory:
-    """Read a move protocol file (TOML): a ``[circle]`` or ``[[points]]``, homing, motion.
+def load_trajectory(path: str | os.PathLike, overrides: dict[str, Any] | None = None
+                    ) -> Trajectory:
+    """Read a move protocol file (TOML): a ``[circle]`` or ``[[points]]``, homing, motion;
+    ``overrides`` (``--set``) by parameter name.
 
     Strict: an unknown key or a wrong type is a BadInput naming the file and the key.
     """
-    path, data = protocol_files.read(path, "trajectory file")
-    source = str(path)
-    top = {k: v for k, v in data.items() if not isinstance(v, dict | list)}
-    top = _table(source, top, "")
-    for key in data:
-        if isinstance(data[key], dict | list) and key not in _SCHEMA:
-            raise BadInput(f"{source}: unknown table '{key}' (tables: stream, home, motion, "
-                           "circle, points)")
-    if top["protocol"] not in (None, "move"):
-        raise BadInput(f"{source}: key 'protocol': this is a '{top['protocol']}' protocol "
-                       "file, not a 'move' one")
-    stream_ = _table(source, data.get("stream", {}), "stream")
-    home = _table(source, data.get("home", {}), "home")
-    motion = _table(source, data.get("motion", {}), "motion")
-    if "circle" in data and "points" in data:
+    loaded = protocol_files.load(MOVE, path, overrides, what="trajectory file",
+                                 default_name=MOVE.name)
+    source, v = loaded.where, loaded.values
+    circle = loaded.section("circle", given_only=True)
+    if circle and "points" in loaded.rows:
         raise BadInput(f"{source}: give either [circle] or [[points]], not both")
-    if "circle" in data:
-        c = _table(source, data["circle"], "circle")
+    if circle:
         for key in ("radius_m", "height_m", "points_count"):
-            if c[key] is None:
+            if v[key] is None:
                 raise BadInput(f"{source}: key 'circle.{key}' is required")
-        if c["points_count"] < 1:
-            raise BadInput(f"{source}: key 'circle.points_count': expected at least 1")
-        if len(c["centre_m"]) != 2:
-            raise BadInput(f"{source}: key 'circle.centre_m': expected [x, y]")
-        points = circle_points(c["centre_m"], c["radius_m"], c["height_m"], c["points_count"],
-                               c["start_angle_rad"], c["turns_count"])
+        points = circle_points(v["centre_m"], v["radius_m"], v["height_m"], v["points_count"],
+                               v["start_angle_rad"], v["turns_count"])
         labels = tuple(f"point {i + 1}" for i in range(len(points)))
-    elif "points" in data:
-        rows = data["points"]
-        if not isinstance(rows, list) or not rows:
-            raise BadInput(f"{source}: key 'points': expected [[points]] tables")
+    elif "points" in loaded.rows:
         pts, labels_ = [], []
-        for i, row in enumerate(rows):
-            p = _table(source, row, "points")
+        for i, p in enumerate(loaded.rows["points"]):
             xyz = p["xyz_m"] if p["xyz_m"] is not None else p["xy_m"]
             if xyz is None or (p["xyz_m"] is not None and p["xy_m"] is not None):
                 raise BadInput(f"{source}: points[{i}]: give xyz_m (tendon arm) or xy_m "
@@ -335,16 +307,16 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
         points, labels = np.array(pts, dtype=float), tuple(labels_)
     else:
         raise BadInput(f"{source}: no targets: add a [circle] table or [[points]]")
-    homing = Homing(home["stop_travel_m"], home["hold_s"], home["timeout_s"]) if home[
-        "enabled"] else None
+    homing = Homing(v["stop_travel_m"], v["home_hold_s"], v["home_timeout_s"]) if v[
+        "home"] else None
     trajectory = Trajectory(
-        points=points, labels=labels, home=homing, rate_hz=stream_["rate_hz"],
-        point_time_s=motion["point_time_s"], dwell_s=motion["dwell_s"],
-        tolerance_counts=motion["tolerance_counts"], settle_hold_s=motion["settle_hold_s"],
-        max_travel_m=motion["max_travel_m"],
-        length_at_zero_count_m=motion["length_at_zero_count_m"], source=source, rig=top["rig"],
-        params={"stream": stream_, "home": home, "motion": motion,
-                **({"circle": data["circle"]} if "circle" in data else {})})
+        points=points, labels=labels, home=homing, rate_hz=v["rate_hz"],
+        point_time_s=v["point_time_s"], dwell_s=v["dwell_s"],
+        tolerance_counts=v["tolerance_counts"], settle_hold_s=v["settle_hold_s"],
+        max_travel_m=v["max_travel_m"], length_at_zero_count_m=v["length_at_zero_count_m"],
+        source=source, rig=loaded.rig,
+        params={"stream": loaded.section("stream"), "home": loaded.section("home"),
+                "motion": loaded.section("motion"), **({"circle": circle} if circle else {})})
     check_trajectory(trajectory)
     return trajectory
 
@@ -352,13 +324,27 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
 def check_trajectory(tr: Trajectory) -> None:
     """Parameter sanity after CLI overrides (the file's ranges): BadInput naming it."""
     where = tr.source
-    params = {"rate_hz": _SCHEMA["stream"]["rate_hz"], **_SCHEMA["motion"]}
     for name in ("point_time_s", "rate_hz", "dwell_s", "tolerance_counts", "settle_hold_s"):
         value = getattr(tr, name)
         if value is not None:
-            params[name].coerce(value, f"{where}: {name}")
+            MOVE.params[name].coerce(value, f"{where}: {name}")
     if len(tr.points) > MAX_POINTS:
         raise BadInput(f"{where}: at most {MAX_POINTS} target points, got {len(tr.points)}")
+
+
+#: The move parameters a single target (``--to``) takes from ``--set``: the Trajectory's fields.
+TARGET_SETTINGS = ("rate_hz", "point_time_s", "dwell_s", "tolerance_counts", "settle_hold_s",
+                   "max_travel_m", "length_at_zero_count_m")
+
+
+def target_settings(texts: dict[str, Any]) -> dict[str, Any]:
+    """``--set`` values for a single target, checked by their declarations."""
+    values = protocol_files.check_values(MOVE, texts)
+    for key in values:
+        if key not in TARGET_SETTINGS:
+            raise BadInput(f"--set {key}: a single target (--to) takes only "
+                           f"{', '.join(TARGET_SETTINGS)}; use a trajectory file for the rest")
+    return values
 
 
 def single_target(point: Sequence[float], home: bool = False, **overrides) -> Trajectory:
