@@ -14,6 +14,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import SetOption, protocol_sets
+
 
 def _orders(text: str) -> tuple[int, ...]:
     from softlab.errors import BadInput
@@ -72,6 +74,7 @@ def register(app: typer.Typer) -> None:
         dry_run: Annotated[bool, typer.Option(
             "--dry-run", help="Check the whole plan against the rig's limits; move nothing.")]
         = False,
+        sets: SetOption = None,
     ) -> None:
         """Static steering at several everted lengths (seed 004 sec. IV-B), for softlab fit.
 
@@ -84,7 +87,7 @@ def register(app: typer.Typer) -> None:
         from softlab.rigs import load_rig
         from softlab.store import check_output
 
-        spec = gs.load_spec(protocol)
+        spec = gs.load_spec(protocol, protocol_sets(sets))
         if dry_run:
             steps = gs.plan(spec, load_rig(spec.rig))
             poses = sum(1 for m in steps if m.kind == "phase" and m.args["name"] == "pose")

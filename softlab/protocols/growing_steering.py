@@ -38,25 +38,44 @@ import numpy as np
 
 from softlab.errors import BadInput
 from softlab.numerics.growing_fit import ORDERS, Poses, SteeringFit, fit_steering
+from softlab.params import STREAM_RATE, Param
+from softlab.protocols import files
 from softlab.protocols.runner import MOVING_CHUNK_S, Runner, planned_duration
 from softlab.rigs import counter_channels
 
 PROTOCOL = "growing-steering"
-_KEYS = {"protocol", "rig", "title", "description", "lengths_m", "steps_count",
-         "max_tip_angle_rad", "rate_hz", "dwell_s", "tolerance_counts", "settle_hold_s"}
+
+#: The growing-steering protocol, declared (one table: the file's top level).
+STEERING = files.ProtocolSpec(PROTOCOL, {
+    "lengths_m": Param("floats", unit="m", doc="everted lengths, one group of poses each",
+                       min=0, min_open=True, max=100, min_items=1, max_items=1000),
+    "steps": Param(int, 20, unit="1", doc="poses per length, straight to max_tip_angle_rad",
+                   min=2, max=10_000, key="steps_count"),
+    "max_tip_angle_rad": Param(float, math.pi / 2, unit="rad", doc="the last pose's tip "
+                               "angle", min=0, min_open=True, max=2 * math.pi),
+    "rate_hz": STREAM_RATE,
+    "dwell_s": Param(float, 0.5, unit="s", doc="held at each pose; its samples are averaged",
+                     min=0, min_open=True, max=3600),
+    "tolerance_counts": Param(float, 2.0, unit="count", doc="a pose is reached within this",
+                              min=0, min_open=True, max=1e6),
+    "settle_hold_s": Param(float, 0.1, unit="s", doc="... and unchanged this long", min=0,
+                           min_open=True, max=60),
+}, "static steering at several everted lengths (seed 004, sec. IV-B)")
+_D = STEERING.params
 
 
 @dataclass(frozen=True)
 class SteeringSpec:
-    """A parsed growing-steering protocol (see the module docstring); SI units."""
+    """A parsed growing-steering protocol (see the module docstring); SI units; defaults,
+    units and ranges: :data:`STEERING`."""
 
     lengths_m: tuple[float, ...]
-    steps: int = 20
-    max_tip_angle_rad: float = math.pi / 2
-    rate_hz: float = 100.0
-    dwell_s: float = 0.5
-    tolerance_counts: float = 2.0
-    settle_hold_s: float = 0.1
+    steps: int = _D["steps"].default
+    max_tip_angle_rad: float = _D["max_tip_angle_rad"].default
+    rate_hz: float = _D["rate_hz"].default
+    dwell_s: float = _D["dwell_s"].default
+    tolerance_counts: float = _D["tolerance_counts"].default
+    settle_hold_s: float = _D["settle_hold_s"].default
     rig: str = "growing-robot"
     source: str = "command line"
 
@@ -72,40 +91,14 @@ class SteeringSpec:
                 "settle_hold_s": self.settle_hold_s}
 
 
-def _positive(where: str, key: str, value: Any, integer: bool = False) -> Any:
-    ok = (not isinstance(value, bool) and isinstance(value, int if integer else int | float)
-          and math.isfinite(value) and value > 0)
-    if not ok:
-        kind = "a positive integer" if integer else "a positive number"
-        raise BadInput(f"{where}: '{key}' must be {kind}, got {value!r}")
-    return value
-
-
-def load_spec(path: str | os.PathLike) -> SteeringSpec:
-    """Read a growing-steering protocol file; one-line errors name the file and the key."""
-    from softlab.protocols.files import read
-
-    path, data = read(path, protocol=PROTOCOL, allowed=_KEYS)
-    where = str(path)
-    lengths = data.get("lengths_m")
-    if not isinstance(lengths, list) or not lengths:
-        raise BadInput(f"{where}: 'lengths_m' must be a list of everted lengths in metres")
-    lengths = tuple(float(_positive(where, "lengths_m", v)) for v in lengths)
-    spec = SteeringSpec(lengths_m=lengths, source=where, rig=str(data.get("rig", "growing-robot")))
-    changes: dict[str, Any] = {}
-    for key, field_name, integer in (("steps_count", "steps", True),
-                                     ("max_tip_angle_rad", "max_tip_angle_rad", False),
-                                     ("rate_hz", "rate_hz", False), ("dwell_s", "dwell_s", False),
-                                     ("tolerance_counts", "tolerance_counts", False),
-                                     ("settle_hold_s", "settle_hold_s", False)):
-        if key in data:
-            changes[field_name] = _positive(where, key, data[key], integer)
-    from dataclasses import replace
-
-    spec = replace(spec, **changes)
-    if spec.steps < 2:
-        raise BadInput(f"{where}: 'steps_count' must be at least 2 (straight and one bend)")
-    return spec
+def load_spec(path: str | os.PathLike, overrides: dict[str, Any] | None = None
+              ) -> SteeringSpec:
+    """Read a growing-steering protocol file (``--set`` in ``overrides``); one-line errors name
+    the file and the key."""
+    loaded = files.load(STEERING, path, overrides)
+    v = loaded.values
+    return SteeringSpec(tuple(v["lengths_m"]), **{k: v[k] for k in _D if k != "lengths_m"},
+                        rig=loaded.rig or "growing-robot", source=loaded.where)
 
 
 def _actuators(rig):
