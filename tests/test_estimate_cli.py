@@ -195,8 +195,9 @@ def test_record_protocol_dry_run_and_bad_protocols(cli, tmp_path):
     assert not out.exists()
     bad.write_text(PROTOCOL.read_text().replace("hold_s = 2.0", "hold_s = -1"))
     assert_one_line_error(cli("record-protocol", bad, "--dry-run"), 2, "hold_s")
-    bad.write_text(PROTOCOL.read_text().replace('kind = "configurations"', 'kind = "cycles"'))
-    assert_one_line_error(cli("record-protocol", bad, "--dry-run"), 2, "kind")
+    bad.write_text(PROTOCOL.read_text().replace('protocol = "configurations"',
+                                                 'protocol = "cycles"'))
+    assert_one_line_error(cli("record-protocol", bad, "--dry-run"), 2, "protocol = 'cycles'")
     bad.write_text(PROTOCOL.read_text().replace("hand = [-1.0, 1.0]", "thumb = 0.1"))
     assert_one_line_error(cli("record-protocol", bad, "--dry-run"), 2, "thumb")
     assert_one_line_error(cli("record-protocol", PROTOCOL, "-o", out, "--device",

@@ -15,6 +15,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import SetOption, protocol_sets
+
 MM = 1e3
 
 
@@ -159,6 +161,7 @@ def register(app: typer.Typer) -> None:
             "--configurations", help="Number of configurations (default: the file's).")] = None,
         hold: Annotated[float | None, typer.Option(
             "--hold", help="Hold time per configuration, s.")] = None,
+        sets: SetOption = None,
         force: Annotated[bool, typer.Option("--force",
                                             help="Overwrite an existing output.")] = False,
         no_wire: Annotated[bool, typer.Option("--no-wire",
@@ -183,8 +186,8 @@ def register(app: typer.Typer) -> None:
         from softlab.rigs import load_rig
         from softlab.store import SessionReader, check_output
 
-        spec = conf.load_spec(protocol).replace(seed=seed, configurations=configurations,
-                                                hold_s=hold)
+        spec = conf.load_spec(protocol, {**protocol_sets(sets), "seed": seed,
+                                         "configurations": configurations, "hold_s": hold})
         if dry_run:
             steps = conf.prepare(spec, load_rig(spec.rig))
             rig = load_rig(spec.rig)

@@ -6,8 +6,8 @@ for two seconds while its sensors stream at about 100 Hz. A *configurations* pro
 the rate, a seed, and the actuators' efforts (the ``s`` command: one value per actuator, each
 fixed or drawn uniformly from a ``[min, max]`` range, per configuration)::
 
-    name = "lvpcc-56"
-    kind = "configurations"
+    protocol = "configurations"
+    title = "56 random loaded configurations of the LVPCC joint"
     rig = "lvpcc-joint"
     device = "sim://lvpcc-joint"      # the default --device
     configurations = 56
@@ -33,14 +33,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
-from softlab.params import Param
+from softlab.params import REQUIRED, STREAM_RATE, Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
@@ -60,9 +61,6 @@ from softlab.protocols.session import create_session, phase_windows
 from softlab.rigs import Rig
 
 KIND = "configurations"
-MAX_RATE_HZ = 2000.0
-_KEYS = {"name", "kind", "description", "rig", "device", "configurations", "settle_s", "hold_s",
-         "rate_hz", "seed", "efforts", "release"}
 
 
 @dataclass(frozen=True)
@@ -99,68 +97,46 @@ class ConfigurationsSpec:
                 "release": self.release}
 
 
-#: The numeric keys of a configurations file, with their units and ranges (the count is bounded:
-#: the plan holds every configuration's efforts in memory).
+#: The configurations protocol, declared: its numbers with their units and ranges (the count
+#: is bounded: the plan holds every configuration's efforts in memory), the default device,
+#: and the [efforts] and [release] tables (actuator = effort, named by the rig).
 MAX_CONFIGURATIONS = 100_000
-NUMBERS: dict[str, Param] = {
+CONFIGURATIONS = protocol_files.ProtocolSpec(KIND, {
     "configurations": Param(int, unit="1", doc="loaded configurations to hold", min=1,
                             max=MAX_CONFIGURATIONS),
     "settle_s": Param(float, unit="s", doc="wait after each load", min=0, min_open=True,
                       max=3600),
     "hold_s": Param(float, unit="s", doc="recorded window of each load", min=0, min_open=True,
                     max=3600),
-    "rate_hz": Param(float, unit="Hz", doc="sample rate", min=0, min_open=True,
-                     max=MAX_RATE_HZ),
+    "rate_hz": replace(STREAM_RATE, default=REQUIRED),
     "seed": Param(int, unit="1", doc="seed of the random efforts", min=0, max=2**63 - 1),
-}
+    "device": Param(str, None, doc="the device URL it runs on when --device is not given"),
+}, "loaded configurations held and recorded (seed 000, sec. V)", free={
+    "efforts": Param("floats", unit="1", doc="actuator = effort held, or [min, max] drawn "
+                     "for each configuration", min_items=1, max_items=2,
+                     check=lambda v: v[0] <= v[-1], words="a number or a [min, max] pair"),
+    "release": Param(float, unit="1", doc="actuator = effort at the end"),
+})
+NUMBERS = CONFIGURATIONS.params
 
 
-def _number(data, key, where):
-    if data.get(key) is None:
-        raise BadInput(f"{where}: key '{key}' is required")
-    return NUMBERS[key].coerce(data[key], f"{where}: key '{key}'")
-
-
-def _efforts(table, where, key, ranges=True):
-    if not isinstance(table, dict):
-        raise BadInput(f"{where}: '{key}' must be a table of actuator = effort")
-    out: dict[str, float | tuple[float, float]] = {}
-    for name, value in table.items():
-        if isinstance(value, list) and ranges:
-            if (len(value) != 2 or any(isinstance(v, bool) or not isinstance(v, int | float)
-                                       for v in value) or value[0] > value[1]):
-                raise BadInput(f"{where}: key '{key}.{name}': expected a number or a "
-                               f"[min, max] pair, got {value!r}")
-            out[name] = (float(value[0]), float(value[1]))
-        elif isinstance(value, int | float) and not isinstance(value, bool):
-            out[name] = float(value)
-        else:
-            raise BadInput(f"{where}: key '{key}.{name}': expected a number"
-                           f"{' or a [min, max] pair' if ranges else ''}, got {value!r}")
-    return out
-
-
-def load_spec(path: str | os.PathLike) -> ConfigurationsSpec:
-    """Parse and validate a configurations protocol file; errors name the file and the key."""
-    path, data = protocol_files.read(path, allowed=_KEYS)
-    where = str(path)
-    if data.get("kind") != KIND:
-        raise BadInput(f"{where}: this command runs protocols of kind '{KIND}', the file says "
-                       f"kind = {data.get('kind')!r}")
-    for key in ("name", "rig"):
-        if not isinstance(data.get(key), str) or not data[key]:
-            raise BadInput(f"{where}: key '{key}': expected a string")
+def load_spec(path: str | os.PathLike, overrides: dict[str, Any] | None = None
+              ) -> ConfigurationsSpec:
+    """Parse and validate a configurations protocol file (``--set`` in ``overrides``); errors
+    name the file and the key."""
+    loaded = protocol_files.load(CONFIGURATIONS, path, overrides)
+    where, v = loaded.where, loaded.values
+    if not loaded.rig:
+        raise BadInput(f"{where}: key 'rig': expected a string")
+    efforts = loaded.free["efforts"]
+    if not efforts:
+        raise BadInput(f"{where}: '[efforts]' must be a table of actuator = effort")
     return ConfigurationsSpec(
-        name=data["name"], rig=data["rig"],
-        configurations=_number(data, "configurations", where),
-        settle_s=_number(data, "settle_s", where),
-        hold_s=_number(data, "hold_s", where),
-        rate_hz=_number(data, "rate_hz", where),
-        seed=_number(data, "seed", where),
-        efforts=_efforts(data.get("efforts"), where, "efforts"),
-        release=_efforts(data.get("release", {}), where, "release", ranges=False),
-        device=data.get("device"), description=str(data.get("description", "")),
-        path=str(path))
+        name=Path(where).stem, rig=loaded.rig, configurations=v["configurations"],
+        settle_s=v["settle_s"], hold_s=v["hold_s"], rate_hz=v["rate_hz"], seed=v["seed"],
+        efforts={k: (e[0] if len(e) == 1 else (e[0], e[1])) for k, e in efforts.items()},
+        release=loaded.free["release"], device=v["device"],
+        description=loaded.header.get("description") or loaded.title, path=where)
 
 
 def check_spec(spec: ConfigurationsSpec) -> None:
