@@ -18,6 +18,8 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import SetOption, protocol_sets
+
 KPA = 1e-3
 
 
@@ -203,6 +205,7 @@ def register(app: typer.Typer) -> None:
             "for softlab estimate --model discs.")] = False,
         no_sweep: Annotated[bool, typer.Option(
             "--no-sweep", help="Skip the free-space sweep before the trials.")] = False,
+        sets: SetOption = None,
         force: Annotated[bool, typer.Option("--force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
@@ -221,7 +224,7 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols import contact as pc
         from softlab.store import check_output
 
-        params = pc.load_protocol(protocol, trials=trials, seed=seed,
+        params = pc.load_protocol(protocol, protocol_sets(sets), trials=trials, seed=seed,
                                   sweep=False if no_sweep else None)
         check_output(output, force)
         with open_device(device, rig) as dev:

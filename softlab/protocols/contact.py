@@ -39,7 +39,7 @@ from softlab.formats.contact_model import (
 )
 from softlab.numerics import contact
 from softlab.numerics import contact_features as cf
-from softlab.params import Param
+from softlab.params import STREAM_RATE, Param
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
@@ -69,32 +69,89 @@ SETTLE_S = 2.0          # ... and this long after
 
 
 # --- protocol parameters -------------------------------------------------------------------
+def _pos(unit: str, doc: str, max: float, default: float, section: str, key: str = "") -> Param:
+    return Param(float, default, unit=unit, doc=doc, min=0, min_open=True, max=max,
+                 section=section, key=key)
+
+
+#: The contact campaign, declared: each parameter with its default, unit, range and section of
+#: ``protocols/squishy-contact.toml``; [pusher] holds ``discN_depth_m = [min, max]``.
+CONTACT = protocol_files.ProtocolSpec(PROTOCOL, {
+    "rate_hz": replace(STREAM_RATE, default=5.0, max=200, section="campaign",
+                       words="a whole number of Hz from 1 to 200"),
+    "pressures_pa": Param("floats", [6894.757, 10342.136, 13789.514, 17236.893, 20684.271],
+                          unit="Pa", doc="chamber pressures of the campaign", min=0,
+                          min_open=True, max=1e7, min_items=1, max_items=100,
+                          section="campaign"),
+    "discs": Param("ints", [2, 3, 4], unit="1", doc="discs pushed", min=min(contact.DISCS),
+                   max=max(contact.DISCS), min_items=1, max_items=len(contact.DISCS),
+                   section="campaign"),
+    "directions": Param("strings", ["E", "W", "S", "N"], doc="directions pushed from (E, W, "
+                        "S, N)", min_items=1, max_items=4,
+                        check=lambda v: all(k in contact.DIRECTION_ANGLES for k in v),
+                        words="among E, W, S, N", section="campaign"),
+    "trials": Param(int, 10, unit="1", doc="trials per label and pressure", min=1, max=1000,
+                    section="campaign"),
+    "order": Param(("shuffled", "sequential"), "shuffled", doc="labels and trials in a random "
+                   "order at each pressure, or as listed", section="campaign"),
+    "seed": Param(int, 0, unit="1", doc="seed of the order and the depths", min=0,
+                  max=2**63 - 1, section="campaign"),
+    "settle_s": _pos("s", "wait after a pressure change", 3600, 2.0, "timing"),
+    "reference_s": _pos("s", "free-space reference window", 3600, 2.0, "timing"),
+    "before_s": _pos("s", "free window before a push", 3600, 0.6, "timing"),
+    "hold_s": _pos("s", "push held", 3600, 2.4, "timing"),
+    "after_s": _pos("s", "free window after a push", 3600, 1.8, "timing"),
+    "sweep": Param(bool, True, doc="the free-space validation sweep first", section="sweep",
+                   key="enabled"),
+    "sweep_duration_s": _pos("s", "length of the sweep", 86400, 60.0, "sweep", "duration_s"),
+    "sweep_low_pa": _pos("Pa", "lowest pressure of the sweep", 1e7, 6894.757, "sweep",
+                         "low_pa"),
+    "sweep_high_pa": _pos("Pa", "highest pressure of the sweep", 1e7, 20684.271, "sweep",
+                          "high_pa"),
+    "sweep_step_s": _pos("s", "time between the sweep's targets", 3600, 0.2, "sweep",
+                         "step_s"),
+    "sphere_radius_m": _pos("m", "bounding sphere radius (tracker)", 1, 0.008, "detector"),
+    "estimate_sphere_radius_m": _pos("m", "bounding sphere radius (estimated tip)", 1, 0.018,
+                                     "detector"),
+    "operator_timeout_s": _pos("s", "how long to wait for an operator's push", 86400, 30.0,
+                               "operator", "timeout_s"),
+}, "contact campaign of the Squishy robot (seed 001, sec. IV)", free={
+    "pusher": Param("floats", unit="m", doc="discN_depth_m = [min, max]: push depths drawn",
+                    min=0, min_open=True, max=1, min_items=2, max_items=2,
+                    check=lambda v: v[0] <= v[1], words="[min, max] with min <= max"),
+})
+#: Each field of ContactParams with its unit and range (checked in files and after overrides).
+FIELDS: dict[str, Param] = dict(CONTACT.params)
+_C = CONTACT.params
+
+
 @dataclass(frozen=True)
 class ContactParams:
-    """The campaign of ``protocols/squishy-contact.toml`` (SI units)."""
+    """The campaign of ``protocols/squishy-contact.toml`` (SI units); defaults, units and
+    ranges: :data:`CONTACT`."""
 
-    rate_hz: float = 5.0
-    pressures_pa: tuple[float, ...] = (6894.757, 10342.136, 13789.514, 17236.893, 20684.271)
-    discs: tuple[int, ...] = (2, 3, 4)
-    directions: tuple[str, ...] = ("E", "W", "S", "N")
-    trials: int = 10
-    order: str = "shuffled"
-    seed: int = 0
-    settle_s: float = 2.0
-    reference_s: float = 2.0
-    before_s: float = 0.6
-    hold_s: float = 2.4
-    after_s: float = 1.8
-    sweep: bool = True
-    sweep_duration_s: float = 60.0
-    sweep_low_pa: float = 6894.757
-    sweep_high_pa: float = 20684.271
-    sweep_step_s: float = 0.2
+    rate_hz: float = _C["rate_hz"].default
+    pressures_pa: tuple[float, ...] = tuple(_C["pressures_pa"].default)
+    discs: tuple[int, ...] = tuple(_C["discs"].default)
+    directions: tuple[str, ...] = tuple(_C["directions"].default)
+    trials: int = _C["trials"].default
+    order: str = _C["order"].default
+    seed: int = _C["seed"].default
+    settle_s: float = _C["settle_s"].default
+    reference_s: float = _C["reference_s"].default
+    before_s: float = _C["before_s"].default
+    hold_s: float = _C["hold_s"].default
+    after_s: float = _C["after_s"].default
+    sweep: bool = _C["sweep"].default
+    sweep_duration_s: float = _C["sweep_duration_s"].default
+    sweep_low_pa: float = _C["sweep_low_pa"].default
+    sweep_high_pa: float = _C["sweep_high_pa"].default
+    sweep_step_s: float = _C["sweep_step_s"].default
     depth_m: dict[int, tuple[float, float]] = field(default_factory=lambda: {
         2: (0.005, 0.010), 3: (0.008, 0.015), 4: (0.012, 0.022)})
-    sphere_radius_m: float = 0.008
-    estimate_sphere_radius_m: float = 0.018
-    operator_timeout_s: float = 30.0
+    sphere_radius_m: float = _C["sphere_radius_m"].default
+    estimate_sphere_radius_m: float = _C["estimate_sphere_radius_m"].default
+    operator_timeout_s: float = _C["operator_timeout_s"].default
     source: str = ""
 
     @property
@@ -117,84 +174,25 @@ class ContactParams:
         return data
 
 
-def _pos(unit: str, doc: str, max: float) -> Param:
-    return Param(float, unit=unit, doc=doc, min=0, min_open=True, max=max)
-
-
-#: Each field of ContactParams with its unit and range (checked in files and after overrides).
-FIELDS: dict[str, Param] = {
-    "rate_hz": _pos("Hz", "sample rate", 200),
-    "pressures_pa": Param("floats", unit="Pa", doc="chamber pressures of the campaign", min=0,
-                          min_open=True, max=1e7, min_items=1, max_items=100),
-    "discs": Param("ints", unit="1", doc="discs pushed", min=min(contact.DISCS),
-                   max=max(contact.DISCS), min_items=1, max_items=len(contact.DISCS)),
-    "directions": Param("strings", doc="directions pushed from (E, W, S, N)", min_items=1,
-                        max_items=4, check=lambda v: all(k in contact.DIRECTION_ANGLES
-                                                         for k in v),
-                        words="among E, W, S, N"),
-    "trials": Param(int, unit="1", doc="trials per label and pressure", min=1, max=1000),
-    "order": Param(("shuffled", "sequential")),
-    "seed": Param(int, unit="1", doc="seed of the order and the depths", min=0,
-                  max=2**63 - 1),
-    "settle_s": _pos("s", "wait after a pressure change", 3600),
-    "reference_s": _pos("s", "free-space reference window", 3600),
-    "before_s": _pos("s", "free window before a push", 3600),
-    "hold_s": _pos("s", "push held", 3600),
-    "after_s": _pos("s", "free window after a push", 3600),
-    "sweep": Param(bool, doc="the free-space validation sweep first"),
-    "sweep_duration_s": _pos("s", "length of the sweep", 86400),
-    "sweep_low_pa": _pos("Pa", "lowest pressure of the sweep", 1e7),
-    "sweep_high_pa": _pos("Pa", "highest pressure of the sweep", 1e7),
-    "sweep_step_s": _pos("s", "time between the sweep's targets", 3600),
-    "sphere_radius_m": _pos("m", "bounding sphere radius (tracker)", 1),
-    "estimate_sphere_radius_m": _pos("m", "bounding sphere radius (estimated tip)", 1),
-    "operator_timeout_s": _pos("s", "how long to wait for an operator's push", 86400),
-}
 #: At most this many targets in a sweep (duration_s / step_s): the plan is checked whole.
 MAX_SWEEP_STEPS = 100_000
 
-#: File sections: {section: {key: field}}.
-_SCHEMA: dict[str, dict[str, str]] = {
-    "campaign": {k: k for k in ("rate_hz", "pressures_pa", "discs", "directions", "trials",
-                                "order", "seed")},
-    "timing": {k: k for k in ("settle_s", "reference_s", "before_s", "hold_s", "after_s")},
-    "sweep": {"enabled": "sweep", "duration_s": "sweep_duration_s", "low_pa": "sweep_low_pa",
-              "high_pa": "sweep_high_pa", "step_s": "sweep_step_s"},
-    "pusher": {},  # discN_depth_m = [min, max]
-    "detector": {"sphere_radius_m": "sphere_radius_m",
-                 "estimate_sphere_radius_m": "estimate_sphere_radius_m"},
-    "operator": {"timeout_s": "operator_timeout_s"},
-}
-_DEPTH = Param("floats", unit="m", min=0, min_open=True, max=1, min_items=2, max_items=2,
-               check=lambda v: v[0] <= v[1], words="[min, max] with min <= max")
 
-
-def load_protocol(path: str | os.PathLike | None = None, **overrides: Any) -> ContactParams:
-    """Read and check a contact protocol file (the built-in one by default); CLI overrides win."""
-    path, data = protocol_files.read(path if path is not None else DEFAULT_PROTOCOL)
-    values: dict[str, Any] = {}
+def load_protocol(path: str | os.PathLike | None = None, sets: dict[str, Any] | None = None,
+                  **overrides: Any) -> ContactParams:
+    """Read and check a contact protocol file (the built-in one by default); ``sets`` are
+    ``--set`` values by name, ``overrides`` the named CLI options (None: not given); both
+    win over the file."""
+    loaded = protocol_files.load(CONTACT, path if path is not None else DEFAULT_PROTOCOL,
+                                 sets, default_name=PROTOCOL)
+    path = loaded.where
     depth = dict(ContactParams().depth_m)
-    for section, table in data.items():
-        if section not in _SCHEMA:
-            raise BadInput(f"{path}: unknown section '[{section}]' (sections: "
-                           f"{', '.join(_SCHEMA)})")
-        if not isinstance(table, dict):
-            raise BadInput(f"{path}: '{section}' must be a table")
-        for key, value in table.items():
-            where = f"{path}: key '{section}.{key}'"
-            if section == "pusher":
-                disc = key.removeprefix("disc").removesuffix("_depth_m")
-                if not (key.startswith("disc") and key.endswith("_depth_m") and disc.isdigit()):
-                    raise BadInput(f"{where}: expected discN_depth_m = [min, max]")
-                if not isinstance(value, list):
-                    raise BadInput(f"{where}: expected [min, max] in m with 0 < min <= max")
-                lo, hi = _DEPTH.coerce(value, where)
-                depth[int(disc)] = (lo, hi)
-                continue
-            if key not in _SCHEMA[section]:
-                raise BadInput(f"{where}: unknown key (allowed: {', '.join(_SCHEMA[section])})")
-            name = _SCHEMA[section][key]
-            values[name] = FIELDS[name].coerce(value, where)
+    for key, (lo, hi) in loaded.free["pusher"].items():
+        disc = key.removeprefix("disc").removesuffix("_depth_m")
+        if not (key.startswith("disc") and key.endswith("_depth_m") and disc.isdigit()):
+            raise BadInput(f"{path}: key 'pusher.{key}': expected discN_depth_m = [min, max]")
+        depth[int(disc)] = (lo, hi)
+    values: dict[str, Any] = {k: v for k, v in loaded.values.items() if k in loaded.given}
     values["depth_m"] = depth
     for name, value in overrides.items():
         if value is not None:
