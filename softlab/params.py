@@ -37,13 +37,13 @@ class _Required:
 REQUIRED: Any = _Required()
 
 #: The kinds a Param can have, besides a tuple of allowed values (a choice).
-KINDS = (int, float, bool, str, "floats", "ints", "strings", "table", "rows")
+KINDS = (int, float, bool, str, "floats", "ints", "strings", "table", "rows", "mapping")
 
 _KIND_WORDS: dict[Any, str] = {
     int: "an integer", float: "a finite number", bool: "true or false", str: "a string",
     "floats": "a number or a list of numbers", "ints": "an integer or a list of integers",
     "strings": "a string or a list of strings", "table": "a table of strings",
-    "rows": "a list of rows of numbers",
+    "rows": "a list of rows of numbers", "mapping": "a table",
 }
 
 
@@ -57,7 +57,8 @@ class Param:
 
     ``kind`` is ``int``, ``float``, ``bool``, ``str``, ``"floats"``, ``"ints"``, ``"strings"``,
     ``"table"`` (a table of strings), ``"rows"`` (a list of lists of numbers: a table of
-    rows; ``min``/``max`` bound every number, the item counts the rows) or a tuple of allowed
+    rows; ``min``/``max`` bound every number, the item counts the rows), ``"mapping"`` (a table
+    of any values, which its user checks against another declaration) or a tuple of allowed
     values. ``min``/``max`` bound numbers
     (every element of a list), inclusive unless ``min_open``/``max_open``; ``min_items`` and
     ``max_items`` bound a list's length. ``check``/``words`` add a rule that a range cannot say
@@ -185,6 +186,10 @@ class Param:
                    for i, v in enumerate(items)]
         elif kind == "table":
             if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+                raise self._fail(where, value)
+            out = dict(value)
+        elif kind == "mapping":  # a table its user checks key by key (another declaration)
+            if not isinstance(value, dict):
                 raise self._fail(where, value)
             out = dict(value)
         elif kind == "rows":

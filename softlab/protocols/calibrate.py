@@ -1159,8 +1159,20 @@ PROTOCOLS: dict[str, ProtocolDef] = {d.name: d for d in (
 GENERALIZATION = "isupport-generalization"
 
 
-_GEN_KEYS = {"protocol", "rig", "title", "description", "calibrate_on", "test_on",
-             "output_filter_hz", "overrides"}
+PATTERNS = ("isupport-pattern1", "isupport-pattern2", "isupport-babbling")
+
+#: The generalization test, declared: which pattern calibrates, which are tested, the output
+#: filter, and [overrides.PATTERN] tables of that pattern's parameters.
+GENERALIZATION_SPEC = protocol_files.ProtocolSpec(GENERALIZATION, {
+    "calibrate_on": Param(str, doc="the pattern that calibrates (isupport-pattern1, ...)"),
+    "test_on": Param("strings", doc="the patterns recorded and scored", min_items=1,
+                     max_items=100),
+    "output_filter_hz": Param(float, OUTPUT_FILTER_HZ, unit="Hz", doc="low-pass of the "
+                              "estimates (step 3 of the paper's pipeline; 0: none)", min=0,
+                              max=1000),
+}, "calibrate on one I-Support pattern, test on others (seed 002, Table III)",
+    free={"overrides": Param("mapping", doc="PATTERN = {parameter = value}: that pattern's "
+                             "parameters in this test")})
 
 
 @dataclass
@@ -1174,22 +1186,20 @@ class GeneralizationSpec:
 
 def load_generalization(path: str | os.PathLike) -> GeneralizationSpec:
     """Read ``protocols/isupport-generalization.toml``; one-line errors name the key."""
-    path, data = protocol_files.read(path, protocol=GENERALIZATION, allowed=_GEN_KEYS)
-    where = str(path)
-    patterns = [data.get("calibrate_on"), *(data.get("test_on") or [])]
-    if not data.get("test_on") or not isinstance(data["test_on"], list):
-        raise BadInput(f"{where}: 'test_on' must list the patterns to test on")
-    for name in patterns:
-        if name not in ("isupport-pattern1", "isupport-pattern2", "isupport-babbling"):
+    loaded = protocol_files.load(GENERALIZATION_SPEC, path)
+    where, v = loaded.where, loaded.values
+    for name in [v["calibrate_on"], *v["test_on"]]:
+        if name not in PATTERNS:
             raise BadInput(f"{where}: '{name}' is not an I-Support pattern (isupport-pattern1, "
                            "isupport-pattern2, isupport-babbling)")
-    overrides = data.get("overrides") or {}
+    overrides = loaded.free["overrides"]
     for name, table in overrides.items():
-        if name not in PROTOCOLS or not isinstance(table, dict):
+        if name not in PROTOCOLS:
             raise BadInput(f"{where}: overrides.{name}: not a protocol's parameter table")
-    hz = data.get("output_filter_hz", OUTPUT_FILTER_HZ)
-    return GeneralizationSpec(str(data["calibrate_on"]), [str(n) for n in data["test_on"]],
-                              float(hz) if hz else None, overrides, where)
+        protocol_files.check_values(PROTOCOLS[name], table, f"{where}: overrides.{name}")
+    hz = v["output_filter_hz"]
+    return GeneralizationSpec(v["calibrate_on"], list(v["test_on"]), hz or None, overrides,
+                              where)
 
 
 @dataclass
