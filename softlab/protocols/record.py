@@ -7,7 +7,8 @@ from collections.abc import Iterable, Iterator
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
-from softlab.params import Param, check
+from softlab.params import STREAM_RATE, Param, check
+from softlab.protocols.files import ProtocolSpec
 from softlab.protocols.runner import (
     Msg,
     Runner,
@@ -21,8 +22,6 @@ from softlab.protocols.runner import (
 )
 from softlab.protocols.session import create_session
 
-MAX_RATE_HZ = 2000.0
-
 
 def plan(duration_s: float, rate_hz: float) -> Iterator[Msg]:
     """Stream at ``rate_hz`` for ``duration_s`` seconds."""
@@ -32,9 +31,14 @@ def plan(duration_s: float, rate_hz: float) -> Iterator[Msg]:
     yield stop_stream()
 
 
-DURATION = Param(float, 10.0, unit="s", doc="recording length", min=0, min_open=True, max=1e7)
-RATE = Param(float, 100.0, unit="Hz", doc="sample rate", min=1, max=MAX_RATE_HZ,
-             check=lambda v: v == round(v), words="a whole number of Hz (g<hz> takes integers)")
+#: The record protocol, declared (its parameters are the command's --duration and --rate).
+RECORD = ProtocolSpec("record", {
+    "duration_s": Param(float, 10.0, unit="s", doc="recording length", min=0, min_open=True,
+                        max=1e7),
+    "rate_hz": STREAM_RATE,
+}, "stream every channel into a session", plan=lambda p, rig: plan(p["duration_s"],
+                                                                   p["rate_hz"]))
+DURATION, RATE = RECORD.params["duration_s"], RECORD.params["rate_hz"]
 
 
 def check_parameters(duration_s: float, rate_hz: float) -> None:
