@@ -64,3 +64,18 @@ def test_declared_runs_without_a_file_and_parse_sets():
     assert files.parse_sets(["a=1", " b = [1, 2] "]) == {"a": "1", "b": "[1, 2]"}
     with pytest.raises(BadInput, match="KEY=VALUE"):
         files.parse_sets(["a"])
+
+
+def test_the_one_json_cleaner():
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from softlab.formats.json_values import json_safe
+
+    value = {1: [np.float64("nan"), np.int64(3), np.array([1.0, np.inf])], "p": Path("/x"),
+             "t": (1, 2.5, -np.inf), "s": "nan"}
+    assert json_safe(value) == {"1": [None, 3, [1.0, None]], "p": "/x", "t": [1, 2.5, None],
+                                "s": "nan"}
+    assert json.loads(json.dumps(json_safe(value), allow_nan=False))["t"] == [1, 2.5, None]

@@ -17,27 +17,9 @@ import typer
 from rich.table import Table
 
 from softlab.errors import BadInput
+from softlab.formats.json_values import json_safe
 
 DEFAULT_DRIFT_MM = 1.0
-
-
-def _clean(value: Any) -> Any:
-    """JSON-safe: NaN and infinities become null, numpy scalars plain numbers."""
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if hasattr(value, "item") and not isinstance(value, str | bytes):
-        try:
-            value = value.item()
-        except (ValueError, AttributeError):
-            value = value.tolist()
-            return _clean(value)
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def _mm(value, digits: int = 3) -> str:
@@ -270,7 +252,7 @@ def register(app: typer.Typer) -> None:
             if drift is not None:
                 data["drift"] = drift
                 data["drift_threshold_m"] = threshold_m
-            print(json.dumps(_clean(data), indent=2))
+            print(json.dumps(json_safe(data), indent=2))
             if drift is not None:
                 for row in drift:
                     if row.get("warn"):

@@ -59,7 +59,7 @@ def register(app: typer.Typer) -> None:
         if plot is not None:
             err.print(f"plot: {boxplots(report, plot, shown=shown, force=force)}")
         if as_json:
-            from softlab.commands.motion import json_safe
+            from softlab.formats.json_values import json_safe
             from softlab.numerics.metrics import per_configuration_errors
 
             print(json.dumps(json_safe({

@@ -40,9 +40,9 @@ def _flags(counts: dict) -> str:
 
 def leaderboard(report) -> Table:
     """The models' metrics as a rich table, best mean marker error first (mm for people)."""
-    from softlab.protocols.estimate import _clean
+    from softlab.formats.json_values import json_safe
 
-    rows = [_clean(r.metrics) for r in report.results if r.skipped is None]
+    rows = [json_safe(r.metrics) for r in report.results if r.skipped is None]
     rows.sort(key=lambda m: (m["marker_error_mean_m"] is None, m["marker_error_mean_m"] or 0.0))
     many = len(rows) > 1
     axes = "xy" if report.planar else "xyz"

@@ -17,6 +17,7 @@ from rich.table import Table
 
 from softlab.commands.ui import SetOption, protocol_sets
 from softlab.errors import BadInput
+from softlab.formats.json_values import json_safe
 
 DEFAULT_DEVICE = "sim://sperling-arm"
 
@@ -38,23 +39,6 @@ def _floats(text: str, option: str, count: tuple[int, ...] | None = None) -> lis
         want = " or ".join(str(c) for c in count)
         raise BadInput(f"{option} expects {want} comma-separated numbers (m), got '{text}'")
     return values
-
-
-def json_safe(value: Any) -> Any:
-    """NaN/inf -> None, numpy -> Python, recursively (JSON has no NaN)."""
-    import numpy as np
-
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _rig_for_dry_run(device: str, rig: str | None):

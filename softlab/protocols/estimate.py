@@ -38,6 +38,7 @@ from softlab.errors import BadInput, SessionFileError
 from softlab.estimators import Estimate, available, get
 from softlab.estimators._rig import tracked_points
 from softlab.estimators._rig import truth_points as rig_truth_points
+from softlab.formats.json_values import json_safe
 from softlab.numerics import metrics
 from softlab.numerics.configurations import (
     DEFAULT_MODELS,
@@ -111,7 +112,7 @@ class EstimateReport:
     times: np.ndarray | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return _clean({
+        return json_safe({
             "input": str(self.input), "rig": self.rig, "samples": self.samples,
             "ground_truth": self.has_truth, "configurations": self.configurations,
             "calibration": self.calibration,
@@ -122,19 +123,6 @@ class EstimateReport:
                         for r in self.results if r.skipped is not None],
             "plots": [str(p) for p in self.plots],
         })
-
-
-def _clean(value):
-    """JSON-ready: NaN and inf become None, numpy scalars Python numbers."""
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 class _Calibrated:
@@ -175,12 +163,8 @@ class _CalibrationView:
 
 def load_calibration(path: str | os.PathLike, rig):
     """The calibration at ``path``, checked against ``rig`` (issue 4's contract)."""
-    try:
-        from softlab.formats.calibration import load_calibration as load
-    except ImportError:
-        raise BadInput("this softlab has no calibration support yet "
-                       "(softlab.numerics.calibration): "
-                       "run without --calibration") from None
+    from softlab.formats.calibration import load_calibration as load
+
     calibration = load(path)
     calibration.check_rig(rig)
     return calibration
@@ -352,7 +336,8 @@ class _ModelRun:
                 # Columns, one entry per configuration (pandas.DataFrame(...) reads it as is).
                 "per_configuration": {
                     "index": list(range(self.count)), "samples": samples.tolist(),
-                    "mean_m": _json_floats(per.mean), "median_m": _json_floats(per.median)},
+                    "mean_m": json_safe(np.asarray(per.mean, float)),
+                    "median_m": json_safe(np.asarray(per.median, float))},
             }
         if self.writer is not None:
             self.writer.finish(self.name, est, out)
@@ -567,7 +552,7 @@ class _OutputWriter:
         a["calibration"] = str(self.calibration) if self.calibration is not None else ""
         a["point_names"] = json.dumps(list(est.point_names))
         a["flag_names"] = json.dumps({str(k): v for k, v in est.flag_names.items()})
-        a["metrics"] = json.dumps(_clean(metrics_json))
+        a["metrics"] = json.dumps(json_safe(metrics_json))
 
     def close(self) -> None:
         try:
@@ -632,8 +617,3 @@ def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
 
 __all__ = ["BLOCK_ROWS", "EstimateReport", "ModelResult", "configuration_errors",
            "estimate_session", "model_names"]
-
-
-def _json_floats(values: np.ndarray) -> list[float | None]:
-    """Floats for JSON: NaN (a configuration without an estimate) becomes null."""
-    return [None if v != v else v for v in np.asarray(values, dtype=float).tolist()]

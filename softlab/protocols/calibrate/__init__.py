@@ -120,11 +120,9 @@ def load_protocol(spec: str | os.PathLike, overrides: Mapping[str, Any] | None =
     return Protocol(loaded.name, loaded.values, loaded.rig, loaded.title, loaded.path)
 
 
-
 def plan(protocol: Protocol, rig: Rig) -> Iterator[Msg]:
     """The protocol's plan for ``rig``."""
     return protocol.definition.plan(protocol.params, rig)
-
 
 
 def check_rig_for(protocol: Protocol, rig: Rig) -> None:
@@ -146,7 +144,6 @@ def check_rig_for(protocol: Protocol, rig: Rig) -> None:
             raise BadInput(f"protocol '{protocol.name}' drives three pressure actuators; rig "
                            f"'{rig.name}' does not have them")
     _sensors(rig, protocol.params)
-
 
 
 def run(device: Device, protocol: Protocol, session_path: str | os.PathLike,
@@ -188,7 +185,6 @@ def run(device: Device, protocol: Protocol, session_path: str | os.PathLike,
     return outcome
 
 
-
 def analyse(path: Path, protocol: Protocol) -> tuple[Calibration, dict[str, Any]]:
     """Fit the calibration of a finished calibration session; returns (calibration, report)."""
     rec = read_recording(path)
@@ -203,13 +199,11 @@ def analyse(path: Path, protocol: Protocol) -> tuple[Calibration, dict[str, Any]
     return cal, report
 
 
-
 # --- the generalization protocol ----------------------------------------------------------
 def _isupport(name: str, title: str) -> ProtocolDef:
     return _declared(name, ISUPPORT_PARAMS, "isupport", title,
                      lambda p, rig: isupport_plan(name, p, rig),
                      lambda rec, p: analyse_isupport(rec, name, p))
-
 
 
 #: The calibration protocols, declared (``softlab calibrate -p NAME``).
@@ -229,13 +223,10 @@ PROTOCOLS: dict[str, ProtocolDef] = {d.name: d for d in (
 )}
 
 
-
 GENERALIZATION = "isupport-generalization"
 
 
-
 PATTERNS = ("isupport-pattern1", "isupport-pattern2", "isupport-babbling")
-
 
 
 #: The generalization test, declared: which pattern calibrates, which are tested, the output
@@ -252,7 +243,6 @@ GENERALIZATION_SPEC = protocol_files.ProtocolSpec(GENERALIZATION, {
                              "parameters in this test")})
 
 
-
 @dataclass
 class GeneralizationSpec:
     calibrate_on: str
@@ -260,7 +250,6 @@ class GeneralizationSpec:
     output_filter_hz: float | None = OUTPUT_FILTER_HZ
     overrides: dict[str, dict[str, Any]] | None = None
     source: str = ""
-
 
 
 def load_generalization(path: str | os.PathLike) -> GeneralizationSpec:
@@ -281,7 +270,6 @@ def load_generalization(path: str | os.PathLike) -> GeneralizationSpec:
                               where)
 
 
-
 @dataclass
 class GeneralizationReport:
     calibrate_session: Path
@@ -292,7 +280,6 @@ class GeneralizationReport:
         return {"calibrate_session": str(self.calibrate_session),
                 "own_calibration": [r.to_json() for r in self.own],
                 "calibrated_on_first": [r.to_json() for r in self.cross]}
-
 
 
 def generalize(spec: GeneralizationSpec, device: str, test_device: str | None,

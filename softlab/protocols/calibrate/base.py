@@ -30,23 +30,18 @@ from softlab.rigs import Rig
 MAX_CYCLES = 1000
 
 
-
 MAX_STEPS = 10_000
 
 
-
 RATE = STREAM_RATE
-
 
 
 def _pos(default, unit: str, doc: str, max: float | None = None) -> Param:
     return Param(float, default, unit=unit, doc=doc, min=0, min_open=True, max=max)
 
 
-
 def _nonneg(default, unit: str, doc: str, max: float | None = None) -> Param:
     return Param(float, default, unit=unit, doc=doc, min=0, max=max)
-
 
 
 @dataclass(frozen=True)
@@ -58,12 +53,10 @@ class ProtocolDef(protocol_files.ProtocolSpec):
     rig_kind: str = ""
 
 
-
 def _declared(name: str, params: Mapping[str, Param], rig_kind: str, title: str, plan_,
               analyse_) -> ProtocolDef:
     return ProtocolDef(name, {k: replace(p, section="parameters") for k, p in params.items()},
                        title, plan_, analyse_, rig_kind=rig_kind)
-
 
 
 @dataclass
@@ -83,11 +76,9 @@ class Protocol:
         return PROTOCOLS[self.name]
 
 
-
 # --- plans ----------------------------------------------------------------------------------
 def _tendons(rig: Rig):
     return [a for a in rig.actuators if a.kind in ("tendon-motor", "cable-motor")]
-
 
 
 def _sensors(rig: Rig, params: Mapping[str, Any]) -> list[str]:
@@ -102,7 +93,6 @@ def _sensors(rig: Rig, params: Mapping[str, Any]) -> list[str]:
     return names
 
 
-
 # --- running ----------------------------------------------------------------------------------
 @dataclass
 class Outcome:
@@ -115,12 +105,10 @@ class Outcome:
     error: BaseException | None = None
 
 
-
 def _open_rw(path):
     from softlab.store import open_h5_update
 
     return open_h5_update(path)
-
 
 
 # --- analysis ---------------------------------------------------------------------------------
@@ -150,7 +138,6 @@ class Recording:
         return (self.t >= start) & (self.t < end)
 
 
-
 def read_recording(path: Path) -> Recording:
     from softlab.store import SessionReader
 
@@ -170,7 +157,6 @@ def read_recording(path: Path) -> Recording:
     return Recording(rig, columns["t"], columns, events, url)
 
 
-
 def _reference(rig: Rig, sensors: list[str], params: Mapping[str, Any],
                recording: Recording) -> dict[str, str | None]:
     given = dict(params.get("reference") or {})
@@ -187,7 +173,6 @@ def _reference(rig: Rig, sensors: list[str], params: Mapping[str, Any],
                                    "recording")
         out[s] = ref
     return out
-
 
 
 def sensor_rows(cal: Calibration) -> list[dict[str, Any]]:

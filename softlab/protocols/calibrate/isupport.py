@@ -64,7 +64,6 @@ ISUPPORT_PARAMS: dict[str, Param] = {
 }
 
 
-
 def isupport_schedule(name: str, p: Mapping[str, Any]) -> list[tuple[list[float], float]]:
     """(pressures Pa, hold s) steps of an I-Support pattern, after the tare."""
     pmax = p["max_pressure_pa"]
@@ -92,7 +91,6 @@ def isupport_schedule(name: str, p: Mapping[str, Any]) -> list[tuple[list[float]
     return steps
 
 
-
 def isupport_plan(name: str, p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
     yield phase("calibrate", protocol=name)
     yield stream(p["rate_hz"])
@@ -109,7 +107,6 @@ def isupport_plan(name: str, p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
     yield stop_stream()
 
 
-
 # --- I-Support ---------------------------------------------------------------------------------
 #: Why there is no default strip material: Table I's curves ('rig') give 10-16 mm strip errors on
 #: the simulated module (negative R^2 on the prestretched strips), a tensile calibration 1-2 mm.
@@ -117,7 +114,6 @@ MATERIAL_FIRST = ("the strips need the Electrolycra material curves: calibrate t
                   "first (softlab calibrate -d sim://tensile -p electrolycra-load-unload -o "
                   "material.h5) and pass --material material.h5; --material rig uses the rig's "
                   "Table I curves instead (about 10x larger strip errors)")
-
 
 
 def _material_curves(material: str, rig: Rig) -> tuple[Curve, Curve | None, str]:
@@ -148,7 +144,6 @@ def _material_curves(material: str, rig: Rig) -> tuple[Curve, Curve | None, str]
         raise BadInput(f"'{material}' is a {first.kind} calibration, not load/unload material "
                        "curves")
     return first.load, first.unload, f"{cal.protocol} calibration '{material}' ({cal.rig})"
-
 
 
 def analyse_isupport(rec: Recording, name: str, p: Mapping[str, Any]
@@ -221,7 +216,6 @@ def analyse_isupport(rec: Recording, name: str, p: Mapping[str, Any]
     return cal, report
 
 
-
 # --- seed 002's Tables II and III (softlab pattern-errors, softlab generalize) --------------
 # The repeats of an isupport-pattern1/-pattern2 session are cut from its 'pattern' phase and the
 # protocol's own schedule; each is scored against the tracked tip (RMSE per axis, eq. (2)'s %),
@@ -250,7 +244,6 @@ def repeat_windows(events, params: dict[str, Any]) -> list[tuple[float, float]]:
     return [(float(edges[k * per]), float(edges[(k + 1) * per])) for k in range(repeats)]
 
 
-
 @dataclass
 class SessionErrors:
     """One session's tip errors per repeat: arrays (K, 3), SI (m) and percent."""
@@ -277,7 +270,6 @@ class SessionErrors:
                 "per_repeat": {"rmse_m": self.rmse_m.tolist(),
                                "nrmse_percent": self.nrmse_percent.tolist()},
                 **self.mean_std()}
-
 
 
 def session_errors(path: str | os.PathLike, calibration: str | os.PathLike | None = None,

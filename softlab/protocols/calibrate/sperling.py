@@ -68,7 +68,6 @@ SPERLING_PARAMS: dict[str, Param] = {
 }
 
 
-
 #: sperling-workspace (workspace_plan, below): each tendon alone, then in pairs.
 WORKSPACE_PARAMS: dict[str, Param] = {
     **SPERLING_PARAMS,
@@ -86,12 +85,10 @@ WORKSPACE_PARAMS: dict[str, Param] = {
 }
 
 
-
 def sperling_levels(p: Mapping[str, Any]) -> tuple[list[float], list[float]]:
     """Counter levels of one cycle: down from c_max to 0, then back up to c_max."""
     down = [p["c_max_counts"] * (1 - k / p["steps"]) for k in range(p["steps"] + 1)]
     return down, down[::-1][1:]
-
 
 
 def sperling_plan(p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
@@ -115,9 +112,7 @@ def sperling_plan(p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
     yield stop_stream()
 
 
-
 DEFAULT_GROUPS = ["1", "2", "3", "1+2", "2+3", "1+3"]
-
 
 
 def parse_groups(groups: Sequence[str], tendons: int) -> list[list[int]]:
@@ -138,12 +133,10 @@ def parse_groups(groups: Sequence[str], tendons: int) -> list[list[int]]:
     return out
 
 
-
 def workspace_levels(p: Mapping[str, Any]) -> tuple[list[float], list[float]]:
     """Counter levels of one group: up from 0 to c_max, then back down to 0."""
     up = [p["c_max_counts"] * k / p["steps"] for k in range(p["steps"] + 1)]
     return up, up[::-1][1:]
-
 
 
 def workspace_plan(p: Mapping[str, Any], rig, tendons: int) -> Iterator:
@@ -175,10 +168,8 @@ def workspace_plan(p: Mapping[str, Any], rig, tendons: int) -> Iterator:
     yield stop_stream()
 
 
-
 #: A sensor this close to its rest length may already be slack (the rig's value is assumed).
 SLACK_MARGIN_M = 0.0005
-
 
 
 def taut_reads(lengths, slack_length_m: float, rig) -> Any:
@@ -195,7 +186,6 @@ def taut_reads(lengths, slack_length_m: float, rig) -> Any:
             return np.ones(lengths.shape, bool)
         limit = float(rest) + SLACK_MARGIN_M
     return lengths > limit
-
 
 
 def analyse_sperling(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration, dict]:

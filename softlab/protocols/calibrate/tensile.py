@@ -46,7 +46,6 @@ from softlab.rigs import Rig
 MM_PER_MIN = 1.0 / 60000.0  # m/s
 
 
-
 TENSILE_PARAMS: dict[str, Param] = {
     "speeds_m_per_s": Param("floats", [200 * MM_PER_MIN, 300 * MM_PER_MIN, 400 * MM_PER_MIN,
                                        500 * MM_PER_MIN], unit="m/s", doc="crosshead speeds",
@@ -82,7 +81,6 @@ TENSILE_PARAMS: dict[str, Param] = {
 }
 
 
-
 def tensile_plan(p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
     head = rig.actuators[0]
     v_max = float(head.parameter("max_speed_m_per_s"))
@@ -109,7 +107,6 @@ def tensile_plan(p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
     yield stop_stream()
 
 
-
 # --- tensile -------------------------------------------------------------------------------------
 @dataclass
 class BranchCurves:
@@ -124,7 +121,6 @@ class BranchCurves:
     unload_quality: dict
     load_span: slice
     unload_span: slice
-
 
 
 def analyse_tensile(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration, dict]:
@@ -268,7 +264,6 @@ def analyse_tensile(rec: Recording, p: Mapping[str, Any]) -> tuple[Calibration, 
     return cal, report
 
 
-
 def fit_branches(grid, load_x, unload_x, p: Mapping[str, Any]) -> BranchCurves:
     """Fit strain(x) to the averaged branches, each over its monotonic stretch (Table I form).
 
@@ -301,13 +296,11 @@ def fit_branches(grid, load_x, unload_x, p: Mapping[str, Any]) -> BranchCurves:
                         curves["unload"][2])
 
 
-
 def _linear_r2(curves: BranchCurves) -> float:
     span = curves.unload_span
     x, e = curves.unload_x[span], curves.grid[span]
     ok = np.isfinite(x)
     return fit_curve(x[ok], e[ok], 1)[1].r2
-
 
 
 def _fit_single(grid, load_x, unload_x, degree):
@@ -318,14 +311,12 @@ def _fit_single(grid, load_x, unload_x, degree):
     return fit_curve(x[ok], e[ok], degree, what="the single curve")
 
 
-
 def _combined_rmse(curves: BranchCurves) -> float:
     a = curves.load_quality["residual_rmse"]
     b = curves.unload_quality["residual_rmse"]
     na = curves.load_quality["points"]
     nb = curves.unload_quality["points"]
     return float(math.sqrt((a * a * na + b * b * nb) / max(na + nb, 1)))
-
 
 
 def _table1(rig: Rig) -> dict[str, Any] | None:

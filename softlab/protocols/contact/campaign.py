@@ -109,14 +109,12 @@ class TipMonitor:
         return self.outside_samples
 
 
-
 # --- plans ---------------------------------------------------------------------------------
 def _cases(params: ContactParams, rng: np.random.Generator) -> list[tuple[str, int]]:
     cases = [(label, k) for k in range(params.trials) for label in params.labels]
     if params.order == "shuffled":
         cases = [cases[i] for i in rng.permutation(len(cases))]
     return cases
-
 
 
 def sweep_plan(rig: Rig, params: ContactParams) -> Iterator[Msg]:
@@ -134,11 +132,9 @@ def sweep_plan(rig: Rig, params: ContactParams) -> Iterator[Msg]:
         yield acquire(params.sweep_duration_s / steps)
 
 
-
 def _watch(monitor: TipMonitor, duration_s: float) -> Iterator[Msg]:
     """Acquire, and hand the step's samples to the monitor (the plan reacts to them)."""
     monitor.see((yield acquire(duration_s, samples=True)))
-
 
 
 def campaign_plan(rig: Rig, params: ContactParams, mode: str, sweep_only: bool = False, *,
@@ -198,7 +194,6 @@ def campaign_plan(rig: Rig, params: ContactParams, mode: str, sweep_only: bool =
     yield stop_stream()
 
 
-
 def _operator_trial(params: ContactParams, monitor: TipMonitor, info: dict,
                     trial: int) -> Iterator[Msg]:
     """A real rig: ask for the push, wait for the sphere to see it, hold, ask for release."""
@@ -229,14 +224,12 @@ def _operator_trial(params: ContactParams, monitor: TipMonitor, info: dict,
     yield from _watch(monitor, params.after_s)
 
 
-
 def campaign_mode(device: Device) -> str:
     """``pusher`` where the device pushes the plant itself, else ``operator`` (prompted)."""
     if device.source_file is not None:
         raise BadInput("record-contact needs a rig or a simulator, not a replay (to classify "
                        "a recording: softlab detect-contact --device replay://FILE.h5)")
     return "pusher" if device.can_push else "operator"
-
 
 
 def record_contact(device: Device, output: str | os.PathLike, params: ContactParams,

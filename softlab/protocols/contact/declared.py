@@ -23,32 +23,25 @@ from softlab.rigs import Rig
 PROTOCOL = "record-contact"
 
 
-
 DETECT_PROTOCOL = "detect-contact"
-
 
 
 DEFAULT_PROTOCOL = protocol_files.PROTOCOLS_DIR / "squishy-contact.toml"
 
 
-
 POLL_S = 0.2   # the operator loop's step
-
 
 
 SETTLE_STEP_PA = 400.0  # the detector pauses while the pressure changes by more per sample ...
 
 
-
 SETTLE_S = 2.0          # ... and this long after
-
 
 
 # --- protocol parameters -------------------------------------------------------------------
 def _pos(unit: str, doc: str, max: float, default: float, section: str, key: str = "") -> Param:
     return Param(float, default, unit=unit, doc=doc, min=0, min_open=True, max=max,
                  section=section, key=key)
-
 
 
 #: The contact campaign, declared: each parameter with its default, unit, range and section of
@@ -99,14 +92,11 @@ CONTACT = protocol_files.ProtocolSpec(PROTOCOL, {
 })
 
 
-
 #: Each field of ContactParams with its unit and range (checked in files and after overrides).
 FIELDS: dict[str, Param] = dict(CONTACT.params)
 
 
-
 _C = CONTACT.params
-
 
 
 @dataclass(frozen=True)
@@ -158,10 +148,8 @@ class ContactParams:
         return data
 
 
-
 #: At most this many targets in a sweep (duration_s / step_s): the plan is checked whole.
 MAX_SWEEP_STEPS = 100_000
-
 
 
 def load_protocol(path: str | os.PathLike | None = None, sets: dict[str, Any] | None = None,
@@ -191,7 +179,6 @@ def load_protocol(path: str | os.PathLike | None = None, sets: dict[str, Any] | 
     return params
 
 
-
 def check_params(params: ContactParams, where: str = "contact protocol") -> None:
     """Values that make sense on their own (the rig's limits: :func:`check_against_rig`)."""
     p = params
@@ -212,11 +199,9 @@ def check_params(params: ContactParams, where: str = "contact protocol") -> None
                        f"{MAX_SWEEP_STEPS} targets, got {p.sweep_duration_s / p.sweep_step_s:g}")
 
 
-
 # --- the rig's actuators: SI <-> the t command ---------------------------------------------
 def has_pusher(rig: Rig) -> bool:
     return rig_has_pusher(rig)
-
 
 
 def wire_targets(rig: Rig, pressure_pa: float, disc: int = 0, angle_rad: float = 0.0,
@@ -251,7 +236,6 @@ def wire_targets(rig: Rig, pressure_pa: float, disc: int = 0, angle_rad: float =
     return values
 
 
-
 def check_against_rig(rig: Rig, params: ContactParams) -> None:
     """Every target the campaign can send, against the rig's limits (before anything moves)."""
     if "chamber_pressure" not in rig.channel_names:
@@ -270,7 +254,6 @@ def check_against_rig(rig: Rig, params: ContactParams) -> None:
                                  contact.DIRECTION_ANGLES[k], depth)
 
 
-
 # --- the tip and the bounding sphere, live ------------------------------------------------
 def sphere_radius(params: ContactParams, source: str) -> float:
     """The bounding sphere's radius for a tip source: the photocell estimate is noisier and
@@ -279,13 +262,11 @@ def sphere_radius(params: ContactParams, source: str) -> float:
     return params.sphere_radius_m if source == "tracker" else params.estimate_sphere_radius_m
 
 
-
 def tracker_columns(names: Iterable[str]) -> list[str] | None:
     """The tip disc's tracker columns if present (disc4_x, disc4_y, disc4_z)."""
     names = set(names)
     wanted = [f"disc4_{a}" for a in "xyz"]
     return wanted if all(w in names for w in wanted) else None
-
 
 
 def tip_positions(rig: Rig, columns: Mapping[str, np.ndarray], source: str) -> np.ndarray:

@@ -65,7 +65,6 @@ class DetectReport:
         return float(np.mean([e.label(self.labels)[0] == e.truth for e in scored]))
 
 
-
 class ContactDetector:
     """Subscriber: bounding-sphere events on the stream, each classified by the model.
 
@@ -161,7 +160,6 @@ class ContactDetector:
         return DetectReport(events, self.classes, self.source, [e.predict_ms for e in events])
 
 
-
 def _hold(tip: np.ndarray) -> np.ndarray:
     """Fill NaN rows with the previous finite row (the tracker's last frame)."""
     ok = np.all(np.isfinite(tip), axis=1)
@@ -172,7 +170,6 @@ def _hold(tip: np.ndarray) -> np.ndarray:
     out = tip[index]
     out[: np.argmax(ok)] = np.nan
     return out
-
 
 
 def push_plan(rig: Rig, model: dict, pushes: int, seed: int,
@@ -208,13 +205,11 @@ def push_plan(rig: Rig, model: dict, pushes: int, seed: int,
     yield stop_stream()
 
 
-
 def passive_plan(rate_hz: float, duration_s: float | None) -> Iterator[Msg]:
     yield phase("detect", mode="passive")
     yield stream(rate_hz)
     yield acquire(math.inf if duration_s is None else duration_s)
     yield stop_stream()
-
 
 
 def replay_truth(path: str | os.PathLike) -> tuple[list[tuple[float, float, str]], float]:
@@ -236,7 +231,6 @@ def replay_truth(path: str | os.PathLike) -> tuple[list[tuple[float, float, str]
     return windows, offset
 
 
-
 def check_detect(device: Device, model: dict, pushes: int | None,
                  params: ContactParams | None = None) -> None:
     """Everything detect-contact can check before it starts (BadInput, exit 2)."""
@@ -250,7 +244,6 @@ def check_detect(device: Device, model: dict, pushes: int | None,
         params = params or load_protocol()
         check_against_rig(rig, replace(params, pressures_pa=tuple(
             (model["spheres"].get("tracker") or model["spheres"]["estimate"])["pressures_pa"])))
-
 
 
 def detect_contact(device: Device, model: dict, output: str | os.PathLike, force: bool = False,

@@ -51,7 +51,6 @@ def fit_photocell_session(path: str | os.PathLike, initial_s: float | None = Non
                             initial_s)
 
 
-
 def save_photocell_calibration(result, rig_name: str, path: str | os.PathLike,
                                 source: str, force: bool = False) -> Path:
     """A calibration file (``softlab.calibration``) whose ``params`` are the fitted constants."""

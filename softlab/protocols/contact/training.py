@@ -52,10 +52,8 @@ class Campaign:
         return len(np.unique(self.groups))
 
 
-
 def _phases(events) -> list[tuple[float, dict]]:
     return [(t, info) for t, kind, info in events if kind == "phase" and "name" in info]
-
 
 
 def _windows(phases, name: str) -> list[tuple[float, float, dict]]:
@@ -66,7 +64,6 @@ def _windows(phases, name: str) -> list[tuple[float, float, dict]]:
             end = phases[k + 1][0] if k + 1 < len(phases) else math.inf
             out.append((t, end, info))
     return out
-
 
 
 def trial_windows(phases, mode: str) -> list[tuple[int, float, float, dict]]:
@@ -97,7 +94,6 @@ def trial_windows(phases, mode: str) -> list[tuple[int, float, float, dict]]:
     return out
 
 
-
 def _read_campaign_file(path: Path, index: int):
     with SessionReader(path) as reader:
         protocol = reader.attr("protocol")
@@ -116,7 +112,6 @@ def _read_campaign_file(path: Path, index: int):
         events = reader.events()
         summary = reader.summary()
     return rig, params, samples, truth, events, summary
-
 
 
 def load_campaign(paths: Iterable[str | os.PathLike]) -> Campaign:
@@ -199,7 +194,6 @@ def load_campaign(paths: Iterable[str | os.PathLike]) -> Campaign:
                     spheres, files, trials)
 
 
-
 # --- training and the model file -----------------------------------------------------------
 @dataclass
 class TrainResult:
@@ -210,10 +204,8 @@ class TrainResult:
     fit_s: float
 
 
-
 def _utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
-
 
 
 def model_dict(pipeline, data, chosen, evaluations, seed: int, features: list[str],
@@ -248,7 +240,6 @@ def model_dict(pipeline, data, chosen, evaluations, seed: int, features: list[st
     }
 
 
-
 def train(paths: Iterable[str | os.PathLike], classifier: str = "rf", seed: int = 0,
           campaign: Campaign | None = None) -> TrainResult:
     """Evaluate one classifier (or ``all``) on campaign files and fit the model to keep."""
@@ -272,7 +263,6 @@ def train(paths: Iterable[str | os.PathLike], classifier: str = "rf", seed: int 
     return TrainResult(model, evaluations, chosen, data, fit_s)
 
 
-
 def check_model_rig(model: dict, rig: Rig, channel_names: Iterable[str], where: str) -> None:
     """The model must come from this rig, and the device must report its features."""
     if model.get("rig") != rig.name:
@@ -282,7 +272,6 @@ def check_model_rig(model: dict, rig: Rig, channel_names: Iterable[str], where: 
     if missing:
         raise BadInput(f"{where} does not report the model's feature channel(s) "
                        f"{', '.join(missing)}")
-
 
 
 # --- training by feature set (softlab train-contact --features/--ablation/--importances) ----
@@ -300,7 +289,6 @@ class FeatureTrainResult:
     saved_because: str = ""
     ablation: list[cf.Ablation] = field(default_factory=list)
     importances: dict[str, tuple[float, float]] | None = None
-
 
 
 def train_features(paths, classifier: str = "rf", seed: int = 0, features: str = "all",

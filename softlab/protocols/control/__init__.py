@@ -111,7 +111,6 @@ def plan(spec: ControlSpec, settle_s: float = 0.2, after_s: float = 0.3) -> Iter
     yield stop_stream()
 
 
-
 @dataclass
 class ControlResult:
     run: RunResult
@@ -127,13 +126,11 @@ class ControlResult:
         return out
 
 
-
 def initial_lengths(device: Device, measurement: Measurement, tendons: list[int]) -> np.ndarray:
     """The measured tendon lengths now (one ``r`` reading; nothing moves)."""
     reading = device.read_now()
     row = np.array([[reading[c] for c in measurement.channels]])
     return measurement(row)[0, tendons]
-
 
 
 def run_control(device: Device, output: str | os.PathLike, spec: ControlSpec, *,

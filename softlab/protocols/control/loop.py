@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from softlab.errors import DeviceError, LimitError
+from softlab.formats.json_values import json_safe
 from softlab.numerics import control as ctl
 from softlab.protocols.control.measurement import TruthMeasurement
 from softlab.protocols.control.spec import ControlSpec
@@ -27,15 +28,12 @@ from softlab.protocols.runner import (
 SPIN_S = 0.0005
 
 
-
 #: A loop that receives no sample for this long fails: the stream has stopped.
 STALE_S = 0.5
 
 
-
 #: The interpreter's thread switch interval during a real-time loop (default 5 ms).
 SWITCH_INTERVAL_S = 0.0002
-
 
 
 # --- the runner step ------------------------------------------------------------------------
@@ -97,7 +95,6 @@ class _Bookkeeper:
                 self.runner.state.stop_requested = True
 
 
-
 class _Inline:
     """The same interface, synchronous (virtual time: deterministic)."""
 
@@ -117,7 +114,6 @@ class _Inline:
         pass
 
 
-
 def _wait_until(clock, due: float, realtime: bool) -> None:
     left = due - clock.now()
     if left <= 0:
@@ -129,7 +125,6 @@ def _wait_until(clock, due: float, realtime: bool) -> None:
         time.sleep(left - SPIN_S)
     while clock.now() < due:
         pass
-
 
 
 class ControlLoop:
@@ -147,7 +142,6 @@ class ControlLoop:
 
     def __call__(self, runner: Runner, spec: ControlSpec) -> dict[str, Any]:
         return control_loop(runner, spec, self)
-
 
 
 def control_loop(runner: Runner, spec: ControlSpec,
@@ -270,7 +264,6 @@ def control_loop(runner: Runner, spec: ControlSpec,
     return {"log": arrays, "results": results}
 
 
-
 class _LoopLog:
     """The loop's record, tick by tick, as arrays at the end (also after an error)."""
 
@@ -310,19 +303,10 @@ class _LoopLog:
         return log
 
 
-
 def _attr(v):
     if v is None:
         return "null"
     return v
-
-
-
-def _clean(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
 
 
 def analyse(spec: ControlSpec, log: dict[str, np.ndarray], virtual: bool = False
@@ -360,7 +344,7 @@ def analyse(spec: ControlSpec, log: dict[str, np.ndarray], virtual: bool = False
                 continue  # no step for this tendon here
             m = ctl.step_metrics(tt, y, ref, y0)
             entry = {"tendon": name, "start_s": float(edges[j]), "target_m": float(ref),
-                     "from_m": float(y0), **{k: _clean(v) for k, v in m.as_dict().items()}}
+                     "from_m": float(y0), **{k: json_safe(v) for k, v in m.as_dict().items()}}
             entry["steady_state_error_m"] = entry.pop("steady_state_error")
             entry["step_m"] = entry.pop("step")
             entry["final_m"] = entry.pop("final")
@@ -371,7 +355,7 @@ def analyse(spec: ControlSpec, log: dict[str, np.ndarray], virtual: bool = False
                     if key in ("step", "final"):
                         continue
                     key = "steady_state_error_m" if key == "steady_state_error" else key
-                    entry[f"truth_{key}"] = _clean(value)
+                    entry[f"truth_{key}"] = json_safe(value)
             steps.append(entry)
 
     def worst(key):
@@ -386,10 +370,10 @@ def analyse(spec: ControlSpec, log: dict[str, np.ndarray], virtual: bool = False
         "overshoot": worst("overshoot"),
         "settling_time_s": worst("settling_time_s"),
         "steady_state_error_m": worst("steady_state_error_m"),
-        "period_jitter_p99_s": _clean(jitter["p99_s"]),
-        "period_jitter_p50_s": _clean(jitter["p50_s"]),
-        "period_jitter_max_s": _clean(jitter["max_s"]),
-        "mean_period_s": _clean(jitter["mean_period_s"]),
+        "period_jitter_p99_s": json_safe(jitter["p99_s"]),
+        "period_jitter_p50_s": json_safe(jitter["p50_s"]),
+        "period_jitter_max_s": json_safe(jitter["max_s"]),
+        "mean_period_s": json_safe(jitter["mean_period_s"]),
         "ticks": int(len(t)),
         "clock": "virtual" if virtual else "real",
         "measurement": spec.measurement.kind,

@@ -17,7 +17,6 @@ from softlab.rigs import Rig, counter_channels
 MEASUREMENTS = ("stretch", "counters", "truth")
 
 
-
 # --- measurements ---------------------------------------------------------------------------
 class Measurement:
     """Tendon lengths (n, N) in m from the channels a batch carries.
@@ -34,7 +33,6 @@ class Measurement:
         raise NotImplementedError
 
 
-
 def _sensor_geometry(rig: Rig):
     stretch = [c for c in rig.channels if c.kind == "resistance"]
     if len(stretch) < 3 or any(c.radius_m is None or c.angle_rad is None for c in stretch):
@@ -42,7 +40,6 @@ def _sensor_geometry(rig: Rig):
                        "radius_m: use --measure counters")
     return ([c.name for c in stretch], np.array([c.radius_m for c in stretch]),
             np.array([c.angle_rad for c in stretch]))
-
 
 
 class CounterMeasurement(Measurement):
@@ -58,7 +55,6 @@ class CounterMeasurement(Measurement):
         return self.arm.lengths_from_counts(columns)
 
 
-
 class _SensorLengths(Measurement):
     """Sensor lengths (n, 3) -> CC arc -> tendon lengths (n, N)."""
 
@@ -70,7 +66,6 @@ class _SensorLengths(Measurement):
         kappa, phi, ell = cc.config_from_lengths(sensor_lengths, self.sensor_radius,
                                                  self.sensor_angles)
         return cc.lengths_from_config(kappa, phi, ell, self.arm.radius, self.arm.angles)
-
 
 
 class TruthMeasurement(_SensorLengths):
@@ -99,7 +94,6 @@ class TruthMeasurement(_SensorLengths):
         return self.tendons_from_sensors(columns)
 
 
-
 class StretchMeasurement(_SensorLengths):
     kind = "stretch"
 
@@ -120,7 +114,6 @@ class StretchMeasurement(_SensorLengths):
         return self.tendons_from_sensors(sensors)
 
 
-
 def make_measurement(kind: str | None, rig: Rig, arm: ik.TendonArm, calibration=None,
                      calibration_source: str = "") -> Measurement:
     """The measurement ``kind`` (default: stretch with a calibration, else counters)."""
@@ -136,7 +129,6 @@ def make_measurement(kind: str | None, rig: Rig, arm: ik.TendonArm, calibration=
     if kind == "truth":
         return TruthMeasurement(rig, arm)
     return CounterMeasurement(rig, arm)
-
 
 
 def load_calibration_file(path: str | os.PathLike, rig: Rig):

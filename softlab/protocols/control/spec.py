@@ -46,7 +46,6 @@ GAINS: dict[str, Param] = {
 }
 
 
-
 #: The targets of a protocol file's [target] (the command's target options override them).
 TARGET: dict[str, Param] = {
     "tendons": Param("ints", [1], unit="1", doc="tendons controlled, numbered from 1", min=1,
@@ -65,10 +64,8 @@ TARGET: dict[str, Param] = {
 }
 
 
-
 CONTROL = protocol_files.ProtocolSpec("control", {**GAINS, **TARGET},
                                       "PI control of tendon lengths (seed 003, sec. 6.3)")
-
 
 
 # --- the controller specification -----------------------------------------------------------
@@ -85,7 +82,6 @@ class Gains:
     integral_band_m: float = GAINS["integral_band_m"].default
 
 
-
 @dataclass(frozen=True)
 class Schedule:
     """Piecewise-constant targets: ``values[j]`` (K tendons, m) from ``times[j]`` (s)."""
@@ -96,7 +92,6 @@ class Schedule:
     def at(self, t: float) -> np.ndarray:
         j = int(np.searchsorted(self.times, t, side="right")) - 1
         return self.values[max(j, 0)]
-
 
 
 @dataclass
@@ -125,11 +120,9 @@ class ControlSpec:
                 "target_lengths_m": self.schedule.values.tolist()}
 
 
-
 def control_step(spec: ControlSpec) -> Msg:
     """Run the fixed-rate PI loop for ``spec.duration_s``."""
     return Msg("control", {"spec": spec})
-
 
 
 def control_stream_specs(names: Sequence[str]) -> list[ColumnSpec]:
@@ -149,7 +142,6 @@ def control_stream_specs(names: Sequence[str]) -> list[ColumnSpec]:
     return specs
 
 
-
 # --- protocol file and targets ---------------------------------------------------------------
 @dataclass(frozen=True)
 class ControlProtocol:
@@ -160,7 +152,6 @@ class ControlProtocol:
     target: dict[str, Any]
     source: str
     rig: str | None = None
-
 
 
 def load_protocol(path: str | os.PathLike | None,
@@ -174,7 +165,6 @@ def load_protocol(path: str | os.PathLike | None,
     return ControlProtocol({k: values[k] for k in GAINS},
                            {k: values[k] for k in TARGET if k in loaded.given},
                            loaded.where, loaded.rig)
-
 
 
 def read_targets_file(path: str | os.PathLike, tendons: int) -> Schedule:
@@ -208,14 +198,12 @@ def read_targets_file(path: str | os.PathLike, tendons: int) -> Schedule:
     return _schedule(table[:, 0], table[:, 1:], tendons, str(path))
 
 
-
 def schedule_from_rows(rows, tendons: int, source: str) -> Schedule:
     """Targets from rows ``[t_s, length_m, ...]`` (a protocol file's ``target.sequence``)."""
     seq = np.asarray(rows, dtype=float) if rows and len({len(r) for r in rows}) == 1 else None
     if seq is None or seq.ndim != 2 or seq.shape[1] < 2:
         raise BadInput(f"{source}: target.sequence must be [[t_s, length_m, ...], ...]")
     return _schedule(seq[:, 0], seq[:, 1:], tendons, source)
-
 
 
 def _schedule(times, values, tendons: int, source: str) -> Schedule:
@@ -230,14 +218,12 @@ def _schedule(times, values, tendons: int, source: str) -> Schedule:
     return Schedule(times, values)
 
 
-
 def sequence_schedule(lengths: Sequence[float], hold_s: float, tendons: int) -> Schedule:
     """Targets held ``hold_s`` each, in order (``--targets L1,L2,...``)."""
     if not hold_s > 0:
         raise BadInput(f"--hold must be more than 0 s, got {hold_s:g}")
     times = np.arange(len(lengths)) * hold_s
     return _schedule(times, np.asarray(lengths, float)[:, None], tendons, "--targets")
-
 
 
 def step_schedule(initial: np.ndarray, step_m: float | None, length_m: float | None,
@@ -248,7 +234,6 @@ def step_schedule(initial: np.ndarray, step_m: float | None, length_m: float | N
     if step_at_s <= 0:
         return Schedule(np.array([0.0]), final[None, :])
     return Schedule(np.array([0.0, step_at_s]), np.vstack([initial, final]))
-
 
 
 def check_targets(spec: ControlSpec) -> None:
@@ -284,7 +269,6 @@ def check_targets(spec: ControlSpec) -> None:
         param.coerce(getattr(spec.gains, name), name)
 
 
-
 def parse_tendons(text: str | Sequence[int], arm: ik.TendonArm) -> list[int]:
     """'1', '1,3' or 'all' -> 0-based actuator indices (tendons numbered from 1)."""
     if isinstance(text, str):
@@ -306,7 +290,6 @@ def parse_tendons(text: str | Sequence[int], arm: ik.TendonArm) -> list[int]:
     if len(set(numbers)) != len(numbers):
         raise BadInput(f"--tendon names a tendon twice: '{text}'")
     return [n - 1 for n in numbers]
-
 
 
 def make_spec(device_rig: Rig, tendons: list[int], schedule_or_initial, *, duration_s: float,
