@@ -79,3 +79,73 @@ def test_the_one_json_cleaner():
     assert json_safe(value) == {"1": [None, 3, [1.0, None]], "p": "/x", "t": [1, 2.5, None],
                                 "s": "nan"}
     assert json.loads(json.dumps(json_safe(value), allow_nan=False))["t"] == [1, 2.5, None]
+
+
+# --- every protocol, declared once ------------------------------------------------------------
+def _declarations():
+    from softlab.protocols import calibrate, configurations, contact, control, move, record
+    from softlab.protocols import growing_steering as steering
+
+    specs = [control.CONTROL, move.MOVE, steering.STEERING, configurations.CONFIGURATIONS,
+             contact.CONTACT, record.RECORD, calibrate.GENERALIZATION_SPEC,
+             *calibrate.PROTOCOLS.values()]
+    return {s.name: s for s in specs}
+
+
+NUMERIC = (int, float, "floats", "ints", "rows")
+
+
+def test_every_parameter_is_declared_once_with_its_meaning_unit_and_a_valid_default():
+    specs = _declarations()
+    assert len(specs) == 13
+    for spec in specs.values():
+        seen = set()
+        for name, p in spec.params.items():
+            assert p.doc, f"{spec.name}.{name} has no doc"
+            if p.kind in NUMERIC and p.kind != "rows":
+                assert p.unit, f"{spec.name}.{name} has no unit"
+            if not p.required and p.default is not None:
+                p.coerce(p.default, f"{spec.name}.{name}")  # its own range admits its default
+            where = (p.section, p.key or name)
+            assert where not in seen, f"{spec.name}: two parameters at {where}"
+            seen.add(where)
+        for p in spec.free.values():
+            assert p.doc
+
+
+def test_every_shipped_protocol_file_has_the_header_and_loads_through_the_one_loader():
+    from softlab.rigs import builtin_rig_names
+
+    specs = _declarations()
+    names = files.builtin_protocols()
+    assert len(names) == 13
+    for name in names:
+        path, data = files.read(name)
+        assert {"protocol", "title", "rig", "source"} <= set(data), f"{name}: header"
+        assert data["rig"] in builtin_rig_names()
+        loaded = files.load(specs, path)
+        assert loaded.name == data["protocol"] and loaded.rig == data["rig"]
+        # Every value the file sets is its declaration's; a --set of it by name round-trips.
+        for key in loaded.given:
+            again = files.load(specs, path, {key: loaded.values[key]})
+            assert again.values == loaded.values
+
+
+@pytest.mark.parametrize("args", [
+    ["calibrate", "-p", "sperling-cycles", "-o", "{tmp}/c.h5"],
+    ["control", "--step", "-0.01", "-o", "{tmp}/c.h5"],
+    ["move", "--to", "0,0,0.2", "--dry-run"],
+    ["steer", "protocols/growing-steering.toml", "--dry-run"],
+    ["record-protocol", "protocols/lvpcc-56.toml", "--dry-run"],
+    ["record-contact", "-o", "{tmp}/c.h5"],
+    ["record", "-o", "{tmp}/r.h5"],
+])
+def test_every_protocol_command_takes_set_by_the_declared_name(cli, tmp_path, args, monkeypatch):
+    from tests.conftest import ROOT, assert_one_line_error
+
+    monkeypatch.chdir(ROOT)
+    args = [a.format(tmp=tmp_path) for a in args]
+    assert_one_line_error(cli(*args, "--set", "colour=3"), 2, "unknown parameter 'colour'")
+    assert_one_line_error(cli(*args, "--set", "colour"), 2, "KEY=VALUE")
+    assert "--set" in cli(args[0], "--help").out
+    assert not list(tmp_path.iterdir())  # refused before any file exists

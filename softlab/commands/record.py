@@ -10,7 +10,17 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import DeviceOpt, LiveDisplay, RigOpt, err, finish_run, out, print_result
+from softlab.commands.ui import (
+    DeviceOpt,
+    LiveDisplay,
+    RigOpt,
+    SetOption,
+    err,
+    finish_run,
+    out,
+    print_result,
+    protocol_sets,
+)
 
 sim_app = typer.Typer(help="Simulated boards.", no_args_is_help=True)
 
@@ -57,8 +67,11 @@ def record(
     output: Annotated[Path, typer.Option("--output", "-o", help="Session file to write (.h5).")],
     device: DeviceOpt = "sim://sperling-arm",
     rig: RigOpt = None,
-    duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
-    rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz (1-2000).")] = 100.0,
+    duration: Annotated[float | None, typer.Option(
+        "--duration", help="Recording length, s (default 10).")] = None,
+    rate: Annotated[float | None, typer.Option(
+        "--rate", help="Sample rate, Hz (1-2000; default 100).")] = None,
+    sets: SetOption = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")] = False,
     no_wire: Annotated[bool, typer.Option("--no-wire",
                                           help="Do not keep the raw wire traffic.")] = False,
@@ -78,6 +91,9 @@ def record(
     from softlab.protocols import record as rec
     from softlab.store import SessionReader, check_output
 
+    values = rec.parameters(protocol_sets(sets))
+    duration = duration if duration is not None else values["duration_s"]
+    rate = rate if rate is not None else values["rate_hz"]
     rec.check_parameters(duration, rate)
     check_output(output, force)
     cal = None

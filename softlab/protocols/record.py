@@ -41,6 +41,13 @@ RECORD = ProtocolSpec("record", {
 DURATION, RATE = RECORD.params["duration_s"], RECORD.params["rate_hz"]
 
 
+def parameters(sets: dict[str, str] | None = None) -> dict[str, float]:
+    """The record protocol's values: its declared defaults and ``--set``."""
+    from softlab.protocols.files import declared
+
+    return declared(RECORD, sets).values
+
+
 def check_parameters(duration_s: float, rate_hz: float) -> None:
     """Judged before anything is opened or sent: finite, in range, a rate the board can run."""
     check(duration_s, DURATION, "--duration")
