@@ -149,3 +149,32 @@ def test_every_protocol_command_takes_set_by_the_declared_name(cli, tmp_path, ar
     assert_one_line_error(cli(*args, "--set", "colour"), 2, "KEY=VALUE")
     assert "--set" in cli(args[0], "--help").out
     assert not list(tmp_path.iterdir())  # refused before any file exists
+
+
+# --- docs/architecture.md's protocol from scratch -----------------------------------------------
+def _stairs_snippet() -> str:
+    from tests.conftest import ROOT
+
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    start = text.index("# stairs: every tendon")
+    return text[start:text.index("```", start)]
+
+
+def test_the_architecture_docs_protocol_runs_on_the_simulated_arm(tmp_path):
+    from softlab.device import open_device
+    from softlab.errors import LimitError
+
+    code = _stairs_snippet()
+    assert len(code.strip().splitlines()) < 60
+    stairs: dict = {}
+    exec(compile(code, "docs/architecture.md", "exec"), stairs)  # noqa: S102 - our own docs
+    with open_device("sim://sperling-arm?seed=2&clock=virtual") as dev:
+        result, means = stairs["run"](dev, tmp_path / "stairs.h5", {"steps": "4"})
+        with pytest.raises(LimitError, match="outside its counter_counts limits"):
+            stairs["run"](dev, tmp_path / "no.h5", {"top_counts": "5000"})
+        with pytest.raises(BadInput, match="'dwell_s': must be in"):
+            stairs["run"](dev, tmp_path / "no.h5", {"dwell_s": "0"})
+    assert result.exit_status == "ok" and not (tmp_path / "no.h5").exists()
+    # The board's own loop holds each target: counter 1 averages to it within the settle's
+    # tolerance (2 counts) over every dwell.
+    assert means == pytest.approx([15, 30, 45, 60], abs=2.0)
