@@ -1,4 +1,5 @@
-"""Shared fixtures: CLI runner, paths, simulator devices in virtual time."""
+"""Shared test helpers: the in-process CLI runner (``cli``), the project's paths, ``spawn`` for
+a CLI subprocess and ``assert_one_line_error``; each test opens its own simulator."""
 
 from __future__ import annotations
 

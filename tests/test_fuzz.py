@@ -295,7 +295,10 @@ def test_control_options_end_in_exit_0_2_or_3(option, value):
     with tempfile.TemporaryDirectory() as tmp:
         code, err = _cli("control", "--device", VSIM, "--tendon", "1",
                          *[x for kv in args.items() for x in kv], "-o", Path(tmp) / "c.h5")
+        written = (Path(tmp) / "c.h5").exists()
     _check_cli(code, err)
+    if value in ("nan", "inf", "-inf", "x"):  # never a gain, a step, a time or a rate
+        assert code == 2 and not written, (option, value, code, err)
 
 
 # --- crashed files: whatever inspect reads, replay:// replays -----------------------------------
