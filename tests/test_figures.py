@@ -105,12 +105,13 @@ def test_step_response_title_says_never_settled_not_nan(tmp_path, drawn):
 
     t = np.linspace(0, 3, 301)
     never = 0.195 - 0.004 * (1 - np.exp(-t))  # heads for 0.191 m, never reaches 0.185 m
-    spec = SimpleNamespace(names=["tendon1"], measurement=SimpleNamespace(kind="counters"),
-                           results={"rise_time_s": 1.25, "overshoot": 0.0,
-                                    "settling_time_s": None, "steady_state_error_m": 0.0061})
+    spec = SimpleNamespace(names=["tendon1"], measurement=SimpleNamespace(kind="counters"))
+    results = {"rise_time_s": 1.25, "overshoot": 0.0, "settling_time_s": None,
+               "steady_state_error_m": 0.0061}  # the run's figures (ControlResult.results)
     log = {"t": t, "target": np.full((301, 1), 0.185), "measured": never[:, None],
            "speed": np.ones((301, 1))}
-    path = plot_step_response(SimpleNamespace(log=log, spec=spec), tmp_path / "step.png")
+    path = plot_step_response(SimpleNamespace(log=log, spec=spec, results=results),
+                              tmp_path / "step.png")
     assert path.read_bytes()[:8] == PNG
     (title,) = [x for x in drawn[0]["titles"] if x]
     assert title == ("rise 1.25 s, overshoot 0.0 %, settling never (not settled), "
