@@ -37,13 +37,13 @@ class _Required:
 REQUIRED: Any = _Required()
 
 #: The kinds a Param can have, besides a tuple of allowed values (a choice).
-KINDS = (int, float, bool, str, "floats", "ints", "strings", "table", "rows")
+KINDS = (int, float, bool, str, "floats", "ints", "strings", "table", "rows", "mapping")
 
 _KIND_WORDS: dict[Any, str] = {
     int: "an integer", float: "a finite number", bool: "true or false", str: "a string",
     "floats": "a number or a list of numbers", "ints": "an integer or a list of integers",
     "strings": "a string or a list of strings", "table": "a table of strings",
-    "rows": "a list of rows of numbers",
+    "rows": "a list of rows of numbers", "mapping": "a table",
 }
 
 
@@ -57,11 +57,14 @@ class Param:
 
     ``kind`` is ``int``, ``float``, ``bool``, ``str``, ``"floats"``, ``"ints"``, ``"strings"``,
     ``"table"`` (a table of strings), ``"rows"`` (a list of lists of numbers: a table of
-    rows; ``min``/``max`` bound every number, the item counts the rows) or a tuple of allowed
+    rows; ``min``/``max`` bound every number, the item counts the rows), ``"mapping"`` (a table
+    of any values, which its user checks against another declaration) or a tuple of allowed
     values. ``min``/``max`` bound numbers
     (every element of a list), inclusive unless ``min_open``/``max_open``; ``min_items`` and
     ``max_items`` bound a list's length. ``check``/``words`` add a rule that a range cannot say
-    (``words`` completes "must be ...").
+    (``words`` completes "must be ..."). ``section`` is the table of a protocol file the value
+    sits in ("" for the top level) and ``key`` its name there when that differs from the
+    parameter's name (``[sweep] enabled`` for ``sweep``): :func:`softlab.protocols.files.load`.
     """
 
     kind: Any = float
@@ -76,6 +79,8 @@ class Param:
     max_items: int | None = None
     check: Callable[[Any], bool] | None = None
     words: str = ""
+    section: str = ""
+    key: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.kind, tuple) and self.kind not in KINDS:
@@ -183,6 +188,10 @@ class Param:
             if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
                 raise self._fail(where, value)
             out = dict(value)
+        elif kind == "mapping":  # a table its user checks key by key (another declaration)
+            if not isinstance(value, dict):
+                raise self._fail(where, value)
+            out = dict(value)
         elif kind == "rows":
             if not isinstance(value, list) or not all(isinstance(r, list) for r in value):
                 raise self._fail(where, value)
@@ -267,9 +276,20 @@ def parse_texts(texts: Mapping[str, str], schema: Mapping[str, Param], where: st
     return out
 
 
+def whole_hz(value: float) -> bool:
+    return float(value).is_integer()
+
+
+#: The sample stream's rate, the one declaration every protocol shares: a protocol-1 board
+#: streams a whole number of Hz from 1 to 2000 (``g<hz>``, docs/protocol.md), so a file asking
+#: for 100.5 Hz is refused when it is read, not after its session exists.
+STREAM_RATE = Param(float, 100.0, unit="Hz", doc="sample stream rate", min=0, min_open=True,
+                    max=2000, check=whole_hz, words="a whole number of Hz from 1 to 2000")
+
+
 def check(value: Any, param: Param, name: str) -> Any:
     """A CLI option's value checked against its Param: ``option '--rate': must be ...``."""
     return param.coerce(value, f"option '{name}'")
 
 
-__all__ = ["Param", "REQUIRED", "validate", "parse_texts", "parse_value", "check"]
+__all__ = ["Param", "REQUIRED", "STREAM_RATE", "validate", "parse_texts", "parse_value", "check"]

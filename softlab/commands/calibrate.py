@@ -18,27 +18,9 @@ from rich.table import Table
 
 from softlab.commands.ui import TrackerOpt, input_option, output_option, rig_option
 from softlab.errors import BadInput
+from softlab.formats.json_values import json_safe
 
 DEFAULT_DRIFT_MM = 1.0
-
-
-def _clean(value: Any) -> Any:
-    """JSON-safe: NaN and infinities become null, numpy scalars plain numbers."""
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if hasattr(value, "item") and not isinstance(value, str | bytes):
-        try:
-            value = value.item()
-        except (ValueError, AttributeError):
-            value = value.tolist()
-            return _clean(value)
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def _mm(value, digits: int = 3) -> str:
@@ -72,7 +54,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     from softlab.device import open_device
     from softlab.formats.calibration import save_calibration
     from softlab.protocols import calibrate as pc
-    from softlab.protocols.runner import collect, planned_duration
+    from softlab.protocols.runner import check_limits, collect, planned_duration
     from softlab.store import check_output
 
     proto = pc.load_protocol(protocol_spec, overrides)
@@ -86,7 +68,7 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
     with open_device(device_url, rig, tracker=tracker) as dev:
         pc.check_rig_for(proto, dev.rig)
         steps = collect(pc.plan(proto, dev.rig))
-        pc.check_plan(steps, dev.rig)
+        check_limits(steps, dev.rig)
         subscribers = []
         live = None
         if display:
@@ -284,7 +266,7 @@ def register(app: typer.Typer) -> None:
             if drift is not None:
                 data["drift"] = drift
                 data["drift_threshold_m"] = threshold_m
-            print(json.dumps(_clean(data), indent=2))
+            print(json.dumps(json_safe(data), indent=2))
             if drift is not None:
                 for row in drift:
                     if row.get("warn"):

@@ -22,7 +22,7 @@ def _mm(value) -> str:
 def report_json(path: Path, models: list[str], calibration: Path | None = None,
                 report=None) -> dict:
     """One file's per-configuration errors as JSON (SI); also a worker's task for many files."""
-    from softlab.commands.motion import json_safe
+    from softlab.formats.json_values import json_safe
     from softlab.numerics.metrics import per_configuration_errors
     from softlab.protocols.estimate import configuration_errors
 

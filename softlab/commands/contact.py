@@ -18,7 +18,15 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import TrackerOpt, input_argument, input_option, output_option, rig_option
+from softlab.commands.ui import (
+    SetOption,
+    TrackerOpt,
+    input_argument,
+    input_option,
+    output_option,
+    protocol_sets,
+    rig_option,
+)
 
 KPA = 1e-3
 
@@ -206,6 +214,7 @@ def register(app: typer.Typer) -> None:
             "for softlab estimate --model discs.")] = False,
         no_sweep: Annotated[bool, typer.Option(
             "--no-sweep", help="Skip the free-space sweep before the trials.")] = False,
+        sets: SetOption = None,
         force: Annotated[bool, typer.Option("--force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
@@ -224,7 +233,7 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols import contact as pc
         from softlab.store import check_output
 
-        params = pc.load_protocol(protocol, trials=trials, seed=seed,
+        params = pc.load_protocol(protocol, protocol_sets(sets), trials=trials, seed=seed,
                                   sweep=False if no_sweep else None)
         check_output(output, force)
         with open_device(device, rig, tracker=tracker) as dev:
@@ -368,10 +377,10 @@ def register(app: typer.Typer) -> None:
             path = output if output is not None else Path(tmp) / "detect.h5"
             with open_device(device, rig, tracker=tracker) as dev:
                 n = pushes
-                if n is None and dev.simulated and pc.has_pusher(dev.rig):
+                if n is None and dev.can_push:
                     n = 12
                 pc.check_detect(dev, bundle, n)
-                show_truth = n is not None or dev.kind == "replay"
+                show_truth = n is not None or dev.source_file is not None
                 classes = [str(c) for c in bundle["pipeline"].classes_]
                 with DetectDisplay(err, classes, show_truth) as display:
                     result, report = pc.detect_contact(

@@ -15,7 +15,14 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import TrackerOpt, input_argument, input_option, output_option
+from softlab.commands.ui import (
+    SetOption,
+    TrackerOpt,
+    input_argument,
+    input_option,
+    output_option,
+    protocol_sets,
+)
 
 MM = 1e3
 
@@ -40,9 +47,9 @@ def _flags(counts: dict) -> str:
 
 def leaderboard(report) -> Table:
     """The models' metrics as a rich table, best mean marker error first (mm for people)."""
-    from softlab.protocols.estimate import _clean
+    from softlab.formats.json_values import json_safe
 
-    rows = [_clean(r.metrics) for r in report.results if r.skipped is None]
+    rows = [json_safe(r.metrics) for r in report.results if r.skipped is None]
     rows.sort(key=lambda m: (m["marker_error_mean_m"] is None, m["marker_error_mean_m"] or 0.0))
     many = len(rows) > 1
     axes = "xy" if report.planar else "xyz"
@@ -238,6 +245,7 @@ def register(app: typer.Typer) -> None:
             "--configurations", help="Number of configurations (default: the file's).")] = None,
         hold: Annotated[float | None, typer.Option(
             "--hold", help="Hold time per configuration, s.")] = None,
+        sets: SetOption = None,
         force: Annotated[bool, typer.Option("--force",
                                             help="Overwrite an existing output.")] = False,
         no_wire: Annotated[bool, typer.Option("--no-wire",
@@ -262,8 +270,8 @@ def register(app: typer.Typer) -> None:
         from softlab.rigs import load_rig
         from softlab.store import SessionReader, check_output
 
-        spec = conf.load_spec(protocol).replace(seed=seed, configurations=configurations,
-                                                hold_s=hold)
+        spec = conf.load_spec(protocol, {**protocol_sets(sets), "seed": seed,
+                                         "configurations": configurations, "hold_s": hold})
         if dry_run:
             steps = conf.prepare(spec, load_rig(spec.rig))
             rig = load_rig(spec.rig)

@@ -15,8 +15,16 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import TrackerOpt, input_option, output_option, rig_option
+from softlab.commands.ui import (
+    SetOption,
+    TrackerOpt,
+    input_option,
+    output_option,
+    protocol_sets,
+    rig_option,
+)
 from softlab.errors import BadInput
+from softlab.formats.json_values import json_safe
 
 DEFAULT_DEVICE = "sim://sperling-arm"
 
@@ -44,23 +52,6 @@ def _floats(text: str, option: str, count: tuple[int, ...] | None = None) -> lis
         want = " or ".join(str(c) for c in count)
         raise BadInput(f"{option} expects {want} comma-separated numbers (m), got '{text}'")
     return values
-
-
-def json_safe(value: Any) -> Any:
-    """NaN/inf -> None, numpy -> Python, recursively (JSON has no NaN)."""
-    import numpy as np
-
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _rig_for_dry_run(device: str, rig: str | None):
@@ -178,6 +169,7 @@ def register(app: typer.Typer) -> None:
         home: Annotated[bool | None, typer.Option(
             "--home/--no-home", help="Home first (pull every tendon to its stop, release). "
             "Default: as the trajectory file says; off for --to.")] = None,
+        sets: SetOption = None,
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (default move-DATE-TIME.h5).")]
         = None,
@@ -211,11 +203,12 @@ def register(app: typer.Typer) -> None:
         if (to is None) == (trajectory is None):
             raise BadInput("give one of --to X,Y,Z or --trajectory FILE")
         if trajectory is not None:
-            tr = mv.load_trajectory(trajectory)
+            tr = mv.load_trajectory(trajectory, protocol_sets(sets))
             if home is not None:
                 tr = replace(tr, home=(tr.home or mv.Homing()) if home else None)
         else:
-            tr = mv.single_target(_floats(to, "--to", (2, 3)), home=bool(home))
+            tr = mv.single_target(_floats(to, "--to", (2, 3)), home=bool(home),
+                                  **mv.target_settings(protocol_sets(sets)))
         if dry_run:
             import numpy as np
 
@@ -292,6 +285,7 @@ def register(app: typer.Typer) -> None:
             "--filter", help="Moving-average window, samples.")] = None,
         rate: Annotated[float | None, typer.Option(
             "--rate", help="Control loop rate, Hz (default 100).")] = None,
+        sets: SetOption = None,
         calibration: Annotated[Path | None, input_option(
             "--calibration", help="Stretch-sensor calibration (softlab calibrate): measure "
             "the tendon length from the stretch sensors.")] = None,
@@ -327,19 +321,11 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols import control as pc
         from softlab.store import check_output
 
-        proto = pc.load_protocol(protocol) if protocol is not None else None
-        pg = proto.gains if proto else {}
-        pt = proto.target if proto else {}
-        defaults = pc.Gains()
-        gains = pc.Gains(
-            kp_per_m=kp if kp is not None else pg.get("kp_per_m", defaults.kp_per_m),
-            ki_per_m_s=ki if ki is not None else pg.get("ki_per_m_s", defaults.ki_per_m_s),
-            filter_samples=filter_samples if filter_samples is not None else int(
-                pg.get("filter_samples", defaults.filter_samples)),
-            rate_hz=rate if rate is not None else pg.get("rate_hz", defaults.rate_hz),
-            stream_rate_hz=pg.get("stream_rate_hz", defaults.stream_rate_hz),
-            max_speed_fraction=pg.get("max_speed_fraction", defaults.max_speed_fraction),
-            integral_band_m=pg.get("integral_band_m", defaults.integral_band_m))
+        proto = pc.load_protocol(protocol, {
+            **protocol_sets(sets), "kp_per_m": kp, "ki_per_m_s": ki,
+            "filter_samples": filter_samples, "rate_hz": rate})
+        gains = pc.Gains(**proto.gains)
+        pt = proto.target
         given = [x is not None for x in (step, target, targets, targets_file)]
         if sum(given) > 1:
             raise BadInput("give only one of --step, --target, --targets, --targets-file")

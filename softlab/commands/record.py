@@ -14,6 +14,7 @@ from softlab.commands.ui import (
     DeviceOpt,
     LiveDisplay,
     RigOpt,
+    SetOption,
     TrackerOpt,
     err,
     finish_run,
@@ -22,6 +23,7 @@ from softlab.commands.ui import (
     out,
     output_option,
     print_result,
+    protocol_sets,
 )
 
 sim_app = typer.Typer(help="Simulated boards.", no_args_is_help=True)
@@ -70,8 +72,11 @@ def record(
     device: DeviceOpt = "sim://sperling-arm",
     rig: RigOpt = None,
     tracker: TrackerOpt = None,
-    duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
-    rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz (1-2000).")] = 100.0,
+    duration: Annotated[float | None, typer.Option(
+        "--duration", help="Recording length, s (default 10).")] = None,
+    rate: Annotated[float | None, typer.Option(
+        "--rate", help="Sample rate, Hz (1-2000; default 100).")] = None,
+    sets: SetOption = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")] = False,
     no_wire: Annotated[bool, typer.Option("--no-wire",
                                           help="Do not keep the raw wire traffic.")] = False,
@@ -91,6 +96,9 @@ def record(
     from softlab.protocols import record as rec
     from softlab.store import SessionReader, check_output
 
+    values = rec.parameters(protocol_sets(sets))
+    duration = duration if duration is not None else values["duration_s"]
+    rate = rate if rate is not None else values["rate_hz"]
     rec.check_parameters(duration, rate)
     check_output(output, force)
     cal = None
