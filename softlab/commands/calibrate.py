@@ -18,7 +18,6 @@ from rich.table import Table
 
 from softlab.commands.ui import TrackerOpt, input_option, output_option, rig_option
 from softlab.errors import BadInput
-from softlab.formats.json_values import json_safe
 
 DEFAULT_DRIFT_MM = 1.0
 
@@ -266,6 +265,8 @@ def register(app: typer.Typer) -> None:
             if drift is not None:
                 data["drift"] = drift
                 data["drift_threshold_m"] = threshold_m
+            from softlab.formats.json_values import json_safe
+
             print(json.dumps(json_safe(data), indent=2))
             if drift is not None:
                 for row in drift:

@@ -24,7 +24,6 @@ from softlab.commands.ui import (
     rig_option,
 )
 from softlab.errors import BadInput
-from softlab.formats.json_values import json_safe
 
 DEFAULT_DEVICE = "sim://sperling-arm"
 
@@ -214,6 +213,8 @@ def register(app: typer.Typer) -> None:
 
             plan = mv.plan_move(_rig_for_dry_run(device, rig), tr)
             if as_json:
+                from softlab.formats.json_values import json_safe
+
                 print(json.dumps(json_safe({
                     "targets": len(plan.targets), "model": plan.model,
                     "counts": plan.counts, "model_residual_m": float(
@@ -241,6 +242,8 @@ def register(app: typer.Typer) -> None:
 
             err.print(f"move plot: {move_figure(output, plot, force=force)}", markup=False)
         if as_json:
+            from softlab.formats.json_values import json_safe
+
             print(json.dumps(json_safe({**result.summary, "session": str(output)}), indent=2))
         else:
             _print_points(out, result)
@@ -389,6 +392,8 @@ def register(app: typer.Typer) -> None:
             plot_step_response(result, plot_path, force=force)
             summary["plot"] = str(plot_path)
         if as_json:
+            from softlab.formats.json_values import json_safe
+
             print(json.dumps(json_safe(summary), indent=2))
         else:
             _print_control(out, summary)

@@ -99,8 +99,9 @@ class Device:
     @property
     def realtime(self) -> bool:
         """True when the device's clock is the wall clock (a board, a simulator or a replay at
-        its own pace); False in virtual time, where nothing waits and runs are repeatable."""
-        return not self.clock.virtual
+        its own pace); False in virtual time, where nothing waits and runs are repeatable. A
+        replay's clock is file time either way, paced by the wall clock unless virtual."""
+        return not self.clock.virtual or bool(getattr(self.clock, "paced", False))
 
     @property
     def channels(self) -> list[tuple[str, str]]:
