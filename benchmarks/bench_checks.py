@@ -7,9 +7,8 @@ machine is shared and noisy: an absolute time says more about the neighbours tha
 The baseline is one **machine unit**: the best time of a fixed numpy workload (sorting 1 M
 seeded random floats), measured before and after the figures; each figure is printed in
 seconds and in machine units, and judged in machine units. The targets are the old tests'
-wall-clock limits divided by the machine unit of the development machine where they held
-(``QUIET_UNIT_S``, measured with this script there), so a slower machine's limits
-stretch with it:
+wall-clock limits divided by the machine unit of the development machine (``QUIET_UNIT_S``,
+measured with this script there), so a slower machine's limits stretch with it:
 
 1. CC tendon IK on 100,000 targets, vectorized (was: < 1 s in tests/test_ik.py); also the ratio
    to the same targets solved one at a time (the vectorization itself: >= 50 x);
@@ -32,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-#: The machine unit (s) where the old wall-clock limits held: this script on the 2-core
-#: development machine (2026-12-19, 34.2 ms best of 5, then 34.8 ms after the figures).
+#: The reference machine unit (s): this script on the 2-core development machine (2026-12-19,
+#: 34.2 ms best of 5, then 34.8 ms after the figures, load average about 5). There the demo
+#: step took 8.2 s (240 units) against the old test's 5 s: the target is the old limit, kept.
 QUIET_UNIT_S = 0.034
 RESULTS: list[bool] = []
 
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     unit = machine_unit(args.repeats)
     print(f"machine unit (sort 1 M floats, best of {args.repeats}): {unit * 1e3:.1f} ms "
-          f"(quiet reference: {QUIET_UNIT_S * 1e3:.1f} ms)")
+          f"(reference: {QUIET_UNIT_S * 1e3:.1f} ms)")
     bench_tendon_ik(unit, args.repeats)
     bench_growing_ik(unit)
     bench_calibrate_demo(unit, args.repeats)
