@@ -121,6 +121,22 @@ def isupport_table2(pattern: str) -> Callable[[Work], str]:
     return figure
 
 
+def isupport_generalize(pattern: str) -> Callable[[Work], str]:
+    """Table III's softlab column: the test module (seed 4), each session on its own
+    calibration, from one ``softlab generalize`` run (babbling shortened to 60 s)."""
+    def figure(w: Work) -> str:
+        w.material()
+        data = w.run("generalize", "generalize",
+                     str(ROOT / "protocols" / "isupport-generalization.toml"), "--material",
+                     "material.h5", "-o", "gen", "-d", "sim://isupport?seed=3&clock=virtual",
+                     "--test-device", "sim://isupport?seed=4&clock=virtual", "--duration", "60")
+        (row,) = [r for r in data["own_calibration"] if r["pattern"] == f"isupport-{pattern}"]
+        text = _mean_std(row)
+        return text + " (60 s)" if pattern == "babbling" else text
+
+    return figure
+
+
 def isupport_unfiltered(w: Work) -> str:
     return _mean_std(w.table2("pattern1", "0"))
 
@@ -171,6 +187,9 @@ FIGURES: dict[str, tuple[tuple[str, ...], Callable[[Work], str]]] = {
     "isupport-pattern1": (("isupport.md", "calibrate.md"), isupport_table2("pattern1")),
     "isupport-pattern2": (("isupport.md", "calibrate.md"), isupport_table2("pattern2")),
     "isupport-babbling": (("isupport.md",), isupport_table2("babbling")),
+    "isupport-gen-pattern1": (("isupport.md",), isupport_generalize("pattern1")),
+    "isupport-gen-pattern2": (("isupport.md",), isupport_generalize("pattern2")),
+    "isupport-gen-babbling": (("isupport.md",), isupport_generalize("babbling")),
     "isupport-unfiltered": (("isupport.md",), isupport_unfiltered),
     "isupport-strips": (("calibrate.md",), isupport_strips),
     "electrolycra-r2": (("calibrate.md",), electrolycra_r2),
