@@ -126,3 +126,11 @@ def test_an_absurd_polled_reading_is_rejected():
         assert not dev._plausible(np.array([1.0, np.inf] + [0.0] * (dev.link.n_channels - 2)))
         assert not dev._plausible(np.array([1e300] + [0.0] * (dev.link.n_channels - 1)))
         assert dev._plausible(np.array([1.0] * dev.link.n_channels))
+
+
+def test_an_identification_asked_for_is_an_answer_not_a_reset():
+    with open_device(V) as dev:
+        dev.start_stream(100)
+        dev.read_batch(0.2)
+        assert dev.link.request("i", reply=b"I").startswith(b"Isperling-arm")
+        assert len(dev.read_batch(0.2)) and not dev.link.resets

@@ -137,11 +137,14 @@ class Link:
         #: reset (power, brown-out, its own watchdog); ``resets`` says when and how.
         self.identified = False
         self.resets: list[tuple[float, str]] = []
+        self._ident_asked = False  # an `i` was sent: the next I line answers it
         self._watch_gaps = False
         self._read_t: float | None = None  # when the link was last read (gaps watched)
 
     # --- bytes ------------------------------------------------------------------------------
     def send_raw(self, data: bytes) -> None:
+        if data[:1] == b"i":
+            self._ident_asked = True  # its answer is an I line, not a reset
         self.wire.add("tx", self.clock.now(), data)
         try:
             self.transport.write(data)
@@ -215,9 +218,12 @@ class Link:
                 if payload.startswith(b"E5,"):  # the watchdog: not an answer to a command
                     self.alerts.append((self.clock.now(), payload.decode(errors="replace")))
                     continue
-                if payload[:1] == b"I" and self.identified:  # nobody asked: a reboot
-                    self.resets.append((self.clock.now(), "the board sent its banner again"))
-                    continue
+                if payload[:1] == b"I" and self.identified:
+                    if not self._ident_asked:  # nobody asked: a reboot
+                        self.resets.append((self.clock.now(),
+                                            "the board sent its banner again"))
+                        continue
+                    self._ident_asked = False
                 self._replies.append(payload)
 
     def take_samples(self):
