@@ -19,7 +19,8 @@ and noisy: the ratio in one run is what counts):
   0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 3 runs.
 
 Child processes run with ``PYTHONDONTWRITEBYTECODE`` unset (a user's install caches bytecode).
-``--quick``: 100,000 samples and shorter recordings (a smoke run, not the issue's figures).
+``--quick``: 100,000 samples and shorter recordings (a smoke run, not the issue's figures);
+``--only estimate,startup``: only those rows.
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -47,17 +47,41 @@ ENV["COLUMNS"] = "120"
 SIM_BOOT_S = 0.5
 
 
+def _hwm_mb(pid: int) -> float:
+    """The process's peak resident memory so far (VmHWM of /proc/PID/status), MB."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
 def child(args: list[str], cwd=ROOT) -> tuple[float, float]:
-    """(wall seconds, peak resident MB) of one child process, which must succeed."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    start = time.perf_counter()
-    done = subprocess.run(args, cwd=cwd, env=ENV, capture_output=True, text=True)
-    took = time.perf_counter() - start
-    if done.returncode != 0:
-        raise SystemExit(f"{' '.join(map(str, args))} failed: {done.stderr.strip()[-400:]}")
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    # ru_maxrss of the children is the largest so far: only a new maximum is this child's.
-    return took, (peak if peak > before else float("nan")) / 1024.0
+    """(wall seconds, peak resident MB) of one child process, which must succeed.
+
+    The peak is the child's own VmHWM (its address space after exec), read every 20 ms until
+    it exits (the last reading is at most 20 ms before the end). ``ru_maxrss`` would not do:
+    a child started from this process inherits this process's high-water mark at exec.
+    """
+    with tempfile.TemporaryFile("w+") as log:
+        start = time.perf_counter()
+        proc = subprocess.Popen(args, cwd=cwd, env=ENV, stdout=subprocess.DEVNULL, stderr=log,
+                                text=True)
+        peak = float("nan")
+        while proc.poll() is None:
+            now = _hwm_mb(proc.pid)
+            if now == now:
+                peak = now if peak != peak else max(peak, now)
+            time.sleep(0.02)
+        took = time.perf_counter() - start
+        log.seek(0)
+        err = log.read()
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, args))} failed: {err.strip()[-400:]}")
+    return took, peak
 
 
 def median_time(args: list[str], runs: int = 3) -> float:
@@ -69,11 +93,12 @@ def row(rows, what, value, unit, yardstick, ratio, target, ok):
 
 
 def estimate_rows(rows, folder: Path, samples: int) -> None:
-    from bench_estimate import big_file
-
     path = folder / "big.h5"
-    big_file(path, samples)
-    # The peak memory first, from a fresh child (ru_maxrss of the children only grows).
+    # The file is written by a child too: a child forked from a process holding the file's
+    # arrays would count them in its own peak memory.
+    child([sys.executable, "-c", f"import sys; sys.path.insert(0, {str(HERE)!r}); "
+           f"from bench_estimate import big_file; from pathlib import Path; "
+           f"big_file(Path({str(path)!r}), {samples})"])
     took, peak = child([*SOFTLAB, "estimate", str(path), "--model", "all", "--json"])
     row(rows, f"estimate big.h5 --model all, {samples:,} samples", took, "s", "target 10 s",
         took / 10.0, "<= 10 s", took <= 10.0)
@@ -182,19 +207,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=1_000_000)
     ap.add_argument("--record-seconds", type=float, default=200.0)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--only", default="", help="comma-separated rows to measure: estimate, "
+                    "rod, record, calibrate, demo, startup (default: all)")
     args = ap.parse_args(argv)
+    only = {x.strip() for x in args.only.split(",") if x.strip()}
+
+    def want(name: str) -> bool:
+        return not only or name in only
+
     if args.quick:
         args.samples, args.record_seconds = 100_000, 20.0
     load = os.getloadavg()
     rows: list = []
     with tempfile.TemporaryDirectory(prefix="bench-lab-scale-") as tmp:
         folder = Path(tmp)
-        estimate_rows(rows, folder, args.samples)
-        rod_rows(rows)
-        record_rows(rows, folder, args.record_seconds)
-        calibrate_row(rows, folder)
-        demo_row(rows, folder)
-        startup_rows(rows, folder)
+        for name, measure in (("estimate", lambda: estimate_rows(rows, folder, args.samples)),
+                              ("rod", lambda: rod_rows(rows)),
+                              ("record", lambda: record_rows(rows, folder,
+                                                             args.record_seconds)),
+                              ("calibrate", lambda: calibrate_row(rows, folder)),
+                              ("demo", lambda: demo_row(rows, folder)),
+                              ("startup", lambda: startup_rows(rows, folder))):
+            if want(name):
+                measure()
     print(f"{platform.node()}: {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}"
           f", Python {platform.python_version()}; load average before "
           f"{', '.join(f'{x:.1f}' for x in load)}, after "
