@@ -1,12 +1,12 @@
 """The session file: one HDF5 file per run (``docs/format.md`` is the reference).
 
 Writing is crash-safe by construction: every group, dataset and static attribute is created and
-flushed before the first sample; samples are appended in batches to chunked, resizable datasets
-(deflate after the byte shuffle, :data:`COMPRESSION`); the file is flushed at least once a
-second and fsynced every few seconds and on close. A process killed mid-run leaves a file that
-reads, missing at most the last second. A clean close writes the stop record (``exit_status``,
-``stop_reason``, ``samples``); a file without one is an incomplete run — readable, flagged,
-never an error.
+flushed before the first sample; samples are appended in batches to chunked, resizable,
+uncompressed datasets (:data:`COMPRESSION` can turn on deflate, at the cost of crash safety);
+the file is flushed at least once a second and fsynced every few seconds and on close. A
+process killed mid-run leaves a file that reads, missing at most the last second. A clean close
+writes the stop record (``exit_status``, ``stop_reason``, ``samples``); a file without one is
+an incomplete run — readable, flagged, never an error.
 """
 
 from __future__ import annotations
@@ -53,11 +53,12 @@ WRITE_INTERVAL_S = 0.1   # buffered rows reach HDF5 at least this often (wall cl
 WRITE_ROWS = 16384       # ... or as soon as this many rows are waiting
 FLUSH_INTERVAL_S = 0.5   # File.flush() at least this often: a crash loses at most ~0.6 s
 FSYNC_INTERVAL_S = 5.0
-#: Lossless filter of the numeric datasets (streams, wire bytes): HDF5's own deflate after the
-#: byte shuffle, which MATLAB, HDFView and every HDF5 build read without plugins; the level is
-#: the measured trade-off of docs/format.md ("Compression"). None: uncompressed (the files of
-#: softlab before it, which read the same).
-COMPRESSION: tuple[str, int | None] | None = ("gzip", 1)
+#: Lossless filter of the numeric datasets (streams, wire bytes), e.g. ``("gzip", 1)``: HDF5's
+#: own deflate after the byte shuffle, which MATLAB, HDFView and every HDF5 build read without
+#: plugins (level 1: the measured trade-off of docs/format.md, "Compression"). **Off (None) by
+#: default**: files killed with SIGKILL while compressed chunks were being rewritten were
+#: unreadable in 5 of 24 kills (docs/reliability.md); uncompressed chunks never move.
+COMPRESSION: tuple[str, int | None] | None = None
 
 
 def _utc_now() -> str:

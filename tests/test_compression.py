@@ -1,5 +1,6 @@
-"""Session files are compressed losslessly with HDF5's own deflate + shuffle (readable by MATLAB
-and HDFView without plugins); files written before, uncompressed, read and replay the same."""
+"""With ``store.COMPRESSION`` set, session files are compressed losslessly with HDF5's own
+deflate + shuffle (readable by MATLAB and HDFView without plugins); uncompressed files (the
+default, and every file written before) read and replay the same."""
 
 from __future__ import annotations
 
@@ -30,12 +31,16 @@ def _record(path):
         assert record(dev, path, 4.0, 500.0).exit_status == "ok"
 
 
+LEVEL = 1
+
+
 def test_a_recording_is_compressed_losslessly(tmp_path, monkeypatch):
     packed, plain = tmp_path / "packed.h5", tmp_path / "plain.h5"
-    level = store.COMPRESSION[1]
-    _record(packed)
-    monkeypatch.setattr(store, "COMPRESSION", None)
+    level = LEVEL
+    assert store.COMPRESSION is None            # off by default (crash safety)
     _record(plain)
+    monkeypatch.setattr(store, "COMPRESSION", ("gzip", LEVEL))
+    _record(packed)
     a, b = _datasets(packed), _datasets(plain)
     assert set(a) == set(b)
     numeric = [n for n, v in a.items() if v[0].dtype.kind in "uif"]
@@ -51,7 +56,9 @@ def test_a_recording_is_compressed_losslessly(tmp_path, monkeypatch):
     assert packed.stat().st_size < 0.7 * plain.stat().st_size
 
 
-def test_an_old_uncompressed_file_reads_and_replays_into_a_compressed_one(tmp_path):
+def test_an_old_uncompressed_file_reads_and_replays_into_a_compressed_one(tmp_path,
+                                                                           monkeypatch):
+    monkeypatch.setattr(store, "COMPRESSION", ("gzip", LEVEL))
     source = REPLAYS / "lvpcc-joint-configs.h5"
     old = _datasets(source)
     assert all(v[1] is None for v in old.values())          # written before compression

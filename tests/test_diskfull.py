@@ -18,9 +18,6 @@ from softlab.store import ColumnSpec, SessionReader, SessionWriter
 from .conftest import ROOT
 
 VSIM = "sim://sperling-arm?seed=1&clock=virtual"
-#: bytes: the writer reserves room for its rows uncompressed (whole chunks), so this stops the
-#: 60 s recording (0.33 MB compressed) after a few thousand samples
-LIMIT = 2_000_000
 
 
 def _record(path, preexec=None):
@@ -53,20 +50,20 @@ def test_the_file_size_limit_ends_the_recording_cleanly(tmp_path):
     path = tmp_path / "full.h5"
 
     def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (LIMIT, LIMIT))
+        resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, 3_000_000))
 
     proc = _record(path, limit)
     s = _check_stopped_cleanly(proc, path)
-    assert path.stat().st_size <= LIMIT
+    assert path.stat().st_size <= 3_000_000
     assert s["samples"] < 12000  # it did stop early
 
 
 def test_a_full_tmpfs_ends_the_recording_cleanly(tmp_path):
-    """A real ENOSPC on a 2 MB tmpfs (needs mount permission: CI runs as root)."""
+    """A real ENOSPC on a 3 MB tmpfs (needs mount permission: CI runs as root)."""
     mnt = tmp_path / "mnt"
     mnt.mkdir()
     try:
-        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)],
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)],
                        check=True, capture_output=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         pytest.skip("mounting a tmpfs is not permitted here")
