@@ -15,6 +15,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import StrictOpt
+
 MM = 1e3
 
 
@@ -34,6 +36,41 @@ def _axes(values: dict | None, fmt, axes) -> str:
 
 def _flags(counts: dict) -> str:
     return ", ".join(f"{k} {v:,}" for k, v in counts.items() if k != "nominal" and v)
+
+
+#: What to do about a model's most common flag, in the warning of a mostly flagged result.
+FLAG_ADVICE = {
+    "out_of_range": "the sensors read outside the calibrated range: calibrate over the range "
+                    "this recording uses (e.g. a calibration that includes the resting arm)",
+    "slack": "a tendon was slack: record with the tendons taut",
+    "length_range": "the lengths left the model's range: calibrate over the range used",
+    "angle_range": "the angles left the model's range",
+}
+
+
+def flagged_warnings(report, most: float | None = None) -> list[str]:
+    """One line per model whose result rests mostly (over ``most``, by default
+    :data:`~softlab.commands.ui.FLAGGED_MOST`) on flagged samples: the share, the flags, what to
+    do. Also in ``--json`` as ``warnings``."""
+    from softlab.commands.ui import FLAGGED_MOST
+
+    most = FLAGGED_MOST if most is None else most
+    lines = []
+    for r in report.results:
+        if r.skipped is not None or not r.metrics.get("samples"):
+            continue
+        n = r.metrics["samples"]
+        counts = r.metrics["flags"]
+        flagged = n - counts.get("nominal", n)
+        if flagged <= most * n:
+            continue
+        named = {k: v for k, v in counts.items() if k != "nominal" and v}
+        top = max(named, key=named.get) if named else None
+        advice = FLAG_ADVICE.get(top, f"see the '{top}' flag in docs/estimate.md")
+        lines.append(f"{r.model}: {flagged:,} of {n:,} samples ({100.0 * flagged / n:.0f} %) "
+                     f"are flagged ({_flags(counts)}); its errors are not a sound result: "
+                     f"{advice}")
+    return lines
 
 
 def leaderboard(report) -> Table:
@@ -98,6 +135,10 @@ def _print_report(report, console) -> None:
         console.print(f"estimates written to {report.output}", highlight=False)
     for p in report.plots:
         console.print(f"plot: {p}", highlight=False)
+    from softlab.commands.ui import warn
+
+    for line in flagged_warnings(report):
+        warn(console, line)
 
 
 def register(app: typer.Typer) -> None:
@@ -123,6 +164,7 @@ def register(app: typer.Typer) -> None:
         output_filter_hz: Annotated[float | None, typer.Option(
             "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (seed 002: "
             "0.5, a 50th-order zero-phase FIR).")] = None,
+        strict: StrictOpt = False,
     ) -> None:
         """Estimate the robot's shape in every sample and compare it with the ground truth.
 
@@ -132,16 +174,20 @@ def register(app: typer.Typer) -> None:
 
         Example: softlab estimate run.h5 --model all --plot figures/ -o run-estimated.h5
         """
-        from softlab.commands.ui import out
+        from softlab.commands.ui import err, finish_unsound, out, warn
         from softlab.protocols.estimate import estimate_session
 
         report = estimate_session(file, model, output=output, force=force,
                                   calibration=calibration, plot_dir=plot,
                                   output_filter_hz=output_filter_hz)
+        warnings = flagged_warnings(report)
         if as_json:
-            print(json.dumps(report.to_json(), indent=2))
-            return
-        _print_report(report, out)
+            print(json.dumps({**report.to_json(), "warnings": warnings}, indent=2))
+            for line in warnings:
+                warn(err, line)
+        else:
+            _print_report(report, out)
+        finish_unsound(warnings, strict)
 
     @app.command("record-protocol")
     def record_protocol(

@@ -15,9 +15,12 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from softlab.commands.ui import StrictOpt
 from softlab.errors import BadInput
 
 DEFAULT_DEVICE = "sim://sperling-arm"
+#: ``move --tip-tolerance``: a tracked tip further than this from its targets (RMS) warns.
+DEFAULT_TIP_TOLERANCE_MM = 5.0
 
 
 def _default_output(protocol: str) -> Path:
@@ -128,10 +131,47 @@ def _print_points(console, result) -> None:
         console.print(f"[yellow]not reached: {', '.join(missed)}[/yellow] (the counters did not "
                       "arrive in the time allowed: a motor stalled, e.g. at the arm's stop, or "
                       "was too slow)")
-    console.print(f"reached {s['reached']}/{s['targets']}; tracking RMSE "
-                  f"{_mm(rmse)} mm; IK residual {s['model_residual_m']:.2e} m; "
-                  f"median solve {s['solve_time_s'] * 1e6:.0f} µs per target "
-                  f"({plan.model})")
+    tracked = ("no tracker in this session" if rmse is None
+               else f"tracked tip error RMSE {_mm(rmse)} mm")
+    console.print(f"reached by the counters {s['reached']}/{s['targets']}; {tracked}; IK "
+                  f"residual {s['model_residual_m']:.2e} m; median solve "
+                  f"{s['solve_time_s'] * 1e6:.0f} µs per target ({plan.model})",
+                  highlight=False)
+
+
+def move_warnings(summary: dict[str, Any], tolerance_m: float) -> list[str]:
+    """What makes a move unsound: targets the counters did not reach, and a tracked tip that
+    missed the targets by more than ``tolerance_m`` RMS (the counters arrived, the tip did not:
+    the open-loop model is off for this arm)."""
+    lines = []
+    missed = summary["targets"] - summary["reached"]
+    if missed:
+        lines.append(f"{missed} of {summary['targets']} targets not reached by the counters")
+    rmse = summary.get("tracking_rmse_m")
+    if rmse is not None and rmse > tolerance_m:
+        lines.append(f"the tracked tip missed the targets by {rmse * 1000:.1f} mm RMS (over "
+                     f"{tolerance_m * 1000:g} mm) although the counters reached "
+                     f"{summary['reached']}/{summary['targets']}: the open-loop model does not "
+                     "match this arm (calibrate, or close the loop)")
+    return lines
+
+
+def control_warnings(summary: dict[str, Any]) -> list[str]:
+    """What makes a control run unsound: a loop that never settled (2 % band) within the run,
+    by the controller's measurement or, where the simulator knows it, by the true length."""
+    lines: list[str] = []
+    if not summary.get("steps"):
+        return lines  # no step to settle
+    tendons = ", ".join(summary["tendons"])
+    if summary.get("settling_time_s") is None:
+        lines.append(f"{tendons}: the controller's measurement did not settle (2 % band) "
+                     "within the run: lengthen --duration or retune --kp/--ki")
+    if "truth_settling_time_s" in summary and summary.get("truth_settling_time_s") is None:
+        sse = summary.get("truth_steady_state_error_m")
+        off = "" if sse is None else f", {sse * 1000:.2f} mm off at the end"
+        lines.append(f"{tendons}: the true tendon length did not settle (2 % band) within the "
+                     f"run{off}, whatever the measurement ({summary['measurement']}) says")
+    return lines
 
 
 def _counters_now(dev, tr):
@@ -176,6 +216,10 @@ def register(app: typer.Typer) -> None:
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="PNG of the targets, reached and tracked tip, in 3-D and over "
             "time.")] = None,
+        tip_tolerance: Annotated[float, typer.Option(
+            "--tip-tolerance", help="Warn when the tracked tip misses the targets by more "
+            "than this RMS, mm.")] = DEFAULT_TIP_TOLERANCE_MM,
+        strict: StrictOpt = False,
     ) -> None:
         """Move the tip to a target, or along a trajectory, by inverse kinematics (open loop).
 
@@ -187,7 +231,15 @@ def register(app: typer.Typer) -> None:
         """
         from dataclasses import replace
 
-        from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
+        from softlab.commands.ui import (
+            LiveDisplay,
+            err,
+            finish_run,
+            finish_unsound,
+            out,
+            print_result,
+            warn,
+        )
         from softlab.device import open_device
         from softlab.protocols import move as mv
         from softlab.store import check_output
@@ -230,11 +282,16 @@ def register(app: typer.Typer) -> None:
             from softlab.plots.figures import move_figure
 
             err.print(f"move plot: {move_figure(output, plot, force=force)}")
+        warnings = move_warnings(result.summary, tip_tolerance / 1000.0)
         if as_json:
-            print(json.dumps(json_safe({**result.summary, "session": str(output)}), indent=2))
+            print(json.dumps(json_safe({**result.summary, "session": str(output),
+                                        "warnings": warnings}), indent=2))
         else:
             _print_points(out, result)
+        for line in warnings:
+            warn(err, line)
         finish_run(result.run)
+        finish_unsound(warnings, strict)
 
     @app.command()
     def control(
@@ -291,6 +348,7 @@ def register(app: typer.Typer) -> None:
             "--no-wire", help="Do not keep the raw wire traffic.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")]
         = False,
+        strict: StrictOpt = False,
     ) -> None:
         """Closed-loop PI control of tendon length(s), with step-response metrics.
 
@@ -303,7 +361,15 @@ def register(app: typer.Typer) -> None:
         Example: softlab control --device sim://sperling-arm --tendon 1 --step -0.01
         --duration 3
         """
-        from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
+        from softlab.commands.ui import (
+            LiveDisplay,
+            err,
+            finish_run,
+            finish_unsound,
+            out,
+            print_result,
+            warn,
+        )
         from softlab.device import open_device
         from softlab.models import ik
         from softlab.protocols import control as pc
@@ -380,11 +446,15 @@ def register(app: typer.Typer) -> None:
             plot_path = plot or output.with_suffix(".png")
             plot_step_response(result, plot_path)
             summary["plot"] = str(plot_path)
+        warnings = control_warnings(summary)
         if as_json:
-            print(json.dumps(json_safe(summary), indent=2))
+            print(json.dumps(json_safe({**summary, "warnings": warnings}), indent=2))
         else:
             _print_control(out, summary)
+        for line in warnings:
+            warn(err, line)
         finish_run(result.run)
+        finish_unsound(warnings, strict)
 
 
 def _print_control(console, s: dict[str, Any]) -> None:
@@ -398,6 +468,9 @@ def _print_control(console, s: dict[str, Any]) -> None:
     def sec(v):
         return "—" if v is None else f"{v:.3f} s"
 
+    def settled(v):
+        return "[yellow]did not settle[/yellow]" if v is None else f"{v:.3f} s"
+
     def pct(v):
         return "—" if v is None else f"{v * 100:.1f} %"
 
@@ -406,7 +479,7 @@ def _print_control(console, s: dict[str, Any]) -> None:
 
     for label, key, fmt in (("rise time (10-90 %)", "rise_time_s", sec),
                             ("overshoot", "overshoot", pct),
-                            ("settling time (2 %)", "settling_time_s", sec),
+                            ("settling time (2 %)", "settling_time_s", settled),
                             ("steady-state error", "steady_state_error_m", mm)):
         row = [label, fmt(s.get(key))]
         if has_truth:

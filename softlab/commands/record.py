@@ -53,11 +53,35 @@ def inspect(
     out.print(t)
 
 
+DEFAULT_DURATION_S = 10.0
+
+
+def replay_duration(device: str) -> float | None:
+    """How long a ``replay://FILE`` device plays: up to its file's last sample plus one second,
+    so that the run ends at the end of the file ("the replay ended"); None for any other device
+    or a file that cannot be read (opening the device then says why)."""
+    from softlab.errors import SoftlabError
+    from softlab.store import SessionReader, url_path
+
+    path = url_path(device)
+    if path is None:
+        return None
+    try:
+        with SessionReader(path) as reader:
+            n = reader.stream_length("samples")
+            last = reader.stream("samples", ["host_time"], n - 1, n)["host_time"] if n else ()
+    except SoftlabError:
+        return None
+    return max(0.0, float(last[-1])) + 1.0 if len(last) else None
+
+
 def record(
     output: Annotated[Path, typer.Option("--output", "-o", help="Session file to write (.h5).")],
     device: DeviceOpt = "sim://sperling-arm",
     rig: RigOpt = None,
-    duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
+    duration: Annotated[float | None, typer.Option(
+        "--duration", help="Recording length, s (default 10 s; a replay:// device: to the end "
+        "of its file).")] = None,
     rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz (1-2000).")] = 100.0,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")] = False,
     no_wire: Annotated[bool, typer.Option("--no-wire",
@@ -78,6 +102,8 @@ def record(
     from softlab.protocols import record as rec
     from softlab.store import SessionReader, check_output
 
+    if duration is None:
+        duration = replay_duration(device) or DEFAULT_DURATION_S
     rec.check_parameters(duration, rate)
     check_output(output, force)
     cal = None

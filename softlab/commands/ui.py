@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from softlab.errors import SoftlabError
 
@@ -15,6 +16,15 @@ out = Console()
 err = Console(stderr=True)
 
 EXIT_INTERRUPTED = 130
+#: ``--strict``: a result that is not sound (mostly flagged samples, a target missed by the
+#: tracker, a loop that never settled) exits 4 instead of 0, after the report is printed.
+EXIT_UNSOUND = 4
+#: A result built on more than this share of flagged samples is said to be unsound.
+FLAGGED_MOST = 0.5
+
+StrictOpt = Annotated[bool, typer.Option(
+    "--strict/--no-strict", help="Exit with code 4 when the result is not sound (mostly "
+    "flagged samples, missed targets, no settling); the report is printed either way.")]
 
 # --- record ---------------------------------------------------------------------------------
 DeviceOpt = Annotated[str, typer.Option(
@@ -84,6 +94,18 @@ def print_result(result, output: Path) -> None:
               soft_wrap=True)
 
 
+def warn(console: Console, text: str) -> None:
+    """One highlighted line a person cannot miss: the result printed above is not sound."""
+    console.print(f"[bold yellow]warning[/bold yellow]: {escape(text)}", soft_wrap=True,
+                  highlight=False)
+
+
+def finish_unsound(warnings: list[str], strict: bool) -> None:
+    """After the report: with ``--strict``, any warning about the result exits 4."""
+    if strict and warnings:
+        raise typer.Exit(EXIT_UNSOUND)
+
+
 def finish_run(result) -> None:
     if result.exit_status == "interrupted":
         from softlab import signals
@@ -95,5 +117,5 @@ def finish_run(result) -> None:
         raise result.error  # an unexpected bug: main() prints it in one line (or --debug)
 
 
-__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "LiveDisplay", "RigOpt", "err", "finish_run", "out",
-           "print_result"]
+__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "EXIT_UNSOUND", "FLAGGED_MOST", "LiveDisplay", "RigOpt",
+           "StrictOpt", "err", "finish_run", "finish_unsound", "out", "print_result", "warn"]

@@ -33,6 +33,10 @@ def resolve(spec: str | os.PathLike, what: str = "protocol file") -> Path:
         known = ", ".join(builtin_protocols()) or "none"
         raise BadInput(f"no protocol file '{spec}' (built-in protocols: {known})")
     if not path.is_file():
+        if not path.exists() and path.suffix == ".toml" \
+                and (PROTOCOLS_DIR / path.name).is_file():
+            raise BadInput(f"{what} '{path}' does not exist; a built-in protocol has that "
+                           f"name: give it as '{path.stem}'")
         raise BadInput(f"{what} '{path}' does not exist")
     return path
 

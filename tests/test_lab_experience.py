@@ -1,0 +1,126 @@
+"""What a lab sees (issue 22): results that warn (and ``--strict``), replays to the end of the
+file, the hint for a built-in protocol given as a missing path."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from softlab.commands.motion import control_warnings, move_warnings
+from softlab.store import SessionReader
+
+from .conftest import REPLAYS, assert_one_line_error
+
+ARM_REPLAY = REPLAYS / "sperling-arm-pull.h5"
+
+
+# --- results built on flagged samples warn; --strict exits 4 ---------------------------------
+def _fake_calibration(monkeypatch, outside: float):
+    """A calibration whose lengths are the true ones, with the first ``outside`` share of the
+    samples outside its range (the cc model flags those ``out_of_range``)."""
+    from softlab.protocols import estimate as protocol
+
+    with SessionReader(ARM_REPLAY) as r:
+        truth = r.stream("truth")
+    first_inside = truth["t"][int(np.ceil(outside * len(truth["t"])))]
+
+    class Fake:
+        def check_rig(self, rig):
+            pass
+
+        def apply(self, samples):
+            n = len(samples["t"])
+            lengths = {f"stretch{i}": truth[f"sensor_length{i}"][:n] for i in (1, 2, 3)}
+            inside = samples["t"] >= first_inside
+            return SimpleNamespace(lengths=lengths, in_range={k: inside for k in lengths},
+                                   reference={})
+
+    monkeypatch.setattr(protocol, "load_calibration", lambda path, rig: Fake())
+
+
+def test_a_result_mostly_on_flagged_samples_warns_and_strict_exits_4(cli, monkeypatch):
+    with SessionReader(ARM_REPLAY) as r:
+        n = r.stream_length("samples")
+    _fake_calibration(monkeypatch, 0.75)
+    result = cli("estimate", ARM_REPLAY, "--model", "cc", "--calibration", "cal.h5")
+    assert result.code == 0, result
+    flagged = int(np.ceil(0.75 * n))
+    text = " ".join(result.out.split())
+    assert f"warning: cc: {flagged:,} of {n:,} samples" in text
+    assert "calibrate over the range" in text
+    strict = cli("estimate", ARM_REPLAY, "--model", "cc", "--calibration", "cal.h5",
+                 "--strict", "--json")
+    assert strict.code == 4, strict
+    report = json.loads(strict.out)
+    (m,) = report["models"]
+    assert m["flags"]["out_of_range"] == flagged
+    assert report["warnings"] and report["warnings"][0].startswith("cc: ")
+    assert "warning" in strict.err
+
+
+def test_a_result_mostly_on_nominal_samples_does_not_warn(cli, monkeypatch):
+    _fake_calibration(monkeypatch, 0.25)
+    result = cli("estimate", ARM_REPLAY, "--model", "cc", "--calibration", "cal.h5",
+                 "--strict", "--json")
+    assert result.code == 0, result
+    assert json.loads(result.out)["warnings"] == []
+
+
+def test_move_warnings_name_the_counters_and_the_tracked_error():
+    summary = {"targets": 12, "reached": 12, "tracking_rmse_m": 0.0176}
+    (line,) = move_warnings(summary, 0.005)
+    assert "17.6 mm RMS" in line and "12/12" in line
+    assert move_warnings({**summary, "tracking_rmse_m": 0.004}, 0.005) == []
+    assert move_warnings({**summary, "tracking_rmse_m": None}, 0.005) == []
+    (line,) = move_warnings({**summary, "reached": 10, "tracking_rmse_m": None}, 0.005)
+    assert line.startswith("2 of 12 targets not reached by the counters")
+
+
+def test_control_that_never_settles_says_so_and_strict_exits_4(cli, tmp_path):
+    out = tmp_path / "c.h5"
+    result = cli("control", "--device", "sim://sperling-arm?clock=virtual&seed=1", "--tendon",
+                 "1", "--step", "-0.01", "--duration", "1", "--no-plot", "-o", out, "--json",
+                 "--strict")
+    assert result.code == 4, result
+    summary = json.loads(result.out)
+    assert summary["truth_settling_time_s"] is None  # the true length never entered 2 %
+    assert any("true tendon length did not settle" in w for w in summary["warnings"])
+    assert "did not settle" in " ".join(result.err.split())
+    assert control_warnings({**summary, "steps": []}) == []
+
+
+# --- replays run to the end of their file ----------------------------------------------------
+def test_a_replay_records_to_the_end_of_its_file(cli, tmp_path):
+    source = tmp_path / "long.h5"
+    assert cli("record", "-d", "sim://sperling-arm?clock=virtual&seed=3", "--duration", "12",
+               "--rate", "50", "-o", source).code == 0
+    copy = tmp_path / "copy.h5"
+    result = cli("record", "-d", f"replay://{source}?clock=virtual", "-o", copy)
+    assert result.code == 0, result
+    assert "the replay ended" in result.err
+    with SessionReader(source) as a, SessionReader(copy) as b:
+        assert b.stream_length() == a.stream_length() == 600
+        np.testing.assert_array_equal(b.stream("samples", ["stretch1"])["stretch1"],
+                                      a.stream("samples", ["stretch1"])["stretch1"])
+    short = tmp_path / "short.h5"
+    assert cli("record", "-d", f"replay://{source}?clock=virtual", "--duration", "3", "-o",
+               short).code == 0
+    with SessionReader(short) as r:
+        assert r.stream_length() == pytest.approx(150, abs=1)
+
+
+# --- a built-in protocol given as a missing path gets the hint ----------------------------------
+@pytest.mark.parametrize("args", [
+    ["calibrate", "-p", "protocols/sperling-cycles.toml", "-o", "cal.h5"],
+    ["record-protocol", "protocols/lvpcc-56.toml", "-o", "x.h5"],
+    ["move", "--trajectory", "protocols/circle.toml"],
+    ["steer", "protocols/growing-steering.toml", "-o", "s.h5"],
+])
+def test_a_missing_protocol_path_names_the_builtin(cli, tmp_path, monkeypatch, args):
+    monkeypatch.chdir(tmp_path)
+    stem = args[2 if args[0] in ("calibrate", "move") else 1].split("/")[-1][:-5]
+    assert_one_line_error(cli(*args), 2, "does not exist", f"give it as '{stem}'")
+    assert not list(tmp_path.iterdir())
