@@ -51,6 +51,15 @@ for _module in available_modules():
 
 
 # --- entry point ----------------------------------------------------------------------------
+def _flag_value_hint(args: list[str]) -> str:
+    """``--force true``: a flag is on by being there (``--force``), off by leaving it out (or
+    by its negative, ``--no-force``, where it has one)."""
+    for before, arg in zip(args, args[1:], strict=False):
+        if before.startswith("--") and arg.lower() in ("true", "false", "yes", "no", "1", "0"):
+            return f"; {before} is a flag and takes no value: give {before} alone, or leave it out"
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; map errors to one line and an exit code."""
     args = sys.argv[1:] if argv is None else argv
@@ -90,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
             ctx = getattr(exc, "ctx", None)
             path = getattr(ctx, "command_path", "softlab") if ctx is not None else "softlab"
             message = " ".join(exc.format_message().split())
+            if "unexpected extra argument" in message:
+                message += _flag_value_hint(args)
             print(f"softlab: error: {message} (see: {path} --help)", file=sys.stderr)
             return code
         if debug:

@@ -124,3 +124,35 @@ def test_a_missing_protocol_path_names_the_builtin(cli, tmp_path, monkeypatch, a
     stem = args[2 if args[0] in ("calibrate", "move") else 1].split("/")[-1][:-5]
     assert_one_line_error(cli(*args), 2, "does not exist", f"give it as '{stem}'")
     assert not list(tmp_path.iterdir())
+
+
+# --- boolean options are flags, shown without a value ------------------------------------------
+def _commands():
+    import typer
+
+    from softlab.cli import app
+
+    root = typer.main.get_command(app)
+    out = []
+    for name, cmd in root.commands.items():
+        subs = getattr(cmd, "commands", None)
+        out += [[name, sub] for sub in subs] if subs else [[name]]
+    return out
+
+
+def test_no_option_shows_a_bool_value_and_force_has_its_negative(cli, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")
+    commands = _commands()
+    assert len(commands) > 20
+    for words in commands:
+        result = cli(*words, "--help")
+        assert result.code == 0, (words, result)
+        assert "<bool>" not in result.out, words
+    help_text = cli("record", "--help").out
+    assert "--no-force" in help_text and "--json" in help_text
+
+
+def test_a_flag_given_a_value_is_one_line_naming_the_flag(cli, tmp_path):
+    result = cli("record", "-o", tmp_path / "x.h5", "--force", "true")
+    assert_one_line_error(result, 2, "--force is a flag and takes no value")
+    assert not (tmp_path / "x.h5").exists()

@@ -207,7 +207,8 @@ def register(app: typer.Typer) -> None:
         = False,
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="Write PNG figures into this folder.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite existing outputs.")]
         = False,
         no_wire: Annotated[bool, typer.Option("--no-wire",
                                               help="Do not keep the raw wire traffic.")] = False,

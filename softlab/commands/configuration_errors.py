@@ -32,7 +32,8 @@ def register(app: typer.Typer) -> None:
             "--shown", help="Configurations in the figure (seed 000 shows 28 of 56).")] = 28,
         calibration: Annotated[Path | None, typer.Option(
             "--calibration", help="A calibration file for resistive sensors.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the plot.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the plot.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:

@@ -203,7 +203,7 @@ def register(app: typer.Typer) -> None:
             "for softlab estimate --model discs.")] = False,
         no_sweep: Annotated[bool, typer.Option(
             "--no-sweep", help="Skip the free-space sweep before the trials.")] = False,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the file's summary as JSON.")] = False,
@@ -266,7 +266,7 @@ def register(app: typer.Typer) -> None:
             "--plot", help="Folder for confusion.png and classifiers.png.")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and the "
                                           "classifiers.")] = 0,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing model file.")] = False,
         as_json: Annotated[bool, typer.Option(
             "--json", help="Print classifier, grouped_accuracy, random_split_accuracy, labels, "
@@ -330,7 +330,7 @@ def register(app: typer.Typer) -> None:
             "--output", "-o", help="Also keep the session with its detections (.h5).")]
         = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated pushes.")] = 0,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the events as JSON.")] = False,

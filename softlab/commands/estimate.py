@@ -151,7 +151,7 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path | None, typer.Option(
             "--output", "-o", help="Write a copy of the input with the estimates added "
             "(estimates/<model>/...). The input is never modified.")] = None,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="Folder for PNG figures: overlays, error per marker, "
@@ -205,7 +205,7 @@ def register(app: typer.Typer) -> None:
             "--configurations", help="Number of configurations (default: the file's).")] = None,
         hold: Annotated[float | None, typer.Option(
             "--hold", help="Hold time per configuration, s.")] = None,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         no_wire: Annotated[bool, typer.Option("--no-wire",
                                               help="Do not keep the raw wire traffic.")] = False,

@@ -24,7 +24,8 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path | None, typer.Option(
             "--output", "-o", help="Folder (csv) or .mat file to write; default beside the "
             "input: RUN-csv/ or RUN.mat.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite existing outputs.")]
         = False,
     ) -> None:
         """Export a session for analysis without softlab (pandas, MATLAB), SI units.

@@ -66,7 +66,8 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://growing-robot[?clock=virtual], a "
             "serial port or a pyserial URL.")] = "sim://growing-robot",
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
         no_wire: Annotated[bool, typer.Option(
             "--no-wire", help="Do not keep the raw wire traffic.")] = False,
         dry_run: Annotated[bool, typer.Option(

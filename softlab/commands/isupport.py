@@ -70,7 +70,8 @@ def register(app: typer.Typer) -> None:
             "--duration", help="Override the babbling duration, s.")] = None,
         repeats: Annotated[int | None, typer.Option(
             "--repeats", help="Override the patterns' repeats.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the sessions.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the sessions.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:

@@ -205,7 +205,8 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path | None, typer.Option(
             "--output", "-o", help="Session file to write (default move-DATE-TIME.h5).")]
         = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
         no_wire: Annotated[bool, typer.Option(
             "--no-wire", help="Do not keep the raw wire traffic.")] = False,
         dry_run: Annotated[bool, typer.Option(
@@ -340,7 +341,8 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path | None, typer.Option(
             "--output", "-o", help="Session file to write (default control-DATE-TIME.h5).")]
         = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="Step-response plot (PNG); default: beside the session.")] = None,
         no_plot: Annotated[bool, typer.Option("--no-plot", help="Write no plot.")] = False,

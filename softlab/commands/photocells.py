@@ -27,7 +27,8 @@ def register(app: typer.Typer) -> None:
         initial_s: Annotated[float | None, typer.Option(
             "--initial-s", help="Seconds at the start that are the initial state (default: "
             "the settle phase before the sweep).")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:

@@ -27,7 +27,8 @@ def register(app: typer.Typer) -> None:
         = None,
         stop: Annotated[float | None, typer.Option("--stop", help="Up to this time, s.")]
         = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
     ) -> None:
         """Plot a session's channels over time: one panel per unit, the phases marked.
 

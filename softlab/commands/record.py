@@ -83,7 +83,8 @@ def record(
         "--duration", help="Recording length, s (default 10 s; a replay:// device: to the end "
         "of its file).")] = None,
     rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz (1-2000).")] = 100.0,
-    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")] = False,
+    force: Annotated[bool, typer.Option(
+        "--force/--no-force", help="Overwrite an existing output.")] = False,
     no_wire: Annotated[bool, typer.Option("--no-wire",
                                           help="Do not keep the raw wire traffic.")] = False,
     as_json: Annotated[bool, typer.Option("--json",
@@ -128,8 +129,9 @@ def demo(
     = Path("demo-output"),
     duration: Annotated[float, typer.Option("--duration", help="Recording length, s.")] = 10.0,
     clock: Annotated[str, typer.Option("--clock", help="real or virtual time.")] = "real",
-    force: Annotated[bool, typer.Option("--force", help="Overwrite the files of an earlier "
-                                        "demo in --output-dir.")] = False,
+    force: Annotated[bool, typer.Option(
+        "--force/--no-force", help="Overwrite the files of an earlier demo in --output-dir.")]
+    = False,
 ) -> None:
     """The main job on the simulated rigs, end to end: record, calibrate, estimate, move, control.
 

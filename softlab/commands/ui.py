@@ -15,6 +15,27 @@ from softlab.errors import SoftlabError
 out = Console()
 err = Console(stderr=True)
 
+
+def _flags_show_no_value() -> None:
+    """Help lists a flag (``--force``, ``--json``) without a value type: typer's rich help
+    (0.2x) prints the annotation's type for every option, so a flag read ``--force <bool>``
+    and invited ``--force true``, which the parser (rightly) refuses. The one shared place
+    every command's help goes through: an option that is a flag has no value to show."""
+    from typer.core import TyperOption
+
+    shown = getattr(TyperOption, "display_type_rich", None)
+    if shown is None or getattr(shown, "softlab_flags", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if getattr(self, "is_flag", False) else shown(self, ctx)
+
+    display_type_rich.softlab_flags = True
+    TyperOption.display_type_rich = display_type_rich
+
+
+_flags_show_no_value()
+
 EXIT_INTERRUPTED = 130
 #: ``--strict``: a result that is not sound (mostly flagged samples, a target missed by the
 #: tracker, a loop that never settled) exits 4 instead of 0, after the report is printed.
