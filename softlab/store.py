@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import time
+import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -734,6 +735,30 @@ def readable_path(path: str | os.PathLike) -> Path:
     return path
 
 
+#: The other softlab files by their root ``format`` attribute: what each is and how it is used
+#: (the message when one is given where a session is expected).
+OTHER_KINDS = {
+    "softlab-calibration": ("a calibration file (softlab calibrate)",
+                            "give it as --calibration {path} beside a session, e.g. softlab "
+                            "estimate RUN.h5 --calibration {path}; softlab inspect {path} "
+                            "shows it"),
+}
+
+
+def file_format(path: str | os.PathLike) -> str | None:
+    """The root ``format`` attribute of an HDF5 file (``softlab-session``,
+    ``softlab-calibration``), None for an HDF5 file without one or a file that is not HDF5;
+    a missing file raises the one-line SessionFileError of :func:`readable_path`."""
+    path = readable_path(path)
+    try:
+        if not h5py.is_hdf5(path):
+            return None
+        with h5py.File(path, "r") as f:
+            return _s(f.attrs["format"]) if "format" in f.attrs else None
+    except OSError:
+        return None
+
+
 def open_h5(path: str | os.PathLike) -> h5py.File:
     """Open an HDF5 file read-only, or raise a one-line SessionFileError saying why not.
 
@@ -749,6 +774,11 @@ def open_h5(path: str | os.PathLike) -> h5py.File:
         if path.suffix == PART_SUFFIX and path.stat().st_size == 0:
             raise SessionFileError(f"'{path}' is empty: its writer was killed before it "
                                    "wrote anything")
+        if zipfile.is_zipfile(path):
+            raise SessionFileError(f"'{path}' is not an HDF5 file but a zip archive, as a contact "
+                                   "model (softlab train-contact) is: use one as softlab "
+                                   f"detect-contact --model {path}; softlab inspect {path} "
+                                   "shows it")
         raise SessionFileError(f"'{path}' is not an HDF5 file")
     try:
         return h5py.File(path, "r")
@@ -792,6 +822,10 @@ class SessionReader:
             if isinstance(fmt, bytes):
                 fmt = fmt.decode()
             if fmt != FORMAT:
+                if fmt in OTHER_KINDS:
+                    kind, use = OTHER_KINDS[fmt]
+                    raise SessionFileError(f"'{self.path}' is {kind}, not a session: "
+                                           + use.format(path=self.path))
                 raise SessionFileError(f"'{self.path}' is an HDF5 file but not a softlab session "
                                        "(no 'format' attribute saying softlab-session)")
             version = int(self.file.attrs.get("format_version", 0))

@@ -156,3 +156,111 @@ def test_a_flag_given_a_value_is_one_line_naming_the_flag(cli, tmp_path):
     result = cli("record", "-o", tmp_path / "x.h5", "--force", "true")
     assert_one_line_error(result, 2, "--force is a flag and takes no value")
     assert not (tmp_path / "x.h5").exists()
+
+
+# --- every softlab file kind: inspect shows it, others name it; export writes every group -------
+def _calibration_file(path):
+    from softlab.formats.calibration import save_calibration
+    from softlab.numerics.calibration import Calibration, Curve, SensorCalibration
+
+    sensors = [SensorCalibration(
+        sensor=f"stretch{i}", kind="poly", reference=f"sensor_length{i}",
+        curve=Curve.from_power([2e-5, 0.12], (3000.0, 4000.0)),
+        quality={"r2": 0.99, "residual_rmse_m": 4e-4},
+        range={"resistance_ohm": [3000.0, 4000.0], "length_m": [0.18, 0.2]},
+    ) for i in (1, 2, 3)]
+    cal = Calibration(rig="sperling-arm", sensors=sensors, protocol="sperling-cycles")
+    r = np.linspace(3000.0, 4000.0, 7)
+    cal.points = {s.sensor: {"resistance_ohm": r, "length_m": s.curve(r)} for s in sensors}
+    return save_calibration(cal, path)
+
+
+def test_inspect_shows_the_rate_achieved_and_each_channels_range(cli, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")
+    summary = json.loads(cli("inspect", ARM_REPLAY, "--json").out)
+    with SessionReader(ARM_REPLAY) as r:
+        samples, truth = r.stream("samples"), r.stream("truth")
+    t = samples["t"]
+    assert summary["rate_hz"] == pytest.approx((len(t) - 1) / (t[-1] - t[0]), rel=1e-12)
+    for name in summary["channels"]:
+        assert summary["channel_ranges"][name] == [float(np.min(samples[name])),
+                                                   float(np.max(samples[name]))]
+    assert summary["channel_ranges"]["truth/tip_z"][1] == float(np.max(truth["tip_z"]))
+    text = cli("inspect", ARM_REPLAY).out
+    assert "rate achieved" in text and f"{summary['rate_hz']:.2f} Hz" in text
+    lo_mm = summary["channel_ranges"]["truth/tip_z"][0] * 1000
+    assert f"{lo_mm:.6g}" in text  # lengths shown in mm
+
+
+def test_a_calibration_file_is_named_where_a_session_is_expected(cli, tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")
+    cal = _calibration_file(tmp_path / "cal.h5")
+    for command in ("estimate", "plot"):
+        assert_one_line_error(cli(command, cal), 2, "is a calibration file (softlab calibrate)",
+                              f"--calibration {cal}")
+    result = cli("inspect", cal, "--json")
+    assert result.code == 0, result
+    info = json.loads(result.out)
+    assert info["kind"] == "calibration" and info["rig"] == "sperling-arm"
+    assert [s["sensor"] for s in info["sensors"]] == ["stretch1", "stretch2", "stretch3"]
+    assert info["sensors"][0]["range"]["resistance_ohm"] == [3000.0, 4000.0]
+    text = cli("inspect", cal).out
+    assert "a calibration file" in text and "3000 – 4000" in text
+    archive = tmp_path / "model.skops"
+    import zipfile
+
+    with zipfile.ZipFile(archive, "w") as z:
+        z.writestr("schema.json", "{}")
+    assert_one_line_error(cli("estimate", archive), 2, "zip archive", "detect-contact --model")
+    assert_one_line_error(cli("inspect", archive), 2, "not a softlab contact model")
+
+
+def test_export_writes_the_estimates_and_says_what_it_left_out(cli, tmp_path):
+    from scipy.io import loadmat
+
+    est = tmp_path / "est.h5"
+    assert cli("estimate", ARM_REPLAY, "--model", "cc", "-o", est).code == 0
+    result = cli("export", est, "-o", tmp_path / "csv")
+    assert result.code == 0, result
+    table = tmp_path / "csv" / "estimates__cc.csv"
+    assert table.exists()
+    header = table.read_text().splitlines()[0].split(",")
+    assert header[:2] == ["t [s]", "flags [1]"] and "tip_z [m]" in header
+    values = np.loadtxt(table, delimiter=",", skiprows=1)
+    with SessionReader(est) as r:
+        tip = r.file["estimates/cc/tip"][()]
+        t = r.stream("samples", ["t"])["t"]
+        kappa = r.file["estimates/cc/params/kappa"][()]
+    np.testing.assert_array_equal(values[:, 0], t)  # exact: repr round trip
+    np.testing.assert_array_equal(values[:, header.index("tip_z [m]")], tip[:, 2])
+    params = (tmp_path / "csv" / "estimates__cc__params.csv").read_text().splitlines()
+    assert "kappa [1/m]" in params[0].split(",")
+    assert float(params[1].split(",")[params[0].split(",").index("kappa [1/m]")]) == kappa[0]
+    err = " ".join(result.err.split())
+    assert "not exported: wire" in err and "attributes" in err
+    mat = tmp_path / "est.mat"
+    assert cli("export", est, "-f", "mat", "-o", mat).code == 0
+    m = loadmat(mat, simplify_cells=True)
+    np.testing.assert_array_equal(m["estimates_cc"]["data"]["tip_x"], tip[:, 0])
+    assert json.loads(m["estimates_cc"]["attributes"]["metrics"])["model"] == "cc"
+
+
+def test_export_of_a_calibration_file_writes_its_points(cli, tmp_path):
+    from softlab.formats.calibration import load_calibration
+
+    cal = _calibration_file(tmp_path / "cal.h5")
+    loaded = load_calibration(cal)
+    result = cli("export", cal, "-f", "mat", "-o", tmp_path / "cal.mat")
+    assert result.code == 0, result
+    from scipy.io import loadmat
+
+    m = loadmat(tmp_path / "cal.mat", simplify_cells=True)
+    assert m["file"]["format"] == "softlab-calibration"
+    spec = json.loads(m["calibration"]["attributes"]["spec"])
+    assert spec["rig"] == loaded.rig == "sperling-arm"
+    points = m["calibration_points_stretch2"]["data"]
+    np.testing.assert_array_equal(points["length_m"], loaded.points["stretch2"]["length_m"])
+    assert cli("export", cal, "-o", tmp_path / "csv").code == 0
+    csv = np.loadtxt(tmp_path / "csv" / "calibration__points__stretch1.csv", delimiter=",",
+                     skiprows=1)
+    np.testing.assert_array_equal(csv[:, 1], loaded.points["stretch1"]["resistance_ohm"])

@@ -16,40 +16,196 @@ sim_app = typer.Typer(help="Simulated boards.", no_args_is_help=True)
 
 
 def inspect(
-    file: Annotated[Path, typer.Argument(help="A session file (.h5).")],
+    file: Annotated[Path, typer.Argument(help="A softlab file: a session (.h5, with estimates "
+                                         "or not), a calibration (.h5) or a contact model "
+                                         "(.skops).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the stable JSON summary.")] = False,
 ) -> None:
-    """Summarize a session file: rig, device, samples, losses, completeness.
+    """Summarize a softlab file: a session (rig, device, samples, the rate achieved, each
+    channel's range, losses, completeness, estimates), a calibration or a contact model.
 
-    The --json keys are stable: format, rig, device, protocol, samples, duration_s, channels,
-    lost, corrupt, complete, exit_status.
+    The --json keys of a session are stable: format, rig, device, protocol, samples,
+    duration_s, channels, lost, corrupt, complete, exit_status (and rate_hz, channel_ranges,
+    estimates); a calibration's or a contact model's start with kind.
     """
+    import zipfile
+
+    from softlab.store import file_format, readable_path
+
+    path = readable_path(file)
+    if file_format(path) == "softlab-calibration":
+        return _inspect_calibration(file, as_json)
+    if zipfile.is_zipfile(path):
+        return _inspect_contact_model(file, as_json)
+    _inspect_session(file, as_json)
+
+
+def _ranges(reader, group: str, names: list[str]) -> dict[str, list[float | None]]:
+    """Each channel's [min, max] over the finite samples (None where none is finite), in
+    blocks so a long recording is never read whole."""
+    import numpy as np
+
+    n = reader.stream_length(group)
+    lo = dict.fromkeys(names, np.inf)
+    hi = dict.fromkeys(names, -np.inf)
+    for start in range(0, n, 1 << 16):
+        block = reader.stream(group, names, start, start + (1 << 16))
+        for name in names:
+            v = np.asarray(block[name], dtype=float)
+            v = v[np.isfinite(v)]
+            if v.size:
+                lo[name] = min(lo[name], float(v.min()))
+                hi[name] = max(hi[name], float(v.max()))
+    return {k: [lo[k], hi[k]] if np.isfinite(lo[k]) else [None, None] for k in names}
+
+
+def _estimates(reader) -> dict[str, dict]:
+    """The estimates an ``estimate -o`` copy holds: per model, samples and flagged samples."""
+    import numpy as np
+
+    group = reader.file.get("estimates")
+    if group is None:
+        return {}
+    out = {}
+    for model in group:
+        flags = group[model]["flags"][:] if "flags" in group[model] else np.zeros(0, int)
+        out[model] = {"samples": int(flags.size), "flagged": int(np.count_nonzero(flags))}
+    return out
+
+
+#: How a person reads a stored unit: lengths in mm, angles in degrees (files stay SI).
+SHOWN = {"m": ("mm", 1000.0), "rad": ("°", 57.29577951308232)}
+
+
+def _shown(value: float | None, unit: str) -> str:
+    if value is None:
+        return "–"
+    return f"{value * SHOWN.get(unit, (unit, 1.0))[1] + 0.0:.6g}"  # + 0.0: no "-0"
+
+
+def _inspect_session(file: Path, as_json: bool) -> None:
+    from rich.markup import escape
+
     from softlab.store import SessionReader
 
     with SessionReader(file) as reader:
         summary = reader.summary()
         events = reader.events()
         units = reader.units("samples")
+        ranges = _ranges(reader, "samples", summary["channels"])
+        truth_units = reader.units("truth") if summary["truth"] else {}
+        ranges.update({f"truth/{k}": v for k, v in
+                       _ranges(reader, "truth", summary["truth"]).items()})
+        requested = (reader.json_attr("protocol_params", {}) or {}).get("rate_hz")
+        estimates = _estimates(reader)
+    n, span = summary["samples"], summary["duration_s"]
+    rate = (n - 1) / span if n > 1 and span > 0 else None
     if as_json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps({**summary, "rate_hz": rate, "channel_ranges": ranges,
+                          "estimates": estimates}, indent=2))
         return
     t = Table(title=str(file), show_header=False)
-    t.add_column("field", style="bold")
-    t.add_column("value")
+    t.add_column("field", style="bold", no_wrap=True)
+    t.add_column("value", overflow="fold")
     status = summary["exit_status"] or "[yellow]incomplete (no stop record: crashed run?)[/yellow]"
+    asked = f" (asked {requested:g} Hz)" if isinstance(requested, int | float) else ""
+    achieved = "–" if rate is None else f"{rate:.2f} Hz{asked}"
     rows = [
         ("format", summary["format"]), ("rig", summary["rig"]), ("device", summary["device"]),
         ("board", f"{summary['board']} (firmware {summary['firmware']})"),
         ("protocol", summary["protocol"]), ("samples", f"{summary['samples']:,}"),
-        ("duration", f"{summary['duration_s']:.3f} s"),
-        ("channels", ", ".join(f"{c} ({units.get(c, '')})" for c in summary["channels"])),
+        ("duration", f"{summary['duration_s']:.3f} s"), ("rate achieved", achieved),
         ("ground truth", ", ".join(summary["truth"]) or "none"),
         ("lost", str(summary["lost"])), ("corrupt", str(summary["corrupt"])),
-        ("exit status", status), ("stop reason", summary["stop_reason"] or ""),
-        ("created", summary["created_utc"]), ("events", str(len(events))),
     ]
     for k, v in rows:
-        t.add_row(k, str(v))
+        t.add_row(k, escape(str(v)))
+    t.add_row("exit status", status)
+    for k, v in (("stop reason", summary["stop_reason"] or ""),
+                 ("created", summary["created_utc"]), ("events", str(len(events)))):
+        t.add_row(k, escape(str(v)))
+    for model, e in estimates.items():
+        share = e["flagged"] / e["samples"] if e["samples"] else 0.0
+        note = " [yellow](mostly flagged)[/yellow]" if share > 0.5 else ""
+        t.add_row(f"estimates/{escape(model)}",
+                  f"{e['samples']:,} samples, {e['flagged']:,} flagged{note}")
+    out.print(t)
+    c = Table(title="channels: range over the recording")
+    for col, justify in (("channel", "left"), ("unit", "left"), ("min", "right"),
+                         ("max", "right")):
+        c.add_column(col, justify=justify, no_wrap=col == "channel")
+    names = [(name, units.get(name, "")) for name in summary["channels"]]
+    names += [(f"truth/{name}", truth_units.get(name, "")) for name in summary["truth"]]
+    for name, u in names:
+        lo, hi = ranges[name]
+        c.add_row(escape(name), escape(SHOWN.get(u, (u, 1.0))[0]), _shown(lo, u), _shown(hi, u))
+    out.print(c)
+
+
+def _inspect_calibration(file: Path, as_json: bool) -> None:
+    from rich.markup import escape
+
+    from softlab.formats.calibration import load_calibration
+
+    cal = load_calibration(file)
+    sensors = [{"sensor": s.sensor, "kind": s.kind, "reference": s.reference,
+                "range": s.range, "quality": s.quality} for s in cal.sensors]
+    if as_json:
+        from softlab.commands.calibrate import _clean
+
+        print(json.dumps(_clean({"kind": "calibration", "rig": cal.rig, "protocol": cal.protocol,
+                                 "created_utc": cal.created_utc, "sensors": sensors}), indent=2))
+        return
+    out.print(f"{escape(str(file))}: a calibration file (softlab calibrate) — "
+              f"{escape(cal.describe())}", soft_wrap=True, highlight=False)
+    t = Table(title="sensors (use it as --calibration FILE)")
+    for col in ("sensor", "kind", "R²", "fit RMSE mm", "R range Ω", "length range mm",
+                "reference"):
+        t.add_column(col, no_wrap=col == "sensor")
+    for s in cal.sensors:
+        rr = s.range.get("resistance_ohm") or [None, None]
+        lr = s.range.get("length_m") or [None, None]
+        r2 = s.quality.get("r2")
+        rmse = s.quality.get("residual_rmse_m")
+        t.add_row(escape(s.sensor), s.kind, "–" if r2 is None else f"{r2:.5f}",
+                  "–" if rmse is None else f"{rmse * 1000:.3f}",
+                  "–" if rr[0] is None else f"{rr[0]:.5g} – {rr[1]:.5g}",
+                  "–" if lr[0] is None else f"{lr[0] * 1000:.2f} – {lr[1] * 1000:.2f}",
+                  escape(s.reference or "–"))
+    out.print(t)
+
+
+def _inspect_contact_model(file: Path, as_json: bool) -> None:
+    from rich.markup import escape
+
+    from softlab.formats.contact_model import load_model
+
+    model = load_model(file)
+    ev = model.get("evaluation", {})
+    info = {"kind": "contact-model", "classifier": model.get("classifier"),
+            "rig": model.get("rig"), "features": model.get("features"),
+            "labels": model.get("labels"), "created_utc": model.get("created_utc"),
+            "grouped_accuracy": ev.get("grouped_accuracy"),
+            "random_split_accuracy": ev.get("random_split_accuracy"),
+            "trials": (model.get("provenance") or {}).get("trials"),
+            "samples": (model.get("provenance") or {}).get("samples")}
+    if as_json:
+        from softlab.commands.calibrate import _clean
+
+        print(json.dumps(_clean(info), indent=2))
+        return
+    t = Table(title=f"{escape(str(file))}: a contact model (softlab train-contact; use it as "
+                    "detect-contact --model FILE)", show_header=False)
+    t.add_column("field", style="bold", no_wrap=True)
+    t.add_column("value", overflow="fold")
+    for key, value in info.items():
+        if key == "kind":
+            continue
+        if isinstance(value, list):
+            value = ", ".join(map(str, value))
+        elif isinstance(value, float):
+            value = f"{value * 100:.1f} %" if "accuracy" in key else f"{value:g}"
+        t.add_row(key.replace("_", " "), escape(str(value)))
     out.print(t)
 
 
