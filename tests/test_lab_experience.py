@@ -264,3 +264,97 @@ def test_export_of_a_calibration_file_writes_its_points(cli, tmp_path):
     csv = np.loadtxt(tmp_path / "csv" / "calibration__points__stretch1.csv", delimiter=",",
                      skiprows=1)
     np.testing.assert_array_equal(csv[:, 1], loaded.points["stretch1"]["resistance_ohm"])
+
+
+# --- tables and the live display read whole; live values and sparklines ------------------------
+def test_sparkline_scales_bins_and_marks_gaps():
+    from softlab.commands.ui import SPARKS, sparkline
+
+    assert sparkline(range(8)) == SPARKS
+    assert sparkline([5.0] * 30) == SPARKS[0] * 24  # flat: the lowest glyph, one per bin
+    # 48 samples in 24 bins: each glyph is the mean of two, a straight ramp gives every level
+    ramp = sparkline(np.linspace(0.0, 1.0, 48))
+    means = np.linspace(0.0, 1.0, 48).reshape(24, 2).mean(axis=1)
+    assert ramp == "".join(SPARKS[int(round(m * 7))] for m in means)
+    assert sparkline([np.nan, 1.0, 2.0]) == " " + SPARKS[0] + SPARKS[-1]
+
+
+def test_live_values_are_shown_with_their_unit():
+    from softlab.commands.ui import value_text
+
+    assert value_text(0.19512, "m") == "195.12 mm"
+    assert value_text(np.pi / 2, "rad") == "90.0°"
+    assert value_text(3930.0, "ohm") == "3930 ohm"
+    assert value_text(float("nan"), "ohm") == "– ohm"
+
+
+def _state(elapsed, samples):
+    return SimpleNamespace(elapsed_s=elapsed, samples=samples, lost=0, corrupt=0,
+                           phase="record", rate_hz=100.0)
+
+
+def _batch(n, start=0):
+    t = np.arange(start, start + n) / 100.0
+    return SimpleNamespace(values=np.column_stack([3900 + 10 * np.sin(t), 0.2 + 0 * t]))
+
+
+def test_outside_a_terminal_the_live_display_prints_whole_lines_at_most_once_a_second():
+    import io
+
+    from rich.console import Console
+
+    from softlab.commands.ui import LiveDisplay
+
+    buf = io.StringIO()
+    title = "recording a-rig-with-a-rather-long-name-indeed on sim://it"
+    with LiveDisplay(Console(file=buf, width=40), 10.0, title,
+                     channels=[("stretch1", "ohm"), ("tip_z", "m")]) as live:
+        for k in range(50):  # 50 batches in well under a second of wall time
+            live(_batch(10, 10 * k), _state(0.1 * (k + 1), 10 * (k + 1)))
+    lines = buf.getvalue().splitlines()
+    assert 2 <= len(lines) <= 3  # the first, maybe one a second later, and the last
+    assert lines[0].startswith(title + ": 0.1/10.0 s")
+    assert lines[-1].startswith(title + ": 5.0/10.0 s, record, 500 samples")
+    assert "tip_z 200.00 mm" in lines[-1] and "…" not in buf.getvalue()
+
+
+def test_a_narrow_terminal_drops_columns_before_it_cuts_names():
+    import io
+
+    from rich.console import Console
+
+    from softlab.commands.ui import LiveDisplay, sparkline
+
+    buf = io.StringIO()
+    console = Console(file=buf, width=60, force_terminal=True, color_system=None)
+    live = LiveDisplay(console, 10.0, "recording sperling-arm", channels=[("stretch1", "ohm")])
+    batch = _batch(300)
+    batch.values = batch.values[:, :1]
+    live(batch, _state(3.0, 300))
+    live.progress.refresh()
+    live.__exit__(None, None, None)
+    text = buf.getvalue()
+    assert "recording sperling-arm" in text and "3.0/10.0 s" in text and "record" in text
+    assert "…" not in text
+    assert "stretch1" in text and sparkline(batch.values[-500:, 0]) in text
+
+
+def test_tables_print_whole_when_piped(monkeypatch):
+    import io
+
+    from rich.table import Table
+
+    from softlab.commands.ui import _Console
+
+    buf = io.StringIO()
+    console = _Console(file=buf, width=80)
+    t = Table(title="pattern errors")
+    for name in ("pattern", "file", "tip RMSE x mm", "tip RMSE y mm", "tip RMSE z mm",
+                 "NRMSE x %", "NRMSE y %"):
+        t.add_column(name)
+    t.add_row("pattern1", "p1-run-with-a-long-name.h5", "1.234", "2.345", "3.456", "4.5",
+              "5.6")
+    console.print(t)
+    text = buf.getvalue()
+    assert "p1-run-with-a-long-name.h5" in text and "tip RMSE z mm" in text
+    assert "…" not in text and console.width == 80

@@ -88,7 +88,8 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
         subscribers = []
         live = None
         if display:
-            live = LiveDisplay(err, planned_duration(steps), f"calibrating {dev.rig.name}")
+            live = LiveDisplay(err, planned_duration(steps), f"calibrating {dev.rig.name}",
+                               channels=dev.info.channels)
             subscribers.append(live)
         try:
             outcome = pc.run(dev, proto, session, force=force, wire=wire,

@@ -275,7 +275,8 @@ def register(app: typer.Typer) -> None:
             check_output(plot, force)
         with open_device(device, rig, wire_log=not no_wire) as dev:
             budget = mv.expected_duration(mv.plan_move(dev.rig, tr, _counters_now(dev, tr)))
-            with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
+            with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)",
+                             channels=dev.info.channels) as display:
                 result = mv.move(dev, output, tr, force=force, wire=not no_wire,
                                  subscribers=[display])
         print_result(result.run, output)
@@ -434,8 +435,8 @@ def register(app: typer.Typer) -> None:
             spec = pc.make_spec(dev.rig, tendons, schedule, duration_s=duration_s,
                                 gains=gains, measurement=meas, arm=arm)
             err.print(f"measurement: {meas.label}")
-            with LiveDisplay(err, duration_s + 0.5, f"PI control {', '.join(spec.names)}"
-                             ) as display:
+            with LiveDisplay(err, duration_s + 0.5, f"PI control {', '.join(spec.names)}",
+                             channels=dev.info.channels) as display:
                 result = pc.run_control(
                     dev, output, spec, force=force, wire=not no_wire, subscribers=[display],
                     calibration=str(calibration or ""),

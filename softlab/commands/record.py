@@ -269,7 +269,8 @@ def record(
 
         cal = load_calibration(calibration)
     with open_device(device, rig, wire_log=not no_wire) as dev:
-        display = LiveDisplay(err, duration, f"recording {dev.rig.name}")
+        display = LiveDisplay(err, duration, f"recording {dev.rig.name}",
+                              channels=dev.info.channels)
         with display:
             result = rec.record(dev, output, duration, rate, force=force, wire=not no_wire,
                                 subscribers=[display], calibration=cal)
@@ -308,7 +309,8 @@ def demo(
     err.print(f"[bold]softlab demo[/bold]: {duration:g} s from {url} at 100 Hz, pulling and "
               f"releasing each tendon in turn → {path}")
     with open_device(url) as dev:
-        with LiveDisplay(err, duration, "recording sperling-arm") as display:
+        with LiveDisplay(err, duration, "recording sperling-arm",
+                         channels=dev.info.channels) as display:
             result = rec.record_exercise(dev, path, duration, 100.0, force=True,
                                          subscribers=[display])
     print_result(result, path)

@@ -12,8 +12,30 @@ from rich.markup import escape
 
 from softlab.errors import SoftlabError
 
-out = Console()
-err = Console(stderr=True)
+
+class _Console(Console):
+    """A console whose tables are never cut outside a terminal: piped or logged, a table
+    prints at its natural width (every name whole), not at the 80 columns rich assumes."""
+
+    def print(self, *objects, **kwargs):
+        if not self.is_terminal and kwargs.get("width") is None:
+            from rich.measure import Measurement
+            from rich.table import Table
+
+            wide = self.options.update_width(10_000)  # measured unclamped
+            widths = [Measurement.get(self, wide, o).maximum for o in objects
+                      if isinstance(o, Table)]
+            if widths and max(widths) > self.width:
+                width, self.width = self.width, max(widths)  # print's width= is capped
+                try:
+                    return super().print(*objects, **kwargs)
+                finally:
+                    self.width = width
+        return super().print(*objects, **kwargs)
+
+
+out = _Console()
+err = _Console(stderr=True)
 
 
 def _flags_show_no_value() -> None:
@@ -55,34 +77,116 @@ RigOpt = Annotated[str | None, typer.Option(
     "--rig", help="Rig name or rig file; by default the board's identification picks it.")]
 
 
+#: Sparkline glyphs, lowest to highest.
+SPARKS = "▁▂▃▄▅▆▇█"
+#: Seconds of history each channel's sparkline draws, and its width in characters.
+SPARK_SECONDS = 5.0
+SPARK_WIDTH = 24
+#: Outside a terminal (piped, logged), the live display prints at most one plain line this
+#: often (s of wall time), and the last one when the run ends.
+PLAIN_EVERY_S = 1.0
+
+
+def sparkline(values, width: int = SPARK_WIDTH) -> str:
+    """The last values as a row of block glyphs, scaled between their own min and max: the
+    newest on the right, one glyph per bin of ``len(values)/width`` samples (their mean); a flat
+    signal is a row of the lowest glyph, a non-finite bin a space."""
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return ""
+    bins = min(width, v.size)
+    edges = np.linspace(0, v.size, bins + 1).round().astype(int)
+    finite = np.isfinite(v)
+    sums = np.add.reduceat(np.where(finite, v, 0.0), edges[:-1])
+    counts = np.add.reduceat(finite.astype(int), edges[:-1])
+    means = np.full(bins, np.nan)
+    np.divide(sums, counts, out=means, where=counts > 0)
+    ok = np.isfinite(means)
+    if not ok.any():
+        return " " * bins
+    lo, hi = means[ok].min(), means[ok].max()
+    level = np.zeros(bins, int) if hi <= lo else np.clip(
+        ((means - lo) / (hi - lo) * (len(SPARKS) - 1)).round(), 0, len(SPARKS) - 1)
+    return "".join(SPARKS[int(k)] if good else " "
+                   for k, good in zip(np.nan_to_num(level), ok, strict=True))
+
+
+def value_text(value: float, unit: str) -> str:
+    """A live value as a person reads it: lengths in mm, angles in degrees, else SI."""
+    import math
+
+    if not math.isfinite(value):
+        return f"– {unit}".strip()
+    if unit == "m":
+        return f"{value * 1000 + 0.0:.2f} mm"
+    if unit == "rad":
+        return f"{math.degrees(value):.1f}°"
+    return f"{value:.5g} {unit}".strip()
+
+
 class LiveDisplay:
-    """A rich live panel that subscribes to the sample stream (never inside the loop).
+    """The live display of a run: subscribes to the sample stream (never inside the loop).
 
     ``duration_s`` is the whole run's planned length (every step of a plan together); the bar
     shows the time elapsed against it, the current phase (from the runner's phase events;
     ``detail(state) -> str`` words it instead when given), samples, rate, lost and corrupt.
+    With ``channels`` (the device's (name, unit) pairs, columns of each batch) it also shows
+    each channel's latest value with its unit and a sparkline of the last
+    :data:`SPARK_SECONDS`, like a serial plotter.
+
+    In a terminal it is a rich panel; a narrow one drops the columns of least use (time left,
+    lost and corrupt, the bar) before it would cut the title or the phase. Outside a terminal
+    (piped, logged) it prints plain lines, whole, at most one per :data:`PLAIN_EVERY_S`.
     """
 
-    def __init__(self, console: Console, duration_s: float, title: str, detail=None):
-        from rich.progress import (
-            BarColumn,
-            Progress,
-            TextColumn,
-            TimeRemainingColumn,
-        )
-
+    def __init__(self, console: Console, duration_s: float, title: str, detail=None,
+                 channels=None):
+        self.console = console
         self.total = float(duration_s)
+        self.title = title
         self.detail = detail
-        self.progress = Progress(
-            TextColumn(f"[bold]{title}[/bold]"), BarColumn(),
-            TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
-            TextColumn("{task.fields[phase]}"),
-            TextColumn("{task.fields[samples]:>9,} samples"),
-            TextColumn("{task.fields[rate]:>8.1f} Hz"),
-            TextColumn("lost {task.fields[lost]}"), TextColumn("corrupt {task.fields[corrupt]}"),
-            TimeRemainingColumn(), console=console, transient=False, refresh_per_second=4)
-        self.task = self.progress.add_task("run", total=self.total, phase="", samples=0,
-                                           rate=0.0, lost=0, corrupt=0)
+        self.channels = [(str(n), str(u)) for n, u in (channels or ())]
+        self.history: list = []
+        self.latest = None
+        self.plain = not console.is_terminal
+        self.last_plain = -1e18
+        self.line = ""
+        self.progress = None if self.plain else self._progress(console)
+        if self.progress is not None:
+            self.task = self.progress.add_task("run", total=self.total, phase="", samples=0,
+                                               rate=0.0, lost=0, corrupt=0)
+
+    def _progress(self, console: Console):
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        display = self
+
+        class _Progress(Progress):
+            def get_renderables(self):
+                yield from super().get_renderables()
+                values = display.values_table()
+                if values is not None:
+                    yield values
+
+        width = console.width
+        # A narrow terminal drops the columns of least use before it would cut a name:
+        # time left, then the bar, lost and corrupt, then samples and rate.
+        columns = [TextColumn(f"[bold]{escape(self.title)}[/bold]")]
+        if width >= 110:
+            columns.append(BarColumn(bar_width=None if width >= 140 else 20))
+        columns += [TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+                    TextColumn("{task.fields[phase]}")]
+        if width >= 80:
+            columns += [TextColumn("{task.fields[samples]:>9,} samples"),
+                        TextColumn("{task.fields[rate]:>8.1f} Hz")]
+        if width >= 100:
+            columns += [TextColumn("lost {task.fields[lost]}"),
+                        TextColumn("corrupt {task.fields[corrupt]}")]
+        if width >= 140:
+            columns.append(TimeRemainingColumn())
+        return _Progress(*columns, console=console, transient=False, refresh_per_second=4)
 
     started = False
 
@@ -91,21 +195,78 @@ class LiveDisplay:
 
     def __exit__(self, *exc):
         if self.started:
-            self.progress.stop()
+            if self.progress is not None:
+                self.progress.stop()
+            elif self.line:
+                self.console.print(self.line, soft_wrap=True, highlight=False, markup=False)
+
+    def _keep(self, batch, state) -> None:
+        """The last :data:`SPARK_SECONDS` of every channel, by the state's rate."""
+        import numpy as np
+
+        values = getattr(batch, "values", None)
+        if not self.channels or values is None or not len(values):
+            return
+        values = np.asarray(values, dtype=float)
+        if values.ndim != 2 or values.shape[1] != len(self.channels):
+            return
+        keep = max(2, int(SPARK_SECONDS * max(state.rate_hz, 1.0)))
+        self.history.append(values[-keep:])
+        stacked = np.concatenate(self.history)[-keep:]
+        self.history = [stacked]
+        self.latest = stacked[-1]
+
+    def values_table(self):
+        """Each channel's latest value with its unit and its sparkline (None before data)."""
+        if self.latest is None:
+            return None
+        from rich.table import Table
+
+        table = Table.grid(padding=(0, 2))
+        table.add_column(no_wrap=True, style="bold")
+        table.add_column(justify="right", no_wrap=True)
+        table.add_column(no_wrap=True, style="cyan")
+        recent = self.history[0]
+        for k, (name, unit) in enumerate(self.channels):
+            table.add_row(escape(name), escape(value_text(float(self.latest[k]), unit)),
+                          sparkline(recent[:, k]))
+        return table
+
+    def plain_line(self, state, phase: str, rate: float) -> str:
+        text = (f"{self.title}: {min(state.elapsed_s, self.total):.1f}/{self.total:.1f} s"
+                f"{f', {phase}' if phase else ''}, {state.samples:,} samples, {rate:.1f} Hz, "
+                f"lost {state.lost}, corrupt {state.corrupt}")
+        if self.latest is not None:
+            text += "; " + ", ".join(f"{name} {value_text(float(self.latest[k]), unit)}"
+                                     for k, (name, unit) in enumerate(self.channels))
+        return text
 
     def __call__(self, batch, state) -> None:
+        import time
+
+        self._keep(batch, state)
         if not self.started:
             self.started = True
-            self.progress.start()
+            if self.progress is not None:
+                self.progress.start()
         rate = state.samples / state.elapsed_s if state.elapsed_s > 0 else 0.0
         phase = self.detail(state) if self.detail is not None else state.phase
+        if self.progress is None:
+            self.line = self.plain_line(state, phase, rate)
+            now = time.monotonic()
+            if now - self.last_plain >= PLAIN_EVERY_S:
+                self.last_plain = now
+                self.console.print(self.line, soft_wrap=True, highlight=False, markup=False)
+                self.line = ""
+            return
         self.progress.update(self.task, completed=min(state.elapsed_s, self.total),
-                             phase=phase, samples=state.samples, rate=rate,
+                             phase=escape(phase), samples=state.samples, rate=rate,
                              lost=state.lost, corrupt=state.corrupt)
 
     def prompt(self, text: str) -> None:
         """An instruction for the operator (a real rig), printed above the progress bar."""
-        self.progress.console.print(f"[bold yellow]→ {text}[/bold yellow]")
+        console = self.progress.console if self.progress is not None else self.console
+        console.print(f"[bold yellow]→ {escape(text)}[/bold yellow]")
 
 
 def print_result(result, output: Path) -> None:
