@@ -4,6 +4,7 @@ file, the hint for a built-in protocol given as a missing path."""
 from __future__ import annotations
 
 import json
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -140,6 +141,17 @@ def _commands():
     return out
 
 
+def test_the_readme_names_the_papers_once_and_no_seed_numbers():
+    from .conftest import ROOT
+
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert re.search(r"seeds? 00[0-4]", text) is None
+    sources = text.split("## Sources", 1)[1].split("\n## ", 1)[0]
+    for name in ("Sorensen & Killpack", "Squishy", "Maselli et al.", "Sperling 2018",
+                 "the growing-robot paper"):
+        assert f"**{name}**" in sources
+
+
 def test_no_option_shows_a_bool_value_and_force_has_its_negative(cli, monkeypatch):
     monkeypatch.setenv("COLUMNS", "200")
     commands = _commands()
@@ -148,6 +160,7 @@ def test_no_option_shows_a_bool_value_and_force_has_its_negative(cli, monkeypatc
         result = cli(*words, "--help")
         assert result.code == 0, (words, result)
         assert "<bool>" not in result.out, words
+        assert re.search(r"seeds? 00[0-4]", result.out) is None, words  # the papers' names
     help_text = cli("record", "--help").out
     assert "--no-force" in help_text and "--json" in help_text
 

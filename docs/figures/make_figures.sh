@@ -9,25 +9,25 @@ trap 'rm -rf "$work"' EXIT
 arm="sim://sperling-arm?seed=3&clock=virtual"
 # softlab plot of a shipped replay
 $S plot data/replays/sperling-arm-pull.h5 -o "$out/plot-sperling-arm-pull.png" --force
-# the open-loop circle (seed 003 Fig. 6.6)
+# the open-loop circle (Sperling 2018 Fig. 6.6)
 $S move --device "$arm" --trajectory protocols/circle.toml -o "$work/c.h5" \
     --plot "$out/move-circle.png" --force
 # hysteresis loops of a short sperling-cycles calibration
 $S calibrate -d "sim://sperling-arm?seed=1&clock=virtual" -p sperling-cycles --cycles 2 \
     --steps 4 -o "$work/cal.h5" --plot "$work/cal" --force > /dev/null
 cp "$work/cal/hysteresis-loops.png" "$out/hysteresis-loops.png"
-# seed 000 Fig. 6: per-configuration box plots of the 56 configurations
+# Sorensen & Killpack Fig. 6: per-configuration box plots of the 56 configurations
 $S record-protocol protocols/lvpcc-56.toml -o "$work/l.h5" --device "sim://lvpcc-joint?clock=virtual" \
     --force > /dev/null
 $S configuration-errors "$work/l.h5" --plot "$out/fig6-lvpcc-56.png" --force > /dev/null
-# seed 003 Figs. 6.4-6.5: the taut circle tracked by the stretch sensors (working-space calibration)
+# Sperling 2018 Figs. 6.4-6.5: the taut circle tracked by the stretch sensors (working-space calibration)
 $S calibrate -d "sim://sperling-arm?seed=1&clock=virtual" -p sperling-workspace -o "$work/ws.h5" \
     --force > /dev/null
 $S move --device "$arm" --trajectory protocols/circle-taut.toml -o "$work/t.h5" --force > /dev/null
 $S tracking "$work/t.h5" --calibration "$work/ws.h5" --plot "$work/trk" > /dev/null
 cp "$work/trk/fig6-4-circle-top.png" "$out/circle-taut-fig6-4.png"
 cp "$work/trk/fig6-5-circle-time.png" "$out/circle-taut-fig6-5.png"
-# seed 004 Figs. 3-4: static steering and the continuous-curvature fit
+# the growing-robot paper Figs. 3-4: static steering and the continuous-curvature fit
 $S steer protocols/growing-steering.toml -d "sim://growing-robot?seed=2&clock=virtual" \
     -o "$work/s.h5" --force > /dev/null
 $S fit "$work/s.h5" --plot "$work/fit" > /dev/null

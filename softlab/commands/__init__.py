@@ -26,11 +26,11 @@ COMMAND_MODULES = (
     "softlab.commands.motion",      # softlab move, softlab control
     "softlab.commands.export",      # softlab export (CSV, MATLAB)
     "softlab.commands.plot",        # softlab plot (any session over time)
-    "softlab.commands.configuration_errors",  # softlab configuration-errors (seed 000 Fig. 6)
-    "softlab.commands.growing",     # softlab steer, softlab fit (seed 004)
-    "softlab.commands.photocells",  # softlab fit-photocells (seed 001 eqs 7-10)
-    "softlab.commands.isupport",    # softlab pattern-errors, generalize (seed 002)
-    "softlab.commands.tracking",    # softlab tracking (seed 003 Figs. 6.4-6.5)
+    "softlab.commands.configuration_errors",  # configuration-errors (Sorensen & Killpack Fig. 6)
+    "softlab.commands.growing",     # softlab steer, softlab fit (the growing-robot paper)
+    "softlab.commands.photocells",  # softlab fit-photocells (Squishy eqs 7-10)
+    "softlab.commands.isupport",    # softlab pattern-errors, generalize (Maselli et al.)
+    "softlab.commands.tracking",    # softlab tracking (Sperling 2018 Figs. 6.4-6.5)
 )
 
 

@@ -1,4 +1,4 @@
-"""``softlab configuration-errors``: seed 000's per-configuration errors, both metrics, Fig. 6.
+"""``softlab configuration-errors``: Sorensen & Killpack's errors per configuration, Fig. 6.
 
 Thin: parse, call :mod:`softlab.numerics.configurations`, print a table (mm) or JSON (SI).
 """
@@ -29,7 +29,8 @@ def register(app: typer.Typer) -> None:
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="Fig. 6 box plots (PNG): per configuration, both metrics.")] = None,
         shown: Annotated[int, typer.Option(
-            "--shown", help="Configurations in the figure (seed 000 shows 28 of 56).")] = 28,
+            "--shown", help="Configurations in the figure (Sorensen & Killpack show 28 of "
+            "56).")] = 28,
         calibration: Annotated[Path | None, typer.Option(
             "--calibration", help="A calibration file for resistive sensors.")] = None,
         force: Annotated[bool, typer.Option(
@@ -39,7 +40,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Seed 000 per configuration: point-to-point and marker-to-curve errors, Fig. 6.
 
-        Both from window-averaged estimates; prints seed 000's average and minimum median error.
+        Both from window-averaged estimates; prints Sorensen & Killpack's average and minimum
+        median error.
 
         Example: softlab configuration-errors lvpcc-56.h5 --plot fig6.png
         """
@@ -83,7 +85,7 @@ def register(app: typer.Typer) -> None:
                 "point_average_median_m", "curve_average_median_m", "point_min_median_m",
                 "curve_min_median_m", "point_mean_m", "curve_mean_m")))
         t.caption = ("average median: the mean over configurations of the median over markers "
-                     "(seed 000: CC 16.61, LVPCC 2.35 mm, marker to centre line)")
+                     "(Sorensen & Killpack: CC 16.61, LVPCC 2.35 mm, marker to centre line)")
         out.print(t)
         for m in report.models:
             out.print(f"  {m.model}: centre line = {m.curve_source}", highlight=False)

@@ -1,4 +1,4 @@
-"""CLI of contact localization (seed 001): record-contact, train-contact, detect-contact.
+"""CLI of contact localization (Squishy): record-contact, train-contact, detect-contact.
 
 ``softlab record-contact --device sim://squishy -o campaign.h5 [--trials N]`` runs the campaign
 of ``protocols/squishy-contact.toml``; ``softlab train-contact campaign.h5 -o model.skops
@@ -208,7 +208,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the file's summary as JSON.")] = False,
     ) -> None:
-        """Record a labelled contact campaign: 5 pressures x 12 labels x N trials (seed 001).
+        """Record a labelled contact campaign: 5 pressures x 12 labels x N trials (Squishy).
 
         Labels are discs 2-4 pushed from East, West (the fabric), South (the ground) or North.
         On a simulator the pusher pushes; on a real rig you are told where to push, and the

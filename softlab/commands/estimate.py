@@ -2,8 +2,8 @@
 
 ``softlab estimate IN.h5 --model cc|lvpcc|poly|discs|continuous|all [-o OUT.h5] [--plot DIR]
 [--json] [--calibration CAL.h5]`` and ``softlab record-protocol protocols/lvpcc-56.toml -o
-run.h5`` (a configurations protocol: seed 000's 56 held configurations). The demo step estimates
-the demo's recording and prints the leaderboard.
+run.h5`` (a configurations protocol: Sorensen & Killpack's 56 held configurations). The demo
+step estimates the demo's recording and prints the leaderboard.
 """
 
 from __future__ import annotations
@@ -162,15 +162,15 @@ def register(app: typer.Typer) -> None:
             "--calibration", help="A calibration file (softlab calibrate) that turns resistive "
             "sensors into lengths.")] = None,
         output_filter_hz: Annotated[float | None, typer.Option(
-            "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (seed 002: "
-            "0.5, a 50th-order zero-phase FIR).")] = None,
+            "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (Maselli "
+            "et al.: 0.5, a 50th-order zero-phase FIR).")] = None,
         strict: StrictOpt = False,
     ) -> None:
         """Estimate the robot's shape in every sample and compare it with the ground truth.
 
         Prints the papers' metrics (in mm): mean, median and 95th-percentile error of the
-        tracked markers, seed 000's per-configuration median, tip RMSE per axis and seed 002's
-        normalized RMSE. --json prints them in SI units for scripts.
+        tracked markers, Sorensen & Killpack's per-configuration median, tip RMSE per axis and
+        Maselli et al.'s normalized RMSE. --json prints them in SI units for scripts.
 
         Example: softlab estimate run.h5 --model all --plot figures/ -o run-estimated.h5
         """
@@ -215,7 +215,8 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the file's summary as JSON.")] = False,
     ) -> None:
-        """Hold the rig in a series of configurations and record each (seed 000's experiment).
+        """Hold the rig in a series of configurations and record each (Sorensen & Killpack's
+        experiment).
 
         Every command of the whole plan is checked against the rig's limits before anything
         moves; Ctrl-C stops cleanly, releasing the loads and keeping every sample.
@@ -276,5 +277,6 @@ def demo_step(ctx) -> None:
     joint = DATA_DIR / "replays" / "lvpcc-joint-configs.h5"
     if joint.exists():
         ctx.console.print(f"[bold]softlab demo[/bold]: estimate {joint.name} --model all "
-                          "(4 loaded configurations of the simulated LVPCC joint, seed 000)")
+                          "(4 loaded configurations of the simulated LVPCC joint, Sorensen & "
+                          "Killpack)")
         _print_report(estimate_session(joint, "all"), ctx.console)

@@ -1,4 +1,4 @@
-"""``softlab steer`` and ``softlab fit``: seed 004's static steering and its model fit.
+"""``softlab steer`` and ``softlab fit``: the growing robot's steering and its fit.
 
 Thin: parse, call :mod:`softlab.protocols.growing_steering` /
 :mod:`softlab.numerics.growing_fit`, print Table I (percent of L0, the best order per length in
@@ -33,7 +33,7 @@ def _orders(text: str) -> tuple[int, ...]:
 
 def table_one(result) -> Table:
     """Table I: error in percent of L0 per length and order, the best per length in bold."""
-    t = Table(title="seed 004 Table I: tip error, % of the initial length L0")
+    t = Table(title="the growing-robot paper Table I: tip error, % of the initial length L0")
     t.add_column("L0 (m)", justify="right")
     for n in result.orders:
         t.add_column(f"n = {n}", justify="right")
@@ -74,7 +74,8 @@ def register(app: typer.Typer) -> None:
             "--dry-run", help="Check the whole plan against the rig's limits; move nothing.")]
         = False,
     ) -> None:
-        """Static steering at several everted lengths (seed 004 sec. IV-B), for softlab fit.
+        """Static steering at several everted lengths (the growing-robot paper, sec. IV-B), for
+        softlab fit.
 
         Example: softlab steer protocols/growing-steering.toml -o steer.h5
         """

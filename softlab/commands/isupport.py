@@ -1,4 +1,4 @@
-"""``softlab pattern-errors`` and ``softlab generalize``: seed 002's Tables II and III.
+"""``softlab pattern-errors`` and ``softlab generalize``: Maselli et al.'s Tables II and III.
 
 Thin: parse, call :func:`softlab.protocols.calibrate.session_errors` /
 :func:`~softlab.protocols.calibrate.generalize`, print the tables (mm, %) or JSON (SI).
@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
         filt = f"output low-passed at {output_filter_hz:g} Hz" if output_filter_hz else \
             "no output filter"
         out.print(table(rows, f"tip RMSE, mean (± std) over repeats · {how} · {filt}"))
-        out.print("seed 002 Table II: pattern 1 9.9 (±2.1), 6.7 (±1.8), 10.6 (±1.5) mm; "
+        out.print("Maselli et al. Table II: pattern 1 9.9 (±2.1), 6.7 (±1.8), 10.6 (±1.5) mm; "
                   "pattern 2 10.0 (±0.3), 11.4 (±3.1), 4.2 (±1.0) mm; babbling 8.6, 10.5, "
                   "5.6 mm", highlight=False)
 
@@ -101,7 +101,7 @@ def register(app: typer.Typer) -> None:
                         "calibration (same material curves, fresh tare)"))
         out.print(table(report.cross, f"calibrated on {report.calibrate_session.name}, "
                         "tested on each session"))
-        out.print("seed 002 Table III: pattern 1 9.1 (±1.7), 8.7 (±2.9), 9.3 (±2.1) mm; "
+        out.print("Maselli et al. Table III: pattern 1 9.1 (±1.7), 8.7 (±2.9), 9.3 (±2.1) mm; "
                   "pattern 2 9.9 (±1.1), 16.2 (±1.3), 5.0 (±0.1) mm; babbling 13.1, 13.7, "
                   "4.8 mm", highlight=False)
 

@@ -1,4 +1,4 @@
-"""``softlab fit-photocells``: seed 001's eqs 7-10 constants from a recording with a tracker.
+"""``softlab fit-photocells``: Squishy's eqs 7-10 constants from a recording with a tracker.
 
 Thin: parse, call :func:`softlab.protocols.contact.fit_photocell_session`, print the constants
 beside the rig's.
@@ -32,7 +32,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Fit R0, alpha0, V_b0, beta_b, V_t0, beta_t of eqs 7-10 (seed 001) to tracked poses.
+        """Fit R0, alpha0, V_b0, beta_b, V_t0, beta_t of eqs 7-10 (Squishy) to tracked poses.
 
         Example: softlab fit-photocells sweep.h5 -o photocells.h5
         """

@@ -29,7 +29,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """A move's tip from the EM tracker, the stretch sensors and the counters (Figs 6.4-6.5).
 
-        With each estimate's RMSE against the tracker over the trajectory (seed 003).
+        With each estimate's RMSE against the tracker over the trajectory (Sperling 2018).
 
         Example: softlab tracking circle.h5 --calibration ws.h5 --plot figs/
         """

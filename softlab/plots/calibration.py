@@ -1,5 +1,5 @@
-"""The figures of a calibration (``softlab calibrate --plot``): seed 003's Figs. 6.1-6.2 and the
-hysteresis loops for a polynomial calibration, seed 002's Fig. 4 for the tensile material."""
+"""The figures of a calibration (``softlab calibrate --plot``): Sperling 2018 Figs. 6.1-6.2 and the
+hysteresis loops for a polynomial calibration, Maselli et al.'s Fig. 4 for the tensile material."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def write_plots(directory: Path, cal, rec) -> list[Path]:
-    """PNG figures of the calibration (Fig. 6.1 / 6.2 of seed 003; Fig. 4 of seed 002).
+    """PNG figures of the calibration (Fig. 6.1 / 6.2 of Sperling 2018; Fig. 4 of Maselli et al.).
 
     cal : the Calibration; rec : its session's recording
     (:func:`softlab.protocols.calibrate.read_recording`).
@@ -34,7 +34,7 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
         axes[1].set_xlabel("time (s)")
         for ax in axes:
             ax.legend(fontsize=7)
-        fig.suptitle("calibration process (cf. seed 003 Fig. 6.1)")
+        fig.suptitle("calibration process (cf. Sperling 2018 Fig. 6.1)")
         files.append(directory / "calibration-process.png")
         guard_text(fig)
         fig.savefig(files[-1], dpi=120)
@@ -54,7 +54,7 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
                     label=f"{s.sensor} fit (R² {s.quality.get('r2', math.nan):.4f})")
         ax.set_xlabel("resistance (Ω)")
         ax.set_ylabel("length (mm)")
-        ax.set_title("3rd-order regression of the calibration data (cf. seed 003 Fig. 6.2); "
+        ax.set_title("3rd-order regression of the calibration data (cf. Sperling 2018 Fig. 6.2); "
                      "x: discarded first cycle", fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "calibration-fit.png")
@@ -79,7 +79,7 @@ def write_plots(directory: Path, cal, rec) -> list[Path]:
                 ax.plot(x, curve(x), "-", label=name)
         ax.set_xlabel("R / R0")
         ax.set_ylabel("strain")
-        ax.set_title("Electrolycra load and unload curves (cf. seed 002 Fig. 4, Table I)",
+        ax.set_title("Electrolycra load and unload curves (cf. Maselli et al. Fig. 4, Table I)",
                      fontsize=9)
         ax.legend(fontsize=7)
         files.append(directory / "load-unload.png")

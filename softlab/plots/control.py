@@ -1,4 +1,4 @@
-"""The step response of the PI control (``softlab control --plot``, cf. seed 003 Fig. 6.8)."""
+"""The step response of the PI control (``softlab control --plot``, cf. Sperling 2018 Fig. 6.8)."""
 
 from __future__ import annotations
 

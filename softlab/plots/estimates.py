@@ -1,7 +1,8 @@
 """PNG figures of shape estimates (matplotlib, Agg backend: no display needed).
 
-After seed 000: estimate-vs-truth overlays of a few configurations (Fig. 5), the mean error of
-each marker (Fig. 7) and the error distribution over every marker and configuration (Fig. 8).
+After Sorensen & Killpack: estimate-vs-truth overlays of a few configurations (Fig. 5), the
+mean error of each marker (Fig. 7) and the error distribution over every marker and
+configuration (Fig. 8).
 Rigs that track only the tip get its trajectory, estimated and true, instead of the overlay.
 The functions take plain arrays (SI units; the figures label mm) and write one file each;
 :func:`write_report_plots` draws all three from an ``EstimateReport``
@@ -41,7 +42,7 @@ def overlay(path, truth, estimates, titles=None, planar=True):
         The models' points at the same markers.
     titles : list of K str, optional
     planar : bool
-        Draw (y, x) of a planar rig (the joint upright, as seed 000's Fig. 5); otherwise
+        Draw (y, x) of a planar rig (the joint upright, as Sorensen & Killpack's Fig. 5); otherwise
         (x, z), the spatial rigs' bending plane seen from the side.
     """
     plt = pyplot()
@@ -98,7 +99,7 @@ def trajectory(path, times, truth, estimates):
 
 
 def error_per_marker(path, errors, names):
-    """Mean error of each marker per model (seed 000 Fig. 7).
+    """Mean error of each marker per model (Sorensen & Killpack Fig. 7).
 
     errors : {model: ndarray (M,)} metres; names : M marker names.
     """
@@ -120,7 +121,7 @@ def error_per_marker(path, errors, names):
 
 
 def error_histogram(path, errors, bins=40):
-    """Distribution of the errors of every marker and sample per model (seed 000 Fig. 8).
+    """Distribution of the errors of every marker and sample per model (Sorensen & Killpack Fig. 8).
 
     errors : {model: ndarray, any shape} metres (non-finite values ignored).
     """
@@ -151,7 +152,7 @@ def write_report_plots(report, folder: Path, panels: int = 6, *,
 
     ``configuration_errors(path, models, calibration=...)``: the per-configuration errors of a
     configurations session (:func:`softlab.protocols.estimate.configuration_errors`), drawn as
-    seed 000's Fig. 6 box plots when the report holds configurations.
+    Sorensen & Killpack's Fig. 6 box plots when the report holds configurations.
     """
     folder = Path(folder)
     done = [r for r in report.results if r.skipped is None and r.errors is not None]
@@ -196,7 +197,7 @@ def write_report_plots(report, folder: Path, panels: int = 6, *,
     error_histogram(path, {r.model: r.errors[evaluate] for r in done})
     written.append(path)
     if report.configurations and len(names) > 1 and configuration_errors is not None:
-        # seed 000 Fig. 6, both metrics
+        # Sorensen & Killpack Fig. 6, both metrics
         errors = configuration_errors(report.input, [r.model for r in same],
                                       calibration=report.calibration)
         written.append(boxplots(errors, folder / "configuration_boxplots.png"))
@@ -217,7 +218,7 @@ def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: i
     fig, axes = plt.subplots(2, 1, figsize=(min(16.0, max(8.0, 0.3 * len(pick) * k + 2)), 7),
                              sharex=True)
     for ax, metric, title in ((axes[0], "curve", "distance from each marker to the estimated "
-                               "centre line (seed 000 Fig. 6)"),
+                               "centre line (Sorensen & Killpack Fig. 6)"),
                               (axes[1], "point", "point-to-point error of each marker")):
         for j, m in enumerate(report.models):
             errors = getattr(m, metric)[pick] * 1e3

@@ -6,7 +6,7 @@
   (forward model) and the tracked tip, in space (3-D, or the plane of a planar robot) and over
   time;
 * :func:`hysteresis_loops`: a stretch-sensor calibration's readings against the reference length,
-  one loop per cycle, pulling and releasing marked (seed 003 Fig. 6.1-6.2's data as loops).
+  one loop per cycle, pulling and releasing marked (Sperling 2018 Fig. 6.1-6.2's data as loops).
 
 Every figure goes through :func:`save_png`: matplotlib's Agg backend (imported lazily, no
 display), the text of every title, label, legend and annotation cleaned of ``nan``/``inf``

@@ -67,7 +67,8 @@ def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool
     axes[0, 0].set_ylabel("y (m), the paper's frame", fontsize=8)
     axes[1, 0].set_ylabel("body length L (m)", fontsize=8)
     axes[2, 0].set_ylabel("sharpness c (rad/m^n), best n", fontsize=8)
-    fig.suptitle("seed 004 Fig. 3: tip positions, L(θ) and c(θ) per length", fontsize=10)
+    fig.suptitle("growing-robot paper, Fig. 3: tip positions, L(θ) and c(θ) per length",
+                 fontsize=10)
     written = [save_png(fig, folder / "fig3-steering-fit.png", force=force, inputs=inputs)]
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     p = result.pull_coefficients

@@ -37,7 +37,7 @@ def figures(result, folder: str | os.PathLike, *, force: bool = True) -> list[Pa
     ax.legend(fontsize=8)
     slack = value_text(None if result.slack_fraction is None else 100 * result.slack_fraction,
                        "{:.0f} %")
-    ax.set_title(f"tip from above (cf. seed 003 Fig. 6.4): RMSE stretch "
+    ax.set_title(f"tip from above (cf. Sperling 2018 Fig. 6.4): RMSE stretch "
                  f"{value_text(rmse['stretch']['total_m'] * mm, '{:.1f} mm')}, counters "
                  f"{value_text(rmse['counters']['total_m'] * mm, '{:.1f} mm')}; a sensor slack "
                  f"in {slack} of samples", fontsize=8)
@@ -53,7 +53,7 @@ def figures(result, folder: str | os.PathLike, *, force: bool = True) -> list[Pa
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, ncol=3)
     axes[-1].set_xlabel("time (s)")
-    fig.suptitle("tip over time (cf. seed 003 Fig. 6.5)", fontsize=10)
+    fig.suptitle("tip over time (cf. Sperling 2018 Fig. 6.5)", fontsize=10)
     written.append(save_png(fig, folder / "fig6-5-circle-time.png", force=force,
                             inputs=[result.path]))
     return written
