@@ -145,7 +145,7 @@ def test_the_readme_names_the_papers_once_and_no_seed_numbers():
     from .conftest import ROOT
 
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    assert re.search(r"seeds? 00[0-4]", text) is None
+    assert re.search(r"seeds? 00[0-4]", text, re.I) is None
     sources = text.split("## Sources", 1)[1].split("\n## ", 1)[0]
     for name in ("Sorensen & Killpack", "Squishy", "Maselli et al.", "Sperling 2018",
                  "the growing-robot paper"):
@@ -160,7 +160,7 @@ def test_no_option_shows_a_bool_value_and_force_has_its_negative(cli, monkeypatc
         result = cli(*words, "--help")
         assert result.code == 0, (words, result)
         assert "<bool>" not in result.out, words
-        assert re.search(r"seeds? 00[0-4]", result.out) is None, words  # the papers' names
+        assert re.search(r"seeds? 00[0-4]", result.out, re.I) is None, words  # the papers' names
     help_text = cli("record", "--help").out
     assert "--no-force" in help_text and "--json" in help_text
 
@@ -371,3 +371,49 @@ def test_tables_print_whole_when_piped(monkeypatch):
     text = buf.getvalue()
     assert "p1-run-with-a-long-name.h5" in text and "tip RMSE z mm" in text
     assert "…" not in text and console.width == 80
+
+
+# --- figures: one colour per model, bars from zero, flagged results say so --------------------
+def test_every_model_has_its_own_colour_in_every_figure():
+    from softlab.estimators import available
+    from softlab.plots.figures import MODEL_COLOURS, model_colour
+
+    models = [m for m in available() if m != "truth"]
+    colours = [model_colour(m) for m in models]
+    assert len(set(colours)) == len(colours), dict(zip(models, colours, strict=True))
+    assert model_colour("truth") not in colours
+    assert model_colour("a-new-model") == model_colour("a-new-model")  # by name, not place
+    assert model_colour("a-new-model") not in MODEL_COLOURS.values()
+
+
+def test_a_figure_on_mostly_flagged_samples_says_so(tmp_path):
+    import matplotlib
+
+    from softlab.plots import estimates
+
+    ok = SimpleNamespace(model="lvpcc", metrics={"samples": 100, "flags": {"nominal": 90}})
+    bad = SimpleNamespace(model="cc", metrics={"samples": 100, "flags": {"nominal": 3}})
+    assert estimates.flagged_note([ok]) == ""
+    note = estimates.flagged_note([ok, bad])
+    assert note.startswith("mostly flagged samples (cc 97 % flagged)")
+    drawn = {}
+    matplotlib.use("Agg", force=True)
+    import matplotlib.figure
+
+    save = matplotlib.figure.Figure.savefig
+
+    def keep(fig, path, *a, **k):
+        drawn["fig"] = fig
+        return save(fig, path, *a, **k)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matplotlib.figure.Figure, "savefig", keep)
+        estimates.error_per_marker(tmp_path / "e.png", {"cc": np.array([0.0098]),
+                                                        "lvpcc": np.array([0.002])},
+                                   ["tip"], note=note)
+    (ax,) = drawn["fig"].axes
+    bars = [p.get_height() for p in ax.patches]
+    assert bars == pytest.approx([9.8, 2.0])  # one bar per model, mm
+    assert ax.get_ylim()[0] == 0.0 and ax.get_title() == note
+    assert [p.get_facecolor() for p in ax.patches] == [
+        matplotlib.colors.to_rgba("tab:green"), matplotlib.colors.to_rgba("black")]

@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Seed 000 per configuration: point-to-point and marker-to-curve errors, Fig. 6.
+        """Sorensen & Killpack per configuration: point-to-point and marker-to-curve errors, Fig. 6.
 
         Both from window-averaged estimates; prints Sorensen & Killpack's average and minimum
         median error.

@@ -117,7 +117,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Seed 004: fit order n, L0, K, c per everted length; Table I, Fig. 3, eq. (4).
+        """The growing robot: fit order n, L0, K, c per everted length; Table I, Fig. 3, eq. (4).
 
         Also eq. (4)'s cable pull P(L0, theta) over every pose, and K(L0).
 

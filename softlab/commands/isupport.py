@@ -29,7 +29,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Seed 002 Table II: tip RMSE per axis (mm, eq. 2 %), mean ± std over the repeats.
+        """Maselli et al. Table II: tip RMSE per axis (mm, eq. 2 %), mean ± std over the repeats.
 
         Example: softlab pattern-errors pattern1-run.h5 pattern2-run.h5 babbling-run.h5
         """
@@ -75,7 +75,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Seed 002 Table III: calibrate on one pattern, test on others (new strips).
+        """Maselli et al. Table III: calibrate on one pattern, test on others (new strips).
 
         Example: softlab generalize protocols/isupport-generalization.toml --material
         material.h5 -o gen/ --test-device "sim://isupport?seed=4"

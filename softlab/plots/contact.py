@@ -37,7 +37,7 @@ def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
     paths.append(folder / "confusion.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(7.6, 3.6))
     names = [e.classifier.upper() for e in evaluations]
     x = range(len(evaluations))
     ax.bar([i - 0.2 for i in x], [100 * e.grouped_accuracy for e in evaluations], 0.4,
@@ -46,8 +46,8 @@ def write_plots(folder: Path, evaluations, chosen) -> list[Path]:
            label="random 80/20")
     ax.set_xticks(list(x), names)
     ax.set_ylabel("accuracy (%)")
-    ax.set_ylim(max(0, min(100 * e.grouped_accuracy for e in evaluations) - 10), 100)
-    ax.legend(loc="lower right")
+    ax.set_ylim(0, 100)  # bars from zero: their heights compare
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # off the bars
     fig.tight_layout()
     paths.append(folder / "classifiers.png")
     fig.savefig(paths[-1], dpi=120)

@@ -18,15 +18,14 @@ import numpy as np
 
 from softlab.errors import BadInput
 from softlab.numerics.configurations import ConfigurationReport, pick_configurations
-from softlab.plots.figures import guard_text, pyplot, save_png
+from softlab.plots.figures import MODEL_COLOURS, guard_text, model_colour, pyplot, save_png
 
-#: Line colours per model, the paper's where it has one (CC green, LVPCC black, truth red).
-COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
-           "continuous": "tab:purple", "discs": "tab:orange"}
+#: Line colours per model: the same in every figure (:data:`softlab.plots.figures.MODEL_COLOURS`).
+COLOURS = MODEL_COLOURS
 
 
-def _colour(name: str, k: int) -> str:
-    return COLOURS.get(name, f"C{k % 10}")
+def _colour(name: str, k: int = 0) -> str:
+    return model_colour(name)
 
 
 def overlay(path, truth, estimates, titles=None, planar=True):
@@ -77,7 +76,7 @@ def overlay(path, truth, estimates, titles=None, planar=True):
     plt.close(fig)
 
 
-def trajectory(path, times, truth, estimates):
+def trajectory(path, times, truth, estimates, note: str = ""):
     """Tip coordinates over time, estimated and true (rigs that track only the tip).
 
     truth : ndarray (n, 3) m; estimates : {model: ndarray (n, 3)} m; times : ndarray (n,) s.
@@ -92,13 +91,15 @@ def trajectory(path, times, truth, estimates):
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     axes[-1].set_xlabel("t (s)")
+    if note:
+        axes[0].set_title(note, fontsize=8, color="tab:red")
     fig.tight_layout()
     guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def error_per_marker(path, errors, names):
+def error_per_marker(path, errors, names, note: str = ""):
     """Mean error of each marker per model (Sorensen & Killpack Fig. 7).
 
     errors : {model: ndarray (M,)} metres; names : M marker names.
@@ -106,21 +107,34 @@ def error_per_marker(path, errors, names):
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     x = np.arange(len(names))
-    for j, (name, values) in enumerate(errors.items()):
-        ax.plot(x, np.asarray(values) * 1e3, "o-", color=_colour(name, j), label=name)
-    ax.set_xticks(x, [str(n).removeprefix("marker") for n in names], fontsize=8)
-    ax.set_xlabel("marker (proximal to distal)")
-    ax.set_ylabel("mean error (mm)")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    if len(names) == 1:  # a rig that tracks only the tip: one bar per model, from zero
+        models = list(errors)
+        heights = [float(np.asarray(errors[m]).reshape(-1)[0]) * 1e3 for m in models]
+        ax.bar(np.arange(len(models)), heights, color=[model_colour(m) for m in models],
+               width=0.6)
+        ax.set_xticks(np.arange(len(models)), models, fontsize=8)
+        ax.set_xlabel(f"model (the only tracked point: {names[0]})")
+        ax.set_ylabel("mean error (mm)")
+        ax.set_ylim(0, max([h for h in heights if np.isfinite(h)], default=1.0) * 1.15)
+        ax.grid(alpha=0.3, axis="y")
+    else:
+        for j, (name, values) in enumerate(errors.items()):
+            ax.plot(x, np.asarray(values) * 1e3, "o-", color=_colour(name, j), label=name)
+        ax.set_xticks(x, [str(n).removeprefix("marker") for n in names], fontsize=8)
+        ax.set_xlabel("marker (proximal to distal)")
+        ax.set_ylabel("mean error (mm)")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    if note:
+        ax.set_title(note, fontsize=8, color="tab:red")
     fig.tight_layout()
     guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def error_histogram(path, errors, bins=40):
+def error_histogram(path, errors, bins=40, note: str = ""):
     """Distribution of the errors of every marker and sample per model (Sorensen & Killpack Fig. 8).
 
     errors : {model: ndarray, any shape} metres (non-finite values ignored).
@@ -140,10 +154,25 @@ def error_histogram(path, errors, bins=40):
     ax.set_ylabel("count")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
+    if note:
+        ax.set_title(note, fontsize=8, color="tab:red")
     fig.tight_layout()
     guard_text(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def flagged_note(results, most: float = 0.5) -> str:
+    """A title line for figures built mostly on flagged samples ('' when none is): the models
+    whose flagged share is over ``most``, with the share."""
+    parts = []
+    for r in results:
+        n = r.metrics.get("samples") or 0
+        flagged = n - r.metrics.get("flags", {}).get("nominal", n)
+        if n and flagged > most * n:
+            parts.append(f"{r.model} {100.0 * flagged / n:.0f} %")
+    return (f"mostly flagged samples ({', '.join(parts)} flagged): not a sound result"
+            if parts else "")
 
 
 def write_report_plots(report, folder: Path, panels: int = 6, *,
@@ -182,7 +211,7 @@ def write_report_plots(report, folder: Path, panels: int = 6, *,
     elif report.truth_tip is not None:
         path = folder / "tip_trajectory.png"
         trajectory(path, report.times - report.times[0], report.truth_tip,
-                   {r.model: r.tip for r in done})
+                   {r.model: r.tip for r in done}, note=flagged_note(done))
         written.append(path)
     evaluate = report.evaluate
     per_marker = {}
@@ -190,11 +219,12 @@ def write_report_plots(report, folder: Path, panels: int = 6, *,
         e = r.errors[evaluate]
         ok = np.isfinite(e)
         per_marker[r.model] = np.where(ok, e, 0).sum(0) / np.maximum(ok.sum(0), 1)
+    note = flagged_note(done)
     path = folder / "error_per_marker.png"
-    error_per_marker(path, per_marker, names)
+    error_per_marker(path, per_marker, names, note=note)
     written.append(path)
     path = folder / "error_histogram.png"
-    error_histogram(path, {r.model: r.errors[evaluate] for r in done})
+    error_histogram(path, {r.model: r.errors[evaluate] for r in done}, note=note)
     written.append(path)
     if report.configurations and len(names) > 1 and configuration_errors is not None:
         # Sorensen & Killpack Fig. 6, both metrics
@@ -206,7 +236,7 @@ def write_report_plots(report, folder: Path, panels: int = 6, *,
 
 def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: int = 28,
              force: bool = True) -> Path:
-    """Seed 000 Fig. 6: per configuration, a box per model of its markers' errors.
+    """Sorensen & Killpack Fig. 6: per configuration, a box per model of its markers' errors.
 
     Top: marker-to-curve (the paper's Fig. 6 metric); bottom: point-to-point. Boxes: 25th-75th
     percentile (black), median (cyan), whiskers within 1.5 IQR, outliers as points.
@@ -224,7 +254,7 @@ def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: i
             errors = getattr(m, metric)[pick] * 1e3
             data = [row[np.isfinite(row)] for row in errors]
             pos = np.arange(len(pick)) + (j - (k - 1) / 2) * width
-            colour = {"cc": "tab:green", "lvpcc": "black"}.get(m.model, f"C{j}")
+            colour = model_colour(m.model)
             ax.boxplot(data, positions=pos, widths=width * 0.85, whis=1.5, manage_ticks=False,
                        boxprops={"color": colour}, whiskerprops={"color": colour},
                        capprops={"color": colour}, medianprops={"color": "c", "lw": 1.6},
@@ -242,5 +272,5 @@ def boxplots(report: ConfigurationReport, output: str | os.PathLike, *, shown: i
     return save_png(fig, output, force=force, inputs=[report.input])
 
 
-__all__ = ["boxplots", "error_histogram", "error_per_marker", "overlay", "trajectory",
-           "write_report_plots"]
+__all__ = ["boxplots", "error_histogram", "error_per_marker", "flagged_note", "overlay",
+           "trajectory", "write_report_plots"]

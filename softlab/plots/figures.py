@@ -36,6 +36,22 @@ MISSING = "—"
 _NONFINITE = re.compile(r"(?<![A-Za-z])[+-]?(nan|inf)(?![A-Za-z])", re.IGNORECASE)
 
 
+#: One fixed colour per model in every figure (the paper's where it has one: CC green, LVPCC
+#: black, truth red); each model its own, never shared, whatever else a figure draws.
+MODEL_COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
+                 "continuous": "tab:purple", "discs": "tab:orange", "rod": "tab:brown",
+                 "cc-tendon": "tab:green"}
+#: For a model not listed: a colour none of the listed ones uses, by its name (not its place).
+SPARE_COLOURS = ("tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def model_colour(name: str) -> str:
+    """The colour of ``name`` in every figure (stable across figures and runs)."""
+    if name in MODEL_COLOURS:
+        return MODEL_COLOURS[name]
+    return SPARE_COLOURS[sum(name.encode()) % len(SPARE_COLOURS)]
+
+
 def pyplot():
     """matplotlib.pyplot with the Agg backend (no display needed)."""
     import matplotlib

@@ -1,5 +1,6 @@
-"""Seed 004's figures of a static-steering fit: Fig. 3 (tip paths, L(theta), c(theta) per
-length) and Fig. 4 (the steering motor's angle P against the tip angle)."""
+"""The growing-robot paper's figures of a static-steering fit: Fig. 3 (tip paths, L(theta),
+c(theta) per length, lengths in mm) and Fig. 4 (the steering motor's angle P against the tip
+angle)."""
 
 from __future__ import annotations
 
@@ -13,8 +14,10 @@ from softlab.models import continuous
 from softlab.numerics.growing_fit import SteeringFit
 from softlab.plots.figures import pyplot, save_png
 
-
 # --- figures ------------------------------------------------------------------------------
+MM = 1e3  # the figures draw lengths in mm (docs/growing.md); files and fits stay in m
+
+
 def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool = True,
                   inputs=()) -> list[Path]:
     """Fig. 3 (tip paths, L(theta), c(theta) per length) and Fig. 4 (P vs theta) as PNG."""
@@ -31,25 +34,26 @@ def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool
         best = g.best
         ax = axes[0, j]
         # The paper's frame: the straight robot hangs down to (0, -L0): (x_fig, y_fig) = (y, -x).
-        ax.plot(g.xy[:, 1], -g.xy[:, 0], "o", color="tab:red", ms=4, label="measured")
+        ax.plot(g.xy[:, 1] * MM, -g.xy[:, 0] * MM, "o", color="tab:red", ms=4,
+                label="measured")
         grid = np.linspace(0, float(g.theta.max()), 60)
         for n, f in g.fits.items():
             lengths = f.length0 - f.K * grid
             tip = continuous.tip(n, continuous.sharpness(n, grid, lengths), lengths)
-            ax.plot(tip[:, 1], -tip[:, 0], "-", lw=2.0 if n == best else 0.8,
+            ax.plot(tip[:, 1] * MM, -tip[:, 0] * MM, "-", lw=2.0 if n == best else 0.8,
                     color=f"C{n - 1}", label=f"n = {n} ({f.percent:.2f} %)")
         ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"L0 = {g.length0_measured:.3f} m (best n = {best})", fontsize=9)
-        ax.set_xlabel("x (m)", fontsize=8)
+        ax.set_title(f"L0 = {g.length0_measured * MM:.0f} mm (best n = {best})", fontsize=9)
+        ax.set_xlabel("x (mm)", fontsize=8)
         ax.legend(fontsize=6)
         ax.grid(alpha=0.3)
         f = g.fits[best]
         unit = continuous.tip(best, continuous.sharpness(best, g.theta, 1.0), 1.0)[:, :2]
         implied = np.linalg.norm(g.xy, axis=1) / np.linalg.norm(unit, axis=1)
         ax = axes[1, j]
-        ax.plot(np.degrees(g.theta), implied, "o", color="tab:red", ms=4,
+        ax.plot(np.degrees(g.theta), implied * MM, "o", color="tab:red", ms=4,
                 label="|tip| / |unit tip|")
-        ax.plot(np.degrees(grid), f.length0 - f.K * grid, "-", color="k",
+        ax.plot(np.degrees(grid), (f.length0 - f.K * grid) * MM, "-", color="k",
                 label=f"L0 - K θ, K = {f.K * 1e3:.1f} mm/rad")
         ax.set_xlabel("tip angle θ (°)", fontsize=8)
         ax.legend(fontsize=6)
@@ -64,8 +68,8 @@ def write_figures(result: SteeringFit, folder: str | os.PathLike, *, force: bool
         ax.set_xlabel("tip angle θ (°)", fontsize=8)
         ax.legend(fontsize=6)
         ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel("y (m), the paper's frame", fontsize=8)
-    axes[1, 0].set_ylabel("body length L (m)", fontsize=8)
+    axes[0, 0].set_ylabel("y (mm), the paper's frame", fontsize=8)
+    axes[1, 0].set_ylabel("body length L (mm)", fontsize=8)
     axes[2, 0].set_ylabel("sharpness c (rad/m^n), best n", fontsize=8)
     fig.suptitle("growing-robot paper, Fig. 3: tip positions, L(θ) and c(θ) per length",
                  fontsize=10)

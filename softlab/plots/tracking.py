@@ -1,4 +1,4 @@
-"""Seed 003's Figs. 6.4-6.5 of a tracked move (``softlab tracking --plot``): the tip's path seen
+"""Sperling 2018: Figs. 6.4-6.5 of a tracked move (``softlab tracking --plot``): the tip's path seen
 from above with the targets, and each coordinate over time, from the EM tracker, the stretch
 sensors and the counters (:func:`softlab.protocols.tracking.tracking`)."""
 
@@ -37,7 +37,7 @@ def figures(result, folder: str | os.PathLike, *, force: bool = True) -> list[Pa
     ax.legend(fontsize=8)
     slack = value_text(None if result.slack_fraction is None else 100 * result.slack_fraction,
                        "{:.0f} %")
-    ax.set_title(f"tip from above (cf. Sperling 2018 Fig. 6.4): RMSE stretch "
+    ax.set_title(f"tip from above (cf. Sperling 2018 Fig. 6.4)\nRMSE stretch "
                  f"{value_text(rmse['stretch']['total_m'] * mm, '{:.1f} mm')}, counters "
                  f"{value_text(rmse['counters']['total_m'] * mm, '{:.1f} mm')}; a sensor slack "
                  f"in {slack} of samples", fontsize=8)
