@@ -161,6 +161,7 @@ def test_no_option_shows_a_bool_value_and_force_has_its_negative(cli, monkeypatc
         assert result.code == 0, (words, result)
         assert "<bool>" not in result.out, words
         assert re.search(r"seeds? 00[0-4]", result.out, re.I) is None, words  # the papers' names
+        assert re.search(r"protocols/[\w-]+\.toml", result.out) is None, words  # built-in names
     help_text = cli("record", "--help").out
     assert "--no-force" in help_text and "--json" in help_text
 

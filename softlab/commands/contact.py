@@ -194,7 +194,7 @@ def register(app: typer.Typer) -> None:
         trials: Annotated[int | None, typer.Option(
             "--trials", help="Trials per label and pressure (the paper: 10).")] = None,
         protocol: Annotated[Path | None, typer.Option(
-            "--protocol", help="Campaign file (default protocols/squishy-contact.toml).")]
+            "--protocol", help="Campaign file or built-in name (default squishy-contact).")]
         = None,
         seed: Annotated[int | None, typer.Option(
             "--seed", help="Seed of the trial order and push depths.")] = None,

@@ -192,7 +192,7 @@ def register(app: typer.Typer) -> None:
     @app.command("record-protocol")
     def record_protocol(
         protocol: Annotated[Path, typer.Argument(
-            help="A configurations protocol file, e.g. protocols/lvpcc-56.toml.")],
+            help="A configurations protocol: a file or a built-in name (lvpcc-56).")],
         output: Annotated[Path | None, typer.Option(
             "--output", "-o", help="Session file to write (.h5).")] = None,
         device: Annotated[str | None, typer.Option(
@@ -221,7 +221,7 @@ def register(app: typer.Typer) -> None:
         Every command of the whole plan is checked against the rig's limits before anything
         moves; Ctrl-C stops cleanly, releasing the loads and keeping every sample.
 
-        Example: softlab record-protocol protocols/lvpcc-56.toml -o lvpcc-56.h5
+        Example: softlab record-protocol lvpcc-56 -o lvpcc-56.h5
         """
         from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device

@@ -60,7 +60,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def steer(
         protocol: Annotated[Path, typer.Argument(
-            help="A growing-steering protocol, e.g. protocols/growing-steering.toml.")],
+            help="A growing-steering protocol: a file or a built-in name (growing-steering).")],
         output: Annotated[Path | None, typer.Option(
             "--output", "-o", help="Session file to write (.h5).")] = None,
         device: Annotated[str, typer.Option(
@@ -77,7 +77,7 @@ def register(app: typer.Typer) -> None:
         """Static steering at several everted lengths (the growing-robot paper, sec. IV-B), for
         softlab fit.
 
-        Example: softlab steer protocols/growing-steering.toml -o steer.h5
+        Example: softlab steer growing-steering -o steer.h5
         """
         from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device

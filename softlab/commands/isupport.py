@@ -55,7 +55,8 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def generalize(
         protocol: Annotated[Path, typer.Argument(
-            help="A generalization protocol, e.g. protocols/isupport-generalization.toml.")],
+            help="A generalization protocol: a file or a built-in name "
+            "(isupport-generalization).")],
         output: Annotated[Path, typer.Option(
             "--output", "-o", help="Folder for the sessions.")],
         material: Annotated[str, typer.Option(
@@ -77,7 +78,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Maselli et al. Table III: calibrate on one pattern, test on others (new strips).
 
-        Example: softlab generalize protocols/isupport-generalization.toml --material
+        Example: softlab generalize isupport-generalization --material
         material.h5 -o gen/ --test-device "sim://isupport?seed=4"
         """
         from softlab.commands.ui import err, out

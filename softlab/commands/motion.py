@@ -198,7 +198,7 @@ def register(app: typer.Typer) -> None:
             "--to", help="One target: X,Y,Z in metres (tendon arm) or X,Y (growing robot).")]
         = None,
         trajectory: Annotated[Path | None, typer.Option(
-            "--trajectory", help="A move protocol file, e.g. protocols/circle.toml.")] = None,
+            "--trajectory", help="A move protocol: a file or a built-in name (circle).")] = None,
         home: Annotated[bool | None, typer.Option(
             "--home/--no-home", help="Home first (pull every tendon to its stop, release). "
             "Default: as the trajectory file says; off for --to.")] = None,
@@ -228,7 +228,7 @@ def register(app: typer.Typer) -> None:
         anything moves; one unreachable point refuses the move. The session records every
         command, counter, sensor and ground-truth sample, and a row per point.
 
-        Example: softlab move --device sim://sperling-arm --trajectory protocols/circle.toml
+        Example: softlab move --device sim://sperling-arm --trajectory circle
         """
         from dataclasses import replace
 
@@ -324,7 +324,7 @@ def register(app: typer.Typer) -> None:
             "--duration", help="Length of the control loop, s.")] = None,
         protocol: Annotated[Path | None, typer.Option(
             "--protocol", help="A control protocol file (gains, targets), e.g. "
-            "protocols/pi-step.toml; options override it.")] = None,
+            "pi-step (a built-in name); options override it.")] = None,
         kp: Annotated[float | None, typer.Option(
             "--kp", help="Proportional gain, speed fraction per metre.")] = None,
         ki: Annotated[float | None, typer.Option(

@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def tracking(
         file: Annotated[Path, typer.Argument(help="A move session (softlab move "
-                                             "--trajectory protocols/circle.toml).")],
+                                             "--trajectory circle).")],
         calibration: Annotated[Path, typer.Option(
             "--calibration", help="The stretch-sensor calibration (softlab calibrate).")],
         plot: Annotated[Path | None, typer.Option(
