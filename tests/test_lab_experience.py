@@ -418,3 +418,29 @@ def test_a_figure_on_mostly_flagged_samples_says_so(tmp_path):
     assert ax.get_ylim()[0] == 0.0 and ax.get_title() == note
     assert [p.get_facecolor() for p in ax.patches] == [
         matplotlib.colors.to_rgba("tab:green"), matplotlib.colors.to_rgba("black")]
+
+
+# --- softlab watch: the channels drawn live --------------------------------------------------
+def test_watch_redraws_a_png_in_place_without_a_display(cli, tmp_path, monkeypatch):
+    import matplotlib.image
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    png = tmp_path / "live.png"
+    result = cli("watch", "sim://sperling-arm?clock=virtual&seed=2", "-o", png, "--duration",
+                 "2", "--every", "0.5", "--rate", "50")
+    assert result.code == 0, result
+    err = " ".join(result.err.split())
+    frames = int(re.search(r"drew (\d+) frames of (\d+) samples", err).group(1))
+    assert 4 <= frames <= 6  # every 0.5 s of 2 s, and the last
+    assert int(re.search(r"frames of (\d+) samples", err).group(1)) == pytest.approx(100, abs=3)
+    image = matplotlib.image.imread(png)
+    assert image.shape[0] > 200 and image.shape[1] > 400
+    assert [p.name for p in tmp_path.iterdir()] == ["live.png"]  # no temporary left
+    assert_one_line_error(cli("watch", tmp_path / "none.h5"), 2, "neither a device URL")
+    assert_one_line_error(cli("watch", "--every", "0", "-o", png), 2, "--every")
+    result = cli("watch", ARM_REPLAY, "-o", tmp_path / "replay.png", "--every", "1")
+    assert result.code == 0, result
+    with SessionReader(ARM_REPLAY) as r:
+        n = r.stream_length()
+    assert f"of {n:,} samples" in " ".join(result.err.split())  # the whole file, played back

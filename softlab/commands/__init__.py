@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "softlab.commands.photocells",  # softlab fit-photocells (Squishy eqs 7-10)
     "softlab.commands.isupport",    # softlab pattern-errors, generalize (Maselli et al.)
     "softlab.commands.tracking",    # softlab tracking (Sperling 2018 Figs. 6.4-6.5)
+    "softlab.commands.watch",       # softlab watch (channels drawn live)
 )
 
 
