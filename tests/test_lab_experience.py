@@ -444,3 +444,28 @@ def test_watch_redraws_a_png_in_place_without_a_display(cli, tmp_path, monkeypat
     with SessionReader(ARM_REPLAY) as r:
         n = r.stream_length()
     assert f"of {n:,} samples" in " ".join(result.err.split())  # the whole file, played back
+
+
+def test_a_narrow_terminal_drops_table_columns_and_says_which():
+    import io
+
+    from rich.table import Table
+
+    from softlab.commands.ui import _Console
+
+    console = _Console(file=io.StringIO(), force_terminal=True, width=70, color_system=None)
+    t = Table(title="calibration")
+    for name in ("sensor", "kind", "R²", "fit RMSE mm", "R range Ω", "length range mm",
+                 "reference"):
+        t.add_column(name)
+    t.add_row("stretch1", "poly", "0.94814", "0.811", "3134.3 – 3736.3", "188.26 – 199.93",
+              "sensor_length1")
+    console.print(t)
+    text = console.file.getvalue()
+    assert "…" not in text and "stretch1" in text and "3134.3 – 3736.3" in text
+    assert "sensor_length1" not in text  # dropped whole, not cut
+    assert "length range mm, reference" in " ".join(text.split())
+    assert max(len(line) for line in text.splitlines()) <= 70
+    wide = _Console(file=io.StringIO(), force_terminal=True, width=200, color_system=None)
+    wide.print(t)
+    assert "sensor_length1" in wide.file.getvalue()  # a wide terminal keeps every column

@@ -13,11 +13,39 @@ from rich.markup import escape
 from softlab.errors import SoftlabError
 
 
+def _narrowed(console: Console, table, width: int):
+    """``table`` without its last columns, as many as it takes for the rest to print whole in
+    ``width`` (names never cut); the caption says what was left out. None: it fits already, or
+    not even its first two columns would."""
+    import copy
+
+    from rich.measure import Measurement
+
+    wide = console.options.update_width(10_000)
+    if Measurement.get(console, wide, table).maximum <= width or len(table.columns) <= 2:
+        return None
+    for keep in range(len(table.columns) - 1, 1, -1):
+        narrow = copy.copy(table)
+        narrow.columns = table.columns[:keep]
+        if Measurement.get(console, wide, narrow).maximum <= width:
+            left = ", ".join(str(c.header).replace("\n", " ") for c in table.columns[keep:])
+            note = f"not shown, for the terminal's width: {left} (widen it, or pipe the output)"
+            narrow.caption = f"{table.caption}\n{note}" if table.caption else note
+            return narrow
+    return None
+
+
 class _Console(Console):
-    """A console whose tables are never cut outside a terminal: piped or logged, a table
-    prints at its natural width (every name whole), not at the 80 columns rich assumes."""
+    """A console whose tables are never cut: piped or logged, a table prints at its natural
+    width (every name whole), not at the 80 columns rich assumes; in a narrow terminal it drops
+    its last columns (and says which) before it would cut a name."""
 
     def print(self, *objects, **kwargs):
+        if self.is_terminal and kwargs.get("width") is None:
+            from rich.table import Table
+
+            objects = tuple((_narrowed(self, o, self.width) or o) if isinstance(o, Table)
+                            else o for o in objects)
         if not self.is_terminal and kwargs.get("width") is None:
             from rich.measure import Measurement
             from rich.table import Table
