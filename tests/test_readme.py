@@ -11,8 +11,6 @@ import zipfile
 
 import pytest
 
-from softlab.cli import main
-
 from .conftest import ROOT
 
 _spec = importlib.util.spec_from_file_location("readme_session",
@@ -93,21 +91,20 @@ def test_the_readme_lines_are_one_session():
     assert {"run1.h5", "cal.h5", "p1-run.h5", "material.h5", "taut.h5", "ws.h5"} <= made
 
 
-@pytest.mark.timeout(900)
-def test_every_readme_line_runs_outside_the_checkout(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    assert not (tmp_path / "protocols").exists()
-    seen: set = set()
-    for line in session.session_lines():
-        args = session.command(line, short=True)
-        code = main(args[1:])
-        captured = capsys.readouterr()
-        assert code == 0, (line, captured.err[-2000:])
-        for path in sorted(p for p in tmp_path.rglob("*") if p.is_file()):
-            if path not in seen:
-                seen.add(path)
-                _opens(path)
-    names = {p.name for p in seen}
+@pytest.mark.timeout(1500)
+def test_every_readme_line_runs_outside_the_checkout(tmp_path):
+    """Each line in its own process (the installed ``softlab`` script), as a user types it."""
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).parent / "softlab")
+    results = session.run(session.session_lines(), tmp_path, short=True, softlab=exe)
+    for line, _wall, _rig, code, tail in results:
+        assert code == 0, (line, tail)
+    assert len(results) == len(session.session_lines())
+    seen = sorted(p for p in tmp_path.rglob("*") if p.is_file())
+    kinds = {p.name: _opens(p) for p in seen}
     assert {"run1.h5", "copy.h5", "cal.h5", "lvpcc.h5", "campaign.h5", "contact-model.skops",
-            "taut.h5", "steer.h5", "run1.mat", "run1.png"} <= names
+            "taut.h5", "steer.h5", "run1.mat", "run1.png", "live.png"} <= set(kinds)
+    assert kinds["cal.h5"] == "calibration" and kinds["contact-model.skops"] == "contact model"
+    assert not (tmp_path / "protocols").exists()

@@ -1,0 +1,143 @@
+"""The README's "Using it" section as a session: every command line, run in order from an empty
+folder outside the checkout, against the installed ``softlab``; how long each takes.
+
+    python benchmarks/readme_session.py            # virtual clock: each line's time, as written
+    python benchmarks/readme_session.py --short    # with SHORT's durations (what the test runs)
+
+The only changes made to a line: ``clock=virtual`` added to each ``sim://`` and ``replay://``
+device URL (:func:`virtual`), and with ``--short`` the line's command gets the options of
+:data:`SHORT` appended (shorter durations; the last of a repeated option wins). The README's
+run times come from this script's first form (``docs``: "Typical run times").
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+
+#: Options the test appends per command (the first word or two), durations only: seconds to
+#: record, settle, hold or babble, and the sizes a duration is made of (cycles, trials, pushes).
+SHORT: dict[str, list[str]] = {
+    "record": ["--duration", "2"],
+    "calibrate -p sperling-cycles": ["--cycles", "2", "--steps", "4", "--settle", "1.5",
+                                     "--set", "read_s=0.5"],
+    "calibrate -p sperling-workspace": ["--settle", "0.3", "--set", "read_s=0.2"],
+    "calibrate -p electrolycra-load-unload": [],
+    "calibrate -p isupport-pattern1": ["--set", "repeats=1"],
+    "calibrate -p isupport-pattern2": ["--set", "repeats=1"],
+    "record-protocol": ["--configurations", "3", "--hold", "0.3"],
+    "generalize": ["--duration", "20", "--repeats", "1"],
+    "record-contact": ["--trials", "1"],
+    "detect-contact": ["--pushes", "2"],
+    "control": ["--duration", "1.5"],
+}
+
+
+def session_lines(readme: Path = README) -> list[str]:
+    """The command lines of the first code block under "## Using it" (comments dropped)."""
+    text = readme.read_text(encoding="utf-8")
+    section = text.split("\n## Using it", 1)[1]
+    block = section.split("```", 2)[1]
+    lines = []
+    for raw in block.splitlines():
+        line = raw.split("  #", 1)[0].strip()
+        if line.startswith("softlab "):
+            lines.append(line)
+    return lines
+
+
+def virtual(args: list[str]) -> list[str]:
+    """``sim://`` and ``replay://`` URLs with ``clock=virtual`` (as fast as the CPU goes)."""
+    out = []
+    for a in args:
+        if re.match(r"^(sim|replay)://", a) and "clock=" not in a:
+            a += ("&" if "?" in a else "?") + "clock=virtual"
+        out.append(a)
+    return out
+
+
+def short_options(args: list[str]) -> list[str]:
+    """The SHORT options for this command line (the longest matching key)."""
+    words = args[1:]
+    command = words[0]
+    proto = None
+    for flag in ("-p", "--protocol"):
+        if flag in words:
+            proto = words[words.index(flag) + 1]
+    for key in (f"{command} -p {proto}", command):
+        if key in SHORT:
+            return SHORT[key]
+    return []
+
+
+def command(line: str, short: bool = False) -> list[str]:
+    args = virtual(shlex.split(line))
+    return args + (short_options(args) if short else [])
+
+
+def simulated_seconds(paths) -> float:
+    """The rig time the sessions among ``paths`` cover (their samples' spans, s): how long the
+    same lines run on a real rig, or with clock=real."""
+    from softlab.errors import SoftlabError
+    from softlab.store import SessionReader, file_format
+
+    total = 0.0
+    for path in paths:
+        if path.suffix != ".h5" or file_format(path) != "softlab-session":
+            continue
+        try:
+            with SessionReader(path) as reader:
+                total += reader.summary()["duration_s"]
+        except SoftlabError:
+            pass
+    return total
+
+
+def run(lines: list[str], folder: Path, short: bool = False, softlab: str | None = None,
+        timeout_s: float = 600.0) -> list[tuple[str, float, float, int, str]]:
+    """Run each line in ``folder``: (line, wall seconds, simulated seconds, exit code,
+    stderr's last line) each."""
+    exe = softlab or shutil.which("softlab") or str(Path(sys.executable).parent / "softlab")
+    env = {**os.environ, "MPLBACKEND": "Agg", "COLUMNS": "120"}
+    results = []
+    for line in lines:
+        args = command(line, short)
+        before = set(folder.rglob("*"))
+        t0 = time.perf_counter()
+        proc = subprocess.run([exe, *args[1:]], cwd=folder, env=env, capture_output=True,
+                              text=True, timeout=timeout_s, stdin=subprocess.DEVNULL)
+        dt = time.perf_counter() - t0
+        tail = (proc.stderr.strip().splitlines() or [""])[-1]
+        made = sorted(set(folder.rglob("*")) - before)
+        results.append((line, dt, simulated_seconds(made), proc.returncode, tail))
+        if proc.returncode != 0:
+            break
+    return results
+
+
+def main() -> int:
+    short = "--short" in sys.argv[1:]
+    with tempfile.TemporaryDirectory(prefix="softlab-readme-") as tmp:
+        results = run(session_lines(), Path(tmp), short=short)
+    print(f"{'wall s':>8} {'rig s':>8}  line{' (+ the SHORT options)' if short else ''}")
+    for line, dt, rig_s, code, tail in results:
+        mark = "" if code == 0 else f"  exit {code}: {tail}"
+        print(f"{dt:8.1f} {rig_s:8.1f}  {line}{mark}")
+    print(f"{sum(r[1] for r in results):8.1f} {sum(r[2] for r in results):8.1f}  in all "
+          f"({'short' if short else 'as written'}, virtual clock; rig s: the time the same "
+          "runs take on a real rig or with clock=real)")
+    return 0 if all(r[3] == 0 for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
