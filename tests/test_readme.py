@@ -30,7 +30,8 @@ def _opens(path) -> str:
         if file_format(path) == "softlab-calibration":
             from softlab.formats.calibration import load_calibration
 
-            assert load_calibration(path).sensors
+            cal = load_calibration(path)  # sensors, or a law's constants (photocells.h5)
+            assert cal.rig and (cal.sensors or cal.params), path
             return "calibration"
         with SessionReader(path) as r:
             assert r.complete and r.exit_status == "ok", (path, r.exit_status)

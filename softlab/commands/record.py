@@ -115,6 +115,7 @@ def _inspect_session(file: Path, as_json: bool) -> None:
         ("board", f"{summary['board']} (firmware {summary['firmware']})"),
         ("protocol", summary["protocol"]), ("samples", f"{summary['samples']:,}"),
         ("duration", f"{summary['duration_s']:.3f} s"), ("rate achieved", achieved),
+        ("channels", ", ".join(f"{c} ({units.get(c, '')})" for c in summary["channels"])),
         ("ground truth", ", ".join(summary["truth"]) or "none"),
         ("lost", str(summary["lost"])), ("corrupt", str(summary["corrupt"])),
     ]
