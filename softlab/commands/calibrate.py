@@ -71,7 +71,8 @@ def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
         subscribers = []
         live = None
         if display:
-            live = LiveDisplay(err, planned_duration(steps), f"calibrating {dev.rig.name}")
+            live = LiveDisplay(err, planned_duration(steps), f"calibrating {dev.rig.name}",
+                               channels=dev.info.channels)
             subscribers.append(live)
         try:
             outcome = pc.run(dev, proto, session, force=force, wire=wire,
@@ -192,7 +193,8 @@ def register(app: typer.Typer) -> None:
         = False,
         plot: Annotated[Path | None, output_option(
             "--plot", help="Write PNG figures into this folder.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite existing outputs.")]
         = False,
         no_wire: Annotated[bool, typer.Option("--no-wire",
                                               help="Do not keep the raw wire traffic.")] = False,

@@ -1,4 +1,4 @@
-"""CLI of contact localization (seed 001): record-contact, train-contact, detect-contact.
+"""CLI of contact localization (Squishy): record-contact, train-contact, detect-contact.
 
 ``softlab record-contact --device sim://squishy -o campaign.h5 [--trials N]`` runs the campaign
 of ``protocols/squishy-contact.toml``; ``softlab train-contact campaign.h5 -o model.skops
@@ -205,7 +205,7 @@ def register(app: typer.Typer) -> None:
         trials: Annotated[int | None, typer.Option(
             "--trials", help="Trials per label and pressure (the paper: 10).")] = None,
         protocol: Annotated[Path | None, input_option(
-            "--protocol", help="Campaign file (default protocols/squishy-contact.toml).")]
+            "--protocol", help="Campaign file or built-in name (default squishy-contact).")]
         = None,
         seed: Annotated[int | None, typer.Option(
             "--seed", help="Seed of the trial order and push depths.")] = None,
@@ -215,12 +215,12 @@ def register(app: typer.Typer) -> None:
         no_sweep: Annotated[bool, typer.Option(
             "--no-sweep", help="Skip the free-space sweep before the trials.")] = False,
         sets: SetOption = None,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the file's summary as JSON.")] = False,
     ) -> None:
-        """Record a labelled contact campaign: 5 pressures x 12 labels x N trials (seed 001).
+        """Record a labelled contact campaign: 5 pressures x 12 labels x N trials (Squishy).
 
         Labels are discs 2-4 pushed from East, West (the fabric), South (the ground) or North.
         On a simulator the pusher pushes; on a real rig you are told where to push, and the
@@ -278,7 +278,7 @@ def register(app: typer.Typer) -> None:
             "--plot", help="Folder for confusion.png and classifiers.png.")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and the "
                                           "classifiers.")] = 0,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing model file.")] = False,
         as_json: Annotated[bool, typer.Option(
             "--json", help="Print classifier, grouped_accuracy, random_split_accuracy, labels, "
@@ -349,7 +349,7 @@ def register(app: typer.Typer) -> None:
         = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated pushes.")] = 0,
         tracker: TrackerOpt = None,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the events as JSON.")] = False,

@@ -2,8 +2,8 @@
 
 ``softlab estimate IN.h5 --model cc|lvpcc|poly|discs|continuous|all [-o OUT.h5] [--plot DIR]
 [--json] [--calibration CAL.h5]`` and ``softlab record-protocol protocols/lvpcc-56.toml -o
-run.h5`` (a configurations protocol: seed 000's 56 held configurations). The demo step estimates
-the demo's recording and prints the leaderboard.
+run.h5`` (a configurations protocol: Sorensen & Killpack's 56 held configurations). The demo
+step estimates the demo's recording and prints the leaderboard.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from rich.table import Table
 
 from softlab.commands.ui import (
     SetOption,
+    StrictOpt,
     TrackerOpt,
     input_argument,
     input_option,
@@ -43,6 +44,41 @@ def _axes(values: dict | None, fmt, axes) -> str:
 
 def _flags(counts: dict) -> str:
     return ", ".join(f"{k} {v:,}" for k, v in counts.items() if k != "nominal" and v)
+
+
+#: What to do about a model's most common flag, in the warning of a mostly flagged result.
+FLAG_ADVICE = {
+    "out_of_range": "the sensors read outside the calibrated range: calibrate over the range "
+                    "this recording uses (e.g. a calibration that includes the resting arm)",
+    "slack": "a tendon was slack: record with the tendons taut",
+    "length_range": "the lengths left the model's range: calibrate over the range used",
+    "angle_range": "the angles left the model's range",
+}
+
+
+def flagged_warnings(report, most: float | None = None) -> list[str]:
+    """One line per model whose result rests mostly (over ``most``, by default
+    :data:`~softlab.commands.ui.FLAGGED_MOST`) on flagged samples: the share, the flags, what to
+    do. Also in ``--json`` as ``warnings``."""
+    from softlab.commands.ui import FLAGGED_MOST
+
+    most = FLAGGED_MOST if most is None else most
+    lines = []
+    for r in report.results:
+        if r.skipped is not None or not r.metrics.get("samples"):
+            continue
+        n = r.metrics["samples"]
+        counts = r.metrics["flags"]
+        flagged = n - counts.get("nominal", n)
+        if flagged <= most * n:
+            continue
+        named = {k: v for k, v in counts.items() if k != "nominal" and v}
+        top = max(named, key=named.get) if named else None
+        advice = FLAG_ADVICE.get(top, f"see the '{top}' flag in docs/estimate.md")
+        lines.append(f"{r.model}: {flagged:,} of {n:,} samples ({100.0 * flagged / n:.0f} %) "
+                     f"are flagged ({_flags(counts)}); its errors are not a sound result: "
+                     f"{advice}")
+    return lines
 
 
 def leaderboard(report) -> Table:
@@ -107,6 +143,10 @@ def _print_report(report, console) -> None:
         console.print(f"estimates written to {report.output}", highlight=False, markup=False)
     for p in report.plots:
         console.print(f"plot: {p}", highlight=False, markup=False)
+    from softlab.commands.ui import warn
+
+    for line in flagged_warnings(report):
+        warn(console, line)
 
 
 def estimate_file(path: Path, model: str = "all", calibration: Path | None = None,
@@ -183,7 +223,7 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Write a copy of the input with the estimates added "
             "(estimates/<model>/...). The input is never modified.")] = None,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         plot: Annotated[Path | None, output_option(
             "--plot", help="Folder for PNG figures: overlays, error per marker, "
@@ -194,25 +234,26 @@ def register(app: typer.Typer) -> None:
             "--calibration", help="A calibration file (softlab calibrate) that turns resistive "
             "sensors into lengths.")] = None,
         output_filter_hz: Annotated[float | None, typer.Option(
-            "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (seed 002: "
-            "0.5, a 50th-order zero-phase FIR).")] = None,
+            "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (Maselli "
+            "et al.: 0.5, a 50th-order zero-phase FIR).")] = None,
         jobs: Annotated[int | None, typer.Option(
             "--jobs", "-j", help="Files estimated at once, each in its own process (default: "
             "one per CPU).", show_default=False)] = None,
         scheduler: Annotated[str | None, typer.Option(
             "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (needs the "
             "dask extra; each worker reads its own file: a shared file system).")] = None,
+        strict: StrictOpt = False,
     ) -> None:
         """Estimate the robot's shape in every sample and compare it with the ground truth.
 
         Prints the papers' metrics (in mm): mean, median and 95th-percentile error of the
-        tracked markers, seed 000's per-configuration median, tip RMSE per axis and seed 002's
-        normalized RMSE. --json prints them in SI units for scripts.
+        tracked markers, Sorensen & Killpack's per-configuration median, tip RMSE per axis and
+        Maselli et al.'s normalized RMSE. --json prints them in SI units for scripts.
 
         Example: softlab estimate run.h5 --model all --plot figures/ -o run-estimated.h5;
         softlab estimate day1/*.h5 --jobs 4
         """
-        from softlab.commands.ui import out
+        from softlab.commands.ui import err, finish_unsound, out, warn
 
         if len(files) > 1 or scheduler is not None:
             _estimate_many(files, model, output, plot, calibration, output_filter_hz, jobs,
@@ -223,15 +264,19 @@ def register(app: typer.Typer) -> None:
         report = estimate_session(files[0], model, output=output, force=force,
                                   calibration=calibration, plot_dir=plot,
                                   output_filter_hz=output_filter_hz)
+        warnings = flagged_warnings(report)
         if as_json:
-            print(json.dumps(report.to_json(), indent=2))
-            return
-        _print_report(report, out)
+            print(json.dumps({**report.to_json(), "warnings": warnings}, indent=2))
+            for line in warnings:
+                warn(err, line)
+        else:
+            _print_report(report, out)
+        finish_unsound(warnings, strict)
 
     @app.command("record-protocol")
     def record_protocol(
         protocol: Annotated[Path, input_argument(
-            help="A configurations protocol file, e.g. protocols/lvpcc-56.toml.")],
+            help="A configurations protocol: a file or a built-in name (lvpcc-56).")],
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (.h5).")] = None,
         device: Annotated[str | None, typer.Option(
@@ -246,7 +291,7 @@ def register(app: typer.Typer) -> None:
         hold: Annotated[float | None, typer.Option(
             "--hold", help="Hold time per configuration, s.")] = None,
         sets: SetOption = None,
-        force: Annotated[bool, typer.Option("--force",
+        force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         no_wire: Annotated[bool, typer.Option("--no-wire",
                                               help="Do not keep the raw wire traffic.")] = False,
@@ -256,12 +301,13 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the file's summary as JSON.")] = False,
     ) -> None:
-        """Hold the rig in a series of configurations and record each (seed 000's experiment).
+        """Hold the rig in a series of configurations and record each (Sorensen & Killpack's
+        experiment).
 
         Every command of the whole plan is checked against the rig's limits before anything
         moves; Ctrl-C stops cleanly, releasing the loads and keeping every sample.
 
-        Example: softlab record-protocol protocols/lvpcc-56.toml -o lvpcc-56.h5
+        Example: softlab record-protocol lvpcc-56 -o lvpcc-56.h5
         """
         from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
@@ -317,5 +363,6 @@ def demo_step(ctx) -> None:
     joint = DATA_DIR / "replays" / "lvpcc-joint-configs.h5"
     if joint.exists():
         ctx.console.print(f"[bold]softlab demo[/bold]: estimate {joint.name} --model all "
-                          "(4 loaded configurations of the simulated LVPCC joint, seed 000)")
+                          "(4 loaded configurations of the simulated LVPCC joint, Sorensen & "
+                          "Killpack)")
         _print_report(estimate_session(joint, "all"), ctx.console)

@@ -28,15 +28,16 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def export(
         files: Annotated[list[Path], input_argument(
-            help="Session files (.h5); several are exported in parallel (--jobs), each "
-            "beside its input.", show_default=False)],
+            help="Session files (.h5, estimates included) or calibration files; several are "
+            "exported in parallel (--jobs), each beside its input.", show_default=False)],
         fmt: Annotated[str, typer.Option(
             "--format", "-f", help="csv (a folder: one file per stream group, units in the "
             "header) or mat (one MATLAB file: a struct per group, attributes kept).")] = "csv",
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Folder (csv) or .mat file to write; default beside the "
             "input: RUN-csv/ or RUN.mat.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite existing outputs.")]
         = False,
         jobs: Annotated[int | None, typer.Option(
             "--jobs", "-j", help="Files exported at once, each in its own process (default: "
@@ -45,20 +46,27 @@ def register(app: typer.Typer) -> None:
             "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (the dask "
             "extra; a file system the workers share).")] = None,
     ) -> None:
-        """Export a session for analysis without softlab (pandas, MATLAB), SI units.
+        """Export a session or a calibration for analysis without softlab (pandas, MATLAB),
+        SI units: every stream group, every table of estimates or calibration points, the
+        events; what is not exported (the raw wire bytes; in CSV the attributes) is listed.
 
         Example: softlab export run1.h5 --format mat -o run1.mat; softlab export day1/*.h5 -j 4
         """
+        from rich.markup import escape
+
         from softlab.commands.ui import err
 
         if len(files) > 1 or scheduler is not None:
             _export_many(files, fmt, output, force, jobs, scheduler)
             return
         from softlab.formats.export import export as run_export
+        from softlab.formats.export import left_out
 
         written = run_export(files[0], fmt, output, force=force)
         for path in written:
-            err.print(f"wrote {path}", markup=False)
+            err.print(f"wrote {escape(str(path))}", highlight=False, soft_wrap=True)
+        for line in left_out(files[0], fmt):
+            err.print(f"not exported: {escape(line)}", highlight=False, soft_wrap=True)
 
 
 def _export_many(files, fmt, output, force, jobs, scheduler) -> None:

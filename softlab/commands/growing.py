@@ -1,4 +1,4 @@
-"""``softlab steer`` and ``softlab fit``: seed 004's static steering and its model fit.
+"""``softlab steer`` and ``softlab fit``: the growing robot's steering and its fit.
 
 Thin: parse, call :mod:`softlab.protocols.growing_steering` /
 :mod:`softlab.numerics.growing_fit`, print Table I (percent of L0, the best order per length in
@@ -35,7 +35,7 @@ def _orders(text: str) -> tuple[int, ...]:
 
 def table_one(result) -> Table:
     """Table I: error in percent of L0 per length and order, the best per length in bold."""
-    t = Table(title="seed 004 Table I: tip error, % of the initial length L0")
+    t = Table(title="the growing-robot paper Table I: tip error, % of the initial length L0")
     t.add_column("L0 (m)", justify="right")
     for n in result.orders:
         t.add_column(f"n = {n}", justify="right")
@@ -62,14 +62,15 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def steer(
         protocol: Annotated[Path, input_argument(
-            help="A growing-steering protocol, e.g. protocols/growing-steering.toml.")],
+            help="A growing-steering protocol: a file or a built-in name (growing-steering).")],
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (.h5).")] = None,
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://growing-robot[?clock=virtual], a "
             "serial port or a pyserial URL.")] = "sim://growing-robot",
         tracker: TrackerOpt = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
         no_wire: Annotated[bool, typer.Option(
             "--no-wire", help="Do not keep the raw wire traffic.")] = False,
         dry_run: Annotated[bool, typer.Option(
@@ -77,9 +78,10 @@ def register(app: typer.Typer) -> None:
         = False,
         sets: SetOption = None,
     ) -> None:
-        """Static steering at several everted lengths (seed 004 sec. IV-B), for softlab fit.
+        """Static steering at several everted lengths (the growing-robot paper, sec. IV-B), for
+        softlab fit.
 
-        Example: softlab steer protocols/growing-steering.toml -o steer.h5
+        Example: softlab steer growing-steering -o steer.h5
         """
         from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
         from softlab.device import open_device
@@ -120,7 +122,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Seed 004: fit order n, L0, K, c per everted length; Table I, Fig. 3, eq. (4).
+        """The growing robot: fit order n, L0, K, c per everted length; Table I, Fig. 3, eq. (4).
 
         Also eq. (4)'s cable pull P(L0, theta) over every pose, and K(L0).
 

@@ -1,4 +1,4 @@
-"""``softlab pattern-errors`` and ``softlab generalize``: seed 002's Tables II and III.
+"""``softlab pattern-errors`` and ``softlab generalize``: Maselli et al.'s Tables II and III.
 
 Thin: parse, call :func:`softlab.protocols.calibrate.session_errors` /
 :func:`~softlab.protocols.calibrate.generalize`, print the tables (mm, %) or JSON (SI).
@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Seed 002 Table II: tip RMSE per axis (mm, eq. 2 %), mean ± std over the repeats.
+        """Maselli et al. Table II: tip RMSE per axis (mm, eq. 2 %), mean ± std over the repeats.
 
         Example: softlab pattern-errors pattern1-run.h5 pattern2-run.h5 babbling-run.h5
         """
@@ -50,14 +50,15 @@ def register(app: typer.Typer) -> None:
         filt = f"output low-passed at {output_filter_hz:g} Hz" if output_filter_hz else \
             "no output filter"
         out.print(table(rows, f"tip RMSE, mean (± std) over repeats · {how} · {filt}"))
-        out.print("seed 002 Table II: pattern 1 9.9 (±2.1), 6.7 (±1.8), 10.6 (±1.5) mm; "
+        out.print("Maselli et al. Table II: pattern 1 9.9 (±2.1), 6.7 (±1.8), 10.6 (±1.5) mm; "
                   "pattern 2 10.0 (±0.3), 11.4 (±3.1), 4.2 (±1.0) mm; babbling 8.6, 10.5, "
                   "5.6 mm", highlight=False)
 
     @app.command()
     def generalize(
         protocol: Annotated[Path, input_argument(
-            help="A generalization protocol, e.g. protocols/isupport-generalization.toml.")],
+            help="A generalization protocol: a file or a built-in name "
+            "(isupport-generalization).")],
         output: Annotated[Path, output_option(
             "--output", "-o", help="Folder for the sessions.")],
         material: Annotated[str, typer.Option(
@@ -72,13 +73,14 @@ def register(app: typer.Typer) -> None:
             "--duration", help="Override the babbling duration, s.")] = None,
         repeats: Annotated[int | None, typer.Option(
             "--repeats", help="Override the patterns' repeats.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the sessions.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the sessions.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
     ) -> None:
-        """Seed 002 Table III: calibrate on one pattern, test on others (new strips).
+        """Maselli et al. Table III: calibrate on one pattern, test on others (new strips).
 
-        Example: softlab generalize protocols/isupport-generalization.toml --material
+        Example: softlab generalize isupport-generalization --material
         material.h5 -o gen/ --test-device "sim://isupport?seed=4"
         """
         from softlab.commands.ui import err, out
@@ -103,7 +105,7 @@ def register(app: typer.Typer) -> None:
                         "calibration (same material curves, fresh tare)"))
         out.print(table(report.cross, f"calibrated on {report.calibrate_session.name}, "
                         "tested on each session"))
-        out.print("seed 002 Table III: pattern 1 9.1 (±1.7), 8.7 (±2.9), 9.3 (±2.1) mm; "
+        out.print("Maselli et al. Table III: pattern 1 9.1 (±1.7), 8.7 (±2.9), 9.3 (±2.1) mm; "
                   "pattern 2 9.9 (±1.1), 16.2 (±1.3), 5.0 (±0.1) mm; babbling 13.1, 13.7, "
                   "4.8 mm", highlight=False)
 

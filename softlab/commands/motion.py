@@ -17,6 +17,7 @@ from rich.table import Table
 
 from softlab.commands.ui import (
     SetOption,
+    StrictOpt,
     TrackerOpt,
     input_option,
     output_option,
@@ -26,6 +27,8 @@ from softlab.commands.ui import (
 from softlab.errors import BadInput
 
 DEFAULT_DEVICE = "sim://sperling-arm"
+#: ``move --tip-tolerance``: a tracked tip further than this from its targets (RMS) warns.
+DEFAULT_TIP_TOLERANCE_MM = 5.0
 
 
 def _default_output(protocol: str) -> Path:
@@ -125,10 +128,47 @@ def _print_points(console, result) -> None:
         console.print(f"[yellow]not reached: {', '.join(missed)}[/yellow] (the counters did not "
                       "arrive in the time allowed: a motor stalled, e.g. at the arm's stop, or "
                       "was too slow)")
-    console.print(f"reached {s['reached']}/{s['targets']}; tracking RMSE "
-                  f"{_mm(rmse)} mm; IK residual {s['model_residual_m']:.2e} m; "
-                  f"median solve {s['solve_time_s'] * 1e6:.0f} µs per target "
-                  f"({plan.model})")
+    tracked = ("no tracker in this session" if rmse is None
+               else f"tracked tip error RMSE {_mm(rmse)} mm")
+    console.print(f"reached by the counters {s['reached']}/{s['targets']}; {tracked}; IK "
+                  f"residual {s['model_residual_m']:.2e} m; median solve "
+                  f"{s['solve_time_s'] * 1e6:.0f} µs per target ({plan.model})",
+                  highlight=False)
+
+
+def move_warnings(summary: dict[str, Any], tolerance_m: float) -> list[str]:
+    """What makes a move unsound: targets the counters did not reach, and a tracked tip that
+    missed the targets by more than ``tolerance_m`` RMS (the counters arrived, the tip did not:
+    the open-loop model is off for this arm)."""
+    lines = []
+    missed = summary["targets"] - summary["reached"]
+    if missed:
+        lines.append(f"{missed} of {summary['targets']} targets not reached by the counters")
+    rmse = summary.get("tracking_rmse_m")
+    if rmse is not None and rmse > tolerance_m:
+        lines.append(f"the tracked tip missed the targets by {rmse * 1000:.1f} mm RMS (over "
+                     f"{tolerance_m * 1000:g} mm) although the counters reached "
+                     f"{summary['reached']}/{summary['targets']}: the open-loop model does not "
+                     "match this arm (calibrate, or close the loop)")
+    return lines
+
+
+def control_warnings(summary: dict[str, Any]) -> list[str]:
+    """What makes a control run unsound: a loop that never settled (2 % band) within the run,
+    by the controller's measurement or, where the simulator knows it, by the true length."""
+    lines: list[str] = []
+    if not summary.get("steps"):
+        return lines  # no step to settle
+    tendons = ", ".join(summary["tendons"])
+    if summary.get("settling_time_s") is None:
+        lines.append(f"{tendons}: the controller's measurement did not settle (2 % band) "
+                     "within the run: lengthen --duration or retune --kp/--ki")
+    if "truth_settling_time_s" in summary and summary.get("truth_settling_time_s") is None:
+        sse = summary.get("truth_steady_state_error_m")
+        off = "" if sse is None else f", {sse * 1000:.2f} mm off at the end"
+        lines.append(f"{tendons}: the true tendon length did not settle (2 % band) within the "
+                     f"run{off}, whatever the measurement ({summary['measurement']}) says")
+    return lines
 
 
 def _require_actuators(dev) -> None:
@@ -164,7 +204,7 @@ def register(app: typer.Typer) -> None:
             "--to", help="One target: X,Y,Z in metres (tendon arm) or X,Y (growing robot).")]
         = None,
         trajectory: Annotated[Path | None, input_option(
-            "--trajectory", help="A move protocol file, e.g. protocols/circle.toml.")] = None,
+            "--trajectory", help="A move protocol: a file or a built-in name (circle).")] = None,
         home: Annotated[bool | None, typer.Option(
             "--home/--no-home", help="Home first (pull every tendon to its stop, release). "
             "Default: as the trajectory file says; off for --to.")] = None,
@@ -172,7 +212,8 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (default move-DATE-TIME.h5).")]
         = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
         no_wire: Annotated[bool, typer.Option(
             "--no-wire", help="Do not keep the raw wire traffic.")] = False,
         dry_run: Annotated[bool, typer.Option(
@@ -183,6 +224,10 @@ def register(app: typer.Typer) -> None:
         plot: Annotated[Path | None, output_option(
             "--plot", help="PNG of the targets, reached and tracked tip, in 3-D and over "
             "time.")] = None,
+        tip_tolerance: Annotated[float, typer.Option(
+            "--tip-tolerance", help="Warn when the tracked tip misses the targets by more "
+            "than this RMS, mm.")] = DEFAULT_TIP_TOLERANCE_MM,
+        strict: StrictOpt = False,
     ) -> None:
         """Move the tip to a target, or along a trajectory, by inverse kinematics (open loop).
 
@@ -190,11 +235,19 @@ def register(app: typer.Typer) -> None:
         anything moves; one unreachable point refuses the move. The session records every
         command, counter, sensor and ground-truth sample, and a row per point.
 
-        Example: softlab move --device sim://sperling-arm --trajectory protocols/circle.toml
+        Example: softlab move --device sim://sperling-arm --trajectory circle
         """
         from dataclasses import replace
 
-        from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
+        from softlab.commands.ui import (
+            LiveDisplay,
+            err,
+            finish_run,
+            finish_unsound,
+            out,
+            print_result,
+            warn,
+        )
         from softlab.device import open_device
         from softlab.protocols import move as mv
         from softlab.store import check_output
@@ -233,7 +286,8 @@ def register(app: typer.Typer) -> None:
         with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
             _require_actuators(dev)
             budget = mv.expected_duration(mv.plan_move(dev.rig, tr, _counters_now(dev, tr)))
-            with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)") as display:
+            with LiveDisplay(err, budget, f"moving {dev.rig.name} (at most)",
+                             channels=dev.info.channels) as display:
                 result = mv.move(dev, output, tr, force=force, wire=not no_wire,
                                  subscribers=[display])
         print_result(result.run, output)
@@ -241,13 +295,18 @@ def register(app: typer.Typer) -> None:
             from softlab.plots.figures import move_figure
 
             err.print(f"move plot: {move_figure(output, plot, force=force)}", markup=False)
+        warnings = move_warnings(result.summary, tip_tolerance / 1000.0)
         if as_json:
             from softlab.formats.json_values import json_safe
 
-            print(json.dumps(json_safe({**result.summary, "session": str(output)}), indent=2))
+            print(json.dumps(json_safe({**result.summary, "session": str(output),
+                                        "warnings": warnings}), indent=2))
         else:
             _print_points(out, result)
+        for line in warnings:
+            warn(err, line)
         finish_run(result.run)
+        finish_unsound(warnings, strict)
 
     @app.command()
     def control(
@@ -279,7 +338,7 @@ def register(app: typer.Typer) -> None:
             "--duration", help="Length of the control loop, s.")] = None,
         protocol: Annotated[Path | None, input_option(
             "--protocol", help="A control protocol file (gains, targets), e.g. "
-            "protocols/pi-step.toml; options override it.")] = None,
+            "pi-step (a built-in name); options override it.")] = None,
         kp: Annotated[float | None, typer.Option(
             "--kp", help="Proportional gain, speed fraction per metre.")] = None,
         ki: Annotated[float | None, typer.Option(
@@ -298,7 +357,8 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (default control-DATE-TIME-US.h5).")]
         = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force/--no-force", help="Overwrite the output.")] = False,
         plot: Annotated[Path | None, output_option(
             "--plot", help="Step-response plot (PNG); default: beside the session.")] = None,
         no_plot: Annotated[bool, typer.Option("--no-plot", help="Write no plot.")] = False,
@@ -306,6 +366,7 @@ def register(app: typer.Typer) -> None:
             "--no-wire", help="Do not keep the raw wire traffic.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")]
         = False,
+        strict: StrictOpt = False,
     ) -> None:
         """Closed-loop PI control of tendon length(s), with step-response metrics.
 
@@ -318,7 +379,15 @@ def register(app: typer.Typer) -> None:
         Example: softlab control --device sim://sperling-arm --tendon 1 --step -0.01
         --duration 3
         """
-        from softlab.commands.ui import LiveDisplay, err, finish_run, out, print_result
+        from softlab.commands.ui import (
+            LiveDisplay,
+            err,
+            finish_run,
+            finish_unsound,
+            out,
+            print_result,
+            warn,
+        )
         from softlab.device import open_device
         from softlab.models import ik
         from softlab.protocols import control as pc
@@ -377,8 +446,8 @@ def register(app: typer.Typer) -> None:
             spec = pc.make_spec(dev.rig, tendons, schedule, duration_s=duration_s,
                                 gains=gains, measurement=meas, arm=arm)
             err.print(f"measurement: {meas.label}")
-            with LiveDisplay(err, duration_s + 0.5, f"PI control {', '.join(spec.names)}"
-                             ) as display:
+            with LiveDisplay(err, duration_s + 0.5, f"PI control {', '.join(spec.names)}",
+                             channels=dev.info.channels) as display:
                 result = pc.run_control(
                     dev, output, spec, force=force, wire=not no_wire, subscribers=[display],
                     calibration=str(calibration or ""),
@@ -391,13 +460,17 @@ def register(app: typer.Typer) -> None:
             plot_path = plot or output.with_suffix(".png")
             plot_step_response(result, plot_path, force=force)
             summary["plot"] = str(plot_path)
+        warnings = control_warnings(summary)
         if as_json:
             from softlab.formats.json_values import json_safe
 
-            print(json.dumps(json_safe(summary), indent=2))
+            print(json.dumps(json_safe({**summary, "warnings": warnings}), indent=2))
         else:
             _print_control(out, summary)
+        for line in warnings:
+            warn(err, line)
         finish_run(result.run)
+        finish_unsound(warnings, strict)
 
 
 def _print_control(console, s: dict[str, Any]) -> None:
@@ -411,6 +484,9 @@ def _print_control(console, s: dict[str, Any]) -> None:
     def sec(v):
         return "—" if v is None else f"{v:.3f} s"
 
+    def settled(v):
+        return "[yellow]did not settle[/yellow]" if v is None else f"{v:.3f} s"
+
     def pct(v):
         return "—" if v is None else f"{v * 100:.1f} %"
 
@@ -419,7 +495,7 @@ def _print_control(console, s: dict[str, Any]) -> None:
 
     for label, key, fmt in (("rise time (10-90 %)", "rise_time_s", sec),
                             ("overshoot", "overshoot", pct),
-                            ("settling time (2 %)", "settling_time_s", sec),
+                            ("settling time (2 %)", "settling_time_s", settled),
                             ("steady-state error", "steady_state_error_m", mm)):
         row = [label, fmt(s.get(key))]
         if has_truth:

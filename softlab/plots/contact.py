@@ -38,7 +38,7 @@ def write_plots(folder: Path, evaluations, chosen, *, force: bool = False) -> li
                         color="white" if cm[i, j] > cm.max() / 2 else "black")
     ax.set_title(f"{chosen.classifier}: {100 * chosen.grouped_accuracy:.1f} % on held-out trials")
     paths.append(save_png(fig, folder / "confusion.png", force=force, dpi=120))
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(7.6, 3.6))
     names = [e.classifier.upper() for e in evaluations]
     x = range(len(evaluations))
     ax.bar([i - 0.2 for i in x], [100 * e.grouped_accuracy for e in evaluations], 0.4,
@@ -47,8 +47,8 @@ def write_plots(folder: Path, evaluations, chosen, *, force: bool = False) -> li
            label="random 80/20")
     ax.set_xticks(list(x), names)
     ax.set_ylabel("accuracy (%)")
-    ax.set_ylim(max(0, min(100 * e.grouped_accuracy for e in evaluations) - 10), 100)
-    ax.legend(loc="lower right")
+    ax.set_ylim(0, 100)  # bars from zero: their heights compare
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # off the bars
     paths.append(save_png(fig, folder / "classifiers.png", force=force, dpi=120))
     return paths
 

@@ -6,7 +6,7 @@
   (forward model) and the tracked tip, in space (3-D, or the plane of a planar robot) and over
   time;
 * :func:`hysteresis_loops`: a stretch-sensor calibration's readings against the reference length,
-  one loop per cycle, pulling and releasing marked (seed 003 Fig. 6.1-6.2's data as loops).
+  one loop per cycle, pulling and releasing marked (Sperling 2018 Fig. 6.1-6.2's data as loops).
 
 Every figure goes through :func:`save_png`: matplotlib's Agg backend (imported lazily, no
 display), the text of every title, label, legend and annotation cleaned of ``nan``/``inf``
@@ -34,6 +34,22 @@ from softlab.store import SessionReader, atomic_output
 DISPLAY_UNITS = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "°")}
 MISSING = "—"
 _NONFINITE = re.compile(r"(?<![A-Za-z])[+-]?(nan|inf)(?![A-Za-z])", re.IGNORECASE)
+
+
+#: One fixed colour per model in every figure (the paper's where it has one: CC green, LVPCC
+#: black, truth red); each model its own, never shared, whatever else a figure draws.
+MODEL_COLOURS = {"truth": "tab:red", "cc": "tab:green", "lvpcc": "black", "poly": "tab:blue",
+                 "continuous": "tab:purple", "discs": "tab:orange", "rod": "tab:brown",
+                 "cc-tendon": "tab:green"}
+#: For a model not listed: a colour none of the listed ones uses, by its name (not its place).
+SPARE_COLOURS = ("tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def model_colour(name: str) -> str:
+    """The colour of ``name`` in every figure (stable across figures and runs)."""
+    if name in MODEL_COLOURS:
+        return MODEL_COLOURS[name]
+    return SPARE_COLOURS[sum(name.encode()) % len(SPARE_COLOURS)]
 
 
 def pyplot():
