@@ -144,9 +144,14 @@ def isupport_unfiltered(w: Work) -> str:
 def isupport_strips(w: Work) -> str:
     parts = []
     for pattern in ("pattern1", "pattern2"):
-        rmse = [s["residual_rmse_m"] for s in w.isupport(pattern)["sensors"]]
+        rmse = [s["residual_rmse_m"] for s in w.isupport(pattern)["sensors"]
+                if s.get("residual_rmse_m") is not None]
         label = pattern.replace("pattern", "pattern ")
-        parts.append(f"{mm(min(rmse))}–{mm(max(rmse))} mm ({label})")
+        if rmse:
+            parts.append(f"{mm(min(rmse))}–{mm(max(rmse))} mm ({label})")
+    if not parts:  # the strips' true lengths are simulator-only channels: scored in tests only
+        return ("no strip length error in the calibration report (a strip's true length is a "
+                "channel only the simulator has; the tracked tip error below is the measure)")
     return "strip length RMSE of the fit " + " and ".join(parts)
 
 
