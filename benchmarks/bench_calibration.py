@@ -22,7 +22,7 @@ seeded, so the figures are reproducible; ``--quick`` shortens the protocols (a s
    to all the averaged data. Target: ratio >= 2.
 3. **I-Support.** Patterns 1 and 2 and a short babbling with the strips calibrated from the
    tensile material curves (and from the rig's Table I); strip length RMSE; and Table II's
-   figures (tip RMSE per axis, normalized RMSE %, seed 002 eq 2) from ``softlab.models.cc`` on
+   figures (tip RMSE per axis, normalized RMSE %, Maselli et al. eq 2) from ``softlab.models.cc`` on
    the six calibrated strips, after the paper's output filter.
 4. **Speed.** Fit time of a calibration from its session, and apply throughput.
 """

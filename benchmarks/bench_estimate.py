@@ -55,7 +55,7 @@ def mark(ok: bool) -> str:
 
 # --- 1. accuracy through the board ----------------------------------------------------------
 def mean_error(m: dict, windowed: bool) -> float:
-    """Mean marker error per sample, or of the window-averaged estimates (seed 000)."""
+    """Mean marker error per sample, or of the window-averaged estimates (Sorensen & Killpack)."""
     return m["configurations"]["window_marker_error_mean_m"] if windowed else m[
         "marker_error_mean_m"]
 
@@ -99,7 +99,7 @@ def accuracy(folder: Path) -> dict:
                   f"{per['marker9'] * MM:8.2f}")
     print("   (mean, median: per sample; win: each configuration's estimates averaged over its "
           "hold first, as seed 000;\n    cfg median: seed 000's 'average median error'; "
-          "seed 000 reports 2.35 (LVPCC) vs 16.61 mm (CC))\n")
+          "Sorensen & Killpack reports 2.35 (LVPCC) vs 16.61 mm (CC))\n")
     print("   targets: LVPCC mean marker error <= 2.5 mm and >= 7x below CC")
     for label, models in rows.items():
         for reading, windowed in (("per sample", False), ("seed 000 window-averaged", True)):
@@ -368,7 +368,7 @@ def rod_speed(configurations: int = 56, per: int = 200) -> None:
     from softlab.models import rod
 
     print(f"\n6. Rod speed: rod.estimate + rod.backbone (10 markers) over {configurations} x {per} "
-          "noisy samples (seed 000's session), batched, against a per-sample loop\n")
+          "noisy samples (Sorensen & Killpack's session), batched, against a per-sample loop\n")
     rig = load_rig("lvpcc-joint")
     plant = LVPCCJoint(rig, np.random.default_rng(0), noise=0)
     spec = conf.load_spec(PROTOCOL)

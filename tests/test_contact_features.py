@@ -1,4 +1,4 @@
-"""train-contact by feature group (seed 001): the plain classifier by default, the ablation
+"""train-contact by feature group (Squishy): the plain classifier by default, the ablation
 table, permutation importances on held-out trials, and the model saved being the one named."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Squishy's photocell PCC model (seed 001 eqs 1-11) and the ``discs`` estimator.
+"""Squishy's photocell PCC model (Squishy eqs 1-11) and the ``discs`` estimator.
 
 References: the printed entries of eq 4, the constant-curvature model of softlab.models.cc
 (Webster & Jones), closed forms of eqs 7-11 in the paper's own units, round trips.

@@ -58,7 +58,7 @@ def test_point_errors_rmse_and_normalized_rmse_by_hand():
     np.testing.assert_allclose(metrics.point_errors(est, tru), [[0.0], [5.0]])
     e, t = est[:, 0], np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0]])
     np.testing.assert_allclose(metrics.rmse_per_axis(e, t), [np.sqrt(0.5), np.sqrt(8), 1.0])
-    # seed 002 eq 2: RMSE over the coordinate's range (x spans 2; y and z do not move).
+    # Maselli et al. eq 2: RMSE over the coordinate's range (x spans 2; y and z do not move).
     np.testing.assert_allclose(metrics.normalized_rmse_percent(e, t),
                                [100 * np.sqrt(0.5) / 2, np.nan, np.nan])
     summary = metrics.error_summary([1.0, 2.0, np.nan, 3.0])

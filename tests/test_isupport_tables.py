@@ -1,4 +1,4 @@
-"""Seed 002: the 0.5 Hz output filter, Table II as mean ± std over repeats, and the
+"""Maselli et al.: the 0.5 Hz output filter, Table II as mean ± std over repeats, and the
 generalization protocol (Table III), on virtual-time runs of the simulated I-Support module."""
 
 from __future__ import annotations

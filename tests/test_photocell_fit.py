@@ -1,4 +1,4 @@
-"""Seed 001 eqs 7-10: the constants fitted from tracked poses (softlab fit-photocells)."""
+"""Squishy eqs 7-10: the constants fitted from tracked poses (softlab fit-photocells)."""
 
 from __future__ import annotations
 

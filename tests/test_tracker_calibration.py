@@ -1,5 +1,5 @@
 """sperling-cycles with a tracker that gives only the tip: each sensor's reference length from
-the tip through the arm's constant-curvature kinematics (seed 003 sec. 6.1), its held-out error
+the tip through the arm's constant-curvature kinematics (Sperling 2018 sec. 6.1), its held-out error
 reported, and no protocol reading a channel only the simulator has."""
 
 import numpy as np

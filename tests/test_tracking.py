@@ -1,4 +1,4 @@
-"""Seed 003: the working-space calibration (tendons alone and in pairs) and the circle's tip
+"""Sperling 2018: the working-space calibration (tendons alone and in pairs) and the circle's tip
 from the EM tracker, the stretch sensors and the counters (Figs. 6.4-6.5), in virtual time."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Seed 000 (Sorensen & Killpack, LVPCC) on the lvpcc-joint twin: the paper's figures.
+"""Sorensen & Killpack (Sorensen & Killpack, LVPCC) on the lvpcc-joint twin: the paper's figures.
 
 ``rows()`` records ``protocols/lvpcc-56.toml`` (56 loaded configurations, 2 s holds at 100 Hz) on
 ``sim://lvpcc-joint`` in virtual time with the rig's noise and errors, runs ``softlab estimate
@@ -62,13 +62,13 @@ WHY = {
 SPEC = [
     ("seed 000 sec. VI: CC average median error, 56 configurations (marker to centre line)",
      16.61, "cc", "curve", "tuned", "unit_bend_moment_nm (0.8 -> 0.6)"),
-    ("seed 000 sec. VI: LVPCC average median error, 56 configurations (marker to centre "
+    ("Sorensen & Killpack sec. VI: LVPCC average median error, 56 configurations (marker to centre "
      "line)", 2.35, "lvpcc", "curve", "predicted", "tip"),
-    ("seed 000 Fig. 8: CC mean error, all markers and configurations", 17.05, "cc",
+    ("Sorensen & Killpack Fig. 8: CC mean error, all markers and configurations", 17.05, "cc",
      "window_mean", "predicted", "floor"),
-    ("seed 000 Fig. 8: CC median error, all markers and configurations", 12.81, "cc",
+    ("Sorensen & Killpack Fig. 8: CC median error, all markers and configurations", 12.81, "cc",
      "window_median", "predicted", "floor"),
-    ("seed 000 Fig. 8: LVPCC mean error, all markers and configurations", 2.55, "lvpcc",
+    ("Sorensen & Killpack Fig. 8: LVPCC mean error, all markers and configurations", 2.55, "lvpcc",
      "window_mean", "predicted", "tip"),
     ("seed 000 Fig. 8: LVPCC median error, all markers and configurations", 2.28, "lvpcc",
      "window_median", "predicted", "tip"),
@@ -80,7 +80,7 @@ SPEC = [
      "marker_bias_m (2.2 mm, from Fig. 7's flat 2.43-2.6 mm)"),
     ("seed 000 Fig. 7: LVPCC error at marker 9 (distal)", 2.6, "lvpcc", "marker9", "predicted",
      "tip"),
-    ("seed 000 Fig. 7: LVPCC profile along the joint, marker 9 / marker 0", 2.6 / 2.43,
+    ("Sorensen & Killpack Fig. 7: LVPCC profile along the joint, marker 9 / marker 0", 2.6 / 2.43,
      "lvpcc", "profile", "predicted", "tip"),
 ]
 

@@ -1,4 +1,4 @@
-"""Seed 001 (Squishy: photocell PCC model and contact training) on its twin.
+"""Squishy (Squishy: photocell PCC model and contact training) on its twin.
 
 The paper's methods, in virtual time:
 
@@ -85,7 +85,7 @@ def table_rows(trials: int) -> list[dict]:
     table = []
     for name, paper in PAPER_DISCS_CM.items():
         got = 100 * m["discs"][name]
-        table.append({"figure": f"seed 001 Fig. 8: {name} mean position error",
+        table.append({"figure": f"Squishy Fig. 8: {name} mean position error",
                       "paper": paper, "unit": "cm", "method": "eqs 5-10, fitted on a sweep",
                       "twin": round(got, 3), "best_method": "", "best": None,
                       "band": (0.1, 0.4), "kind": "predicted",
@@ -93,7 +93,7 @@ def table_rows(trials: int) -> list[dict]:
                               "paper's PCC discs fit least"})
     rf = m["evals"]["rf"]
     best = max(m["evals"].values(), key=lambda e: e.grouped_accuracy)
-    table.append({"figure": "seed 001 sec. IV: contact accuracy, random forest",
+    table.append({"figure": "Squishy sec. IV: contact accuracy, random forest",
                   "paper": PAPER_RF, "unit": "%", "method": "rf, random 80/20 split",
                   "twin": round(100 * rf.random_split_accuracy, 2),
                   "best_method": f"{best.classifier}, held-out trials",
@@ -101,7 +101,7 @@ def table_rows(trials: int) -> list[dict]:
                   "kind": "tuned", "tuned": "IMU_NOISE_RAD, PHOTOCELL_NOISE_LSB",
                   "note": "held-out trials (grouped 5-fold) is the fairer split; the paper's "
                           "random split lets samples of one push sit in train and test"})
-    table.append({"figure": "seed 001 sec. IV: contact accuracy, rf on held-out trials",
+    table.append({"figure": "Squishy sec. IV: contact accuracy, rf on held-out trials",
                   "paper": PAPER_RF, "unit": "%", "method": "rf, grouped 5-fold",
                   "twin": round(100 * rf.grouped_accuracy, 2),
                   "best_method": f"{best.classifier}, held-out trials",

@@ -1,4 +1,4 @@
-"""Seed 002 (Maselli et al., I-Support with Electrolycra strips) on its twins: Table II.
+"""Maselli et al. (Maselli et al., I-Support with Electrolycra strips) on its twins: Table II.
 
 The paper's method, end to end in virtual time: the Electrolycra load/unload curves from the
 tensile twin (``protocols/electrolycra-load-unload.toml``, seed 1), transferred to the six strips
@@ -90,7 +90,7 @@ def table_rows(repeats: int) -> list[dict]:
         for i, (axis, p) in enumerate(zip("xyz", paper, strict=True)):
             best = min(options, key=lambda k, i=i: options[k][i])
             table.append({
-                "figure": f"seed 002 Table II: {pattern} tip RMSE {axis}",
+                "figure": f"Maselli et al. Table II: {pattern} tip RMSE {axis}",
                 "paper": p, "unit": "mm",
                 "method": "cc on load/unload strips (tensile curves), FIR",
                 "twin": round(float(method[i]), 2),

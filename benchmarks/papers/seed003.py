@@ -1,4 +1,4 @@
-"""Seed 003 (Sperling 2018, the tendon arm with stretch sensors) on the sperling-arm twin.
+"""Sperling 2018 (Sperling 2018, the tendon arm with stretch sensors) on the sperling-arm twin.
 
 ``rows()`` runs the thesis's open-loop experiment (ch. 6) on ``sim://sperling-arm`` in virtual
 time: the stretch sensors calibrated by Algorithm 2 (``softlab calibrate -p sperling-cycles``,
@@ -117,12 +117,12 @@ def rows() -> list[dict]:
     stretch = "cc from stretch (3rd order)"
     best_dir = "cc from counters" if rms(d_count) < rms(d_stretch) else stretch
     return [
-        {"figure": "seed 003 Fig. 6.4: open-loop circle, reached / commanded x amplitude",
+        {"figure": "Sperling 2018 Fig. 6.4: open-loop circle, reached / commanded x amplitude",
          "paper": "x falls short", "unit": "", "method": "cc-tendon IK, open loop", "twin": ax,
          "best_method": "", "best": None, "band": None, "kind": "tuned",
          "tuned": "tendon 2's tube_wrap_angle_rad (3 pi / 2)",
          "note": f"y amplitude {ay:.3f}; without tube friction x {ax0:.3f}, y {ay0:.3f}"},
-        {"figure": "seed 003 ch. 6: x shortfall beyond y's (x / y amplitude; friction)",
+        {"figure": "Sperling 2018 ch. 6: x shortfall beyond y's (x / y amplitude; friction)",
          "paper": "x short (friction)", "unit": "", "method": "cc-tendon IK, open loop",
          "twin": ax / ay, "best_method": "", "best": None, "band": (0.0, 0.97),
          "kind": "tuned", "tuned": "tendon 2's tube_wrap_angle_rad (3 pi / 2)",
@@ -134,7 +134,7 @@ def rows() -> list[dict]:
          "kind": "predicted",
          "miss": "the unit's sensor angle errors (+-2 deg) and the sensors' hysteresis",
          "note": f"cc from counters {rms(d_count):.2f} deg"},
-        {"figure": f"seed 003 Fig. 6.5: stretch-sensor amplitude, turn {TURNS} / turn 1",
+        {"figure": f"Sperling 2018 Fig. 6.5: stretch-sensor amplitude, turn {TURNS} / turn 1",
          "paper": "shrinks over time", "unit": "", "method": "cc from stretch (3rd order)",
          "twin": shrink(a_stretch), "best_method": "cc from counters",
          "best": shrink(a_count), "band": (0.0, 0.99), "kind": "tuned",

@@ -1,4 +1,4 @@
-"""Seed 004 (continuous-curvature growing robot) on its twin: Table I.
+"""The growing-robot paper (continuous-curvature growing robot) on its twin: Table I.
 
 The paper's method: at each of Table I's lengths, the body is steered from straight to about
 90 deg (the count found through the device, steering up until the tracker reads 90 deg) in
@@ -98,7 +98,7 @@ def table_rows(seed: int) -> list[dict]:
         by_order = ", ".join(f"n={n} {100 * v / fit.length0:.2f} %"
                              for n, v in fit.rms_by_order.items())
         table.append({
-            "figure": f"seed 004 Table I: best order n at L0 = {length0} m",
+            "figure": f"the growing-robot paper Table I: best order n at L0 = {length0} m",
             "paper": paper_order, "unit": "", "method": "continuous.fit n=1-3",
             "twin": fit.order, "best_method": "continuous.fit n=1-5", "best": wide.order,
             "band": (paper_order, paper_order), "note": f"tip error / L0 by order: {by_order}",

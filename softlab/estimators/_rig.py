@@ -88,7 +88,7 @@ def sample_count(samples: dict) -> int:
 
 @dataclass(frozen=True)
 class PlanarSensors:
-    """The LVPCC sensor set of a planar rig (seed 000's M1, M2, alpha)."""
+    """The LVPCC sensor set of a planar rig (Sorensen & Killpack's M1, M2, alpha)."""
 
     base_length: Channel   # M1, from the base over P1 h
     tip_length: Channel    # M2, from the tip back over P2 h

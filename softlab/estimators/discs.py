@@ -1,4 +1,4 @@
-"""``discs``: Squishy's free-space pose from its photocells and pressure (seed 001, sec. III).
+"""``discs``: Squishy's free-space pose from its photocells and pressure (Squishy, sec. III).
 
 Photocells 3 and 4 give the bending and turning signals (eqs 5-6), hence the curve radius R and
 the turning angle alpha (eqs 8 and 10, with the constants of the rig's ``[geometry]`` or of a

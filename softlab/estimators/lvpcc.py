@@ -1,6 +1,6 @@
 """The ``lvpcc`` estimator: two arcs with a movable transition from M1, M2 and the tip angle.
 
-Seed 000's method on a planar rig with two overlapping length sensors and a tip IMU
+Sorensen & Killpack's method on a planar rig with two overlapping length sensors and a tip IMU
 (``lvpcc-joint``): :func:`softlab.models.lvpcc.estimate` gives ``(Pt, alpha1, alpha2)`` per sample,
 :func:`softlab.models.lvpcc.backbone` the centre line at the tracked markers' arc positions.
 

@@ -1,7 +1,7 @@
 """Constant-curvature (CC) kinematics of one continuum section.
 
 After Webster & Jones (2010), "Design and kinematic modeling of constant curvature continuum
-robots: a review", written out again here because the thesis transcription of it (seed 003,
+robots: a review", written out again here because the thesis transcription of it (Sperling 2018,
 ch. 4 and Appendix A) carries sign errors (see "Notes on the sources" below).
 
 Convention

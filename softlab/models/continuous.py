@@ -1,7 +1,7 @@
 """Planar continuous-curvature model of order n (a single monomial heading).
 
 After "Modeling and experimental verification of a continuous curvature-based soft growing
-manipulator" (seed 004). The heading along the arc length ``l`` in [0, L] is::
+manipulator" (the growing-robot paper). The heading along the arc length ``l`` in [0, L] is::
 
     theta(l) = c * l**n / n!
 
@@ -252,7 +252,7 @@ def backbone(n, c, length, fractions, *, method="auto", nodes=None):
 
 
 def tip_series(n, c, length, terms=5):
-    """Truncated Taylor series of the tip (seed 004's eq (3), corrected).
+    """Truncated Taylor series of the tip (the growing-robot paper's eq (3), corrected).
 
     With ``Theta = c L**n / n!``::
 

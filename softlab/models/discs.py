@@ -1,4 +1,4 @@
-"""Squishy's photocell PCC model (seed 001, eqs 1-11): light -> bending radius, turning, discs.
+"""Squishy's photocell PCC model (Squishy, eqs 1-11): light -> bending radius, turning, discs.
 
 The robot ("Squishy") is a fabric-reinforced chamber bent into a quadrant; inflating it changes
 its curve radius ``R`` and turns its plane about the vertical ``z`` by ``alpha``. For pose and

@@ -2,7 +2,7 @@
 
 Two robots, two models, both deterministic and vectorized over targets (leading axes ``...``).
 
-Tendon arm, constant curvature (sperling-arm, seed 003 ch. 4)
+Tendon arm, constant curvature (sperling-arm, Sperling 2018 ch. 4)
 ---------------------------------------------------------------
 A target tip ``(x, y, z)`` fixes the constant-curvature arc through it: :func:`cc.config_from_tip`
 gives ``(kappa, phi, ell)`` for every bending angle in [0, 360) degrees (the thesis's eq 4.10,
@@ -30,7 +30,7 @@ naming the target, the tendon and the bound (:meth:`TendonArm.check`). Targets o
 ``z = const`` at a constant distance from the axis (the circle of ``protocols/circle.toml``) all
 share one ``(kappa, ell)``: only ``phi`` changes along the circle.
 
-Growing robot, order-n continuous curvature (seed 004 sec. III-B)
+Growing robot, order-n continuous curvature (the growing-robot paper sec. III-B)
 -----------------------------------------------------------------
 Heading ``theta(l) = c l**n / n!`` and length ``L = L0 - K theta``
 (:mod:`softlab.models.continuous`) put the tip at ``L * (C_n(theta), S_n(theta))`` with
@@ -125,7 +125,7 @@ def tendon_lengths_from_tip(xyz, radius, angles):
 
 
 def sensor_lengths_from_tracker(tip, radius, angles, base=None, base_quat=None):
-    """Each sensor's length from a tracker's tip (and base) pose: seed 003 sec. 6.1, where the
+    """Each sensor's length from a tracker's tip (and base) pose: Sperling 2018 sec. 6.1, where the
     calibration reads "the robot length using the EM sensor" (Algorithm 2, line 5).
 
     The tip is put into the base frame (``R_base^T (tip - base)``; without a base sensor the

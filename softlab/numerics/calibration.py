@@ -4,14 +4,14 @@ Two kinds of sensor calibration, both mapping a channel's resistance (ohm) to a 
 
 ``poly``
     One polynomial ``length = P(R)`` per sensor, fitted to (resistance, reference length) points,
-    as in Sperling's thesis (seed 003, Algorithm 2: a 3rd-order fit per stretch sensor).
+    as in Sperling's thesis (Sperling 2018, Algorithm 2: a 3rd-order fit per stretch sensor).
 ``load-unload``
-    Two curves of the strain against the normalised resistance ``x = R / R0`` (seed 002, Table
+    Two curves of the strain against the normalised resistance ``x = R / R0`` (Maselli et al., Table
     I: a 4th-order *load* curve and a linear *unload* curve), each restricted to the range where
     it is monotonic; ``length = rest_length * (1 + strain)``. Applying it picks the curve per
     sample from whether the (low-pass filtered) signal rises or falls, with a dead band against
     noise (:func:`branch_modes`), and fills in the path length of a plain strip that has gone
-    slack from the strips that are still taut (its pre-stretched partner among them, seed 002
+    slack from the strips that are still taut (its pre-stretched partner among them, Maselli et al.
     §III.B).
 
 Polynomials are ``numpy.polynomial.Polynomial`` objects on a scaled domain: the fit's variable is
@@ -302,8 +302,8 @@ def zero_phase_lowpass(signal, numtaps: int = 11, cutoff: float = 0.1) -> np.nda
     """Zero-phase FIR low-pass, as MATLAB's ``filtfilt(fir1(numtaps - 1, cutoff), 1, x)``.
 
     signal  : ndarray, shape (n,)
-    numtaps : int      filter length (seed 002: order 10, i.e. 11 taps)
-    cutoff  : float    normalized cut-off, 1 = Nyquist (seed 002: 0.1)
+    numtaps : int      filter length (Maselli et al.: order 10, i.e. 11 taps)
+    cutoff  : float    normalized cut-off, 1 = Nyquist (Maselli et al.: 0.1)
 
     Non-finite samples are bridged by linear interpolation for the filter and stay non-finite in
     the output. A signal too short for the filter is returned unchanged.
@@ -332,7 +332,7 @@ def monotonic_span(x, y, min_slope: float = 0.0) -> slice:
     min_slope : float >= 0   |dy/dx| below this counts as flat (not monotonic)
     returns   : slice of the stretch (of the direction of the curve's overall trend)
 
-    Seed 002 §III.A: the averaged load and unload data are "resized to allow a monotonic
+    Maselli et al. §III.A: the averaged load and unload data are "resized to allow a monotonic
     behaviour" before their fits.
     """
     x = np.asarray(x, dtype=float)
@@ -602,7 +602,7 @@ class Calibration:
 
     def _fill_slack(self, lengths, in_range, slack) -> None:
         """Path lengths of slack strips from the taut ones (the length plane of constant
-        curvature, seed 002 §III.B's pre-stretched partners among them).
+        curvature, Maselli et al. §III.B's pre-stretched partners among them).
 
         Per sample, with the strips that are taut and in range: ``l_i = ell - u r_i cos a_i -
         v r_i sin a_i`` is solved for (ell, u, v) by least squares and gives the slack strips'

@@ -1,4 +1,4 @@
-"""Per-configuration errors of held configurations, two metrics, and seed 000's Fig. 6.
+"""Per-configuration errors of held configurations, two metrics, and Sorensen & Killpack's Fig. 6.
 
 Seed 000 holds 56 configurations, averages each one's estimates over its two-second window and
 reports, per configuration, the distribution of "the distance from each IR marker to the

@@ -1,4 +1,4 @@
-"""Contact localization on Squishy (seed 001, sec. IV): features, classifiers, evaluation, events.
+"""Contact localization on Squishy (Squishy, sec. IV): features, classifiers, evaluation, events.
 
 Pure numerics over arrays (no files, no devices); the campaign files and the model file are the
 business of :mod:`softlab.protocols.contact`.

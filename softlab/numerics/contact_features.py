@@ -1,6 +1,6 @@
 """Contact classifiers by feature group: ablation, permutation importances, the model to save.
 
-Seed 001 trains its classifiers on every sensor of Squishy together; a lab wants to know what
+Squishy trains its classifiers on every sensor of Squishy together; a lab wants to know what
 each sensor group brings. Here (``softlab train-contact --features ... --ablation
 --importances``):
 

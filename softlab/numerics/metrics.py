@@ -12,7 +12,7 @@ The papers' metrics, vectorized over samples:
   :func:`per_configuration`. As the paper does, a configuration's estimates and markers are first
   averaged over its hold window ("the estimated values were averaged across that time"), then
   the per-marker errors of those averages are summarized;
-* RMSE per axis and normalized RMSE in percent (seed 002 eq 2,
+* RMSE per axis and normalized RMSE in percent (Maselli et al. eq 2,
   ``RMSE_i[%] = RMSE_i / disp_max,i * 100``): :func:`rmse_per_axis`,
   :func:`normalized_rmse_percent`. ``disp_max,i`` is read as the peak-to-peak range of the true
   coordinate i over the recording (the paper: "the maximum displacement along coordinate i during
@@ -148,7 +148,7 @@ def rmse(estimated, truth):
 
 
 def rmse_per_axis(estimated, truth):
-    """RMSE of each coordinate (seed 002's RMSE_x, RMSE_y, RMSE_z).
+    """RMSE of each coordinate (Maselli et al.'s RMSE_x, RMSE_y, RMSE_z).
 
     Parameters
     ----------
@@ -162,7 +162,7 @@ def rmse_per_axis(estimated, truth):
 
 
 def normalized_rmse_percent(estimated, truth):
-    """Normalized RMSE per coordinate, percent of its peak-to-peak range (seed 002 eq 2).
+    """Normalized RMSE per coordinate, percent of its peak-to-peak range (Maselli et al. eq 2).
 
     Parameters
     ----------
@@ -284,7 +284,7 @@ def window_average(values, labels, count=None):
 
 
 class ConfigurationErrors(NamedTuple):
-    """Per-configuration errors of window-averaged estimates (seed 000 Figs. 6-8).
+    """Per-configuration errors of window-averaged estimates (Sorensen & Killpack Figs. 6-8).
 
     marker_errors : ndarray (K, M), metres   error of each marker's window-averaged estimate
     mean, median : ndarray (K,), metres      over the markers of each configuration

@@ -1,4 +1,4 @@
-"""Seed 001's eqs 7-10 constants from a recording with ground truth (softlab fit-photocells).
+"""Squishy's eqs 7-10 constants from a recording with ground truth (softlab fit-photocells).
 
 Eqs 7-10 map Squishy's photocell signals to its curve radius and turning angle::
 

@@ -111,7 +111,7 @@ CONFIGURATIONS = protocol_files.ProtocolSpec(KIND, {
     "rate_hz": replace(STREAM_RATE, default=REQUIRED),
     "seed": Param(int, unit="1", doc="seed of the random efforts", min=0, max=2**63 - 1),
     "device": Param(str, None, doc="the device URL it runs on when --device is not given"),
-}, "loaded configurations held and recorded (seed 000, sec. V)", free={
+}, "loaded configurations held and recorded (Sorensen & Killpack, sec. V)", free={
     "efforts": Param("floats", unit="1", doc="actuator = effort held, or [min, max] drawn "
                      "for each configuration", min_items=1, max_items=2,
                      check=lambda v: v[0] <= v[-1], words="a number or a [min, max] pair"),

@@ -336,7 +336,7 @@ class _ModelRun:
             any_error = np.isfinite(errors).any()
             out["configurations"] = {
                 "count": self.count,
-                # seed 000's numbers: window-averaged estimates, then errors per marker
+                # Sorensen & Killpack's numbers: window-averaged estimates, then errors per marker
                 "window_marker_error_mean_m": float(np.nanmean(errors)) if any_error else None,
                 "window_marker_error_median_m": float(np.nanmedian(errors))
                 if any_error else None,
@@ -413,7 +413,7 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
     runs: list[_ModelRun] = []
     writer = _OutputWriter(input_path, output, calibration, force) if output is not None else None
     try:
-        # The output filter (seed 002's 0.5 Hz step 3) is zero phase: one block, all samples.
+        # The output filter (Maselli et al.'s 0.5 Hz step 3) is zero phase: one block, all samples.
         block_rows = n if output_filter_hz else BLOCK_ROWS
         first = {k: v[:min(n, block_rows)] for k, v in samples.items()}
         for name in names:

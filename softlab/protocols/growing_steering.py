@@ -60,7 +60,7 @@ STEERING = files.ProtocolSpec(PROTOCOL, {
                               min=0, min_open=True, max=1e6),
     "settle_hold_s": Param(float, 0.1, unit="s", doc="... and unchanged this long", min=0,
                            min_open=True, max=60),
-}, "static steering at several everted lengths (seed 004, sec. IV-B)")
+}, "static steering at several everted lengths (the growing-robot paper, sec. IV-B)")
 _D = STEERING.params
 
 

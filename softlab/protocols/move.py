@@ -232,7 +232,7 @@ MOVE = protocol_files.ProtocolSpec("move", {
         "turns_count": Param(float, 1.0, unit="1", doc="turns around the circle", min=0,
                              min_open=True, max=1000),
     }),
-}, "open-loop IK move through target points (seed 003, sec. 6.2)", rows={"points": {
+}, "open-loop IK move through target points (Sperling 2018, sec. 6.2)", rows={"points": {
     "xyz_m": Param("floats", None, unit="m", doc="tendon arm: tip target x, y, z", min=-10,
                    max=10),
     "xy_m": Param("floats", None, unit="m", doc="growing robot: tip target x, y", min=-10,

@@ -92,7 +92,7 @@ def tracking(path: str | os.PathLike, calibration: str | os.PathLike) -> Trackin
     chans = [rig.channel(s.sensor) for s in cal.sensors]
     if rest is not None and chans and all(c.radius_m is not None and c.angle_rad is not None
                                           for c in chans):
-        # each sensor's length from the tracked tip through the kinematics (seed 003 sec. 6.1)
+        # each sensor's length from the tracked tip through the kinematics (Sperling 2018 sec. 6.1)
         lengths = sensor_lengths_from_tracker(true[sel], np.array([c.radius_m for c in chans]),
                                               np.array([c.angle_rad for c in chans]))
         slack = float(np.mean(np.any(lengths < float(rest), axis=1)))

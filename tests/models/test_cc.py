@@ -1,7 +1,7 @@
 """Tests of softlab.models.cc against independent references.
 
 References: a numerical integration of the CC frame ODE (scipy solve_ivp), the thesis
-closed forms (seed 003 eqs 4.11-4.13), power series at small curvature, and round trips.
+closed forms (Sperling 2018 eqs 4.11-4.13), power series at small curvature, and round trips.
 """
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Physics of the simulated ``isupport`` board (seed 002): McKibben forces on a rod, strips.
+"""Physics of the simulated ``isupport`` board (Maselli et al.): McKibben forces on a rod, strips.
 
 Independent of ``softlab.models.cc`` (the estimator it tests). Chain, per sample (vectorized over
 the samples of a batch):

@@ -1,4 +1,4 @@
-"""Physics of the simulated ``lvpcc-joint`` (seed 000): a loaded planar soft joint.
+"""Physics of the simulated ``lvpcc-joint`` (Sorensen & Killpack): a loaded planar soft joint.
 
 The joint is a planar, inextensible **Kirchhoff rod** of length ``h`` clamped at the base (heading
 0 along +x), loaded at the tip by the winch cable's force ``F`` and a moment ``M`` (the moment the

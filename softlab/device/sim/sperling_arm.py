@@ -1,4 +1,4 @@
-"""Physics of the simulated ``sperling-arm`` (seed 003): tendons, shape, stretch sensors.
+"""Physics of the simulated ``sperling-arm`` (Sperling 2018): tendons, shape, stretch sensors.
 
 Chain, per sample (vectorized over the samples of a batch):
 

@@ -1,4 +1,4 @@
-"""Physics of the simulated ``squishy`` (seed 001): pressure -> rod -> light, IMUs, contacts.
+"""Physics of the simulated ``squishy`` (Squishy): pressure -> rod -> light, IMUs, contacts.
 
 Chain, per sample (vectorized over the samples of a batch):
 

@@ -1,6 +1,6 @@
-"""Physics of the simulated ``tensile`` tester and of simulated Electrolycra (seed 002).
+"""Physics of the simulated ``tensile`` tester and of simulated Electrolycra (Maselli et al.).
 
-A universal testing machine (seed 002 §II.B: an Instron 4464) whose crosshead stretches two
+A universal testing machine (Maselli et al. §II.B: an Instron 4464) whose crosshead stretches two
 Electrolycra specimens clamped side by side, each in the acquisition circuit of the paper (a
 12 ohm divider at 3.2 V read by a DAQ).
 

@@ -13,19 +13,19 @@ table, SI keys with unit suffixes) and runs in two halves:
 
 Protocols:
 
-``sperling-cycles`` (seed 003, Algorithm 2)
+``sperling-cycles`` (Sperling 2018, Algorithm 2)
     For N cycles, step every motor together from ``c_max`` down to 0 and back up in N_steps
     (``t`` targets), wait for settling, then read the resistances and the reference lengths
     (EM tracker; the simulator's ``sensor_length*``) over a window. Discard the first cycle
     (Mullins effect) and fit a 3rd-order length(resistance) per sensor. Reports R², residual
     RMSE, and the resistance range of every cycle (the decay of the thesis's Fig. 6.1).
-``electrolycra-load-unload`` (seed 002 §II.B, §III.A, Table I)
+``electrolycra-load-unload`` (Maselli et al. §II.B, §III.A, Table I)
     Cyclic ramps of the tensile tester to 50 % strain at several crosshead speeds; the first cycle
     of each speed excluded; resistances low-passed by a zero-phase FIR (``fir1`` + ``filtfilt``);
     load and unload data averaged over the cycles, then over speeds, then over the specimens, on a
     common strain grid; each branch restricted to where it is monotonic; a 4th-order load curve
     and a linear unload curve of the strain against R/R0, as Table I.
-``isupport-pattern1``, ``isupport-pattern2``, ``isupport-babbling`` (seed 002 §II.C)
+``isupport-pattern1``, ``isupport-pattern2``, ``isupport-babbling`` (Maselli et al. §II.C)
     A tare at rest, then the paper's activation patterns (or random pressures at 10 Hz) on the
     I-Support module. The strips' calibration is transferred from the material curves (Table I
     from the rig file, or a tensile calibration file) with each strip's R0 from the tare, and
@@ -221,17 +221,17 @@ def _isupport(name: str, title: str) -> ProtocolDef:
 #: The calibration protocols, declared (``softlab calibrate -p NAME``).
 PROTOCOLS: dict[str, ProtocolDef] = {d.name: d for d in (
     _declared("sperling-cycles", SPERLING_PARAMS, "tendon",
-              "stretch-sensor cycles, 3rd-order fit (seed 003, Alg. 2)", sperling_plan,
+              "stretch-sensor cycles, 3rd-order fit (Sperling 2018, Alg. 2)", sperling_plan,
               analyse_sperling),
     _declared("sperling-workspace", WORKSPACE_PARAMS, "tendon",
               "each tendon alone and in pairs: the working space",
               lambda p, rig: workspace_plan(p, rig, len(_tendons(rig))), analyse_sperling),
     _declared("electrolycra-load-unload", TENSILE_PARAMS, "tensile",
-              "cyclic tensile load/unload curves (seed 002, Table I)", tensile_plan,
+              "cyclic tensile load/unload curves (Maselli et al., Table I)", tensile_plan,
               analyse_tensile),
-    _isupport("isupport-pattern1", "I-Support pattern 1 (seed 002 §II.C)"),
-    _isupport("isupport-pattern2", "I-Support pattern 2 (seed 002 §II.C)"),
-    _isupport("isupport-babbling", "I-Support babbling (seed 002 §II.C)"),
+    _isupport("isupport-pattern1", "I-Support pattern 1 (Maselli et al. §II.C)"),
+    _isupport("isupport-pattern2", "I-Support pattern 2 (Maselli et al. §II.C)"),
+    _isupport("isupport-babbling", "I-Support babbling (Maselli et al. §II.C)"),
 )}
 
 
@@ -250,7 +250,7 @@ GENERALIZATION_SPEC = protocol_files.ProtocolSpec(GENERALIZATION, {
     "output_filter_hz": Param(float, OUTPUT_FILTER_HZ, unit="Hz", doc="low-pass of the "
                               "estimates (step 3 of the paper's pipeline; 0: none)", min=0,
                               max=1000),
-}, "calibrate on one I-Support pattern, test on others (seed 002, Table III)",
+}, "calibrate on one I-Support pattern, test on others (Maselli et al., Table III)",
     free={"overrides": Param("mapping", doc="PATTERN = {parameter = value}: that pattern's "
                              "parameters in this test")})
 

@@ -217,7 +217,7 @@ def analyse_isupport(rec: Recording, name: str, p: Mapping[str, Any]
     return cal, report
 
 
-# --- seed 002's Tables II and III (softlab pattern-errors, softlab generalize) --------------
+# --- Maselli et al.'s Tables II and III (softlab pattern-errors, softlab generalize) --------------
 # The repeats of an isupport-pattern1/-pattern2 session are cut from its 'pattern' phase and the
 # protocol's own schedule; each is scored against the tracked tip (RMSE per axis, eq. (2)'s %),
 # the estimates low-passed as the paper's step 3 (numerics.isupport.output_filter). The

@@ -1,4 +1,4 @@
-"""``sperling-cycles`` (seed 003, Algorithm 2) and ``sperling-workspace``: the tendon arm's
+"""``sperling-cycles`` (Sperling 2018, Algorithm 2) and ``sperling-workspace``: the tendon arm's
 stretch sensors stepped through cycles (every motor together, or groups of tendons), the
 slack reads left out, a polynomial length(resistance) per sensor.
 """

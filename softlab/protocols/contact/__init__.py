@@ -1,4 +1,4 @@
-"""Contact campaigns on Squishy (seed 001, sec. IV): record them, train on them, detect live.
+"""Contact campaigns on Squishy (Squishy, sec. IV): record them, train on them, detect live.
 
 ``record-contact`` runs ``protocols/squishy-contact.toml``: a free-space sweep (the paper's
 validation motion), then for every pressure a settle and a free-space reference (the bounding

@@ -85,7 +85,7 @@ CONTACT = protocol_files.ProtocolSpec(PROTOCOL, {
                                      "detector"),
     "operator_timeout_s": _pos("s", "how long to wait for an operator's push", 86400, 30.0,
                                "operator", "timeout_s"),
-}, "contact campaign of the Squishy robot (seed 001, sec. IV)", free={
+}, "contact campaign of the Squishy robot (Squishy, sec. IV)", free={
     "pusher": Param("floats", unit="m", doc="discN_depth_m = [min, max]: push depths drawn",
                     min=0, min_open=True, max=1, min_items=2, max_items=2,
                     check=lambda v: v[0] <= v[1], words="[min, max] with min <= max"),

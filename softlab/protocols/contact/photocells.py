@@ -1,4 +1,4 @@
-"""``fit-photocells`` (seed 001): the photocell law fitted on a recorded session and saved.
+"""``fit-photocells`` (Squishy): the photocell law fitted on a recorded session and saved.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from softlab.errors import BadInput
 from softlab.store import SessionReader
 
 
-# --- seed 001's eqs 7-10 fitted to a free-space sweep (softlab fit-photocells) -----------------
+# --- Squishy's eqs 7-10 fitted to a free-space sweep (softlab fit-photocells) -----------------
 def fit_photocell_session(path: str | os.PathLike, initial_s: float | None = None):
     """Read a recording with photocells 3, 4 and a tracker; fit eqs 7-10
     (:mod:`softlab.numerics.photocell_fit`): a ``PhotocellFit``."""

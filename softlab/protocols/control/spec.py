@@ -65,7 +65,7 @@ TARGET: dict[str, Param] = {
 
 
 CONTROL = protocol_files.ProtocolSpec("control", {**GAINS, **TARGET},
-                                      "PI control of tendon lengths (seed 003, sec. 6.3)")
+                                      "PI control of tendon lengths (Sperling 2018, sec. 6.3)")
 
 
 # --- the controller specification -----------------------------------------------------------
