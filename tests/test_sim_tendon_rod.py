@@ -68,7 +68,7 @@ def test_the_docs_example_arm_records_calibrates_and_moves(arm, cli):
     (arm / "two-points.toml").write_text(MOVE, encoding="utf-8")
     move = cli("move", "-d", url, "--trajectory", "two-points.toml", "-o", "move.h5")
     assert move.code == 0, move
-    assert "reached 2/2" in move.out
+    assert "reached by the counters 2/2" in " ".join(move.out.split())
 
 
 def test_the_arm_is_the_rig_files_four_tendons(arm):

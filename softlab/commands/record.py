@@ -166,9 +166,9 @@ def _inspect_calibration(file: Path, as_json: bool) -> None:
     sensors = [{"sensor": s.sensor, "kind": s.kind, "reference": s.reference,
                 "range": s.range, "quality": s.quality} for s in cal.sensors]
     if as_json:
-        from softlab.commands.calibrate import _clean
+        from softlab.formats.json_values import json_safe
 
-        print(json.dumps(_clean({"kind": "calibration", "rig": cal.rig, "protocol": cal.protocol,
+        print(json.dumps(json_safe({"kind": "calibration", "rig": cal.rig, "protocol": cal.protocol,
                                  "created_utc": cal.created_utc, "sensors": sensors}), indent=2))
         return
     out.print(f"{escape(str(file))}: a calibration file (softlab calibrate) — "
@@ -205,9 +205,9 @@ def _inspect_contact_model(file: Path, as_json: bool) -> None:
             "trials": (model.get("provenance") or {}).get("trials"),
             "samples": (model.get("provenance") or {}).get("samples")}
     if as_json:
-        from softlab.commands.calibrate import _clean
+        from softlab.formats.json_values import json_safe
 
-        print(json.dumps(_clean(info), indent=2))
+        print(json.dumps(json_safe(info), indent=2))
         return
     t = Table(title=f"{escape(str(file))}: a contact model (softlab train-contact; use it as "
                     "detect-contact --model FILE)", show_header=False)
