@@ -14,7 +14,8 @@ deaf. :func:`installed` with ``hard_stop`` therefore starts a watchdog *process*
 ``signal.set_wakeup_fd`` pipe (written by the C-level handler whatever the main thread does) and
 an acknowledgement pipe (written by softlab's Python handlers). A stop signal whose Python
 handler has not run within :data:`HANDLER_S` makes the watchdog print one line and send the
-signal again; every stop handler is installed with ``SA_RESETHAND`` (Linux, glibc), so that
+signal again; the SIGTERM and SIGHUP handlers are installed with ``SA_RESETHAND`` (Linux, glibc;
+not SIGINT, whose second press is handled in Python: abort, the file still closed), so that
 second delivery finds the default action and the process ends by the signal itself (the shell
 sees 128 + signal) without running any Python: no partial output is renamed into place. A
 handler that ran but whose command is still stopping after :data:`FINISH_S` gets the signal
@@ -91,8 +92,8 @@ def _arm(signum: int) -> None:
     """Add ``SA_RESETHAND`` to the handler just installed for ``signum`` (hard stop only): its
     next delivery resets it to the default action, so a repeated signal ends the process even
     while the main thread is stuck in C."""
-    if _hard["ack"] is None:
-        return
+    if _hard["ack"] is None or signum == signal.SIGINT:
+        return  # Ctrl-C twice is handled in Python (abort, the file still closed)
     libc = _libc()
     buf = ctypes.create_string_buffer(_SIGACTION_SIZE)
     if libc.sigaction(signum, None, buf) != 0:

@@ -110,10 +110,13 @@ def test_a_stop_signal_in_any_phase_exits_128_plus_signal_with_one_line(cli, mon
     assert not out.exists()
 
 
-def _run_and_stop(argv: list[str], ready: str, signum=signal.SIGTERM, **kwargs):
-    """Start a child, wait for ``ready`` on its stdout, send ``signum``; (returncode, stderr)."""
+def _run_and_stop(argv: list[str], ready: str, signum=signal.SIGTERM, wait_s: float = 0.0,
+                  **kwargs):
+    """Start a child, wait for ``ready`` on its stdout (then ``wait_s``), send ``signum``;
+    (returncode, stderr)."""
     import subprocess
     import sys
+    import time
 
     from .conftest import ROOT
 
@@ -121,6 +124,7 @@ def _run_and_stop(argv: list[str], ready: str, signum=signal.SIGTERM, **kwargs):
                              stderr=subprocess.PIPE, text=True, cwd=ROOT, **kwargs)
     try:
         assert child.stdout.readline().strip() == ready
+        time.sleep(wait_s)
         child.send_signal(signum)
         _, err = child.communicate(timeout=15)  # stuck, it would sleep for 600 s
     finally:
@@ -138,7 +142,9 @@ def test_a_c_loop_that_holds_the_gil_is_stopped_by_the_watchdog():
             "    print('ready', flush=True); sum(itertools.repeat(1, 10**14))\n")
     if not __import__("softlab.signals").signals.hard_stop_supported():
         pytest.skip("the hard stop needs Linux with glibc")
-    returncode, err = _run_and_stop(["-c", code], "ready")
+    # the child is inside sum() a few bytecodes after 'ready': a second is ample, even on a
+    # loaded machine (a signal that came before would be handled in Python, as it should)
+    returncode, err = _run_and_stop(["-c", code], "ready", wait_s=1.0)
     assert returncode == -signal.SIGTERM, err  # ended by SIGTERM itself: the shell sees 143
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("softlab: stopped by SIGTERM"), err
