@@ -167,8 +167,11 @@ def test_record_streams_500_hz_from_the_emulated_board(build, cli, tmp_path):
     assert summary["board"] == "sperling-arm" and summary["firmware"].startswith("softlab-fw-")
     assert summary["lost"] == 0 and summary["corrupt"] == 0
     # 3 s of the chip's clock at 500 Hz: 1500 samples, and a few more while the stop command
-    # travels (the chip runs on meanwhile: 100 ms of chip time allowed for that round trip)
-    assert 1490 <= summary["samples"] <= 1550, summary["samples"]
+    # travels: the free-running chip runs on meanwhile, as long as the host takes to send it
+    # (118 ms of chip time seen on a loaded 2-core machine; 500 ms allowed). A duration kept
+    # on the host's clock instead would miss both ends by far (a slow emulation gives fewer
+    # than 1490, a fast free run thousands more).
+    assert 1490 <= summary["samples"] <= 1750, summary["samples"]
     assert summary["channels"] == CHANNELS and summary["truth"] == TRUTH
     with SessionReader(path) as reader:
         data = reader.stream("samples")
