@@ -924,6 +924,20 @@ _H5T_KINDS = {h5py.h5t.INTEGER: "i", h5py.h5t.FLOAT: "f", h5py.h5t.STRING: "S",
               h5py.h5t.ENUM: "b", h5py.h5t.BITFIELD: "u"}
 
 
+def python_attrs(node) -> dict[str, Any]:
+    """The attributes of an HDF5 group or dataset as Python values (str, int, float, list)."""
+    out = {}
+    for key, value in node.attrs.items():
+        if isinstance(value, bytes):
+            value = value.decode()
+        elif isinstance(value, np.generic):
+            value = value.item()
+        elif isinstance(value, np.ndarray):
+            value = value.tolist()
+        out[key] = value
+    return out
+
+
 def check_self_contained(f: h5py.File, path: str | os.PathLike) -> dict[str, Entry]:
     """Refuse (one-line SessionFileError) an HDF5 file that is not self-contained or not
     shaped like a softlab file: an external link, a soft link that does not resolve inside the
@@ -1355,16 +1369,7 @@ class SessionReader:
         """The attributes of a group or dataset as Python values (str, int, float, list)."""
         if path not in self.file:
             raise SessionFileError(f"'{self.path}' has no '{path}'")
-        out = {}
-        for key, value in self.file[path].attrs.items():
-            if isinstance(value, bytes):
-                value = value.decode()
-            elif isinstance(value, np.generic):
-                value = value.item()
-            elif isinstance(value, np.ndarray):
-                value = value.tolist()
-            out[key] = value
-        return out
+        return python_attrs(self.file[path])
 
     def units(self, group: str = "samples") -> dict[str, str]:
         g = self.file[group]

@@ -12,7 +12,13 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import input_argument, input_option, output_option
+from softlab.commands.ui import (
+    JobsOpt,
+    SchedulerOpt,
+    input_argument,
+    input_option,
+    output_option,
+)
 
 
 def _mm(value) -> str:
@@ -98,12 +104,8 @@ def register(app: typer.Typer) -> None:
             "--force/--no-force", help="Overwrite the plot.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
-        jobs: Annotated[int | None, typer.Option(
-            "--jobs", "-j", help="Files at once, each in its own process (default: one per "
-            "CPU).", show_default=False)] = None,
-        scheduler: Annotated[str | None, typer.Option(
-            "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (the dask "
-            "extra; a file system the workers share).")] = None,
+        jobs: JobsOpt = None,
+        scheduler: SchedulerOpt = None,
     ) -> None:
         """Sorensen & Killpack per configuration: point-to-point and marker-to-curve errors, Fig. 6.
 

@@ -16,6 +16,8 @@ import typer
 from rich.table import Table
 
 from softlab.commands.ui import (
+    JobsOpt,
+    SchedulerOpt,
     SetOption,
     StrictOpt,
     TrackerOpt,
@@ -236,12 +238,8 @@ def register(app: typer.Typer) -> None:
         output_filter_hz: Annotated[float | None, typer.Option(
             "--output-filter-hz", help="Low-pass the estimates at this cut-off, Hz (Maselli "
             "et al.: 0.5, a 50th-order zero-phase FIR).")] = None,
-        jobs: Annotated[int | None, typer.Option(
-            "--jobs", "-j", help="Files estimated at once, each in its own process (default: "
-            "one per CPU).", show_default=False)] = None,
-        scheduler: Annotated[str | None, typer.Option(
-            "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (needs the "
-            "dask extra; each worker reads its own file: a shared file system).")] = None,
+        jobs: JobsOpt = None,
+        scheduler: SchedulerOpt = None,
         strict: StrictOpt = False,
     ) -> None:
         """Estimate the robot's shape in every sample and compare it with the ground truth.

@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from softlab.commands.ui import input_argument, output_option
+from softlab.commands.ui import JobsOpt, SchedulerOpt, input_argument, output_option
 
 
 def export_file(path: Path, fmt: str = "csv", force: bool = False) -> dict:
@@ -39,12 +39,8 @@ def register(app: typer.Typer) -> None:
         force: Annotated[bool, typer.Option(
             "--force/--no-force", help="Overwrite existing outputs.")]
         = False,
-        jobs: Annotated[int | None, typer.Option(
-            "--jobs", "-j", help="Files exported at once, each in its own process (default: "
-            "one per CPU).", show_default=False)] = None,
-        scheduler: Annotated[str | None, typer.Option(
-            "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (the dask "
-            "extra; a file system the workers share).")] = None,
+        jobs: JobsOpt = None,
+        scheduler: SchedulerOpt = None,
     ) -> None:
         """Export a session or a calibration for analysis without softlab (pandas, MATLAB),
         SI units: every stream group, every table of estimates or calibration points, the

@@ -286,6 +286,15 @@ TrackerOpt = Annotated[str | None, typer.Option(
     "ndi://PORT (NDI Aurora/Polaris), sim://RIG[?rate=HZ&latency=S&noise=M] (a sim:// "
     "board's own twin tracker). Its frames go to the session's truth at its own times.")]
 
+#: The --jobs and --scheduler options of every command that takes several files (estimate,
+#: configuration-errors, export; softlab.commands.batch runs them).
+JobsOpt = Annotated[int | None, typer.Option(
+    "--jobs", "-j", help="Files at once, each in its own process (default: one per CPU).",
+    show_default=False)]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    "--scheduler", help="Run the files on a Dask cluster, tcp://HOST:PORT (the dask extra; "
+    "each worker reads its own file: a file system the workers share).")]
+
 # --- protocol options: the ones every protocol command has ---------------------------------
 #: ``--set KEY=VALUE`` (repeatable): any parameter of the protocol, by its declared name, in
 #: TOML syntax; checked by the parameter's declaration like the file's own values.
@@ -549,7 +558,8 @@ def finish_run(result) -> None:
         raise result.error  # an unexpected bug: main() prints it in one line (or --debug)
 
 
-__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "EXIT_UNSOUND", "FLAGGED_MOST", "LiveDisplay",
-           "OutputStreamError", "RigOpt", "StrictOpt", "TrackerOpt", "err", "finish_run",
-           "finish_unsound", "flush_stdout", "guard_streams", "input_argument", "input_option",
-           "out", "output_option", "print_result", "rig_option", "text", "warn"]
+__all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "EXIT_UNSOUND", "FLAGGED_MOST", "JobsOpt",
+           "LiveDisplay", "OutputStreamError", "RigOpt", "SchedulerOpt", "StrictOpt",
+           "TrackerOpt", "err", "finish_run", "finish_unsound", "flush_stdout", "guard_streams",
+           "input_argument", "input_option", "out", "output_option", "print_result",
+           "rig_option", "text", "warn"]

@@ -104,13 +104,18 @@ def open_device(url: str | None = None, rig: str | Rig | None = None,
     return device
 
 
+def split_url(url: str, what: str):
+    """``urlsplit(url)``; a malformed one (``sim://[``) is one BadInput naming the ``what`` URL."""
+    try:
+        return urlsplit(url)
+    except ValueError as exc:
+        raise BadInput(f"{what} URL '{url}' is malformed: {exc}") from None
+
+
 def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Device:
     url = url or DEFAULT_DEVICE
     rig_obj = load_rig(rig) if isinstance(rig, str | os.PathLike) else rig
-    try:
-        parts = urlsplit(url)
-    except ValueError as exc:
-        raise BadInput(f"device URL '{url}' is malformed: {exc}") from None
+    parts = split_url(url, "device")
     scheme = parts.scheme.lower()
     if scheme == "sim":
         from softlab.device.sim import Faults, SimTransport, make_board

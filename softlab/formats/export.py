@@ -354,16 +354,9 @@ def mat_contents(path: str | os.PathLike) -> dict[str, Any]:
 
 def _attrs(f, path: str) -> dict[str, Any]:
     """A group's attributes as Python values (str, int, float, list)."""
-    out = {}
-    for key, value in f[path].attrs.items():
-        if isinstance(value, bytes):
-            value = value.decode()
-        elif isinstance(value, np.generic):
-            value = value.item()
-        elif isinstance(value, np.ndarray):
-            value = value.tolist()
-        out[key] = value
-    return out
+    from softlab.store import python_attrs
+
+    return python_attrs(f[path])
 
 
 def _attribute_groups(f, exported: set[str]) -> list[str]:

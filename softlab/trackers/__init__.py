@@ -18,8 +18,6 @@ is the reference.
 
 from __future__ import annotations
 
-from urllib.parse import urlsplit
-
 from softlab.errors import BadInput
 from softlab.rigs import Rig
 from softlab.trackers.base import ClockFit, FrameBatch, Tracker, truth_feeds
@@ -30,12 +28,9 @@ NATNET_COMMAND_PORT = 1510
 def open_tracker(url: str, rig: Rig, device=None) -> Tracker:
     """Open (connect) the tracker a URL names, for ``rig``'s truth channels; started later by
     the run. ``device``: the board it runs beside (a ``sim://`` tracker taps its twin)."""
-    from softlab.device import _options
+    from softlab.device import _options, split_url
 
-    try:
-        parts = urlsplit(url)
-    except ValueError as exc:
-        raise BadInput(f"tracker URL '{url}' is malformed: {exc}") from None
+    parts = split_url(url, "tracker")
     scheme = parts.scheme.lower()
     if scheme == "sim":
         from softlab.trackers.sim import SIM_TRACKER_OPTIONS, open_sim_tracker
