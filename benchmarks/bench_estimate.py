@@ -2,12 +2,12 @@
 
 Run: ``python benchmarks/bench_estimate.py [--samples N] [--skip-speed]`` (``make bench``).
 
-1. **Accuracy, seed 000's experiment.** ``protocols/lvpcc-56.toml`` is recorded through the
-   simulated board (virtual time) with exact sensors (``noise=0``) and with realistic noise
+1. **Accuracy, Sorensen & Killpack's experiment.** ``protocols/lvpcc-56.toml`` is recorded through
+   the simulated board (virtual time) with exact sensors (``noise=0``) and with realistic noise
    (string pots 0.5 mm, IMU 1 deg), then ``softlab estimate --model all``. Two readings of
-   "mean marker error": per sample (every marker of every held sample) and seed 000's procedure
-   (each configuration's estimates averaged over its 2 s hold first). Targets: LVPCC <= 2.5 mm
-   and >= 7x below CC.
+   "mean marker error": per sample (every marker of every held sample) and Sorensen & Killpack's
+   procedure (each configuration's estimates averaged over its 2 s hold first). Targets: LVPCC <=
+   2.5 mm and >= 7x below CC.
 2. **Sensor placement.** The same 56 loads on joints with other sensor fractions P1, P2 (the
    rod solved directly, 200 noisy samples per configuration): where the quadratic-curvature
    estimator (``poly``, not in the papers) beats LVPCC, and where it loses.
@@ -69,7 +69,8 @@ def record(url: str, path: Path) -> None:
 
 
 def accuracy(folder: Path) -> dict:
-    print("\n1. Seed 000's experiment: 56 random loaded configurations, 2 s each at 100 Hz")
+    print("\n1. Sorensen & Killpack's experiment: 56 random loaded configurations, 2 s each at "
+          "100 Hz")
     print("   (protocols/lvpcc-56.toml on sim://lvpcc-joint, virtual time; errors in mm)\n")
     rows = {}
     for label, query in (("exact", "noise=0"), ("noisy", "noise=1")):
@@ -98,11 +99,12 @@ def accuracy(folder: Path) -> dict:
                   f"{c['config_median_mean_m'] * MM:10.2f} {per['marker0'] * MM:8.2f} "
                   f"{per['marker9'] * MM:8.2f}")
     print("   (mean, median: per sample; win: each configuration's estimates averaged over its "
-          "hold first, as seed 000;\n    cfg median: seed 000's 'average median error'; "
-          "Sorensen & Killpack reports 2.35 (LVPCC) vs 16.61 mm (CC))\n")
+          "hold first, as Sorensen & Killpack;\n    cfg median: Sorensen & Killpack's 'average "
+          "median error'; they report 2.35 (LVPCC) vs 16.61 mm (CC))\n")
     print("   targets: LVPCC mean marker error <= 2.5 mm and >= 7x below CC")
     for label, models in rows.items():
-        for reading, windowed in (("per sample", False), ("seed 000 window-averaged", True)):
+        for reading, windowed in (("per sample", False),
+                                  ("Sorensen & Killpack window-averaged", True)):
             a, b, c, d = (mean_error(models[k], windowed) for k in ("lvpcc", "cc", "poly", "rod"))
             print(f"   {label:6} {reading:25} LVPCC {a * MM:5.2f} mm [{mark(a <= 2.5e-3)}]  "
                   f"CC/LVPCC {b / a:5.1f}x [{mark(b / a >= 7)}]   poly {c * MM:5.2f} mm   "

@@ -7,8 +7,8 @@ and noisy: the ratio in one run is what counts):
 
 * ``estimate big.h5 --model all`` on ``--samples`` samples of the lvpcc-joint (a child
   process, end to end; peak memory is the child's maximum resident set), against the target;
-* ``models.rod`` estimate + 10-marker backbone, batched over seed 000's noisy session, against
-  the same code one sample per call (the per-sample loop);
+* ``models.rod`` estimate + 10-marker backbone, batched over Sorensen & Killpack's noisy session,
+  against the same code one sample per call (the per-sample loop);
 * ``record`` of ``sim://lvpcc-joint?clock=virtual`` at 500 Hz, against real time (500
   samples/s), and its session's bytes per sample against the uncompressed writer's
   (``softlab.store.COMPRESSION = None``) on the same recording;

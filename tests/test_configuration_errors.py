@@ -1,5 +1,5 @@
-"""Marker-to-curve distance (seed 000 Fig. 6) against closed forms, and the per-configuration
-report and box plots on the shipped LVPCC replay."""
+"""Marker-to-curve distance (Sorensen & Killpack Fig. 6) against closed forms, and the
+per-configuration report and box plots on the shipped LVPCC replay."""
 
 from __future__ import annotations
 

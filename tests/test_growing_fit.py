@@ -1,5 +1,5 @@
-"""Seed 004: the static-steering protocol and the continuous-curvature fit (Table I, Fig. 3,
-eq. 4). The fit is checked on synthetic poses with known order and coefficients (recovered
+"""The growing-robot paper: the static-steering protocol and the continuous-curvature fit (Table I,
+Fig. 3, eq. 4). The fit is checked on synthetic poses with known order and coefficients (recovered
 exactly) and, on a virtual-time run of today's simulator, only against properties that hold for
 any plant: the reported errors are the RMS of the model at the reported parameters, the best
 order is the smallest error, the straight pose is the everted length."""

@@ -1,4 +1,5 @@
-"""Inverse kinematics: CC tendon arm (thesis eq 4.14) and the order-n growing robot (seed 004)."""
+"""Inverse kinematics: CC tendon arm (thesis eq 4.14) and the order-n growing robot (the
+growing-robot paper)."""
 
 from __future__ import annotations
 

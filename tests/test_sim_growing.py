@@ -77,8 +77,8 @@ def _sweep(plant, length0, count=20):
 
 
 def test_the_papers_fit_on_the_twin_shows_table_i_best_order_per_length():
-    """Seed 004's method (continuous.fit, orders 1-3, 20 poses from 0 to 90 deg per length):
-    order 1 best at 0.526 m, order 2 at 0.792, 0.987 and 1.23 m (Table I), with the best
+    """The growing-robot paper's method (continuous.fit, orders 1-3, 20 poses from 0 to 90 deg per
+    length): order 1 best at 0.526 m, order 2 at 0.792, 0.987 and 1.23 m (Table I), with the best
     order's error 1-10 % of L0 (the paper: 2.88, 5.00, 1.42, 3.42 %)."""
     plant = _plant()
     best, errors = [], []

@@ -59,28 +59,29 @@ WHY = {
 }
 
 # (figure, paper value, the paper's method, what, kind, tuned parameter or miss reason)
+PAPER = "Sorensen & Killpack"
 SPEC = [
-    ("seed 000 sec. VI: CC average median error, 56 configurations (marker to centre line)",
+    (f"{PAPER} sec. VI: CC average median error, 56 configurations (marker to centre line)",
      16.61, "cc", "curve", "tuned", "unit_bend_moment_nm (0.8 -> 0.6)"),
-    ("Sorensen & Killpack sec. VI: LVPCC average median error, 56 configurations (marker to centre "
+    (f"{PAPER} sec. VI: LVPCC average median error, 56 configurations (marker to centre "
      "line)", 2.35, "lvpcc", "curve", "predicted", "tip"),
-    ("Sorensen & Killpack Fig. 8: CC mean error, all markers and configurations", 17.05, "cc",
+    (f"{PAPER} Fig. 8: CC mean error, all markers and configurations", 17.05, "cc",
      "window_mean", "predicted", "floor"),
-    ("Sorensen & Killpack Fig. 8: CC median error, all markers and configurations", 12.81, "cc",
+    (f"{PAPER} Fig. 8: CC median error, all markers and configurations", 12.81, "cc",
      "window_median", "predicted", "floor"),
-    ("Sorensen & Killpack Fig. 8: LVPCC mean error, all markers and configurations", 2.55, "lvpcc",
+    (f"{PAPER} Fig. 8: LVPCC mean error, all markers and configurations", 2.55, "lvpcc",
      "window_mean", "predicted", "tip"),
-    ("seed 000 Fig. 8: LVPCC median error, all markers and configurations", 2.28, "lvpcc",
+    (f"{PAPER} Fig. 8: LVPCC median error, all markers and configurations", 2.28, "lvpcc",
      "window_median", "predicted", "tip"),
-    ("seed 000 Fig. 7: CC error at marker 0 (proximal)", 1.05, "cc", "marker0", "predicted",
+    (f"{PAPER} Fig. 7: CC error at marker 0 (proximal)", 1.05, "cc", "marker0", "predicted",
      "floor"),
-    ("seed 000 Fig. 7: CC error at marker 9 (distal)", 33.69, "cc", "marker9", "predicted",
+    (f"{PAPER} Fig. 7: CC error at marker 9 (distal)", 33.69, "cc", "marker9", "predicted",
      "floor"),
-    ("seed 000 Fig. 7: LVPCC error at marker 0 (proximal)", 2.43, "lvpcc", "marker0", "tuned",
+    (f"{PAPER} Fig. 7: LVPCC error at marker 0 (proximal)", 2.43, "lvpcc", "marker0", "tuned",
      "marker_bias_m (2.2 mm, from Fig. 7's flat 2.43-2.6 mm)"),
-    ("seed 000 Fig. 7: LVPCC error at marker 9 (distal)", 2.6, "lvpcc", "marker9", "predicted",
+    (f"{PAPER} Fig. 7: LVPCC error at marker 9 (distal)", 2.6, "lvpcc", "marker9", "predicted",
      "tip"),
-    ("Sorensen & Killpack Fig. 7: LVPCC profile along the joint, marker 9 / marker 0", 2.6 / 2.43,
+    (f"{PAPER} Fig. 7: LVPCC profile along the joint, marker 9 / marker 0", 2.6 / 2.43,
      "lvpcc", "profile", "predicted", "tip"),
 ]
 

@@ -127,7 +127,8 @@ def rows() -> list[dict]:
          "twin": ax / ay, "best_method": "", "best": None, "band": (0.0, 0.97),
          "kind": "tuned", "tuned": "tendon 2's tube_wrap_angle_rad (3 pi / 2)",
          "note": f"without tube friction x / y = {ax0 / ay0:.3f}"},
-        {"figure": "seed 003 Figs 6.4-6.5: bending direction from the stretch sensors, rms error",
+        {"figure": "Sperling 2018 Figs 6.4-6.5: bending direction from the stretch sensors, "
+                   "rms error",
          "paper": "matches", "unit": "deg", "method": "cc from stretch (3rd order)",
          "twin": rms(d_stretch), "best_method": best_dir,
          "best": min(rms(d_stretch), rms(d_count)), "band": (0.0, 10.0),

@@ -106,7 +106,8 @@ def table_rows(seed: int) -> list[dict]:
                                       "base_stiffening_*",
         })
         table.append({
-            "figure": f"seed 004 Table I: best order's tip error / L0 at L0 = {length0} m",
+            "figure": f"the growing-robot paper Table I: best order's tip error / L0 "
+                      f"at L0 = {length0} m",
             "paper": PAPER_ERROR[length0], "unit": "%", "method": "continuous.fit n=1-3",
             "twin": round(100 * fit.relative_error, 2), "best_method": "continuous.fit n=1-5",
             "best": round(100 * wide.relative_error, 2), "band": (1.0, 10.0),

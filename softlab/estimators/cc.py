@@ -1,5 +1,5 @@
-"""The ``cc`` estimator: one constant-curvature arc (Webster & Jones; seed 003 ch. 4; seed 000's
-baseline).
+"""The ``cc`` estimator: one constant-curvature arc (Webster & Jones; Sperling 2018 ch. 4;
+Sorensen & Killpack's baseline).
 
 Spatial rigs (three or more length sensors around the backbone, ``angle_rad`` and ``radius_m`` on
 each channel: ``sperling-arm``, ``isupport``): :func:`softlab.models.cc.config_from_lengths` on
@@ -16,8 +16,8 @@ the sensor lengths, least squares beyond three. Where those lengths come from:
   ``length_m - travel`` (a tendon paid out past zero is slack and does not push) -> the arc.
 
 Planar rigs with a tip IMU (``lvpcc-joint``): the arc of the tip angle, ``kappa = alpha / h`` over
-the whole length, as seed 000 compares against ("we recorded the deflected angle of the end of the
-joint and estimated a single constant curvature shape").
+the whole length, as Sorensen & Killpack compares against ("we recorded the deflected angle of the
+end of the joint and estimated a single constant curvature shape").
 
 Points: every tracked point of the rig's ground truth, at its arc-length fraction ``position_m /
 length_m`` of the estimated arc (the tip when it has no position).

@@ -1,4 +1,5 @@
-"""The ``continuous`` estimator: seed 004's order-n continuous curvature ``theta(l) = c l^n / n!``.
+"""The ``continuous`` estimator: the growing-robot paper's order-n continuous curvature,
+``theta(l) = c l^n / n!``.
 
 Growing robot (``growing-robot``: a steering and a length motor with encoders, the order ``n``,
 ``K`` and eq (4)'s gains in its geometry): from the counters, as the paper's model predicts the
@@ -11,8 +12,8 @@ shape from the motors alone --
 * ``L = L0 - K theta``, ``c = n! theta / L^n``, tip by :func:`softlab.models.continuous.tip`.
 
 Planar rigs with a tip IMU (``lvpcc-joint``): the same curve from the measured tip angle over the
-whole (inextensible) length, with ``n`` = the rig's ``curvature_order_count`` or 2 -- seed 004's
-model tried on another robot, a baseline like ``cc``.
+whole (inextensible) length, with ``n`` = the rig's ``curvature_order_count`` or 2 -- the
+growing-robot paper's model tried on another robot, a baseline like ``cc``.
 
 Flags: ``slack`` (steering angle below zero), ``angle_range`` (tip angle beyond the rig's
 ``max_tip_angle_rad``, outside the model's tested range), ``length_range`` (``L0`` outside the

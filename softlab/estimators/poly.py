@@ -1,7 +1,7 @@
 """The ``poly`` estimator: quadratic curvature through the same three measurements as LVPCC.
 
-Not in the papers. Seed 000's two length sensors and tip IMU measure the centre line's heading at
-three arc lengths, exactly, whatever the shape (an offset curve at ``r`` has the length
+Not in the papers. Sorensen & Killpack's two length sensors and tip IMU measure the centre line's
+heading at three arc lengths, exactly, whatever the shape (an offset curve at ``r`` has the length
 ``ds - r dpsi``)::
 
     psi(s1) = (P1 h - M1) / r                    at s1 = P1 h

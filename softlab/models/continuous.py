@@ -34,9 +34,9 @@ largest ``|Theta|`` (absolute error below 1e-12 L in tests up to ``|Theta| = 8 p
 
 Notes on the source
 -------------------
-Seed 004's eq (3) (the Taylor-series "linearisation" used by its genetic-algorithm IK) is printed
-in the figure's frame, without the alternating sign ``(-1)**i`` of the cosine/sine series, and
-with a garbled denominator. Its corrected form is :func:`tip_series`; with five terms
+The growing-robot paper's eq (3) (the Taylor-series "linearisation" used by its genetic-algorithm
+IK) is printed in the figure's frame, without the alternating sign ``(-1)**i`` of the cosine/sine
+series, and with a garbled denominator. Its corrected form is :func:`tip_series`; with five terms
 (``i = 0..4``) it is only accurate to about 1e-6 L to 3e-6 L at 90 degrees (n = 2 and n = 1).
 """
 
@@ -340,9 +340,9 @@ def _fit_order(n, xy, theta, length0):
 def fit(tip_xy_theta, orders=range(1, 6), length0=None):
     """Identify the order n, the length law ``L = L0 - K theta`` and the sharpness from tip data.
 
-    Interpretation of seed 004 (Sec. IV-B, Fig. 3, Table I): one body (one ``L0``) is steered
-    through a range of tip angles and its tip pose ``(x, y, theta)`` is recorded. The tip angle
-    is taken as ground truth, so for each candidate order the model tip at the *same* angle is
+    Interpretation of the growing-robot paper (Sec. IV-B, Fig. 3, Table I): one body (one ``L0``) is
+    steered through a range of tip angles and its tip pose ``(x, y, theta)`` is recorded. The tip
+    angle is taken as ground truth, so for each candidate order the model tip at the *same* angle is
     ``L(theta) * (int_0^1 cos(theta t**n) dt, int_0^1 sin(theta t**n) dt)`` with
     ``L(theta) = L0 - K theta``, which is linear in ``(L0, K)``: each order is fitted in closed
     form by linear least squares on the tip positions, and the order with the smallest RMS

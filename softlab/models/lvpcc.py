@@ -1,8 +1,8 @@
 """Length-varying piecewise constant curvature (LVPCC): two arcs with a movable transition.
 
 After Sorensen & Killpack, "Soft robot shape estimation: a load-agnostic geometric method"
-(seed 000). A planar joint of undeformed centre-line length ``h`` is two tangent circular arcs:
-arc 1 accumulates the angle ``alpha1`` over the arc length ``[0, Pt]`` and arc 2 the angle
+(Sorensen & Killpack). A planar joint of undeformed centre-line length ``h`` is two tangent circular
+arcs: arc 1 accumulates the angle ``alpha1`` over the arc length ``[0, Pt]`` and arc 2 the angle
 ``alpha2`` over ``[Pt, h]``; the tip angle (from a tip IMU) is ``alpha = alpha1 + alpha2``.
 Two length sensors run at the offset ``r`` from the centre line, on the same side:
 

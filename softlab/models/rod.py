@@ -88,9 +88,9 @@ asks 1e-6 m).
 
 Notes on the sources
 --------------------
-Seed 000's printed eqs (1)-(3) are exact for its two-arc geometry only if its ``P2`` is read as
-M2's attachment point from the base (``1 - P2`` here: M2's straight length is ``P2 h``), against
-its own sentence; and its OCR is unreliable (signs and subscripts). Nothing here uses those
+Sorensen & Killpack's printed eqs (1)-(3) are exact for its two-arc geometry only if its ``P2`` is
+read as M2's attachment point from the base (``1 - P2`` here: M2's straight length is ``P2 h``),
+against its own sentence; and its OCR is unreliable (signs and subscripts). Nothing here uses those
 equations: only the offset-curve reading above, derived from first principles. The paper has no
 rod model; this module is new.
 """

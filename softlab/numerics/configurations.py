@@ -1,7 +1,7 @@
 """Per-configuration errors of held configurations, two metrics, and Sorensen & Killpack's Fig. 6.
 
-Seed 000 holds 56 configurations, averages each one's estimates over its two-second window and
-reports, per configuration, the distribution of "the distance from each IR marker to the
+Sorensen & Killpack holds 56 configurations, averages each one's estimates over its two-second
+window and reports, per configuration, the distribution of "the distance from each IR marker to the
 predicted center line" (Fig. 6, box plots); its Figs. 7-8 use the point-to-point error of each
 marker. Both are computed here from the window-averaged values:
 
@@ -49,8 +49,8 @@ class ModelConfigurations:
     centre_lines: np.ndarray  # (K, C, 3), m
 
     def summary(self) -> dict[str, Any]:
-        """Seed 000's headline numbers, both metrics (m): the mean over configurations of the
-        median over markers ("average median error") and the minimum of those medians."""
+        """Sorensen & Killpack's headline numbers, both metrics (m): the mean over configurations of
+        the median over markers ("average median error") and the minimum of those medians."""
         out: dict[str, Any] = {"model": self.model, "curve_source": self.curve_source}
         for name, errors in (("point", self.point), ("curve", self.curve)):
             med = metrics.per_configuration_errors(errors).median
@@ -114,7 +114,8 @@ def dense_centre_line(model: str, rig, params: dict[str, np.ndarray], points: np
 
 
 def pick_configurations(count: int, shown: int = 28) -> np.ndarray:
-    """Seed 000 shows 28 of its 56 configurations: evenly spaced indices, all if fewer."""
+    """Sorensen & Killpack shows 28 of its 56 configurations: evenly spaced indices, all if
+    fewer."""
     return np.unique(np.linspace(0, count - 1, min(shown, count)).round().astype(int))
 
 

@@ -1,4 +1,5 @@
-"""Fit the continuous-curvature model to a static-steering session (seed 004, Table I, Fig. 3-4).
+"""Fit the continuous-curvature model to a static-steering session (the growing-robot paper,
+Table I, Fig. 3-4).
 
 Input: a ``growing-steering`` session (:mod:`softlab.protocols.growing_steering`): per pose, the tip
 ``(x, y, theta)`` from the tracker averaged over the pose's dwell, and the steering motor angle P

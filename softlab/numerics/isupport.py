@@ -1,4 +1,5 @@
-"""Seed 002's output filter; its Tables II and III: tip RMSE per axis over a pattern's repeats.
+"""Maselli et al.'s output filter; its Tables II and III: tip RMSE per axis over a
+pattern's repeats.
 
 The paper runs patterns 1 and 2 three times each and reports, per pattern, the mean and the
 standard deviation over the repeats of ``RMSE_x, RMSE_y, RMSE_z`` (mm) and of eq. (2)'s

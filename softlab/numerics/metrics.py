@@ -2,15 +2,16 @@
 
 The papers' metrics, vectorized over samples:
 
-* error per marker (seed 000 Fig. 7): the Euclidean distance of each estimated point from its
-  tracked marker, :func:`point_errors`;
-* the error distribution (seed 000 Fig. 8): :func:`error_summary` over every marker and sample;
-* distance of each marker from the estimated centre line (seed 000 Fig. 6: "the distance from
-  each IR marker to the predicted center line"), :func:`curve_distances`: the shortest distance
+* error per marker (Sorensen & Killpack Fig. 7): the Euclidean distance of each estimated point from
+  its tracked marker, :func:`point_errors`;
+* the error distribution (Sorensen & Killpack Fig. 8): :func:`error_summary` over every marker and
+  sample;
+* distance of each marker from the estimated centre line (Sorensen & Killpack Fig. 6: "the distance
+  from each IR marker to the predicted center line"), :func:`curve_distances`: the shortest distance
   to a polyline through the curve, never more than the point-to-point error of a point on it;
-* median and mean per configuration (seed 000 Fig. 6 and its headline "average median error"):
-  :func:`per_configuration`. As the paper does, a configuration's estimates and markers are first
-  averaged over its hold window ("the estimated values were averaged across that time"), then
+* median and mean per configuration (Sorensen & Killpack Fig. 6 and its headline "average median
+  error"): :func:`per_configuration`. As the paper does, a configuration's estimates and markers are
+  first averaged over its hold window ("the estimated values were averaged across that time"), then
   the per-marker errors of those averages are summarized;
 * RMSE per axis and normalized RMSE in percent (Maselli et al. eq 2,
   ``RMSE_i[%] = RMSE_i / disp_max,i * 100``): :func:`rmse_per_axis`,

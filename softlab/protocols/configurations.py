@@ -1,7 +1,7 @@
 """``softlab record-protocol``: hold a rig in a series of configurations and record each one.
 
-Seed 000's experiment (sec. V): the joint is deflected into 56 random configurations, each held
-for two seconds while its sensors stream at about 100 Hz. A *configurations* protocol file
+Sorensen & Killpack's experiment (sec. V): the joint is deflected into 56 random configurations,
+each held for two seconds while its sensors stream at about 100 Hz. A *configurations* protocol file
 (``protocols/lvpcc-56.toml``) says how many configurations, how long each settles and is held,
 the rate, a seed, and the actuators' efforts (the ``s`` command: one value per actuator, each
 fixed or drawn uniformly from a ``[min, max]`` range, per configuration)::

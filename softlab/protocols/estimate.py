@@ -14,8 +14,8 @@ output and renamed into place when complete, so an error leaves no half-written 
 Configurations: a recording made by ``softlab record-protocol`` marks each held configuration
 with a ``configuration`` phase; per-sample statistics then cover the samples inside those hold
 windows only (the transitions between them are left out), and the per-configuration metrics
-average each window's estimates and markers first, as seed 000 does. A recording without such
-phases is one window: every sample counts.
+average each window's estimates and markers first, as Sorensen & Killpack does. A recording without
+such phases is one window: every sample counts.
 """
 
 from __future__ import annotations

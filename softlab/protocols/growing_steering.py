@@ -1,4 +1,5 @@
-"""Static steering of the growing robot at several everted lengths (seed 004, sec. IV-B).
+"""Static steering of the growing robot at several everted lengths (the growing-robot paper,
+sec. IV-B).
 
 The paper's system-identification experiment: the body is everted to each of four lengths
 (0.5, 0.8, 1.0, 1.2 m), and at each one the steering cable is pulled in steps from a straight

@@ -1,4 +1,5 @@
-"""The tendon arm's tip during a move, three ways (seed 003 Figs. 6.4-6.5; ``softlab tracking``).
+"""The tendon arm's tip during a move, three ways (Sperling 2018 Figs. 6.4-6.5;
+``softlab tracking``).
 
 For a ``softlab move`` session (the circle of ``protocols/circle.toml``): the tip from the EM
 tracker (the truth), from the calibrated stretch sensors (the ``cc`` estimator on the calibrated

@@ -1,8 +1,8 @@
 """Tests of softlab.models.lvpcc.
 
 References: the forward model (round trips), an independent numerical quadrature of the
-heading for the backbone, and the paper's printed eqs (1)-(3) of seed 000 (with its P2 read as
-M2's attachment point from the base).
+heading for the backbone, and the paper's printed eqs (1)-(3) of Sorensen & Killpack (with its P2
+read as M2's attachment point from the base).
 """
 
 import numpy as np

@@ -1,4 +1,5 @@
-"""Physics of the simulated ``growing-robot`` (seed 004): an inflated beam steered by one cable.
+"""Physics of the simulated ``growing-robot`` (the growing-robot paper): an inflated beam steered by
+one cable.
 
 The plant is independent of the model it is used to test (``softlab.models.continuous``, the
 paper's order-n curvature): the body is a planar inflated-beam elastica, solved on its own.
@@ -27,8 +28,8 @@ time since the last command):
    effective, wrinkled membrane stiffness), higher near the base where the everted wall is
    doubled over the base ring: ``EI (1 + a e^{−s/λ})``. Axially the pressurised body is a spring:
    ``L = L0 (1 − T / EA)``. The bench friction's moment grows as ``q (L − s)² / 2``, so a short
-   body bends almost uniformly and a long one tip-heavy: the best order of seed 004's model
-   changes with the length (Table I), and the body shortens as it steers (Fig. 3).
+   body bends almost uniformly and a long one tip-heavy: the best order of the growing-robot paper's
+   model changes with the length (Table I), and the body shortens as it steers (Fig. 3).
    Solved by continuation in the tension (each step warm-started, friction directions from the
    previous step's motion, relaxed fixed-point iterations), once per rig into a table over
    ``(L0, T)`` that the samples interpolate.
@@ -210,7 +211,7 @@ class _Segment:
 
 
 class GrowingRobot(Plant):
-    """Seed 004's tendon-steered growing robot, planar, with its tip tracked at 120 Hz."""
+    """The growing-robot paper's tendon-steered robot, planar, with its tip tracked at 120 Hz."""
 
     firmware = "sim-growing-robot-1.0.0"
 

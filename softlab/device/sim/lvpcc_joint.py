@@ -194,7 +194,8 @@ def solve_rod(force_x, force_y, moment, stiffness, length, grid=None, *, ripple=
 
 
 class LVPCCJoint(Plant):
-    """The loaded bellows joint of seed 000 with two string pots, a tip IMU and mocap markers."""
+    """The loaded bellows joint of Sorensen & Killpack with two string pots, a tip IMU and mocap
+    markers."""
 
     firmware = "sim-lvpcc-joint-1.0.0"
 

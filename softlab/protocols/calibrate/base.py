@@ -188,8 +188,9 @@ TIP_REFERENCE = "tracker tip, constant-curvature kinematics"
 
 def tracker_reference_lengths(rec: Recording, sensors: list[str]) -> dict[str, str]:
     """Each sensor's length from the tracked tip (and base, where the rig tracks one) through
-    the arm's kinematics (seed 003 sec. 6.1; :func:`softlab.models.ik.sensor_lengths_from_tracker`),
-    added to the recording's columns; {sensor: its column}. Empty without a tracked tip."""
+    the arm's kinematics (Sperling 2018 sec. 6.1;
+    :func:`softlab.models.ik.sensor_lengths_from_tracker`), added to the recording's columns;
+    {sensor: its column}. Empty without a tracked tip."""
     from softlab.models.ik import sensor_lengths_from_tracker
 
     cols = rec.columns

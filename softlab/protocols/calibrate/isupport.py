@@ -1,5 +1,5 @@
-"""``isupport-pattern1``, ``isupport-pattern2``, ``isupport-babbling`` (seed 002 sec. II.C): the
-tare and the activation patterns of the I-Support module, the strips' calibration transferred
+"""``isupport-pattern1``, ``isupport-pattern2``, ``isupport-babbling`` (Maselli et al. sec. II.C):
+the tare and the activation patterns of the I-Support module, the strips' calibration transferred
 from the material curves, and the per-session errors of Tables II-III.
 """
 

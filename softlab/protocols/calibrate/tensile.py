@@ -1,5 +1,5 @@
-"""``electrolycra-load-unload`` (seed 002 sec. II.B, III.A, Table I): cyclic tensile ramps, the
-zero-phase FIR, load and unload branches averaged over cycles, speeds and specimens, and the
+"""``electrolycra-load-unload`` (Maselli et al. sec. II.B, III.A, Table I): cyclic tensile ramps,
+the zero-phase FIR, load and unload branches averaged over cycles, speeds and specimens, and the
 branch fits of Table I.
 """
 
