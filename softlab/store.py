@@ -22,6 +22,7 @@ import shutil
 import stat
 import time
 import zipfile
+import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,7 +63,7 @@ FSYNC_INTERVAL_S = 5.0
 #: plugins (level 1: the measured trade-off of docs/format.md, "Compression"). **Off (None) by
 #: default**: files killed with SIGKILL while compressed chunks were being rewritten were
 #: unreadable in 5 of 24 kills (docs/reliability.md); uncompressed chunks never move.
-COMPRESSION: tuple[str, int | None] | None = None
+COMPRESSION: tuple[str, int | None] | None = ("gzip", 1)
 
 
 def _utc_now() -> str:
@@ -388,6 +389,34 @@ class PartialOutput:
             return Path(f"/proc/self/fd/{self.fd}")
         return self.path
 
+    def sibling(self) -> tuple[Path, int]:
+        """A new, locked, exclusively created file beside the target, to be swapped in for
+        the partial file by :meth:`replace_with` (or removed): ``.softlab-PID-HEX.tmp``, a
+        short name whatever the target's length. Returns its path and descriptor."""
+        for _ in range(16):
+            temp = self.path.with_name(f".softlab-{os.getpid()}-{os.urandom(4).hex()}.tmp")
+            try:
+                fd = os.open(temp, self._FLAGS, 0o644)
+            except FileExistsError:
+                continue
+            except OSError as exc:
+                raise self._create_error(exc) from None
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return temp, fd
+        raise SessionFileError(f"cannot create a temporary file beside '{self.path}'")
+
+    def replace_with(self, temp: Path, fd: int) -> None:
+        """Make the file ``temp`` (open and locked as ``fd``, from :meth:`sibling`) the
+        partial file, in one rename: the partial name holds the old file or the new one,
+        never neither. The old file's descriptor is closed; the lock is the new file's."""
+        if not self._ours():
+            raise SessionFileError(f"'{self.path}' was replaced or removed while it was "
+                                   "written")
+        os.fsync(fd)
+        os.replace(temp, self.path)
+        old, self.fd, self._id = self.fd, fd, self._identity(os.fstat(fd))
+        os.close(old)
+
     def commit(self) -> Path:
         """Make the partial file the target (fsynced first); the lock goes with it."""
         if not self._ours():
@@ -445,6 +474,130 @@ def _no_room(exc: BaseException) -> bool:
     text = str(exc).lower()
     return any(w in text for w in ("errno = 28", "errno = 27", "errno = 122", "no space left",
                                    "file too large", "disk quota"))
+
+
+def _copy_attrs(src, dst) -> None:
+    """Every attribute of ``src`` on ``dst``, with its stored type."""
+    attrs = src.attrs
+    for key in attrs:
+        dst.attrs[key] = attrs[key]  # each is read back as the type it was written with
+
+
+def _deflate_chunk(raw: bytes, itemsize: int, level: int) -> tuple[int, bytes]:
+    """One chunk as HDF5's shuffle then deflate filters store it: (filter mask, bytes). The
+    shuffle puts the first byte of every value first, then every second byte, ... (HDF5's
+    H5Z_filter_shuffle); deflate is zlib's format, as H5Z_filter_deflate writes it. A chunk
+    that does not shrink is stored as it is, both filters skipped (mask 0b11)."""
+    data = raw
+    if itemsize > 1:
+        data = np.frombuffer(raw, np.uint8).reshape(-1, itemsize).T.tobytes()
+    packed = zlib.compress(data, level)
+    return (0, packed) if len(packed) < len(raw) else (0b11, raw)
+
+
+#: Chunks read, compressed and written at a time (about 2 MB of a stream's columns).
+_CHUNK_BATCH = 64
+
+
+def _deflate_chunks(raws: list[bytes], itemsize: int, level: int) -> list[tuple[int, bytes]]:
+    return [_deflate_chunk(raw, itemsize, level) for raw in raws]
+
+
+def compress_copy(src: h5py.File, dst: h5py.File, setting: tuple[str, int | None],
+                  threads: int | None = None) -> None:
+    """Copy every group, dataset and attribute of ``src`` into the empty ``dst``, each
+    chunked numeric dataset compressed with ``setting`` (``("gzip", LEVEL)``: the byte
+    shuffle then deflate; ``("lzf", None)`` for comparison) and the same chunks, shape and
+    types; any other dataset (the event log's text) copied as it is.
+
+    Deflate is done here, chunk by chunk, in ``threads`` threads (default: one per CPU, at
+    most 4; zlib releases the GIL), and each chunk written as HDF5 stores it
+    (``write_direct_chunk``); HDF5 reads it back with its own filters.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    kind, level = setting
+    threads = threads or max(1, min(4, os.cpu_count() or 1))
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+
+    def deflate(raws: list[bytes], size: int) -> list[tuple[int, bytes]]:
+        if pool is None or len(raws) < 2 * threads:
+            return _deflate_chunks(raws, size, level)
+        share = -(-len(raws) // threads)
+        parts = [raws[i:i + share] for i in range(0, len(raws), share)]
+        return [c for part in pool.map(_deflate_chunks, parts, [size] * len(parts),
+                                       [level] * len(parts)) for c in part]
+
+    def copy(sg: h5py.Group, dg: h5py.Group) -> None:
+        _copy_attrs(sg, dg)
+        for name in sg:
+            obj = sg[name]
+            if isinstance(obj, h5py.Group):
+                copy(obj, dg.create_group(name))
+                continue
+            if obj.chunks is None or obj.dtype.kind not in "uif" or obj.ndim != 1:
+                sg.copy(obj, dg, name=name)
+                continue
+            opts = {} if level is None else {"compression_opts": level}
+            ds = dg.create_dataset(name, shape=obj.shape, maxshape=obj.maxshape,
+                                   dtype=obj.dtype, chunks=obj.chunks, compression=kind,
+                                   shuffle=True, **opts)
+            _copy_attrs(obj, ds)
+            if kind != "gzip":
+                step = obj.chunks[0] * _CHUNK_BATCH
+                for lo in range(0, obj.shape[0], step):
+                    ds[lo:lo + step] = obj[lo:lo + step]
+                continue
+            sid = obj.id
+            offsets = [sid.get_chunk_info(i).chunk_offset for i in range(sid.get_num_chunks())]
+            for lo in range(0, len(offsets), _CHUNK_BATCH):
+                batch = offsets[lo:lo + _CHUNK_BATCH]
+                raws = [sid.read_direct_chunk(off)[1] for off in batch]
+                for off, (mask, data) in zip(batch, deflate(raws, obj.dtype.itemsize),
+                                             strict=True):
+                    ds.id.write_direct_chunk(off, data, mask)
+
+    try:
+        copy(src, dst)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def same_content(a: h5py.Group, b: h5py.Group) -> bool:
+    """Whether two files (or groups) hold the same groups, datasets (values bit for bit, NaN
+    payloads included, shapes and types) and attributes, whatever their storage."""
+    if set(a) != set(b) or not _same_attrs(a, b):
+        return False
+    for name in a:
+        x, y = a[name], b[name]
+        if isinstance(x, h5py.Group) or isinstance(y, h5py.Group):
+            if not (isinstance(x, h5py.Group) and isinstance(y, h5py.Group)
+                    and same_content(x, y)):
+                return False
+            continue
+        if x.dtype != y.dtype or x.shape != y.shape or not _same_attrs(x, y):
+            return False
+        if x.ndim == 0:
+            if not np.array_equal(np.asarray(x[()]), np.asarray(y[()])):
+                return False
+            continue
+        step = (x.chunks[0] if x.chunks else 1 << 16) * 64
+        for lo in range(0, x.shape[0], step):
+            u, v = x[lo:lo + step], y[lo:lo + step]
+            if u.dtype.kind in "uif":
+                u, v = u.view(np.uint8), v.view(np.uint8)
+            if not np.array_equal(u, v):
+                return False
+    return True
+
+
+def _same_attrs(a, b) -> bool:
+    if set(a.attrs) != set(b.attrs):
+        return False
+    return all(a.attrs.get_id(k).dtype == b.attrs.get_id(k).dtype
+               and np.array_equal(np.asarray(a.attrs[k]), np.asarray(b.attrs[k]))
+               for k in a.attrs)
 
 
 class SessionWriter:
@@ -610,14 +763,10 @@ class SessionWriter:
 
     # --- creation ---------------------------------------------------------------------------
     def _dataset(self, group, name, dtype, unit, chunk, description=""):
-        filters = {}
-        if COMPRESSION is not None and np.dtype(dtype).kind in "uif":
-            kind, level = COMPRESSION
-            filters = {"compression": kind, "shuffle": True}
-            if level is not None:
-                filters["compression_opts"] = level
+        # Uncompressed while recording: a chunk keeps its place in the file as it fills, so a
+        # kill leaves every flushed row where the file's index says it is. close() compresses.
         ds = group.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
-                                  chunks=(chunk,), **filters)
+                                  chunks=(chunk,))
         ds.attrs["units"] = unit
         if description:
             ds.attrs["description"] = description
@@ -834,7 +983,36 @@ class SessionWriter:
             with contextlib.suppress(Exception):
                 self.file.close()
             self._trim()
+            stop = None
+            try:
+                if COMPRESSION is not None and not self._broken:
+                    self._compress(COMPRESSION)
+            except KeyboardInterrupt as exc:  # a stop signal while compressing: the file
+                stop = exc                    # is published uncompressed, then the stop
             self._out.commit()
+            if stop is not None:
+                raise stop
+
+    def _compress(self, setting: tuple[str, int | None]) -> None:
+        """Swap the closed, uncompressed partial file for a compressed copy (docs/format.md,
+        "Compression"). The copy is written beside it, read back and compared with it whole,
+        and renamed over the partial file in one step; if anything fails (a full disk, a
+        signal), the copy is removed and the uncompressed file is kept as it is."""
+        temp, fd = self._out.sibling()
+        try:
+            with h5py.File(self._out.write_path, "r", locking=False) as src, \
+                    h5py.File(f"/proc/self/fd/{fd}" if os.path.isdir("/proc/self/fd")
+                              else temp, "w", locking=False) as dst:
+                compress_copy(src, dst, setting)
+                if not same_content(src, dst):
+                    raise SessionFileError("the compressed copy differs from the file")
+            self._out.replace_with(temp, fd)
+        except BaseException as exc:
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                temp.unlink()
+            if not isinstance(exc, Exception):
+                raise  # a stop signal: after the copy is gone
 
     def _trim(self) -> None:
         """Give back the space reserved beyond the file's end (its superblock's EOF address)."""
