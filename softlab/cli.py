@@ -8,18 +8,168 @@ shows the traceback instead. Option errors are reported the same way, in one lin
 from __future__ import annotations
 
 import contextlib
+import importlib
+import inspect
 import os
 import sys
-from typing import Annotated
+import types
+from collections.abc import Callable, Iterator, MutableMapping
+from typing import Annotated, Any
 
 import typer
+import typer.main
+from typer.core import TyperCommand, TyperGroup
 
 from softlab import __version__, signals
 from softlab.commands import available_modules
 from softlab.commands.ui import EXIT_INTERRUPTED, flush_stdout, guard_streams, out
 from softlab.errors import SoftlabError
 
+#: Where the command modules register their commands (``register(commands)``); the click
+#: objects are built from it one command at a time, when that command is asked for.
+commands = typer.Typer(add_completion=False, rich_markup_mode="rich")
+
+
+class _LazyCommands(MutableMapping):
+    """A group's commands by name, in registration order, each built on first access.
+
+    typer builds a command by reading its function's signature and evaluating every
+    annotation (~40 ms a command on a 2-core machine): for ``softlab --help`` or one command,
+    building all of them was most of the start-up (issue 23)."""
+
+    def __init__(self, makers: dict[str, Callable[[], Any]], stubs: dict[str, Callable[[], Any]]):
+        self._makers, self._stubs, self._built = makers, stubs, {}
+
+    def __getitem__(self, name: str):
+        if name not in self._built:
+            self._built[name] = self._makers[name]()
+        return self._built[name]
+
+    def __setitem__(self, name: str, command) -> None:
+        self._built[name] = command
+        self._makers.setdefault(name, lambda: command)
+
+    def __delitem__(self, name: str) -> None:
+        del self._makers[name]
+        self._built.pop(name, None)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._makers)
+
+    def __len__(self) -> int:
+        return len(self._makers)
+
+    def listed(self, name: str):
+        """What a help listing shows of a command (its name, help and panel), built without
+        its options; the command itself where it is already built."""
+        if name in self._built or name not in self._stubs:
+            return self.get(name)
+        return self._stubs[name]()
+
+
+def _listing(info, cls, markup) -> Callable[[], Any]:
+    """A command's or group's entry in a help listing: no parameters, the same texts."""
+    def make():
+        if cls is TyperGroup:
+            solved = typer.main.solve_typer_info_defaults(info)
+            help_text, short, hidden, deprecated, panel = (
+                solved.help, solved.short_help, solved.hidden, solved.deprecated,
+                solved.rich_help_panel)
+        else:
+            help_text = (inspect.cleandoc(info.help) if info.help is not None
+                         else inspect.getdoc(info.callback))
+            short, hidden, deprecated, panel = (info.short_help, info.hidden, info.deprecated,
+                                                info.rich_help_panel)
+        return cls(name=_name(info), help=help_text, short_help=short, hidden=hidden,
+                   deprecated=deprecated, rich_help_panel=panel, rich_markup_mode=markup)
+    return make
+
+
+def _name(info) -> str:
+    if isinstance(info, typer.models.TyperInfo):
+        return typer.main.solve_typer_info_defaults(info).name
+    return info.name or typer.main.get_command_name(info.callback.__name__)
+
+
+def _deferred(module: str, name: str) -> type:
+    """A stand-in for the class ``module.name`` that imports the real one when it is used."""
+    def real():
+        return getattr(importlib.import_module(module), name)
+
+    class Deferred(type):
+        def __getattr__(cls, attr: str):
+            return getattr(real(), attr)
+
+    return Deferred(name, (), {"__new__": lambda cls, *a, **k: real()(*a, **k),
+                               "__module__": module})
+
+
+def _help_formatter() -> None:
+    """Import typer's rich help formatter without what softlab's help never uses: its
+    module imports ``rich.markdown`` (and markdown_it, for the "markdown" markup mode; softlab
+    uses "rich") and ``rich.traceback`` (pretty exceptions, which are off) at its top, more
+    than half of ``softlab --help``'s time above ``import typer, rich``. The two names it
+    takes get stand-ins that import the real classes if ever used; the modules themselves
+    stay unimported, so any later ``import rich.markdown`` gets the real one."""
+    if "typer.rich_utils" in sys.modules:
+        return
+    stand_ins = {}
+    for module, name in (("rich.markdown", "Markdown"), ("rich.traceback", "Traceback")):
+        if module not in sys.modules:
+            stand_ins[module] = types.ModuleType(module)
+            setattr(stand_ins[module], name, _deferred(module, name))
+    sys.modules.update(stand_ins)
+    try:
+        import typer.rich_utils  # noqa: F401
+    finally:
+        for module, stand_in in stand_ins.items():
+            if sys.modules.get(module) is stand_in:
+                del sys.modules[module]
+
+
+class LazyGroup(TyperGroup):
+    """The ``softlab`` group: its commands (from :data:`commands`) are built when asked for;
+    its help lists them from their names, help texts and panels alone."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        markup = kwargs.get("rich_markup_mode", "rich")
+        short = app.pretty_exceptions_short
+        makers: dict[str, Callable[[], Any]] = {}
+        stubs: dict[str, Callable[[], Any]] = {}
+        for info in commands.registered_commands:
+            makers[_name(info)] = (lambda info=info: typer.main.get_command_from_info(
+                info, pretty_exceptions_short=short, rich_markup_mode=markup))
+            stubs[_name(info)] = _listing(info, TyperCommand, markup)
+        for info in commands.registered_groups:
+            makers[_name(info)] = (lambda info=info: typer.main.get_group_from_info(
+                info, pretty_exceptions_short=short, rich_markup_mode=markup,
+                suggest_commands=app.suggest_commands))
+            stubs[_name(info)] = _listing(info, TyperGroup, markup)
+        lazy = _LazyCommands(makers, stubs)
+        for name, command in (kwargs.pop("commands", None) or {}).items():
+            lazy[name] = command
+        super().__init__(commands=lazy, **kwargs)
+        self._listing = False
+
+    def list_commands(self, ctx) -> list[str]:
+        return list(self.commands)  # the names alone (typer's own builds every command)
+
+    def get_command(self, ctx, cmd_name: str):
+        if self._listing:
+            return self.commands.listed(cmd_name)
+        return self.commands.get(cmd_name)
+
+    def format_help(self, ctx, formatter) -> None:
+        _help_formatter()
+        self._listing = True
+        try:
+            return super().format_help(ctx, formatter)
+        finally:
+            self._listing = False
+
+
 app = typer.Typer(
+    cls=LazyGroup,
     name="softlab",
     help="A lab toolkit for soft continuum robots: record, calibrate, estimate, control.\n\n"
     "Devices: sim://RIG (simulated board, the default), replay://FILE.h5, a serial port or "
@@ -48,7 +198,7 @@ def _main(
 
 
 for _module in available_modules():
-    _module.register(app)
+    _module.register(commands)
 
 
 def _interrupted() -> int:
@@ -79,6 +229,11 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; map errors to one line and an exit code."""
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
+    # A help text runs no C loop to stop: no watchdog process (its start would be a third of
+    # `softlab --help`); the formatter comes without what it never uses.
+    helping = not args or "--help" in args
+    if helping:
+        _help_formatter()
     command = typer.main.get_command(app)
     if "softlab.store" in sys.modules or any("replay://" in a for a in args):
         from softlab.store import begin_command  # h5py only when a command needs it
@@ -89,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # SIGTERM and SIGHUP stop like Ctrl-C; from the command line (argv None) a watchdog
         # process also ends a command stuck in a C call (softlab.signals).
-        with signals.installed(hard_stop=argv is None):
+        with signals.installed(hard_stop=argv is None and not helping):
             # The command's context, invoked here rather than through typer's main(), which
             # would turn a KeyboardInterrupt into a silent Exit(130) and a broken pipe into
             # exit 1 before this function could answer them.

@@ -543,7 +543,9 @@ def compress_copy(src: h5py.File, dst: h5py.File, setting: tuple[str, int | None
                                    dtype=obj.dtype, chunks=obj.chunks, compression=kind,
                                    shuffle=True, **opts)
             _copy_attrs(obj, ds)
-            if kind != "gzip":
+            if kind != "gzip" or obj.id.get_create_plist().get_nfilters():
+                # HDF5's own filters (lzf; or a source already filtered: its stored chunks
+                # are not the values)
                 step = obj.chunks[0] * _CHUNK_BATCH
                 for lo in range(0, obj.shape[0], step):
                     ds[lo:lo + step] = obj[lo:lo + step]
@@ -564,21 +566,22 @@ def compress_copy(src: h5py.File, dst: h5py.File, setting: tuple[str, int | None
             pool.shutdown()
 
 
-def same_content(a: h5py.Group, b: h5py.Group) -> bool:
-    """Whether two files (or groups) hold the same groups, datasets (values bit for bit, NaN
-    payloads included, shapes and types) and attributes, whatever their storage."""
-    if set(a) != set(b) or not _same_attrs(a, b):
+def same_content(a: h5py.Group, b: h5py.Group, attrs: bool = True) -> bool:
+    """Whether two files (or groups) hold the same groups and datasets (values bit for bit,
+    NaN payloads included, shapes and types) and, with ``attrs``, the same attributes (values
+    and types; without, the same names), whatever their storage."""
+    if set(a) != set(b) or not _same_attrs(a, b, attrs):
         return False
-    for name in a:
-        x, y = a[name], b[name]
+    for name, x in a.items():
+        y = b[name]
         if isinstance(x, h5py.Group) or isinstance(y, h5py.Group):
             if not (isinstance(x, h5py.Group) and isinstance(y, h5py.Group)
-                    and same_content(x, y)):
+                    and same_content(x, y, attrs)):
                 return False
             continue
-        if x.dtype != y.dtype or x.shape != y.shape or not _same_attrs(x, y):
+        if x.dtype != y.dtype or x.shape != y.shape or not _same_attrs(x, y, attrs):
             return False
-        if x.ndim == 0:
+        if not x.shape:
             if not np.array_equal(np.asarray(x[()]), np.asarray(y[()])):
                 return False
             continue
@@ -592,7 +595,9 @@ def same_content(a: h5py.Group, b: h5py.Group) -> bool:
     return True
 
 
-def _same_attrs(a, b) -> bool:
+def _same_attrs(a, b, values: bool = True) -> bool:
+    if not values:
+        return set(a.attrs) == set(b.attrs)
     if set(a.attrs) != set(b.attrs):
         return False
     return all(a.attrs.get_id(k).dtype == b.attrs.get_id(k).dtype
@@ -1004,7 +1009,9 @@ class SessionWriter:
                     h5py.File(f"/proc/self/fd/{fd}" if os.path.isdir("/proc/self/fd")
                               else temp, "w", locking=False) as dst:
                 compress_copy(src, dst, setting)
-                if not same_content(src, dst):
+                # Every value read back through HDF5's filters and compared, bit for bit;
+                # the attributes by name (their values and types: tests/test_compression.py)
+                if not same_content(src, dst, attrs=False):
                     raise SessionFileError("the compressed copy differs from the file")
             self._out.replace_with(temp, fd)
         except BaseException as exc:

@@ -62,3 +62,61 @@ def test_help_imports_nothing_heavy():
     assert not _top(seen["helped"]) & set(HEAVY), sorted(_top(seen["helped"]) & set(HEAVY))
     own = [n for n in seen["helped"] if n.startswith("softlab")]
     assert all(n in ALLOWED or n.startswith("softlab.commands.") for n in own), own
+
+
+PROBE_BUILT = r"""
+import contextlib, io, json
+import typer.main
+calls = []
+real = typer.main.get_command_from_info
+typer.main.get_command_from_info = lambda *a, **k: calls.append(1) or real(*a, **k)
+import softlab.cli
+with contextlib.redirect_stdout(io.StringIO()):
+    softlab.cli.main(["--help"])
+listed = len(calls)
+with contextlib.redirect_stdout(io.StringIO()):
+    softlab.cli.main(["rigs", "show", "--help"])
+print(json.dumps({"listed": listed, "one": len(calls) - listed,
+                  "registered": len(softlab.cli.commands.registered_commands)}))
+"""
+
+
+def test_help_lists_the_commands_without_building_them():
+    """typer builds a command by evaluating its whole signature: the listing needs only the
+    names and help texts, and one command's help builds that command alone."""
+    done = subprocess.run([sys.executable, "-c", PROBE_BUILT], capture_output=True, text=True,
+                          cwd=ROOT, timeout=60)
+    assert done.returncode == 0, done.stderr
+    seen = json.loads(done.stdout)
+    assert seen["registered"] >= 20
+    assert seen["listed"] == 0
+    assert seen["one"] == 1          # `rigs show`: that command of the rigs group, no other
+
+
+def test_the_lazy_help_is_the_full_builds_help(capsys, monkeypatch):
+    """The same help text, character for character, as typer's own build of every command."""
+    import typer
+    import typer.main
+
+    import softlab.cli as cli
+
+    monkeypatch.setenv("COLUMNS", "100")
+    eager = typer.Typer(name="softlab", help=cli.app.info.help, no_args_is_help=True,
+                        add_completion=False, pretty_exceptions_enable=False,
+                        rich_markup_mode="rich")
+    eager.callback()(cli._main)
+    eager.registered_commands = list(cli.commands.registered_commands)
+    eager.registered_groups = list(cli.commands.registered_groups)
+    full = typer.main.get_command(eager)
+    assert not isinstance(full, cli.LazyGroup)
+    for args in ([], ["rigs"], ["firmware"]):
+        assert cli.main([*args, "--help"]) == 0
+        lazy_text = capsys.readouterr().out
+        try:
+            full.main([*args, "--help"], prog_name="softlab", standalone_mode=False)
+        except SystemExit:
+            pass
+        full_text = capsys.readouterr().out
+        assert "Usage" in lazy_text and lazy_text == full_text, args
+    lazy = typer.main.get_command(cli.app)
+    assert list(lazy.commands) == list(full.commands)
