@@ -5,10 +5,12 @@
 For each filter (none, lzf, deflate levels 1-4, each after the byte shuffle) in the same run:
 
 1. ``record`` from ``sim://lvpcc-joint?clock=virtual`` at ``--rate`` Hz for ``--seconds``
-   (simulator, codec, link, parser, store: the whole path), samples/s and its ratio to the
-   uncompressed writer, and the file's bytes per sample (wire bytes, streams, rest);
-2. the SessionWriter alone re-writing that recording's columns in 0.1 s batches (no
-   simulator, best of 3): the filter's own cost, samples/s against the uncompressed writer.
+   (simulator, codec, link, parser, store, and the compressed copy made at close: the whole
+   path), samples/s and its ratio to the uncompressed writer, and the file's bytes per sample
+   (wire bytes, streams, rest);
+2. the SessionWriter alone re-writing that recording's columns in 0.1 s batches and closing
+   (no simulator, best of 3): the filter's own cost, samples/s against the uncompressed
+   writer.
 
 ``softlab.store.COMPRESSION`` is what the writer uses; docs/format.md ("Compression") quotes
 this table and says which filter was chosen and why. lzf is measured for scale only: it is an

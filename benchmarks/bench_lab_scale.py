@@ -9,18 +9,21 @@ and noisy: the ratio in one run is what counts):
   process, end to end; peak memory is the child's maximum resident set), against the target;
 * ``models.rod`` estimate + 10-marker backbone, batched over Sorensen & Killpack's noisy session,
   against the same code one sample per call (the per-sample loop);
-* ``record`` of ``sim://lvpcc-joint?clock=virtual`` at 500 Hz, against real time (500
-  samples/s), and its session's bytes per sample against the uncompressed writer's
-  (``softlab.store.COMPRESSION = None``) on the same recording;
+* ``record`` of ``sim://lvpcc-joint?clock=virtual`` at 500 Hz with the default writer,
+  against real time (500 samples/s); ``size``: that recording's bytes per sample with the
+  default filter (applied at close) against the uncompressed writer's
+  (``softlab.store.COMPRESSION = None``) on the same recording, and the record rate of each;
 * ``calibrate -p sperling-cycles`` and ``softlab demo`` on the virtual clock, against real time
   (the protocol's own duration) and the target;
 * ``softlab --help`` against ``python -c "import typer, rich"``, and ``record --device
   sim://sperling-arm --duration 0.2`` (real clock) beyond its 0.2 s and the simulated board's
-  0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 3 runs.
+  0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 5 runs,
+  the five commands taking turns (and, for scale, that floor with the pydantic that typer
+  0.29 imports to check option values whenever a command runs).
 
 Child processes run with ``PYTHONDONTWRITEBYTECODE`` unset (a user's install caches bytecode).
 ``--quick``: 100,000 samples and shorter recordings (a smoke run, not the issue's figures);
-``--only estimate,startup``: only those rows.
+``--only size,startup``: only those rows.
 """
 
 from __future__ import annotations
@@ -139,31 +142,51 @@ def rod_rows(rows) -> None:
         f"per-sample loop {loop:,.0f}/s", batched / loop, ">= 200,000/s", batched >= 2e5)
 
 
-def record_rows(rows, folder: Path, seconds: float) -> None:
+def _record(folder: Path, label: str, seconds: float, setting) -> tuple[int, float, int]:
+    """(samples, seconds, file bytes) of one recording of the lvpcc-joint at 500 Hz, virtual
+    clock, with ``store.COMPRESSION = setting``; the seconds include the close (where the
+    compressed copy is made)."""
     from softlab import store
     from softlab.device import open_device
     from softlab.protocols.record import record
 
-    sizes = {}
-    # The size with deflate 1 + shuffle (docs/format.md; store.COMPRESSION is off by default).
-    for label, setting in (("none", None), ("chosen", ("gzip", 1))):
-        chosen = store.COMPRESSION
-        store.COMPRESSION = setting
-        try:
-            path = folder / f"rec-{label}.h5"
-            with open_device("sim://lvpcc-joint?clock=virtual&seed=3") as dev:
-                start = time.perf_counter()
-                result = record(dev, path, seconds, 500.0, force=True)
-                took = time.perf_counter() - start
-        finally:
-            store.COMPRESSION = chosen
-        sizes[label] = (path.stat().st_size / result.samples, result.samples / took)
-    per, rate = sizes["chosen"][0], sizes["none"][1]     # the rate: the default writer
+    chosen = store.COMPRESSION
+    store.COMPRESSION = setting
+    try:
+        path = folder / f"rec-{label}.h5"
+        with open_device("sim://lvpcc-joint?clock=virtual&seed=3") as dev:
+            start = time.perf_counter()
+            result = record(dev, path, seconds, 500.0, force=True)
+            took = time.perf_counter() - start
+    finally:
+        store.COMPRESSION = chosen
+    return result.samples, took, path.stat().st_size
+
+
+def record_rows(rows, folder: Path, seconds: float) -> None:
+    from softlab import store
+
+    n, took, _ = _record(folder, "default", seconds, store.COMPRESSION)  # the default writer
+    rate = n / took
     row(rows, f"record sim://lvpcc-joint?clock=virtual, 500 Hz, {seconds:g} s", rate,
         "samples/s", "real time 500/s", rate / 500.0, ">= 100,000/s", rate >= 1e5)
-    row(rows, "  session size, that recording, deflate 1 + shuffle", per, "B/sample",
-        f"uncompressed {sizes['none'][0]:.0f} B", per / sizes["none"][0], "<= 120 B",
-        per <= 120)
+
+
+def size_rows(rows, folder: Path, seconds: float) -> None:
+    """The session's bytes per sample with the default filter (``store.COMPRESSION``,
+    applied at close) against the uncompressed writer, on the same recording, and what the
+    compression costs the whole record (its rate against the uncompressed writer's)."""
+    from softlab import store
+
+    n0, t0, b0 = _record(folder, "none", seconds, None)
+    n1, t1, b1 = _record(folder, "chosen", seconds, store.COMPRESSION)
+    per, plain = b1 / n1, b0 / n0
+    kind, level = store.COMPRESSION or ("none", None)
+    row(rows, f"  session size, that recording, {kind} {level or ''} + shuffle (at close)", per,
+        "B/sample", f"uncompressed {plain:.0f} B", per / plain, "<= 120 B", per <= 120)
+    row(rows, "  record with it, against the uncompressed writer", n1 / t1, "samples/s",
+        f"uncompressed {n0 / t0:,.0f}/s", (n1 / t1) / (n0 / t0), "(cost of compressing)",
+        True)
 
 
 def calibrate_row(rows, folder: Path) -> None:
@@ -188,19 +211,37 @@ def demo_row(rows, folder: Path) -> None:
         took <= 8.0)
 
 
-def startup_rows(rows, folder: Path) -> None:
-    help_s = median_time([*SOFTLAB, "--help"])
-    floor = median_time([sys.executable, "-c", "import typer, rich"])
-    row(rows, "softlab --help", help_s, "s", f"import typer, rich {floor:.3f} s",
-        help_s / floor, "<= 1.5x", help_s / floor <= 1.5)
+def _interleaved(commands: dict[str, list[str]], runs: int) -> dict[str, float]:
+    """Median wall seconds of each command, the commands taking turns (run after run), so a
+    change in the machine's load falls on all of them alike."""
+    times: dict[str, list[float]] = {k: [] for k in commands}
+    for _ in range(runs):
+        for key, args in commands.items():
+            times[key].append(child(args)[0])
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def startup_rows(rows, folder: Path, runs: int = 5) -> None:
     out = folder / "short.h5"
-    rec = median_time([*SOFTLAB, "record", "--device", "sim://sperling-arm", "--duration",
-                       "0.2", "-o", str(out), "--force"])
-    floor2 = median_time([sys.executable, "-c", "import typer, rich, numpy, h5py"])
-    beyond = rec - 0.2 - SIM_BOOT_S
+    t = _interleaved({
+        "help": [*SOFTLAB, "--help"],
+        "floor": [sys.executable, "-c", "import typer, rich"],
+        "record": [*SOFTLAB, "record", "--device", "sim://sperling-arm", "--duration", "0.2",
+                   "-o", str(out), "--force"],
+        "floor2": [sys.executable, "-c", "import typer, rich, numpy, h5py"],
+        # typer (0.29) checks every option's value with pydantic when a command runs: what
+        # running any command costs beyond the floor above, before softlab does anything
+        "typer_run": [sys.executable, "-c", "import typer, rich, numpy, h5py, typer._adapters"],
+    }, runs)
+    row(rows, "softlab --help", t["help"], "s", f"import typer, rich {t['floor']:.3f} s",
+        t["help"] / t["floor"], "<= 1.5x", t["help"] / t["floor"] <= 1.5)
+    beyond = t["record"] - 0.2 - SIM_BOOT_S
     row(rows, "record sim://sperling-arm 0.2 s, beyond 0.2 s + 0.5 s boot", beyond, "s",
-        f"import typer, rich, numpy, h5py {floor2:.3f} s", beyond / floor2, "<= 2x",
-        beyond / floor2 <= 2.0)
+        f"import typer, rich, numpy, h5py {t['floor2']:.3f} s", beyond / t["floor2"], "<= 2x",
+        beyond / t["floor2"] <= 2.0)
+    row(rows, "  its floor with typer's pydantic (typer._adapters)", t["typer_run"], "s",
+        f"import typer, rich, numpy, h5py {t['floor2']:.3f} s", t["typer_run"] / t["floor2"],
+        "(for scale)", True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -209,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record-seconds", type=float, default=200.0)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="", help="comma-separated rows to measure: estimate, "
-                    "rod, record, calibrate, demo, startup (default: all)")
+                    "rod, record, size, calibrate, demo, startup (default: all)")
     args = ap.parse_args(argv)
     only = {x.strip() for x in args.only.split(",") if x.strip()}
 
@@ -226,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
                               ("rod", lambda: rod_rows(rows)),
                               ("record", lambda: record_rows(rows, folder,
                                                              args.record_seconds)),
+                              ("size", lambda: size_rows(rows, folder, args.record_seconds)),
                               ("calibrate", lambda: calibrate_row(rows, folder)),
                               ("demo", lambda: demo_row(rows, folder)),
                               ("startup", lambda: startup_rows(rows, folder))):

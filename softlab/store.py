@@ -1267,6 +1267,9 @@ def _open_checked(path: str | os.PathLike) -> tuple[h5py.File, dict[str, Entry]]
         if "unable to lock" in str(exc).lower():
             raise SessionFileError(f"'{path}' is in use by another program that is writing "
                                    "it; read it when that program ends") from None
+        if path.suffix == PART_SUFFIX and _killed_creating(path):
+            raise SessionFileError(f"'{path}' holds no samples: its writer was killed while it "
+                                   "created the file, before its first flush") from None
         raise SessionFileError(f"'{path}' is truncated or corrupt: HDF5 cannot open it "
                                f"({msg})") from None
     try:
@@ -1275,6 +1278,20 @@ def _open_checked(path: str | os.PathLike) -> tuple[h5py.File, dict[str, Entry]]
         f.close()
         raise
     return f, index
+
+
+def _killed_creating(path: Path) -> bool:
+    """Whether a partial file's superblock still has the end-of-file address HDF5 gives a new
+    file (a few KB: the superblock and the root group), i.e. the writer never reached the
+    flush that ends :class:`SessionWriter`'s creation, which comes before any sample."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(48)
+    except OSError:
+        return False
+    if head[:8] != b"\x89HDF\r\n\x1a\n" or head[8] != 0 or head[13] != 8:
+        return False
+    return int.from_bytes(head[40:48], "little") <= 4096
 
 
 def open_h5_update(path: str | os.PathLike) -> h5py.File:

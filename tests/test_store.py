@@ -174,3 +174,35 @@ def test_a_killed_file_with_streams_of_different_lengths_replays(tmp_path, cli):
     with SessionReader(out) as r, SessionReader(src) as s:
         assert r.stream_length("samples") == r.stream_length("truth") == 155
         np.testing.assert_array_equal(r.stream()["stretch1"], s.stream(stop=155)["stretch1"])
+
+
+KILLED_CREATING = r"""
+import os, sys
+import h5py
+f = h5py.File(sys.argv[1], "w", locking=False)   # what SessionWriter does first
+f.attrs["format"] = "softlab-session"
+f.create_group("samples")
+os._exit(0)                                       # killed before the creation's flush
+"""
+
+
+def test_a_run_killed_while_creating_its_file_says_it_holds_no_samples(tmp_path, cli):
+    """The window before the creation's flush (no sample is written before it): one line that
+    says so, not 'truncated or corrupt'."""
+    import subprocess
+    import sys
+
+    part = tmp_path / "early.h5.part"
+    subprocess.run([sys.executable, "-c", KILLED_CREATING, str(part)], check=True, timeout=60)
+    assert part.exists() and part.stat().st_size > 0
+    assert_one_line_error(cli("inspect", tmp_path / "early.h5"), 2, "holds no samples",
+                          "killed while it created the file")
+    # A file that was flushed once and then damaged is still called what it is.
+    full = tmp_path / "full.h5"
+    with _writer(full) as w:
+        w.append("samples", _rows(0, 10))
+    data = bytearray(full.read_bytes())
+    data[100:4000] = bytes(3900)
+    broken = tmp_path / "broken.h5.part"
+    broken.write_bytes(bytes(data))
+    assert_one_line_error(cli("inspect", tmp_path / "broken.h5"), 2, "truncated or corrupt")
