@@ -14,7 +14,9 @@ For each filter (none, lzf, deflate levels 1-4, each after the byte shuffle) in 
 
 ``softlab.store.COMPRESSION`` is what the writer uses; docs/format.md ("Compression") quotes
 this table and says which filter was chosen and why. lzf is measured for scale only: it is an
-h5py plugin that MATLAB and HDFView do not read.
+h5py plugin that MATLAB and HDFView do not read. Rates are per second of this process's CPU
+time (its threads' included), which a shared machine's load disturbs far less than the wall
+clock.
 """
 
 from __future__ import annotations
@@ -50,20 +52,21 @@ def _group_bytes(path: Path) -> dict[str, int]:
 
 
 def _rewrite(path: Path, source: Path, batch: int) -> float:
-    """samples/s of the SessionWriter appending ``source``'s streams in batches of rows."""
+    """samples per CPU second of the SessionWriter appending ``source``'s streams in batches
+    of rows and closing (the compressed copy included)."""
     with h5py.File(source, "r") as f:
         groups = {g: {k: f[g][k][()] for k in f[g]} for g in ("samples", "truth") if g in f}
     specs = {g: [ColumnSpec(k, "1") for k in cols if k not in store.STREAM_INDEX]
              for g, cols in groups.items()}
     n = len(groups["samples"]["t"])
-    start = time.perf_counter()
+    start = time.process_time()
     with SessionWriter(path, rig_text="", rig_name="bench", device_url="bench://",
                        device_info={}, protocol="bench", params={}, streams=specs, force=True,
                        wire=False) as w:
         for lo in range(0, n, batch):
             for g, cols in groups.items():
                 w.append(g, {k: v[lo:lo + batch] for k, v in cols.items()})
-    return n / (time.perf_counter() - start)
+    return n / (time.process_time() - start)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,9 +83,9 @@ def main(argv: list[str] | None = None) -> int:
                 store.COMPRESSION = setting
                 path = folder / f"{name.replace(' ', '')}.h5"
                 with open_device(URL) as dev:
-                    start = time.perf_counter()
+                    start = time.process_time()
                     result = record(dev, path, args.seconds, args.rate, force=True)
-                    took = time.perf_counter() - start
+                    took = time.process_time() - start
                 if result.exit_status != "ok":
                     raise SystemExit(f"recording failed: {result.reason}")
                 n = result.samples
@@ -97,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     base_rec, base_w = rows[0][1], rows[0][5]
     print(f"record {URL} at {args.rate:g} Hz, {args.seconds:g} s of virtual time "
           f"({n:,} samples); chosen: {chosen}\n")
+    print("rates: samples per CPU second of this process (threads included)")
     print(f"{'filter':10} {'record/s':>10} {'x none':>7} {'B/sample':>9} {'wire':>7} "
           f"{'streams':>8} {'x smaller':>9} {'writer/s':>10} {'x none':>7}")
     for name, rec, per, wire, streams, writer in rows:

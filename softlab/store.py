@@ -477,10 +477,15 @@ def _no_room(exc: BaseException) -> bool:
 
 
 def _copy_attrs(src, dst) -> None:
-    """Every attribute of ``src`` on ``dst``, with its stored type."""
-    attrs = src.attrs
-    for key in attrs:
-        dst.attrs[key] = attrs[key]  # each is read back as the type it was written with
+    """Every attribute of ``src`` on ``dst``, with its stored type and shape (HDF5's own
+    calls: the high-level ones cost twice as much, a close of a short run's file mostly)."""
+    def one(name: bytes, *_) -> None:
+        aid = h5py.h5a.open(src.id, name)
+        value = np.empty(aid.shape, dtype=aid.dtype)
+        aid.read(value)
+        h5py.h5a.create(dst.id, name, aid.get_type(), aid.get_space()).write(value)
+
+    h5py.h5a.iterate(src.id, one)
 
 
 def _deflate_chunk(raw: bytes, itemsize: int, level: int) -> tuple[int, bytes]:

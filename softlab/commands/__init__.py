@@ -2,7 +2,8 @@
 
 Each module defines ``register(app: typer.Typer) -> None`` (adds its commands) and may define
 ``demo_step(ctx: DemoContext) -> None`` (its step of ``softlab demo``). ``softlab.cli`` imports
-the modules listed in :data:`COMMAND_MODULES` that exist, in that order. What they share (the
+the modules listed in :data:`COMMAND_MODULES` that exist, in that order, and registers them on
+``softlab.cli.commands``, from which each command is built only when it is asked for. What they share (the
 consoles, the live display, the run summary) is in :mod:`softlab.commands.ui`; no command
 imports ``softlab.cli``.
 """
