@@ -2,8 +2,8 @@
 
 Writing is crash-safe by construction: every group, dataset and static attribute is created and
 flushed before the first sample; samples are appended in batches to chunked, resizable,
-uncompressed datasets (:data:`COMPRESSION` can turn on deflate, at the cost of crash safety);
-the file is flushed at least once a second and fsynced every few seconds and on close. A
+uncompressed datasets; the file is flushed at least once a second and fsynced every few seconds
+and on close, then compressed (:data:`COMPRESSION`) by a copy that replaces it in one rename. A
 process killed mid-run leaves a file that reads, missing at most the last second. A clean close
 writes the stop record (``exit_status``, ``stop_reason``, ``samples``); a file without one is
 an incomplete run — readable, flagged, never an error.
@@ -58,11 +58,11 @@ WRITE_INTERVAL_S = 0.1   # buffered rows reach HDF5 at least this often (wall cl
 WRITE_ROWS = 16384       # ... or as soon as this many rows are waiting
 FLUSH_INTERVAL_S = 0.5   # File.flush() at least this often: a crash loses at most ~0.6 s
 FSYNC_INTERVAL_S = 5.0
-#: Lossless filter of the numeric datasets (streams, wire bytes), e.g. ``("gzip", 1)``: HDF5's
-#: own deflate after the byte shuffle, which MATLAB, HDFView and every HDF5 build read without
-#: plugins (level 1: the measured trade-off of docs/format.md, "Compression"). **Off (None) by
-#: default**: files killed with SIGKILL while compressed chunks were being rewritten were
-#: unreadable in 5 of 24 kills (docs/reliability.md); uncompressed chunks never move.
+#: Lossless filter of the numeric datasets (streams, wire bytes), ``("gzip", 1)``: HDF5's own
+#: deflate after the byte shuffle, which MATLAB, HDFView and every HDF5 build read without
+#: plugins (level 1: the measured trade-off of docs/format.md, "Compression"); None writes
+#: uncompressed files. Applied **at close**, by a copy renamed over the partial file: chunks
+#: compressed while recording move at every flush, and a kill then left files unreadable.
 COMPRESSION: tuple[str, int | None] | None = ("gzip", 1)
 
 
@@ -415,7 +415,8 @@ class PartialOutput:
         os.fsync(fd)
         os.replace(temp, self.path)
         old, self.fd, self._id = self.fd, fd, self._identity(os.fstat(fd))
-        os.close(old)
+        with contextlib.suppress(OSError):
+            os.close(old)
 
     def commit(self) -> Path:
         """Make the partial file the target (fsynced first); the lock goes with it."""
@@ -619,6 +620,8 @@ class SessionWriter:
     space is reserved ahead of every write (``posix_fallocate``): when the disk (or the
     process's file-size limit) has no more room, :class:`~softlab.errors.DiskFull` is raised
     before HDF5 writes anything, and the file closes with everything written until then.
+    Recorded uncompressed; :meth:`close` then compresses it (:data:`COMPRESSION`), keeping the
+    uncompressed file if that fails (:attr:`compressed` says which).
     """
 
     #: Bytes reserved beyond every batch's own need, so the stop record always fits.
@@ -632,6 +635,8 @@ class SessionWriter:
                  chunk_rows: int = STREAM_CHUNK,
                  inputs: Iterable[str | os.PathLike | None] = ()):
         self._out = PartialOutput(path, force, inputs)
+        #: After close: whether the file was compressed (False: kept as recorded).
+        self.compressed = False
         self.path = self._out.target
         self.partial_path = self._out.path
         self.chunk_rows = chunk_rows
@@ -1019,6 +1024,7 @@ class SessionWriter:
                 if not same_content(src, dst, attrs=False):
                     raise SessionFileError("the compressed copy differs from the file")
             self._out.replace_with(temp, fd)
+            self.compressed = True
         except BaseException as exc:
             os.close(fd)
             with contextlib.suppress(OSError):

@@ -92,6 +92,7 @@ def test_every_value_and_attribute_round_trips_exactly(tmp_path):
                 for lo in range(0, n, 1000):
                     w.append("samples", {k: v[lo:lo + 1000] for k, v in cols.items()})
                 w.event(0.5, "phase", name="x")
+            assert w.compressed is (setting is not None)
         finally:
             store.COMPRESSION = store_setting
     def attrs(node):

@@ -3,9 +3,9 @@
 Each module defines ``register(app: typer.Typer) -> None`` (adds its commands) and may define
 ``demo_step(ctx: DemoContext) -> None`` (its step of ``softlab demo``). ``softlab.cli`` imports
 the modules listed in :data:`COMMAND_MODULES` that exist, in that order, and registers them on
-``softlab.cli.commands``, from which each command is built only when it is asked for. What they share (the
-consoles, the live display, the run summary) is in :mod:`softlab.commands.ui`; no command
-imports ``softlab.cli``.
+``softlab.cli.commands``, from which each command is built only when it is asked for. What
+they share (the consoles, the live display, the run summary) is in :mod:`softlab.commands.ui`;
+no command imports ``softlab.cli``.
 """
 
 from __future__ import annotations
