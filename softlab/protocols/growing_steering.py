@@ -41,7 +41,7 @@ from softlab.errors import BadInput
 from softlab.numerics.growing_fit import ORDERS, Poses, SteeringFit, fit_steering
 from softlab.params import STREAM_RATE, Param
 from softlab.protocols import files
-from softlab.protocols.runner import MOVING_CHUNK_S, Runner, planned_duration
+from softlab.protocols.runner import MOVING_CHUNK_S, Runner, check_limits, planned_duration
 from softlab.rigs import counter_channels
 
 PROTOCOL = "growing-steering"
@@ -134,7 +134,7 @@ def pose_counts(rig, length0, pull) -> np.ndarray:
 def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
     """The whole plan (a list of runner steps), checked against the rig's limits."""
     from softlab.models.ik import GrowingRobot
-    from softlab.protocols.motion import actuator_motion, auto_time, check_plan
+    from softlab.protocols.motion import actuator_motion, auto_time
     from softlab.protocols.runner import (
         acquire,
         collect,
@@ -198,7 +198,7 @@ def plan(spec: SteeringSpec, rig, start_counts=None) -> list:
         yield stop_stream()
 
     steps_list = collect(steps())
-    check_plan(steps_list, rig, start)
+    check_limits(steps_list, rig, start)
     return steps_list
 
 

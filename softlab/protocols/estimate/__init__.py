@@ -20,9 +20,6 @@ such phases is one window: every sample counts.
 
 from __future__ import annotations
 
-import contextlib
-import datetime as _dt
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -32,32 +29,16 @@ from typing import Any
 
 import numpy as np
 
-import softlab
 from softlab.errors import BadInput, SessionFileError
 from softlab.estimators import Estimate, available, get
 from softlab.estimators._rig import tracked_points
 from softlab.estimators._rig import truth_points as rig_truth_points
 from softlab.formats.json_values import json_safe
 from softlab.numerics import metrics
-from softlab.numerics.configurations import (
-    DEFAULT_MODELS,
-    ConfigurationReport,
-    ModelConfigurations,
-    dense_centre_line,
-)
+from softlab.protocols.estimate.configurations import configuration_errors
+from softlab.protocols.estimate.output import PARAM_UNITS, _OutputWriter
 from softlab.protocols.session import phase_windows
-from softlab.store import PartialOutput, SessionReader, check_output, update_copy
-
-#: Units of the estimators' parameters, by name (others are written without a unit).
-PARAM_UNITS = {
-    "kappa": "1/m", "phi": "rad", "ell": "m", "Pt": "m", "alpha1": "rad", "alpha2": "rad",
-    "alpha": "rad", "curvature0": "1/m", "curvature1": "1/m^2", "curvature2": "1/m^3",
-    "theta": "rad", "length0": "m", "length": "m", "sharpness": "rad/m^n",
-    "tip_force_x_per_ei": "1/m^2", "tip_force_y_per_ei": "1/m^2", "tip_moment_per_ei": "1/m",
-    "base_moment_per_ei": "1/m", "tip_force_x": "N", "tip_force_y": "N", "tip_moment": "N m",
-    "residual": "rad", "smoothed": "1",
-}
-
+from softlab.store import SessionReader, check_output
 
 #: Samples per block: each block is estimated by every model, scored and written, so the
 #: temporaries stay in cache and memory stays bounded however long the recording.
@@ -518,132 +499,5 @@ def _length_rmse(result, truth) -> dict[str, float]:
     return out
 
 
-def _utc_now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
-class _OutputWriter:
-    """A copy of the input at ``output`` with ``estimates/<model>/`` groups, filled block by
-    block; written to the output's partial file (the store's one mechanism: created
-    exclusively, locked, renamed into place by :meth:`close`)."""
-
-    def __init__(self, input_path: Path, output: Path, calibration, force: bool):
-        self.input_path, self.output, self.calibration = input_path, output, calibration
-        self._out = PartialOutput(output, force, inputs=[input_path, calibration])
-        self.tmp = self._out.path
-        try:
-            self.file = update_copy(self._out, input_path)
-        except BaseException:
-            self._out.abort()
-            raise
-        group = self.file.require_group("estimates")
-        group.attrs["description"] = ("shape estimates per model (softlab estimate; "
-                                      "docs/estimate.md)")
-        self.group = group
-
-    def _dataset(self, parent, name, n, row_shape, dtype, unit, description):
-        rows = max(1, min(n, 16384))
-        ds = parent.create_dataset(name, shape=(n,) + row_shape, dtype=dtype,
-                                   chunks=(rows,) + row_shape)
-        ds.attrs["units"] = unit
-        ds.attrs["description"] = description
-        return ds
-
-    def put(self, model: str, lo: int, hi: int, est: Estimate, n: int) -> None:
-        if lo == 0:
-            if model in self.group:
-                del self.group[model]
-            g = self.group.create_group(model)
-            self._dataset(g, "tip", n, (3,), "f8", "m", "estimated tip position (x, y, z)")
-            if est.points is not None:
-                self._dataset(g, "points", n, est.points.shape[1:], "f8", "m",
-                              "estimated positions of the tracked points, (sample, point, "
-                              "xyz); see point_names")
-            self._dataset(g, "flags", n, (), "i8", "1", "bitmask per sample; see flag_names")
-            params = g.create_group("params")
-            for name in est.params:
-                self._dataset(params, name, n, (), "f8", PARAM_UNITS.get(name, ""),
-                              f"model parameter {name}")
-        g = self.group[model]
-        g["tip"][lo:hi] = est.tip
-        if est.points is not None and "points" in g:
-            g["points"][lo:hi] = est.points
-        g["flags"][lo:hi] = np.zeros(hi - lo, np.int64) if est.flags is None else est.flags
-        for name, values in est.params.items():
-            g["params"][name][lo:hi] = values
-
-    def finish(self, model: str, est: Estimate, metrics_json: dict) -> None:
-        a = self.group[model].attrs
-        a["model"] = model
-        a["source"] = getattr(est, "source", "") or ""
-        a["created_utc"] = _utc_now()
-        a["softlab_version"] = softlab.__version__
-        a["input"] = str(self.input_path)
-        a["calibration"] = str(self.calibration) if self.calibration is not None else ""
-        a["point_names"] = json.dumps(list(est.point_names))
-        a["flag_names"] = json.dumps({str(k): v for k, v in est.flag_names.items()})
-        a["metrics"] = json.dumps(json_safe(metrics_json))
-
-    def close(self) -> None:
-        try:
-            self.file.close()
-        except (OSError, RuntimeError) as exc:
-            self.abort()
-            raise SessionFileError(f"cannot write '{self.output}': {exc}") from None
-        self._out.commit()
-
-    def abort(self) -> None:
-        with contextlib.suppress(Exception):
-            self.file.close()
-        self._out.abort()
-
-
-def configuration_errors(path: str | os.PathLike, models=DEFAULT_MODELS,
-                         calibration: str | os.PathLike | None = None) -> ConfigurationReport:
-    """Both metrics per configuration for each model of a configurations session."""
-    from softlab.estimators import get
-    from softlab.store import SessionReader
-
-    path = Path(path)
-    with SessionReader(path) as reader:
-        rig = reader.rig()
-        if not reader.has_stream("truth"):
-            raise BadInput(f"'{path}' has no ground truth to measure errors against")
-        truth = reader.truth_on_samples()  # the tracker's channels at the samples' times
-        n = min([reader.stream_length("samples"), *(len(v) for v in truth.values())])
-        samples = reader.stream("samples", stop=n)
-        truth = {k: v[:n] for k, v in truth.items()}
-        events = reader.events()
-    windows = phase_windows(events, "configuration")
-    if not windows:
-        raise BadInput(f"'{path}' holds no configurations (no 'configuration' phases): record "
-                       "one with softlab record-protocol")
-    labels = metrics.configuration_labels(samples["t"], [(a, b) for a, b, _ in windows])
-    count = len(windows)
-    cal = None
-    if calibration is not None:
-        from softlab.formats.calibration import load_calibration
-
-        cal = load_calibration(calibration)
-    report = None
-    for name in models:
-        est = get(name)(rig, samples, cal)
-        if est.points is None:
-            raise BadInput(f"model '{name}' estimates no points to compare with the markers")
-        if report is None:
-            report = ConfigurationReport(path, rig.name, count, list(est.point_names))
-            report.truth = metrics.window_average(rig_truth_points(rig, est.point_names, truth),
-                                                  labels, count)
-        points = metrics.window_average(est.points, labels, count)
-        params = {k: metrics.window_average(v, labels, count) for k, v in est.params.items()}
-        curves, markers, source = dense_centre_line(name, rig, params, points)
-        report.models.append(ModelConfigurations(
-            name, metrics.point_errors(markers, report.truth),
-            metrics.curve_distances(report.truth, curves), source, curves))
-    if report is None:
-        raise BadInput("no model asked for")
-    return report
-
-
-__all__ = ["BLOCK_ROWS", "EstimateReport", "ModelResult", "configuration_errors",
+__all__ = ["BLOCK_ROWS", "PARAM_UNITS", "EstimateReport", "ModelResult", "configuration_errors",
            "estimate_session", "model_names"]

@@ -20,13 +20,15 @@ the runner::
   guarded against a further interrupt.
 
 Because a plan is only data until a runner iterates it, the same plan can be limit-checked as a
-whole before anything moves (:func:`collect`), dry-run, or run on a simulator or a replay.
+whole before anything moves (:func:`collect`, :func:`check_limits`), dry-run, or run on a
+simulator or a replay: the steps and those checks are :mod:`softlab.protocols.runner.plan`,
+re-exported here.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -34,6 +36,22 @@ import numpy as np
 
 from softlab.device.base import Device, SampleBatch
 from softlab.errors import DeviceError, SoftlabError
+from softlab.protocols.runner.plan import (
+    MAX_PLAN_STEPS,
+    Msg,
+    acquire,
+    actuator_motion,
+    check_limits,
+    checkpoint,
+    collect,
+    command,
+    label,
+    phase,
+    planned_duration,
+    settle,
+    stop_stream,
+    stream,
+)
 from softlab.rigs import counter_channels
 from softlab.signals import StopOnSignals  # SIGINT, SIGTERM, SIGHUP
 
@@ -44,125 +62,6 @@ BATCH_S = 0.1  # samples are read and written in batches of about this long
 #: Chunk of acquisition while actuators may move, for the protocols that ask for it
 #: (``moving_chunk_s``): bounds the Ctrl-C -> stop-all latency.
 MOVING_CHUNK_S = 0.05
-
-
-@dataclass(frozen=True)
-class Msg:
-    kind: str
-    args: dict[str, Any] = field(default_factory=dict)
-
-
-def phase(name: str, **info: Any) -> Msg:
-    return Msg("phase", {"name": name, **info})
-
-
-def stream(rate_hz: float) -> Msg:
-    return Msg("stream", {"rate_hz": rate_hz})
-
-
-def stop_stream() -> Msg:
-    return Msg("stop_stream")
-
-
-def acquire(duration_s: float, samples: bool = False) -> Msg:
-    """Read and store samples for ``duration_s`` seconds of the device's clock.
-
-    Replies with a :class:`Reading` (the newest value of every channel); with ``samples`` it
-    also carries every sample the step stored (for short windows a plan analyses itself).
-    """
-    if samples:
-        return Msg("acquire", {"duration_s": duration_s, "samples": True})
-    return Msg("acquire", {"duration_s": duration_s})
-
-
-def command(name: str, *values: float) -> Msg:
-    """An actuator command: speeds, targets, set_counters, calibrate_counters, stop_all."""
-    return Msg("command", {"name": name, "values": list(values)})
-
-
-def checkpoint() -> Msg:
-    return Msg("checkpoint")
-
-
-def label(**info: Any) -> Msg:
-    """Set what subscribers see in ``RunState.labels`` (nothing is written to the session): a
-    simulated plan's ground truth for a live classifier, say. ``label()`` clears them."""
-    return Msg("label", dict(info))
-
-
-def settle(targets: Sequence[float], tolerance_counts: float, hold_s: float, timeout_s: float,
-           label: str = "") -> Msg:
-    """Acquire until every counter is within ``tolerance_counts`` of ``targets`` and has not
-    changed for ``hold_s``, or until ``timeout_s``; records a ``settled`` event either way and
-    replies with it (label, reached, after_s, counts, targets)."""
-    return Msg("settle", {"targets": [float(c) for c in targets],
-                          "tolerance_counts": float(tolerance_counts), "hold_s": float(hold_s),
-                          "timeout_s": float(timeout_s), "label": label})
-
-
-#: The most steps a plan checked whole may have (a few hundred bytes each): a protocol file that
-#: asks for more is refused before it allocates an absurd plan.
-MAX_PLAN_STEPS = 200_000
-
-
-def collect(plan: Iterable[Msg]) -> list[Msg]:
-    """Every step of a plan, without running it (for limit checks and dry runs).
-
-    Refuses (BadInput) a plan of more than :data:`MAX_PLAN_STEPS` steps, counting as it goes.
-    """
-    from softlab.errors import BadInput
-
-    steps = []
-    for msg in plan:
-        steps.append(msg)
-        if len(steps) > MAX_PLAN_STEPS:
-            raise BadInput(f"the plan has more than {MAX_PLAN_STEPS:,} steps: ask for fewer "
-                           "cycles, steps, points or trials")
-    return steps
-
-
-def planned_duration(steps: Iterable[Msg]) -> float:
-    """The planned length of a whole plan, s: every acquiring step's duration and every
-    ``settle``'s timeout (an upper bound; the progress display's total)."""
-    total = 0.0
-    for msg in steps:
-        if msg.kind == "acquire":
-            total += msg.args["duration_s"]
-        elif msg.kind == "settle":
-            total += msg.args["timeout_s"]
-    return total
-
-
-def check_limits(steps: Iterable[Msg], rig) -> int:
-    """Refuse a whole plan with any actuator command outside the rig's limits, before it runs.
-
-    Returns the number of commands checked. The limits are the actuators' ``speed_fraction``
-    (speeds; [-1, 1] where a rig gives none), ``counter_counts`` (targets) and, for pressure
-    actuators, ``pressure_pa``. A LimitError names the step, the value and the actuator.
-    """
-    from softlab.errors import BadInput, LimitError
-
-    checked = 0
-    for index, msg in enumerate(steps):
-        if msg.kind != "command" or msg.args["name"] not in ("speeds", "targets"):
-            continue
-        name, values = msg.args["name"], msg.args["values"]
-        if len(values) != len(rig.actuators):
-            raise BadInput(f"plan step {index}: {len(values)} values for "
-                           f"{len(rig.actuators)} actuators")
-        for act, value in zip(rig.actuators, values, strict=True):
-            keys = ["speed_fraction"] if name == "speeds" else ["counter_counts"]
-            if name == "targets" and act.kind == "pressure":
-                keys.append("pressure_pa")
-            for key in keys:
-                default = (-1.0, 1.0) if key == "speed_fraction" else None
-                lo, hi = act.limits.get(key, default) or (-math.inf, math.inf)
-                if not lo <= value <= hi:
-                    raise LimitError(f"plan step {index}: {name} {value:g} for "
-                                     f"'{act.name}' is outside its {key} limits "
-                                     f"[{lo:g}, {hi:g}]: nothing was moved")
-        checked += 1
-    return checked
 
 
 Subscriber = Callable[[SampleBatch, "RunState"], None]
@@ -610,7 +509,7 @@ BUILTIN_HANDLERS: dict[str, Handler] = {
 }
 
 
-__all__ = ["BUILTIN_HANDLERS", "MOVING_CHUNK_S", "Msg", "Reading", "Runner", "RunResult",
-           "RunState", "acquire", "check_limits", "checkpoint", "collect", "command",
-           "install_interrupts", "label", "phase", "planned_duration", "settle", "stop_stream",
-           "stream"]
+__all__ = ["BUILTIN_HANDLERS", "MAX_PLAN_STEPS", "MOVING_CHUNK_S", "Msg", "Reading", "Runner",
+           "RunResult", "RunState", "acquire", "actuator_motion", "check_limits", "checkpoint",
+           "collect", "command", "install_interrupts", "label", "phase", "planned_duration",
+           "settle", "stop_stream", "stream"]
