@@ -26,8 +26,11 @@ print(json.dumps({"built": sorted(built - floor), "helped": sorted(helped - floo
                   "stdlib": sorted(sys.stdlib_module_names)}))
 """
 #: softlab's own modules that building the app may load: the CLI, the command modules (their
-#: top levels import only typer, rich and the standard library), the errors and signals.
-ALLOWED = ("softlab", "softlab.cli", "softlab.errors", "softlab.signals", "softlab.commands")
+#: top levels import only typer, rich and the standard library), the errors and signals, and
+#: the parameter declarations the commands' options are generated from (softlab.params and its
+#: modules import only the standard library).
+ALLOWED = ("softlab", "softlab.cli", "softlab.errors", "softlab.signals", "softlab.commands",
+           "softlab.params")
 HEAVY = ("numpy", "scipy", "h5py", "matplotlib", "sklearn", "skops", "serial", "dask",
          "distributed")
 
@@ -48,7 +51,8 @@ def test_building_the_app_imports_only_typer_rich_and_the_standard_library():
     stdlib = set(seen["stdlib"])
     assert _top(seen["built"]) - stdlib - {"typer", "rich"} == {"softlab"}
     own = [n for n in seen["built"] if n.startswith("softlab")]
-    assert all(n in ALLOWED or n.startswith("softlab.commands.") for n in own), own
+    assert all(n in ALLOWED or n.startswith(("softlab.commands.", "softlab.params."))
+               for n in own), own
     # What the commands need comes when they run: no protocol, device, store or numerics.
     assert not [n for n in own if n.startswith(("softlab.protocols", "softlab.device",
                                                 "softlab.store", "softlab.numerics",
@@ -61,4 +65,5 @@ def test_help_imports_nothing_heavy():
     assert seen["code"] == 0 and seen["usage"]
     assert not _top(seen["helped"]) & set(HEAVY), sorted(_top(seen["helped"]) & set(HEAVY))
     own = [n for n in seen["helped"] if n.startswith("softlab")]
-    assert all(n in ALLOWED or n.startswith("softlab.commands.") for n in own), own
+    assert all(n in ALLOWED or n.startswith(("softlab.commands.", "softlab.params."))
+               for n in own), own

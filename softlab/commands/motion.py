@@ -21,10 +21,12 @@ from softlab.commands.ui import (
     TrackerOpt,
     input_option,
     output_option,
+    param_options,
     protocol_sets,
     rig_option,
 )
 from softlab.errors import BadInput
+from softlab.params.control import GAINS, TARGET
 
 DEFAULT_DEVICE = "sim://sperling-arm"
 #: ``move --tip-tolerance``: a tracked tip further than this from its targets (RMS) warns.
@@ -309,6 +311,8 @@ def register(app: typer.Typer) -> None:
         finish_unsound(warnings, strict)
 
     @app.command()
+    @param_options({**GAINS, **TARGET}, {"filter_samples": "--filter", "tendons": "--tendon",
+                                         "length_m": "--target"}, keep={"tendons": ["all"]})
     def control(
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
@@ -317,14 +321,6 @@ def register(app: typer.Typer) -> None:
         rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
-        tendon: Annotated[str | None, typer.Option(
-            "--tendon", help="Tendon(s) to control: 1, 1,2,3 or all (default 1, or the "
-            "protocol file's).")] = None,
-        step: Annotated[float | None, typer.Option(
-            "--step", help="Step of the target tendon length from its current value, m "
-            "(negative pulls in: --step -0.01 is a 10 mm pull).")] = None,
-        target: Annotated[float | None, typer.Option(
-            "--target", help="Target tendon length, m (e.g. 0.195).")] = None,
         targets: Annotated[str | None, typer.Option(
             "--targets", help="A sequence of target lengths L1,L2,... in m, each held --hold "
             "seconds.")] = None,
@@ -332,28 +328,13 @@ def register(app: typer.Typer) -> None:
         = 2.0,
         targets_file: Annotated[Path | None, input_option(
             "--targets-file", help="CSV of targets: t_s, length_m[, length_m ...].")] = None,
-        step_at: Annotated[float | None, typer.Option(
-            "--step-at", help="Seconds of holding before the step (default 0.5).")] = None,
-        duration: Annotated[float | None, typer.Option(
-            "--duration", help="Length of the control loop, s.")] = None,
         protocol: Annotated[Path | None, input_option(
             "--protocol", help="A control protocol file (gains, targets), e.g. "
             "pi-step (a built-in name); options override it.")] = None,
-        kp: Annotated[float | None, typer.Option(
-            "--kp", help="Proportional gain, speed fraction per metre.")] = None,
-        ki: Annotated[float | None, typer.Option(
-            "--ki", help="Integral gain, speed fraction per metre-second.")] = None,
-        filter_samples: Annotated[int | None, typer.Option(
-            "--filter", help="Moving-average window, samples.")] = None,
-        rate: Annotated[float | None, typer.Option(
-            "--rate", help="Control loop rate, Hz (default 100).")] = None,
         sets: SetOption = None,
         calibration: Annotated[Path | None, input_option(
             "--calibration", help="Stretch-sensor calibration (softlab calibrate): measure "
             "the tendon length from the stretch sensors.")] = None,
-        measure: Annotated[str | None, typer.Option(
-            "--measure", help="stretch (needs --calibration), counters (the default without "
-            "one) or truth (simulator only).")] = None,
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (default control-DATE-TIME-US.h5).")]
         = None,
@@ -367,6 +348,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")]
         = False,
         strict: StrictOpt = False,
+        named: dict[str, Any] | None = None,
     ) -> None:
         """Closed-loop PI control of tendon length(s), with step-response metrics.
 
@@ -393,15 +375,24 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols import control as pc
         from softlab.store import check_output
 
-        proto = pc.load_protocol(protocol, {
-            **protocol_sets(sets), "kp_per_m": kp, "ki_per_m_s": ki,
-            "filter_samples": filter_samples, "rate_hz": rate})
+        named = dict(named or {})
+        # The gains override the file's; the targets given here replace the file's [target].
+        given_target = {k: named.pop(k) for k in list(named) if k in TARGET}
+        proto = pc.load_protocol(protocol, {**protocol_sets(sets), **named})
         gains = pc.Gains(**proto.gains)
         pt = proto.target
-        given = [x is not None for x in (step, target, targets, targets_file)]
+        step, target = given_target.get("step_m"), given_target.get("length_m")
+        sequence = given_target.get("sequence")
+        tendon = given_target.get("tendons")
+        measure, step_at = given_target.get("measure"), given_target.get("step_at_s")
+        duration = given_target.get("duration_s")
+        given = [x is not None for x in (step, target, targets, targets_file, sequence)]
         if sum(given) > 1:
-            raise BadInput("give only one of --step, --target, --targets, --targets-file")
-        if not any(given):
+            raise BadInput("give only one of --step, --target, --targets, --targets-file, "
+                           "--sequence")
+        if sequence is not None:
+            pt = {**pt, "sequence": sequence}
+        elif not any(given):
             if "sequence" in pt:
                 pass
             elif "step_m" in pt:
@@ -412,7 +403,7 @@ def register(app: typer.Typer) -> None:
                 raise BadInput("give a target: --step METRES, --target METRES, --targets "
                                "L1,L2,... or --targets-file FILE")
         if tendon is None:
-            tendon = ",".join(str(int(x)) for x in pt.get("tendons", [1]))
+            tendon = pt.get("tendons", [1])
         measure = measure if measure is not None else pt.get("measure")
         step_at_s = step_at if step_at is not None else pt.get("step_at_s", 0.5)
         duration_s = duration if duration is not None else pt.get("duration_s")
@@ -436,7 +427,7 @@ def register(app: typer.Typer) -> None:
             elif targets is not None:
                 schedule = pc.sequence_schedule(_floats(targets, "--targets"), hold,
                                                 len(tendons))
-            elif step is None and target is None and "sequence" in pt:
+            elif step is None and target is None and "sequence" in pt:  # --sequence or file
                 schedule = pc.schedule_from_rows(pt["sequence"], len(tendons), proto.source)
             else:
                 initial = pc.initial_lengths(dev, meas, tendons)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.table import Table
@@ -22,9 +22,11 @@ from softlab.commands.ui import (
     input_option,
     out,
     output_option,
+    param_options,
     print_result,
     protocol_sets,
 )
+from softlab.params.record import RECORD
 
 sim_app = typer.Typer(help="Simulated boards.", no_args_is_help=True)
 
@@ -246,16 +248,12 @@ def replay_duration(device: str) -> float | None:
     return max(0.0, float(last[-1])) + 1.0 if len(last) else None
 
 
+@param_options(RECORD)
 def record(
     output: Annotated[Path, output_option("--output", "-o", help="Session file to write (.h5).")],
     device: DeviceOpt = "sim://sperling-arm",
     rig: RigOpt = None,
     tracker: TrackerOpt = None,
-    duration: Annotated[float | None, typer.Option(
-        "--duration", help="Recording length, s (default 10 s; a replay:// device: to the end "
-        "of its file).")] = None,
-    rate: Annotated[float | None, typer.Option(
-        "--rate", help="Sample rate, Hz (1-2000; default 100).")] = None,
     sets: SetOption = None,
     force: Annotated[bool, typer.Option(
         "--force/--no-force", help="Overwrite an existing output.")] = False,
@@ -266,10 +264,12 @@ def record(
     calibration: Annotated[Path | None, input_option(
         "--calibration", help="A calibration (softlab calibrate): also store calibrated "
         "lengths.")] = None,
+    named: dict[str, Any] | None = None,
 ) -> None:
     """Stream a rig's channels into a session file, with a live display.
 
     Ctrl-C stops cleanly and keeps every sample (twice aborts at once, still closing the file).
+    Without --duration (or --set duration_s) a replay:// device plays to the end of its file.
 
     Example: softlab record --device sim://sperling-arm --duration 60 --rate 200 -o run1.h5
     """
@@ -277,12 +277,12 @@ def record(
     from softlab.protocols import record as rec
     from softlab.store import SessionReader, check_output
 
-    given = protocol_sets(sets)
+    given = {**protocol_sets(sets), **(named or {})}
     values = rec.parameters(given)
-    if duration is None:  # --set duration_s, else a replay to the end of its file, else 10 s
-        duration = (None if "duration_s" in given else replay_duration(device)) \
-            or values["duration_s"]
-    rate = rate if rate is not None else values["rate_hz"]
+    duration = values["duration_s"]
+    if "duration_s" not in given:  # a replay plays to the end of its file, else 10 s
+        duration = replay_duration(device) or duration
+    rate = values["rate_hz"]
     rec.check_parameters(duration, rate)
     check_output(output, force)
     cal = None

@@ -6,9 +6,12 @@ module the commands share."""
 from __future__ import annotations
 
 import errno
+import functools
+import inspect
 import os
 import stat
 import sys
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -310,6 +313,152 @@ def protocol_sets(sets: list[str] | None) -> dict[str, str]:
     return parse_sets(sets or [])
 
 
+# --- a protocol's parameters as named options -----------------------------------------------
+# Every parameter a protocol declares (softlab.params.<family>: kind, default, unit, range and
+# meaning, one Param each) is one named option of its command, generated from the Param: its
+# help says the meaning, the unit, the range and the default; its value is read as --set's is
+# (Param.parse: TOML syntax, a list also as 1,2,3) and checked by the same Param. So --set
+# KEY=VALUE and the named option give the same value, and no parameter is declared twice.
+#: Unit suffixes an option's name leaves out (its help says the unit): duration_s is --duration.
+UNIT_SUFFIXES = ("_per_m_s", "_per_m", "_hz", "_pa", "_rad", "_s", "_m")
+_METAVARS = {int: "<int>", float: "<float>", str: "<str>", "floats": "<floats>",
+             "ints": "<ints>", "strings": "<names>", "table": "<table>", "rows": "<rows>",
+             "mapping": "<table>"}
+
+
+def option_name(key: str) -> str:
+    """A parameter's option: ``--`` and its name without a unit suffix, ``_`` as ``-``."""
+    base = key
+    for suffix in UNIT_SUFFIXES:
+        if base.endswith(suffix) and len(base) > len(suffix):
+            base = base[:-len(suffix)]
+            break
+    return "--" + base.replace("_", "-")
+
+
+def _value_words(value: Any) -> str:
+    """A default as a person types it (TOML): 0.5, true, [1, 2], "E"."""
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_value_words(v) for v in value) + "]"
+    return str(value)
+
+
+def option_help(param: Any) -> str:
+    """The help of a parameter's option: meaning, unit, range, default (from its Param)."""
+    bits = [param.doc[:1].upper() + param.doc[1:]] if param.doc else []
+    if param.unit:
+        bits.append(f"unit {param.unit}")
+    rule = param.words if param.check is not None and param.words else (
+        param.range_words() or param.words)
+    if rule:
+        bits.append(rule)
+    if isinstance(param.kind, tuple):
+        bits.append("one of " + ", ".join(str(k) for k in param.kind))
+    bits.append("required" if param.required else f"default {_value_words(param.default)}")
+    return escape("; ".join(bits) + ".")
+
+
+def _option_names(parameter: inspect.Parameter) -> set[str]:
+    """The option names an existing parameter of a command declares."""
+    names: set[str] = set()
+    for info in getattr(parameter.annotation, "__metadata__", ()):
+        decls = [getattr(info, "default", None), *(getattr(info, "param_decls", None) or ())]
+        for decl in decls:
+            if isinstance(decl, str) and decl.startswith("-"):
+                names.update(part for part in decl.split("/") if part)
+    return names
+
+
+def param_values(table: Mapping[str, Any], options: Mapping[str, str],
+                 given: Mapping[str, Any], keep: Mapping[str, Iterable[str]] | None = None
+                 ) -> dict[str, Any]:
+    """The named options' values by parameter name, each read and checked by its Param as
+    ``--set``'s are (``option '--kp': ...`` on failure); None (not given) is left out. A text
+    in ``keep[name]`` (``--tendon all``) is passed on as it is, for the command to read."""
+    out: dict[str, Any] = {}
+    for key, value in given.items():
+        if value is None:
+            continue
+        if keep and isinstance(value, str) and value in set(keep.get(key, ())):
+            out[key] = value
+            continue
+        param, where = table[key], f"option '{options[key]}' ({key})"
+        out[key] = (param.parse(value, where) if isinstance(value, str) and param.kind is not str
+                    else param.coerce(value, where))
+    return out
+
+
+def param_options(table: Mapping[str, Any], names: Mapping[str, str] | None = None, *,
+                  into: str = "named", keep: Mapping[str, Iterable[str]] | None = None):
+    """Decorate a command: one named option per Param of ``table``, generated from it.
+
+    ``names`` gives an option another name than :func:`option_name`'s (``kp_per_m``:
+    ``--kp``). The command receives the options given, read and checked
+    (:func:`param_values`), as ``{parameter: value}`` in its parameter ``into``; a flag
+    (``--sweep/--no-sweep``) for a true-or-false parameter. An option name declared twice
+    fails when the app is built. The decorated command keeps the table and the options
+    (``softlab_params``, ``softlab_options``: {parameter: option}) for the help and the tests.
+    """
+    names = dict(names or {})
+
+    def decorate(func):
+        signature = inspect.signature(func, eval_str=True)
+        if into not in signature.parameters:
+            raise TypeError(f"{func.__name__} has no parameter '{into}' for its options")
+        unknown = sorted(set(names) - set(table))
+        if unknown:
+            raise TypeError(f"{func.__name__}: no parameter {unknown[0]!r} to name")
+        kept = [q for q in signature.parameters.values() if q.name != into]
+        taken = set().union(*(_option_names(q) for q in kept))
+        options: dict[str, str] = {}
+        generated = []
+        for key, param in table.items():
+            option = names.get(key) or option_name(key)
+            flag = param.kind is bool
+            if option in taken or (flag and f"--no-{option[2:]}" in taken):
+                raise TypeError(f"{func.__name__}: option {option} (parameter '{key}') is "
+                                "declared twice")
+            taken.add(option)
+            options[key] = option
+            if flag:
+                info = typer.Option(f"{option}/--no-{option[2:]}", help=option_help(param),
+                                    show_default=False)
+                annotation: Any = Annotated[bool | None, info]
+            else:
+                metavar = ("<" + "|".join(str(k) for k in param.kind) + ">"
+                           if isinstance(param.kind, tuple) else _METAVARS[param.kind])
+                info = typer.Option(option, help=option_help(param), metavar=metavar,
+                                    show_default=False)
+                annotation = Annotated[str | None, info]
+            generated.append(inspect.Parameter(f"param_{key}", inspect.Parameter.KEYWORD_ONLY,
+                                               default=None, annotation=annotation))
+        at = next((k for k, q in enumerate(kept) if q.name == "sets"), len(kept))
+        exposed = [q.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+                   for q in [*kept[:at], *generated, *kept[at:]]]
+
+        @functools.wraps(func)
+        def command(**kwargs: Any) -> Any:
+            given = {key: kwargs.pop(f"param_{key}") for key in options}
+            kwargs[into] = param_values(table, options, given, keep)
+            return func(**kwargs)
+
+        command.__signature__ = signature.replace(parameters=exposed)
+        command.__annotations__ = {q.name: q.annotation for q in exposed}
+        command.softlab_params = table
+        command.softlab_options = options
+        return command
+
+    return decorate
+
+
 #: Sparkline glyphs, lowest to highest.
 SPARKS = "▁▂▃▄▅▆▇█"
 #: Seconds of history each channel's sparkline draws, and its width in characters.
@@ -561,5 +710,6 @@ def finish_run(result) -> None:
 __all__ = ["DeviceOpt", "EXIT_INTERRUPTED", "EXIT_UNSOUND", "FLAGGED_MOST", "JobsOpt",
            "LiveDisplay", "OutputStreamError", "RigOpt", "SchedulerOpt", "StrictOpt",
            "TrackerOpt", "err", "finish_run", "finish_unsound", "flush_stdout", "guard_streams",
-           "input_argument", "input_option", "out", "output_option", "print_result",
-           "rig_option", "text", "warn"]
+           "input_argument", "input_option", "option_help", "option_name", "out",
+           "output_option", "param_options", "param_values", "print_result", "rig_option",
+           "text", "warn"]

@@ -7,7 +7,8 @@ from collections.abc import Iterable, Iterator
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
-from softlab.params import STREAM_RATE, Param, check
+from softlab.params import check
+from softlab.params import record as declared_params
 from softlab.protocols.files import ProtocolSpec
 from softlab.protocols.runner import (
     Msg,
@@ -31,13 +32,10 @@ def plan(duration_s: float, rate_hz: float) -> Iterator[Msg]:
     yield stop_stream()
 
 
-#: The record protocol, declared (its parameters are the command's --duration and --rate).
-RECORD = ProtocolSpec("record", {
-    "duration_s": Param(float, 10.0, unit="s", doc="recording length", min=0, min_open=True,
-                        max=1e7),
-    "rate_hz": STREAM_RATE,
-}, "stream every channel into a session", plan=lambda p, rig: plan(p["duration_s"],
-                                                                   p["rate_hz"]))
+#: The record protocol, declared (its parameters, softlab.params.record, are the command's
+#: --duration and --rate).
+RECORD = ProtocolSpec("record", declared_params.RECORD, "stream every channel into a session",
+                      plan=lambda p, rig: plan(p["duration_s"], p["rate_hz"]))
 DURATION, RATE = RECORD.params["duration_s"], RECORD.params["rate_hz"]
 
 

@@ -15,6 +15,12 @@ one line that names where the value came from, what was expected and what was gi
     softlab.errors.BadInput: option '--rate': expected a finite number, got nan
 
 NaN and infinities are never numbers here; ranges are judged before anything is opened or sent.
+
+This package imports only the standard library, so the command line builds its options from
+the declarations without loading numpy: each protocol family's parameters are declared once,
+in a module of this package (``softlab.params.control``, ...), imported both by the protocol
+(its :class:`~softlab.protocols.files.ProtocolSpec`) and by its command (the named options,
+:func:`softlab.commands.ui.param_options`).
 """
 
 from __future__ import annotations
@@ -205,10 +211,16 @@ class Param:
         return out
 
     def parse(self, text: str, where: str) -> Any:
-        """A value given as text (URL query, CLI override): TOML syntax, else the string."""
+        """A value given as text (URL query, CLI option, ``--set``): TOML syntax, else the
+        string; a list kind also takes its items separated by commas (``1,2,3``, ``E,W``)."""
         value: Any = text
         if self.kind is not str:
             value = parse_value(text)
+            if isinstance(value, str) and self.kind in ("floats", "ints", "strings") \
+                    and "," in text:
+                listed = (parse_value(f"[{text}]") if self.kind != "strings"
+                          else [item.strip() for item in text.split(",")])
+                value = listed if isinstance(listed, list) else value
             if isinstance(value, str) and self.kind in (int, float, "floats", "ints"):
                 low = text.strip().lower()
                 if low in ("nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity"):
