@@ -24,9 +24,11 @@ from softlab.commands.ui import (
     input_argument,
     input_option,
     output_option,
+    param_options,
     protocol_sets,
     rig_option,
 )
+from softlab.params.contact import CONTACT
 
 KPA = 1e-3
 
@@ -191,6 +193,7 @@ def detect_json(result, report, device: str) -> dict:
 # --- registration --------------------------------------------------------------------------
 def register(app: typer.Typer) -> None:
     @app.command("record-contact")
+    @param_options(CONTACT)
     def record_contact(
         output: Annotated[Path, output_option("--output", "-o",
                                              help="Session file to write (.h5).")],
@@ -202,23 +205,18 @@ def register(app: typer.Typer) -> None:
         rig: Annotated[str | None, rig_option(
             "--rig", help="Rig name or rig file; by default the board's identification.")]
         = None,
-        trials: Annotated[int | None, typer.Option(
-            "--trials", help="Trials per label and pressure (the paper: 10).")] = None,
         protocol: Annotated[Path | None, input_option(
             "--protocol", help="Campaign file or built-in name (default squishy-contact).")]
         = None,
-        seed: Annotated[int | None, typer.Option(
-            "--seed", help="Seed of the trial order and push depths.")] = None,
         sweep_only: Annotated[bool, typer.Option(
             "--sweep-only", help="Record only the free-space sweep (6.89 -> 20.68 -> 6.89 kPa) "
             "for softlab estimate --model discs.")] = False,
-        no_sweep: Annotated[bool, typer.Option(
-            "--no-sweep", help="Skip the free-space sweep before the trials.")] = False,
         sets: SetOption = None,
         force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the file's summary as JSON.")] = False,
+        named: dict[str, Any] | None = None,
     ) -> None:
         """Record a labelled contact campaign: 5 pressures x 12 labels x N trials (Squishy).
 
@@ -233,8 +231,7 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols import contact as pc
         from softlab.store import check_output
 
-        params = pc.load_protocol(protocol, protocol_sets(sets), trials=trials, seed=seed,
-                                  sweep=False if no_sweep else None)
+        params = pc.load_protocol(protocol, {**protocol_sets(sets), **(named or {})})
         check_output(output, force)
         with open_device(device, rig, tracker=tracker) as dev:
             mode = pc.campaign_mode(dev)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.table import Table
@@ -24,8 +24,10 @@ from softlab.commands.ui import (
     input_argument,
     input_option,
     output_option,
+    param_options,
     protocol_sets,
 )
+from softlab.params.configurations import CONFIGURATIONS
 
 MM = 1e3
 
@@ -272,22 +274,13 @@ def register(app: typer.Typer) -> None:
         finish_unsound(warnings, strict)
 
     @app.command("record-protocol")
+    @param_options(CONFIGURATIONS, {"device": ("--device", "-d")})
     def record_protocol(
         protocol: Annotated[Path, input_argument(
             help="A configurations protocol: a file or a built-in name (lvpcc-56).")],
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (.h5).")] = None,
-        device: Annotated[str | None, typer.Option(
-            "--device", "-d", help="Device URL; by default the protocol's (e.g. "
-            "sim://lvpcc-joint). Add ?noise=0 for exact simulated sensors, "
-            "&clock=virtual to run as fast as possible.")] = None,
         tracker: TrackerOpt = None,
-        seed: Annotated[int | None, typer.Option(
-            "--seed", help="Draw other random configurations.")] = None,
-        configurations: Annotated[int | None, typer.Option(
-            "--configurations", help="Number of configurations (default: the file's).")] = None,
-        hold: Annotated[float | None, typer.Option(
-            "--hold", help="Hold time per configuration, s.")] = None,
         sets: SetOption = None,
         force: Annotated[bool, typer.Option("--force/--no-force",
                                             help="Overwrite an existing output.")] = False,
@@ -298,6 +291,7 @@ def register(app: typer.Typer) -> None:
             "nothing.")] = False,
         as_json: Annotated[bool, typer.Option("--json",
                                               help="Print the file's summary as JSON.")] = False,
+        named: dict[str, Any] | None = None,
     ) -> None:
         """Hold the rig in a series of configurations and record each (Sorensen & Killpack's
         experiment).
@@ -314,8 +308,7 @@ def register(app: typer.Typer) -> None:
         from softlab.rigs import load_rig
         from softlab.store import SessionReader, check_output
 
-        spec = conf.load_spec(protocol, {**protocol_sets(sets), "seed": seed,
-                                         "configurations": configurations, "hold_s": hold})
+        spec = conf.load_spec(protocol, {**protocol_sets(sets), **(named or {})})
         if dry_run:
             steps = conf.prepare(spec, load_rig(spec.rig))
             rig = load_rig(spec.rig)
@@ -332,7 +325,7 @@ def register(app: typer.Typer) -> None:
         if output is None:
             raise BadInput("record-protocol needs --output FILE.h5 (or --dry-run)")
         check_output(output, force)
-        url = device or spec.device
+        url = spec.device  # --device, else the file's
         if not url:
             raise BadInput(f"protocol '{spec.name}' names no device: pass --device")
         with open_device(url, tracker=tracker) as dev:

@@ -9,12 +9,20 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import SetOption, TrackerOpt, input_argument, output_option, protocol_sets
+from softlab.commands.ui import (
+    SetOption,
+    TrackerOpt,
+    input_argument,
+    output_option,
+    param_options,
+    protocol_sets,
+)
+from softlab.params.growing import STEERING
 
 
 def _orders(text: str) -> tuple[int, ...]:
@@ -60,6 +68,7 @@ def register(app: typer.Typer) -> None:
     """Add ``steer`` and ``fit`` to the softlab CLI."""
 
     @app.command()
+    @param_options(STEERING)
     def steer(
         protocol: Annotated[Path, input_argument(
             help="A growing-steering protocol: a file or a built-in name (growing-steering).")],
@@ -77,6 +86,7 @@ def register(app: typer.Typer) -> None:
             "--dry-run", help="Check the whole plan against the rig's limits; move nothing.")]
         = False,
         sets: SetOption = None,
+        named: dict[str, Any] | None = None,
     ) -> None:
         """Static steering at several everted lengths (the growing-robot paper, sec. IV-B), for
         softlab fit.
@@ -90,7 +100,7 @@ def register(app: typer.Typer) -> None:
         from softlab.rigs import load_rig
         from softlab.store import check_output
 
-        spec = gs.load_spec(protocol, protocol_sets(sets))
+        spec = gs.load_spec(protocol, {**protocol_sets(sets), **(named or {})})
         if dry_run:
             steps = gs.plan(spec, load_rig(spec.rig))
             poses = sum(1 for m in steps if m.kind == "phase" and m.args["name"] == "pose")

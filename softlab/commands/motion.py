@@ -27,6 +27,7 @@ from softlab.commands.ui import (
 )
 from softlab.errors import BadInput
 from softlab.params.control import GAINS, TARGET
+from softlab.params.move import MOVE
 
 DEFAULT_DEVICE = "sim://sperling-arm"
 #: ``move --tip-tolerance``: a tracked tip further than this from its targets (RMS) warns.
@@ -194,6 +195,7 @@ def register(app: typer.Typer) -> None:
     """Add ``move`` and ``control`` to the softlab CLI."""
 
     @app.command()
+    @param_options(MOVE)
     def move(
         device: Annotated[str, typer.Option(
             "--device", "-d", help="Device URL: sim://RIG[?seed=N&clock=virtual], a serial "
@@ -207,9 +209,6 @@ def register(app: typer.Typer) -> None:
         = None,
         trajectory: Annotated[Path | None, input_option(
             "--trajectory", help="A move protocol: a file or a built-in name (circle).")] = None,
-        home: Annotated[bool | None, typer.Option(
-            "--home/--no-home", help="Home first (pull every tendon to its stop, release). "
-            "Default: as the trajectory file says; off for --to.")] = None,
         sets: SetOption = None,
         output: Annotated[Path | None, output_option(
             "--output", "-o", help="Session file to write (default move-DATE-TIME.h5).")]
@@ -230,6 +229,7 @@ def register(app: typer.Typer) -> None:
             "--tip-tolerance", help="Warn when the tracked tip misses the targets by more "
             "than this RMS, mm.")] = DEFAULT_TIP_TOLERANCE_MM,
         strict: StrictOpt = False,
+        named: dict[str, Any] | None = None,
     ) -> None:
         """Move the tip to a target, or along a trajectory, by inverse kinematics (open loop).
 
@@ -256,13 +256,15 @@ def register(app: typer.Typer) -> None:
 
         if (to is None) == (trajectory is None):
             raise BadInput("give one of --to X,Y,Z or --trajectory FILE")
+        given = dict(named or {})
+        home = given.pop("home", None)  # --home/--no-home: as the file says, off for --to
         if trajectory is not None:
-            tr = mv.load_trajectory(trajectory, protocol_sets(sets))
+            tr = mv.load_trajectory(trajectory, {**protocol_sets(sets), **given})
             if home is not None:
                 tr = replace(tr, home=(tr.home or mv.Homing()) if home else None)
         else:
             tr = mv.single_target(_floats(to, "--to", (2, 3)), home=bool(home),
-                                  **mv.target_settings(protocol_sets(sets)))
+                                  **mv.target_settings({**protocol_sets(sets), **given}))
         if dry_run:
             import numpy as np
 

@@ -362,7 +362,8 @@ def option_help(param: Any) -> str:
         bits.append(rule)
     if isinstance(param.kind, tuple):
         bits.append("one of " + ", ".join(str(k) for k in param.kind))
-    bits.append("required" if param.required else f"default {_value_words(param.default)}")
+    bits.append("default: the protocol file's" if param.required
+                else f"default {_value_words(param.default)}")
     return escape("; ".join(bits) + ".")
 
 
@@ -390,19 +391,21 @@ def param_values(table: Mapping[str, Any], options: Mapping[str, str],
         if keep and isinstance(value, str) and value in set(keep.get(key, ())):
             out[key] = value
             continue
-        param, where = table[key], f"option '{options[key]}' ({key})"
+        param, where = table[key], f"option '{options[key]}': {key}"
         out[key] = (param.parse(value, where) if isinstance(value, str) and param.kind is not str
                     else param.coerce(value, where))
     return out
 
 
-def param_options(table: Mapping[str, Any], names: Mapping[str, str] | None = None, *,
+def param_options(table: Mapping[str, Any],
+                  names: Mapping[str, str | tuple[str, ...]] | None = None, *,
                   into: str = "named", keep: Mapping[str, Iterable[str]] | None = None):
     """Decorate a command: one named option per Param of ``table``, generated from it.
 
     ``names`` gives an option another name than :func:`option_name`'s (``kp_per_m``:
-    ``--kp``). The command receives the options given, read and checked
-    (:func:`param_values`), as ``{parameter: value}`` in its parameter ``into``; a flag
+    ``--kp``; a tuple adds a short name: ``("--device", "-d")``). The command receives the
+    options given, read and checked (:func:`param_values`), as ``{parameter: value}`` in its
+    parameter ``into``; a flag
     (``--sweep/--no-sweep``) for a true-or-false parameter. An option name declared twice
     fails when the app is built. The decorated command keeps the table and the options
     (``softlab_params``, ``softlab_options``: {parameter: option}) for the help and the tests.
@@ -421,12 +424,13 @@ def param_options(table: Mapping[str, Any], names: Mapping[str, str] | None = No
         options: dict[str, str] = {}
         generated = []
         for key, param in table.items():
-            option = names.get(key) or option_name(key)
+            declared = names.get(key) or option_name(key)
+            option, *short = (declared,) if isinstance(declared, str) else declared
             flag = param.kind is bool
-            if option in taken or (flag and f"--no-{option[2:]}" in taken):
+            if {option, *short} & taken or (flag and f"--no-{option[2:]}" in taken):
                 raise TypeError(f"{func.__name__}: option {option} (parameter '{key}') is "
                                 "declared twice")
-            taken.add(option)
+            taken.update([option, *short])
             options[key] = option
             if flag:
                 info = typer.Option(f"{option}/--no-{option[2:]}", help=option_help(param),
@@ -435,7 +439,7 @@ def param_options(table: Mapping[str, Any], names: Mapping[str, str] | None = No
             else:
                 metavar = ("<" + "|".join(str(k) for k in param.kind) + ">"
                            if isinstance(param.kind, tuple) else _METAVARS[param.kind])
-                info = typer.Option(option, help=option_help(param), metavar=metavar,
+                info = typer.Option(option, *short, help=option_help(param), metavar=metavar,
                                     show_default=False)
                 annotation = Annotated[str | None, info]
             generated.append(inspect.Parameter(f"param_{key}", inspect.Parameter.KEYWORD_ONLY,

@@ -41,7 +41,8 @@ import numpy as np
 
 from softlab.device.base import Device
 from softlab.errors import BadInput
-from softlab.params import REQUIRED, STREAM_RATE, Param
+from softlab.params import Param
+from softlab.params import configurations as declared_params
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     Msg,
@@ -85,7 +86,6 @@ class ConfigurationsSpec:
         return self.configurations * (self.settle_s + self.hold_s) + self.settle_s
 
     def replace(self, **changes: Any) -> ConfigurationsSpec:
-        from dataclasses import replace
 
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
@@ -97,21 +97,13 @@ class ConfigurationsSpec:
                 "release": self.release}
 
 
-#: The configurations protocol, declared: its numbers with their units and ranges (the count
-#: is bounded: the plan holds every configuration's efforts in memory), the default device,
-#: and the [efforts] and [release] tables (actuator = effort, named by the rig).
-MAX_CONFIGURATIONS = 100_000
-CONFIGURATIONS = protocol_files.ProtocolSpec(KIND, {
-    "configurations": Param(int, unit="1", doc="loaded configurations to hold", min=1,
-                            max=MAX_CONFIGURATIONS),
-    "settle_s": Param(float, unit="s", doc="wait after each load", min=0, min_open=True,
-                      max=3600),
-    "hold_s": Param(float, unit="s", doc="recorded window of each load", min=0, min_open=True,
-                    max=3600),
-    "rate_hz": replace(STREAM_RATE, default=REQUIRED),
-    "seed": Param(int, unit="1", doc="seed of the random efforts", min=0, max=2**63 - 1),
-    "device": Param(str, None, doc="the device URL it runs on when --device is not given"),
-}, "loaded configurations held and recorded (Sorensen & Killpack, sec. V)", free={
+#: The configurations protocol, declared: its numbers with their units and ranges and the
+#: default device (softlab.params.configurations), and the [efforts] and [release] tables
+#: (actuator = effort, named by the rig).
+MAX_CONFIGURATIONS = declared_params.MAX_CONFIGURATIONS
+CONFIGURATIONS = protocol_files.ProtocolSpec(KIND, declared_params.CONFIGURATIONS, "loaded "
+                                             "configurations held and recorded (Sorensen & "
+                                             "Killpack, sec. V)", free={
     "efforts": Param("floats", unit="1", doc="actuator = effort held, or [min, max] drawn "
                      "for each configuration", min_items=1, max_items=2,
                      check=lambda v: v[0] <= v[-1], words="a number or a [min, max] pair"),

@@ -39,29 +39,18 @@ import numpy as np
 
 from softlab.errors import BadInput
 from softlab.numerics.growing_fit import ORDERS, Poses, SteeringFit, fit_steering
-from softlab.params import STREAM_RATE, Param
+from softlab.params import growing as declared_params
 from softlab.protocols import files
 from softlab.protocols.runner import MOVING_CHUNK_S, Runner, check_limits, planned_duration
 from softlab.rigs import counter_channels
 
 PROTOCOL = "growing-steering"
 
-#: The growing-steering protocol, declared (one table: the file's top level).
-STEERING = files.ProtocolSpec(PROTOCOL, {
-    "lengths_m": Param("floats", unit="m", doc="everted lengths, one group of poses each",
-                       min=0, min_open=True, max=100, min_items=1, max_items=1000),
-    "steps": Param(int, 20, unit="1", doc="poses per length, straight to max_tip_angle_rad",
-                   min=2, max=10_000, key="steps_count"),
-    "max_tip_angle_rad": Param(float, math.pi / 2, unit="rad", doc="the last pose's tip "
-                               "angle", min=0, min_open=True, max=2 * math.pi),
-    "rate_hz": STREAM_RATE,
-    "dwell_s": Param(float, 0.5, unit="s", doc="held at each pose; its samples are averaged",
-                     min=0, min_open=True, max=3600),
-    "tolerance_counts": Param(float, 2.0, unit="count", doc="a pose is reached within this",
-                              min=0, min_open=True, max=1e6),
-    "settle_hold_s": Param(float, 0.1, unit="s", doc="... and unchanged this long", min=0,
-                           min_open=True, max=60),
-}, "static steering at several everted lengths (the growing-robot paper, sec. IV-B)")
+#: The growing-steering protocol, declared (one table, softlab.params.growing: the file's top
+#: level).
+STEERING = files.ProtocolSpec(PROTOCOL, declared_params.STEERING,
+                              "static steering at several everted lengths (the growing-robot "
+                              "paper, sec. IV-B)")
 _D = STEERING.params
 
 

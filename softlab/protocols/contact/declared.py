@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -16,7 +16,8 @@ import numpy as np
 from softlab.device.base import rig_has_pusher
 from softlab.errors import BadInput, LimitError
 from softlab.numerics import contact
-from softlab.params import STREAM_RATE, Param
+from softlab.params import Param
+from softlab.params import contact as declared_params
 from softlab.protocols import files as protocol_files
 from softlab.rigs import Rig
 
@@ -38,54 +39,11 @@ SETTLE_STEP_PA = 400.0  # the detector pauses while the pressure changes by more
 SETTLE_S = 2.0          # ... and this long after
 
 
-# --- protocol parameters -------------------------------------------------------------------
-def _pos(unit: str, doc: str, max: float, default: float, section: str, key: str = "") -> Param:
-    return Param(float, default, unit=unit, doc=doc, min=0, min_open=True, max=max,
-                 section=section, key=key)
-
-
+# --- protocol parameters (softlab.params.contact) -------------------------------------------
 #: The contact campaign, declared: each parameter with its default, unit, range and section of
 #: ``protocols/squishy-contact.toml``; [pusher] holds ``discN_depth_m = [min, max]``.
-CONTACT = protocol_files.ProtocolSpec(PROTOCOL, {
-    "rate_hz": replace(STREAM_RATE, default=5.0, max=200, section="campaign",
-                       words="a whole number of Hz from 1 to 200"),
-    "pressures_pa": Param("floats", [6894.757, 10342.136, 13789.514, 17236.893, 20684.271],
-                          unit="Pa", doc="chamber pressures of the campaign", min=0,
-                          min_open=True, max=1e7, min_items=1, max_items=100,
-                          section="campaign"),
-    "discs": Param("ints", [2, 3, 4], unit="1", doc="discs pushed", min=min(contact.DISCS),
-                   max=max(contact.DISCS), min_items=1, max_items=len(contact.DISCS),
-                   section="campaign"),
-    "directions": Param("strings", ["E", "W", "S", "N"], doc="directions pushed from (E, W, "
-                        "S, N)", min_items=1, max_items=4,
-                        check=lambda v: all(k in contact.DIRECTION_ANGLES for k in v),
-                        words="among E, W, S, N", section="campaign"),
-    "trials": Param(int, 10, unit="1", doc="trials per label and pressure", min=1, max=1000,
-                    section="campaign"),
-    "order": Param(("shuffled", "sequential"), "shuffled", doc="labels and trials in a random "
-                   "order at each pressure, or as listed", section="campaign"),
-    "seed": Param(int, 0, unit="1", doc="seed of the order and the depths", min=0,
-                  max=2**63 - 1, section="campaign"),
-    "settle_s": _pos("s", "wait after a pressure change", 3600, 2.0, "timing"),
-    "reference_s": _pos("s", "free-space reference window", 3600, 2.0, "timing"),
-    "before_s": _pos("s", "free window before a push", 3600, 0.6, "timing"),
-    "hold_s": _pos("s", "push held", 3600, 2.4, "timing"),
-    "after_s": _pos("s", "free window after a push", 3600, 1.8, "timing"),
-    "sweep": Param(bool, True, doc="the free-space validation sweep first", section="sweep",
-                   key="enabled"),
-    "sweep_duration_s": _pos("s", "length of the sweep", 86400, 60.0, "sweep", "duration_s"),
-    "sweep_low_pa": _pos("Pa", "lowest pressure of the sweep", 1e7, 6894.757, "sweep",
-                         "low_pa"),
-    "sweep_high_pa": _pos("Pa", "highest pressure of the sweep", 1e7, 20684.271, "sweep",
-                          "high_pa"),
-    "sweep_step_s": _pos("s", "time between the sweep's targets", 3600, 0.2, "sweep",
-                         "step_s"),
-    "sphere_radius_m": _pos("m", "bounding sphere radius (tracker)", 1, 0.008, "detector"),
-    "estimate_sphere_radius_m": _pos("m", "bounding sphere radius (estimated tip)", 1, 0.018,
-                                     "detector"),
-    "operator_timeout_s": _pos("s", "how long to wait for an operator's push", 86400, 30.0,
-                               "operator", "timeout_s"),
-}, "contact campaign of the Squishy robot (Squishy, sec. IV)", free={
+CONTACT = protocol_files.ProtocolSpec(PROTOCOL, declared_params.CONTACT, "contact campaign of "
+                                      "the Squishy robot (Squishy, sec. IV)", free={
     "pusher": Param("floats", unit="m", doc="discN_depth_m = [min, max]: push depths drawn",
                     min=0, min_open=True, max=1, min_items=2, max_items=2,
                     check=lambda v: v[0] <= v[1], words="[min, max] with min <= max"),
