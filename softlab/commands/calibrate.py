@@ -16,8 +16,20 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from softlab.commands.ui import TrackerOpt, input_option, output_option, rig_option
+from softlab.commands.ui import (
+    SetOption,
+    TrackerOpt,
+    input_option,
+    output_option,
+    param_options,
+    protocol_sets,
+    rig_option,
+)
 from softlab.errors import BadInput
+from softlab.params import calibrate as calibrate_params
+
+#: One option per parameter name of the calibration protocols; -p NAME's Params read them.
+CALIBRATE_PARAMS, CALIBRATE_HELPS = calibrate_params.options()
 
 DEFAULT_DRIFT_MM = 1.0
 
@@ -26,18 +38,6 @@ def _mm(value, digits: int = 3) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "—"
     return f"{value * 1000:.{digits}f}"
-
-
-def _overrides(sets: list[str] | None, named: dict[str, Any]) -> dict[str, Any]:
-    from softlab.protocols.calibrate import parse_value
-
-    out = {k: v for k, v in named.items() if v is not None}
-    for item in sets or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise BadInput(f"--set '{item}': expected KEY=VALUE (e.g. --set cycles=4)")
-        out[key.strip()] = parse_value(value.strip())
-    return out
 
 
 def run_calibration(device_url: str, protocol_spec: str, output: Path, *,
@@ -168,6 +168,8 @@ def print_drift(console, drift, old: Path, threshold_m: float) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command()
+    @param_options(CALIBRATE_PARAMS, {"c_max_counts": "--c-max"}, parse=False,
+                   helps=CALIBRATE_HELPS, declared={"material": "--material"})
     def calibrate(
         protocol: Annotated[str, typer.Option(
             "--protocol", "-p", help="Protocol file (protocols/*.toml) or its name, e.g. "
@@ -198,25 +200,11 @@ def register(app: typer.Typer) -> None:
         = False,
         no_wire: Annotated[bool, typer.Option("--no-wire",
                                               help="Do not keep the raw wire traffic.")] = False,
-        cycles: Annotated[int | None, typer.Option(
-            "--cycles", help="Override the protocol's number of cycles.")] = None,
-        steps: Annotated[int | None, typer.Option(
-            "--steps", help="Override N_steps (sperling-cycles).")] = None,
-        c_max: Annotated[float | None, typer.Option(
-            "--c-max", help="Override c_max, counts (sperling-cycles).")] = None,
-        settle: Annotated[float | None, typer.Option(
-            "--settle", help="Override the settling wait, s (sperling-cycles).")] = None,
-        duration: Annotated[float | None, typer.Option(
-            "--duration", help="Override the babbling duration, s (isupport-babbling).")]
-        = None,
-        rate: Annotated[float | None, typer.Option("--rate", help="Override the sample rate, Hz.")]
-        = None,
         material: Annotated[str | None, rig_option(
             "--material", help="I-Support: material curves, 'rig' (Table I) or a file made by "
             "electrolycra-load-unload.")] = None,
-        set_: Annotated[list[str] | None, typer.Option(
-            "--set", help="Override any protocol parameter: KEY=VALUE (TOML value), "
-            "repeatable.")] = None,
+        sets: SetOption = None,
+        named: dict[str, Any] | None = None,
     ) -> None:
         """Run a calibration protocol on a rig, fit its sensors, store the calibration.
 
@@ -240,11 +228,9 @@ def register(app: typer.Typer) -> None:
 
             check_figures(plot, FIGURES, force)
         old = load_calibration(compare) if compare is not None else None
-        named = {"cycles": cycles, "steps": steps, "c_max_counts": c_max, "settle_s": settle,
-                 "duration_s": duration, "rate_hz": rate}
         _proto, outcome = run_calibration(
             device, protocol, output, session=session, rig=rig,
-            overrides=_overrides(set_, named), force=force, wire=not no_wire,
+            overrides={**protocol_sets(sets), **(named or {})}, force=force, wire=not no_wire,
             material=material, tracker=tracker)
         print_result(outcome.result, outcome.session)
         finish_run(outcome.result)

@@ -320,7 +320,7 @@ def protocol_sets(sets: list[str] | None) -> dict[str, str]:
 # (Param.parse: TOML syntax, a list also as 1,2,3) and checked by the same Param. So --set
 # KEY=VALUE and the named option give the same value, and no parameter is declared twice.
 #: Unit suffixes an option's name leaves out (its help says the unit): duration_s is --duration.
-UNIT_SUFFIXES = ("_per_m_s", "_per_m", "_hz", "_pa", "_rad", "_s", "_m")
+UNIT_SUFFIXES = ("_per_m_s", "_m_per_s", "_per_m", "_hz", "_pa", "_rad", "_s", "_m")
 _METAVARS = {int: "<int>", float: "<float>", str: "<str>", "floats": "<floats>",
              "ints": "<ints>", "strings": "<names>", "table": "<table>", "rows": "<rows>",
              "mapping": "<table>"}
@@ -399,7 +399,9 @@ def param_values(table: Mapping[str, Any], options: Mapping[str, str],
 
 def param_options(table: Mapping[str, Any],
                   names: Mapping[str, str | tuple[str, ...]] | None = None, *,
-                  into: str = "named", keep: Mapping[str, Iterable[str]] | None = None):
+                  into: str = "named", keep: Mapping[str, Iterable[str]] | None = None,
+                  declared: Mapping[str, str] | None = None, parse: bool = True,
+                  helps: Mapping[str, str] | None = None):
     """Decorate a command: one named option per Param of ``table``, generated from it.
 
     ``names`` gives an option another name than :func:`option_name`'s (``kp_per_m``:
@@ -409,8 +411,14 @@ def param_options(table: Mapping[str, Any],
     (``--sweep/--no-sweep``) for a true-or-false parameter. An option name declared twice
     fails when the app is built. The decorated command keeps the table and the options
     (``softlab_params``, ``softlab_options``: {parameter: option}) for the help and the tests.
+
+    Where one command runs several protocols (``calibrate -p NAME``), ``parse=False`` hands the
+    texts on unread, for the protocol chosen to read by its own Param (as it reads ``--set``),
+    and ``helps`` gives each option's help. ``declared`` names a parameter whose option the
+    command declares itself (``--material``, a file or a name), checked to be there.
     """
     names = dict(names or {})
+    declared = dict(declared or {})
 
     def decorate(func):
         signature = inspect.signature(func, eval_str=True)
@@ -422,24 +430,31 @@ def param_options(table: Mapping[str, Any],
         kept = [q for q in signature.parameters.values() if q.name != into]
         taken = set().union(*(_option_names(q) for q in kept))
         options: dict[str, str] = {}
+        for key, own in declared.items():
+            if key not in table or own not in taken:
+                raise TypeError(f"{func.__name__}: no option {own} for parameter '{key}'")
+            options[key] = own
         generated = []
         for key, param in table.items():
-            declared = names.get(key) or option_name(key)
-            option, *short = (declared,) if isinstance(declared, str) else declared
+            if key in declared:
+                continue
+            given_name = names.get(key) or option_name(key)
+            option, *short = (given_name,) if isinstance(given_name, str) else given_name
             flag = param.kind is bool
             if {option, *short} & taken or (flag and f"--no-{option[2:]}" in taken):
                 raise TypeError(f"{func.__name__}: option {option} (parameter '{key}') is "
                                 "declared twice")
             taken.update([option, *short])
             options[key] = option
+            text = escape(helps[key]) if helps and key in helps else option_help(param)
             if flag:
-                info = typer.Option(f"{option}/--no-{option[2:]}", help=option_help(param),
+                info = typer.Option(f"{option}/--no-{option[2:]}", help=text,
                                     show_default=False)
                 annotation: Any = Annotated[bool | None, info]
             else:
                 metavar = ("<" + "|".join(str(k) for k in param.kind) + ">"
                            if isinstance(param.kind, tuple) else _METAVARS[param.kind])
-                info = typer.Option(option, *short, help=option_help(param), metavar=metavar,
+                info = typer.Option(option, *short, help=text, metavar=metavar,
                                     show_default=False)
                 annotation = Annotated[str | None, info]
             generated.append(inspect.Parameter(f"param_{key}", inspect.Parameter.KEYWORD_ONLY,
@@ -450,8 +465,9 @@ def param_options(table: Mapping[str, Any],
 
         @functools.wraps(func)
         def command(**kwargs: Any) -> Any:
-            given = {key: kwargs.pop(f"param_{key}") for key in options}
-            kwargs[into] = param_values(table, options, given, keep)
+            given = {key: kwargs.pop(f"param_{key}") for key in options if key not in declared}
+            kwargs[into] = (param_values(table, options, given, keep) if parse
+                            else {k: v for k, v in given.items() if v is not None})
             return func(**kwargs)
 
         command.__signature__ = signature.replace(parameters=exposed)

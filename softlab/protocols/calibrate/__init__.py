@@ -54,6 +54,13 @@ from softlab.numerics.calibration import (
 )
 from softlab.numerics.isupport import OUTPUT_FILTER_HZ
 from softlab.params import Param, parse_value
+from softlab.params.calibrate import (
+    ISUPPORT_PARAMS,
+    PROTOCOL_TABLES,
+    SPERLING_PARAMS,
+    TENSILE_PARAMS,
+    WORKSPACE_PARAMS,
+)
 from softlab.protocols import files as protocol_files
 from softlab.protocols.calibrate.base import (
     MAX_CYCLES,
@@ -71,7 +78,6 @@ from softlab.protocols.calibrate.base import (
     tracker_reference_lengths,
 )
 from softlab.protocols.calibrate.isupport import (
-    ISUPPORT_PARAMS,
     SessionErrors,
     _material_curves,
     analyse_isupport,
@@ -83,8 +89,6 @@ from softlab.protocols.calibrate.isupport import (
 from softlab.protocols.calibrate.sperling import (
     DEFAULT_GROUPS,
     SLACK_MARGIN_M,
-    SPERLING_PARAMS,
-    WORKSPACE_PARAMS,
     analyse_sperling,
     parse_groups,
     sperling_levels,
@@ -94,7 +98,6 @@ from softlab.protocols.calibrate.sperling import (
     workspace_plan,
 )
 from softlab.protocols.calibrate.tensile import (
-    TENSILE_PARAMS,
     analyse_tensile,
     fit_branches,
     tensile_plan,
@@ -213,20 +216,22 @@ def analyse(path: Path, protocol: Protocol) -> tuple[Calibration, dict[str, Any]
 
 # --- the generalization protocol ----------------------------------------------------------
 def _isupport(name: str, title: str) -> ProtocolDef:
-    return _declared(name, ISUPPORT_PARAMS, "isupport", title,
+    return _declared(name, PROTOCOL_TABLES[name], "isupport", title,
                      lambda p, rig: isupport_plan(name, p, rig),
                      lambda rec, p: analyse_isupport(rec, name, p))
 
 
-#: The calibration protocols, declared (``softlab calibrate -p NAME``).
+#: The calibration protocols, declared (``softlab calibrate -p NAME``; their parameters:
+#: softlab.params.calibrate.PROTOCOL_TABLES).
 PROTOCOLS: dict[str, ProtocolDef] = {d.name: d for d in (
-    _declared("sperling-cycles", SPERLING_PARAMS, "tendon",
+    _declared("sperling-cycles", PROTOCOL_TABLES["sperling-cycles"], "tendon",
               "stretch-sensor cycles, 3rd-order fit (Sperling 2018, Alg. 2)", sperling_plan,
               analyse_sperling),
-    _declared("sperling-workspace", WORKSPACE_PARAMS, "tendon",
+    _declared("sperling-workspace", PROTOCOL_TABLES["sperling-workspace"], "tendon",
               "each tendon alone and in pairs: the working space",
               lambda p, rig: workspace_plan(p, rig, len(_tendons(rig))), analyse_sperling),
-    _declared("electrolycra-load-unload", TENSILE_PARAMS, "tensile",
+    _declared("electrolycra-load-unload", PROTOCOL_TABLES["electrolycra-load-unload"],
+              "tensile",
               "cyclic tensile load/unload curves (Maselli et al., Table I)", tensile_plan,
               analyse_tensile),
     _isupport("isupport-pattern1", "I-Support pattern 1 (Maselli et al. §II.C)"),

@@ -18,7 +18,8 @@ from softlab.numerics.calibration import (
     Calibration,
     CalibrationError,
 )
-from softlab.params import STREAM_RATE, Param
+from softlab.params import Param
+from softlab.params import calibrate as declared_params
 from softlab.protocols import files as protocol_files
 from softlab.protocols.runner import (
     RunResult,
@@ -26,22 +27,11 @@ from softlab.protocols.runner import (
 from softlab.rigs import Rig
 
 # --- protocol files -----------------------------------------------------------------------------
-#: Counts are bounded so that no protocol file can ask for an absurd plan (memory, hours).
-MAX_CYCLES = 1000
-
-
-MAX_STEPS = 10_000
-
-
-RATE = STREAM_RATE
-
-
-def _pos(default, unit: str, doc: str, max: float | None = None) -> Param:
-    return Param(float, default, unit=unit, doc=doc, min=0, min_open=True, max=max)
-
-
-def _nonneg(default, unit: str, doc: str, max: float | None = None) -> Param:
-    return Param(float, default, unit=unit, doc=doc, min=0, max=max)
+#: Counts are bounded so that no protocol file can ask for an absurd plan (memory, hours); the
+#: parameters of every calibration protocol are declared in softlab.params.calibrate.
+MAX_CYCLES, MAX_STEPS, RATE = declared_params.MAX_CYCLES, declared_params.MAX_STEPS, \
+    declared_params.RATE
+_pos, _nonneg = declared_params._pos, declared_params._nonneg
 
 
 @dataclass(frozen=True)

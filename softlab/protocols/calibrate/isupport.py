@@ -26,8 +26,8 @@ from softlab.numerics.calibration import (
     quality,
 )
 from softlab.numerics.isupport import OUTPUT_FILTER_HZ, filter_estimate, sample_rate
-from softlab.params import Param
-from softlab.protocols.calibrate.base import MAX_CYCLES, RATE, Recording, _nonneg, _pos, _sensors
+from softlab.params.calibrate import ISUPPORT_PARAMS
+from softlab.protocols.calibrate.base import Recording, _sensors
 from softlab.protocols.runner import (
     Msg,
     acquire,
@@ -37,31 +37,6 @@ from softlab.protocols.runner import (
     stream,
 )
 from softlab.rigs import Rig
-
-ISUPPORT_PARAMS: dict[str, Param] = {
-    "max_pressure_pa": _pos(400000.0, "Pa", "100 % pressure of the patterns", max=1e7),
-    "levels_ratio": Param("floats", [0.5, 1.0, 0.5], unit="1", doc="pattern steps, fractions "
-                          "of the maximum", min=0, max=1, min_items=1, max_items=1000),
-    "holds_s": Param("floats", [2.0, 4.0, 2.0], unit="s", doc="how long each step is held",
-                     min=0, max=3600, min_items=1, max_items=1000),
-    "rest_s": _nonneg(2.0, "s", "rest at 0 after each activation", max=3600),
-    "repeats": Param(int, 3, unit="1", doc="repetitions of the pattern", min=1,
-                     max=MAX_CYCLES),
-    "duration_s": _pos(1200.0, "s", "babbling: length of the random activation", max=86400),
-    "command_rate_hz": _pos(10.0, "Hz", "babbling: command updates per second", max=1000),
-    "command_seed": Param(int, 0, unit="1", doc="babbling: seed of the random commands",
-                          min=0, max=2**63 - 1),
-    "tare_s": _pos(3.0, "s", "rest at the start, giving each strip's R0", max=3600),
-    "rate_hz": RATE,
-    "material": Param(str, "", doc="material curves: a tensile calibration file (required), "
-                      "or 'rig' for Table I"),
-    "dead_band_ratio": _nonneg(0.005, "1", "change of R/R0 that counts as a reversal"),
-    "slack_band_ratio": _nonneg(0.01, "1", "plain strips within this of R0 read as slack"),
-    "filter_numtaps": Param(int, 11, unit="1", doc="FIR taps of the prefilter (1: none)",
-                            min=1, max=1001),
-    "filter_cutoff_ratio": Param(float, 0.1, unit="1", doc="normalized cut-off of the "
-                                 "prefilter", min=0, max=1, min_open=True, max_open=True),
-}
 
 
 def isupport_schedule(name: str, p: Mapping[str, Any]) -> list[tuple[list[float], float]]:

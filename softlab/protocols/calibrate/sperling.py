@@ -21,14 +21,8 @@ from softlab.numerics.calibration import (
     holdout_rmse,
     quality,
 )
-from softlab.params import Param
 from softlab.protocols.calibrate.base import (
-    MAX_CYCLES,
-    MAX_STEPS,
-    RATE,
     Recording,
-    _nonneg,
-    _pos,
     _reference,
     _sensors,
     _tendons,
@@ -43,48 +37,6 @@ from softlab.protocols.runner import (
     stream,
 )
 from softlab.rigs import Rig
-
-SPERLING_PARAMS: dict[str, Param] = {
-    "cycles": Param(int, 5, unit="1", doc="N_cycles: sweeps down and up", min=2,
-                    max=MAX_CYCLES),
-    "steps": Param(int, 10, unit="1", doc="N_steps: steps from c_max to 0", min=1,
-                   max=MAX_STEPS),
-    "c_max_counts": _pos(120.0, "count", "the counter all motors start each cycle from",
-                         max=1e7),
-    "settle_s": _nonneg(3.0, "s", "wait after each step before reading", max=3600),
-    "read_s": _pos(1.0, "s", "reading window at each step (averaged)", max=3600),
-    "rate_hz": RATE,
-    "discard_cycles": Param(int, 1, unit="1", doc="leading cycles left out of the fit "
-                            "(Mullins effect)", min=0, max=MAX_CYCLES),
-    "degree": Param(int, 3, unit="1", doc="polynomial degree of length(resistance)", min=1,
-                    max=9),
-    "monotonic_tolerance_m": _nonneg(1e-4, "m", "largest backward run of a fit tolerated",
-                                     max=1),
-    "min_span_m": _nonneg(1e-3, "m", "a sensor whose reference length spans less never moved",
-                          max=1),
-    "release_at_end": Param(bool, True, doc="move every motor back to 0 at the end"),
-    "sensors": Param("strings", [], doc="sensor channels (default: every resistance channel)",
-                     max_items=64),
-    "reference": Param("table", {}, doc="{sensor: truth channel} (default: length truth by "
-                       "order)"),
-}
-
-
-#: sperling-workspace (workspace_plan, below): each tendon alone, then in pairs.
-WORKSPACE_PARAMS: dict[str, Param] = {
-    **SPERLING_PARAMS,
-    "cycles": Param(int, 2, unit="1", doc="passes over every group (the first is discarded)",
-                    min=2, max=MAX_CYCLES),
-    "steps": Param(int, 6, unit="1", doc="steps from 0 up to c_max (and back)", min=1,
-                   max=MAX_STEPS),
-    "c_max_counts": _pos(170.0, "count", "the counter a group's tendons are pulled to",
-                         max=1e7),
-    "groups": Param("strings", ["1", "2", "3", "1+2", "2+3", "1+3"],
-                    doc="tendons stepped together, one group at a time (1, 2+3, ...)",
-                    min_items=1, max_items=64),
-    "slack_length_m": _nonneg(0.0, "m", "reads of a sensor shorter than this are slack and "
-                              "left out (0: the rig's sensor_rest_length_m + 0.5 mm)", max=10),
-}
 
 
 def sperling_levels(p: Mapping[str, Any]) -> tuple[list[float], list[float]]:

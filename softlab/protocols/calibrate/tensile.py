@@ -23,13 +23,8 @@ from softlab.numerics.calibration import (
     quality,
     zero_phase_lowpass,
 )
-from softlab.params import Param
 from softlab.protocols.calibrate.base import (
-    MAX_CYCLES,
-    RATE,
     Recording,
-    _nonneg,
-    _pos,
     _reference,
     _sensors,
 )
@@ -42,43 +37,6 @@ from softlab.protocols.runner import (
     stream,
 )
 from softlab.rigs import Rig
-
-MM_PER_MIN = 1.0 / 60000.0  # m/s
-
-
-TENSILE_PARAMS: dict[str, Param] = {
-    "speeds_m_per_s": Param("floats", [200 * MM_PER_MIN, 300 * MM_PER_MIN, 400 * MM_PER_MIN,
-                                       500 * MM_PER_MIN], unit="m/s", doc="crosshead speeds",
-                            min=0, min_open=True, max=1.0, min_items=1, max_items=100),
-    "cycles": Param(int, 5, unit="1", doc="cycles per speed", min=2, max=MAX_CYCLES),
-    "max_strain_ratio": Param(float, 0.5, unit="1", doc="peak strain of each cycle", min=0,
-                              min_open=True, max=1.0),
-    "discard_cycles": Param(int, 1, unit="1", doc="leading cycles of each speed left out",
-                            min=0, max=MAX_CYCLES),
-    "rest_s": _pos(2.0, "s", "rest before the first cycle (R0)", max=3600),
-    "rate_hz": RATE,
-    "filter_numtaps": Param(int, 11, unit="1", doc="FIR taps (fir1 order 10; 1: no filter)",
-                            min=1, max=1001),
-    "filter_cutoff_ratio": Param(float, 0.1, unit="1", doc="normalized cut-off (1 = Nyquist)",
-                                 min=0, max=1, min_open=True, max_open=True),
-    "load_degree": Param(int, 4, unit="1", doc="degree of the load curve", min=1, max=9),
-    "unload_degree": Param(int, 0, unit="1", doc="degree of the unload curve; 0: the lowest "
-                           "of 1..4 whose R² reaches unload_min_r2 (Table I's linear where the "
-                           "data are)", min=0, max=9),
-    "unload_min_r2": Param(float, 0.99, unit="1", doc="auto unload degree: the R² to reach",
-                           min=0, min_open=True, max=1),
-    "grid_points_count": Param(int, 101, unit="1", doc="strain grid of the averaged curves",
-                               min=10, max=100_000),
-    "min_slope_ratio": _nonneg(0.05, "1", "|d(R/R0)/d(strain)| below this counts as flat"),
-    "dead_band_ratio": _nonneg(0.005, "1", "change of R/R0 that counts as a reversal"),
-    "monotonic_tolerance_ratio": _nonneg(0.002, "1", "largest backward run (strain) "
-                                         "tolerated"),
-    "length_source": Param(str, "crosshead", doc="the channel giving the specimens' "
-                           "extension"),
-    "sensors": Param("strings", [], doc="specimen channels (default: every resistance "
-                     "channel)", max_items=64),
-    "reference": Param("table", {}, doc="{sensor: truth channel} (default: the length truth)"),
-}
 
 
 def tensile_plan(p: Mapping[str, Any], rig: Rig) -> Iterator[Msg]:
