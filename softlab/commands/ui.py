@@ -409,8 +409,9 @@ def param_options(table: Mapping[str, Any],
     options given, read and checked (:func:`param_values`), as ``{parameter: value}`` in its
     parameter ``into``; a flag
     (``--sweep/--no-sweep``) for a true-or-false parameter. An option name declared twice
-    fails when the app is built. The decorated command keeps the table and the options
-    (``softlab_params``, ``softlab_options``: {parameter: option}) for the help and the tests.
+    fails when the app is built. The decorated command keeps the table, the options
+    (``softlab_params``, ``softlab_options``: {parameter: option}) and how it reads them
+    (``softlab_read``) for the help and the tests.
 
     Where one command runs several protocols (``calibrate -p NAME``), ``parse=False`` hands the
     texts on unread, for the protocol chosen to read by its own Param (as it reads ``--set``),
@@ -463,17 +464,23 @@ def param_options(table: Mapping[str, Any],
         exposed = [q.replace(kind=inspect.Parameter.KEYWORD_ONLY)
                    for q in [*kept[:at], *generated, *kept[at:]]]
 
+        def read(given: Mapping[str, Any]) -> dict[str, Any]:
+            """The options' values as the command receives them in ``into``."""
+            if parse:
+                return param_values(table, options, given, keep)
+            return {k: v for k, v in given.items() if v is not None}
+
         @functools.wraps(func)
         def command(**kwargs: Any) -> Any:
-            given = {key: kwargs.pop(f"param_{key}") for key in options if key not in declared}
-            kwargs[into] = (param_values(table, options, given, keep) if parse
-                            else {k: v for k, v in given.items() if v is not None})
+            kwargs[into] = read({key: kwargs.pop(f"param_{key}") for key in options
+                                 if key not in declared})
             return func(**kwargs)
 
         command.__signature__ = signature.replace(parameters=exposed)
         command.__annotations__ = {q.name: q.annotation for q in exposed}
         command.softlab_params = table
         command.softlab_options = options
+        command.softlab_read = read
         return command
 
     return decorate
