@@ -299,6 +299,22 @@ def test_control_options_end_in_exit_0_2_or_3(option, value):
     _check_cli(code, err)
     if value in ("nan", "inf", "-inf", "x"):  # never a gain, a step, a time or a rate
         assert code == 2 and not written, (option, value, code, err)
+    if _refused_by_declaration(option, value):  # -1 for a gain, 0 s, 1e300 Hz: out of range
+        assert code == 2 and not written and f"'{option}'" in err, (option, value, code, err)
+
+
+def _refused_by_declaration(option: str, value: str) -> bool:
+    """Whether the control protocol's declaration of ``option`` refuses ``value``."""
+    from softlab.errors import BadInput
+    from softlab.params.control import GAINS, TARGET
+
+    param = {"--kp": GAINS["kp_per_m"], "--ki": GAINS["ki_per_m_s"], "--rate": GAINS["rate_hz"],
+             "--step": TARGET["step_m"], "--duration": TARGET["duration_s"]}[option]
+    try:
+        param.parse(value, option)
+    except BadInput:
+        return True
+    return False
 
 
 # --- crashed files: whatever inspect reads, replay:// replays -----------------------------------
