@@ -418,6 +418,34 @@ class PartialOutput:
             os.close(self.fd)
             self.fd = None
 
+    def reserve(self, nbytes: int) -> None:
+        """Allocate ``nbytes`` beyond the file's current end now (``posix_fallocate``): a disk
+        (or a file-size limit) without that room is a one-line DiskFull before a library meets
+        a failed write half-way; a file system without fallocate is written unguarded. An HDF5
+        file gives back what it did not use with :meth:`trim_hdf5`."""
+        if self.fd is None or nbytes <= 0:
+            return
+        size = os.fstat(self.fd).st_size
+        try:
+            os.posix_fallocate(self.fd, size, int(nbytes))
+        except OSError as exc:
+            if exc.errno in _NO_ROOM:
+                raise DiskFull(f"the disk is full: no room for the {int(nbytes):,} bytes "
+                               f"'{self.target}' needs (nothing was published)") from None
+
+    def trim_hdf5(self) -> None:
+        """Give back the space reserved beyond an HDF5 file's end (its superblock's EOF)."""
+        if self.fd is None:
+            return
+        with contextlib.suppress(OSError):
+            head = os.pread(self.fd, 48, 0)
+            # Superblock version 0 (the earliest format, which the store writes): the
+            # end-of-file address is the third 8-byte address, at offset 40.
+            if head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] == 0 and head[13] == 8:
+                end = int.from_bytes(head[40:48], "little")
+                if 0 < end <= os.fstat(self.fd).st_size:
+                    os.ftruncate(self.fd, end)
+
 
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, *, force: bool = False,
@@ -838,16 +866,8 @@ class SessionWriter:
 
     def _trim(self) -> None:
         """Give back the space reserved beyond the file's end (its superblock's EOF address)."""
-        if self._out.fd is None or not self._reserved_to:
-            return
-        with contextlib.suppress(OSError):
-            head = os.pread(self._out.fd, 48, 0)
-            # Superblock version 0 (the earliest format, which this writer uses): the
-            # end-of-file address is the third 8-byte address, at offset 40.
-            if head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] == 0 and head[13] == 8:
-                end = int.from_bytes(head[40:48], "little")
-                if 0 < end <= os.fstat(self._out.fd).st_size:
-                    os.ftruncate(self._out.fd, end)
+        if self._reserved_to:
+            self._out.trim_hdf5()
 
     def __del__(self) -> None:
         # A writer dropped without close() (an error between creation and the run): close it

@@ -36,10 +36,15 @@ def _utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+#: Bytes reserved beyond each model's datasets, for HDF5's own records (headers, attributes).
+RESERVE_BYTES = 1 << 16
+
+
 class _OutputWriter:
     """A copy of the input at ``output`` with ``estimates/<model>/`` groups, filled block by
-    block; written to the output's partial file (the store's one mechanism: created
-    exclusively, locked, renamed into place by :meth:`close`)."""
+    block; written to the output's partial file through the store (:class:`PartialOutput`:
+    created exclusively, locked, each model's room reserved before HDF5 writes it, renamed
+    into place by :meth:`close`)."""
 
     def __init__(self, input_path: Path, output: Path, calibration, force: bool):
         self.input_path, self.output, self.calibration = input_path, output, calibration
@@ -65,6 +70,11 @@ class _OutputWriter:
 
     def put(self, model: str, lo: int, hi: int, est: Estimate, n: int) -> None:
         if lo == 0:
+            # Every value of this model's datasets (tip, points, flags, params), 8 bytes each:
+            # a full disk is one line now, not a failed HDF5 write half-way through.
+            values = 3 + (int(np.prod(est.points.shape[1:])) if est.points is not None else 0) \
+                + 1 + len(est.params)
+            self._out.reserve(8 * n * values + RESERVE_BYTES)
             if model in self.group:
                 del self.group[model]
             g = self.group.create_group(model)
@@ -104,6 +114,7 @@ class _OutputWriter:
         except (OSError, RuntimeError) as exc:
             self.abort()
             raise SessionFileError(f"cannot write '{self.output}': {exc}") from None
+        self._out.trim_hdf5()
         self._out.commit()
 
     def abort(self) -> None:
