@@ -30,6 +30,7 @@ from softlab.device import open_device
 from softlab.estimators.discs import disc_errors, estimate
 from softlab.numerics import contact
 from softlab.protocols import contact as pc
+from softlab.protocols.session import phase_windows
 from softlab.store import SessionReader
 
 PAPER_ERRORS_CM = {"disc2": 0.174, "disc3": 0.227, "disc4": 0.237}
@@ -55,7 +56,7 @@ def photocell_detection(path, params, radii):
     t, pressure = s["t"], s["chamber_pressure"]
     reference = np.zeros(len(t), bool)
     levels = []
-    for start, end, info in pc._windows(phases, "reference"):
+    for start, end, info in phase_windows(events, "reference", info=True):
         reference |= (t >= start) & (t < end)
         levels.append(info["pressure_pa"])
     windows = pc.trial_windows(phases, "pusher")

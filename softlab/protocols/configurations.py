@@ -58,7 +58,7 @@ from softlab.protocols.runner import (
     stop_stream,
     stream,
 )
-from softlab.protocols.session import create_session, phase_windows
+from softlab.protocols.session import create_session
 from softlab.rigs import Rig
 
 KIND = "configurations"
@@ -194,12 +194,7 @@ def run(device: Device, spec: ConfigurationsSpec, output: str | os.PathLike,
     return Runner(device, session, subscribers).run(steps)
 
 
-def hold_windows(events: list[tuple[float, str, dict]]) -> list[tuple[float, float, int]]:
-    """(start_s, stop_s, index) of every ``configuration`` phase in a session's events."""
-    return phase_windows(events, "configuration")
-
-
-__all__ = ["ConfigurationsSpec", "check_limits", "draw_efforts", "hold_windows", "load_spec",
+__all__ = ["ConfigurationsSpec", "check_limits", "draw_efforts", "load_spec",
            "plan", "prepare", "run"]
 
 

@@ -73,14 +73,17 @@ def create_session(device: Device, path: str | os.PathLike, protocol: str,
     return writer
 
 
-def phase_windows(events: list[tuple[float, str, dict]], name: str
-                  ) -> list[tuple[float, float, int]]:
+def phase_windows(events: list[tuple[float, str, dict]], name: str, info: bool = False
+                  ) -> list[tuple[float, float, Any]]:
     """(start_s, stop_s, index) of every phase ``name`` in a session's events (its ``index``
-    field, else its order). A window ends at the next phase (or the stop record, or never)."""
-    marks = [(t, kind, info) for t, kind, info in events if kind in ("phase", "stop")]
-    windows = []
-    for i, (t, kind, info) in enumerate(marks):
-        if kind == "phase" and info.get("name") == name:
+    field, else its order); with ``info``, (start_s, stop_s, the phase's fields). A window ends
+    at the next phase (or the stop record, or never). The one reader of phase windows: the
+    configurations' holds, the contact campaign's references, the I-Support patterns."""
+    marks = [(t, kind, fields) for t, kind, fields in events if kind in ("phase", "stop")]
+    windows: list[tuple[float, float, Any]] = []
+    for i, (t, kind, fields) in enumerate(marks):
+        if kind == "phase" and fields.get("name") == name:
             stop = marks[i + 1][0] if i + 1 < len(marks) else math.inf
-            windows.append((t, stop, int(info.get("index", len(windows)))))
+            windows.append((t, stop, fields if info else int(fields.get("index",
+                                                                        len(windows)))))
     return windows

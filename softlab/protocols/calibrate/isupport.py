@@ -36,6 +36,7 @@ from softlab.protocols.runner import (
     stop_stream,
     stream,
 )
+from softlab.protocols.session import phase_windows
 from softlab.rigs import Rig
 
 
@@ -199,14 +200,11 @@ def analyse_isupport(rec: Recording, name: str, p: Mapping[str, Any]
 # generalization protocol records a calibration pattern and test patterns and scores both ways.
 def repeat_windows(events, params: dict[str, Any]) -> list[tuple[float, float]]:
     """(start_s, stop_s) of each repeat of an I-Support pattern session (one for babbling)."""
-    phases = [(t, info) for t, kind, info in events if kind == "phase"]
-    starts = [t for t, info in phases if info.get("name") == "pattern"]
-    if not starts:
+    patterns = phase_windows(events, "pattern")
+    if not patterns:
         raise BadInput("the session has no 'pattern' phase: record it with softlab calibrate "
                        "-p isupport-pattern1 (or -pattern2, -babbling)")
-    start = starts[0]
-    later = [t for t, _ in phases if t > start]
-    end = min(later) if later else math.inf
+    start, end, _ = patterns[0]
     name = str(params.get("protocol", ""))
     if name not in ("isupport-pattern1", "isupport-pattern2"):
         return [(start, end)]

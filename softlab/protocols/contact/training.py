@@ -28,6 +28,7 @@ from softlab.protocols.contact.declared import (
     tip_positions,
     tracker_columns,
 )
+from softlab.protocols.session import phase_windows
 from softlab.rigs import Rig
 from softlab.store import SessionReader
 
@@ -54,16 +55,6 @@ class Campaign:
 
 def _phases(events) -> list[tuple[float, dict]]:
     return [(t, info) for t, kind, info in events if kind == "phase" and "name" in info]
-
-
-def _windows(phases, name: str) -> list[tuple[float, float, dict]]:
-    """(start, end, info) of each phase ``name``: it lasts until the next phase event."""
-    out = []
-    for k, (t, info) in enumerate(phases):
-        if info.get("name") == name:
-            end = phases[k + 1][0] if k + 1 < len(phases) else math.inf
-            out.append((t, end, info))
-    return out
 
 
 def trial_windows(phases, mode: str) -> list[tuple[int, float, float, dict]]:
@@ -146,7 +137,7 @@ def load_campaign(paths: Iterable[str | os.PathLike]) -> Campaign:
         radii = {"tracker": float(params.get("sphere_radius_m", default.sphere_radius_m)),
                  "estimate": float(params.get("estimate_sphere_radius_m",
                                               default.estimate_sphere_radius_m))}
-        refs = _windows(phases, "reference")
+        refs = phase_windows(events, "reference", info=True)
         if not refs:
             raise BadInput(f"'{path}' has no free-space reference: not a complete campaign "
                            "(was it recorded with --sweep-only?)")
