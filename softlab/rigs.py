@@ -240,7 +240,16 @@ def _number_rule(key: str) -> Param:
 
 
 class _Validator:
-    """Walks one parsed TOML document through the schema; errors name file and key."""
+    """Walks one parsed TOML document through the schema; errors name file and key.
+
+    Not the protocol loader (:func:`softlab.protocols.files.load`), on purpose: a rig is data
+    every layer reads, the device and the simulators included, so this module cannot import
+    the protocol layer, which sits above it (``tests/test_layers.py``); and a rig file is not a
+    protocol file: no ``protocol`` header, no overrides, but arrays of channel and actuator
+    tables, conversions chosen by their ``type``, and free tables whose keys carry their unit
+    (``length_m``), with a typo check against the built-in rigs. Every scalar is still checked
+    by the one schema, :meth:`softlab.params.Param.coerce`, as a protocol file's are.
+    """
 
     def __init__(self, source: str):
         self.source = source
