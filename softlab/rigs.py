@@ -245,11 +245,11 @@ class _Validator:
     Not the protocol loader (:func:`softlab.protocols.files.load`), on purpose: a rig is data
     every layer reads, the device and the simulators included, so this module does not import
     the protocol layer, which sits above it (and imports this module: ``package_dir``); and a
-    rig file is not a
-    protocol file: no ``protocol`` header, no overrides, but arrays of channel and actuator
-    tables, conversions chosen by their ``type``, and free tables whose keys carry their unit
-    (``length_m``), with a typo check against the built-in rigs. Every scalar is still checked
-    by the one schema, :meth:`softlab.params.Param.coerce`, as a protocol file's are.
+    rig file is not a protocol file: no ``protocol`` header, no overrides, but arrays of
+    channel and actuator tables, conversions chosen by their ``type``, and free tables whose
+    keys carry their unit (``length_m``), with a typo check against the built-in rigs. Every
+    scalar is still checked by the one schema, :meth:`softlab.params.Param.coerce`, as a
+    protocol file's are.
     """
 
     def __init__(self, source: str):
