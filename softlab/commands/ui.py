@@ -336,23 +336,9 @@ def option_name(key: str) -> str:
     return "--" + base.replace("_", "-")
 
 
-def _value_words(value: Any) -> str:
-    """A default as a person types it (TOML): 0.5, true, [1, 2], "E"."""
-    if value is None:
-        return "none"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return f'"{value}"'
-    if isinstance(value, float):
-        return f"{value:g}"
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_value_words(v) for v in value) + "]"
-    return str(value)
-
-
 def option_help(param: Any) -> str:
     """The help of a parameter's option: meaning, unit, range, default (from its Param)."""
+    from softlab.params import value_words
     bits = [param.doc[:1].upper() + param.doc[1:]] if param.doc else []
     if param.unit:
         bits.append(f"unit {param.unit}")
@@ -363,7 +349,7 @@ def option_help(param: Any) -> str:
     if isinstance(param.kind, tuple):
         bits.append("one of " + ", ".join(str(k) for k in param.kind))
     bits.append("default: the protocol file's" if param.required
-                else f"default {_value_words(param.default)}")
+                else f"default {value_words(param.default)}")
     return escape("; ".join(bits) + ".")
 
 

@@ -235,6 +235,23 @@ def _shown(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+def value_words(value: Any) -> str:
+    """A value as a person types it (TOML): 0.5, true, [1, 2], "E"; None is ``none``."""
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, float):
+        return _number_text(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(value_words(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {value_words(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
 def parse_value(text: str) -> Any:
     """A value in TOML syntax (``3``, ``0.5``, ``true``, ``[1, 2]``, ``nan``), else the string."""
     try:
@@ -304,4 +321,5 @@ def check(value: Any, param: Param, name: str) -> Any:
     return param.coerce(value, f"option '{name}'")
 
 
-__all__ = ["Param", "REQUIRED", "STREAM_RATE", "validate", "parse_texts", "parse_value", "check"]
+__all__ = ["Param", "REQUIRED", "STREAM_RATE", "validate", "parse_texts", "parse_value", "check",
+           "value_words"]

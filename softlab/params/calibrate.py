@@ -6,7 +6,7 @@ table of every calibration protocol, :func:`options` the command's one option pe
 
 from __future__ import annotations
 
-from softlab.params import STREAM_RATE, Param
+from softlab.params import STREAM_RATE, Param, value_words
 
 #: Counts are bounded so that no protocol file can ask for an absurd plan (memory, hours).
 MAX_CYCLES = 1000
@@ -165,22 +165,8 @@ def options() -> tuple[dict[str, Param], dict[str, str]]:
             used = "every protocol"
         else:
             used = ", ".join(dict.fromkeys(where[key]))
-        default = (f"default {_words(param.default)}" if len(defaults) <= 1 else "default: "
-                   + ", ".join(f"{n} {_words(PROTOCOL_TABLES[n][key].default)}"
+        default = (f"default {value_words(param.default)}" if len(defaults) <= 1 else "default: "
+                   + ", ".join(f"{n} {value_words(PROTOCOL_TABLES[n][key].default)}"
                                for n in where[key]))
         helps[key] = f"{doc}{unit}; {used}; {default}."
     return table, helps
-
-
-def _words(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return f"{value:g}"
-    if isinstance(value, str):
-        return f'"{value}"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_words(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{}" if not value else str(value)
-    return str(value)
