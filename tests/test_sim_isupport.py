@@ -134,3 +134,47 @@ def test_pattern_schedules_follow_the_paper():
     assert len(babble) == 50 and all(hold == 0.1 for _, hold in babble)
     values = np.array([s for s, _ in babble])
     assert values.min() >= 0 and values.max() <= P_MAX and len(np.unique(values)) > 100
+
+
+def test_the_units_strips_sit_where_the_plant_says_not_where_the_rig_file_says():
+    # Unit 3's strips (rest length, angle, radius) differ from the rig file's within its unit_*
+    # sizes; the truth path is the surface curve at the unit's own offset: its length measured
+    # here as the polyline of that curve, each rod segment cut in ten (exact points of the
+    # piecewise-constant curvature), against the rig's nominal offset.
+    from softlab.device.sim.isupport import STRIP_UNIT_ERRORS, strip_unit_errors
+    from softlab.device.sim.squishy import integrate_backbone
+
+    (one,), plant = _hold([[P_MAX, 0, 0]], 2.0, "sim://isupport?seed=1&unit=3&clock=virtual")
+    strips = [c for c in RIG.channels if c.kind == "resistance"]
+    errors = strip_unit_errors(RIG, 3, len(strips))
+    g = RIG.geometry
+    for name, size in STRIP_UNIT_ERRORS.items():
+        assert np.all(np.abs(errors[name]) <= g[size]) and np.max(np.abs(errors[name])) > 0.2 * \
+            g[size]
+    table = plant.describe()
+    nominal_angle = np.array([c.angle_rad for c in strips])
+    np.testing.assert_allclose(table["strip angle"][0], nominal_angle)
+    np.testing.assert_allclose(table["strip angle"][1], nominal_angle + errors["angle"])
+    np.testing.assert_allclose(table["strip rest length"][1] - table["strip rest length"][0],
+                               errors["rest"])
+    assert RIG.channel("plain_strip1").angle_rad == nominal_angle[0]  # the estimators' value
+    u, stretch, _, _, _ = plant.shape(np.array([[P_MAX, 0.0, 0.0]]), plant._guess)
+    fine = np.repeat(u, 10, axis=1)
+    frames, points = integrate_backbone(fine, np.eye(3)[None], plant.module.length / fine.shape[1])
+    points = points * stretch[:, None, None]
+
+    def polyline(angle, radius):
+        offset = radius * np.array([np.cos(angle), np.sin(angle), 0.0])
+        curve = points[0] + frames[0] @ offset
+        return np.sum(np.linalg.norm(np.diff(curve, axis=0), axis=1))
+
+    moved = 0.0
+    for j, c in enumerate(strips):
+        ours = polyline(table["strip angle"][1][j], table["strip radius"][1][j])
+        truth = one[c.name.replace("strip", "strip_length")][-1]
+        assert truth == pytest.approx(ours, abs=2e-6)
+        moved = max(moved, abs(truth - polyline(nominal_angle[j], c.radius_m)))
+    assert moved > 2e-4                      # the unit's attachment moves a bent strip's path
+    # noise=0 is the ideal unit
+    ideal = _hold([[0, 0, 0]], 0.1, "sim://isupport?unit=3&clock=virtual&noise=0")[1]
+    np.testing.assert_array_equal(ideal.strip_angles, nominal_angle)

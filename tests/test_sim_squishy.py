@@ -260,13 +260,62 @@ def test_photocell_light_falls_as_the_inverse_square_with_cosine_emission_and_in
 
 
 def test_photocell_voltage_falls_with_the_leds_distance_on_the_simulated_robot():
+    # On a nearly straight body (the direct ray inside the bore; on the bent robot the wall
+    # blocks it, below) the cap 2 cm further along its axis reads less light.
     plant = Squishy(RIG, np.random.default_rng(0), noise=0.0)
     p = np.full(2, P0)
-    frames, points, dents = plant.shape(p, np.zeros(2), None)
+    frames, points = planar_backbone(np.full((2, SEGMENTS), 0.5), np.zeros(2), plant.step)
     points = points.copy()
     points[1, -1] += 0.02 * frames[1, -1, :, 2]          # the cap 2 cm further along its axis
-    v = plant.photocells(p, p, frames, points, dents, None, np.zeros((2, 5)))
+    v = plant.photocells(p, p, frames, points, np.zeros(2), None, np.zeros((2, 5)))
     assert np.all(v[1] < v[0])
+
+
+def _arc(kappa, length, segments):
+    """A planar arc bending toward +x: points (1, N + 1, 3) of its backbone."""
+    phi = np.linspace(0.0, kappa * length, segments + 1)
+    return np.column_stack([(1.0 - np.cos(phi)) / kappa, np.zeros_like(phi),
+                            np.sin(phi) / kappa])[None]
+
+
+def test_the_direct_ray_passes_a_straight_bore_and_is_blocked_where_the_chord_leaves_it():
+    from softlab.device.sim.squishy import RAY_SAMPLES, ray_clearance, visibility
+
+    bore = np.array([0.025])
+    # straight: the ray from the base's centre to a cell 15 mm off the cap's centre is at most
+    # 15 mm x t from the axis, t = 15/16 at the last of the 15 points tested
+    straight = np.column_stack([np.zeros(25), np.zeros(25), np.linspace(0, L, 25)])[None]
+    cell = np.array([[[0.015, 0.0, L]]])
+    clear = ray_clearance(straight, bore, np.zeros(3), cell)
+    assert RAY_SAMPLES == 15
+    assert clear[0, 0] == pytest.approx(0.025 - 0.015 * 15 / 16, abs=1e-12)
+    assert visibility(clear)[0, 0] == 1.0
+    # an arc of radius R over the body's length: the chord from base to tip is farthest from
+    # the arc at its middle, by the sagitta R (1 - cos(phi / 2)) (a fine polyline of the arc)
+    for radius, passes in ((1.0, True), (0.14, False)):
+        arc = _arc(1.0 / radius, L, 240)
+        sagitta = radius * (1.0 - math.cos(0.5 * L / radius))
+        clear = ray_clearance(arc, bore, np.zeros(3), arc[:, -1:])
+        assert clear[0, 0] == pytest.approx(0.025 - sagitta, abs=1e-6)
+        assert visibility(clear)[0, 0] == (1.0 if passes else 0.0)
+    assert 0.14 * (1 - math.cos(0.5 * L / 0.14)) > 0.045   # 46.7 mm against a 25 mm bore
+
+
+def test_the_bent_robots_cells_see_only_the_bores_diffuse_light_and_the_room():
+    # At 1 and 3 psi the body is bent 84-96 deg: every direct ray runs through the wall, so
+    # each cell reads the diffuse light D (d0 / D_wall)^2 plus the ambient light, x its gain.
+    plant = Squishy(RIG, np.random.default_rng(0), noise=0.0)
+    p = np.array([P0, PMAX])
+    frames, points, dents = plant.shape(p, np.zeros(2), None)
+    v = plant.photocells(p, p, frames, points, dents, None, np.zeros((2, 5)))
+    light = plant.light
+    lux = light.diffuse * (plant.d0 / plant.diameter(p)) ** 2 * (
+        1.0 - light.leak * (plant.diameter(p) / plant.d0 - 1.0)) + light.ambient
+    expected = plant._loglux_to_volts(np.log(lux[:, None] * plant.cell_gain))
+    np.testing.assert_allclose(v, expected, rtol=1e-12)
+    # the same cap on a straight body gets the direct light as well
+    straight = planar_backbone(np.full((2, SEGMENTS), 1e-3), np.zeros(2), plant.step)
+    assert np.all(plant.photocells(p, p, *straight, dents, None, np.zeros((2, 5))) > 1.2 * v)
 
 
 def test_the_free_body_is_an_arc_without_weight_and_twist_and_pressure_straightens_it():

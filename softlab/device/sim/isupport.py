@@ -20,7 +20,9 @@ the samples of a batch):
    force -> shape, warm-started from the previous batch. Its own weight bends and stretches the
    module, so the shape is not a constant-curvature arc.
 4. **Strips.** Each strip's path is the surface curve at its angle and radius:
-   ``int ((1 + e) + u_x y - u_y x) ds``. Its strain ``path / rest_length - 1`` (plain strips
+   ``int ((1 + e) + u_x y - u_y x) ds``, at the unit's own angle and radius and from its own
+   rest length (each within the rig's ``unit_*`` sizes of the rig file's, drawn from ``unit``:
+   :func:`strip_unit_errors`; the estimators read the rig file's). Its strain ``path / rest_length - 1`` (plain strips
    rest at the module's length, pre-stretched ones at ``prestretched_rest_length_m``) is clipped
    at 0: a strip whose path is shorter than its rest length is slack and reads as unstrained.
    The resistance follows the simulated Electrolycra of :mod:`softlab.device.sim.tensile`, then
@@ -64,6 +66,20 @@ def mckibben_force(pressure, contraction, radius, braid_angle):
     return np.pi * radius**2 * pressure * (a * (1.0 - contraction) ** 2 - b)
 
 
+#: A unit's strip errors: name -> the rig's size key (uniform in +- the size; 0 when absent).
+STRIP_UNIT_ERRORS = {"rest": "unit_placement_error_m", "angle": "unit_angle_error_rad",
+                     "radius": "unit_radius_error_ratio"}
+
+
+def strip_unit_errors(rig: Rig, unit: int, m: int, noise: float = 1.0) -> dict[str, np.ndarray]:
+    """One unit's strip errors (m each: rest length m, angle rad, radius ratio), uniform in +-
+    the rig's ``unit_*`` sizes, drawn from the unit number (not the noise seed), x ``noise``."""
+    rng = np.random.default_rng([unit, 0x15A1])
+    g = rig.geometry
+    return {name: rng.uniform(-1.0, 1.0, m) * float(g.get(size, 0.0)) * float(noise)
+            for name, size in STRIP_UNIT_ERRORS.items()}
+
+
 @dataclass(frozen=True)
 class Module:
     length: float
@@ -92,17 +108,29 @@ class ISupport(Plant):
         self.tau = np.array([float(a.parameter("time_constant_s")) for a in acts])
         self.extension = np.array([float(a.parameter("extension_m")) for a in acts])
         self.p_max = np.array([a.limits["pressure_pa"][1] for a in acts])
-        self.strip_angles = np.array([c.angle_rad for c in strips])
-        self.strip_radius = np.array([c.radius_m for c in strips])
+        nominal_angles = np.array([c.angle_rad for c in strips])
+        nominal_radius = np.array([c.radius_m for c in strips])
         plain = float(g.get("plain_rest_length_m", self.length0))
         pre = float(rig.geometry_value("prestretched_rest_length_m"))
-        self.rest = np.array([pre if c.name.startswith("prestretched") else plain
-                              for c in strips])
+        nominal_rest = np.array([pre if c.name.startswith("prestretched") else plain
+                                 for c in strips])
+        # The unit's strips are not exactly where the rig file says (which the estimators
+        # read): each one's rest length, angle and radius (attachment) within the rig's unit_*
+        # sizes, drawn from the unit, x noise (docs/simulators.md).
+        errors = strip_unit_errors(rig, unit, len(strips), noise)
+        self.strip_angles = nominal_angles + errors["angle"]
+        self.strip_radius = nominal_radius * (1.0 + errors["radius"])
+        self.rest = nominal_rest + errors["rest"]
         self.conversions = [c.conversion for c in strips]
-        nominal = float(rig.geometry_value("strip_resistance_ohm_per_m")) * self.rest
+        nominal = float(rig.geometry_value("strip_resistance_ohm_per_m")) * nominal_rest
         gain, self.r0 = unit_constants(unit, 0x15A0, len(strips), nominal)
-        self.unit_constants = {"strip strain gain": (np.ones(len(strips)), gain, "ratio"),
-                               "strip R0": (np.asarray(nominal, float), self.r0, "ohm")}
+        self.unit_constants = {
+            "strip strain gain": (np.ones(len(strips)), gain, "ratio"),
+            "strip R0": (np.asarray(nominal, float), self.r0, "ohm"),
+            "strip rest length": (nominal_rest, self.rest, "m"),
+            "strip angle": (nominal_angles, self.strip_angles, "rad"),
+            "strip radius": (nominal_radius, self.strip_radius, "m"),
+        }
         self.material = Electrolycra(Material.from_geometry(rig.geometry), gain)
         modulus = float(g["module_modulus_pa"]) * float(g["module_section_fraction_ratio"])
         diameter = float(g["diameter_m"])

@@ -25,7 +25,9 @@ Chain, per sample (vectorized over the samples of a batch):
    the deformed curvature. Each label thus moves the tip and tilts it in its own way.
 4. **Light** (:meth:`Squishy.photocells`, not eqs 5-10). The LED at the base (a little off the
    disc's centre and tilted, per unit) lights each photocell on the cap directly (inverse square
-   of the distance, ``cos^m`` of the emission angle, cosine of the incidence on the cell), plus
+   of the distance, ``cos^m`` of the emission angle, cosine of the incidence on the cell) where
+   the straight ray stays inside the bore (:func:`ray_clearance`: the opaque wall blocks it
+   once the bent body's backbone is farther from the ray than the bore's radius), plus
    the bore's diffuse reflection (its lit wall follows the lagging wall diameter: the transient
    lags of the paper's Fig. 6), less what leaks through the swelling wall, plus ambient light;
    the LED and each cell drift (random walks), each cell has its own sensitivity. A push shades
@@ -106,6 +108,12 @@ YAW_RANDOM_WALK_RAD = math.radians(0.02)  # per sqrt(s)
 YAW_HEADING_RAD = 0.35     # the robot's xz plane seen from magnetic north (assumed)
 PRESSURE_NOISE_LSB = 0.5
 TRUTH_RATE_HZ = 5.0
+# The direct LED-to-photocell ray is blocked where it leaves the bore (the opaque wall): it is
+# tested at RAY_SAMPLES points, and passes fully with RAY_PENUMBRA_M / 2 of clearance, not at
+# all as deep in the wall (the 5 mm LED and the 5 mm GL5528 are not points; assumed).
+RAY_SAMPLES = 15
+RAY_PENUMBRA_M = 0.005
+RAY_BLOCK = 256            # samples per block of the ray test
 
 
 def _hat(w):
@@ -290,6 +298,14 @@ class Light:
     leak: float                # light lost through the wall per unit relative swelling
 
 
+def cell_positions(light: Light, cell_angles, frames, points):
+    """The photocells on the cap's inner face (n, 4, 3), m: the cap frames (n, 3, 3), centres
+    (n, 3)."""
+    ring = np.cos(cell_angles)[None, :, None] * frames[:, None, :, 0] + np.sin(
+        cell_angles)[None, :, None] * frames[:, None, :, 1]
+    return points[:, None, :] + light.ring_radius * ring
+
+
 def illuminance(light: Light, led_pos, led_axis, cell_angles, frames, points):
     """Direct light on each photocell from the LED, / reference lux: shape (n, 4).
 
@@ -297,14 +313,45 @@ def illuminance(light: Light, led_pos, led_axis, cell_angles, frames, points):
     of the incidence on the cell (facing back down the bore); 0 where either cosine is negative.
     led_pos (3,), led_axis (3,): the LED in the base frame; frames (n, 3, 3), points (n, 3): cap.
     """
-    ring = np.cos(cell_angles)[None, :, None] * frames[:, None, :, 0] + np.sin(
-        cell_angles)[None, :, None] * frames[:, None, :, 1]
-    cells = points[:, None, :] + light.ring_radius * ring            # (n, 4, 3)
+    cells = cell_positions(light, cell_angles, frames, points)       # (n, 4, 3)
     ray = cells - led_pos
     distance = np.linalg.norm(ray, axis=-1)
     emit = np.clip(ray @ led_axis / distance, 0.0, None)
     accept = np.clip(np.einsum("nci,ni->nc", ray, frames[:, :, 2]) / distance, 0.0, None)
     return (light.reference_distance / distance) ** 2 * emit**light.exponent * accept
+
+
+def ray_clearance(points, bore_radius, start, ends, samples: int = RAY_SAMPLES):
+    """How far the straight rays from ``start`` to ``ends`` stay inside the bore, m: (n, k).
+
+    The bore is the tube of radius ``bore_radius`` (n,) about the backbone polyline ``points``
+    (n, N + 1, 3); a ray's clearance is the least, over ``samples`` points evenly along it
+    (its ends excluded), of the bore radius less the point's distance to the backbone. Negative:
+    the ray runs through the wall. start (3,) or (n, 3); ends (n, k, 3).
+    """
+    start = np.broadcast_to(np.asarray(start, dtype=float), (len(points), 3))
+    if len(points) > RAY_BLOCK:      # bounded memory: (block, k, K, N, 3) at a time
+        return np.concatenate([ray_clearance(points[i:i + RAY_BLOCK],
+                                             bore_radius[i:i + RAY_BLOCK],
+                                             start[i:i + RAY_BLOCK], ends[i:i + RAY_BLOCK],
+                                             samples) for i in range(0, len(points), RAY_BLOCK)])
+    t = (np.arange(samples) + 1.0) / (samples + 1.0)
+    along = start[:, None, None, :] + t[None, None, :, None] * (
+        ends[:, :, None, :] - start[:, None, None, :])                    # (n, k, K, 3)
+    a, b = points[:, :-1], points[:, 1:]                                  # (n, N, 3)
+    seg = b - a
+    rel = along[:, :, :, None, :] - a[:, None, None, :, :]                # (n, k, K, N, 3)
+    lengths2 = np.maximum(np.sum(seg * seg, axis=-1), 1e-30)[:, None, None, :]
+    f = np.clip(np.einsum("nckji,nji->nckj", rel, seg) / lengths2, 0.0, 1.0)
+    gap = rel - f[..., None] * seg[:, None, None, :, :]
+    distance = np.sqrt(np.min(np.sum(gap * gap, axis=-1), axis=-1))     # (n, k, K)
+    return bore_radius[:, None] - np.max(distance, axis=-1)
+
+
+def visibility(clearance):
+    """Share of the direct light that passes: 1 with the ray ``RAY_PENUMBRA_M / 2`` inside the
+    bore, 0 as far through its wall, linear between (the LED's and the cell's finite size)."""
+    return np.clip(0.5 + clearance / RAY_PENUMBRA_M, 0.0, 1.0)
 
 
 def euler_zyx(rotation):
@@ -609,6 +656,10 @@ class Squishy(Plant):
         light = self.light
         direct = illuminance(light, self.led_pos, self.led_axis, self.cell_angles,
                              frames[:, -1], points[:, -1])
+        # the direct ray is blocked where its straight line leaves the bent bore
+        cells = cell_positions(light, self.cell_angles, frames[:, -1], points[:, -1])
+        direct = direct * visibility(ray_clearance(points, 0.5 * self.diameter(pressure),
+                                                   self.led_pos, cells))
         wall = self.diameter(p_wall)
         swelling = np.clip(wall / self.d0 - 1.0, 0.0, None)
         led = np.exp(drift[:, :1]) * (1.0 - light.leak * swelling)[:, None]
