@@ -144,3 +144,58 @@ def test_same_seed_same_samples_noise_only_on_the_tracker():
     np.testing.assert_array_equal(a["steering_count"], c["steering_count"])
     noise = a["tip_x"] - c["tip_x"]
     assert 0.5e-4 < np.std(noise) < 4e-4
+
+
+def test_released_the_bench_friction_turns_round_by_twice_its_moment():
+    """Pulled to 10 N and released to T, the body is more bent than pulled to T: at the base
+    the friction's moment changes sign, EI (kappa_released - kappa_pulled) = M_pulled +
+    M_released, and on a sideways-sliding arc of tip angle phi, M = q (1 - cos phi) L^2 / phi^2
+    (q L^2 / 2 when straight). No pocket friction: the cable's moment is T r on both."""
+    from dataclasses import replace
+
+    from softlab.device.sim.growing_robot import body_parameters, solve_body
+
+    body = replace(body_parameters(RIG), pocket_friction=0.0)
+    length0 = np.array([0.5])
+    tension = np.linspace(0.0, 10.0, 121)
+    tips, lengths, kappa = solve_body(length0, tension, body, states=True)
+    down = np.linspace(10.0, 3.0, 43)[None, :]
+    back, back_lengths, kappa_back = solve_body(length0, down, body, start=kappa[:, -1],
+                                                states=True)
+    pulled = int(np.argmin(np.abs(tension - 3.0)))
+    assert tension[pulled] == pytest.approx(3.0) and back_lengths[0, -1] == pytest.approx(
+        lengths[0, pulled], rel=1e-12)
+    length = lengths[0, pulled]
+    s0 = 0.5 * length / 80                        # the first node's midpoint
+    ei0 = body.stiffness * (1.0 + body.base_stiffening * math.exp(-s0 / body.base_length))
+
+    def moment(phi):
+        return body.bench_friction * (1.0 - math.cos(phi)) * length**2 / phi**2
+
+    phi_pulled, phi_released = tips[0, pulled, 2], back[0, -1, 2]
+    assert phi_released > phi_pulled + 0.1        # hysteresis: more bent on the way back
+    gap = ei0 * (kappa_back[0, -1, 0] - kappa[0, pulled, 0])
+    assert gap == pytest.approx(moment(phi_pulled) + moment(phi_released), rel=0.03)
+    # about twice q L^2 / 2 (the arcs are 0.5-0.7 rad: within 4 %)
+    assert gap == pytest.approx(body.bench_friction * length**2, rel=0.06)
+    # the base slides back (it does not stick at 10 N's curvature)
+    assert kappa_back[0, -1, 0] < 0.9 * kappa[0, -1, 0]
+
+
+def test_the_tracker_shows_the_pull_release_hysteresis():
+    """Pulled, then released to the same count: the tip is elsewhere (more bent near the base),
+    and the pose is continuous through the turn."""
+    plant = _plant()
+    grow = (0.526 - G["length_at_zero_count_m"]) / (GROW["growth_per_payout_ratio"]
+                                                    * GROW["spool_radius_m"])
+    motor = np.r_[np.linspace(0.0, 9.0, 91), np.linspace(9.0, 0.0, 91)[1:]]
+    angles = np.column_stack([motor, np.full(len(motor), grow)])
+    pulled = STEER["spool_radius_m"] * motor
+    pose = plant.pose(angles, np.maximum.accumulate(pulled))
+    loading = plant.pose(angles)
+    np.testing.assert_array_equal(pose[:91], loading[:91])       # pulled: the pulled branch
+    back = slice(91, None)
+    gap = pose[back, 1] - loading[back, 1]          # released: more bent, the more released
+    assert np.all(gap[:-1] > 0) and np.all(gap[20:-1] > 0.005) and gap.max() > 0.02
+    assert np.max(np.abs(np.diff(pose[85:97, :3], axis=0))) < 0.02    # no jump at the turn
+    assert pose[-1, 2] > 0.03                     # the bench friction holds a residual bend

@@ -49,6 +49,7 @@ import math
 from dataclasses import astuple, dataclass, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -64,7 +65,9 @@ TENSION_STEPS = 120            # continuation steps from a slack cable to the la
 LENGTH_STEP_M = 0.02           # the table's spacing in L0
 RELAX = 0.8                    # fixed-point relaxation
 ITERATIONS = 40                # at most, per continuation step (stops at 1e-7 / m)
-TABLE_FORMAT = 1               # the body table file's layout (the key also hashes the above)
+TURN_EVERY = 20                # release branches from every 20th tension of the pulled one
+RELEASE_STEPS = 30             # continuation steps of a release, to a slack cable
+TABLE_FORMAT = 2               # the body table file's layout (the key also hashes the above)
 TABLE_PATH = Path(__file__).with_name("growing_robot_table.npz")  # the built-in rig's, shipped
 
 
@@ -82,32 +85,51 @@ class BodyParameters:
     max_tension: float         # N, the table's range
 
 
-def solve_body(length0, tension, body: BodyParameters, nodes: int = BODY_NODES):
+def solve_body(length0, tension, body: BodyParameters, nodes: int = BODY_NODES, start=None,
+               states: bool = False):
     """Planar elastica of the steered body by continuation in the cable tension.
 
     length0 : ndarray, shape (m,), m     straight lengths
-    tension : ndarray, shape (k,), N     increasing, from 0
-    returns : tip (m, k, 3) as (x, y, theta) in m, m, rad; length (m, k), m
+    tension : ndarray, shape (k,), N     increasing from 0 (the cable pulled, ``start`` None),
+              or (m, k), one path per row, decreasing from ``start``'s (the cable released)
+    start   : kappa (m, nodes), 1/m: a pulled state (``states=True``) to release from
+    states  : also return each step's curvature (m, k, nodes)
+    returns : tip (m, k, 3) as (x, y, theta) in m, m, rad; length (m, k), m [; curvature]
+
+    Pulled, the bench's friction opposes each section's motion over the last step (the body
+    bends). Released, each section sticks until the cable's moment less the stiffness's
+    falls below the friction's, then slides back with the friction the other way round
+    (sideways toward the straight body): ``EI kappa = min(EI kappa_held, T r e^{-mu theta} +
+    M_f)``, the release branch of the pull/release hysteresis (``M_f`` the moment of the
+    bench friction on the body beyond the section).
     """
     length0 = np.asarray(length0, dtype=float)
     m, u = len(length0), (np.arange(nodes) + 0.5) / nodes
-    tips = np.zeros((m, len(tension), 3))
-    lengths = np.zeros((m, len(tension)))
-    kappa = np.zeros((m, nodes))
+    tension = np.broadcast_to(np.asarray(tension, dtype=float), (m, np.shape(tension)[-1]))
+    steps = tension.shape[1]
+    tips = np.zeros((m, steps, 3))
+    lengths = np.zeros((m, steps))
+    saved = np.zeros((m, steps, nodes)) if states else None
+    release = start is not None
+    kappa = np.zeros((m, nodes)) if start is None else np.array(start, dtype=float)
     prev = None
 
     def distal(a):  # integral from each node's midpoint to the tip
         return np.cumsum(a[:, ::-1], axis=1)[:, ::-1] - 0.5 * a
 
     direction = None  # each section's direction of motion over the last step
-    for k, t in enumerate(np.asarray(tension, dtype=float)):
-        length = length0 * (1.0 - t / body.axial_stiffness)
+    for k in range(steps):
+        t = tension[:, k:k + 1]
+        length = length0 * (1.0 - t[:, 0] / body.axial_stiffness)
         ds = (length / nodes)[:, None]
         s = u[None, :] * length[:, None]
         stiffness = body.stiffness * (1.0 + body.base_stiffening * np.exp(-s / body.base_length))
+        held = kappa.copy()
         for _ in range(ITERATIONS):
             theta, x, y = _integrate(kappa, ds)
-            if direction is None:
+            if release:
+                ux, uy = np.sin(theta), -np.cos(theta)    # sliding back, sideways
+            elif direction is None:
                 ux, uy = -np.sin(theta), np.cos(theta)    # before any motion: sideways
             else:
                 ux, uy = direction
@@ -116,12 +138,14 @@ def solve_body(length0, tension, body: BodyParameters, nodes: int = BODY_NODES):
             friction = distal(x * fy - y * fx) - (x * distal(fy) - y * distal(fx))
             cable = t * body.cable_offset * np.exp(-body.pocket_friction * theta)
             new = np.maximum(cable + friction, 0.0) / stiffness
+            if release:
+                new = np.minimum(held, new)
             change = float(np.max(np.abs(new - kappa)))
             kappa = (1.0 - RELAX) * kappa + RELAX * new
             if change < 1e-7:
                 break
         theta, x, y = _integrate(kappa, ds)
-        if prev is not None:
+        if prev is not None and not release:
             # motion of the bent shape; the axial compression crumples the wall in place
             # rather than sliding it (assumed), so it is left out: shapes compared per unit length
             dx, dy = x / length[:, None] - prev[0], y / length[:, None] - prev[1]
@@ -135,6 +159,10 @@ def solve_body(length0, tension, body: BodyParameters, nodes: int = BODY_NODES):
                                       y[:, -1] + 0.5 * ds[:, 0] * np.sin(end), end])
         lengths[:, k] = length
         prev = (x / length[:, None], y / length[:, None])
+        if saved is not None:
+            saved[:, k] = kappa
+    if saved is not None:
+        return tips, lengths, saved
     return tips, lengths
 
 
@@ -149,19 +177,44 @@ def body_table_key(body: BodyParameters, low: float, high: float) -> str:
     """The body table's key: a hash of exactly :func:`_body_table`'s inputs (bit for bit), the
     solver's constants and :data:`TABLE_FORMAT`."""
     return tables.table_key("growing-robot", TABLE_FORMAT, (*astuple(body), low, high),
-                            (BODY_NODES, TENSION_STEPS, LENGTH_STEP_M, RELAX, ITERATIONS))
+                            (BODY_NODES, TENSION_STEPS, LENGTH_STEP_M, RELAX, ITERATIONS,
+                             TURN_EVERY, RELEASE_STEPS))
 
 
 def compute_body_table(body: BodyParameters, low: float, high: float) -> dict[str, np.ndarray]:
-    """The body table's arrays (about 1 s): L0 grid, tension grid, tips (m, k, 3), cable pulled
-    (m, k) over the rig's lengths."""
+    """The body table's arrays (about 2 s): L0 grid, tension grid, tips (m, k, 3), cable pulled
+    (m, k) over the rig's lengths, pulled from a straight body; and the release branches: from
+    every ``TURN_EVERY``-th tension of the pulled branch (``turns``, indices into the tension
+    grid), the cable released to slack in ``RELEASE_STEPS``, ``release_tips`` (m, r, j, 3) and
+    ``release_pulled`` (m, r, j)."""
     count = int(math.ceil((high - low) / LENGTH_STEP_M)) + 1
     grid = np.linspace(low, high, count)
     tension = np.linspace(0.0, body.max_tension, TENSION_STEPS + 1)
-    tips, lengths = solve_body(grid, tension, body)
+    tips, lengths, kappa = solve_body(grid, tension, body, states=True)
     pulled = body.cable_offset * tips[..., 2] + (grid[:, None] - lengths)
+    turns = np.arange(0, TENSION_STEPS + 1, TURN_EVERY)
+    rows = np.repeat(np.arange(count), len(turns))            # (L0, turn) pairs, one batch
+    at = np.tile(turns, count)
+    path = tension[at][:, None] * np.linspace(1.0, 0.0, RELEASE_STEPS + 1)[None, :]
+    back, back_lengths = solve_body(grid[rows], path, body, start=kappa[rows, at])
+    release_pulled = body.cable_offset * back[..., 2] + (grid[rows][:, None] - back_lengths)
+    shape = (count, len(turns), RELEASE_STEPS + 1)
     return {"key": np.array(body_table_key(body, low, high)), "grid": grid, "tension": tension,
-            "tips": tips, "pulled": pulled}
+            "tips": tips, "pulled": pulled, "turns": turns,
+            "release_tips": back.reshape(*shape, 3), "release_pulled": release_pulled.reshape(
+                shape)}
+
+
+class BodyTable(NamedTuple):
+    """The body's table (:func:`compute_body_table`'s arrays)."""
+
+    grid: np.ndarray
+    tension: np.ndarray
+    tips: np.ndarray
+    pulled: np.ndarray
+    turns: np.ndarray
+    release_tips: np.ndarray
+    release_pulled: np.ndarray
 
 
 @lru_cache(maxsize=8)
@@ -172,7 +225,8 @@ def _body_table(body: BodyParameters, low: float, high: float):
     key = body_table_key(body, low, high)
     data = tables.load_table("growing-robot", key, TABLE_PATH,
                              lambda: compute_body_table(body, low, high))
-    return data["grid"], data["tension"], data["tips"], data["pulled"]
+    return BodyTable(data["grid"], data["tension"], data["tips"], data["pulled"],
+                     data["turns"], data["release_tips"], data["release_pulled"])
 
 
 def body_parameters(rig: Rig) -> BodyParameters:
@@ -261,6 +315,7 @@ class GrowingRobot(Plant):
         self.truth = list(rig.truth)
         self.truth_noise = np.array([float(c.noise or 0.0) for c in self.truth])
         self._frame = (-1, None)   # last tracker frame index and its values
+        self._turn = 0.0           # m: the most cable pulled so far (the release's turn)
         formats = ["%d"] * len(rig.channels) + ["%.7f"] * len(self.truth)
         names = [*rig.channel_names, *rig.truth_names]
         self._channels = tuple(WireChannel(n, rig.channel(n).unit, f)
@@ -359,26 +414,65 @@ class GrowingRobot(Plant):
         self.t = max(self.t, t)
 
     # --- shape --------------------------------------------------------------------------------
-    def pose(self, angles: np.ndarray) -> np.ndarray:
+    def pose(self, angles: np.ndarray, turn: np.ndarray | None = None) -> np.ndarray:
         """Tip (x, y, theta) and L0 of motor angles (n, 2): shape (n, 4).
 
-        The body's table is interpolated linearly in L0 and, along the cable pulled, in the
-        tension: the tension that pulls this much cable at each bracketing L0, then the tip there.
+        turn : ndarray (n,) or None, m: the cable pulled when it last turned from pulling to
+               releasing (>= what is pulled now); None: pulled all the way (the pulled branch).
+
+        Pulled: the body's table is interpolated linearly in L0 and, along the cable pulled, in
+        the tension: the tension that pulls this much cable at each bracketing L0, then the tip
+        there. Released by ``d = turn - pulled``: the pulled pose at ``turn`` plus the release
+        branches' change over the same share ``d / turn`` of their cable (from the bracketing
+        turning tensions, linear in tension), so the pose is continuous at the turn. A re-pull
+        short of ``turn`` goes back up the same release branch (minor loops are not modelled).
         """
         length0 = self.length_zero + self.growth * self.spool[self.grow] * angles[:, self.grow]
         pulled = self.spool[self.steer] * np.maximum(angles[:, self.steer], 0.0)
-        grid, _tension, tips, table = self.table
+        at = pulled if turn is None else np.maximum(np.asarray(turn, dtype=float), pulled)
+        released = at - pulled
+        table = self.table
+        grid, tips = table.grid, table.tips
         where = np.clip((length0 - grid[0]) / (grid[1] - grid[0]), 0.0, len(grid) - 1.000001)
         row = np.floor(where).astype(int)
         frac = where - row
         out = np.zeros((len(length0), 3))
+        back = np.flatnonzero(released > 0)
         for side, weight in ((row, 1.0 - frac), (row + 1, frac)):
-            column = self._column(table, side, pulled)
+            column = self._column(table.pulled, side, at)
             lo = np.floor(column).astype(int)
-            hi = np.minimum(lo + 1, table.shape[1] - 1)
+            hi = np.minimum(lo + 1, table.pulled.shape[1] - 1)
             f = (column - lo)[:, None]
             out += weight[:, None] * ((1.0 - f) * tips[side, lo] + f * tips[side, hi])
+            if len(back):
+                out[back] += weight[back, None] * self._released(
+                    side[back], column[back], released[back], at[back])
         return np.column_stack([out, length0])
+
+    def _released(self, rows, column, released, at):
+        """The release branches' change of the tip (r, 3) after ``released`` m of the ``at`` m
+        of cable pulled at the turn, at fractional tension index ``column`` of L0 grid ``rows``
+        (each branch from its own turn, by the same share of its cable)."""
+        table = self.table
+        turn = np.clip(column / (table.turns[1] - table.turns[0]), 0.0,
+                       len(table.turns) - 1.000001)
+        share = np.clip(released / np.maximum(at, 1e-15), 0.0, 1.0)
+        k = np.floor(turn).astype(int)
+        w = turn - k
+        change = np.zeros((len(rows), 3))
+        for branch, weight in ((k, 1.0 - w), (k + 1, w)):
+            pulled = table.release_pulled[rows, branch][:, ::-1]      # increasing to the turn
+            tips = table.release_tips[rows, branch][:, ::-1]
+            # the same share of the turn's cable released on each branch
+            c = np.clip(pulled[:, -1] * (1.0 - share), pulled[:, 0], pulled[:, -1])
+            index = self._column(pulled, np.arange(len(rows)), c)
+            lo = np.floor(index).astype(int)
+            hi = np.minimum(lo + 1, pulled.shape[1] - 1)
+            f = (index - lo)[:, None]
+            i = np.arange(len(rows))
+            here = (1.0 - f) * tips[i, lo] + f * tips[i, hi]
+            change += weight[:, None] * (here - tips[:, -1])
+        return change
 
     @staticmethod
     def _column(table, rows, pulled):
@@ -395,7 +489,12 @@ class GrowingRobot(Plant):
     def _tracker(self, times: np.ndarray) -> np.ndarray:
         frames = np.floor(times * self.frame_hz + 1e-9).astype(np.int64)
         unique, inverse = np.unique(frames, return_inverse=True)
-        values = self.pose(self.motor_angles(unique / self.frame_hz))[:, :3]
+        angles = self.motor_angles(unique / self.frame_hz)
+        # the cable pulled at the last turn to a release: the running maximum of what it pulled
+        pulled = self.spool[self.steer] * np.maximum(angles[:, self.steer], 0.0)
+        turn = np.maximum.accumulate(np.maximum(pulled, self._turn))
+        self._turn = float(turn[-1])
+        values = self.pose(angles, turn)[:, :3]
         by_name = {"tip_x": values[:, 0], "tip_y": values[:, 1], "tip_theta": values[:, 2]}
         table = np.column_stack([by_name[c.name] for c in self.truth])
         if self.noise:

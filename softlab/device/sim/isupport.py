@@ -22,9 +22,10 @@ the samples of a batch):
 4. **Strips.** Each strip's path is the surface curve at its angle and radius:
    ``int ((1 + e) + u_x y - u_y x) ds``, at the unit's own angle and radius and from its own
    rest length (each within the rig's ``unit_*`` sizes of the rig file's, drawn from ``unit``:
-   :func:`strip_unit_errors`; the estimators read the rig file's). Its strain ``path / rest_length - 1`` (plain strips
-   rest at the module's length, pre-stretched ones at ``prestretched_rest_length_m``) is clipped
-   at 0: a strip whose path is shorter than its rest length is slack and reads as unstrained.
+   :func:`strip_unit_errors`; the estimators read the rig file's). Its strain
+   ``path / rest_length - 1`` (plain strips rest at the module's length, pre-stretched ones at
+   ``prestretched_rest_length_m``) is clipped at 0: a strip whose path is shorter than its rest
+   length is slack and reads as unstrained.
    The resistance follows the simulated Electrolycra of :mod:`softlab.device.sim.tensile`, then
    the 12 ohm divider and the ADC of the rig's conversion, with noise.
 5. **Ground truth** (Vicon-like): the tip, and every strip's path length (slack or not), in m.
