@@ -198,18 +198,23 @@ def test_estimator_with_the_papers_fit_follows_the_simulated_rod_in_the_steady_s
     assert est.model == "discs" and est.point_names == ["disc2", "disc3", "disc4"]
     assert est.points.shape == (len(samples["photocell3"]), 3, 3)
     ok = np.isfinite(samples["curve_radius"])
-    # measured: R within 0.5 mm; alpha within 0.5 deg but at 3 psi, 3.3 deg (eq 9's form does
-    # not follow the fabric's twist there); it was exact to the ADC on the eqs-5-10 simulator
-    np.testing.assert_allclose(est.params["curve_radius"][ok], samples["curve_radius"][ok],
-                               atol=1.0e-3)
+    # Since issue 21 the bent body's wall blocks the LED's direct light: the cells read the
+    # bore's diffuse light, which follows the swelling wall only, and the fit flattens the law.
+    # Measured: R 148.4 / 149.2 / 150.5 mm against 140.0 / 149.6 / 160.0 (rising with it, 10 mm
+    # off at the ends; within 0.5 mm before, 1 mm asserted); alpha 2.6 / 1.1 / 4.5 deg off
+    # (0.5 / 0.5 / 3.3 deg before, < 1 deg asserted below 15 kPa, < 4 deg everywhere)
+    radius = est.params["curve_radius"][ok]
+    np.testing.assert_allclose(radius, samples["curve_radius"][ok], atol=0.012)
+    assert radius[-1] > radius[0]
     turning_error = np.abs(est.params["turning_angle"][ok] - samples["turning_angle"][ok])
-    assert np.all(turning_error < math.radians(4.0))
+    assert np.all(turning_error < math.radians(5.0))
     low = samples["chamber_pressure"][ok] < 15000
-    assert np.all(turning_error[low] < math.radians(1.0))
+    assert np.all(turning_error[low] < math.radians(3.0))
     errors = disc_errors(est, samples)
-    # measured 1.9, 4.7, 4.3 mm (was 0.3-4 mm, growing toward the tip, on the old simulator)
+    # measured 1.4, 4.1, 10.4 mm (1.9, 4.7, 4.3 before issue 21's occluded ray; 0.3-4 mm,
+    # growing toward the tip, on the eqs-5-10 simulator); disc 4 was asserted < 7 mm
     assert 0.001 < errors["disc2"] < errors["disc3"] < 0.007
-    assert 0.001 < errors["disc4"] < 0.007
+    assert 0.005 < errors["disc4"] < 0.013
     np.testing.assert_allclose(est.tip, est.points[:, -1])
     np.testing.assert_allclose(est.params["disc_diameter"],
                                discs.disc_diameter(samples["chamber_pressure"]))

@@ -78,14 +78,15 @@ def test_free_space_follows_the_tuned_rod_not_quite_the_discs_model():
     assert r[-1] == pytest.approx(0.160, rel=1e-3) and a[-1] == pytest.approx(math.radians(9.5),
                                                                               rel=1e-3)
     # the true discs are not the PCC discs of (R, alpha): the weight and the twist bend the
-    # body off the arc by 1-5 mm (the paper's own errors are 1.7-2.4 mm)
+    # body off the arc by 0.8-4.3 mm (the paper's own errors are 1.7-2.4 mm; disc 3 at 1 psi
+    # was > 2 mm before issue 21's geometric pressure arm and 10x stiffer wall, which sags less)
     ideal = discs.disc_centres(r, a, L)
     gaps = []
     for i in range(4):
         true = np.column_stack([data[f"disc{i + 1}_{k}"] for k in "xyz"])
         gaps.append(np.linalg.norm(true - ideal[:, i], axis=1))
     gaps = np.array(gaps)
-    assert gaps.max() < 0.005 and gaps[2].min() > 0.002
+    assert gaps.max() < 0.005 and gaps[2].min() > 0.0005
     assert np.linalg.norm([data["disc1_x"], data["disc1_y"], data["disc1_z"]]) == 0.0
 
 
@@ -327,8 +328,11 @@ def test_the_free_body_is_an_arc_without_weight_and_twist_and_pressure_straighte
     body = replace(plant.body, body_mass=0.0, cap_mass=0.0, twist_low=0.0, twist_high=0.0)
     p = np.array([0.0, P0, PMAX])
     u, frames, points = body.curvature(p)
+    # about the fabric on its wall: 3 E t pi r^3 (parallel axis); the arm is the bore's D / 2
+    assert body.stiffness == pytest.approx(3 * RIG.geometry["wall_membrane_stiffness_n_per_m"]
+                                           * math.pi * 0.025**3, rel=1e-12)
     area = 0.25 * math.pi * body.diameter(p) ** 2
-    kappa = body.rest_curvature - p * area * body.pressure_arm / (
+    kappa = body.rest_curvature - p * area * 0.5 * body.diameter(p) / (
         body.stiffness * (1.0 + p / body.stiffening_pa))
     np.testing.assert_allclose(u[..., 1], np.broadcast_to(kappa[:, None], u[..., 1].shape),
                                rtol=1e-12)

@@ -89,8 +89,9 @@ def table_rows(trials: int) -> list[dict]:
                       "paper": paper, "unit": "cm", "method": "eqs 5-10, fitted on a sweep",
                       "twin": round(got, 3), "best_method": "", "best": None,
                       "band": (0.1, 0.4), "kind": "predicted",
-                      "miss": "the body's sag and twist are largest mid-body, where the "
-                              "paper's PCC discs fit least"})
+                      "miss": "the bent wall blocks the LED's direct ray (issue 21): the cells "
+                              "see only the bore's diffuse light, which follows the swelling "
+                              "wall, not the bend; the twin has no bend-dependent reflection"})
     rf = m["evals"]["rf"]
     best = max(m["evals"].values(), key=lambda e: e.grouped_accuracy)
     table.append({"figure": "Squishy sec. IV: contact accuracy, random forest",

@@ -212,17 +212,23 @@ def planar_backbone(curvature, turning, step):
     return frames, points
 
 
+def wall_bending_stiffness(membrane, diameter):
+    """N m^2: a thin wall of stiffness ``E t`` (N/m) and this diameter bending about a line on
+    its wall (the inextensible fabric): ``E t pi r^3`` about its centre plus, parallel axis,
+    ``E t 2 pi r r^2``: ``3 E t pi r^3``."""
+    return 3.0 * membrane * math.pi * (0.5 * diameter) ** 3
+
+
 @dataclass(frozen=True)
 class FreeBody:
     """The chamber as a rod (SI; the rig's geometry keys in docs/simulators.md)."""
 
     length: float
     rest_curvature: float      # 1/m, the moulded body's (unpressurised, weightless) curvature
-    pressure_arm: float        # m, offset of the pressure's resultant from the neutral fabric
     d0: float                  # m, disc diameter vs pressure (eq 11, a measured property) ...
     d_slope: float             # m/Pa
     d_curv: float              # m/Pa^2
-    stiffness: float           # N m^2, EI of the unpressurised wall (E t pi r^3) ...
+    stiffness: float           # N m^2, EI of the unpressurised wall about the fabric ...
     stiffening_pa: float       # ... growing as EI (1 + P / this)
     body_mass: float           # kg, the chamber, spread along it
     cap_mass: float            # kg, the tip cap with its photocells and IMUs
@@ -235,6 +241,11 @@ class FreeBody:
         p = np.asarray(pressure, dtype=float)
         return self.d0 + self.d_slope * p + self.d_curv * p * p
 
+    def pressure_arm(self, pressure):
+        """m: the pressure's resultant on the cap acts at the bore's centre, half the (swelling)
+        diameter from the inextensible fabric on its wall: the geometric arm."""
+        return 0.5 * self.diameter(pressure)
+
     def curvature(self, pressure):
         """Material curvature (n, SEGMENTS, 3) of the free body at pressures (n,), by fixed-point
         iteration of its shape under its own weight; frames, points of the last shape too."""
@@ -245,7 +256,7 @@ class FreeBody:
         twist = self.twist_low + (self.twist_high - self.twist_low) * (p - self.p_low) / (
             self.p_high - self.p_low)
         u = np.zeros((n, SEGMENTS, 3))
-        u[..., 1] = (self.rest_curvature - p * area * self.pressure_arm / stiffness)[:, None]
+        u[..., 1] = (self.rest_curvature - p * area * self.pressure_arm(p) / stiffness)[:, None]
         u[..., 2] = (twist / self.length)[:, None]
         base = np.broadcast_to(np.eye(3), (n, 3, 3))
         bend0 = u[..., 1].copy()
@@ -392,10 +403,10 @@ class Squishy(Plant):
         self.d0 = float(g["disc_diameter_m"])
         self.body = FreeBody(
             length=self.length, rest_curvature=float(g["rest_curvature_per_m"]),
-            pressure_arm=float(g["pressure_moment_arm_m"]), d0=self.d0,
-            d_slope=float(g["disc_diameter_slope_m_per_pa"]),
+            d0=self.d0, d_slope=float(g["disc_diameter_slope_m_per_pa"]),
             d_curv=float(g["disc_diameter_curvature_m_per_pa2"]),
-            stiffness=float(g["wall_membrane_stiffness_n_per_m"]) * math.pi * (0.5 * self.d0) ** 3,
+            stiffness=wall_bending_stiffness(float(g["wall_membrane_stiffness_n_per_m"]),
+                                             self.d0),
             stiffening_pa=float(g["inflation_stiffening_pa"]),
             body_mass=float(g["body_mass_kg"]), cap_mass=float(g["cap_mass_kg"]),
             twist_low=float(g["twist_at_initial_pressure_rad"]),
