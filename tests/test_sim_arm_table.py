@@ -157,3 +157,39 @@ def test_the_table_ships_as_package_data():
                               .read_text())
     patterns = pyproject["tool"]["setuptools"]["package-data"].get("softlab.device.sim", [])
     assert any(fnmatch.fnmatch(sa.TABLE_PATH.name, p) for p in patterns), patterns
+
+
+def test_an_upright_arm_is_shortened_by_its_weight_and_bends_more(computed):
+    """Mounted upright (mounting_angle_rad = pi) gravity runs down the arm's axis: unloaded it
+    is shortened by its weight, L (1 - w L / (2 EA)), as hanging it is stretched,
+    L (1 + w L / (2 EA)) (N(s) = w (L - s), w = m g); pulled, its weight adds to the bending,
+    as a direct rod solve under the reversed gravity says. Other angles are refused."""
+    import math
+
+    from softlab.device.sim import rod
+    from softlab.errors import RigError
+
+    upright = dataclasses.replace(RIG, geometry={**RIG.geometry, "mounting_angle_rad": math.pi})
+    assert sa.axial_gravity(upright) == -sa.axial_gravity(RIG) == -9.81
+    length, ei, ea, mass, radius = INPUTS
+    angles = np.array([a.angle_rad for a in RIG.actuators])
+    stiffness = np.full(3, 3000.0)
+    up = sa.ArmMechanics(*INPUTS, angles, stiffness, gravity=-9.81)
+    hang = sa.ArmMechanics(*INPUTS, angles, stiffness)
+    w = mass * 9.81
+    rest = np.zeros((1, 3))
+    assert up.tip(rest)[0, 2] == pytest.approx(length * (1 - w * length / (2 * ea)), abs=1e-9)
+    assert hang.tip(rest)[0, 2] == pytest.approx(length * (1 + w * length / (2 * ea)), abs=1e-9)
+    assert len(computed) == 1                     # the upright table, computed once
+    tau = np.array([[2.0, 0.5, 0.0]])
+    beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass)
+    direct = rod.solve(beam, tendons=rod.Tendons(up.offsets), tensions_n=tau[0],
+                       gravity_m_per_s2=[0.0, 0.0, -9.81]).tip
+    np.testing.assert_allclose(up.tip(tau)[0], direct, atol=2e-4)
+    sideways = np.hypot(*up.tip(tau)[0, :2])
+    assert sideways > 1.2 * np.hypot(*hang.tip(tau)[0, :2]) and sideways > 0.02
+    arm = sa.SperlingArm(upright, np.random.default_rng(0), noise=0.0)
+    assert arm.mechanics.tip(tau)[0, 2] == pytest.approx(up.tip(tau)[0, 2], abs=1e-12)
+    across = dataclasses.replace(RIG, geometry={**RIG.geometry, "mounting_angle_rad": 1.57})
+    with pytest.raises(RigError, match="mounting_angle_rad = 0.*upright"):
+        sa.SperlingArm(across, np.random.default_rng(0))

@@ -315,7 +315,8 @@ class GrowingRobot(Plant):
         self.truth = list(rig.truth)
         self.truth_noise = np.array([float(c.noise or 0.0) for c in self.truth])
         self._frame = (-1, None)   # last tracker frame index and its values
-        self._turn = 0.0           # m: the most cable pulled so far (the release's turn)
+        self._turn = 0.0           # m: the most cable pulled at this length (the release's turn)
+        self._turn_grow = 0.0      # rad: the length motor's angle it was pulled at
         formats = ["%d"] * len(rig.channels) + ["%.7f"] * len(self.truth)
         names = [*rig.channel_names, *rig.truth_names]
         self._channels = tuple(WireChannel(n, rig.channel(n).unit, f)
@@ -425,7 +426,8 @@ class GrowingRobot(Plant):
         there. Released by ``d = turn - pulled``: the pulled pose at ``turn`` plus the release
         branches' change over the same share ``d / turn`` of their cable (from the bracketing
         turning tensions, linear in tension), so the pose is continuous at the turn. A re-pull
-        short of ``turn`` goes back up the same release branch (minor loops are not modelled).
+        short of ``turn`` goes back up the same release branch (minor loops are not modelled);
+        the tracker starts a new history whenever the body's length changes.
         """
         length0 = self.length_zero + self.growth * self.spool[self.grow] * angles[:, self.grow]
         pulled = self.spool[self.steer] * np.maximum(angles[:, self.steer], 0.0)
@@ -491,9 +493,15 @@ class GrowingRobot(Plant):
         unique, inverse = np.unique(frames, return_inverse=True)
         angles = self.motor_angles(unique / self.frame_hz)
         # the cable pulled at the last turn to a release: the running maximum of what it pulled
+        # since the body last changed its length (the table's body at each L0 is pulled from
+        # straight, so a new length starts a new history; assumed)
         pulled = self.spool[self.steer] * np.maximum(angles[:, self.steer], 0.0)
-        turn = np.maximum.accumulate(np.maximum(pulled, self._turn))
-        self._turn = float(turn[-1])
+        grow = angles[:, self.grow]
+        group = np.cumsum(np.abs(np.diff(grow, prepend=self._turn_grow)) > 1e-12)
+        start = np.where(group == 0, self._turn, 0.0)     # the history carried over, if any
+        lift = 10.0 * group                               # m, above any cable pulled
+        turn = np.maximum.accumulate(np.maximum(pulled, start) + lift) - lift
+        self._turn, self._turn_grow = float(turn[-1]), float(grow[-1])
         values = self.pose(angles, turn)[:, :3]
         by_name = {"tip_x": values[:, 0], "tip_y": values[:, 1], "tip_theta": values[:, 2]}
         table = np.column_stack([by_name[c.name] for c in self.truth])

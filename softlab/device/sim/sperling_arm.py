@@ -17,7 +17,8 @@ Chain, per sample (vectorized over the samples of a batch):
    from the batch's own.
 3. **Shape** (:mod:`softlab.device.sim.rod`, the plants' mechanics core). The arm is an
    extensible Kirchhoff rod (Ecoflex 00-30: ``youngs_modulus_pa``, the body diameter,
-   ``mass_per_length_kg_per_m``) hanging under gravity (``mounting_angle_rad = 0``: base on top)
+   ``mass_per_length_kg_per_m``) under gravity along its axis: hanging (``mounting_angle_rad =
+   0``: base on top) or upright (``pi``: base at the bottom, :func:`axial_gravity`)
    with three straight tendons at ``radius_m`` and ``angle_rad``. Tendon ``i`` is taut with the
    tension ``tau_i = k softplus(L_i(tau) - (L - e_i))`` (``k``: its stiffness; slack below
    zero), where ``L_i`` is its path on the deformed rod. The tensions set the bending moment
@@ -91,11 +92,14 @@ TABLE_PATH = Path(__file__).with_name("sperling_arm_table.npz")  # the built-in 
 SPLINE_NAMES = ("axis", "bend", "rho", "z")
 
 
-def table_key(length, ei, ea, mass_per_length, tendon_radius) -> str:
+def table_key(length, ei, ea, mass_per_length, tendon_radius,
+              gravity=GRAVITY_M_PER_S2) -> str:
     """The table's key: a hash of exactly :func:`_arm_table`'s inputs (bit for bit), the grid
-    constants and :data:`TABLE_FORMAT`."""
+    constants and :data:`TABLE_FORMAT` (``gravity`` only when it is not the hanging arm's, so
+    that the hanging tables' keys are unchanged)."""
+    extra = () if gravity == GRAVITY_M_PER_S2 else (gravity,)
     return tables.table_key("sperling-arm", TABLE_FORMAT,
-                            (length, ei, ea, mass_per_length, tendon_radius),
+                            (length, ei, ea, mass_per_length, tendon_radius, *extra),
                             (TABLE_MOMENT_NODES, TABLE_FORCE_NODES, TABLE_MOMENT_MAX_NM,
                              TABLE_FORCE_MAX_N, GRAVITY_M_PER_S2))
 
@@ -107,9 +111,11 @@ def table_grid() -> tuple[np.ndarray, np.ndarray]:
     return moments, np.linspace(0.0, TABLE_FORCE_MAX_N, TABLE_FORCE_NODES)
 
 
-def solve_table(length, ei, ea, mass_per_length, tendon_radius, moments, forces):
+def solve_table(length, ei, ea, mass_per_length, tendon_radius, moments, forces,
+                gravity=GRAVITY_M_PER_S2):
     """(A, B / |M|, tip rho / |M|, tip z) at the points (moments, forces) (same shape): one
-    vectorized batch of rod solves, the arm hanging (gravity along +z of the base frame)."""
+    vectorized batch of rod solves, gravity along the arm's axis: ``gravity`` m/s^2 along +z
+    of the base frame (positive: hanging; negative: upright, :func:`axial_gravity`)."""
     beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass_per_length)
     mm, ff = np.asarray(moments, float), np.asarray(forces, float)
     r = tendon_radius
@@ -118,7 +124,7 @@ def solve_table(length, ei, ea, mass_per_length, tendon_radius, moments, forces)
     # those nodes only complete the splines' grid).
     shape = rod.solve(beam, tendons=rod.Tendons(np.array([[r, 0.0], [0.0, 0.0]])),
                       tensions_n=np.stack([mm / r, ff - mm / r], -1),
-                      gravity_m_per_s2=[0.0, 0.0, GRAVITY_M_PER_S2], pushing=True)
+                      gravity_m_per_s2=[0.0, 0.0, gravity], pushing=True)
     if not shape.converged.all():
         raise RuntimeError("the sperling arm's rod table did not converge")
     axis = rod.curve_length(shape, [0.0, 0.0])
@@ -127,7 +133,8 @@ def solve_table(length, ei, ea, mass_per_length, tendon_radius, moments, forces)
     return np.stack([axis, bend / mm, tip[..., 0] / mm, tip[..., 2]])
 
 
-def compute_table(length, ei, ea, mass_per_length, tendon_radius) -> dict[str, np.ndarray]:
+def compute_table(length, ei, ea, mass_per_length, tendon_radius,
+                  gravity=GRAVITY_M_PER_S2) -> dict[str, np.ndarray]:
     """The table file's arrays: the rod solves on the grid (``values`` (4, nM, nF)) and their
     interpolating bicubic splines (FITPACK's knots ``tx``, ``ty`` and coefficients ``c`` (4, .),
     as ``scipy.interpolate.RectBivariateSpline`` fits them). About 1-2.5 s."""
@@ -135,20 +142,22 @@ def compute_table(length, ei, ea, mass_per_length, tendon_radius) -> dict[str, n
 
     moments, forces = table_grid()
     mm, ff = np.meshgrid(moments, forces, indexing="ij")
-    values = solve_table(length, ei, ea, mass_per_length, tendon_radius, mm, ff)
+    values = solve_table(length, ei, ea, mass_per_length, tendon_radius, mm, ff, gravity)
     tck = [RectBivariateSpline(moments, forces, v, kx=3, ky=3).tck for v in values]
-    return {"key": np.array(table_key(length, ei, ea, mass_per_length, tendon_radius)),
+    return {"key": np.array(table_key(length, ei, ea, mass_per_length, tendon_radius,
+                                      gravity)),
             "format": np.array(TABLE_FORMAT), "moments": moments, "forces": forces,
             "values": values, "tx": np.stack([t[0] for t in tck]),
             "ty": np.stack([t[1] for t in tck]), "c": np.stack([t[2] for t in tck])}
 
 
-def load_table(length, ei, ea, mass_per_length, tendon_radius) -> dict[str, np.ndarray]:
+def load_table(length, ei, ea, mass_per_length, tendon_radius,
+               gravity=GRAVITY_M_PER_S2) -> dict[str, np.ndarray]:
     """The table for these parameters: the one shipped with the package (the built-in rig's),
     else the user's cached one, else computed (and cached when the cache folder is writable)."""
-    key = table_key(length, ei, ea, mass_per_length, tendon_radius)
+    key = table_key(length, ei, ea, mass_per_length, tendon_radius, gravity)
     return tables.load_table("sperling-arm", key, TABLE_PATH, lambda: compute_table(
-        length, ei, ea, mass_per_length, tendon_radius))
+        length, ei, ea, mass_per_length, tendon_radius, gravity))
 
 
 def _span_constants(t: np.ndarray) -> np.ndarray:
@@ -259,14 +268,14 @@ class BicubicTable:
 
 
 @functools.lru_cache(maxsize=8)
-def _arm_table(length, ei, ea, mass_per_length, tendon_radius):
+def _arm_table(length, ei, ea, mass_per_length, tendon_radius, gravity=GRAVITY_M_PER_S2):
     """Splines over (|M|, F) of A = int v3 ds, B / |M| (bend per moment), tip rho / |M|, tip z.
 
     One batch of rod solves (the arm hanging: gravity along +z of the base frame), shipped with
     the package for the built-in rig, else computed once per set of parameters and cached in
     the user's cache folder (:func:`load_table`); deterministic.
     """
-    data = load_table(length, ei, ea, mass_per_length, tendon_radius)
+    data = load_table(length, ei, ea, mass_per_length, tendon_radius, gravity)
     return BicubicTable(data["tx"], data["ty"], data["c"])
 
 
@@ -281,6 +290,21 @@ def mechanics_inputs(rig: Rig) -> tuple[float, float, float, float, float]:
             float(tendon_radius[0]))
 
 
+def axial_gravity(rig: Rig) -> float:
+    """Gravity along +z of the arm's base frame (m/s^2) for the rig's ``mounting_angle_rad``
+    (the angle between the arm's axis and the downward vertical): 0, hanging (base on top),
+    +g; pi, upright (base at the bottom), -g. Both keep the unloaded arm on its axis, so its
+    statics stay a function of |M| and F (the table's); any other angle is refused."""
+    angle = float(rig.geometry.get("mounting_angle_rad", 0.0))
+    if math.isclose(angle, 0.0, abs_tol=1e-12):
+        return GRAVITY_M_PER_S2
+    if math.isclose(angle, math.pi, abs_tol=1e-9):
+        return -GRAVITY_M_PER_S2
+    raise RigError(f"rig '{rig.name}': the {rig.simulator} simulator models a hanging "
+                   "(mounting_angle_rad = 0) or upright (pi) arm only, not "
+                   f"{angle:g} rad (gravity across the arm is not modelled)")
+
+
 class ArmMechanics:
     """The tendon arm's statics: effective tendon travel (n, 3) -> tensions, tip, lengths.
 
@@ -290,7 +314,7 @@ class ArmMechanics:
     """
 
     def __init__(self, length, ei, ea, mass_per_length, tendon_radius, tendon_angles,
-                 tendon_stiffness, radii=None, anchor_errors=None):
+                 tendon_stiffness, radii=None, anchor_errors=None, gravity=GRAVITY_M_PER_S2):
         self.length = float(length)
         self.radius = float(tendon_radius)
         count = len(tendon_angles)
@@ -300,7 +324,8 @@ class ArmMechanics:
         self.anchor = (np.zeros(count) if anchor_errors is None
                        else np.asarray(anchor_errors, float))
         self.k = np.asarray(tendon_stiffness, dtype=float)
-        self._key = (float(length), float(ei), float(ea), float(mass_per_length), self.radius)
+        self._key = (float(length), float(ei), float(ea), float(mass_per_length), self.radius,
+                     float(gravity))
         self._tau = np.zeros(count)
         self._last = None   # (travel (3,), tensions (1, 3)) of the last sample
         self._jac = None    # its Newton Jacobian (1, 3, 3)
@@ -436,9 +461,7 @@ class SperlingArm(Plant):
         # arm's bend it follows).
         self.tube_friction = np.array([a.parameter("tube_friction_ratio") for a in tendons])
         self.tube_wrap = np.array([a.parameter("tube_wrap_angle_rad") for a in tendons])
-        if float(g.get("mounting_angle_rad", 0.0)) != 0.0:
-            raise RigError(f"rig '{rig.name}': the sperling-arm simulator models a hanging arm "
-                           "only (mounting_angle_rad = 0)")
+        self.gravity = axial_gravity(rig)   # hanging (+g along the arm) or upright (-g)
         if np.ptp(self.tendon_radius) > 0:
             raise RigError(f"rig '{rig.name}': the sperling-arm simulator needs its tendons at "
                            "one radius")
@@ -452,7 +475,7 @@ class SperlingArm(Plant):
         self.mechanics = ArmMechanics(
             *mechanics_inputs(rig), self.tendon_angles + e["tendon_angle_error_rad"], stiffness,
             radii=self.tendon_radius * (1 + e["tendon_radius_error_ratio"]),
-            anchor_errors=e["tendon_anchor_error_m"])
+            anchor_errors=e["tendon_anchor_error_m"], gravity=self.gravity)
         self.mechanics.table   # noqa: B018 -- loaded now (once per process), not mid-stream
         self.sensor_offsets = true_sensor_radius[:, None] * np.column_stack(
             [np.cos(true_sensor_angles), np.sin(true_sensor_angles)])
