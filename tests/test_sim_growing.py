@@ -199,3 +199,38 @@ def test_the_tracker_shows_the_pull_release_hysteresis():
     assert np.all(gap[:-1] > 0) and np.all(gap[20:-1] > 0.005) and gap.max() > 0.02
     assert np.max(np.abs(np.diff(pose[85:97, :3], axis=0))) < 0.02    # no jump at the turn
     assert pose[-1, 2] > 0.03                     # the bench friction holds a residual bend
+    # pulled again from slack: from the residual bend back to the pulled branch at the turn
+    again = np.linspace(0.0, 9.0, 91)
+    angles = np.column_stack([again, np.full(91, grow)])
+    reload = plant.pose(angles, np.full(91, pulled.max()), np.zeros(91))
+    np.testing.assert_allclose(reload[0], pose[-1], atol=1e-12)
+    np.testing.assert_allclose(reload[-1], loading[90], atol=1e-12)
+    between = np.abs(reload[1:-1, 1] - loading[1:90, 1])
+    assert np.all(between <= np.abs(pose[-1, 1] - loading[0, 1]) + 1e-12)
+
+
+def test_the_trackers_history_is_the_loop_over_its_frames():
+    """The tracker's turn (most cable pulled at this length) and low (least since) are the
+    plain loop's, across batches, restarting when the body grows."""
+    plant = _plant()
+    hz = G["truth_rate_hz"]
+    rng = np.random.default_rng(5)
+    frames = np.arange(240)
+    steer = np.abs(np.cumsum(rng.normal(0.0, 0.4, 240)))
+    grow = np.where(frames < 150, 300.0, 420.0)
+    table = np.column_stack([steer, grow])
+    plant.motor_angles = lambda t: table[np.round(np.asarray(t) * hz).astype(int)]
+    got = np.concatenate([plant._tracker(frames[:100] / hz), plant._tracker(frames[100:] / hz)])
+    turn, low, length = [], [], None
+    for s, g in zip(steer * STEER["spool_radius_m"], grow, strict=True):
+        if g != length:
+            top, least, length = s, s, g
+        if s > top:
+            top, least = s, s
+        least = min(least, s)
+        turn.append(top)
+        low.append(least)
+    expected = plant.pose(table, np.array(turn), np.array(low))[:, :3]
+    names = [c.name for c in RIG.truth]
+    for j, name in enumerate(("tip_x", "tip_y", "tip_theta")):
+        np.testing.assert_allclose(got[:, names.index(name)], expected[:, j], atol=1e-12)

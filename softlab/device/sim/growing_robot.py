@@ -317,6 +317,7 @@ class GrowingRobot(Plant):
         self._frame = (-1, None)   # last tracker frame index and its values
         self._turn = 0.0           # m: the most cable pulled at this length (the release's turn)
         self._turn_grow = 0.0      # rad: the length motor's angle it was pulled at
+        self._low = 0.0            # m: the least cable pulled since that turn
         formats = ["%d"] * len(rig.channels) + ["%.7f"] * len(self.truth)
         names = [*rig.channel_names, *rig.truth_names]
         self._channels = tuple(WireChannel(n, rig.channel(n).unit, f)
@@ -415,23 +416,41 @@ class GrowingRobot(Plant):
         self.t = max(self.t, t)
 
     # --- shape --------------------------------------------------------------------------------
-    def pose(self, angles: np.ndarray, turn: np.ndarray | None = None) -> np.ndarray:
+    def pose(self, angles: np.ndarray, turn: np.ndarray | None = None,
+             low: np.ndarray | None = None) -> np.ndarray:
         """Tip (x, y, theta) and L0 of motor angles (n, 2): shape (n, 4).
 
-        turn : ndarray (n,) or None, m: the cable pulled when it last turned from pulling to
-               releasing (>= what is pulled now); None: pulled all the way (the pulled branch).
+        turn : ndarray (n,) or None, m: the most cable pulled so far (where the cable last
+               turned from pulling to releasing; >= what is pulled now); None: what is pulled
+               now (the pulled branch).
+        low  : ndarray (n,) or None, m: the least cable pulled since that turn (where a
+               re-pull began; <= what is pulled now); None: what is pulled now (released).
 
         Pulled: the body's table is interpolated linearly in L0 and, along the cable pulled, in
         the tension: the tension that pulls this much cable at each bracketing L0, then the tip
-        there. Released by ``d = turn - pulled``: the pulled pose at ``turn`` plus the release
-        branches' change over the same share ``d / turn`` of their cable (from the bracketing
-        turning tensions, linear in tension), so the pose is continuous at the turn. A re-pull
-        short of ``turn`` goes back up the same release branch (minor loops are not modelled);
-        the tracker starts a new history whenever the body's length changes.
+        there. Released from ``turn``: the pulled pose at ``turn`` plus the release branches'
+        change over the same share of their cable (from the bracketing turning tensions,
+        linear in tension), continuous at the turn. Pulled again from ``low``: the pulled
+        branch plus the release's departure from it at ``low``, fading linearly to none at
+        ``turn`` (an approximate reload branch: continuous at ``low``, rejoining the pulled
+        branch at ``turn``, which wipes the memory); a release short of ``low`` goes back down
+        the same way. The tracker starts a new history whenever the body's length changes.
         """
         length0 = self.length_zero + self.growth * self.spool[self.grow] * angles[:, self.grow]
         pulled = self.spool[self.steer] * np.maximum(angles[:, self.steer], 0.0)
         at = pulled if turn is None else np.maximum(np.asarray(turn, dtype=float), pulled)
+        low = pulled if low is None else np.minimum(np.asarray(low, dtype=float), pulled)
+        out = self._branch(length0, low, at)                   # released to low
+        again = np.flatnonzero(pulled > low)
+        if len(again):
+            lo, now = low[again], pulled[again]
+            gap = out[again] - self._branch(length0[again], lo, lo)
+            fade = (at[again] - now) / np.maximum(at[again] - lo, 1e-15)
+            out[again] = self._branch(length0[again], now, now) + fade[:, None] * gap
+        return np.column_stack([out, length0])
+
+    def _branch(self, length0, pulled, at):
+        """Tip (n, 3) with ``pulled`` m of cable, released from ``at`` m (>= pulled)."""
         released = at - pulled
         table = self.table
         grid, tips = table.grid, table.tips
@@ -449,7 +468,7 @@ class GrowingRobot(Plant):
             if len(back):
                 out[back] += weight[back, None] * self._released(
                     side[back], column[back], released[back], at[back])
-        return np.column_stack([out, length0])
+        return out
 
     def _released(self, rows, column, released, at):
         """The release branches' change of the tip (r, 3) after ``released`` m of the ``at`` m
@@ -495,14 +514,22 @@ class GrowingRobot(Plant):
         # the cable pulled at the last turn to a release: the running maximum of what it pulled
         # since the body last changed its length (the table's body at each L0 is pulled from
         # straight, so a new length starts a new history; assumed)
+        # and the least it pulled since (where a re-pull began)
         pulled = self.spool[self.steer] * np.maximum(angles[:, self.steer], 0.0)
         grow = angles[:, self.grow]
         group = np.cumsum(np.abs(np.diff(grow, prepend=self._turn_grow)) > 1e-12)
-        start = np.where(group == 0, self._turn, 0.0)     # the history carried over, if any
+        carried = group == 0                              # the history carried over, if any
         lift = 10.0 * group                               # m, above any cable pulled
-        turn = np.maximum.accumulate(np.maximum(pulled, start) + lift) - lift
-        self._turn, self._turn_grow = float(turn[-1]), float(grow[-1])
-        values = self.pose(angles, turn)[:, :3]
+        turn = np.maximum.accumulate(np.maximum(pulled, np.where(carried, self._turn, 0.0))
+                                     + lift) - lift
+        before = np.r_[self._turn, turn[:-1]]
+        epoch = np.cumsum((turn > before) | (np.diff(group, prepend=0) > 0))
+        fresh = epoch == 0
+        lift = 10.0 * epoch
+        low = -(np.maximum.accumulate(np.maximum(-pulled, np.where(
+            fresh & carried, -self._low, -np.inf)) + lift) - lift)
+        self._turn, self._low, self._turn_grow = float(turn[-1]), float(low[-1]), float(grow[-1])
+        values = self.pose(angles, turn, low)[:, :3]
         by_name = {"tip_x": values[:, 0], "tip_y": values[:, 1], "tip_theta": values[:, 2]}
         table = np.column_stack([by_name[c.name] for c in self.truth])
         if self.noise:
