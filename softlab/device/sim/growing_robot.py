@@ -32,7 +32,11 @@ time since the last command):
    model changes with the length (Table I), and the body shortens as it steers (Fig. 3).
    Solved by continuation in the tension (each step warm-started, friction directions from the
    previous step's motion, relaxed fixed-point iterations), once per rig into a table over
-   ``(L0, T)`` that the samples interpolate.
+   ``(L0, T)`` that the samples interpolate. Released, the friction turns round (each section
+   sticks until the cable's moment falls below ``EI kappa - M_f``, then slides back): release
+   branches from every ``TURN_EVERY``-th tension are part of the table, and the tracker follows
+   the one from the last turn (pull/release hysteresis, a residual bend at slack; a re-pull
+   reloads toward the pulled branch: :meth:`GrowingRobot.pose`).
 4. **Cable.** The motor pulls ``spool θ_steering`` of cable (a slack cable, below zero, does not
    pull); the cable's path shortens by ``r θ_tip`` (bending) plus ``L0 − L`` (the body's
    compression), which fixes the tension.
