@@ -113,7 +113,7 @@ TRUTH_RATE_HZ = 5.0
 # all as deep in the wall (the 5 mm LED and the 5 mm GL5528 are not points; assumed).
 RAY_SAMPLES = 15
 RAY_PENUMBRA_M = 0.005
-RAY_BLOCK = 256            # samples per block of the ray test
+RAY_BLOCK = 1024           # samples per block of the ray test
 
 
 def _hat(w):
@@ -341,21 +341,26 @@ def ray_clearance(points, bore_radius, start, ends, samples: int = RAY_SAMPLES):
     the ray runs through the wall. start (3,) or (n, 3); ends (n, k, 3).
     """
     start = np.broadcast_to(np.asarray(start, dtype=float), (len(points), 3))
-    if len(points) > RAY_BLOCK:      # bounded memory: (block, k, K, N, 3) at a time
+    if len(points) > RAY_BLOCK:      # bounded memory: (block, k K, N) at a time
         return np.concatenate([ray_clearance(points[i:i + RAY_BLOCK],
                                              bore_radius[i:i + RAY_BLOCK],
                                              start[i:i + RAY_BLOCK], ends[i:i + RAY_BLOCK],
                                              samples) for i in range(0, len(points), RAY_BLOCK)])
     t = (np.arange(samples) + 1.0) / (samples + 1.0)
-    along = start[:, None, None, :] + t[None, None, :, None] * (
-        ends[:, :, None, :] - start[:, None, None, :])                    # (n, k, K, 3)
-    a, b = points[:, :-1], points[:, 1:]                                  # (n, N, 3)
-    seg = b - a
-    rel = along[:, :, :, None, :] - a[:, None, None, :, :]                # (n, k, K, N, 3)
-    lengths2 = np.maximum(np.sum(seg * seg, axis=-1), 1e-30)[:, None, None, :]
-    f = np.clip(np.einsum("nckji,nji->nckj", rel, seg) / lengths2, 0.0, 1.0)
-    gap = rel - f[..., None] * seg[:, None, None, :, :]
-    distance = np.sqrt(np.min(np.sum(gap * gap, axis=-1), axis=-1))     # (n, k, K)
+    n, k = ends.shape[:2]
+    along = (start[:, None, None, :] + t[None, None, :, None] * (
+        ends[:, :, None, :] - start[:, None, None, :])).reshape(n, k * samples, 3)
+    a = points[:, :-1]                                                    # (n, N, 3)
+    seg = points[:, 1:] - a
+    # each ray point's squared distance to each segment [a, a + seg], from dot products
+    # (matrix products, no (n, k, K, N, 3) array): |r - f seg|^2, r = p - a, f clipped to [0, 1]
+    ss = np.maximum(np.sum(seg * seg, axis=-1), 1e-30)[:, None, :]        # (n, 1, N)
+    dot = along @ seg.transpose(0, 2, 1) - np.sum(a * seg, axis=-1)[:, None, :]
+    rr = (np.sum(along * along, axis=-1)[..., None] - 2.0 * along @ a.transpose(0, 2, 1)
+          + np.sum(a * a, axis=-1)[:, None, :])
+    f = np.clip(dot / ss, 0.0, 1.0)
+    distance2 = np.min(np.maximum(rr - 2.0 * f * dot + f * f * ss, 0.0), axis=-1)
+    distance = np.sqrt(distance2).reshape(n, k, samples)
     return bore_radius[:, None] - np.max(distance, axis=-1)
 
 
