@@ -29,9 +29,9 @@ def test_shipped_body_table_equals_a_fresh_computation():
     assert shipped is not None, "the shipped table's key does not match the built-in rig: " \
                                 "run `make sim-tables`"
     fresh = gr.compute_body_table(*inputs)
-    for name in ("grid", "tension"):  # the table's inputs: exact
+    for name in ("grid", "tension", "turns"):  # the table's inputs: exact
         np.testing.assert_array_equal(fresh[name], shipped[name])
-    for name in ("tips", "pulled"):  # m (tips: x, y in m, heading in rad)
+    for name in ("tips", "pulled", "release_tips", "release_pulled"):  # m (tips: x, y; rad)
         np.testing.assert_allclose(fresh[name], shipped[name], rtol=0, atol=TABLE_AGREEMENT)
     # Not vacuous: the body bends by centimetres over the table, far beyond the tolerance.
     assert np.ptp(shipped["tips"][..., 1]) > 1000 * TABLE_AGREEMENT
