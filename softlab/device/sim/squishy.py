@@ -25,7 +25,9 @@ Chain, per sample (vectorized over the samples of a batch):
    the deformed curvature. Each label thus moves the tip and tilts it in its own way.
 4. **Light** (:meth:`Squishy.photocells`, not eqs 5-10). The LED at the base (a little off the
    disc's centre and tilted, per unit) lights each photocell on the cap directly (inverse square
-   of the distance, ``cos^m`` of the emission angle, cosine of the incidence on the cell), plus
+   of the distance, ``cos^m`` of the emission angle, cosine of the incidence on the cell) where
+   the straight ray stays inside the bore (:func:`ray_clearance`: the opaque wall blocks it
+   once the bent body's backbone is farther from the ray than the bore's radius), plus
    the bore's diffuse reflection (its lit wall follows the lagging wall diameter: the transient
    lags of the paper's Fig. 6), less what leaks through the swelling wall, plus ambient light;
    the LED and each cell drift (random walks), each cell has its own sensitivity. A push shades
@@ -106,6 +108,12 @@ YAW_RANDOM_WALK_RAD = math.radians(0.02)  # per sqrt(s)
 YAW_HEADING_RAD = 0.35     # the robot's xz plane seen from magnetic north (assumed)
 PRESSURE_NOISE_LSB = 0.5
 TRUTH_RATE_HZ = 5.0
+# The direct LED-to-photocell ray is blocked where it leaves the bore (the opaque wall): it is
+# tested at RAY_SAMPLES points, and passes fully with RAY_PENUMBRA_M / 2 of clearance, not at
+# all as deep in the wall (the 5 mm LED and the 5 mm GL5528 are not points; assumed).
+RAY_SAMPLES = 15
+RAY_PENUMBRA_M = 0.005
+RAY_BLOCK = 1024           # samples per block of the ray test
 
 
 def _hat(w):
@@ -204,17 +212,23 @@ def planar_backbone(curvature, turning, step):
     return frames, points
 
 
+def wall_bending_stiffness(membrane, diameter):
+    """N m^2: a thin wall of stiffness ``E t`` (N/m) and this diameter bending about a line on
+    its wall (the inextensible fabric): ``E t pi r^3`` about its centre plus, parallel axis,
+    ``E t 2 pi r r^2``: ``3 E t pi r^3``."""
+    return 3.0 * membrane * math.pi * (0.5 * diameter) ** 3
+
+
 @dataclass(frozen=True)
 class FreeBody:
     """The chamber as a rod (SI; the rig's geometry keys in docs/simulators.md)."""
 
     length: float
     rest_curvature: float      # 1/m, the moulded body's (unpressurised, weightless) curvature
-    pressure_arm: float        # m, offset of the pressure's resultant from the neutral fabric
     d0: float                  # m, disc diameter vs pressure (eq 11, a measured property) ...
     d_slope: float             # m/Pa
     d_curv: float              # m/Pa^2
-    stiffness: float           # N m^2, EI of the unpressurised wall (E t pi r^3) ...
+    stiffness: float           # N m^2, EI of the unpressurised wall about the fabric ...
     stiffening_pa: float       # ... growing as EI (1 + P / this)
     body_mass: float           # kg, the chamber, spread along it
     cap_mass: float            # kg, the tip cap with its photocells and IMUs
@@ -227,6 +241,11 @@ class FreeBody:
         p = np.asarray(pressure, dtype=float)
         return self.d0 + self.d_slope * p + self.d_curv * p * p
 
+    def pressure_arm(self, pressure):
+        """m: the pressure's resultant on the cap acts at the bore's centre, half the (swelling)
+        diameter from the inextensible fabric on its wall: the geometric arm."""
+        return 0.5 * self.diameter(pressure)
+
     def curvature(self, pressure):
         """Material curvature (n, SEGMENTS, 3) of the free body at pressures (n,), by fixed-point
         iteration of its shape under its own weight; frames, points of the last shape too."""
@@ -237,7 +256,7 @@ class FreeBody:
         twist = self.twist_low + (self.twist_high - self.twist_low) * (p - self.p_low) / (
             self.p_high - self.p_low)
         u = np.zeros((n, SEGMENTS, 3))
-        u[..., 1] = (self.rest_curvature - p * area * self.pressure_arm / stiffness)[:, None]
+        u[..., 1] = (self.rest_curvature - p * area * self.pressure_arm(p) / stiffness)[:, None]
         u[..., 2] = (twist / self.length)[:, None]
         base = np.broadcast_to(np.eye(3), (n, 3, 3))
         bend0 = u[..., 1].copy()
@@ -290,6 +309,14 @@ class Light:
     leak: float                # light lost through the wall per unit relative swelling
 
 
+def cell_positions(light: Light, cell_angles, frames, points):
+    """The photocells on the cap's inner face (n, 4, 3), m: the cap frames (n, 3, 3), centres
+    (n, 3)."""
+    ring = np.cos(cell_angles)[None, :, None] * frames[:, None, :, 0] + np.sin(
+        cell_angles)[None, :, None] * frames[:, None, :, 1]
+    return points[:, None, :] + light.ring_radius * ring
+
+
 def illuminance(light: Light, led_pos, led_axis, cell_angles, frames, points):
     """Direct light on each photocell from the LED, / reference lux: shape (n, 4).
 
@@ -297,14 +324,50 @@ def illuminance(light: Light, led_pos, led_axis, cell_angles, frames, points):
     of the incidence on the cell (facing back down the bore); 0 where either cosine is negative.
     led_pos (3,), led_axis (3,): the LED in the base frame; frames (n, 3, 3), points (n, 3): cap.
     """
-    ring = np.cos(cell_angles)[None, :, None] * frames[:, None, :, 0] + np.sin(
-        cell_angles)[None, :, None] * frames[:, None, :, 1]
-    cells = points[:, None, :] + light.ring_radius * ring            # (n, 4, 3)
+    cells = cell_positions(light, cell_angles, frames, points)       # (n, 4, 3)
     ray = cells - led_pos
     distance = np.linalg.norm(ray, axis=-1)
     emit = np.clip(ray @ led_axis / distance, 0.0, None)
     accept = np.clip(np.einsum("nci,ni->nc", ray, frames[:, :, 2]) / distance, 0.0, None)
     return (light.reference_distance / distance) ** 2 * emit**light.exponent * accept
+
+
+def ray_clearance(points, bore_radius, start, ends, samples: int = RAY_SAMPLES):
+    """How far the straight rays from ``start`` to ``ends`` stay inside the bore, m: (n, k).
+
+    The bore is the tube of radius ``bore_radius`` (n,) about the backbone polyline ``points``
+    (n, N + 1, 3); a ray's clearance is the least, over ``samples`` points evenly along it
+    (its ends excluded), of the bore radius less the point's distance to the backbone. Negative:
+    the ray runs through the wall. start (3,) or (n, 3); ends (n, k, 3).
+    """
+    start = np.broadcast_to(np.asarray(start, dtype=float), (len(points), 3))
+    if len(points) > RAY_BLOCK:      # bounded memory: (block, k K, N) at a time
+        return np.concatenate([ray_clearance(points[i:i + RAY_BLOCK],
+                                             bore_radius[i:i + RAY_BLOCK],
+                                             start[i:i + RAY_BLOCK], ends[i:i + RAY_BLOCK],
+                                             samples) for i in range(0, len(points), RAY_BLOCK)])
+    t = (np.arange(samples) + 1.0) / (samples + 1.0)
+    n, k = ends.shape[:2]
+    along = (start[:, None, None, :] + t[None, None, :, None] * (
+        ends[:, :, None, :] - start[:, None, None, :])).reshape(n, k * samples, 3)
+    a = points[:, :-1]                                                    # (n, N, 3)
+    seg = points[:, 1:] - a
+    # each ray point's squared distance to each segment [a, a + seg], from dot products
+    # (matrix products, no (n, k, K, N, 3) array): |r - f seg|^2, r = p - a, f clipped to [0, 1]
+    ss = np.maximum(np.sum(seg * seg, axis=-1), 1e-30)[:, None, :]        # (n, 1, N)
+    dot = along @ seg.transpose(0, 2, 1) - np.sum(a * seg, axis=-1)[:, None, :]
+    rr = (np.sum(along * along, axis=-1)[..., None] - 2.0 * along @ a.transpose(0, 2, 1)
+          + np.sum(a * a, axis=-1)[:, None, :])
+    f = np.clip(dot / ss, 0.0, 1.0)
+    distance2 = np.min(np.maximum(rr - 2.0 * f * dot + f * f * ss, 0.0), axis=-1)
+    distance = np.sqrt(distance2).reshape(n, k, samples)
+    return bore_radius[:, None] - np.max(distance, axis=-1)
+
+
+def visibility(clearance):
+    """Share of the direct light that passes: 1 with the ray ``RAY_PENUMBRA_M / 2`` inside the
+    bore, 0 as far through its wall, linear between (the LED's and the cell's finite size)."""
+    return np.clip(0.5 + clearance / RAY_PENUMBRA_M, 0.0, 1.0)
 
 
 def euler_zyx(rotation):
@@ -345,10 +408,10 @@ class Squishy(Plant):
         self.d0 = float(g["disc_diameter_m"])
         self.body = FreeBody(
             length=self.length, rest_curvature=float(g["rest_curvature_per_m"]),
-            pressure_arm=float(g["pressure_moment_arm_m"]), d0=self.d0,
-            d_slope=float(g["disc_diameter_slope_m_per_pa"]),
+            d0=self.d0, d_slope=float(g["disc_diameter_slope_m_per_pa"]),
             d_curv=float(g["disc_diameter_curvature_m_per_pa2"]),
-            stiffness=float(g["wall_membrane_stiffness_n_per_m"]) * math.pi * (0.5 * self.d0) ** 3,
+            stiffness=wall_bending_stiffness(float(g["wall_membrane_stiffness_n_per_m"]),
+                                             self.d0),
             stiffening_pa=float(g["inflation_stiffening_pa"]),
             body_mass=float(g["body_mass_kg"]), cap_mass=float(g["cap_mass_kg"]),
             twist_low=float(g["twist_at_initial_pressure_rad"]),
@@ -609,6 +672,10 @@ class Squishy(Plant):
         light = self.light
         direct = illuminance(light, self.led_pos, self.led_axis, self.cell_angles,
                              frames[:, -1], points[:, -1])
+        # the direct ray is blocked where its straight line leaves the bent bore
+        cells = cell_positions(light, self.cell_angles, frames[:, -1], points[:, -1])
+        direct = direct * visibility(ray_clearance(points, 0.5 * self.diameter(pressure),
+                                                   self.led_pos, cells))
         wall = self.diameter(p_wall)
         swelling = np.clip(wall / self.d0 - 1.0, 0.0, None)
         led = np.exp(drift[:, :1]) * (1.0 - light.leak * swelling)[:, None]
