@@ -189,3 +189,45 @@ def test_first_order_filter_matches_lfilter():
         zi = rng.normal(size=6)
         want, _ = lfilter([1 - ak], [1, -ak], x, axis=0, zi=zi[None, :])
         np.testing.assert_allclose(first_order_filter(x, ak, zi), want, rtol=1e-12, atol=1e-12)
+
+
+def _drive_motors(travel_of):
+    """Motor travel (n, 3) through speed, target, stall and calibration commands, read in
+    uneven blocks and off the sample grid; ``travel_of(plant)`` picks the stepping."""
+    from softlab.device.sim.sperling_arm import SperlingArm
+
+    plant = SperlingArm(RIG, np.random.default_rng(0), noise=0.0)
+    plan = [("speeds", [0.6, 0.0, 0.3], 0.4), ("speeds", [-0.5, 0.2, 0.0], 0.3),
+            ("targets", [60, 20, 0], 0.8), ("targets", [10, 45, 30], 0.8),
+            ("speeds", [1.0, 1.0, 0.4], 2.6),        # tendons 1 and 2 reach their stop
+            ("speeds", [-1.0, 0.0, 0.0], 0.2), ("calibrate_counters", [7], 1.2),
+            ("targets", [30, 30, 30], 0.6), ("speeds", [0.0, 0.0, 0.2], 0.3)]
+    rng = np.random.default_rng(1)
+    out, counts = [], []
+    for command, values, seconds in plan:
+        getattr(plant, command)(values if command != "calibrate_counters" else values[0])
+        end = plant.t + seconds
+        while plant.t < end - 1e-9:
+            n = int(rng.integers(1, 40))
+            times = plant.t + np.arange(1, n + 1) / 500.0
+            out.append(travel_of(plant)(times))
+            counts.append(plant.counts())
+            if rng.random() < 0.3:   # a read timeout between samples
+                travel_of(plant)(np.array([plant.t + rng.uniform(0.0, 0.002)]))
+    # one long wait: more steps than one grid holds
+    plant.speeds([0.0, 0.0, 0.1])
+    out.append(travel_of(plant)(np.array([plant.t + 9.5])))
+    counts.append(plant.counts())
+    return np.concatenate(out), np.array(counts), plant
+
+
+def test_motor_runs_in_closed_form_match_the_step_by_step_loop():
+    fast, fast_counts, a = _drive_motors(lambda p: p._motor_travel)
+    slow, slow_counts, b = _drive_motors(lambda p: p._motor_travel_stepwise)
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)   # m; a count is 0.1 mm
+    np.testing.assert_array_equal(fast_counts, slow_counts)
+    np.testing.assert_array_equal(a.count_offset, b.count_offset)
+    assert a.count_offset[0] != 0 and a.mode == b.mode == "speed"   # the calibration ran
+    stop = a.stop_travel[0]
+    assert np.any(np.isclose(slow[:, 0], stop, rtol=0, atol=1e-12))   # it stalled
+    assert abs(a.t - b.t) < 1e-9

@@ -77,6 +77,8 @@ ADC_NOISE_LSB = 0.5      # rms at noise=1
 TARGET_GAIN_PER_COUNT = 1.0 / 15.0  # on-board P loop of the ``t`` command
 TARGET_DEADBAND_COUNTS = 1.0
 STEP_S = 0.001           # integration step of the on-board loop and stall checks
+GRID_CHUNK = 8192        # most steps of the motors' grid laid out at once
+RUN_STEPS = 16           # first run of steps tried in closed form (doubled while nothing happens)
 GRAVITY_M_PER_S2 = 9.81
 TABLE_MOMENT_NODES = 41  # rod solves over the bending moment |M| ...
 TABLE_FORCE_NODES = 16   # ... and the axial load F (one batch)
@@ -579,7 +581,135 @@ class SperlingArm(Plant):
                 self.stop()
 
     def _motor_travel(self, times: np.ndarray) -> np.ndarray:
-        """Tendon travel (m, pulled in positive) at each time, shape (n, 3)."""
+        """Tendon travel (m, pulled in positive) at each time, shape (n, 3).
+
+        The motors advance on the on-board loop's step grid (:meth:`_step_grid`: ``STEP_S``
+        steps ending at every sample) in runs of steps over which the command holds and no
+        motor stalls, each run in closed form at once (:meth:`_run_steps`): the same states
+        as :meth:`_motor_travel_stepwise`, one :meth:`_step` per grid step, to rounding.
+        """
+        n = len(times)
+        out = np.empty((n, self.n_tendons))
+        idle = not self.moving or self._settled_on_target()
+        if idle:
+            out[:] = self.spool_radius * self.theta
+            self.t = max(self.t, float(times[-1]))
+            return out
+        # Fine steps where a motor can stall or the on-board loop runs; else one per sample
+        # (speed mode with every command and speed <= 0: nothing moves toward the stop).
+        fine = self.mode != "speed" or bool(np.any(self.omega > 0)) or bool(np.any(self.u > 0))
+        k = 0
+        while k < n:
+            grid, ends, k_next = self._step_grid(times, k, fine)
+            start = self.spool_radius * self.theta
+            travel = self.spool_radius * self._run_steps(grid) if len(grid) else start[None]
+            out[k:k_next] = np.where((ends >= 0)[:, None], travel[np.maximum(ends, 0)], start)
+            k = k_next
+        return out
+
+    def _step_grid(self, times: np.ndarray, k: int, fine: bool):
+        """The loop's steps from ``self.t`` through ``times[k:]``: at most ``GRID_CHUNK`` of them.
+
+        Returns (ends of the steps (G,), s; for each sample of ``times[k:k_next]`` the index of
+        its last step, -1 for none (a sample at or before ``self.t``); ``k_next``). A sample's
+        interval is cut into ``STEP_S`` steps and a last, shorter one ending at the sample
+        (``fine``), else one step; a sample needing more than ``GRID_CHUNK`` steps is reached
+        over several calls (``k_next == k``).
+        """
+        chunk = times[k:k + GRID_CHUNK]
+        starts = np.maximum.accumulate(np.concatenate([[self.t], chunk[:-1]]))
+        starts = np.maximum(starts, self.t)
+        gap = chunk - starts
+        if fine:
+            steps = np.where(gap > 1e-12, np.ceil((gap - 1e-12) / STEP_S), 0).astype(np.int64)
+        else:
+            steps = (gap > 1e-12).astype(np.int64)
+        total = np.cumsum(steps)
+        count = int(np.searchsorted(total, GRID_CHUNK, side="right"))
+        if count == 0:   # one long interval: its first GRID_CHUNK steps, no sample reached
+            return (self.t + STEP_S * np.arange(1, GRID_CHUNK + 1), np.empty(0, np.int64), k)
+        steps, total, starts, chunk = steps[:count], total[:count], starts[:count], chunk[:count]
+        first = total - steps
+        grid = np.repeat(starts, steps) + STEP_S * (
+            np.arange(int(total[-1])) - np.repeat(first, steps) + 1)
+        last = total[steps > 0] - 1
+        grid[last] = chunk[steps > 0]       # each sample's last step ends at the sample
+        ends = np.where(steps > 0, total - 1, -1)
+        ends = np.maximum.accumulate(ends)   # a sample with no step: the state before it
+        return grid, ends, k + count
+
+    def _run_steps(self, grid: np.ndarray) -> np.ndarray:
+        """Advance the motors through the steps ending at ``grid`` (G,); theta (G, 3) after each.
+
+        What :meth:`_step` does step by step, in runs: a run holds the command (the on-board
+        loop's ``u``, from the counters at its start) and ends at the first step where a motor
+        stalls, the loop's command changes or the calibration's hold completes; within it the
+        motors' first-order response is exact at every step (``theta``, ``omega`` in closed
+        form from the run's start). A motor pinned at its stop (at it, at rest, driven into it)
+        stays there, as the step's clamp keeps it.
+        """
+        count = len(grid)
+        out = np.empty((count, self.n_tendons))
+        at_stop = self.stop_travel / self.spool_radius
+        # What the clamp's check says of a motor left exactly at its stop (spool * theta >=
+        # stop in floating point), for one at rest there with no command.
+        stays_stalled = self.spool_radius * at_stop >= self.stop_travel
+        j, width = 0, RUN_STEPS
+        while j < count:
+            if self.mode == "target":
+                self.u = self._target_command(self.theta)
+            seg = grid[j:j + width]
+            dt = (seg - self.t)[:, None]
+            h = np.diff(seg, prepend=self.t)
+            omega_inf = self.u * self.max_speed
+            decay = np.exp(-dt / self.tau)
+            theta = self.theta + omega_inf * dt + (self.omega - omega_inf) * self.tau * (1 - decay)
+            omega = omega_inf + (self.omega - omega_inf) * decay
+            pinned = (self.theta == at_stop) & (self.omega == 0) & (self.u >= 0)
+            if np.any(pinned):
+                theta[:, pinned] = at_stop[pinned]
+                omega[:, pinned] = 0.0
+            stall = self.spool_radius * theta >= self.stop_travel
+            stall[:, pinned] = (self.u > 0)[pinned] | stays_stalled[pinned]
+            event = np.any(stall & ~pinned, axis=1)
+            if self.mode == "target":
+                event |= np.any(self._target_command(theta) != self.u, axis=1)
+            held = None
+            if self.mode == "calibrate":
+                held = self.calibrate_hold + np.cumsum(np.where(stall.all(axis=1), h, 0.0))
+                event |= held >= 0.2
+            hit = np.flatnonzero(event)
+            last = int(hit[0]) if len(hit) else len(seg) - 1
+            out[j:j + last + 1] = theta[:last + 1]
+            self.t = float(seg[last])
+            self.theta, self.omega = theta[last].copy(), omega[last].copy()
+            if held is not None:
+                self.calibrate_hold = float(held[last])
+            if len(hit):
+                # The step's own clamp and calibration check (as _step), then a new run.
+                s = stall[last]
+                if np.any(s):
+                    self.theta = np.where(s, at_stop, self.theta)
+                    self.omega = np.where(s & (self.omega > 0), 0.0, self.omega)
+                    out[j + last] = self.theta
+                if self.mode == "calibrate" and self.calibrate_hold >= 0.2:
+                    self.count_offset += self.calibrate_value - self.counts()
+                    self.stop()
+                width = RUN_STEPS
+            else:
+                width *= 2
+            j += last + 1
+        return out
+
+    def _target_command(self, theta: np.ndarray) -> np.ndarray:
+        """The on-board P loop's command for spool angles ``theta`` (..., 3)."""
+        err = self.target - self.counts(theta)
+        u = np.clip(err * TARGET_GAIN_PER_COUNT, -1.0, 1.0)
+        return np.where(np.abs(err) <= TARGET_DEADBAND_COUNTS, 0.0, u)
+
+    def _motor_travel_stepwise(self, times: np.ndarray) -> np.ndarray:
+        """:meth:`_motor_travel` one :meth:`_step` at a time (the reference it is tested
+        against, and the benchmarks' per-step loop)."""
         n = len(times)
         out = np.empty((n, self.n_tendons))
         idle = not self.moving or self._settled_on_target()
