@@ -447,6 +447,16 @@ def _no_room(exc: BaseException) -> bool:
                                    "file too large", "disk quota"))
 
 
+def _chunk_bytes(ds) -> tuple[int, int]:
+    """(rows per chunk, bytes per row) of a 1-D chunked dataset (fixed at creation), kept on
+    the dataset object after the first look (h5py's properties cost a call into HDF5 each)."""
+    known = getattr(ds, "_softlab_chunk_bytes", None)
+    if known is None:
+        known = (ds.chunks[0], ds.dtype.itemsize)
+        ds._softlab_chunk_bytes = known
+    return known
+
+
 class SessionWriter:
     """Creates a session file and appends to it. Use as a context manager or call close().
 
@@ -671,13 +681,27 @@ class SessionWriter:
     # --- appending --------------------------------------------------------------------------
     @staticmethod
     def _append(ds, values) -> None:
+        """Rows at the end of a 1-D dataset: one extent change and one write.
+
+        Numbers go through HDF5's own calls (``H5Dset_extent``, ``H5Dwrite`` of a hyperslab),
+        without h5py's slicing machinery (most of a small append's time); strings through
+        h5py's, which converts them.
+        """
         values = np.asarray(values)
         n = len(values)
         if n == 0:
             return
-        start = ds.shape[0]
-        ds.resize((start + n,))
-        ds[start:] = values
+        dsid = ds.id
+        start = dsid.shape[0]
+        dsid.set_extent((start + n,))
+        dtype = dsid.dtype
+        if dtype.kind not in "uif" or values.ndim != 1:
+            ds[start:] = values
+            return
+        data = np.ascontiguousarray(values, dtype=dtype)
+        space = dsid.get_space()
+        space.select_hyperslab((start,), (n,))
+        dsid.write(h5py.h5s.create_simple((n,)), space, data)
 
     def append(self, group: str, columns: dict[str, np.ndarray]) -> None:
         """Queue rows for a stream group: every column of the group, equal lengths.
@@ -707,9 +731,10 @@ class SessionWriter:
         """Bytes appending ``rows`` rows to ``ds`` can allocate: the new chunks, whole."""
         if rows <= 0:
             return 0
-        chunk, n = ds.chunks[0], ds.shape[0]
+        chunk, itemsize = _chunk_bytes(ds)
+        n = ds.id.shape[0]
         new_chunks = -(-(n + rows) // chunk) - (-(-n // chunk))
-        return new_chunks * chunk * ds.dtype.itemsize
+        return new_chunks * chunk * itemsize
 
     def _pending_bytes(self) -> int:
         """Bytes the queued rows and wire chunks can take on disk, besides metadata."""
@@ -719,7 +744,7 @@ class SessionWriter:
                 rows = sum(len(next(iter(p.values()))) for p in parts)
                 total += sum(self._growth(ds, rows) for ds in self._datasets[group])
         if self.wire:
-            w = self.file["wire"]
+            w = self._group("wire")
             for d, chunks in self._wire_pending.items():
                 if chunks:
                     total += self._growth(w[f"{d}_bytes"], sum(len(c) for _, c in chunks))
@@ -741,12 +766,12 @@ class SessionWriter:
                 parts.clear()
             self._pending_rows = 0
             if self.wire:
-                w = self.file["wire"]
+                w = self._group("wire")
                 for d, chunks in self._wire_pending.items():
                     if not chunks:
                         continue
                     data = np.frombuffer(b"".join(c for _, c in chunks), dtype=np.uint8)
-                    ends = w[f"{d}_bytes"].shape[0] + np.cumsum([len(c) for _, c in chunks])
+                    ends = w[f"{d}_bytes"].id.shape[0] + np.cumsum([len(c) for _, c in chunks])
                     self._append(w[f"{d}_bytes"], data)
                     self._append(w[f"{d}_t"], np.array([t for t, _ in chunks]))
                     self._append(w[f"{d}_end"], ends)
@@ -756,7 +781,7 @@ class SessionWriter:
     def event(self, t: float, kind: str, **detail: Any) -> None:
         text = json.dumps(detail, default=str)
         with self._writing(4 * len(text) + 65536):
-            ev = self.file["events"]
+            ev = self._group("events")
             self._append(ev["t"], [t])
             self._append(ev["kind"], np.array([kind], dtype=object))
             self._append(ev["detail"], np.array([text], dtype=object))
@@ -770,9 +795,22 @@ class SessionWriter:
             self._wire_pending[d].extend((t - t_offset, c) for t, c in chunks)
 
     def update_counters(self, lost: int, corrupt: int) -> None:
+        """The link's counts as the file's ``lost`` and ``corrupt`` (written when they change:
+        the file is created with 0 and 0)."""
+        counts = (int(lost), int(corrupt))
+        if counts == getattr(self, "_counts_written", (0, 0)):
+            return
         with self._writing(4096):
-            self.file.attrs["lost"] = int(lost)
-            self.file.attrs["corrupt"] = int(corrupt)
+            self.file.attrs["lost"], self.file.attrs["corrupt"] = counts
+        self._counts_written = counts
+
+    def _group(self, name: str) -> dict:
+        """The datasets of the ``wire`` or ``events`` group by name, looked up once."""
+        cache = self.__dict__.setdefault("_group_datasets", {})
+        if name not in cache:
+            g = self.file[name]
+            cache[name] = {key: g[key] for key in g}
+        return cache[name]
 
     def maybe_flush(self) -> None:
         now = time.monotonic()

@@ -231,3 +231,32 @@ def test_motor_runs_in_closed_form_match_the_step_by_step_loop():
     stop = a.stop_travel[0]
     assert np.any(np.isclose(slow[:, 0], stop, rtol=0, atol=1e-12))   # it stalled
     assert abs(a.t - b.t) < 1e-9
+
+
+def test_block_encoder_writes_the_codec_loops_bytes():
+    """The simulated board's block encoder against the codec's printf loop, byte for byte:
+    every format the twins use, signs, negative zero, exact ties, near-ties, large values."""
+    from softlab.device.codec import encode_samples
+    from softlab.device.sim.board import encode_sample_lines
+
+    rng = np.random.default_rng(0)
+    formats = ["%.7f"] * 3 + ["%d"] * 2 + ["%.1f", "%.6f", "%.5f", "%.0f", "%.9f"]
+    n = 4000
+    v = rng.normal(0, 1, (n, len(formats))) * 10.0 ** rng.integers(-9, 7, (n, len(formats)))
+    v[::7, 0] = -0.0
+    v[::11, 1] = -3e-9            # -0.0000000
+    v[::13, 2] = 0.125            # not a tie at 7 places
+    v[::17, 5] = 2.25             # an exact tie at one place: printf rounds half to even
+    v[::19, 8] = 0.5
+    v[::23, 3] = -0.7             # %d truncates toward zero: 0
+    v[::29, 4] = 1e6 + 0.999
+    v[::31, 6] = 0.1234565        # within rounding of a half at 6 places
+    v[5, 6], v[9, 9] = np.nan, 1e300
+    seq = (np.arange(n) + 2**32 - 100) % 2**32
+    board_us = rng.integers(0, 2**32, n)
+    assert encode_sample_lines(seq, board_us, v, formats) == encode_samples(
+        seq, board_us, v, formats, check=True)
+    assert encode_sample_lines(seq[:0], board_us[:0], v[:0], formats) == []
+    # a format the block does not lay out goes through the loop
+    assert encode_sample_lines(seq[:3], board_us[:3], v[:3, :1], ["%.3e"]) == encode_samples(
+        seq[:3], board_us[:3], v[:3, :1], ["%.3e"], check=True)

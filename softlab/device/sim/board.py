@@ -12,13 +12,16 @@ a simulation is deterministic for a given seed and runs as fast as the host can 
 
 from __future__ import annotations
 
+import binascii
 import math
+import re
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from softlab.device.codec import (
+    CRC_INIT,
     ERROR_CODES,
     LINE_MAX,
     PROTOCOL_VERSION,
@@ -36,6 +39,115 @@ from softlab.rigs import Rig
 
 US_WRAP = 2**32
 SEQ_WRAP = 2**32
+
+
+_FIXED_FORMAT = re.compile(r"%\.(\d)f")
+_POWERS = 10.0 ** np.arange(17)
+#: The four decimal digits of 0 .. 9999, as ASCII (four bytes in one uint32 each).
+_FOUR_DIGITS = np.frombuffer(b"".join(b"%04d" % i for i in range(10000)), dtype=np.uint32)
+
+
+def _digits(magnitude: np.ndarray, width: int) -> np.ndarray:
+    """The last ``width`` (<= 16) decimal digits of whole numbers (...,) below 2**52 (float),
+    as ASCII (..., width): table look-ups of four digits each. In floating point: every
+    quotient by 10**4k is at least 10**-4k from the next integer, more than its rounding
+    error below 2**52, so each floor is exact."""
+    groups = []
+    rest = magnitude
+    for k in range((width - 1) // 4, 0, -1):
+        high = np.floor(rest / 10.0 ** (4 * k))
+        groups.append(high)
+        rest = rest - high * 10.0 ** (4 * k)
+    groups.append(rest)
+    cells = np.stack([_FOUR_DIGITS[g.astype(np.intp)] for g in groups], axis=-1)
+    cells = cells.view(np.uint8)         # (..., 4 * groups): the digits in order
+    return cells[..., cells.shape[-1] - width:]
+
+
+def _field_text(magnitude, negative, decimals: int, last: bool):
+    """Characters (n, k * S) and which of them are written, of k fields in slots of S bytes:
+    sign, integer digits, the point and ``decimals`` digits, the separator (``,``; a newline
+    after the line's last field)."""
+    n, k = magnitude.shape
+    width = max(decimals + 1, len(str(int(magnitude.max()))) if magnitude.size else 1)
+    whole = width - decimals                  # integer digits, the units always written
+    point = 1 if decimals else 0
+    size = 1 + width + point + 1
+    chars = np.empty((n, k, size), np.uint8)
+    keep = np.ones((n, k, size), bool)
+    chars[..., 0] = ord("-")
+    keep[..., 0] = negative
+    digits = _digits(magnitude, width)
+    chars[..., 1:1 + whole] = digits[..., :whole]
+    if whole > 1:   # leading zeros of the integer part are not written
+        keep[..., 1:whole] = magnitude[..., None] >= _POWERS[decimals + whole - 1:decimals:-1]
+    if point:
+        chars[..., 1 + whole] = ord(".")
+        chars[..., 2 + whole:-1] = digits[..., whole:]
+    chars[..., -1] = ord(",")
+    if last:
+        chars[:, -1, -1] = ord("\n")
+    return chars.reshape(n, -1), keep.reshape(n, -1)
+
+
+def encode_sample_lines(seq: np.ndarray, board_us: np.ndarray, values: np.ndarray,
+                        formats: list[str]) -> list[bytes]:
+    """The checked ``D`` lines of a block of samples: :func:`~softlab.device.codec.
+    encode_samples`'s bytes, the numbers laid out as digits for the whole block at once.
+
+    Formats ``%d`` and ``%.Nf`` (N <= 9) only (else the codec's loop, line by line). A value
+    is written from its integer decimal digits: ``%d`` truncates toward zero, ``%.Nf`` rounds
+    ``value * 10**N`` to the nearest integer, which is printf's correctly rounded decimal
+    except where the product lies within its rounding error of a half (a tie, or too close
+    to tell): such a row, and a row with a value not finite or beyond 2**52 units of its last
+    digit, is formatted by the codec's loop, as before.
+    """
+    places = []
+    for f in formats:
+        m = _FIXED_FORMAT.fullmatch(f)
+        if f != "%d" and m is None:
+            return encode_samples(seq, board_us, values, formats, check=True)
+        places.append(-1 if m is None else int(m[1]))
+    n, c = values.shape
+    if n == 0:
+        return []
+    sure = np.ones(n, bool)
+    texts = [_field_text(np.column_stack([seq, board_us]).astype(float),
+                         np.zeros((n, 2), bool), 0, c == 0)]
+    start = 0
+    with np.errstate(invalid="ignore", over="ignore"):
+        while start < c:      # runs of channels of one format, in wire order
+            d = places[start]
+            end = start + 1
+            while end < c and places[end] == d:
+                end += 1
+            v = values[:, start:end]
+            if d < 0:      # %d: int(value)
+                q = np.trunc(v)
+                ok = np.abs(q) < 2.0**52
+                neg = q < 0
+            else:          # %.Nf: the nearest integer number of 10**-N
+                p = v * 10.0**d
+                low = np.floor(p)
+                frac = p - low
+                ok = (np.abs(p) < 2.0**52) & (np.abs(frac - 0.5) > 1e-9 + np.abs(p) * 5e-16)
+                q = np.where(frac > 0.5, low + 1.0, low)
+                neg = np.signbit(v)          # printf writes -0.0000000 for -0.0 and -4e-9
+            ok &= np.isfinite(v)
+            sure &= ok.all(axis=1)
+            texts.append(_field_text(np.abs(np.where(ok, q, 0.0)), neg & ok,
+                                     max(d, 0), end == c))
+            start = end
+    chars = np.concatenate([t[0] for t in texts], axis=1)
+    keep = np.concatenate([t[1] for t in texts], axis=1)
+    payloads = (b"D" + chars[keep].tobytes()).replace(b"\n", b"\nD").split(b"\n")[:-1]
+    crc = binascii.crc_hqx
+    lines = [b"%s*%04X\n" % (p, crc(p, CRC_INIT)) for p in payloads]
+    if not sure.all():
+        for i in np.flatnonzero(~sure).tolist():
+            lines[i] = encode_samples(seq[i:i + 1], board_us[i:i + 1], values[i:i + 1],
+                                      formats, check=True)[0]
+    return lines
 
 
 @dataclass(frozen=True)
@@ -221,7 +333,7 @@ class SimBoard:
         seq = (self.seq + np.arange(n)) % SEQ_WRAP
         self.seq = (self.seq + n) % SEQ_WRAP
         board_us = np.round((times - self._clock_base) * 1e6).astype(np.int64) % US_WRAP
-        lines = encode_samples(seq, board_us, values, self.formats, check=True)
+        lines = encode_sample_lines(seq, board_us, values, self.formats)
         self._emit(lines, samples=True)
 
     def _emit(self, lines: list[bytes], samples: bool = False) -> None:
