@@ -380,7 +380,11 @@ class LVPCCJoint(Plant):
         Solved states are cached (a held configuration is solved once).
         """
         efforts = np.ascontiguousarray(efforts, dtype=float)
-        unique, inverse = np.unique(efforts, axis=0, return_inverse=True)
+        if len(efforts) and np.all(efforts == efforts[0]):
+            # one configuration (held: the usual block of a stream), without sorting the rows
+            unique, inverse = efforts[:1], np.zeros(len(efforts), np.intp)
+        else:
+            unique, inverse = np.unique(efforts, axis=0, return_inverse=True)
         keys = [row.tobytes() for row in unique]
         missing = [i for i, k in enumerate(keys) if k not in self._cache]
         if missing:
