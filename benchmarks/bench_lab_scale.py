@@ -14,6 +14,9 @@ and noisy: the ratio in one run is what counts):
   (``softlab.store.COMPRESSION = None``) on the same recording;
 * ``calibrate -p sperling-cycles`` and ``softlab demo`` on the virtual clock, against real time
   (the protocol's own duration) and the target;
+* beside them, the parts batched for those rows against the loops they replaced, in the same
+  run: the simulated board's block encoder against the codec's printf loop, and the sperling
+  arm's closed-form motor runs against its per-step loop;
 * ``softlab --help`` against ``python -c "import typer, rich"``, and ``record --device
   sim://sperling-arm --duration 0.2`` (real clock) beyond its 0.2 s and the simulated board's
   0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 3 runs.
@@ -164,6 +167,55 @@ def record_rows(rows, folder: Path, seconds: float) -> None:
     row(rows, "  session size, that recording, deflate 1 + shuffle", per, "B/sample",
         f"uncompressed {sizes['none'][0]:.0f} B", per / sizes["none"][0], "<= 120 B",
         per <= 120)
+    encoder_row(rows)
+
+
+def encoder_row(rows) -> None:
+    """The simulated board's block encoder against the codec's printf loop, on one block of
+    the lvpcc joint's 23 channels (500 samples: one second), best of 7 each."""
+    from softlab.device.codec import encode_samples
+    from softlab.device.sim.board import encode_sample_lines
+    from softlab.device.sim.lvpcc_joint import LVPCCJoint
+    from softlab.rigs import load_rig
+
+    plant = LVPCCJoint(load_rig("lvpcc-joint"), np.random.default_rng(3))
+    times = 1.0 + np.arange(500) / 500.0
+    values = plant.outputs(times)
+    formats = [c.fmt for c in plant.wire_channels]
+    seq, board_us = np.arange(500), np.round(times * 1e6).astype(np.int64)
+    best = {}
+    for name, encode in (("loop", lambda: encode_samples(seq, board_us, values, formats)),
+                         ("block", lambda: encode_sample_lines(seq, board_us, values,
+                                                               formats))):
+        for _ in range(7):
+            start = time.perf_counter()
+            encode()
+            best[name] = min(best.get(name, np.inf), time.perf_counter() - start)
+    per = {k: 500 / v for k, v in best.items()}
+    row(rows, "  its board's sample lines, block encoder (23 channels)", per["block"],
+        "lines/s", f"codec loop {per['loop']:,.0f}/s", per["block"] / per["loop"], "", True)
+
+
+def motors_row(rows) -> None:
+    """The sperling arm's motors over one target move (the calibration's steps: the on-board
+    P loop at 1 kHz, 500 Hz samples, 0.25 s blocks), closed-form runs against the per-step
+    loop (``_motor_travel_stepwise``)."""
+    from softlab.device.sim.sperling_arm import SperlingArm
+    from softlab.rigs import load_rig
+
+    rig = load_rig("sperling-arm")
+    took = {}
+    for name in ("_motor_travel", "_motor_travel_stepwise"):
+        plant = SperlingArm(rig, np.random.default_rng(0), noise=0.0)
+        plant.targets([120.0, 120.0, 120.0])
+        start = time.perf_counter()
+        for _ in range(16):    # 4 s
+            getattr(plant, name)(plant.t + np.arange(1, 126) / 500.0)
+        took[name] = time.perf_counter() - start
+    rate = {k: 2000 / v for k, v in took.items()}
+    row(rows, "  its motors, closed-form runs (one 4 s target move)", rate["_motor_travel"],
+        "samples/s", f"per-step loop {rate['_motor_travel_stepwise']:,.0f}/s",
+        rate["_motor_travel"] / rate["_motor_travel_stepwise"], "", True)
 
 
 def calibrate_row(rows, folder: Path) -> None:
@@ -180,6 +232,7 @@ def calibrate_row(rows, folder: Path) -> None:
     ratio = protocol_s / took
     row(rows, "calibrate -p sperling-cycles, virtual clock", took, "s",
         f"protocol {protocol_s:.0f} s", ratio, ">= 150x real time", ratio >= 150)
+    motors_row(rows)
 
 
 def demo_row(rows, folder: Path) -> None:
@@ -239,8 +292,8 @@ def main(argv: list[str] | None = None) -> int:
           "|---|---|---|---|---|---|")
     for what, value, unit, yardstick, ratio, target, ok in rows:
         shown = f"{value:,.0f} {unit}" if value >= 100 else f"{value:.3g} {unit}"
-        print(f"| {what} | {shown} | {yardstick} | {ratio:.2f}x | {target} | "
-              f"{'yes' if ok else 'no'} |")
+        met = "-" if not target else "yes" if ok else "no"   # a yardstick of its own only
+        print(f"| {what} | {shown} | {yardstick} | {ratio:.2f}x | {target or '-'} | {met} |")
     return 0
 
 

@@ -5,7 +5,9 @@ Chain, per sample (vectorized over the samples of a batch):
 1. **Motors.** Speed mode: ``dω/dt = (u·ω_max − ω)/τ``, integrated exactly over each interval.
    Target mode (``t``) runs the board's on-board P loop ``u = clip(k·(target − count), ±1)`` at
    1 kHz. Counters: ``floor(θ·counts_per_rev/2π) + offset``. A motor stalls when its tendon
-   reaches the arm's full compression.
+   reaches the arm's full compression. The loop's 1 ms steps are taken in runs: between two
+   events (a stall, a change of the loop's command, the calibration's hold), every step of
+   the run in closed form at once.
 2. **Friction.** Each tendon runs in a plastic tube through the silicone: capstan friction
    ``tau (e^{mu theta} - 1)`` (``tube_friction_ratio`` mu, the wrap angle theta = the tube's own
    bends ``tube_wrap_angle_rad`` + the arm's bend) against a series compliance
