@@ -205,13 +205,14 @@ def motors_row(rows) -> None:
 
     rig = load_rig("sperling-arm")
     took = {}
-    for name in ("_motor_travel", "_motor_travel_stepwise"):
-        plant = SperlingArm(rig, np.random.default_rng(0), noise=0.0)
-        plant.targets([120.0, 120.0, 120.0])
-        start = time.perf_counter()
-        for _ in range(16):    # 4 s
-            getattr(plant, name)(plant.t + np.arange(1, 126) / 500.0)
-        took[name] = time.perf_counter() - start
+    for _ in range(3):     # best of 3 each, alternating
+        for name in ("_motor_travel", "_motor_travel_stepwise"):
+            plant = SperlingArm(rig, np.random.default_rng(0), noise=0.0)
+            plant.targets([120.0, 120.0, 120.0])
+            start = time.perf_counter()
+            for _ in range(16):    # 4 s
+                getattr(plant, name)(plant.t + np.arange(1, 126) / 500.0)
+            took[name] = min(took.get(name, np.inf), time.perf_counter() - start)
     rate = {k: 2000 / v for k, v in took.items()}
     row(rows, "  its motors, closed-form runs (one 4 s target move)", rate["_motor_travel"],
         "samples/s", f"per-step loop {rate['_motor_travel_stepwise']:,.0f}/s",
