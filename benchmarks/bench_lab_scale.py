@@ -172,7 +172,7 @@ def record_rows(rows, folder: Path, seconds: float) -> None:
 
 def encoder_row(rows) -> None:
     """The simulated board's block encoder against the codec's printf loop, on one block of
-    the lvpcc joint's 23 channels (500 samples: one second), best of 7 each."""
+    the lvpcc joint's 23 channels (500 samples: one second), best of 7 each, alternating."""
     from softlab.device.codec import encode_samples
     from softlab.device.sim.board import encode_sample_lines
     from softlab.device.sim.lvpcc_joint import LVPCCJoint
@@ -184,10 +184,10 @@ def encoder_row(rows) -> None:
     formats = [c.fmt for c in plant.wire_channels]
     seq, board_us = np.arange(500), np.round(times * 1e6).astype(np.int64)
     best = {}
-    for name, encode in (("loop", lambda: encode_samples(seq, board_us, values, formats)),
-                         ("block", lambda: encode_sample_lines(seq, board_us, values,
-                                                               formats))):
-        for _ in range(7):
+    for _ in range(7):     # alternating: a change of the machine's load hits both
+        for name, encode in (("loop", lambda: encode_samples(seq, board_us, values, formats)),
+                             ("block", lambda: encode_sample_lines(seq, board_us, values,
+                                                                   formats))):
             start = time.perf_counter()
             encode()
             best[name] = min(best.get(name, np.inf), time.perf_counter() - start)
