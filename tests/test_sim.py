@@ -198,6 +198,7 @@ def _drive_motors(travel_of):
 
     plant = SperlingArm(RIG, np.random.default_rng(0), noise=0.0)
     plan = [("speeds", [0.6, 0.0, 0.3], 0.4), ("speeds", [-0.5, 0.2, 0.0], 0.3),
+            ("speeds", [-0.4, -0.2, -0.1], 0.3),     # all released: one step per sample
             ("targets", [60, 20, 0], 0.8), ("targets", [10, 45, 30], 0.8),
             ("speeds", [1.0, 1.0, 0.4], 2.6),        # tendons 1 and 2 reach their stop
             ("speeds", [-1.0, 0.0, 0.0], 0.2), ("calibrate_counters", [7], 1.2),
