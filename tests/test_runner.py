@@ -114,6 +114,31 @@ def test_whole_plan_checks_and_duration():
         check_limits([stream(100.0), command("targets", 5000, 0, 0)], rig)
 
 
+def test_the_one_plan_check_follows_the_counted_motion_from_the_start_counts():
+    """check_limits with start_counts (move, growing-steering): the travel and the speed each
+    targets step needs, against the rig's spool (r 5 mm, 298 counts/rev, 6 rad/s: 30 mm/s)."""
+    import math
+
+    with open_device(SIM) as dev:
+        rig = dev.rig
+    per_count = 2 * math.pi * 0.005 / 298  # m of tendon per count
+    travel_mm = 300 * per_count * 1000     # 31.6 mm, inside the rig's 40 mm
+
+    def plan(timeout_s):
+        return collect([stream(100.0), command("targets", 300, 0, 0),
+                        settle([300, 0, 0], 2.0, 0.1, timeout_s, "point 1")])
+
+    assert check_limits(plan(2.0), rig, [0, 0, 0]) == 1  # 15.8 mm/s: within 30 mm/s
+    need = travel_mm / 0.5
+    with pytest.raises(LimitError, match=rf"point 1: 'tendon1' must move {travel_mm:.1f} mm "
+                       rf"within 0.5 s \({need:.1f} mm/s\), faster than its motor's 30.0 mm/s"):
+        check_limits(plan(0.5), rig, [0, 0, 0])
+    with pytest.raises(LimitError, match=rf"point 1: 'tendon1' would travel {travel_mm:.1f} mm, "
+                       r"outside its tendon_travel_m limits \[0, 20\] mm"):
+        check_limits(plan(2.0), rig, [0, 0, 0], max_travel_m=0.020)
+    assert check_limits(plan(0.5), rig) == 1  # without start counts: the commands alone
+
+
 def test_an_absurd_plan_is_refused_while_it_is_collected():
     from softlab.errors import BadInput
     from softlab.protocols.runner import MAX_PLAN_STEPS
