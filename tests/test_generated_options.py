@@ -31,6 +31,8 @@ COMMANDS = {
               "softlab.protocols.growing_steering:STEERING"),
     "record-contact": (["-o", "x.h5"], "softlab.protocols.contact:CONTACT"),
     "calibrate": (["-p", "sperling-cycles"], "softlab.protocols.calibrate:PROTOCOLS"),
+    "generalize": ([str(ROOT / "protocols" / "isupport-generalization.toml"), "-o", "gen",
+                    "--material", "rig"], "softlab.protocols.calibrate:GENERALIZATION_SPEC"),
 }
 
 
@@ -183,6 +185,13 @@ def test_the_contact_declarations_name_the_numerics_discs_and_directions():
 
     assert declared.DISCS == contact.DISCS
     assert declared.DIRECTIONS == tuple(contact.DIRECTION_ANGLES)
+
+
+def test_the_output_filter_is_the_numerics_one():
+    from softlab.numerics.isupport import OUTPUT_FILTER_HZ
+    from softlab.params import calibrate
+
+    assert calibrate.OUTPUT_FILTER_HZ == OUTPUT_FILTER_HZ
 
 
 def test_the_calibration_tables_are_the_protocols_parameters():

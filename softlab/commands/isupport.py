@@ -8,11 +8,19 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from softlab.commands.ui import input_argument, input_option, output_option
+from softlab.commands.ui import (
+    SetOption,
+    input_argument,
+    input_option,
+    output_option,
+    param_options,
+    protocol_sets,
+)
+from softlab.params.calibrate import GENERALIZATION
 
 
 def register(app: typer.Typer) -> None:
@@ -55,6 +63,7 @@ def register(app: typer.Typer) -> None:
                   "5.6 mm", highlight=False)
 
     @app.command()
+    @param_options(GENERALIZATION)
     def generalize(
         protocol: Annotated[Path, input_argument(
             help="A generalization protocol: a file or a built-in name "
@@ -77,6 +86,8 @@ def register(app: typer.Typer) -> None:
             "--force/--no-force", help="Overwrite the sessions.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print SI values as JSON.")]
         = False,
+        sets: SetOption = None,
+        named: dict[str, Any] | None = None,
     ) -> None:
         """Maselli et al. Table III: calibrate on one pattern, test on others (new strips).
 
@@ -87,7 +98,7 @@ def register(app: typer.Typer) -> None:
         from softlab.protocols.calibrate import generalize as run
         from softlab.protocols.calibrate import load_generalization
 
-        spec = load_generalization(protocol)
+        spec = load_generalization(protocol, {**protocol_sets(sets), **(named or {})})
         extra: dict[str, dict] = {}
         for name in (spec.calibrate_on, *spec.test_on):
             if repeats is not None and name != "isupport-babbling":

@@ -133,6 +133,21 @@ ISUPPORT_PARAMS: dict[str, Param] = {
 }
 
 
+#: The I-Support estimates' low-pass, Hz (the paper's step 3; softlab.numerics.isupport's
+#: OUTPUT_FILTER_HZ, which a test checks).
+OUTPUT_FILTER_HZ = 0.5
+
+#: The generalization test (``softlab generalize``): which pattern calibrates, which are
+#: tested, the output filter; its [overrides.PATTERN] tables are the protocol's own.
+GENERALIZATION: dict[str, Param] = {
+    "calibrate_on": Param(str, doc="the pattern that calibrates (isupport-pattern1, ...)"),
+    "test_on": Param("strings", doc="the patterns recorded and scored", min_items=1,
+                     max_items=100),
+    "output_filter_hz": Param(float, OUTPUT_FILTER_HZ, unit="Hz", doc="low-pass of the "
+                              "estimates (step 3 of the paper's pipeline; 0: none)", min=0,
+                              max=1000),
+}
+
 #: Every calibration protocol's parameter table, by the protocol's name.
 PROTOCOL_TABLES: dict[str, dict[str, Param]] = {
     "sperling-cycles": SPERLING_PARAMS,

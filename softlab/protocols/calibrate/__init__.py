@@ -54,6 +54,7 @@ from softlab.numerics.calibration import (
 )
 from softlab.numerics.isupport import OUTPUT_FILTER_HZ
 from softlab.params import Param, parse_value
+from softlab.params.calibrate import GENERALIZATION as GENERALIZATION_PARAMS
 from softlab.params.calibrate import (
     ISUPPORT_PARAMS,
     PROTOCOL_TABLES,
@@ -247,15 +248,10 @@ PATTERNS = ("isupport-pattern1", "isupport-pattern2", "isupport-babbling")
 
 
 #: The generalization test, declared: which pattern calibrates, which are tested, the output
-#: filter, and [overrides.PATTERN] tables of that pattern's parameters.
-GENERALIZATION_SPEC = protocol_files.ProtocolSpec(GENERALIZATION, {
-    "calibrate_on": Param(str, doc="the pattern that calibrates (isupport-pattern1, ...)"),
-    "test_on": Param("strings", doc="the patterns recorded and scored", min_items=1,
-                     max_items=100),
-    "output_filter_hz": Param(float, OUTPUT_FILTER_HZ, unit="Hz", doc="low-pass of the "
-                              "estimates (step 3 of the paper's pipeline; 0: none)", min=0,
-                              max=1000),
-}, "calibrate on one I-Support pattern, test on others (Maselli et al., Table III)",
+#: filter (softlab.params.calibrate.GENERALIZATION), and [overrides.PATTERN] tables of that
+#: pattern's parameters.
+GENERALIZATION_SPEC = protocol_files.ProtocolSpec(GENERALIZATION, GENERALIZATION_PARAMS,
+    "calibrate on one I-Support pattern, test on others (Maselli et al., Table III)",
     free={"overrides": Param("mapping", doc="PATTERN = {parameter = value}: that pattern's "
                              "parameters in this test")})
 
@@ -269,9 +265,11 @@ class GeneralizationSpec:
     source: str = ""
 
 
-def load_generalization(path: str | os.PathLike) -> GeneralizationSpec:
-    """Read ``protocols/isupport-generalization.toml``; one-line errors name the key."""
-    loaded = protocol_files.load(GENERALIZATION_SPEC, path)
+def load_generalization(path: str | os.PathLike, overrides: Mapping[str, Any] | None = None
+                        ) -> GeneralizationSpec:
+    """Read ``protocols/isupport-generalization.toml`` (``overrides``: the named options and
+    ``--set``); one-line errors name the key."""
+    loaded = protocol_files.load(GENERALIZATION_SPEC, path, overrides)
     where, v = loaded.where, loaded.values
     for name in [v["calibrate_on"], *v["test_on"]]:
         if name not in PATTERNS:
