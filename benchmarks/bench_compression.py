@@ -1,6 +1,7 @@
 """Session-file compression: record throughput and bytes per sample for each lossless filter.
 
     python benchmarks/bench_compression.py [--seconds 60] [--rate 500]
+    python benchmarks/bench_compression.py --zlib --seconds 200   # zlib alone, levels 1-9
 
 For each filter (none, lzf, deflate levels 1-4, each after the byte shuffle) in the same run:
 
@@ -69,11 +70,56 @@ def _rewrite(path: Path, source: Path, batch: int) -> float:
     return n / (time.process_time() - start)
 
 
+def zlib_levels(seconds: float, rate: float) -> None:
+    """zlib alone, level by level, on the chunks of one uncompressed recording (the streams'
+    chunks byte-shuffled first, as HDF5's shuffle does; the wire's text as it is): bytes per
+    sample and samples per CPU second of each part. No HDF5, no file: the filter's own cost."""
+    import zlib
+
+    import numpy as np
+
+    chosen = store.COMPRESSION
+    store.COMPRESSION = None
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-compression-") as tmp:
+            path = Path(tmp) / "plain.h5"
+            with open_device(URL) as dev:
+                n = record(dev, path, seconds, rate, force=True).samples
+            parts: dict[str, list[bytes]] = {"wire": [], "streams": []}
+            with h5py.File(path, "r") as f:
+                def visit(name, obj):
+                    if not isinstance(obj, h5py.Dataset) or obj.dtype.kind not in "uif":
+                        return
+                    top = "wire" if name.startswith("wire/") else "streams"
+                    for i in range(obj.id.get_num_chunks()):
+                        raw = obj.id.read_direct_chunk(obj.id.get_chunk_info(i).chunk_offset)[1]
+                        size = obj.dtype.itemsize
+                        parts[top].append(raw if size == 1 else np.frombuffer(
+                            raw, np.uint8).reshape(-1, size).T.tobytes())
+                f.visititems(visit)
+    finally:
+        store.COMPRESSION = chosen
+    print(f"zlib alone on {n:,} samples' chunks (bytes/sample, samples per CPU second)\n")
+    print(f"{'level':5} {'wire B':>7} {'wire /s':>10} {'streams B':>9} {'streams /s':>10}")
+    for level in (1, 2, 3, 4, 6, 9):
+        out = []
+        for chunks in parts.values():
+            start = time.process_time()
+            size = sum(len(zlib.compress(c, level)) for c in chunks)
+            out.append((size / n, n / (time.process_time() - start)))
+        print(f"{level:5} {out[0][0]:7.1f} {out[0][1]:10,.0f} {out[1][0]:9.1f} {out[1][1]:10,.0f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=500.0)
+    ap.add_argument("--zlib", action="store_true", help="only zlib's own cost and size at "
+                    "levels 1-9, on one uncompressed recording's chunks")
     args = ap.parse_args(argv)
+    if args.zlib:
+        zlib_levels(args.seconds, args.rate)
+        return 0
     chosen = store.COMPRESSION
     rows = []
     try:
