@@ -8,7 +8,7 @@
 * every module of ``softlab/`` sits in a layer: a top-level module or package not in
   ``TOP_LEVEL`` fails (a new area goes into a layer's package, or is added here with its reason);
 * matplotlib is imported only under ``softlab.plots``, which imports no protocol, command or CLI
-  (a protocol may draw through it: ``protocols/estimate.py``'s ``--plots``); the file formats
+  (a protocol may draw through it: ``protocols/estimate/``'s ``--plots``); the file formats
   import no protocol, figure or command;
 * ``import softlab.cli`` loads no numpy, scipy, matplotlib, scikit-learn or h5py (start-up).
 """
@@ -47,7 +47,7 @@ SHARED_PROTOCOL_MODULES = {
     "runner": "the Runner, its steps and handlers, the plan-wide limit check and duration",
     "files": "finding and reading protocol files",
     "session": "creating a session for a device; phase windows of a session's events",
-    "motion": "motion limits of counted actuators: check_plan, auto_time (move, growing-steering)",
+    "motion": "counted actuators: actuator_motion, auto_time (move, growing-steering)",
 }
 
 
