@@ -34,6 +34,28 @@ def test_the_rigs_say_which_truth_only_a_simulator_has():
     assert load_rig("sperling-arm").simulator_truth_names == [
         "sensor_length1", "sensor_length2", "sensor_length3"]
     assert len(load_rig("isupport").simulator_truth_names) == 6
+    # Squishy's tracker gives the disc centres; the arc's radius and turning angle are the
+    # twin's exact values (a lab inverts them from the tracked tip disc: fit-photocells)
+    squishy = load_rig("squishy")
+    assert squishy.simulator_truth_names == ["curve_radius", "turning_angle"]
+    assert [c.name for c in squishy.tracker_truth] == [
+        f"disc{i}_{a}" for i in range(1, 5) for a in "xyz"]
+    # the tensile tester's exact specimen length: its crosshead channel is what a lab has
+    assert load_rig("tensile").simulator_truth_names == ["specimen_length"]
+    assert load_rig("tensile").tracker_truth == []
+
+
+def test_every_truth_channel_of_every_rig_file_says_where_it_comes_from():
+    import tomllib
+    from pathlib import Path
+
+    import softlab
+
+    rigs = sorted((Path(softlab.__file__).parent.parent / "data" / "rigs").glob("*.toml"))
+    assert len(rigs) >= 7
+    for path in rigs:
+        for table in tomllib.loads(path.read_text()).get("truth", []):
+            assert table.get("source") in ("tracker", "simulator"), (path.name, table["name"])
 
 
 def test_the_spy_sees_a_simulator_only_read(tmp_path, cli, spy):
@@ -61,5 +83,24 @@ def test_isupport_calibration_reads_no_simulator_channel(tmp_path, cli, spy):
     res = cli("calibrate", "-d", "sim://isupport?seed=2&clock=virtual", "-p",
               "isupport-babbling", "--duration", "3", "--material", "rig", "-o",
               tmp_path / "cal.h5", "--json")
+    assert res.code == 0, res
+    assert spy == []
+
+
+def test_the_squishy_sweep_and_its_photocell_fit_read_no_simulator_channel(tmp_path, cli,
+                                                                           spy):
+    sweep = tmp_path / "sweep.h5"
+    assert cli("record-contact", "--device", "sim://squishy?seed=4&clock=virtual",
+               "--sweep-only", "-o", sweep).code == 0
+    res = cli("fit-photocells", sweep, "--json")
+    assert res.code == 0, res
+    assert json.loads(res.out)["truth_source"] == "disc 4's tracked centre (eqs 1-2 inverted)"
+    assert spy == []
+
+
+def test_the_tensile_calibration_reads_no_simulator_channel(tmp_path, cli, spy):
+    res = cli("calibrate", "-d", "sim://tensile?seed=1&clock=virtual", "-p",
+              "electrolycra-load-unload", "--cycles", "2", "--set",
+              "speeds_m_per_s=[0.008333]", "-o", tmp_path / "cal.h5", "--json")
     assert res.code == 0, res
     assert spy == []

@@ -22,7 +22,8 @@ def fit_photocell_session(path: str | os.PathLike, initial_s: float | None = Non
     with SessionReader(path) as reader:
         rig = reader.rig()
         names = reader.channel_names("samples")
-        truth_names = reader.channel_names("truth")
+        truth_names = [c for c in reader.channel_names("truth")
+                       if c not in rig.simulator_truth_names]  # what a lab's tracker gives
         if not {"photocell3", "photocell4"} <= set(names):
             raise BadInput(f"'{path}' has no photocell3 and photocell4 channels (a Squishy "
                            "recording has them)")
