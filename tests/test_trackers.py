@@ -140,12 +140,31 @@ def _commands_with(option: str) -> set[str]:
 
 def test_every_command_that_opens_a_board_takes_a_tracker():
     recording = {"record", "calibrate", "record-protocol", "record-contact", "detect-contact",
-                 "move", "control", "steer"}
+                 "move", "control", "steer", "generalize"}
     assert recording <= _commands_with("--tracker")
     # the commands with --device and no --tracker open no recording beside a board of theirs
-    # (generalize runs its protocol's own calibrations: its sessions are the protocol's)
-    assert _commands_with("--device") - _commands_with("--tracker") <= {"estimate",
-                                                                          "generalize"}
+    assert _commands_with("--device") - _commands_with("--tracker") <= {"estimate"}
+
+
+def test_generalize_keeps_the_trackers_frames_in_every_session(cli, tmp_path):
+    import json
+
+    spec = tmp_path / "gen.toml"  # the cheapest generalization: babbling on babbling
+    spec.write_text('protocol = "isupport-generalization"\ncalibrate_on = "isupport-babbling"\n'
+                    'test_on = ["isupport-babbling"]\n')
+    res = cli("generalize", spec, "--material", "rig", "-o", tmp_path / "gen", "-d",
+              "sim://isupport?seed=2&clock=virtual", "--tracker", "sim://isupport?rate=50",
+              "--duration", "3", "--json")
+    assert res.code == 0, res
+    data = json.loads(res.out)
+    sessions = [data["calibrate_session"], *(r["session"] for r in data["own_calibration"])]
+    assert len(sessions) == 2
+    for path in sessions:
+        with SessionReader(path) as r:
+            attrs = r.attrs("truth")
+            assert attrs["clock"] == "tracker" and attrs["rate_hz"] == 50.0
+            assert r.channel_names("truth") == ["tip_x", "tip_y", "tip_z"]
+    assert all(np.all(np.isfinite(r["rmse_m"]["mean"])) for r in data["own_calibration"])
 
 
 def test_record_cli_with_a_tracker(cli, tmp_path):

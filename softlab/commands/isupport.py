@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from softlab.commands.ui import input_argument, input_option, output_option
+from softlab.commands.ui import TrackerOpt, input_argument, input_option, output_option
 
 
 def register(app: typer.Typer) -> None:
@@ -69,6 +69,7 @@ def register(app: typer.Typer) -> None:
         test_device: Annotated[str | None, typer.Option(
             "--test-device", help="The module with the new strips (default: --device).")]
         = None,
+        tracker: TrackerOpt = None,
         duration: Annotated[float | None, typer.Option(
             "--duration", help="Override the babbling duration, s.")] = None,
         repeats: Annotated[int | None, typer.Option(
@@ -95,7 +96,7 @@ def register(app: typer.Typer) -> None:
             if duration is not None and name == "isupport-babbling":
                 extra.setdefault(name, {})["duration_s"] = duration
         report = run(spec, device, test_device, output, material, force=force,
-                     overrides=extra,
+                     overrides=extra, tracker=tracker,
                      on_session=lambda tag, name, path: err.print(f"{tag}: {name} → {path}",
                                                                       markup=False))
         if as_json:

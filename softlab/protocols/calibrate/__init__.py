@@ -297,8 +297,9 @@ class GeneralizationReport:
 def generalize(spec: GeneralizationSpec, device: str, test_device: str | None,
                folder: str | os.PathLike, material: str, force: bool = False,
                overrides: dict[str, dict[str, Any]] | None = None,
-               on_session=None) -> GeneralizationReport:
-    """Record the calibration pattern and the test patterns, then score both ways."""
+               on_session=None, tracker: str | None = None) -> GeneralizationReport:
+    """Record the calibration pattern and the test patterns, then score both ways; ``tracker``
+    (a URL, docs/trackers.md) is opened beside each module for its session's truth."""
     from softlab.device import open_device
     from softlab.store import check_output
 
@@ -317,7 +318,7 @@ def generalize(spec: GeneralizationSpec, device: str, test_device: str | None,
         check_output(path, force)
     protocols = [load_protocol(name, merged.get(name)) for _, name, _ in runs]
     for (tag, name, url), path, proto in zip(runs, paths, protocols, strict=True):
-        with open_device(url) as dev:
+        with open_device(url, tracker=tracker) as dev:
             outcome = run(dev, proto, path, force=force, material=material)
         if outcome.result.exit_status != "ok":
             raise BadInput(f"{name} on {url} did not complete ({outcome.result.reason}); "
