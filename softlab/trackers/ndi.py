@@ -5,7 +5,9 @@ a carriage return; every reply ends with its CRC-16 in four hex digits and a car
 a serial break (the tracker answers ``RESET``), ``INIT``, ``PHSR 02`` (the port handles to
 initialize), ``PINIT``/``PENA hhD`` for each, ``TSTART``, then ``TX 0001`` polled as fast as it
 answers: per handle a quaternion (q0 qx qy qz, 4 decimals), a position in mm (2 decimals), the
-rms error, the port status and the frame number, or ``MISSING``. Each frame's own time is its
+rms error, the port status and the frame number, or ``MISSING``; or, with ``reply=bx``, the
+binary ``BX 0001`` (:func:`bx_reply`, :func:`parse_bx`: the same values as little-endian floats,
+position in mm, with a header and a body CRC). Each frame's own time is its
 frame number over the tracker's rate (``rate``, 40 Hz on an Aurora); its host time when the
 reply arrived. The rig's tracker bodies map onto port handles by name in the URL
 (``tip=0A``) or, by default, in the order the tracker reports them. ``scikit-surgerynditracker``
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import threading
 import time
 
@@ -35,7 +38,12 @@ NDI_OPTIONS = {
                   min=1, max=1000),
     "timeout": Param(float, 2.0, unit="s", doc="how long to wait for a reply", min=0,
                      min_open=True, max=60),
+    "reply": Param(("tx", "bx"), "tx", doc="the tracking reply polled: tx (ASCII) or bx "
+                   "(binary, smaller and full float precision)"),
 }
+#: A BX reply starts with these two bytes (0xA5C4, little-endian); NDI's API guide.
+BX_START = b"\xc4\xa5"
+BX_VALID, BX_MISSING, BX_DISABLED = 0x01, 0x02, 0x04
 
 
 def crc16(data: bytes) -> int:
@@ -82,14 +90,81 @@ def parse_tx(text: str) -> tuple[dict[str, tuple], int | None]:
     return out, frame
 
 
+def bx_reply(handles: list[tuple], system_status: int = 0) -> bytes:
+    """A ``BX 0001`` reply (reply option 0001, transformation data), as NDI's API guide lays
+    it out, all little-endian: the start sequence ``A5C4``, the body's length (2 bytes), the
+    CRC-16 of those four bytes, then the body: the number of handles (1 byte) and for each its
+    handle (1 byte) and status (1 byte: 01 valid, 02 missing, 04 disabled); a valid one then has
+    Q0, Qx, Qy, Qz, Tx, Ty, Tz (mm) and the rms error as 4-byte floats, a valid or missing one
+    its port status and frame number (4 bytes each); then the system status (2 bytes) and the
+    body's CRC-16 (2 bytes).
+
+    ``handles``: (handle, status, quaternion q0 qx qy qz, position mm, error mm, port status,
+    frame) per handle (quaternion and position ignored unless valid).
+    """
+    body = [struct.pack("<B", len(handles))]
+    for handle, status, quat, pos, error, port_status, frame in handles:
+        body.append(struct.pack("<BB", handle, status))
+        if status == BX_VALID:
+            body.append(struct.pack("<8f", *quat, *pos, error))
+        if status in (BX_VALID, BX_MISSING):
+            body.append(struct.pack("<II", port_status, frame))
+    body.append(struct.pack("<H", system_status))
+    data = b"".join(body)
+    head = BX_START + struct.pack("<H", len(data))
+    return (head + struct.pack("<H", crc16(head)) + data
+            + struct.pack("<H", crc16(data)))
+
+
+def parse_bx(data: bytes) -> tuple[dict[str, tuple], int | None]:
+    """A whole ``BX 0001`` reply (header, body, CRCs; :func:`bx_reply`), checked: {handle
+    ("0A"): (x, y, z m, qx, qy, qz, qw) or NaNs}, and the frame number of the first handle
+    that has one. A bad start, length or CRC is a DeviceError."""
+    if len(data) < 8 or data[:2] != BX_START:
+        raise DeviceError(f"not a BX reply: {data[:8]!r}")
+    (length,) = struct.unpack_from("<H", data, 2)
+    if struct.unpack_from("<H", data, 4)[0] != crc16(data[:4]):
+        raise DeviceError("a BX reply with a bad header CRC")
+    body = data[6:6 + length]
+    if len(body) != length or len(data) != 8 + length:
+        raise DeviceError(f"a BX reply of {len(data)} bytes for a body of {length}")
+    if struct.unpack_from("<H", data, 6 + length)[0] != crc16(body):
+        raise DeviceError("a BX reply with a bad body CRC")
+    try:
+        out: dict[str, tuple] = {}
+        frame = None
+        at = 1
+        for _ in range(body[0]):
+            handle, status = struct.unpack_from("<BB", body, at)
+            at += 2
+            pose = (math.nan,) * 7
+            if status & BX_VALID:
+                q0, qx, qy, qz, x, y, z, _ = struct.unpack_from("<8f", body, at)
+                at += 32
+                pose = (x / 1e3, y / 1e3, z / 1e3, qx, qy, qz, q0)
+            if status & (BX_VALID | BX_MISSING):
+                _, number = struct.unpack_from("<II", body, at)
+                at += 8
+                frame = number if frame is None else frame
+            out[f"{handle:02X}"] = pose
+        struct.unpack_from("<H", body, at)  # the system status
+        if at + 2 != length:
+            raise struct.error("trailing bytes")
+    except (struct.error, IndexError):
+        raise DeviceError(f"a BX reply whose body does not parse ({length} bytes)") from None
+    return out, frame
+
+
 class NdiTracker(Tracker):
     """Frames from an NDI Aurora / Polaris on a serial port (see the module docstring)."""
 
     kind = "ndi"
 
     def __init__(self, url: str, rig: Rig, port: str, baud: int = 9600, rate_hz: float = 40.0,
-                 timeout_s: float = 2.0, handles: dict[str, str] | None = None, clock=None):
+                 timeout_s: float = 2.0, handles: dict[str, str] | None = None, clock=None,
+                 binary: bool = False):
         super().__init__(url, rig)
+        self.binary = binary
         if clock is not None and getattr(clock, "virtual", False):
             raise BadInput(f"tracker '{url}' runs in real time: the board's clock is virtual")
         self.port_name, self.baud, self.rate_hz = port, baud, float(rate_hz)
@@ -132,6 +207,30 @@ class NdiTracker(Tracker):
     def command(self, text: str) -> str:
         self.serial.write(text.encode() + b"\r")
         return self._read_reply()
+
+    def _read_exactly(self, n: int, deadline: float) -> bytes:
+        buf = b""
+        while len(buf) < n:
+            if time.monotonic() > deadline:
+                raise DeviceError(f"the NDI tracker at {self.port_name} did not answer within "
+                                  f"{self.timeout_s:g} s")
+            buf += self.serial.read(n - len(buf))
+        return buf
+
+    def binary_command(self, text: str) -> bytes:
+        """Send ``BX ...``; the whole binary reply (an ASCII ERROR reply is a DeviceError)."""
+        self.serial.write(text.encode() + b"\r")
+        deadline = time.monotonic() + self.timeout_s
+        head = self._read_exactly(2, deadline)
+        if head != BX_START:  # an ASCII reply (ERRORxx): the rest of its line
+            rest = head
+            while not rest.endswith(b"\r") and time.monotonic() < deadline:
+                rest += self.serial.read(self.serial.in_waiting or 1)
+            raise DeviceError(f"the NDI tracker at {self.port_name} answered "
+                              f"{rest[:-5].decode('ascii', 'replace')!r} to {text}")
+        head += self._read_exactly(4, deadline)
+        (length,) = struct.unpack_from("<H", head, 2)
+        return head + self._read_exactly(length + 2, deadline)
 
     def open(self) -> NdiTracker:
         import serial
@@ -184,11 +283,16 @@ class NdiTracker(Tracker):
         last = None
         while not self._stop.is_set():
             try:
-                text = self.command("TX 0001")
+                if self.binary:
+                    data = self.binary_command("BX 0001")
+                    host = self._now()
+                    poses, frame = parse_bx(data)
+                else:
+                    text = self.command("TX 0001")
+                    host = self._now()
+                    poses, frame = parse_tx(text)
             except DeviceError:
                 continue
-            host = self._now()
-            poses, frame = parse_tx(text)
             if frame is None or frame == last:
                 time.sleep(0.2 / self.rate_hz)
                 continue
@@ -240,7 +344,8 @@ def open_ndi(url: str, rig: Rig, query: str, port: str, clock=None) -> NdiTracke
     if not os.path.exists(port):
         raise BadInput(f"tracker '{url}': the port '{port}' does not exist")
     return NdiTracker(url, rig, port, opts.get("baud", 9600), opts.get("rate", 40.0),
-                      opts.get("timeout", 2.0), handles, clock).open()
+                      opts.get("timeout", 2.0), handles, clock,
+                      binary=opts.get("reply", "tx") == "bx").open()
 
 
 class AuroraEmulator:
@@ -282,6 +387,18 @@ class AuroraEmulator:
         if cmd == "PHSR":
             hs = list(self.handles) if args.strip() != "04" else self.enabled
             return reply(f"{len(hs):02X}" + "".join(f"{h}001" for h in hs))
+        if cmd == "BX" and self.tracking:
+            t = time.monotonic() - self.t0
+            frame = int(t * self.rate_hz)
+            rows = []
+            for h in self.enabled:
+                pos, quat = self.handles[h](frame / self.rate_hz)
+                if pos is None:
+                    rows.append((int(h, 16), BX_MISSING, None, None, 0.0, 0, frame))
+                else:
+                    rows.append((int(h, 16), BX_VALID, tuple(quat),
+                                 tuple(v * 1e3 for v in pos), 0.3, 0, frame))
+            return bx_reply(rows)
         if cmd == "TX" and self.tracking:
             t = time.monotonic() - self.t0
             frame = int(t * self.rate_hz)
