@@ -111,3 +111,14 @@ def test_no_server_is_a_device_error_within_the_timeout():
 def test_natnet_beside_a_virtual_clock_is_refused():
     with pytest.raises(BadInput, match="virtual"):
         open_device("sim://sperling-arm?clock=virtual", tracker="natnet://127.0.0.1:9")
+
+
+def test_clock_board_takes_only_a_server_on_the_boards_clock():
+    rig = load_rig("sperling-arm")
+    bodies, source = twin_motion(rig, seed=2)
+    with Served(bodies, {}, source) as server:  # a real-time server, as Motive
+        with pytest.raises(BadInput, match="streams on its own clock"):
+            NatNetTracker(server.url, rig, "127.0.0.1", server.port, board_clock=True).open()
+        # without clock=board a virtual-clock board is refused before connecting
+        with pytest.raises(BadInput, match="virtual"):
+            open_device("sim://sperling-arm?clock=virtual", tracker=server.url)

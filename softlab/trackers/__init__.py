@@ -55,7 +55,8 @@ def open_tracker(url: str, rig: Rig, device=None) -> Tracker:
         clock = getattr(device, "clock", None)
         return NatNetTracker(url, rig, host, port, clock=clock,
                              timeout_s=opts.get("timeout", 3.0),
-                             clock_hz=opts.get("clock_hz")).open()
+                             clock_hz=opts.get("clock_hz"),
+                             board_clock=opts.get("clock", "real") == "board").open()
     if scheme == "ndi":
         from urllib.parse import unquote
 

@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from softlab.errors import BadInput, DeviceError
+from softlab.errors import BadInput, DeviceError, DeviceLost
 from softlab.params import Param
 from softlab.rigs import Rig
 from softlab.trackers.base import FrameBatch, Tracker, pick_columns, yaw_of
@@ -36,9 +36,16 @@ NATNET_OPTIONS = {
     "clock_hz": Param(float, None, unit="Hz", doc="ticks per second of the server's hi-res "
                       "stamps (Motive: its PC's performance counter); known for softlab's own "
                       "server; without it the reported latency is unknown", min=1, max=1e12),
+    "clock": Param(("real", "board"), "real", doc="real: the server streams in real time "
+                   "(Motive); board: its frames are paced and stamped on the board's own clock "
+                   "(softlab's server beside an emulated board on a virtual clock)"),
 }
 #: The application name :class:`NatNetServer` announces (its stamps count CLOCK_HZ ticks).
 SERVER_NAME = "softlab sim tracker"
+#: ... and the one it announces when its frames are paced and stamped on the clock of the board
+#: it serves beside (an emulated chip's, :meth:`NatNetServer.serve` with ``clock``): the one
+#: server a board on a virtual clock may take frames from.
+BOARD_CLOCK_NAME = "softlab sim tracker on the board's clock"
 
 # message ids of the NatNet protocol
 NAT_CONNECT, NAT_SERVERINFO, NAT_REQUEST_MODELDEF, NAT_MODELDEF = 0, 1, 4, 5
@@ -55,11 +62,13 @@ class NatNetTracker(Tracker):
     kind = "natnet"
 
     def __init__(self, url: str, rig: Rig, host: str, port: int, clock=None,
-                 timeout_s: float = 3.0, clock_hz: float | None = None):
+                 timeout_s: float = 3.0, clock_hz: float | None = None,
+                 board_clock: bool = False):
         super().__init__(url, rig)
-        if clock is not None and getattr(clock, "virtual", False):
+        if clock is not None and getattr(clock, "virtual", False) and not board_clock:
             raise BadInput(f"tracker '{url}' runs in real time: the board's clock is virtual "
                            "(drop clock=virtual from the device URL)")
+        self.board_clock = board_clock
         self.host, self.port, self.timeout_s = host, int(port), float(timeout_s)
         self.clock = clock
         self.clock_hz = clock_hz
@@ -102,7 +111,12 @@ class NatNetTracker(Tracker):
                               f"{exc}") from None
         self._client = client
         info = client.server_info
-        if self.clock_hz is None and info is not None and info.application_name == SERVER_NAME:
+        app = info.application_name if info is not None else None
+        if self.board_clock and app != BOARD_CLOCK_NAME:
+            self.close()
+            raise BadInput(f"tracker '{self.url}': clock=board, but the NatNet server "
+                           f"({app or 'unnamed'}) streams on its own clock, not the board's")
+        if self.clock_hz is None and app in (SERVER_NAME, BOARD_CLOCK_NAME):
             self.clock_hz = CLOCK_HZ
         client.run_async()
         client.request_modeldef()
@@ -249,9 +263,12 @@ class NatNetServer:
 
     def __init__(self, bodies: list[str], marker_sets: dict[str, list[str]],
                  source: Callable[[float], tuple[dict, dict]], rate_hz: float = 100.0,
-                 port: int = 0, latency_s: float = 0.002):
+                 port: int = 0, latency_s: float = 0.002, clock=None):
         self.bodies, self.marker_sets = list(bodies), dict(marker_sets)
         self.source, self.rate_hz, self.latency_s = source, float(rate_hz), float(latency_s)
+        #: None: real time; else the board's clock (``now()``, s) that paces and stamps frames
+        self.clock = clock
+        self.app = SERVER_NAME if clock is None else BOARD_CLOCK_NAME
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind(("127.0.0.1", int(port)))
@@ -281,7 +298,7 @@ class NatNetServer:
             message = struct.unpack_from("<H", data)[0]
             if message == NAT_CONNECT:
                 self.clients.add(addr)
-                self.sock.sendto(server_info_packet(data_port=self.port), addr)
+                self.sock.sendto(server_info_packet(self.app, data_port=self.port), addr)
             elif message == NAT_REQUEST_MODELDEF:
                 self.sock.sendto(modeldef_packet(self.bodies, self.marker_sets), addr)
             elif message == NAT_KEEPALIVE:
@@ -291,27 +308,38 @@ class NatNetServer:
 
     def serve(self, duration_s: float | None = None, stop: Callable[[], bool] | None = None
               ) -> None:
-        """Answer requests and send frames in real time until ``duration_s`` or ``stop()``."""
-        t0 = time.monotonic()
+        """Answer requests and send frames until ``duration_s`` or ``stop()``: in real time,
+        or, with the server's ``clock``, every frame period of that clock (an emulated chip's
+        seconds, however fast the host runs it), stamped on it. Frame ``k`` is taken at
+        ``source(t0 + k / rate_hz)`` (``t0``: 0 in real time, else the clock's reading at the
+        start) and its own timestamp is ``k / rate_hz``."""
+        clock = self.clock
+        t0 = time.monotonic() if clock is None else 0.0
+        start = 0.0 if clock is None else None
         period = 1.0 / self.rate_hz
         k = 0
         try:
             while True:
-                now = time.monotonic() - t0
-                if (duration_s is not None and now >= duration_s) or (stop and stop()):
+                now = time.monotonic() - t0 if clock is None else clock.now()
+                if start is None:
+                    start = now
+                if (duration_s is not None and now - start >= duration_s) or (stop and stop()):
                     return
                 self._answer()
                 t_frame = k * period
-                if now >= t_frame:
-                    self._send(k, t_frame)
+                if now - start >= t_frame:
+                    try:
+                        self._send(k, t_frame, start + t_frame)
+                    except DeviceLost:  # the board whose clock it serves on is gone
+                        return
                     k += 1
                     continue
-                time.sleep(min(0.002, t_frame - now))
+                time.sleep(min(0.002, t_frame - (now - start)) if clock is None else 0.001)
         finally:
             self.sock.close()
 
-    def _send(self, k: int, t: float) -> None:
-        rigid, markers = self.source(t)
+    def _send(self, k: int, t: float, at: float | None = None) -> None:
+        rigid, markers = self.source(t if at is None else at)
         poses = []
         for i, name in enumerate(self.bodies, start=1):
             pos, quat = rigid.get(name, ((math.nan,) * 3, (0.0, 0.0, 0.0, 1.0)))

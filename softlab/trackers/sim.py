@@ -197,3 +197,41 @@ def twin_motion(rig: Rig, seed: int = 0, speed: float = 0.3, period_s: float = 1
         return poses, {}
 
     return bodies, source
+
+
+def emulated_motion(device, noise: float = 0.0002, seed: int = 0):
+    """The tracked bodies of an emulated board's arm (``avr://``: the plant the chip drives), for
+    a NatNet server beside it on the chip's clock (``NatNetServer(..., clock=device.clock)``):
+    the tracker of that very arm, as an EM tracker sits beside a real one. Returns (bodies,
+    source): ``source(t)`` -> ({body: (position, quaternion)}, {}) at emulated time ``t`` (s),
+    the plant's exact position plus ``noise`` (m rms per coordinate, seeded; frames drawn in
+    order); the plant computes no orientation (identity quaternion)."""
+    from softlab.trackers.base import truth_feeds
+
+    emulator = getattr(device, "emulator", None)
+    if emulator is None or emulator.plant is None:
+        raise BadInput("an emulated board's tracker needs an avr:// board")
+    plant = emulator.plant
+    feeds = [(n, b, a) for n, b, a in truth_feeds(device.rig) if a in ("x", "y", "z")]
+    if not feeds:
+        raise BadInput(f"rig '{device.rig.name}' maps no position onto a tracker")
+    bodies = list(dict.fromkeys(body for _, body, _ in feeds))
+    names = [n for n, _, _ in feeds]
+    axes = {"x": 0, "y": 1, "z": 2}
+    rng = np.random.default_rng([seed, 0x7AC4])
+
+    def source(t: float):
+        plant.wait_until(t)
+        row = plant.truth_at(np.array([t - plant.boot_t]), names)[0]
+        if noise:
+            row = row + rng.normal(0.0, noise, row.shape)
+        poses = {}
+        for body in bodies:
+            pos = [0.0, 0.0, 0.0]
+            for value, (_, b, axis) in zip(row, feeds, strict=True):
+                if b == body:
+                    pos[axes[axis]] = float(value)
+            poses[body] = (tuple(pos), (0.0, 0.0, 0.0, 1.0))
+        return poses, {}
+
+    return bodies, source
