@@ -11,7 +11,10 @@ started); its host time is when it arrived. A rigid body Motive marks untracked 
 :class:`NatNetServer` (``softlab sim tracker RIG``) speaks the same wire format, written here
 with :mod:`struct` from the NatNet 3.x packet layout (server info, model definitions, frames of
 data), on a loopback UDP socket only: the twin's tracked bodies as Motive would send them, so
-the ``natnet://`` path is tested against a client no one here wrote.
+the ``natnet://`` path is tested against a client no one here wrote. Given a board's ``clock``
+it paces and stamps its frames on that clock instead of real time (an emulated chip's, for the
+conformance suite: a real-time stream cannot share a virtual clock) and says so in its server
+info; the client takes such a stream only with ``natnet://HOST:PORT?clock=board``.
 """
 
 from __future__ import annotations
