@@ -167,10 +167,12 @@ def test_record_channel_statistics_agree_within_the_noise(hardware, twin):
         # 10-bit code of the harness's millivolts (simavr's ADC: its own rounding and
         # reference) where the twin quantizes its own way, one code being
         # dR/dcode = (R + R_fixed)^2 / (R_fixed * 1023) = 17.6 ohm at 4 kohm. Measured at rest
-        # (seed 1, unit 0, three runs): the chip's means sit 0.4-0.5, 1.3-1.4 and 0.2-0.4 codes
-        # above the twin's, so the tolerance adds 2 codes of systematic offset (the rounding
-        # and the 1023/1024 reference conventions explain at most 0.8 code of it: the rest is
-        # a finding, reported).
+        # (seed 1, unit 0, five runs): the chip's means sit 0.4-0.5, 1.2-1.4 and 0.2-0.4 codes
+        # above the twin's. Most of it is the arms, not the electronics: the emulator's plant
+        # is built without the unit's geometry errors (avr.py's EmulatedArm(noise=0.0) scales
+        # them to 0 with the ADC noise it leaves to the harness), the twin at noise=1 has them
+        # (stretch2 at rest 4013.4 ohm exact without them, 3999 with); the chip's rounding adds
+        # the rest. The tolerance adds 2 codes of systematic offset for both.
         sigma_d = np.hypot(xa.std(ddof=1) / np.sqrt(len(xa)), xs.std(ddof=1) / np.sqrt(len(xs)))
         code = _adc_step_ohm(xa.mean())
         print(f"{c}: {xa.mean():.1f} (sd {xa.std():.1f}) on avr, {xs.mean():.1f} "
@@ -189,10 +191,10 @@ def test_record_channel_statistics_agree_within_the_noise(hardware, twin):
         assert abs(fs.mean() - es) < 4 * TRACKER_NOISE_M / np.sqrt(len(fs)), axis
         assert fa.std() == pytest.approx(TRACKER_NOISE_M, rel=0.35)
         assert fs.std() == pytest.approx(TRACKER_NOISE_M, rel=0.35)
-        # ... and the two arms rest where their plants put them: the twin's board starts its
-        # tendons in another state than the emulator's plant (measured: the twin's tip at
-        # -0.31, -0.40, 199.81 mm, the emulator's at 0, 0, 200.13 mm; a finding, not noise),
-        # so the paths' tracked tips agree within 4 sigma_d plus 0.5 mm per axis.
+        # ... and the two arms rest where their plants put them: the twin has unit 0's geometry
+        # errors (anchors, sensor placement), the emulator's plant none (above): the twin's
+        # exact tip at -0.31, -0.40, 199.81 mm, the emulator's at 0, 0, 200.13 mm (the twin's
+        # own at noise=0). So the paths' tracked tips agree within 4 sigma_d plus 0.5 mm.
         sigma_d = TRACKER_NOISE_M * np.sqrt(1 / len(fa) + 1 / len(fs))
         print(f"tip_{axis} at rest: {fa.mean() * 1e3:.3f} mm (avr; exact {ea * 1e3:.3f}), "
               f"{fs.mean() * 1e3:.3f} mm (sim; exact {es * 1e3:.3f})")
@@ -241,9 +243,10 @@ def test_a_short_move_reaches_the_same_counters_and_tip(hardware, twin):
         assert np.all(np.abs(np.subtract(p["reached_counts"], p["counts"])) <= tol)
     # The tracked tip over the dwell (tracker frames averaged, noise negligible). The boards
     # reach the same counters within +-tolerance each, but their motors stop differently
-    # (the sketch's drive against the twin's board model) and the tendons' friction play
-    # turns that into shape: released to count 0 in a 3-level run of this calibration, the
-    # two arms' tips sat 1.0-1.4 mm apart, and at rest 0.5 mm (above). 2.5 mm covers that play
+    # (the sketch's drive against the twin's board model), the tendons' friction play turns
+    # that into shape, and the twin has its unit's geometry errors (above): released to count
+    # 0 in a 3-level run of this calibration, the two arms' tips sat 1.0-1.4 mm apart, and at
+    # rest 0.5 mm. 2.5 mm covers that play
     # and 2 x tolerance counts of tendon (0.105 mm each, ~2 mm of tip per mm of tendon at this
     # bend). Measured: 1.15-1.72 mm apart over five runs.
     gap = np.linalg.norm(np.subtract(pa["truth"], ps["truth"]))
