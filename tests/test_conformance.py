@@ -171,8 +171,9 @@ def test_record_channel_statistics_agree_within_the_noise(hardware, twin):
         # above the twin's. Most of it is the arms, not the electronics: the emulator's plant
         # is built without the unit's geometry errors (avr.py's EmulatedArm(noise=0.0) scales
         # them to 0 with the ADC noise it leaves to the harness), the twin at noise=1 has them
-        # (stretch2 at rest 4013.4 ohm exact without them, 3999 with); the chip's rounding adds
-        # the rest. The tolerance adds 2 codes of systematic offset for both.
+        # (exact at rest without them 3939.4, 4013.4, 4236.0 ohm; with them 3941.7, 3997.1,
+        # 4243.6, the twin's means); the chip's means sit 9-11 ohm (~0.5 code: its rounding)
+        # above its own exact values. The tolerance adds 2 codes of systematic offset.
         sigma_d = np.hypot(xa.std(ddof=1) / np.sqrt(len(xa)), xs.std(ddof=1) / np.sqrt(len(xs)))
         code = _adc_step_ohm(xa.mean())
         print(f"{c}: {xa.mean():.1f} (sd {xa.std():.1f}) on avr, {xs.mean():.1f} "
