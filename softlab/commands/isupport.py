@@ -14,6 +14,7 @@ import typer
 
 from softlab.commands.ui import (
     SetOption,
+    TrackerOpt,
     input_argument,
     input_option,
     output_option,
@@ -78,6 +79,7 @@ def register(app: typer.Typer) -> None:
         test_device: Annotated[str | None, typer.Option(
             "--test-device", help="The module with the new strips (default: --device).")]
         = None,
+        tracker: TrackerOpt = None,
         duration: Annotated[float | None, typer.Option(
             "--duration", help="Override the babbling duration, s.")] = None,
         repeats: Annotated[int | None, typer.Option(
@@ -106,7 +108,7 @@ def register(app: typer.Typer) -> None:
             if duration is not None and name == "isupport-babbling":
                 extra.setdefault(name, {})["duration_s"] = duration
         report = run(spec, device, test_device, output, material, force=force,
-                     overrides=extra,
+                     overrides=extra, tracker=tracker,
                      on_session=lambda tag, name, path: err.print(f"{tag}: {name} → {path}",
                                                                       markup=False))
         if as_json:
