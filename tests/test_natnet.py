@@ -51,8 +51,13 @@ def test_record_beside_a_natnet_server_keeps_its_frames(tmp_path):
     # the server's own times and frame numbers, 100 Hz
     np.testing.assert_allclose(truth["board_time"], truth["seq"] / 100.0, atol=1e-9)
     assert attrs["rate_hz"] == pytest.approx(100.0)
-    # t: the frame's own time on the session's clock, never after it arrived
-    assert np.all(truth["t"] <= truth["host_time"] + 1e-9)
+    # the frames' times the analyses use (the tracker's clock + the offset of the run's
+    # least-delayed frame, less the reported latency): never after a frame arrived. (``t`` is
+    # stamped with the first frames' offset while recording: a later frame that waited less
+    # may be stamped after its arrival, so ``t`` itself is not held to this.)
+    frame_t = truth["board_time"] + attrs["clock_offset_s"]
+    assert np.all(frame_t <= truth["host_time"] - attrs["reported_latency_s"] + 1e-9)
+    assert np.all(np.abs(truth["t"] - frame_t) < 0.05)  # the two offsets: one arrival's jitter
     np.testing.assert_allclose(np.diff(truth["t"]), np.diff(truth["board_time"]), atol=1e-9)
     # the values are the twin's tip at each frame's own time (float32 on the wire)
     _, again = twin_motion(rig, seed=2)
