@@ -1,9 +1,11 @@
 """The ``rod`` estimator on the lvpcc-joint: loads in N from the rig's stiffness against the
 simulator's own loads, gravity from the rig file, bad rigs, and ``softlab estimate --model rod``
-end to end on the shipped replay."""
+end to end on the shipped replay. The estimator's accuracy tests run on both solvers (the
+numpy path and, where numba imports, the compiled kernel)."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 
@@ -15,6 +17,7 @@ from softlab.device.sim.lvpcc_joint import rod_grid, solve_rod
 from softlab.errors import BadInput
 from softlab.estimators import available, get
 from softlab.estimators.rod import rig_physics
+from softlab.models import rod
 from softlab.rigs import load_rig, parse_rig
 
 from .conftest import REPLAYS, assert_one_line_error
@@ -38,6 +41,15 @@ H, R = G["length_m"], G["sensor_offset_m"]
 P1, P2 = G["sensor1_fraction_ratio"], G["sensor2_fraction_ratio"]
 MARKERS = np.array(G["marker_positions_m"])
 JOINT_REPLAY = REPLAYS / "lvpcc-joint-configs.h5"
+KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    importlib.util.find_spec("numba") is None, reason="numba not installed"))]
+
+
+@pytest.fixture(params=KERNELS)
+def kernel(request, monkeypatch):
+    """The rod solved by the numpy path, or by the compiled kernel (forced: small batches)."""
+    monkeypatch.setattr(rod, "KERNEL", request.param)
+    return request.param
 
 
 def _samples(fx, fy, m, repeats=1):
@@ -73,6 +85,7 @@ def _noiseless(rig):
     return parse_rig(text)
 
 
+@pytest.mark.usefixtures("kernel")
 def test_the_joint_senses_its_own_tip_force_in_newtons():
     rng = np.random.default_rng(4)
     n = 40
@@ -90,6 +103,7 @@ def test_the_joint_senses_its_own_tip_force_in_newtons():
     assert not np.any(est.flags & (1 | 8)) and not est.params["smoothed"].any()
 
 
+@pytest.mark.usefixtures("kernel")
 def test_held_configurations_with_the_rigs_noise_model():
     # With the rig's noise figures the readings are averaged over the previous samples where
     # they agree: a held configuration is still exact once the window lies inside the hold.
@@ -142,6 +156,7 @@ def test_rod_refuses_coincident_sensor_ends_and_other_rigs():
         get("rod")(arm, {"t": np.zeros(2), **{c.name: np.ones(2) for c in arm.channels}})
 
 
+@pytest.mark.usefixtures("kernel")
 def test_non_finite_readings_are_flagged():
     samples, _ = _samples(np.zeros(2), np.array([3.0, 5.0]), np.array([0.5, 0.2]))
     samples["tip_angle"] = np.array([np.nan, samples["tip_angle"][1]])

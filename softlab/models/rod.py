@@ -54,6 +54,13 @@ least-squares point. A sample is done at a residual below ``tol`` (an exact fit)
 stationary point (gradient, step below ``STEP_TOL``, or a cost that moved less than
 ``COST_RTOL`` relatively), or where the step the model promises is below the cost's rounding.
 
+Compiled kernel: where numba imports (``pip install softlab[fast]``), the LM loop and its
+shots run per sample in :mod:`softlab.models._rod_kernel`, the same algorithm step for step
+(every state in registers, blocks of the batch on threads); :data:`KERNEL` chooses, and the
+numpy path here is the reference both are tested against (``tests/models/test_rod.py``). It
+compiles on first use (seconds, in memory only), so "auto" takes it for batches of
+:data:`KERNEL_MIN_SAMPLES` or more, and for every batch once taken.
+
 Start: the cubic heading through the readings (the ``poly`` estimator's shape) gives
 ``kappa(0)`` and, by least squares on the equilibrium equation along the rod, ``f``; or a
 previous estimate (``initial=``). A stream (a batch of ``2 WARM_SPACING`` samples or more) is
@@ -97,6 +104,8 @@ rod model; this module is new.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -145,6 +154,12 @@ WARM_SPACING = 16        # samples: a stream's anchors, solved from their cold s
 WARM_RADIUS = 0.05       # rad: readings this close to the anchor's start from its solution
 REFRESH_RATIO = 10.0     # a step at a stale Jacobian shrinking less than this: refresh it
 CHUNK = 4096            # samples per pass of the integrators: their work arrays stay in cache
+#: Which code solves a batch: "auto" (the compiled kernel, :mod:`softlab.models._rod_kernel`,
+#: where numba imports: ``pip install softlab[fast]``; else numpy), "numpy" (the reference) or
+#: "numba". The environment's ``SOFTLAB_ROD_KERNEL`` sets it for a process.
+KERNEL = os.environ.get("SOFTLAB_ROD_KERNEL", "auto")
+KERNEL_MIN_SAMPLES = 16384   # "auto": the smallest batch worth compiling the kernel for
+KERNEL_BLOCK = 2048     # samples per thread's share of a compiled batch (at least)
 SMOOTHING_WINDOW = 21     # samples (0.2 s at the rig's 100 Hz)
 CHI2_GATE = 11.34         # chi^2 of 3 readings at 99 %: the prior explains the sample
 
@@ -425,7 +440,102 @@ def _solve3(a, b):
                          (c02 * b0 + c12 * b1 + c22 * b2) * inv], axis=-1)
 
 
+_compiled = None          # the kernel module once imported; False: numba is not there
+_used = False             # the kernel was chosen once in this process (it is compiled)
+
+
+def _kernel(n):
+    """The compiled kernel module for a batch of ``n`` samples, or None (the numpy path).
+
+    "auto" (:data:`KERNEL`): the kernel where numba imports and the batch has at least
+    :data:`KERNEL_MIN_SAMPLES` samples, or once it was chosen in this process (it compiles on
+    first use, ~3-7 s: a smaller batch is done sooner by the numpy path). "numba": always,
+    an ImportError without numba; "numpy": never.
+    """
+    global _compiled, _used
+    if KERNEL == "numpy" or n == 0:
+        return None
+    if KERNEL not in ("auto", "numba"):
+        raise ValueError(f"softlab.models.rod.KERNEL must be 'auto', 'numpy' or 'numba', "
+                         f"got {KERNEL!r}")
+    if KERNEL == "auto" and not _used and n < KERNEL_MIN_SAMPLES:
+        return None
+    if _compiled is None:
+        try:
+            from softlab.models import _rod_kernel
+        except ImportError:
+            _compiled = False
+        else:
+            _compiled = _rod_kernel
+    if _compiled is False:
+        if KERNEL == "numba":
+            raise ImportError("softlab.models.rod.KERNEL = 'numba' needs numba "
+                              "(pip install softlab[fast])")
+        return None
+    if KERNEL == "auto":
+        _used = True
+    return _compiled
+
+
+def _threads(n):
+    """Threads worth starting for a compiled batch of n samples (the kernel releases the GIL)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:     # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, n // KERNEL_BLOCK))
+
+
+def _run_blocks(func, n):
+    """``func(lo, hi)`` over [0, n) in one contiguous block per thread."""
+    count = _threads(n)
+    if count == 1:
+        func(0, n)
+        return
+    bounds = np.linspace(0, n, count + 1).round().astype(int)
+    with ThreadPoolExecutor(count) as pool:
+        for done in [pool.submit(func, int(lo), int(hi))
+                     for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]:
+            done.result()
+
+
+def _f64(a):
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _lm_kernel(kernel, u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
+    """:func:`_lm_numpy` by the compiled kernel (same arguments, same results to the solver's
+    tolerance); ``u`` is updated in place as there."""
+    n, w = u.shape[1], len(wanted)
+    work = _f64(u)
+    target, q, grid = _f64(target), _f64(q), _f64(grid)
+    prior = np.empty((3, 0)) if prior is None else _f64(prior)
+    flex = np.empty((3, 0)) if flex is None else _f64(flex)
+    slot = np.full(grid.size, -1, np.int64)
+    slot[np.asarray(wanted)] = np.arange(w)
+    r, jac = np.empty((w, n)), np.empty((w, 3, n))
+    k_tip, k_max, its, cost = np.empty(n), np.empty(n), np.empty(n, np.int64), np.empty(n)
+
+    def block(lo, hi):
+        kernel.lm(lo, hi, work, target, q, grid, slot, flex, prior, float(weight), float(tol),
+                  int(max_iterations), MAX_STEP, STEP_TOL, COST_RTOL, REFRESH_RATIO, r, jac,
+                  k_tip, k_max, its, cost)
+
+    _run_blocks(block, n)
+    u[...] = work
+    return u, r, jac, k_tip, k_max, its, cost
+
+
 def _lm(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
+    """:func:`_lm_numpy`, by the compiled kernel where :func:`_kernel` gives one."""
+    kernel = _kernel(u.shape[1])
+    if kernel is not None and len(set(np.asarray(wanted).tolist())) == len(wanted):
+        return _lm_kernel(kernel, u, target, q, grid, wanted, flex, prior, weight, tol,
+                          max_iterations)
+    return _lm_numpy(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations)
+
+
+def _lm_numpy(u, target, q, grid, wanted, flex, prior, weight, tol, max_iterations):
     """Levenberg-Marquardt on every column of u at once, with a lazily refreshed Jacobian.
 
     A trial step is shot without the variational equations (the heading only, a quarter of the
@@ -694,6 +804,7 @@ def estimate(M1, M2, alpha, h, r, P1, P2, *, w_over_ei=None, gravity_angle=None,
         prior_u = np.zeros((3, n)) if prior is None else to_u(prior)
         prior_u = np.where(np.isfinite(prior_u), prior_u, 0.0)
     limit = tol if residual_tol is None else max(float(residual_tol), tol)
+    _kernel(n)      # chosen for the whole batch, so for its parts (anchors, followers) too
     if initial is None and n >= 2 * WARM_SPACING:
         u, res, jac, k_tip, k_max, its, cost = _lm_stream(u, target, q, grid, wanted, flex,
                                                           prior_u, weight, tol,
@@ -827,6 +938,13 @@ def backbone(est: RodEstimate, h, fractions, *, profile=None, steps=STEPS):
     grid, wanted = _grid(fractions, steps)
     flex = _flexibility(grid, profile)
     out = np.empty((fractions.size, 2, n))
+    kernel = _kernel(n)
+    if kernel is not None:
+        u, q = _f64(u), _f64(np.stack([qx, qy]))
+        flex = np.empty((3, 0)) if flex is None else _f64(flex)
+        grid, wanted = _f64(grid), np.asarray(wanted, np.int64)
+        _run_blocks(lambda lo, hi: kernel.backbone(lo, hi, u, q, grid, wanted, flex, out), n)
+        return (np.moveaxis(out, -1, 0) * h).reshape(shape + (fractions.size, 2))
     out[wanted == 0] = 0.0
     for lo in range(0, n, CHUNK):     # cache-sized blocks of samples
         hi = min(n, lo + CHUNK)

@@ -1,10 +1,17 @@
 """softlab.models.rod against independent references: the simulator's own shooting code
 (solve_rod, a different parametrization and grid), scipy's solve_bvp with gravity, closed forms
-(circular arc, Euler-Bernoulli), and lvpcc's measurement model."""
+(circular arc, Euler-Bernoulli), and lvpcc's measurement model.
+
+Every test runs on both solvers: the numpy path (the reference) and, where numba imports, the
+compiled kernel (softlab.models._rod_kernel; compiled once per test process, on small batches),
+and the two are checked against each other on the same batches."""
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -15,6 +22,16 @@ from softlab.models import cc, lvpcc, rod
 
 H, R = 0.25, 0.1
 FRACTIONS = np.arange(1, 11) / 10
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
+KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    not HAS_NUMBA, reason="numba not installed (pip install softlab[fast])"))]
+
+
+@pytest.fixture(autouse=True, params=KERNELS)
+def kernel(request, monkeypatch):
+    """Each test on the numpy path and on the compiled kernel (forced: the batches are small)."""
+    monkeypatch.setattr(rod, "KERNEL", request.param)
+    return request.param
 
 
 def _lengths(psi1, psi2, alpha, p1, p2):
@@ -22,8 +39,20 @@ def _lengths(psi1, psi2, alpha, p1, p2):
     return p1 * H - R * psi1, p2 * H - R * (alpha - psi2)
 
 
+_SOLVED: dict = {}
+
+
 def _solve_rod(fx, fy, m, p1, p2, ei=0.5, **kw):
-    """Headings at the sensor ends and the markers' (x, y) from the simulator's rod."""
+    """Headings at the sensor ends and the markers' (x, y) from the simulator's rod (solved
+    once per process for each case: the tests run on both solvers, the reference is the same)."""
+    key = (np.asarray(fx).tobytes(), np.asarray(fy).tobytes(), np.asarray(m).tobytes(), p1, p2,
+           ei, tuple(sorted(kw.items())))
+    if key not in _SOLVED:
+        _SOLVED[key] = _solve_rod_now(fx, fy, m, p1, p2, ei, **kw)
+    return tuple(np.copy(a) for a in _SOLVED[key])
+
+
+def _solve_rod_now(fx, fy, m, p1, p2, ei, **kw):
     s1, s2 = p1 * H, (1 - p2) * H
     grid = rod_grid(H, [s1, s2, *(FRACTIONS * H)], max_step=0.0005)
     sol = solve_rod(fx, fy, m, ei, H, grid, **kw)
@@ -271,3 +300,71 @@ def test_a_stream_is_solved_from_its_anchors_like_sample_by_sample():
     for i in (5, n - 2):
         one = rod.estimate(m1[i], m2[i], alpha[i], H, R, 0.75, 0.75, prior_weight=0.026 / 20)
         assert float(one.fy) == pytest.approx(held.fy[i], abs=1e-6)
+
+
+def _both(*args, **kw):
+    """The same batch by the numpy path and by the compiled kernel: (numpy, kernel) estimates."""
+    out = []
+    for name in ("numpy", "numba"):
+        rod.KERNEL = name
+        out.append(rod.estimate(*args, **kw))
+    return out
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba not installed (pip install softlab[fast])")
+@pytest.mark.parametrize("kernel", ["numba"], indirect=True)
+def test_the_compiled_kernel_agrees_with_the_numpy_path(kernel):
+    # Exact fits (a stream of random loads, past 90 degrees): both end below the solver's
+    # residual tolerance, so at the same solution up to the conditioning times 2 tol; the
+    # arithmetic's order differs (libm's tan against numpy's), so not to the last bit.
+    rng = np.random.default_rng(7)
+    n, p1, p2 = 96, 0.8, 0.4
+    fx, fy, m = rng.uniform(-8, 8, n), rng.uniform(-16, 16, n), rng.uniform(-2, 2, n)
+    psi1, psi2, alpha, xy = _solve_rod(fx, fy, m, p1, p2, 0.5)
+    args = (*_lengths(psi1, psi2, alpha, p1, p2), alpha, H, R, p1, p2)
+    ref, fast = _both(*args)
+    np.testing.assert_array_equal(fast.flags, ref.flags)
+    exact = ref.flags == 0                  # (a few ill-conditioned or least-squares samples)
+    assert exact.mean() > 0.9
+    assert (ref.residual[exact] <= rod.TOLERANCE).all()
+    assert (fast.residual[exact] <= rod.TOLERANCE).all()
+    # 2 tol = 2e-10 rad of heading, times a condition number below 1e3 on these loads, over
+    # the 0.25 m rod: the shapes within 5e-8 m, the loads within 1e-6 (dimensionless u).
+    for name, scale in (("kappa0", H), ("fx", H * H), ("fy", H * H), ("m", H)):
+        np.testing.assert_allclose(getattr(fast, name)[exact] * scale,
+                                   getattr(ref, name)[exact] * scale, rtol=0, atol=1e-6)
+    rod.KERNEL = "numpy"
+    ref_xy = rod.backbone(ref, H, FRACTIONS)
+    rod.KERNEL = "numba"
+    fast_xy = rod.backbone(fast, H, FRACTIONS)
+    assert np.abs(fast_xy - ref_xy)[exact].max() < 5e-8
+    assert np.abs(fast_xy - xy)[exact].max() < 1e-6   # and both meet the accuracy asked above
+    # The kernel's backbone of the same loads is the numpy path's RK4 (no solve involved).
+    rod.KERNEL = "numpy"
+    assert np.abs(rod.backbone(fast, H, FRACTIONS) - fast_xy).max() < 1e-12
+    # Least squares (noisy readings, the noise-sized prior; gravity and a stiffness ripple):
+    # both stop where the cost moves less than COST_RTOL relatively, so their costs agree to
+    # a few COST_RTOL and the shapes to the micrometre.
+    n = 64
+    noisy = rng.normal(0, 5e-3, (3, n)) + np.array([[0.2], [0.6], [0.9]])
+    kw = {"prior_weight": 0.026 / 20, "residual_tol": 0.078, "w_over_ei": 40.0,
+          "gravity_angle": math.pi, "profile": lambda s: 1.0 + 0.1 * np.cos(8 * np.pi * s)}
+    args = (*_lengths(noisy[0], noisy[1], noisy[2], 0.75, 0.75), noisy[2], H, R, 0.75, 0.75)
+    ref, fast = _both(*args, **kw)
+    np.testing.assert_array_equal(fast.flags, ref.flags)
+    np.testing.assert_allclose(fast.residual, ref.residual, rtol=1e-4, atol=1e-12)
+    for name, scale in (("kappa0", H), ("fx", H * H), ("fy", H * H), ("m", H)):
+        np.testing.assert_allclose(getattr(fast, name) * scale, getattr(ref, name) * scale,
+                                   rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("kernel", ["auto"], indirect=True)
+def test_numba_is_imported_only_for_a_batch_worth_compiling(kernel):
+    # A small batch on "auto" stays on the numpy path: no numba import, no compile.
+    probe = ("import sys, numpy as np; from softlab.models import rod; "
+             "rod.estimate(np.full(40, 0.18), np.full(40, 0.18), np.zeros(40), 0.25, 0.1, 0.75,"
+             " 0.75); print('numba' in sys.modules, 'llvmlite' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=120, env={"SOFTLAB_ROD_KERNEL": "auto", "PATH": ""})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False", "False"]

@@ -1,0 +1,417 @@
+"""The compiled rod kernel (numba): :func:`softlab.models.rod._lm` and the backbone's shot, one
+sample at a time with every state in registers, over a batch.
+
+An optional speed-up (``pip install softlab[fast]``); :mod:`softlab.models.rod` selects it when
+numba imports and keeps its numpy path as the reference (``tests/models/test_rod.py`` runs both
+on the same batches). The algorithm is the numpy path's, step for step: the same RK4 grid and
+stiffness factors, the same Levenberg-Marquardt with the lazily refreshed Jacobian (a trial
+shot without the variational equations, the Jacobian recomputed after a rejected step at a
+stale one, after a chord step that shrank less than ``REFRESH_RATIO`` times, and to confirm a
+stationary point), the same stopping rules. Only the arithmetic's order differs (and libm's
+``tan`` against numpy's SIMD one), so the two agree to the solver's tolerance, not to the last
+bit.
+
+Compiled on first use, in memory only (``cache=False``: nothing is written beside the package
+or in the user's folders); ``nogil``, so :mod:`softlab.models.rod` runs blocks of a batch on
+threads (no numba threading layer, safe from any caller's threads). Importing this module
+imports numba: :mod:`softlab.models.rod` does so only when a batch is estimated.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_OPTS = {"cache": False, "nogil": True, "error_model": "numpy"}
+
+
+@njit(**_OPTS)
+def _cos_sin(x):
+    """(cos x, sin x) from t = tan(x / 2), as :func:`softlab.models.cc._cos_sin` (the numpy
+    path's formula; one transcendental call instead of two)."""
+    t = math.tan(0.5 * x)
+    t2 = t * t
+    inv = 1.0 / (1.0 + t2)
+    return (1.0 - t2) * inv, 2.0 * t * inv
+
+
+@njit(**_OPTS)
+def _shoot1(k0, fx, fy, qx, qy, grid, slot, flex, sens, psi_out, jac_out):
+    """RK4 of (psi, k) and, with ``sens``, d(psi, k)/du of one sample (rod._shoot_block's
+    equations); psi at the wanted nodes into ``psi_out`` (W,), J into ``jac_out`` (W, 3).
+    ``slot[i]``: the output row of grid node i, or -1; ``flex`` (3, G - 1), empty: uniform.
+    Returns (k at the tip, largest k times the flexibility on the grid)."""
+    uniform = flex.shape[1] == 0
+    p = 0.0
+    k = k0
+    # d(psi, k)/du for u = (k0, fx, fy)
+    p0 = 0.0
+    p1 = 0.0
+    p2 = 0.0
+    c0 = 1.0
+    c1 = 0.0
+    c2 = 0.0
+    k_max = k0 if uniform else k0 * flex[0, 0]
+    if slot[0] >= 0:
+        j = slot[0]
+        psi_out[j] = 0.0
+        if sens:
+            for c in range(3):
+                jac_out[j, c] = 0.0
+    for i in range(grid.shape[0] - 1):
+        a = grid[i]
+        b = grid[i + 1]
+        dt = b - a
+        mid = 0.5 * (a + b)
+        if uniform:
+            fa = 1.0
+            fm = 1.0
+            fb = 1.0
+        else:
+            fa = flex[0, i]
+            fm = flex[1, i]
+            fb = flex[2, i]
+        # four stages; the state at each stage's start is (sp, sk, sp0.., sc0..)
+        ap = p
+        ak = k
+        ap0 = p0
+        ap1 = p1
+        ap2 = p2
+        ac0 = c0
+        ac1 = c1
+        ac2 = c2
+        sp = p
+        sk = k
+        sp0 = p0
+        sp1 = p1
+        sp2 = p2
+        sc0 = c0
+        sc1 = c1
+        sc2 = c2
+        for st in range(4):
+            if st == 0:
+                sig = a
+                f = fa
+                w_acc = dt / 6.0
+                w_next = 0.5 * dt
+            elif st == 1:
+                sig = mid
+                f = fm
+                w_acc = dt / 3.0
+                w_next = 0.5 * dt
+            elif st == 2:
+                sig = mid
+                f = fm
+                w_acc = dt / 3.0
+                w_next = dt
+            else:
+                sig = b
+                f = fb
+                w_acc = dt / 6.0
+                w_next = 0.0
+            cs, sn = _cos_sin(sp)
+            rest = 1.0 - sig
+            gx = fx + qx * rest
+            gy = fy + qy * rest
+            dp = f * sk
+            dk = gx * sn - gy * cs
+            ap += w_acc * dp
+            ak += w_acc * dk
+            if sens:
+                coupling = gx * cs + gy * sn
+                dp0 = f * sc0
+                dp1 = f * sc1
+                dp2 = f * sc2
+                dc0 = coupling * sp0
+                dc1 = coupling * sp1 + sn
+                dc2 = coupling * sp2 - cs
+                ap0 += w_acc * dp0
+                ap1 += w_acc * dp1
+                ap2 += w_acc * dp2
+                ac0 += w_acc * dc0
+                ac1 += w_acc * dc1
+                ac2 += w_acc * dc2
+            if st < 3:
+                sp = p + w_next * dp
+                sk = k + w_next * dk
+                if sens:
+                    sp0 = p0 + w_next * dp0
+                    sp1 = p1 + w_next * dp1
+                    sp2 = p2 + w_next * dp2
+                    sc0 = c0 + w_next * dc0
+                    sc1 = c1 + w_next * dc1
+                    sc2 = c2 + w_next * dc2
+        p = ap
+        k = ak
+        if sens:
+            p0 = ap0
+            p1 = ap1
+            p2 = ap2
+            c0 = ac0
+            c1 = ac1
+            c2 = ac2
+        kk = k if uniform else k * fb
+        if kk > k_max:
+            k_max = kk
+        j = slot[i + 1]
+        if j >= 0:
+            psi_out[j] = p
+            if sens:
+                jac_out[j, 0] = p0
+                jac_out[j, 1] = p1
+                jac_out[j, 2] = p2
+    return k, k_max
+
+
+@njit(**_OPTS)
+def _solve3(m, g, out):
+    """out = m^-1 g for a 3 x 3 ``m`` by the adjugate (rod._solve3's formula)."""
+    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
+    c01 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
+    c02 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
+    c10 = m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]
+    c11 = m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]
+    c12 = m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]
+    c20 = m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]
+    c21 = m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]
+    c22 = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    det = m[0, 0] * c00 + m[0, 1] * c01 + m[0, 2] * c02
+    inv = 1.0 / det
+    out[0] = (c00 * g[0] + c10 * g[1] + c20 * g[2]) * inv
+    out[1] = (c01 * g[0] + c11 * g[1] + c21 * g[2]) * inv
+    out[2] = (c02 * g[0] + c12 * g[1] + c22 * g[2]) * inv
+
+
+@njit(**_OPTS)
+def lm(lo, hi, u, target, q, grid, slot, flex, prior, weight, tol, max_iterations, max_step,
+       step_tol, cost_rtol, refresh_ratio, r_out, jac_out, k_tip, k_max, its, cost_out):
+    """rod._lm on the columns ``lo:hi`` of ``u`` (3, n), in place; outputs as rod._lm's (into
+    the given arrays: r (W, n), J (W, 3, n), k at the tip, the largest k, iterations, cost).
+
+    ``q`` (2, n) or (2, 1); ``prior`` (3, n), or (3, 0) for none."""
+    w_count = target.shape[0]
+    has_prior = prior.shape[1] > 0
+    w2 = weight * weight
+    psi = np.empty(w_count)
+    jac = np.empty((w_count, 3))
+    t_psi = np.empty(w_count)
+    t_jac = np.empty((w_count, 3))
+    r = np.empty(w_count)
+    t_r = np.empty(w_count)
+    ui = np.empty(3)
+    trial = np.empty(3)
+    g = np.empty(3)
+    step = np.empty(3)
+    jtj = np.empty((3, 3))
+    damped = np.empty((3, 3))
+    for col in range(lo, hi):
+        qc = col if q.shape[1] > 1 else 0
+        qx = q[0, qc]
+        qy = q[1, qc]
+        for c in range(3):
+            ui[c] = u[c, col]
+        tip, big = _shoot1(ui[0], ui[1], ui[2], qx, qy, grid, slot, flex, True, psi, jac)
+        cost = 0.0
+        for w in range(w_count):
+            r[w] = psi[w] - target[w, col]
+            cost += r[w] * r[w]
+        if has_prior:
+            for c in range(3):
+                d = ui[c] - prior[c, col]
+                cost += w2 * d * d
+        lam = 1e-10
+        last = np.inf
+        it = 0
+        fresh = True
+        refresh = False
+        stalled = False
+        active = np.isfinite(cost)
+        for _ in range(max_iterations):
+            if not active:
+                break
+            # the gradient J^T r (+ the prior's), with the Jacobian at hand
+            gn = 0.0
+            for c in range(3):
+                s = 0.0
+                for w in range(w_count):
+                    s += jac[w, c] * r[w]
+                if has_prior:
+                    s += w2 * (ui[c] - prior[c, col])
+                g[c] = s
+                gn += s * s
+            stationary = math.sqrt(gn) <= 1e-3 * tol or last <= step_tol
+            exact = (not has_prior) and math.sqrt(cost) <= tol
+            done = exact or stalled or (stationary and fresh)
+            if stationary and not done:
+                refresh = True
+            if done or not lam < 1e3:
+                break
+            if refresh and not fresh:
+                tip, big = _shoot1(ui[0], ui[1], ui[2], qx, qy, grid, slot, flex, True, psi,
+                                   jac)
+                for w in range(w_count):
+                    r[w] = psi[w] - target[w, col]
+                fresh = True
+            refresh = False
+            trace = 0.0
+            for a in range(3):
+                s = 0.0
+                for w in range(w_count):
+                    s += jac[w, a] * r[w]
+                if has_prior:
+                    s += w2 * (ui[a] - prior[a, col])
+                g[a] = s
+                for b in range(3):
+                    s = 0.0
+                    for w in range(w_count):
+                        s += jac[w, a] * jac[w, b]
+                    if has_prior and a == b:
+                        s += w2
+                    jtj[a, b] = s
+                trace += jtj[a, a]
+            scale = max(trace / 3.0, 1e-12)
+            for a in range(3):
+                for b in range(3):
+                    damped[a, b] = jtj[a, b]
+                damped[a, a] += lam * scale
+            _solve3(damped, g, step)
+            size = 0.0
+            for c in range(3):
+                step[c] = -step[c]
+                size += step[c] * step[c]
+            size = math.sqrt(size)
+            shrink = min(1.0, max_step / max(size, 1e-300))
+            for c in range(3):
+                step[c] *= shrink
+            size = min(size, max_step)
+            promised = 0.0
+            for a in range(3):
+                js = 0.0
+                for b in range(3):
+                    js += jtj[a, b] * step[b]
+                promised -= g[a] * step[a] + 0.5 * step[a] * js
+            for c in range(3):
+                trial[c] = ui[c] + step[c]
+            t_tip, t_big = _shoot1(trial[0], trial[1], trial[2], qx, qy, grid, slot, flex,
+                                   False, t_psi, t_jac)
+            t_cost = 0.0
+            for w in range(w_count):
+                t_r[w] = t_psi[w] - target[w, col]
+                t_cost += t_r[w] * t_r[w]
+            if has_prior:
+                for c in range(3):
+                    d = trial[c] - prior[c, col]
+                    t_cost += w2 * d * d
+            old = cost
+            it += 1
+            if np.isfinite(t_cost) and t_cost < old:
+                for c in range(3):
+                    ui[c] = trial[c]
+                for w in range(w_count):
+                    r[w] = t_r[w]
+                cost = t_cost
+                tip = t_tip
+                big = t_big
+                lam = max(lam * 0.1, 1e-16)
+                if not fresh and size * refresh_ratio > last:
+                    refresh = True
+                last = size
+                fresh = False
+                if old - t_cost <= cost_rtol * old:
+                    stalled = True
+            elif fresh:
+                lam *= 10.0
+                if promised <= 1e-14 * old:
+                    stalled = True
+            else:
+                refresh = True
+        for c in range(3):
+            u[c, col] = ui[c]
+        for w in range(w_count):
+            r_out[w, col] = r[w]
+            for c in range(3):
+                jac_out[w, c, col] = jac[w, c]
+        k_tip[col] = tip
+        k_max[col] = big
+        its[col] = it
+        cost_out[col] = cost
+
+
+@njit(**_OPTS)
+def backbone(lo, hi, u, q, grid, wanted, flex, out):
+    """Centre-line (x, y) per unit length at the nodes ``wanted`` (F,) of the columns ``lo:hi``
+    of ``u`` (3, n) (rod.backbone's RK4 of psi, k, x, y), into ``out`` (F, 2, n)."""
+    uniform = flex.shape[1] == 0
+    nodes = np.zeros((grid.shape[0], 2))
+    for col in range(lo, hi):
+        qc = col if q.shape[1] > 1 else 0
+        qx = q[0, qc]
+        qy = q[1, qc]
+        fx = u[1, col]
+        fy = u[2, col]
+        p = 0.0
+        k = u[0, col]
+        x = 0.0
+        y = 0.0
+        for i in range(grid.shape[0] - 1):
+            a = grid[i]
+            b = grid[i + 1]
+            dt = b - a
+            mid = 0.5 * (a + b)
+            if uniform:
+                fa = 1.0
+                fm = 1.0
+                fb = 1.0
+            else:
+                fa = flex[0, i]
+                fm = flex[1, i]
+                fb = flex[2, i]
+            ap = p
+            ak = k
+            ax = x
+            ay = y
+            sp = p
+            sk = k
+            for st in range(4):
+                if st == 0:
+                    sig = a
+                    f = fa
+                    w_acc = dt / 6.0
+                    w_next = 0.5 * dt
+                elif st == 1:
+                    sig = mid
+                    f = fm
+                    w_acc = dt / 3.0
+                    w_next = 0.5 * dt
+                elif st == 2:
+                    sig = mid
+                    f = fm
+                    w_acc = dt / 3.0
+                    w_next = dt
+                else:
+                    sig = b
+                    f = fb
+                    w_acc = dt / 6.0
+                    w_next = 0.0
+                cs, sn = _cos_sin(sp)
+                rest = 1.0 - sig
+                dp = f * sk
+                dk = (fx + qx * rest) * sn - (fy + qy * rest) * cs
+                ap += w_acc * dp
+                ak += w_acc * dk
+                ax += w_acc * cs
+                ay += w_acc * sn
+                if st < 3:
+                    sp = p + w_next * dp
+                    sk = k + w_next * dk
+            p = ap
+            k = ak
+            x = ax
+            y = ay
+            nodes[i + 1, 0] = x
+            nodes[i + 1, 1] = y
+        for j in range(wanted.shape[0]):
+            out[j, 0, col] = nodes[wanted[j], 0]
+            out[j, 1, col] = nodes[wanted[j], 1]
