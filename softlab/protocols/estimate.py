@@ -177,11 +177,13 @@ def model_names(model: str) -> list[str]:
     return [model]
 
 
-def _read(reader: SessionReader):
-    """The samples (every column, whole), the truth's channel names and the common length.
+def _read(reader: SessionReader, whole: bool = True):
+    """The samples, the truth's channel names and the common length.
 
-    The truth is read block by block as the estimates go (:func:`_truth`): a long recording's
-    tracker columns (20 of them for ten markers) never sit in memory all at once.
+    ``whole``: every column of the samples, whole (a calibration or the output filter needs
+    the whole history); else only their times, the rest read block by block as the estimates
+    go, like the truth (:func:`_truth`): a long recording's columns never sit in memory all
+    at once.
     """
     n = reader.stream_length("samples")
     if n == 0:
@@ -190,7 +192,7 @@ def _read(reader: SessionReader):
     if reader.has_stream("truth"):  # the tracker's channels (never a simulator-only one)
         n = min(n, reader.truth_rows())
         truth_names = list(reader.truth_on_samples(stop=0))
-    samples = reader.stream("samples", stop=n)
+    samples = reader.stream("samples", None if whole else ["t"], stop=n)
     return samples, truth_names, n
 
 
@@ -395,7 +397,15 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
 def _estimate(reader, input_path, names, model, output, force, calibration, plot_dir,
               output_filter_hz) -> EstimateReport:
     rig = reader.rig()
-    samples, truth_names, n = _read(reader)
+    whole = calibration is not None or bool(output_filter_hz)
+    samples, truth_names, n = _read(reader, whole)
+
+    def rows(lo, hi):
+        """Samples lo:hi, every column."""
+        if whole:
+            return {k: v[lo:hi] for k, v in samples.items()}
+        return reader.stream("samples", start=lo, stop=hi)
+
     events = reader.events()
     windows = phase_windows(events, "configuration")
     times = np.asarray(samples["t"], dtype=float)
@@ -415,7 +425,7 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
     try:
         # The output filter (Maselli et al.'s 0.5 Hz step 3) is zero phase: one block, all samples.
         block_rows = n if output_filter_hz else BLOCK_ROWS
-        first = {k: v[:min(n, block_rows)] for k, v in samples.items()}
+        first = rows(0, min(n, block_rows))
         for name in names:
             func = get(name)
             if output_filter_hz:
@@ -456,7 +466,7 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
                             - np.where(finite, chosen, np.inf).min(axis=0))
         for lo in range(0, n, block_rows):  # blocks of samples, every model on each
             hi = min(n, lo + block_rows)
-            block = first if lo == 0 else {k: v[lo:hi] for k, v in samples.items()}
+            block = first if lo == 0 else rows(lo, hi)
             truth_block = None
             if has_truth:
                 truth = _truth(reader, truth_names, lo, hi)
