@@ -6,9 +6,12 @@ Each row is measured here, now, beside the yardstick it is judged by (this machi
 and noisy: the ratio in one run is what counts):
 
 * ``estimate big.h5 --model all`` on ``--samples`` samples of the lvpcc-joint (a child
-  process, end to end; peak memory is the child's maximum resident set), against the target;
-* ``models.rod`` estimate + 10-marker backbone, batched over Sorensen & Killpack's noisy session,
-  against the same code one sample per call (the per-sample loop);
+  process, end to end; peak memory is the child's maximum resident set), against the target,
+  and the same with ``SOFTLAB_ROD_KERNEL=numpy`` (the rod's numpy path) beside it;
+* ``models.rod`` estimate + 10-marker backbone, batched over Sorensen & Killpack's noisy session:
+  the compiled kernel (where numba imports; its one-time compile measured apart) against the
+  numpy path, and the numpy path against the same code one sample per call (the per-sample
+  loop);
 * ``record`` of ``sim://lvpcc-joint?clock=virtual`` at 500 Hz, against real time (500
   samples/s), and its session's bytes per sample against the uncompressed writer's
   (``softlab.store.COMPRESSION = None``) on the same recording;
@@ -26,6 +29,7 @@ Child processes run with ``PYTHONDONTWRITEBYTECODE`` unset (a user's install cac
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -59,7 +63,7 @@ def _hwm_mb(pid: int) -> float:
     return float("nan")
 
 
-def child(args: list[str], cwd=ROOT) -> tuple[float, float]:
+def child(args: list[str], cwd=ROOT, env: dict | None = None) -> tuple[float, float]:
     """(wall seconds, peak resident MB) of one child process, which must succeed.
 
     The peak is the child's own VmHWM (its address space after exec), read every 20 ms until
@@ -68,8 +72,8 @@ def child(args: list[str], cwd=ROOT) -> tuple[float, float]:
     """
     with tempfile.TemporaryFile("w+") as log:
         start = time.perf_counter()
-        proc = subprocess.Popen(args, cwd=cwd, env=ENV, stdout=subprocess.DEVNULL, stderr=log,
-                                text=True)
+        proc = subprocess.Popen(args, cwd=cwd, env={**ENV, **(env or {})},
+                                stdout=subprocess.DEVNULL, stderr=log, text=True)
         peak = float("nan")
         while proc.poll() is None:
             now = _hwm_mb(proc.pid)
@@ -99,11 +103,19 @@ def estimate_rows(rows, folder: Path, samples: int) -> None:
     child([sys.executable, "-c", f"import sys; sys.path.insert(0, {str(HERE)!r}); "
            f"from bench_estimate import big_file; from pathlib import Path; "
            f"big_file(Path({str(path)!r}), {samples})"])
-    took, peak = child([*SOFTLAB, "estimate", str(path), "--model", "all", "--json"])
-    row(rows, f"estimate big.h5 --model all, {samples:,} samples", took, "s", "target 10 s",
-        took / 10.0, "<= 10 s", took <= 10.0)
+    command = [*SOFTLAB, "estimate", str(path), "--model", "all", "--json"]
+    took, peak = child(command)
+    # The same with the rod on its numpy path (the compiled kernel is softlab[fast]'s).
+    numpy_took, numpy_peak = child(command, env={"SOFTLAB_ROD_KERNEL": "numpy"})
+    kernel = "compiled rod kernel" if importlib.util.find_spec("numba") else "numpy rod"
+    row(rows, f"estimate big.h5 --model all, {samples:,} samples ({kernel})", took, "s",
+        "target 10 s", took / 10.0, "<= 10 s", took <= 10.0)
     row(rows, "  its peak memory", peak, "MB", "target 500 MB", peak / 500.0, "<= 500 MB",
         peak <= 500.0)
+    row(rows, "  the same, SOFTLAB_ROD_KERNEL=numpy", numpy_took, "s", f"default {took:.1f} s",
+        numpy_took / took, "", True)
+    row(rows, "  its peak memory", numpy_peak, "MB", f"default {peak:.0f} MB", numpy_peak / peak,
+        "", True)
 
 
 def rod_rows(rows) -> None:
@@ -123,20 +135,56 @@ def rod_rows(rows) -> None:
                                    "sensor2_fraction_ratio"))
     fractions = np.array(g["marker_positions_m"]) / h
     m1, m2, al = data["string_length1"], data["string_length2"], data["tip_angle"]
-    best = np.inf
-    for _ in range(3):
+
+    def rate(kernel: str, clock=time.perf_counter) -> float:
+        rod.KERNEL = kernel
+        best = np.inf
+        for _ in range(3):
+            start = clock()
+            e = rod.estimate(m1, m2, al, h, r, p1, p2)
+            rod.backbone(e, h, fractions)
+            best = min(best, clock() - start)
+        return len(m1) / best
+
+    def cpu_rate(kernel: str) -> float:
+        """Samples per CPU second on one thread (the kernel's blocks held to one): what a
+        loaded machine's wall clock hides."""
+        threads = rod.KERNEL_BLOCK
+        rod.KERNEL_BLOCK = 1 << 40
+        try:
+            return rate(kernel, time.process_time)
+        finally:
+            rod.KERNEL_BLOCK = threads
+
+    chosen = rod.KERNEL
+    try:
+        numpy_rate = rate("numpy")
+        picks = np.linspace(0, len(m1) - 1, 200).astype(int)
         start = time.perf_counter()
-        e = rod.estimate(m1, m2, al, h, r, p1, p2)
-        rod.backbone(e, h, fractions)
-        best = min(best, time.perf_counter() - start)
-    batched = len(m1) / best
-    picks = np.linspace(0, len(m1) - 1, 200).astype(int)
-    start = time.perf_counter()
-    for i in picks:
-        rod.backbone(rod.estimate(m1[i], m2[i], al[i], h, r, p1, p2), h, fractions)
-    loop = len(picks) / (time.perf_counter() - start)
-    row(rows, f"models.rod estimate + backbone, batched ({len(m1):,})", batched, "samples/s",
-        f"per-sample loop {loop:,.0f}/s", batched / loop, ">= 200,000/s", batched >= 2e5)
+        for i in picks:
+            rod.backbone(rod.estimate(m1[i], m2[i], al[i], h, r, p1, p2), h, fractions)
+        loop = len(picks) / (time.perf_counter() - start)
+        compiled = importlib.util.find_spec("numba") is not None
+        if compiled:
+            rod.KERNEL = "numba"        # the one-time compile, measured on its own
+            start = time.perf_counter()
+            rod.backbone(rod.estimate(m1[:64], m2[:64], al[:64], h, r, p1, p2), h, fractions)
+            compile_s = time.perf_counter() - start
+            kernel_rate = rate("numba")
+            kernel_cpu, numpy_cpu = cpu_rate("numba"), cpu_rate("numpy")
+    finally:
+        rod.KERNEL = chosen
+    if compiled:
+        row(rows, f"models.rod estimate + backbone, batched ({len(m1):,}), compiled kernel",
+            kernel_rate, "samples/s", f"numpy path {numpy_rate:,.0f}/s",
+            kernel_rate / numpy_rate, ">= 200,000/s", kernel_rate >= 2e5)
+        row(rows, "  the same per CPU second, one thread", kernel_cpu, "samples/s",
+            f"numpy path {numpy_cpu:,.0f}/s", kernel_cpu / numpy_cpu, "", True)
+        row(rows, "  the kernel's one-time compile (numba import included)", compile_s, "s",
+            "", float("nan"), "", True)
+    row(rows, f"models.rod estimate + backbone, batched ({len(m1):,}), numpy path", numpy_rate,
+        "samples/s", f"per-sample loop {loop:,.0f}/s", numpy_rate / loop, ">= 200,000/s",
+        numpy_rate >= 2e5)
 
 
 def record_rows(rows, folder: Path, seconds: float) -> None:
@@ -239,6 +287,10 @@ def main(argv: list[str] | None = None) -> int:
           "|---|---|---|---|---|---|")
     for what, value, unit, yardstick, ratio, target, ok in rows:
         shown = f"{value:,.0f} {unit}" if value >= 100 else f"{value:.3g} {unit}"
+        if not target:      # a figure stated beside a row, judged by no target of its own
+            stated = f"{ratio:.2f}x" if ratio == ratio else ""
+            print(f"| {what} | {shown} | {yardstick} | {stated} | | |")
+            continue
         print(f"| {what} | {shown} | {yardstick} | {ratio:.2f}x | {target} | "
               f"{'yes' if ok else 'no'} |")
     return 0
