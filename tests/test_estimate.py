@@ -100,6 +100,34 @@ def test_window_sums_add_up_over_blocks_in_any_order_and_skip_nan():
     np.testing.assert_allclose(q, np.percentile(finite, [50, 95]))
 
 
+def test_streaming_quantiles_are_the_whole_arrays_quantiles_to_the_bit():
+    # Blocks of errors (float32, NaN and inf among them; ascending, descending, shuffled and
+    # tied values; a total stated above the finite count): the selection keeps part of the
+    # values, and its median and 95th percentile are np.percentile's of all of them.
+    rng = np.random.default_rng(12)
+    n = 600_000
+    base = rng.lognormal(-7, 1, n).astype(np.float32)
+    base[rng.random(n) < 0.001] = np.nan
+    base[:5] = np.inf
+    ties = np.round(base * 1e4).astype(np.float32) / np.float32(1e4)
+    for values in (base, np.sort(base), np.sort(base)[::-1].copy(), ties, base[:7]):
+        selection = metrics.StreamingQuantiles((0.5, 0.95), values.size + 100)
+        kept = 0
+        for lo in range(0, values.size, 40_000):
+            selection.add(values[lo:lo + 40_000].reshape(-1, 10) if values.size > 10
+                          else values[lo:lo + 40_000])
+            kept = max(kept, selection.stored)
+        finite = values[np.isfinite(values)].astype(float)
+        expected = np.percentile(finite, [50, 95])
+        np.testing.assert_array_equal(selection.result(), metrics.quantiles(values, (0.5, 0.95)))
+        np.testing.assert_allclose(selection.result(), expected, rtol=1e-12)
+        if values.size == n:
+            assert kept < 0.8 * n           # it did not keep everything
+    assert np.isnan(metrics.StreamingQuantiles((0.5,), 3).result()).all()
+    with pytest.raises(ValueError, match="stated total"):
+        metrics.StreamingQuantiles((0.5,), 2).add(np.ones(3, np.float32))
+
+
 # --- lvpcc and poly on the joint -------------------------------------------------------------
 def test_lvpcc_estimator_recovers_two_arc_shapes_exactly():
     rng = np.random.default_rng(1)

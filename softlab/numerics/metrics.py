@@ -128,6 +128,108 @@ def quantiles(values, q):
     return a + (b - a) * (position - low)
 
 
+class StreamingQuantiles:
+    """The quantiles of :func:`quantiles` (the same numbers, to the bit) of float32 values
+    offered block by block, without keeping all of them.
+
+    Every value is counted in a histogram of 65,536 bins over its float32 bit pattern (ordered
+    like the values); a bin's values are kept until the counts prove that no wanted rank can
+    fall inside it, whatever the values still to come: with ``below`` values seen in lower
+    bins, ``inside`` in it and ``R`` still to come (at most ``total`` minus those seen), the
+    bin holds no rank above ``below + inside + R - 1`` nor below ``below``, and the ranks
+    wanted (``floor(q (N - 1))`` and the next) lie between those of the values seen so far
+    and those of ``total``. A kept bin has all its values, so the ranks are read exactly at
+    the end. One pass cannot select exactly in less than O(n) memory: for the median and the
+    95th percentile about two thirds of the values are kept at the worst point.
+
+    q : sequence of float, fractions in [0, 1]
+    total : int, an upper bound on the count of finite values that :meth:`add` will be given
+    """
+
+    BINS = 1 << 16
+
+    def __init__(self, q, total: int):
+        self.q = np.asarray(q, dtype=float)
+        self.total = int(total)
+        self.hist = np.zeros(self.BINS, np.int64)
+        self.keep = np.ones(self.BINS, bool)
+        self.parts: list[np.ndarray] = []
+        self.seen = 0
+        self.stored = 0
+        self._since = 0
+
+    @staticmethod
+    def _bins(values):
+        bits = values.view(np.uint32)
+        key = np.where(bits >> 31 == 1, ~bits, bits | np.uint32(1 << 31))   # value order
+        return (key >> 16).astype(np.int64)
+
+    def add(self, values) -> None:
+        v = np.asarray(values, dtype=np.float32).reshape(-1)
+        if not np.isfinite(v.sum(dtype=np.float64)):
+            v = v[np.isfinite(v)]
+        if v.size == 0:
+            return
+        if self.seen + v.size > self.total:
+            raise ValueError(f"more values ({self.seen + v.size}) than the stated total "
+                             f"{self.total}")
+        bins = self._bins(v)
+        self.hist += np.bincount(bins, minlength=self.BINS)
+        self.seen += v.size
+        kept = v[self.keep[bins]]
+        if kept.size:
+            self.parts.append(kept)
+            self.stored += kept.size
+        self._since += v.size
+        if self._since >= max(self.stored // 8, 1 << 16):
+            self._prune()
+
+    def _prune(self) -> None:
+        self._since = 0
+        rest = self.total - self.seen
+        below = np.cumsum(self.hist) - self.hist
+        top = below + self.hist + rest - 1
+        keep = np.zeros(self.BINS, bool)
+        for q in self.q:
+            low_now = np.floor(q * max(self.seen - 1, 0))
+            high_max = min(np.floor(q * max(self.total - 1, 0)) + 1, self.total - 1)
+            keep |= (below <= high_max) & (top >= low_now)
+        self.keep &= keep
+        parts = []
+        for part in self.parts:
+            part = part[self.keep[self._bins(part)]]
+            if part.size:
+                parts.append(part)
+        self.parts = parts
+        self.stored = sum(p.size for p in parts)
+
+    def result(self) -> np.ndarray:
+        """The quantiles, float64 (len(q),); NaN when no finite value was given."""
+        n = self.seen
+        if n == 0:
+            return np.full(self.q.shape, np.nan)
+        position = self.q * (n - 1)
+        low = np.floor(position).astype(np.int64)
+        high = np.minimum(low + 1, n - 1)
+        ends = np.cumsum(self.hist)
+        cache: dict[int, np.ndarray] = {}
+
+        def at(rank: int) -> float:
+            b = int(np.searchsorted(ends, rank, side="right"))
+            if b not in cache:
+                chosen = [p[self._bins(p) == b] for p in self.parts]
+                values = np.sort(np.concatenate(chosen)) if chosen else np.empty(0, np.float32)
+                if not self.keep[b] or values.size != self.hist[b]:
+                    raise AssertionError("StreamingQuantiles: a bin holding a wanted rank "
+                                         "was dropped (the stated total was too small?)")
+                cache[b] = values
+            return float(cache[b][rank - (ends[b] - self.hist[b])])
+
+        a = np.array([at(int(r)) for r in low])
+        b = np.array([at(int(r)) for r in high])
+        return a + (b - a) * (position - low)
+
+
 def rmse(estimated, truth):
     """Root mean square of ``estimated - truth`` over axis 0, ignoring non-finite rows.
 
