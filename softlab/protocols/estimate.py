@@ -70,7 +70,8 @@ PLOT_SAMPLES = 6
 class ModelResult:
     """One model's metrics and what the plots need, or why it was skipped.
 
-    errors : ndarray (n, M) m or None         per-sample error of each tracked point
+    errors : ndarray (n, M) m or None         per-sample error of each tracked point (kept
+                                              when plots are asked for)
     tip : ndarray (n, 3) m or None            estimated tip
     window_points : ndarray (K, M, 3) or None window-averaged points per configuration
     picked_points : ndarray (P, M, 3) or None points at ``EstimateReport.picks``
@@ -228,16 +229,23 @@ def _check_estimate(est: Estimate, n: int) -> None:
 class _ModelRun:
     """Accumulates one model's estimates block by block; :meth:`finish` gives its metrics.
 
-    Means, RMSEs and window averages are running sums over the blocks; the per-sample point
-    errors are kept (float32, for the median, the percentiles and the plots), and the tip
-    (float32, for the plots) and the flags (int32).
+    Means, RMSEs and window averages are running sums over the blocks; the median and 95th
+    percentile of the point errors come from :class:`metrics.StreamingQuantiles` (exact), the
+    per-sample point errors themselves are kept only for the plots (float32, ``keep_errors``),
+    and the tip (float32, for the plots) and the flags (int32).
     """
 
-    def __init__(self, name, func, n, count, has_truth, picks, writer):
+    def __init__(self, name, func, n, count, has_truth, picks, writer, evaluated=None,
+                 keep_errors=True):
         self.name, self.func, self.n, self.count = name, func, n, count
         self.has_truth, self.picks, self.writer = has_truth, picks, writer
+        # Without the plots the per-sample errors are not kept whole: their median and 95th
+        # percentile come exactly from a selection that keeps only what can still hold them.
+        self.evaluated_rows = n if evaluated is None else int(evaluated)
+        self.keep_errors = keep_errors
         self.first: Estimate | None = None
         self.errors = None
+        self.scored = False
         self.picked = None
         self.evaluated = 0
         self.err_max = -np.inf
@@ -252,7 +260,11 @@ class _ModelRun:
             self.tip_count = np.zeros(3)
             if est.points is not None and self.has_truth:
                 m = len(est.point_names)
-                self.errors = np.empty((self.n, m), np.float32)
+                self.scored = True
+                if self.keep_errors:
+                    self.errors = np.empty((self.n, m), np.float32)
+                self.quantiles = metrics.StreamingQuantiles((0.5, 0.95),
+                                                            self.evaluated_rows * m)
                 self.err_sum = np.zeros(m)
                 self.err_count = np.zeros(m)
                 self.sums = np.zeros((self.count, m, 3))
@@ -269,10 +281,12 @@ class _ModelRun:
             ok = np.isfinite(diff)
             self.tip_sq += np.where(ok, diff * diff, 0.0).sum(axis=0)
             self.tip_count += ok.sum(axis=0)
-        if self.errors is not None and est.point_names == self.first.point_names:
+        if self.scored and est.point_names == self.first.point_names:
             errors = metrics.point_errors(est.points, truth_block)
-            self.errors[lo:hi] = errors
+            if self.errors is not None:
+                self.errors[lo:hi] = errors
             chosen = errors if every else errors[evaluate_block]
+            self.quantiles.add(chosen)
             if chosen.size and np.isfinite(chosen.sum()):   # the common case: one pass
                 self.err_sum += chosen.sum(axis=0)
                 self.err_count += len(chosen)
@@ -305,9 +319,8 @@ class _ModelRun:
         }
         result = ModelResult(self.name, out, point_names=list(est.point_names),
                              errors=self.errors, tip=self.tip, picked_points=self.picked)
-        if self.errors is not None and self.err_count.sum() > 0:
-            chosen = self.errors if evaluate.all() else self.errors[evaluate]
-            p50, p95 = metrics.quantiles(chosen, (0.5, 0.95))
+        if self.scored and self.err_count.sum() > 0:
+            p50, p95 = self.quantiles.result()
             per_marker = np.full(len(self.err_sum), np.nan)
             np.divide(self.err_sum, self.err_count, out=per_marker, where=self.err_count > 0)
             out.update({
@@ -327,7 +340,7 @@ class _ModelRun:
                       & (tip_span > 0))
             out["tip_rmse_m"] = dict(zip("xyz", rmse.tolist(), strict=True))
             out["tip_nrmse_percent"] = dict(zip("xyz", nrmse.tolist(), strict=True))
-        if self.count and self.errors is not None and truth_windows is not None:
+        if self.count and self.scored and truth_windows is not None:
             window = np.full(self.sums.shape, np.nan)
             np.divide(self.sums, self.hits, out=window, where=self.hits > 0)
             result.window_points = window
@@ -439,7 +452,8 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
                     raise
                 results[name] = ModelResult(name, skipped=str(exc))
                 continue
-            run = _ModelRun(name, func, n, count, has_truth, picks, writer)
+            run = _ModelRun(name, func, n, count, has_truth, picks, writer,
+                            int(np.count_nonzero(evaluate)), keep_errors=plot_dir is not None)
             run.pending = est
             runs.append(run)
         if not runs:
