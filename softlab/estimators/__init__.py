@@ -63,6 +63,22 @@ class Estimate:
 Estimator = Callable[..., Estimate]
 
 
+_expected = 0
+
+
+def expect_samples(n: int) -> None:
+    """Say that the coming estimator calls cover ``n`` samples in all (``softlab estimate``
+    hands them over in blocks): an estimator with a one-time start-up cost decides from it
+    whether to pay it (the rod's compiled kernel, :func:`softlab.models.rod.expect`)."""
+    global _expected
+    _expected = int(n)
+
+
+def expected_samples() -> int:
+    """What :func:`expect_samples` was last told (0: nothing)."""
+    return _expected
+
+
 def available() -> list[str]:
     """Model names whose estimator module exists."""
     return [name for name, target in ESTIMATORS.items()

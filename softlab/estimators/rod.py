@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from softlab.errors import BadInput
-from softlab.estimators import Estimate
+from softlab.estimators import Estimate, expected_samples
 from softlab.estimators._rig import column, planar_points, planar_sensors, planar_to_points
 from softlab.models import rod
 
@@ -110,6 +110,7 @@ def estimate(rig, samples, calibration=None) -> Estimate:
         spread = float(np.sqrt(np.trace(covariance)))     # rad: the readings' noise
         weight = spread / LOAD_SCALE
         residual_tol = 3.0 * spread
+    rod.expect(max(len(m1), expected_samples()))     # the compiled kernel, for a long file
     result = rod.estimate(m1, m2, alpha, h, r, p1, p2, w_over_ei=physics["w_over_ei"],
                           gravity_angle=physics["gravity_angle"], profile=physics["profile"],
                           prior_weight=weight, residual_tol=residual_tol)

@@ -59,7 +59,8 @@ shots run per sample in :mod:`softlab.models._rod_kernel`, the same algorithm st
 (every state in registers, blocks of the batch on threads); :data:`KERNEL` chooses, and the
 numpy path here is the reference both are tested against (``tests/models/test_rod.py``). It
 compiles on first use (seconds, in memory only), so "auto" takes it for batches of
-:data:`KERNEL_MIN_SAMPLES` or more, and for every batch once taken.
+:data:`KERNEL_MIN_SAMPLES` or more (or as many announced by :func:`expect`), and for every
+batch once taken.
 
 Start: the cubic heading through the readings (the ``poly`` estimator's shape) gives
 ``kappa(0)`` and, by least squares on the equilibrium equation along the rod, ``f``; or a
@@ -158,7 +159,10 @@ CHUNK = 4096            # samples per pass of the integrators: their work arrays
 #: where numba imports: ``pip install softlab[fast]``; else numpy), "numpy" (the reference) or
 #: "numba". The environment's ``SOFTLAB_ROD_KERNEL`` sets it for a process.
 KERNEL = os.environ.get("SOFTLAB_ROD_KERNEL", "auto")
-KERNEL_MIN_SAMPLES = 16384   # "auto": the smallest batch worth compiling the kernel for
+#: "auto": the fewest samples worth compiling the kernel for (in one batch, or announced by
+#: :func:`expect`): the compile costs ~8.5 s of CPU once per process and saves ~13 us per
+#: sample on one core (docs/performance.md), so it pays from ~0.5 million samples.
+KERNEL_MIN_SAMPLES = 500_000
 KERNEL_BLOCK = 2048     # samples per thread's share of a compiled batch (at least)
 SMOOTHING_WINDOW = 21     # samples (0.2 s at the rig's 100 Hz)
 CHI2_GATE = 11.34         # chi^2 of 3 readings at 99 %: the prior explains the sample
@@ -475,6 +479,13 @@ def _kernel(n):
     if KERNEL == "auto":
         _used = True
     return _compiled
+
+
+def expect(total) -> None:
+    """A caller about to estimate ``total`` samples in batches of any size (``softlab
+    estimate``'s blocks) says so: "auto" then takes the compiled kernel for all of them where
+    ``total`` reaches :data:`KERNEL_MIN_SAMPLES`."""
+    _kernel(int(total))
 
 
 def _threads(n):
