@@ -34,7 +34,7 @@ import numpy as np
 
 import softlab
 from softlab.errors import BadInput, SessionFileError
-from softlab.estimators import Estimate, available, get
+from softlab.estimators import Estimate, available, expect_samples, get
 from softlab.estimators._rig import tracked_points
 from softlab.estimators._rig import truth_points as rig_truth_points
 from softlab.formats.json_values import json_safe
@@ -404,6 +404,7 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
         return _estimate(reader, input_path, names, model, output, force, calibration,
                          plot_dir, output_filter_hz)
     finally:
+        expect_samples(0)
         reader.close()
 
 
@@ -412,6 +413,7 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
     rig = reader.rig()
     whole = calibration is not None or bool(output_filter_hz)
     samples, truth_names, n = _read(reader, whole)
+    expect_samples(n)       # the blocks to come, for an estimator with a start-up cost
 
     def rows(lo, hi):
         """Samples lo:hi, every column."""
