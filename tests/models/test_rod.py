@@ -360,11 +360,14 @@ def test_the_compiled_kernel_agrees_with_the_numpy_path(kernel):
 
 @pytest.mark.parametrize("kernel", ["auto"], indirect=True)
 def test_numba_is_imported_only_for_a_batch_worth_compiling(kernel):
-    # A small batch on "auto" stays on the numpy path: no numba import, no compile.
+    # A small batch on "auto" stays on the numpy path: no numba import, no compile; so does a
+    # caller announcing fewer than KERNEL_MIN_SAMPLES; announcing that many takes the kernel.
     probe = ("import sys, numpy as np; from softlab.models import rod; "
              "rod.estimate(np.full(40, 0.18), np.full(40, 0.18), np.zeros(40), 0.25, 0.1, 0.75,"
-             " 0.75); print('numba' in sys.modules, 'llvmlite' in sys.modules)")
+             " 0.75); rod.expect(rod.KERNEL_MIN_SAMPLES - 1); "
+             "print('numba' in sys.modules, 'llvmlite' in sys.modules, rod._used); "
+             "rod.expect(rod.KERNEL_MIN_SAMPLES); print(rod._used)")
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                           timeout=120, env={"SOFTLAB_ROD_KERNEL": "auto", "PATH": ""})
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == ["False", "False"]
+    assert done.stdout.split() == ["False", "False", "False", str(HAS_NUMBA)]
