@@ -190,3 +190,12 @@ def test_softlab_estimate_model_rod_on_the_replay(cli, tmp_path):
 def test_model_rod_on_a_rig_without_the_sensors_is_one_line(cli):
     assert_one_line_error(cli("estimate", REPLAYS / "sperling-arm-pull.h5", "--model", "rod"),
                           2, "does not apply")
+
+
+def test_a_wrong_kernel_setting_is_one_line(cli, monkeypatch):
+    monkeypatch.setattr(rod, "KERNEL", "bogus")          # SOFTLAB_ROD_KERNEL=bogus
+    samples, _ = _samples(np.zeros(2), np.ones(2), np.ones(2))
+    with pytest.raises(BadInput, match="SOFTLAB_ROD_KERNEL"):
+        get("rod")(JOINT, samples)
+    assert_one_line_error(cli("estimate", JOINT_REPLAY, "--model", "rod"), 2,
+                          "SOFTLAB_ROD_KERNEL")

@@ -110,7 +110,10 @@ def estimate(rig, samples, calibration=None) -> Estimate:
         spread = float(np.sqrt(np.trace(covariance)))     # rad: the readings' noise
         weight = spread / LOAD_SCALE
         residual_tol = 3.0 * spread
-    rod.expect(max(len(m1), expected_samples()))     # the compiled kernel, for a long file
+    try:                                  # the compiled kernel, for a long file
+        rod.expect(max(len(m1), expected_samples()))
+    except (ImportError, ValueError) as exc:   # SOFTLAB_ROD_KERNEL asking for what is not there
+        raise BadInput(f"model '{MODEL}': {exc}") from None
     result = rod.estimate(m1, m2, alpha, h, r, p1, p2, w_over_ei=physics["w_over_ei"],
                           gravity_angle=physics["gravity_angle"], profile=physics["profile"],
                           prior_weight=weight, residual_tol=residual_tol)

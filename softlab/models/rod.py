@@ -460,8 +460,8 @@ def _kernel(n):
     if KERNEL == "numpy" or n == 0:
         return None
     if KERNEL not in ("auto", "numba"):
-        raise ValueError(f"softlab.models.rod.KERNEL must be 'auto', 'numpy' or 'numba', "
-                         f"got {KERNEL!r}")
+        raise ValueError(f"softlab.models.rod.KERNEL (SOFTLAB_ROD_KERNEL) must be 'auto', "
+                         f"'numpy' or 'numba', got {KERNEL!r}")
     if KERNEL == "auto" and not _used and n < KERNEL_MIN_SAMPLES:
         return None
     if _compiled is None:
@@ -473,8 +473,8 @@ def _kernel(n):
             _compiled = _rod_kernel
     if _compiled is False:
         if KERNEL == "numba":
-            raise ImportError("softlab.models.rod.KERNEL = 'numba' needs numba "
-                              "(pip install softlab[fast])")
+            raise ImportError("the rod's compiled kernel (SOFTLAB_ROD_KERNEL=numba) needs "
+                              "numba: pip install 'softlab[fast]'")
         return None
     if KERNEL == "auto":
         _used = True
