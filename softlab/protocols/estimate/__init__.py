@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from softlab.errors import BadInput, SessionFileError
-from softlab.estimators import Estimate, available, get
+from softlab.estimators import Estimate, available, expect_samples, get
 from softlab.estimators._rig import tracked_points
 from softlab.estimators._rig import truth_points as rig_truth_points
 from softlab.formats.json_values import json_safe
@@ -51,7 +51,8 @@ PLOT_SAMPLES = 6
 class ModelResult:
     """One model's metrics and what the plots need, or why it was skipped.
 
-    errors : ndarray (n, M) m or None         per-sample error of each tracked point
+    errors : ndarray (n, M) m or None         per-sample error of each tracked point (kept
+                                              when plots are asked for)
     tip : ndarray (n, 3) m or None            estimated tip
     window_points : ndarray (K, M, 3) or None window-averaged points per configuration
     picked_points : ndarray (P, M, 3) or None points at ``EstimateReport.picks``
@@ -158,11 +159,13 @@ def model_names(model: str) -> list[str]:
     return [model]
 
 
-def _read(reader: SessionReader):
-    """The samples (every column, whole), the truth's channel names and the common length.
+def _read(reader: SessionReader, whole: bool = True):
+    """The samples, the truth's channel names and the common length.
 
-    The truth is read block by block as the estimates go (:func:`_truth`): a long recording's
-    tracker columns (20 of them for ten markers) never sit in memory all at once.
+    ``whole``: every column of the samples, whole (a calibration or the output filter needs
+    the whole history); else only their times, the rest read block by block as the estimates
+    go, like the truth (:func:`_truth`): a long recording's columns never sit in memory all
+    at once.
     """
     n = reader.stream_length("samples")
     if n == 0:
@@ -171,7 +174,7 @@ def _read(reader: SessionReader):
     if reader.has_stream("truth"):  # the tracker's channels (never a simulator-only one)
         n = min(n, reader.truth_rows())
         truth_names = list(reader.truth_on_samples(stop=0))
-    samples = reader.stream("samples", stop=n)
+    samples = reader.stream("samples", None if whole else ["t"], stop=n)
     return samples, truth_names, n
 
 
@@ -207,16 +210,23 @@ def _check_estimate(est: Estimate, n: int) -> None:
 class _ModelRun:
     """Accumulates one model's estimates block by block; :meth:`finish` gives its metrics.
 
-    Means, RMSEs and window averages are running sums over the blocks; the per-sample point
-    errors are kept (float32, for the median, the percentiles and the plots), and the tip
-    (float32, for the plots) and the flags (int32).
+    Means, RMSEs and window averages are running sums over the blocks; the median and 95th
+    percentile of the point errors come from :class:`metrics.StreamingQuantiles` (exact), the
+    per-sample point errors themselves are kept only for the plots (float32, ``keep_errors``),
+    and the tip (float32, for the plots) and the flags (int32).
     """
 
-    def __init__(self, name, func, n, count, has_truth, picks, writer):
+    def __init__(self, name, func, n, count, has_truth, picks, writer, evaluated=None,
+                 keep_errors=True):
         self.name, self.func, self.n, self.count = name, func, n, count
         self.has_truth, self.picks, self.writer = has_truth, picks, writer
+        # Without the plots the per-sample errors are not kept whole: their median and 95th
+        # percentile come exactly from a selection that keeps only what can still hold them.
+        self.evaluated_rows = n if evaluated is None else int(evaluated)
+        self.keep_errors = keep_errors
         self.first: Estimate | None = None
         self.errors = None
+        self.scored = False
         self.picked = None
         self.evaluated = 0
         self.err_max = -np.inf
@@ -231,7 +241,11 @@ class _ModelRun:
             self.tip_count = np.zeros(3)
             if est.points is not None and self.has_truth:
                 m = len(est.point_names)
-                self.errors = np.empty((self.n, m), np.float32)
+                self.scored = True
+                if self.keep_errors:
+                    self.errors = np.empty((self.n, m), np.float32)
+                self.quantiles = metrics.StreamingQuantiles((0.5, 0.95),
+                                                            self.evaluated_rows * m)
                 self.err_sum = np.zeros(m)
                 self.err_count = np.zeros(m)
                 self.sums = np.zeros((self.count, m, 3))
@@ -248,10 +262,12 @@ class _ModelRun:
             ok = np.isfinite(diff)
             self.tip_sq += np.where(ok, diff * diff, 0.0).sum(axis=0)
             self.tip_count += ok.sum(axis=0)
-        if self.errors is not None and est.point_names == self.first.point_names:
+        if self.scored and est.point_names == self.first.point_names:
             errors = metrics.point_errors(est.points, truth_block)
-            self.errors[lo:hi] = errors
+            if self.errors is not None:
+                self.errors[lo:hi] = errors
             chosen = errors if every else errors[evaluate_block]
+            self.quantiles.add(chosen)
             if chosen.size and np.isfinite(chosen.sum()):   # the common case: one pass
                 self.err_sum += chosen.sum(axis=0)
                 self.err_count += len(chosen)
@@ -284,9 +300,8 @@ class _ModelRun:
         }
         result = ModelResult(self.name, out, point_names=list(est.point_names),
                              errors=self.errors, tip=self.tip, picked_points=self.picked)
-        if self.errors is not None and self.err_count.sum() > 0:
-            chosen = self.errors if evaluate.all() else self.errors[evaluate]
-            p50, p95 = metrics.quantiles(chosen, (0.5, 0.95))
+        if self.scored and self.err_count.sum() > 0:
+            p50, p95 = self.quantiles.result()
             per_marker = np.full(len(self.err_sum), np.nan)
             np.divide(self.err_sum, self.err_count, out=per_marker, where=self.err_count > 0)
             out.update({
@@ -306,7 +321,7 @@ class _ModelRun:
                       & (tip_span > 0))
             out["tip_rmse_m"] = dict(zip("xyz", rmse.tolist(), strict=True))
             out["tip_nrmse_percent"] = dict(zip("xyz", nrmse.tolist(), strict=True))
-        if self.count and self.errors is not None and truth_windows is not None:
+        if self.count and self.scored and truth_windows is not None:
             window = np.full(self.sums.shape, np.nan)
             np.divide(self.sums, self.hits, out=window, where=self.hits > 0)
             result.window_points = window
@@ -370,13 +385,23 @@ def estimate_session(input_path: str | os.PathLike, model: str = "all",
         return _estimate(reader, input_path, names, model, output, force, calibration,
                          plot_dir, output_filter_hz)
     finally:
+        expect_samples(0)
         reader.close()
 
 
 def _estimate(reader, input_path, names, model, output, force, calibration, plot_dir,
               output_filter_hz) -> EstimateReport:
     rig = reader.rig()
-    samples, truth_names, n = _read(reader)
+    whole = calibration is not None or bool(output_filter_hz)
+    samples, truth_names, n = _read(reader, whole)
+    expect_samples(n)       # the blocks to come, for an estimator with a start-up cost
+
+    def rows(lo, hi):
+        """Samples lo:hi, every column."""
+        if whole:
+            return {k: v[lo:hi] for k, v in samples.items()}
+        return reader.stream("samples", start=lo, stop=hi)
+
     events = reader.events()
     windows = phase_windows(events, "configuration")
     times = np.asarray(samples["t"], dtype=float)
@@ -396,7 +421,7 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
     try:
         # The output filter (Maselli et al.'s 0.5 Hz step 3) is zero phase: one block, all samples.
         block_rows = n if output_filter_hz else BLOCK_ROWS
-        first = {k: v[:min(n, block_rows)] for k, v in samples.items()}
+        first = rows(0, min(n, block_rows))
         for name in names:
             func = get(name)
             if output_filter_hz:
@@ -410,7 +435,8 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
                     raise
                 results[name] = ModelResult(name, skipped=str(exc))
                 continue
-            run = _ModelRun(name, func, n, count, has_truth, picks, writer)
+            run = _ModelRun(name, func, n, count, has_truth, picks, writer,
+                            int(np.count_nonzero(evaluate)), keep_errors=plot_dir is not None)
             run.pending = est
             runs.append(run)
         if not runs:
@@ -437,7 +463,7 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
                             - np.where(finite, chosen, np.inf).min(axis=0))
         for lo in range(0, n, block_rows):  # blocks of samples, every model on each
             hi = min(n, lo + block_rows)
-            block = first if lo == 0 else {k: v[lo:hi] for k, v in samples.items()}
+            block = first if lo == 0 else rows(lo, hi)
             truth_block = None
             if has_truth:
                 truth = _truth(reader, truth_names, lo, hi)
