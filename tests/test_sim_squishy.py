@@ -246,7 +246,7 @@ def test_the_plant_is_registered_for_the_rig():
 def test_photocell_light_falls_as_the_inverse_square_with_cosine_emission_and_incidence():
     from softlab.device.sim.squishy import Light, illuminance
 
-    light = Light(exponent=4.8, reference_distance=0.8, ring_radius=0.0, diffuse=0.0,
+    light = Light(exponent=4.8, reference_distance=0.8, ring_radius=0.0, albedo=0.0,
                   ambient=0.0, leak=0.0)
     led, axis = np.zeros(3), np.array([0.0, 0.0, 1.0])
     frames = np.broadcast_to(np.eye(3), (3, 3, 3))   # the cap faces straight back at the LED
@@ -302,21 +302,162 @@ def test_the_direct_ray_passes_a_straight_bore_and_is_blocked_where_the_chord_le
     assert 0.14 * (1 - math.cos(0.5 * L / 0.14)) > 0.045   # 46.7 mm against a 25 mm bore
 
 
-def test_the_bent_robots_cells_see_only_the_bores_diffuse_light_and_the_room():
+def test_the_bent_robots_cells_see_only_the_bounce_off_the_wall_and_the_room():
     # At 1 and 3 psi the body is bent 84-96 deg: every direct ray runs through the wall, so
-    # each cell reads the diffuse light D (d0 / D_wall)^2 plus the ambient light, x its gain.
+    # each cell reads the LED's light bounced once off the wall (less the leak through the
+    # swelling wall) plus the ambient light, x its gain.
     plant = Squishy(RIG, np.random.default_rng(0), noise=0.0)
     p = np.array([P0, PMAX])
     frames, points, dents = plant.shape(p, np.zeros(2), None)
     v = plant.photocells(p, p, frames, points, dents, None, np.zeros((2, 5)))
     light = plant.light
-    lux = light.diffuse * (plant.d0 / plant.diameter(p)) ** 2 * (
-        1.0 - light.leak * (plant.diameter(p) / plant.d0 - 1.0)) + light.ambient
-    expected = plant._loglux_to_volts(np.log(lux[:, None] * plant.cell_gain))
+    bounce = plant.bounce(frames, points, 0.5 * plant.diameter(p), p)
+    assert np.all(bounce > 0.3)                 # 0.45-0.76 of the reference lux
+    lux = bounce * (1.0 - light.leak * (plant.diameter(p) / plant.d0 - 1.0))[:, None] \
+        + light.ambient
+    expected = plant._loglux_to_volts(np.log(lux * plant.cell_gain))
     np.testing.assert_allclose(v, expected, rtol=1e-12)
     # the same cap on a straight body gets the direct light as well
     straight = planar_backbone(np.full((2, SEGMENTS), 1e-3), np.zeros(2), plant.step)
     assert np.all(plant.photocells(p, p, *straight, dents, None, np.zeros((2, 5))) > 1.2 * v)
+
+
+def _bounce_light(albedo=0.5, exponent=4.8):
+    from softlab.device.sim.squishy import Light
+
+    return Light(exponent=exponent, reference_distance=0.8, ring_radius=0.0, albedo=albedo,
+                 ambient=0.0, leak=0.0)
+
+
+def test_one_bounce_off_a_single_patch_facing_the_led_and_the_cell():
+    from softlab.device.sim.squishy import one_bounce
+
+    # LED at (-a, 0, 0) looking up, cell at (a, 0, 0) facing up, a patch of area A at (0, 0, h)
+    # facing down: E = (d_ref / d)^2 (h / d)^m (h / d), then rho E / pi (h / d)(h / d) A / d^2,
+    # d = sqrt(a^2 + h^2). By hand: a = 0.03, h = 0.04, d = 0.05, cos = 0.8, A = 1e-4 m^2.
+    light = _bounce_light(albedo=0.5)
+    patches = np.array([[[0.0, 0.0, 0.04]]])
+    normals = np.array([[[0.0, 0.0, -1.0]]])
+    areas = np.array([[1e-4]])
+    cells = np.array([[[0.03, 0.0, 0.0]]])
+    facing = np.array([[0.0, 0.0, 1.0]])
+    e = (0.8 / 0.05) ** 2 * 0.8**4.8 * 0.8                      # 256 x 0.8^5.8
+    expected = 0.5 / math.pi * e * 0.8 * 0.8 * 1e-4 / 0.05**2
+    got = one_bounce(light, np.array([-0.03, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), patches,
+                     normals, areas, cells, facing)
+    assert got[0, 0] == pytest.approx(expected, rel=1e-12)
+    # by hand: 0.8^5.8 = e^(5.8 ln 0.8) = 0.27411, E = 70.17, x 0.5 / pi x 0.64 x 1e-4 / 25e-4
+    assert expected == pytest.approx(0.2859, abs=1e-4)
+    # the visible shares multiply it; a patch facing away (or a cell facing away) gives nothing
+    half = one_bounce(light, np.array([-0.03, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), patches,
+                      normals, areas, cells, facing, lit=np.array([[0.5]]),
+                      seen=np.array([[[0.4]]]))
+    assert half[0, 0] == pytest.approx(0.2 * expected, rel=1e-12)
+    for n_, f_ in ((-normals, facing), (normals, -facing)):
+        assert one_bounce(light, np.array([-0.03, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]),
+                          patches, n_, areas, cells, f_)[0, 0] == 0.0
+
+
+def _straight_tube(length, stations):
+    """A straight backbone along z of 2 x stations segments: frames, points (1, ...)."""
+    z = np.linspace(0.0, length, 2 * stations + 1)
+    points = np.column_stack([np.zeros_like(z), np.zeros_like(z), z])[None]
+    return np.broadcast_to(np.eye(3), (1, len(z), 3, 3)).copy(), points
+
+
+def test_one_bounce_in_a_straight_bore_against_the_quadrature_of_its_wall():
+    from scipy.integrate import quad
+
+    from softlab.device.sim.squishy import (
+        BOUNCE_ANGLES,
+        BOUNCE_STATIONS,
+        bore_patches,
+        bounce_visibility,
+        one_bounce,
+    )
+
+    # LED on the axis at the base looking along it, one cell on the axis at the cap facing
+    # back; the wall (radius r) at height z gets E = (d_ref / d1)^2 (z / d1)^m (r / d1) and
+    # sends rho E / pi (r / d2) ((L - z) / d2) / d2^2 per area: integrated over the wall,
+    # 2 pi r dz, d1 = sqrt(r^2 + z^2), d2 = sqrt(r^2 + (L - z)^2); quadrature by scipy.
+    light, r, m = _bounce_light(albedo=0.25), 0.025, 4.8
+
+    def integrand(z):
+        d1, d2 = math.hypot(r, z), math.hypot(r, L - z)
+        e = (0.8 / d1) ** 2 * (z / d1) ** m * (r / d1)
+        return 2 * math.pi * r * 0.25 / math.pi * e * (r / d2) * ((L - z) / d2) / d2**2
+
+    reference = quad(integrand, 0.0, L, epsabs=0.0, epsrel=1e-11, limit=200)[0]
+    assert reference == pytest.approx(0.8, abs=0.2)  # the order of the direct light's 0.3-1
+
+    def bounce(stations, angles):
+        frames, points = _straight_tube(L, stations)
+        patches, normals, areas = bore_patches(frames, points, np.array([r]), stations, angles)
+        cells = points[:, -1:]
+        return one_bounce(light, np.zeros(3), np.array([0.0, 0.0, 1.0]), patches, normals,
+                          areas, cells, -frames[:, -1, :, 2])[0, 0], (frames, points)
+
+    fine, _ = bounce(400, 16)
+    assert fine == pytest.approx(reference, rel=1e-4)       # measured +2.0e-5 (midpoint, h^2)
+    coarse, (frames, points) = bounce(BOUNCE_STATIONS, BOUNCE_ANGLES)
+    assert coarse == pytest.approx(reference, rel=0.03)     # the twin's 12 x 8: +2.9 %
+    # and in a straight bore every patch is lit and seen in full (the wall is no obstacle)
+    lit, seen = bounce_visibility(light, np.zeros(3), np.zeros(1), frames, points,
+                                  np.array([r]))
+    assert np.all(lit == 1.0) and np.all(seen == 1.0)
+
+
+def test_the_bent_bores_patches_cover_its_wall_shorter_on_the_inner_side():
+    from softlab.device.sim.squishy import bore_patches
+
+    # an arc of radius R: the ring's patches sum to the tube's 2 pi r L (Pappus), the one
+    # nearest the centre of curvature (theta = 22.5 deg off it) has 1 - r cos(22.5 deg) / R
+    radius, r = 0.14, 0.025
+    frames, points = planar_backbone(np.full((1, SEGMENTS), 1.0 / radius), np.zeros(1),
+                                     L / SEGMENTS)
+    patches, normals, areas = bore_patches(frames, points, np.array([r]))
+    assert areas.sum() == pytest.approx(2 * math.pi * r * L, rel=1e-3)
+    band = 2 * math.pi * r / 8 * 2 * L / SEGMENTS
+    ring = areas[0, :8] / band
+    assert ring[0] == pytest.approx(1 - r * math.cos(math.pi / 8) / radius, rel=1e-3)
+    assert ring[3] == pytest.approx(1 + r * math.cos(math.pi / 8) / radius, rel=1e-3)
+    # patches on the wall, normals pointing back at the backbone
+    centres = points[:, 1::2]
+    offsets = patches.reshape(1, 12, 8, 3) - centres[:, :, None]
+    np.testing.assert_allclose(np.linalg.norm(offsets, axis=-1), r, rtol=1e-12)
+    np.testing.assert_allclose(normals.reshape(1, 12, 8, 3), -offsets / r, atol=1e-12)
+
+
+def test_the_bounce_grows_as_the_bent_body_straightens():
+    from softlab.device.sim.squishy import (
+        bore_patches,
+        bounce_visibility,
+        cell_positions,
+        one_bounce,
+    )
+
+    # The built-in unit's LED and cells in arcs of radius 0.12-0.30 m (the bore held at D0):
+    # the less bent, the more of the lit wall each cell sees (V_b and R rise together: eq 7
+    # with a positive beta_b). Visibility by the ray tests on each arc itself.
+    plant = Squishy(RIG, np.random.default_rng(0), noise=0.0)
+    radii = np.array([0.12, 0.14, 0.16, 0.20, 0.30])
+    frames, points = planar_backbone(1.0 / radii[:, None] * np.ones((1, SEGMENTS)),
+                                     np.zeros(5), plant.step)
+    r = np.full(5, 0.5 * plant.d0)
+    lit, seen = bounce_visibility(plant.light, plant.led_pos, plant.cell_angles, frames,
+                                  points, r)
+    patches, normals, areas = bore_patches(frames, points, r)
+    cells = cell_positions(plant.light, plant.cell_angles, frames[:, -1], points[:, -1])
+    light = one_bounce(plant.light, plant.led_pos, plant.led_axis, patches, normals, areas,
+                       cells, -frames[:, -1, :, 2], lit, seen)
+    assert np.all(np.diff(light, axis=0) > 0)
+    vb = np.log(light[:, 2] * plant.cell_gain[2]) + np.log(light[:, 3] * plant.cell_gain[3])
+    assert np.all(np.diff(vb) > 0)
+    # on the plant's own steady sweep (the wall swelling too), V3 + V4 rises with R
+    p = np.linspace(P0, PMAX, 8)
+    frames, points, dents = plant.shape(p, np.zeros(8), None)
+    v = plant.photocells(p, p, frames, points, dents, None, np.zeros((8, 5)))
+    assert np.all(np.diff(v[:, 2] + v[:, 3]) > 0)
 
 
 def test_the_free_body_is_an_arc_without_weight_and_twist_and_pressure_straightens_it():

@@ -27,9 +27,12 @@ Chain, per sample (vectorized over the samples of a batch):
    disc's centre and tilted, per unit) lights each photocell on the cap directly (inverse square
    of the distance, ``cos^m`` of the emission angle, cosine of the incidence on the cell) where
    the straight ray stays inside the bore (:func:`ray_clearance`: the opaque wall blocks it
-   once the bent body's backbone is farther from the ray than the bore's radius), plus
-   the bore's diffuse reflection (its lit wall follows the lagging wall diameter: the transient
-   lags of the paper's Fig. 6), less what leaks through the swelling wall, plus ambient light;
+   once the bent body's backbone is farther from the ray than the bore's radius), plus one
+   diffuse (Lambertian) bounce off the bore's red wall (:func:`one_bounce`: 12 rings of 8
+   patches between the LED and the cap, each lit by the LED and seen by the cell where the
+   segments stay in the bore, on the lagging wall: the transient lags of the paper's Fig. 6;
+   its share grows as the body straightens), less what leaks through the swelling wall, plus
+   ambient light (higher bounces, ~albedo x the first, are left out);
    the LED and each cell drift (random walks), each cell has its own sensitivity. A push shades
    the light: the bore's bend near the LED, and the dent (stronger on the photocells facing it,
    and the nearer the dent is to the cap); the cap's tilt and twist change the direct light's
@@ -114,6 +117,16 @@ TRUTH_RATE_HZ = 5.0
 RAY_SAMPLES = 15
 RAY_PENUMBRA_M = 0.005
 RAY_BLOCK = 1024           # samples per block of the ray test
+# One diffuse bounce off the bore's inner wall: the wall between the LED and the cap as
+# BOUNCE_STATIONS rings (at every other backbone node, s = (j + 1/2) L / 12) of BOUNCE_ANGLES
+# patches; the LED-to-patch and patch-to-cell segments are tested at BOUNCE_RAY_SAMPLES points
+# against every other backbone node's polyline (its 2-cm chords are within 0.4 mm of the arc),
+# each to a point half a penumbra inside the bore from the patch (the lit surface itself is not
+# an obstacle).
+BOUNCE_STATIONS = SEGMENTS // 2
+BOUNCE_ANGLES = 8
+BOUNCE_RAY_SAMPLES = 7
+BOUNCE_BLOCK = 256         # samples per block of the bounce
 
 
 def _hat(w):
@@ -304,7 +317,7 @@ class Light:
     exponent: float            # m of the LED's cos^m emission
     reference_distance: float  # m: on its axis the LED gives the photocells' reference lux here
     ring_radius: float         # m: the photocells' radius on the cap's inner face
-    diffuse: float             # the bore's diffusely reflected light at d0, / reference lux
+    albedo: float              # the red bore's Lambertian reflectance, as the cells see it
     ambient: float             # room light through the fabric, / reference lux
     leak: float                # light lost through the wall per unit relative swelling
 
@@ -338,18 +351,21 @@ def ray_clearance(points, bore_radius, start, ends, samples: int = RAY_SAMPLES):
     The bore is the tube of radius ``bore_radius`` (n,) about the backbone polyline ``points``
     (n, N + 1, 3); a ray's clearance is the least, over ``samples`` points evenly along it
     (its ends excluded), of the bore radius less the point's distance to the backbone. Negative:
-    the ray runs through the wall. start (3,) or (n, 3); ends (n, k, 3).
+    the ray runs through the wall. start (3,), (n, 3) or, one per ray, (n, k, 3); ends (n, k, 3).
     """
-    start = np.broadcast_to(np.asarray(start, dtype=float), (len(points), 3))
-    if len(points) > RAY_BLOCK:      # bounded memory: (block, k K, N) at a time
+    n, k = ends.shape[:2]
+    start = np.asarray(start, dtype=float)
+    if start.ndim < 3:
+        start = np.broadcast_to(start, (n, 3))[:, None, :]
+    start = np.broadcast_to(start, (n, k, 3))
+    if n > RAY_BLOCK:      # bounded memory: (block, k K, N) at a time
         return np.concatenate([ray_clearance(points[i:i + RAY_BLOCK],
                                              bore_radius[i:i + RAY_BLOCK],
                                              start[i:i + RAY_BLOCK], ends[i:i + RAY_BLOCK],
-                                             samples) for i in range(0, len(points), RAY_BLOCK)])
+                                             samples) for i in range(0, n, RAY_BLOCK)])
     t = (np.arange(samples) + 1.0) / (samples + 1.0)
-    n, k = ends.shape[:2]
-    along = (start[:, None, None, :] + t[None, None, :, None] * (
-        ends[:, :, None, :] - start[:, None, None, :])).reshape(n, k * samples, 3)
+    along = (start[:, :, None, :] + t[None, None, :, None] * (
+        ends[:, :, None, :] - start[:, :, None, :])).reshape(n, k * samples, 3)
     a = points[:, :-1]                                                    # (n, N, 3)
     seg = points[:, 1:] - a
     # each ray point's squared distance to each segment [a, a + seg], from dot products
@@ -368,6 +384,106 @@ def visibility(clearance):
     """Share of the direct light that passes: 1 with the ray ``RAY_PENUMBRA_M / 2`` inside the
     bore, 0 as far through its wall, linear between (the LED's and the cell's finite size)."""
     return np.clip(0.5 + clearance / RAY_PENUMBRA_M, 0.0, 1.0)
+
+
+def bore_patches(frames, points, radius, stations: int = BOUNCE_STATIONS,
+                 angles: int = BOUNCE_ANGLES):
+    """The bore's inner wall as patches: centres (n, S K, 3), inward normals (n, S K, 3), areas
+    (n, S K), m and m^2.
+
+    ``stations`` rings at the midpoints of equal bands of the backbone (its N = 2 S segments,
+    frames (n, N + 1, 3, 3), points (n, N + 1, 3): the ring at node 2j + 1 stands for the band
+    from node 2j to 2j + 2), ``angles`` patches each, at ``radius`` (n,) from the backbone. A
+    patch's area is its band's ``2 ds r dtheta`` times ``1 - r (dt/ds . e)``: the bent tube's
+    wall is shorter on the side toward the centre of curvature (e the patch's radial direction).
+    """
+    n, nodes = points.shape[:2]
+    if (nodes - 1) % stations:
+        raise ValueError(f"{nodes - 1} backbone segments are not {stations} equal bands")
+    every = (nodes - 1) // stations
+    if every % 2:
+        raise ValueError("the bounce's bands need an even number of segments each")
+    mid = np.arange(stations) * every + every // 2
+    theta = (np.arange(angles) + 0.5) * (2.0 * math.pi / angles)
+    f = frames[:, mid]                                                    # (n, S, 3, 3)
+    radial = (np.cos(theta)[None, None, :, None] * f[:, :, None, :, 0]
+              + np.sin(theta)[None, None, :, None] * f[:, :, None, :, 1])  # (n, S, K, 3)
+    centres = points[:, mid, None, :] + radius[:, None, None, None] * radial
+    # the tangent's rate of turn at the ring, central difference over the band
+    ds = np.linalg.norm(points[:, mid + 1] - points[:, mid - 1], axis=-1)    # (n, S): 2 steps
+    turn = (frames[:, mid + 1][..., 2] - frames[:, mid - 1][..., 2]) / ds[..., None]
+    shrink = 1.0 - radius[:, None, None] * np.einsum("nsi,nski->nsk", turn, radial)
+    width = ds * every / 2.0                                              # the band's length
+    areas = (width * radius[:, None])[..., None] * (2.0 * math.pi / angles) * np.clip(
+        shrink, 0.0, None)
+    return (centres.reshape(n, -1, 3), -radial.reshape(n, -1, 3), areas.reshape(n, -1))
+
+
+def one_bounce(light: Light, led_pos, led_axis, patches, normals, areas, cells, facing,
+               lit=None, seen=None):
+    """Light on each cell after one diffuse bounce off wall patches, / reference lux: (n, C).
+
+    Each patch (centre, inward unit normal, area: (n, P, 3), (n, P, 3), (n, P)) is lit by the
+    LED, ``E = (d_ref / d1)^2 cos^m(emission) cos(incidence)`` as :func:`illuminance`, and
+    reflects it as a Lambertian surface of reflectance ``light.albedo``: radiance ``rho E / pi``;
+    a cell at ``cells`` (n, C, 3), facing ``facing`` (n, 3) (unit), gets ``rho E / pi
+    cos(exit) cos(incidence) A / d2^2`` from it. ``lit`` (n, P) and ``seen`` (n, C, P): the
+    visible shares of the LED-to-patch and patch-to-cell segments (1 if None). Cosines below 0
+    give 0 (the patch faces away, or lies behind the LED or the cell).
+    """
+    d1 = patches - led_pos                                                # (n, P, 3)
+    r1 = np.linalg.norm(d1, axis=-1)
+    emit = np.clip(d1 @ led_axis / r1, 0.0, None)
+    incidence = np.clip(-np.einsum("npi,npi->np", d1, normals) / r1, 0.0, None)
+    irradiance = (light.reference_distance / r1) ** 2 * emit**light.exponent * incidence
+    if lit is not None:
+        irradiance = irradiance * lit
+    d2 = cells[:, :, None, :] - patches[:, None, :, :]                    # (n, C, P, 3)
+    r2sq = np.sum(d2 * d2, axis=-1)
+    r2 = np.sqrt(r2sq)
+    leave = np.clip(np.einsum("ncpi,npi->ncp", d2, normals) / r2, 0.0, None)
+    arrive = np.clip(-np.einsum("ncpi,ni->ncp", d2, facing) / r2, 0.0, None)
+    share = leave * arrive / r2sq
+    if seen is not None:
+        share = share * seen
+    return light.albedo / math.pi * np.einsum("ncp,np->nc", share, irradiance * areas)
+
+
+def bounce_visibility(light: Light, led_pos, cell_angles, frames, points, radius):
+    """Which wall patches (:func:`bore_patches`) the LED lights and each cell sees: the shares
+    ``lit`` (n, P) and ``seen`` (n, C, P) of :func:`visibility` for the straight segments from
+    the LED to each patch and from each patch to each cell, tested (:func:`ray_clearance`, at
+    ``BOUNCE_RAY_SAMPLES`` points) against every other backbone node, to a point half a
+    penumbra inside the bore from the patch: the lit surface itself is no obstacle. Blocks of
+    ``BOUNCE_BLOCK`` samples."""
+    n = len(points)
+    inset = 0.5 * RAY_PENUMBRA_M
+    lit, seen = [], []
+    for i in range(0, n, BOUNCE_BLOCK):
+        f, x, r = frames[i:i + BOUNCE_BLOCK], points[i:i + BOUNCE_BLOCK], radius[i:i + BOUNCE_BLOCK]
+        patches, normals, _ = bore_patches(f, x, r)
+        cells = cell_positions(light, cell_angles, f[:, -1], x[:, -1])
+        coarse, inside = x[:, ::2], patches + inset * normals
+        lit.append(visibility(ray_clearance(coarse, r, led_pos, inside, BOUNCE_RAY_SAMPLES)))
+        m, c, k = len(x), cells.shape[1], patches.shape[1]
+        starts = np.broadcast_to(inside[:, None], (m, c, k, 3)).reshape(m, c * k, 3)
+        ends = np.broadcast_to(cells[:, :, None], (m, c, k, 3)).reshape(m, c * k, 3)
+        seen.append(visibility(ray_clearance(coarse, r, starts, ends, BOUNCE_RAY_SAMPLES))
+                    .reshape(m, c, k))
+    return np.concatenate(lit), np.concatenate(seen)
+
+
+@lru_cache(maxsize=8)
+def bounce_visibility_table(body: FreeBody, p_max: float, light: Light, led_pos: tuple,
+                            cell_angles: tuple):
+    """(pressures (k,), lit (k, P), seen (k, C, P)): :func:`bounce_visibility` on the free
+    body's shapes of :func:`free_table`, the wall at their steady diameter."""
+    pressures, curvature = free_table(body, p_max)
+    base = np.broadcast_to(np.eye(3), (len(pressures), 3, 3))
+    frames, points = integrate_backbone(curvature, base, body.length / SEGMENTS)
+    lit, seen = bounce_visibility(light, np.asarray(led_pos), np.asarray(cell_angles), frames,
+                                  points, 0.5 * body.diameter(pressures))
+    return pressures, lit, seen
 
 
 def euler_zyx(rotation):
@@ -421,7 +537,7 @@ class Squishy(Plant):
             exponent=float(g["led_emission_exponent_ratio"]),
             reference_distance=float(g["led_reference_distance_m"]),
             ring_radius=float(g["photocell_ring_radius_m"]),
-            diffuse=float(g["bore_diffuse_light_ratio"]),
+            albedo=float(g["bore_albedo_ratio"]),
             ambient=float(g["ambient_light_ratio"]), leak=float(g["wall_leak_ratio"]))
         self.n_discs = int(g["disc_count"])
         self.disc_s = np.asarray(g["disc_positions_m"], dtype=float)
@@ -664,10 +780,10 @@ class Squishy(Plant):
         then each photocell's.
 
         Light transport from the LED at the base to each photocell on the cap: the direct light
-        (:func:`illuminance`), plus the bore's diffuse reflection (its lit wall grows with the
-        lagging diameter: ``(d0 / D)^2``), both times the LED's output less what leaks through
-        the swelling wall; plus ambient light. A push shades it: the bore's bend near the LED and
-        the dent in the light's path.
+        (:func:`illuminance`, where its ray stays in the bore), plus one diffuse bounce off the
+        bore's wall (:meth:`bounce`, on the lagging wall), both times the LED's output less what
+        leaks through the swelling wall; plus ambient light. A push shades it: the bore's bend
+        near the LED and the dent in the light's path.
         """
         light = self.light
         direct = illuminance(light, self.led_pos, self.led_axis, self.cell_angles,
@@ -681,7 +797,7 @@ class Squishy(Plant):
         led = np.exp(drift[:, :1]) * (1.0 - light.leak * swelling)[:, None]
         ambient = light.ambient * np.clip(1.0 + AMBIENT_FLICKER * self.noise * self.rng.normal(
             0.0, 1.0, (len(wall), 1)), 0.0, None)
-        lux = led * (direct + light.diffuse * (self.d0 / wall)[:, None] ** 2) + ambient
+        lux = led * (direct + self.bounce(frames, points, 0.5 * wall, pressure)) + ambient
         loglux = np.log(lux * self.cell_gain) + drift[:, 1:]
         if contact is not None and np.any(dents > 0):
             shade = self._shade
@@ -693,6 +809,30 @@ class Squishy(Plant):
             relative = dents / self.diameter(pressure)
             loglux -= relative[:, None] * (DENT_UNIFORM + DENT_FACING * reach * facing)
         return self._loglux_to_volts(loglux)
+
+    def bounce(self, frames, points, radius, pressure):
+        """One diffuse bounce off the bore's wall onto each photocell, / reference lux: (n, 4).
+
+        The wall at ``radius`` (n,) about the backbone (frames (n, N + 1, 3, 3), points
+        (n, N + 1, 3)) as :func:`bore_patches`, :func:`one_bounce` on this shape; which patches
+        the LED lights and each cell sees (:func:`bounce_visibility`) is read from the free body's
+        table at the chamber ``pressure`` (n,), Pa (:func:`bounce_visibility_table`: the ray
+        tests cost 30x the rest of the plant; a push's bend changes the light's geometry here,
+        not which patches are hidden).
+        """
+        grid, lit_table, seen_table = bounce_visibility_table(
+            self.body, self.p_max, self.light, tuple(self.led_pos), tuple(self.cell_angles))
+        where = np.clip(np.asarray(pressure, dtype=float) / PRESSURE_GRID_PA, 0.0,
+                        len(grid) - 1.000001)
+        row = np.floor(where).astype(int)
+        frac = where - row
+        lit = (1.0 - frac)[:, None] * lit_table[row] + frac[:, None] * lit_table[row + 1]
+        seen = (1.0 - frac)[:, None, None] * seen_table[row] + frac[:, None, None] * seen_table[
+            row + 1]
+        patches, normals, areas = bore_patches(frames, points, radius)
+        cells = cell_positions(self.light, self.cell_angles, frames[:, -1], points[:, -1])
+        return one_bounce(self.light, self.led_pos, self.led_axis, patches, normals, areas,
+                          cells, -frames[:, -1, :, 2], lit, seen)
 
     def outputs(self, times: np.ndarray) -> np.ndarray:
         times = np.asarray(times, dtype=float)
