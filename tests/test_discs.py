@@ -199,22 +199,23 @@ def test_estimator_with_the_papers_fit_follows_the_simulated_rod_in_the_steady_s
     assert est.points.shape == (len(samples["photocell3"]), 3, 3)
     ok = np.isfinite(samples["curve_radius"])
     # Since issue 21 the bent body's wall blocks the LED's direct light: the cells read the
-    # bore's diffuse light, which follows the swelling wall only, and the fit flattens the law.
-    # Measured: R 148.4 / 149.2 / 150.5 mm against 140.0 / 149.6 / 160.0 (rising with it, 10 mm
-    # off at the ends; within 0.5 mm before, 1 mm asserted); alpha 2.6 / 1.1 / 4.5 deg off
-    # (0.5 / 0.5 / 3.3 deg before, < 1 deg asserted below 15 kPa, < 4 deg everywhere)
+    # LED's light bounced once off the lit wall, whose share grows as the body straightens.
+    # Measured: R 143.3 / 149.0 / 156.9 mm against 140.0 / 149.6 / 160.0 (3.3 mm off at most;
+    # 10 mm with the bend-blind diffuse light, 0.5 mm with the unblocked direct ray, whose
+    # 1 mm bound eq 7 cannot meet on the bounce's law); alpha 1.2 / 1.2 / 0.14 deg off (the
+    # < 1 deg below 15 kPa and < 4 deg everywhere asserted before issue 21; 2.6 / 1.1 / 4.5
+    # with the diffuse light, when 3 and 5 deg were asserted)
     radius = est.params["curve_radius"][ok]
-    np.testing.assert_allclose(radius, samples["curve_radius"][ok], atol=0.012)
+    np.testing.assert_allclose(radius, samples["curve_radius"][ok], atol=0.004)
     assert radius[-1] > radius[0]
     turning_error = np.abs(est.params["turning_angle"][ok] - samples["turning_angle"][ok])
-    assert np.all(turning_error < math.radians(5.0))
-    low = samples["chamber_pressure"][ok] < 15000
-    assert np.all(turning_error[low] < math.radians(3.0))
+    assert np.all(turning_error < math.radians(1.5))
     errors = disc_errors(est, samples)
-    # measured 1.4, 4.1, 10.4 mm (1.9, 4.7, 4.3 before issue 21's occluded ray; 0.3-4 mm,
-    # growing toward the tip, on the eqs-5-10 simulator); disc 4 was asserted < 7 mm
+    # measured 1.4, 3.0, 4.0 mm (1.4, 4.1, 10.4 with the bend-blind diffuse light; 1.9, 4.7,
+    # 4.3 with the unblocked direct ray; 0.3-4 mm, growing toward the tip, on the eqs-5-10
+    # simulator): disc 4's bound of before issue 21 holds again
     assert 0.001 < errors["disc2"] < errors["disc3"] < 0.007
-    assert 0.005 < errors["disc4"] < 0.013
+    assert 0.001 < errors["disc4"] < 0.007
     np.testing.assert_allclose(est.tip, est.points[:, -1])
     np.testing.assert_allclose(est.params["disc_diameter"],
                                discs.disc_diameter(samples["chamber_pressure"]))

@@ -63,19 +63,20 @@ def test_fit_on_a_simulated_sweep_and_the_calibration_it_writes(sweep, tmp_path,
     data = json.loads(res.out)
     assert data["initial_state_s"] == [0.0, 2.0]  # the settle phase at 6.89 kPa
     fitted, rig = data["constants"], data["rig_constants"]
-    # The fit on this sweep (seed 4) lands near the rig's (the same fit on seed 0's sweep):
-    # R0 and alpha0 within 5 %; since issue 21 the bent body's wall blocks the direct light, the
-    # cells read the bore's diffuse light, and (V_b0, beta_b) are ill-determined (85.95, -0.058
-    # against 68.0, -0.074), so the two laws are compared by the radius they give on the sweep:
-    # within 1.5 mm (measured 0.49 mm rms, 1.28 mm at most) ...
-    for key in ("initial_radius_m", "initial_turning_angle_rad"):
+    # The fit on this sweep (seed 4) lands near the rig's (the same fit on seed 0's sweep): all
+    # six within 5 % again since the twin's cells see the bounce off the lit wall (measured:
+    # 3.3 % at most, beta_t 0.760 against 0.736; with the bend-blind diffuse light (V_b0,
+    # beta_b) were ill-determined and only R0, alpha0 were compared) ...
+    for key in rig:
         assert fitted[key] == pytest.approx(rig[key], rel=0.05), key
+    # ... and the two laws give the same radius on the sweep (measured 0.15 mm rms, 0.42 mm at
+    # most; 1.28 mm with the diffuse light, when 1.5 mm was asserted) ...
     with h5py.File(sweep) as f:
         vb = discs.bending_signal(f["samples/photocell3"][:], f["samples/photocell4"][:])
     ours, theirs = (discs.radius_from_signal(vb, c["bending_signal_initial_v"],
                                              c["bending_exponent_ratio"], c["initial_radius_m"])
                     for c in (fitted, rig))
-    assert np.max(np.abs(ours - theirs)) < 0.0015
+    assert np.max(np.abs(ours - theirs)) < 0.001
     # ... and the fitted constants reproduce the tracked radius at least as well.
     assert data["rmse"]["fitted"]["radius_m"] <= data["rmse"]["rig"]["radius_m"] * 1.001
     assert load_calibration(cal).params == fitted
