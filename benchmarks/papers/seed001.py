@@ -89,9 +89,10 @@ def table_rows(trials: int) -> list[dict]:
                       "paper": paper, "unit": "cm", "method": "eqs 5-10, fitted on a sweep",
                       "twin": round(got, 3), "best_method": "", "best": None,
                       "band": (0.1, 0.4), "kind": "predicted",
-                      "miss": "the bent wall blocks the LED's direct ray (issue 21): the cells "
-                              "see only the bore's diffuse light, which follows the swelling "
-                              "wall, not the bend; the twin has no bend-dependent reflection"})
+                      "miss": "the cells' noise through eqs 8 and 10's exponentials: on the "
+                              "bent body they read the LED's light bounced off the wall (the "
+                              "direct ray is blocked), and the room light's flicker moves the "
+                              "estimated tip; the same sweep without noise gives 0.29 cm"})
     rf = m["evals"]["rf"]
     best = max(m["evals"].values(), key=lambda e: e.grouped_accuracy)
     table.append({"figure": "Squishy sec. IV: contact accuracy, random forest",
