@@ -126,7 +126,8 @@ RAY_BLOCK = 1024           # samples per block of the ray test
 BOUNCE_STATIONS = SEGMENTS // 2
 BOUNCE_ANGLES = 8
 BOUNCE_RAY_SAMPLES = 7
-BOUNCE_BLOCK = 256         # samples per block of the bounce
+BOUNCE_BLOCK = 64          # samples per block of the bounce's ray tests (bounded memory)
+BOUNCE_GEOMETRY_BLOCK = 1024  # ... and of its geometry, (block, 4, 96, 3) arrays
 
 
 def _hat(w):
@@ -829,10 +830,15 @@ class Squishy(Plant):
         lit = (1.0 - frac)[:, None] * lit_table[row] + frac[:, None] * lit_table[row + 1]
         seen = (1.0 - frac)[:, None, None] * seen_table[row] + frac[:, None, None] * seen_table[
             row + 1]
-        patches, normals, areas = bore_patches(frames, points, radius)
-        cells = cell_positions(self.light, self.cell_angles, frames[:, -1], points[:, -1])
-        return one_bounce(self.light, self.led_pos, self.led_axis, patches, normals, areas,
-                          cells, -frames[:, -1, :, 2], lit, seen)
+        out = np.empty((len(points), len(self.cell_angles)))
+        for i in range(0, len(points), BOUNCE_GEOMETRY_BLOCK):
+            block = slice(i, i + BOUNCE_GEOMETRY_BLOCK)
+            f, x = frames[block], points[block]
+            patches, normals, areas = bore_patches(f, x, radius[block])
+            cells = cell_positions(self.light, self.cell_angles, f[:, -1], x[:, -1])
+            out[block] = one_bounce(self.light, self.led_pos, self.led_axis, patches, normals,
+                                    areas, cells, -f[:, -1, :, 2], lit[block], seen[block])
+        return out
 
     def outputs(self, times: np.ndarray) -> np.ndarray:
         times = np.asarray(times, dtype=float)
