@@ -489,7 +489,7 @@ def test_without_a_tracker_the_photocell_tip_finds_the_contacts(trained, campaig
     # when 40 % was asserted). Free space: since issue 21's bounce a single-sample blip at most
     # (measured 1 of 105, in the 3 psi reference; "never" was asserted before): there eqs 5-10's
     # tip scatters 11 mm rms, 26 mm at most, against the 18 mm sphere, the turning law
-    # (V_t / V_t0)^beta_t amplifying the cells' common room-light flicker (50 mV rms).
+    # (V_t / V_t0)^beta_t amplifying the cells' common room-light flicker (~45 mV rms).
     assert len(seen) >= 0.8 * len(windows)
     pushed = [any(a <= e.start_t + offset < b for e in seen) for _k, a, b, _i in windows]
     assert sum(pushed) >= 0.65 * len(windows)
