@@ -17,9 +17,13 @@
  *   - reads the motor outputs back (PWM duty on D5, D6, D9 from the timer registers, direction
  *     on D7, D8, D12) and reports them to the plant every plant period of emulated time, and
  *     within a time slice (0.5 ms) of any change;
- *   - throttles the emulation to real time (x speed; 0 runs free), and never runs more than
+ *   - throttles the emulation to real time (x speed), and never runs more than
  *     PLANT_LAG_PERIODS plant periods ahead of the plant (a slow plant slows the chip down
- *     instead of starving it of Hall pulses, which the firmware would take for a stall).
+ *     instead of starving it of Hall pulses, which the firmware would take for a stall);
+ *   - or runs free (speed 0) in lockstep with the plant: at every S line the chip stops until
+ *     the plant's answer to it has come, so the plant's update always takes effect at the
+ *     chip time it is for, and the Hall edges and the ADC's millivolts the chip sees are the
+ *     same whatever the host's speed (only the host's own bytes arrive when the host sends them).
  *
  * The control channel (the plant) is this program's stdin and stdout, one ASCII line per
  * message. Anything else (simavr's own messages) goes to stderr.
@@ -115,6 +119,9 @@ static avr_t *avr;
 static encoder_t encoders[N_MOTORS];
 static double sensor_mv[N_SENSORS];
 static uint64_t plant_t_us;     /* emulated time of the plant's last update */
+static int lockstep;            /* speed 0: the chip waits at every S line for its U answer */
+static int await_plant;         /* lockstep: an S line is out, its U has not come yet */
+static uint64_t await_t_us;     /* lockstep: the emulated time of that S line */
 static double noise_mv = 2.44;  /* 0.5 LSB rms */
 static uint32_t plant_period_us = 10000;
 static double speed = 1.0;
@@ -371,9 +378,14 @@ static void report_drives(void)
 {
 	for (int i = 0; i < N_MOTORS; i++)
 		reported_drive[i] = motor_drive(i);
-	if (ctl_out.len < ctl_out.cap / 2)
+	if (ctl_out.len < ctl_out.cap / 2) {
 		ctl_printf("S %llu %d %d %d\n", (unsigned long long)emu_us(), reported_drive[0],
 		           reported_drive[1], reported_drive[2]);
+		if (lockstep) {
+			await_plant = 1;
+			await_t_us = emu_us();
+		}
+	}
 }
 
 /* Every plant period; and at once (see the main loop) when a drive changes. */
@@ -408,6 +420,8 @@ static void handle_ctl_line(char *line)
 			return;
 		}
 		plant_t_us = t_us;
+		if (t_us >= await_t_us)
+			await_plant = 0;
 		for (int i = 0; i < N_SENSORS; i++)
 			sensor_mv[i] = mv[i];
 		for (int i = 0; i < N_MOTORS; i++) {
@@ -498,6 +512,7 @@ int main(int argc, char **argv)
 	}
 	if (optind != argc - 1 || plant_period_us < 100)
 		usage();
+	lockstep = speed <= 0;
 	if (!rng_state)
 		rng_state = 1;
 	signal(SIGPIPE, SIG_IGN);
@@ -600,7 +615,9 @@ int main(int argc, char **argv)
 		/* Run the chip up to real time (x speed), a slice at a time. */
 		uint64_t emu = emu_us() - emu_ref;
 		double wall_elapsed = (double)(now - wall_ref);
-		int plant_behind = emu_us() > plant_t_us + (uint64_t)PLANT_LAG_PERIODS * plant_period_us;
+		int plant_behind = lockstep
+			? await_plant
+			: emu_us() > plant_t_us + (uint64_t)PLANT_LAG_PERIODS * plant_period_us;
 		if (plant_behind) {
 			/* Wait for the plant (it answers every S line): the chip must not run on without it. */
 			struct pollfd fds[2] = {{.fd = master_fd, .events = POLLIN},
@@ -609,7 +626,7 @@ int main(int argc, char **argv)
 			plant_wait_us += wall_us() - now;
 		} else if (speed <= 0 || (double)emu <= wall_elapsed * speed) {
 			avr_cycle_count_t end = avr->cycle + (avr_cycle_count_t)SLICE_US * (F_CPU / 1000000u);
-			while (avr->cycle < end) {
+			while (avr->cycle < end && !await_plant) {
 				int s = avr_run(avr);
 				if (s == cpu_Done || s == cpu_Crashed) {
 					fprintf(stderr, "avr-harness: the chip %s at %llu us\n",
