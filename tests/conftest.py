@@ -22,7 +22,7 @@ SOFTLAB = [sys.executable, "-m", "softlab.cli"]
 #: ``make test`` hands whole files to its parallel workers (pytest-xdist, --dist loadfile) in
 #: collection order, so the long ones start at once and the short ones fill in after them.
 SLOW_FILES_FIRST = (
-    "test_readme.py",
+    "test_readme.py", "test_readme_isupport_contact.py",
     "test_firmware.py", "test_record.py", "test_calibration_cli.py", "test_contact.py",
     "test_estimate_cli.py", "test_packaging.py", "test_move.py", "test_control.py",
     "test_outputs.py", "test_fuzz.py", "test_signals.py", "test_store.py",

@@ -1,7 +1,14 @@
 """The README's "Using it" section is one session that works as written: every command line,
 in order, from an empty folder outside the checkout, against the installed package (virtual
 clock and the short durations of ``benchmarks/readme_session.py`` appended, nothing else), exits
-0, and every file it writes opens as what it is."""
+0, and every file it writes opens as what it is.
+
+The session's lines form independent chains (a line reads only what lines of its own chain
+wrote: :func:`parts`). ``make test`` hands whole files to its workers, so the lines run in two
+parts of about the same cost, each from its own empty folder and in the README's order: the
+I-Support and the contact chains in ``tests/test_readme_isupport_contact.py``, every other line
+here. Together they run every line once;
+:func:`test_the_readme_lines_are_one_session` checks that the split loses no dependency."""
 
 from __future__ import annotations
 
@@ -80,6 +87,57 @@ def _files(line: str) -> tuple[set[str], set[str]]:
     return reads, writes
 
 
+def _names(line: str) -> set[str]:
+    """Every file or folder a line names or writes: what it reads and writes (:func:`_files`),
+    and the values of ``-o``/``--output``/``--plot`` (figures, folders)."""
+    args = session.command(line)
+    names = set().union(*_files(line))
+    for i, a in enumerate(args):
+        if args[i - 1] in ("-o", "--output", "--plot"):
+            names.add(a.rstrip("/"))
+    return names
+
+
+#: The chains that run in tests/test_readme_isupport_contact.py: the lines linked to these names
+#: (the I-Support material, the contact campaign and the photocells' sweep).
+SECOND_PART = {"material.h5", "campaign.h5", "sweep.h5"}
+
+
+def parts(lines: list[str]) -> list[list[str]]:
+    """The session in two parts, each in the README's order: the lines not linked to
+    :data:`SECOND_PART`, and the lines linked to it (through the files and folders they name,
+    :func:`_names`)."""
+    chain = set(SECOND_PART)
+    grew = True
+    while grew:  # the connected component of those names
+        grew = False
+        for line in lines:
+            names = _names(line)
+            if names & chain and not names <= chain:
+                chain |= names
+                grew = True
+    second = [line for line in lines if _names(line) & chain]
+    return [[line for line in lines if line not in second], second]
+
+
+def run_part(index: int, folder) -> dict[str, str]:
+    """Run part ``index`` of the session in ``folder``, each line in its own process (the
+    installed ``softlab`` script), as a user types it; every line exits 0. The kind of every
+    file written (:func:`_opens`), by name."""
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).parent / "softlab")
+    lines = parts(session.session_lines())[index]
+    results = session.run(lines, folder, short=True, softlab=exe)
+    for line, _wall, _rig, code, tail in results:
+        assert code == 0, (line, tail)
+    assert len(results) == len(lines)
+    seen = sorted(p for p in folder.rglob("*") if p.is_file())
+    assert not (folder / "protocols").exists()
+    return {p.name: _opens(p) for p in seen}
+
+
 def test_the_readme_lines_are_one_session():
     lines = session.session_lines()
     assert len(lines) >= 25
@@ -92,20 +150,28 @@ def test_the_readme_lines_are_one_session():
     assert {"run1.h5", "cal.h5", "p1-run.h5", "material.h5", "taut.h5", "ws.h5"} <= made
 
 
+def test_the_two_parts_are_the_session_split_along_its_chains():
+    lines = session.session_lines()
+    main, second = parts(lines)
+    assert sorted(main + second, key=lines.index) == lines and not set(main) & set(second)
+    assert [line for line in lines if line in main] == main  # each in the README's order
+    for part in (main, second):
+        made: set[str] = set()
+        for line in part:  # each part on its own: every input made by an earlier line of it
+            reads, writes = _files(line)
+            assert reads <= made, (line, reads - made)
+            made |= writes
+    shared = set().union(*map(_names, main)) & set().union(*map(_names, second))
+    assert not shared  # no file or folder named on both sides
+    assert [session.command(line)[1] for line in second] == [
+        "calibrate", "calibrate", "calibrate", "pattern-errors", "generalize", "record-contact",
+        "train-contact", "train-contact", "record-contact", "fit-photocells", "detect-contact"]
+
+
 @pytest.mark.timeout(1500)
 def test_every_readme_line_runs_outside_the_checkout(tmp_path):
-    """Each line in its own process (the installed ``softlab`` script), as a user types it."""
-    import sys
-    from pathlib import Path
-
-    exe = str(Path(sys.executable).parent / "softlab")
-    results = session.run(session.session_lines(), tmp_path, short=True, softlab=exe)
-    for line, _wall, _rig, code, tail in results:
-        assert code == 0, (line, tail)
-    assert len(results) == len(session.session_lines())
-    seen = sorted(p for p in tmp_path.rglob("*") if p.is_file())
-    kinds = {p.name: _opens(p) for p in seen}
-    assert {"run1.h5", "copy.h5", "cal.h5", "lvpcc.h5", "campaign.h5", "contact-model.skops",
-            "taut.h5", "steer.h5", "run1.mat", "run1.png", "live.png"} <= set(kinds)
-    assert kinds["cal.h5"] == "calibration" and kinds["contact-model.skops"] == "contact model"
-    assert not (tmp_path / "protocols").exists()
+    """Every line but the I-Support and contact chains' (test_readme_isupport_contact.py)."""
+    kinds = run_part(0, tmp_path)
+    assert {"run1.h5", "copy.h5", "cal.h5", "lvpcc.h5", "taut.h5", "steer.h5", "run1.mat",
+            "run1.png", "live.png"} <= set(kinds)
+    assert kinds["cal.h5"] == "calibration"
