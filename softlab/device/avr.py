@@ -19,9 +19,11 @@ for real. Like an Uno, the chip resets when the port opens.
 The harness and the plant talk over the harness's stdin/stdout, one line per message
 (``firmware/harness/avr_harness.c`` documents them): every plant period of emulated time the
 harness sends ``S <t_us> <d1> <d2> <d3>`` (the motor drives read from the pins, -255…255), the
-plant integrates the arm up to ``t_us`` and answers ``U <t_us> <pulses1..3> <mv1..3>``. The
-harness never runs the chip more than a few plant periods ahead of the plant's answers, so a
-busy host slows the emulation down rather than breaking the loop.
+plant integrates the arm up to ``t_us`` and answers ``U <t_us> <pulses1..3> <mv1..3>``. In real
+time the harness never runs the chip more than a few plant periods ahead of the plant's answers,
+so a busy host slows the emulation down rather than breaking the loop; running free (speed 0)
+it waits at every ``S`` for its ``U`` (lockstep), so the plant's updates take effect at the chip
+time they are for whatever the host's pace.
 
 URL options: ``seed`` (ADC noise seed), ``noise`` (scale of the ADC noise, default 1 = 0.5 LSB
 rms), ``unit`` (which physical arm: the sensors' constants), ``speed`` (emulation speed
@@ -80,7 +82,7 @@ BUILD_DIR = Path(os.environ.get("SOFTLAB_FIRMWARE_BUILD", FIRMWARE_DIR / "build"
 HARNESS = "avr-harness"
 FIRMWARES = {"sperling-arm": "sperling_arm.elf"}  # rig -> firmware ELF
 PLANT_PERIOD_US = 10000  # the plant closes the loop at 100 Hz of emulated time
-PLANT_LAG_PERIODS = 4    # the harness runs the chip at most this many periods ahead of the plant
+PLANT_LAG_PERIODS = 4    # in real time the chip runs at most this many periods ahead of the plant
 ADC_NOISE_MV = 0.5 * 5000.0 / 1023.0  # 0.5 LSB rms at noise=1, as the simulator's readout
 START_TIMEOUT_S = 5.0
 TRUTH_NAMES = ("tip_x", "tip_y", "tip_z", "sensor_length1", "sensor_length2", "sensor_length3")
