@@ -18,14 +18,18 @@ from softlab.protocols.calibrate import repeat_windows
 from .conftest import ROOT, assert_one_line_error
 
 SIM = "sim://isupport?seed=3&clock=virtual"
+#: Shorter holds and rests than the paper's 2/4/2 s and 2 s (a repeat of pattern 1 in 10 s of
+#: virtual time, not 40): what is checked here is how the repeats are cut and scored.
+SHORT_HOLDS = {"holds_s": [0.5, 1.0, 0.5], "rest_s": 0.5}
 
 
 @pytest.fixture(scope="module")
 def pattern1(tmp_path_factory):
     folder = tmp_path_factory.mktemp("isupport")
     cal = folder / "p1.h5"
+    short = [f"{k}={json.dumps(v)}" for k, v in SHORT_HOLDS.items()]
     assert main(["calibrate", "-d", SIM, "-p", "isupport-pattern1", "--set", "repeats=2",
-                 "--material", "rig", "-o", str(cal)]) == 0
+                 "--set", short[0], "--set", short[1], "--material", "rig", "-o", str(cal)]) == 0
     return folder / "p1-run.h5"
 
 
@@ -89,7 +93,12 @@ def test_table_two_is_mean_and_std_of_the_repeats(pattern1, cli, tmp_path):
 
 
 def test_generalization_protocol_scores_both_ways(tmp_path, cli):
-    res = cli("generalize", ROOT / "protocols" / "isupport-generalization.toml", "--material",
+    # The shipped protocol file, with the short holds for both patterns (its own overrides).
+    spec = tmp_path / "isupport-generalization.toml"
+    holds = "".join(f"\n[overrides.isupport-pattern{k}]\nholds_s = {SHORT_HOLDS['holds_s']}\n"
+                    f"rest_s = {SHORT_HOLDS['rest_s']}\n" for k in (1, 2))
+    spec.write_text((ROOT / "protocols" / "isupport-generalization.toml").read_text() + holds)
+    res = cli("generalize", spec, "--material",
               "rig", "-o", tmp_path / "gen", "-d", SIM, "--test-device",
               "sim://isupport?seed=4&clock=virtual", "--repeats", "1", "--duration", "4",
               "--json")

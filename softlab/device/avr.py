@@ -152,7 +152,8 @@ class ChipClock:
     """The emulated chip's clock (``clock=virtual``): seconds of emulated time. The plant hears
     it from the harness every plant period (10 ms); between two steps it is carried on at the
     emulation's recent pace (chip seconds per host second), never past where the harness may
-    have run the chip (:data:`PLANT_LAG_PERIODS` periods ahead of the plant). Each reading is
+    have run the chip (one period ahead of the plant when it runs free, in lockstep;
+    :data:`PLANT_LAG_PERIODS` periods in real time). Each reading is
     later than the one before: where that would mean running ahead of the chip, ``now`` waits
     for the next plant step instead, as a host must wait for a slow chip. ``sleep`` waits until
     that much chip time has passed, however long the host takes to emulate it.
@@ -169,7 +170,8 @@ class ChipClock:
 
     def now(self) -> float:
         plant = self.emulator.plant
-        cap = PLANT_LAG_PERIODS * PLANT_PERIOD_US * 1e-6
+        ahead = 1 if not self.emulator.speed > 0 else PLANT_LAG_PERIODS  # see the harness
+        cap = ahead * PLANT_PERIOD_US * 1e-6
         while True:
             st = plant.state
             t, wall, pace = st.t, st.wall_at_t, st.pace
