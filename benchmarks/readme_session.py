@@ -5,8 +5,10 @@ folder outside the checkout, against the installed ``softlab``; how long each ta
     python benchmarks/readme_session.py --short    # with SHORT's durations (what the test runs)
 
 The only changes made to a line: ``clock=virtual`` added to each ``sim://`` and ``replay://``
-device URL (:func:`virtual`), and with ``--short`` the line's command gets the options of
-:data:`SHORT` appended (shorter durations; the last of a repeated option wins). The README's
+device URL (:func:`virtual`; a command that drives a simulator by default, :data:`DEFAULT_DEVICE`,
+gets that URL with ``clock=virtual`` as its ``--device``), and with ``--short`` the line's
+command gets the options of :data:`SHORT` appended (shorter durations; the last of a repeated
+option wins). The README's
 run times come from this script's first form (``docs``: "Typical run times").
 """
 
@@ -43,6 +45,11 @@ SHORT: dict[str, list[str]] = {
     "detect-contact": ["--pushes", "2"],
     "control": ["--duration", "1.5"],
 }
+
+
+#: Commands whose device, when the line names none, is a simulator (their --device default):
+#: :func:`command` names it, with ``clock=virtual`` like every other simulator of the session.
+DEFAULT_DEVICE: dict[str, str] = {"generalize": "sim://isupport"}
 
 
 def session_lines(readme: Path = README) -> list[str]:
@@ -83,7 +90,10 @@ def short_options(args: list[str]) -> list[str]:
 
 
 def command(line: str, short: bool = False) -> list[str]:
-    args = virtual(shlex.split(line))
+    args = shlex.split(line)
+    if args[1] in DEFAULT_DEVICE and not {"--device", "-d"} & set(args):
+        args += ["--device", DEFAULT_DEVICE[args[1]]]
+    args = virtual(args)
     return args + (short_options(args) if short else [])
 
 
