@@ -23,7 +23,7 @@ demo: setup  ## the main job on the simulated rig
 # PYTEST_ARGS adds options (.ci/run: --durations=15).
 TEST_JOBS   ?= auto
 PYTEST_ARGS ?=
-test: setup toolchain  ## the test suite (under 5 min on 2 cores with one kept busy)
+test: setup toolchain  ## the test suite (target: under 5 min on 2 cores with one kept busy; not met yet, issue 17)
 	$(PY) -m pytest -n $(TEST_JOBS) --dist loadfile $(PYTEST_ARGS)
 
 lint: setup
