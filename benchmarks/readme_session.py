@@ -5,8 +5,10 @@ folder outside the checkout, against the installed ``softlab``; how long each ta
     python benchmarks/readme_session.py --short    # with SHORT's durations (what the test runs)
 
 The only changes made to a line: ``clock=virtual`` added to each ``sim://`` and ``replay://``
-device URL (:func:`virtual`), and with ``--short`` the line's command gets the options of
-:data:`SHORT` appended (shorter durations; the last of a repeated option wins). The README's
+device URL (:func:`virtual`; a command that drives a simulator by default, :data:`DEFAULT_DEVICE`,
+gets that URL with ``clock=virtual`` as its ``--device``), and with ``--short`` the line's
+command gets the options of :data:`SHORT` appended (shorter durations; the last of a repeated
+option wins). The README's
 run times come from this script's first form (``docs``: "Typical run times").
 """
 
@@ -31,16 +33,23 @@ SHORT: dict[str, list[str]] = {
     "record": ["--duration", "2"],
     "calibrate -p sperling-cycles": ["--cycles", "2", "--steps", "4", "--settle", "1.5",
                                      "--set", "read_s=0.5"],
-    "calibrate -p sperling-workspace": ["--settle", "0.3", "--set", "read_s=0.2"],
-    "calibrate -p electrolycra-load-unload": [],
-    "calibrate -p isupport-pattern1": ["--set", "repeats=1"],
-    "calibrate -p isupport-pattern2": ["--set", "repeats=1"],
+    "calibrate -p sperling-workspace": ["--settle", "0.3", "--set", "read_s=0.2", "--steps", "3"],
+    "calibrate -p electrolycra-load-unload": ["--set", "cycles=2"],
+    "calibrate -p isupport-pattern1": ["--set", "repeats=1", "--set", "holds_s=[0.5, 1.0, 0.5]",
+                                       "--set", "rest_s=0.5"],
+    "calibrate -p isupport-pattern2": ["--set", "repeats=1", "--set", "holds_s=[0.5, 1.0, 0.5]",
+                                       "--set", "rest_s=0.5"],
     "record-protocol": ["--configurations", "3", "--hold", "0.3"],
-    "generalize": ["--duration", "20", "--repeats", "1"],
+    "generalize": ["--duration", "5", "--repeats", "1"],
     "record-contact": ["--trials", "1"],
     "detect-contact": ["--pushes", "2"],
     "control": ["--duration", "1.5"],
 }
+
+
+#: Commands whose device, when the line names none, is a simulator (their --device default):
+#: :func:`command` names it, with ``clock=virtual`` like every other simulator of the session.
+DEFAULT_DEVICE: dict[str, str] = {"generalize": "sim://isupport"}
 
 
 def session_lines(readme: Path = README) -> list[str]:
@@ -81,7 +90,10 @@ def short_options(args: list[str]) -> list[str]:
 
 
 def command(line: str, short: bool = False) -> list[str]:
-    args = virtual(shlex.split(line))
+    args = shlex.split(line)
+    if args[1] in DEFAULT_DEVICE and not {"--device", "-d"} & set(args):
+        args += ["--device", DEFAULT_DEVICE[args[1]]]
+    args = virtual(args)
     return args + (short_options(args) if short else [])
 
 
