@@ -163,7 +163,10 @@ def test_electrolycra_load_unload_on_the_tensile_tester(tmp_path, cli):
     assert m["single"]["r2"] < m["load"]["r2"]
     cal = load_calibration(out)
     assert cal.prefilter == {"numtaps": 11, "cutoff": 0.1}
-    assert cal.sensor("specimen1").reference == "specimen_length"
+    # the lengths come from the crosshead, what a tensile tester has; the specimens' exact
+    # length is the simulator's alone (source = "simulator"), so no reference is read from it
+    assert cal.sensor("specimen1").reference is None
+    assert "sample_rmse_m" not in cal.sensor("specimen1").quality
 
 
 def test_isupport_babbling_transfers_the_material_curves(tmp_path, cli):

@@ -162,16 +162,21 @@ def test_a_handled_signal_leaves_the_watchdog_quiet():
     assert err == ""
 
 
-def test_a_damaged_file_that_makes_hdf5_spin_stops_on_sigterm(tmp_path, cli):
+def test_a_damaged_file_that_makes_hdf5_spin_stops_on_sigterm(tmp_path, cli, monkeypatch):
     """64 zeroed bytes at offset 17,897 of a small session made `inspect` spin inside HDF5,
     deaf to SIGTERM (issue 20, item 8)."""
     import subprocess
     import sys
     import time
 
+    from softlab import store
+
     from .conftest import ROOT
 
     path = tmp_path / "s.h5"
+    # the damage is an offset into the uncompressed layout the spin was found in (a session as
+    # recorded before compression at close, and as a copy that failed leaves it)
+    monkeypatch.setattr(store, "COMPRESSION", None)
     assert cli("record", "-d", "sim://sperling-arm?clock=virtual", "--duration", "1", "-o",
                path).code == 0
     data = bytearray(path.read_bytes())
