@@ -163,7 +163,8 @@ def test_an_upright_arm_is_shortened_by_its_weight_and_bends_more(computed):
     """Mounted upright (mounting_angle_rad = pi) gravity runs down the arm's axis: unloaded it
     is shortened by its weight, L (1 - w L / (2 EA)), as hanging it is stretched,
     L (1 + w L / (2 EA)) (N(s) = w (L - s), w = m g); pulled, its weight adds to the bending,
-    as a direct rod solve under the reversed gravity says. Other angles are refused."""
+    as a direct rod solve under the reversed gravity says. Angles outside [0, pi] are refused
+    (any angle between is simulated: the tests below)."""
     import math
 
     from softlab.device.sim import rod
@@ -190,6 +191,119 @@ def test_an_upright_arm_is_shortened_by_its_weight_and_bends_more(computed):
     assert sideways > 1.2 * np.hypot(*hang.tip(tau)[0, :2]) and sideways > 0.02
     arm = sa.SperlingArm(upright, np.random.default_rng(0), noise=0.0)
     assert arm.mechanics.tip(tau)[0, 2] == pytest.approx(up.tip(tau)[0, 2], abs=1e-12)
-    across = dataclasses.replace(RIG, geometry={**RIG.geometry, "mounting_angle_rad": 1.57})
-    with pytest.raises(RigError, match="mounting_angle_rad = 0.*upright"):
-        sa.SperlingArm(across, np.random.default_rng(0))
+    assert type(arm.mechanics) is sa.ArmMechanics        # 0 and pi: the axisymmetric table
+    for bad in (4.0, -0.5, math.nan):                     # outside [0, pi]: one line
+        outside = dataclasses.replace(RIG, geometry={**RIG.geometry, "mounting_angle_rad": bad})
+        with pytest.raises(RigError, match=r"mounting_angle_rad must be in \[0, pi\]"):
+            sa.SperlingArm(outside, np.random.default_rng(0))
+
+
+# --- mounted at any angle: gravity across the arm ---------------------------------------------
+ANGLES = np.array([a.angle_rad for a in RIG.actuators])
+STIFFNESS = np.full(3, 3000.0)
+
+
+@pytest.fixture
+def coarse_mounted(monkeypatch):
+    """The mounted table on a coarse grid (5 x 4 x 4 rod solves, a fraction of a second): the
+    checks that use it read it at its nodes (slack tendons: no moment, no axial load), where
+    its splines give the rod solves themselves."""
+    monkeypatch.setattr(sa, "MOUNTED_ALONG_NODES", 5)
+    monkeypatch.setattr(sa, "MOUNTED_ACROSS_NODES", 4)
+    monkeypatch.setattr(sa, "MOUNTED_FORCE_NODES", 4)
+    sa._mounted_table.cache_clear()
+    yield
+    sa._mounted_table.cache_clear()
+
+
+def _planar_sag(length, ei, ea, weight, angle):
+    """Tip (across, along) of an unloaded extensible Kirchhoff rod clamped at angle ``angle``
+    from the downward vertical under its weight ``weight`` (N/m), solved independently of the
+    rod core (scipy's solve_bvp): the bend theta from the axis toward gravity's part across
+    it, EI theta' = m, m' = -(L - s) v3 (cos theta fx - sin theta fz), x' = v3 sin theta,
+    z' = v3 cos theta, v3 = 1 + (L - s)(fx sin theta + fz cos theta) / EA; theta(0) = x(0) =
+    z(0) = 0, m(L) = 0."""
+    from scipy.integrate import solve_bvp
+
+    fx, fz = weight * np.sin(angle), weight * np.cos(angle)
+
+    def rhs(s, y):
+        theta, m = y[0], y[1]
+        v3 = 1 + (length - s) * (fx * np.sin(theta) + fz * np.cos(theta)) / ea
+        return np.vstack([m / ei, -(length - s) * v3 * (np.cos(theta) * fx
+                                                          - np.sin(theta) * fz),
+                          v3 * np.sin(theta), v3 * np.cos(theta)])
+
+    def bc(y0, y1):
+        return np.array([y0[0], y1[1], y0[2], y0[3]])
+
+    s = np.linspace(0.0, length, 201)
+    y = np.zeros((4, len(s)))
+    y[3] = s
+    sol = solve_bvp(rhs, bc, s, y, tol=1e-10, max_nodes=100000)
+    assert sol.success, sol.message
+    return sol.y[2, -1], sol.y[3, -1]
+
+
+def test_a_horizontal_arm_with_slack_tendons_sags_like_a_cantilever(coarse_mounted):
+    """Held horizontally (mounting_angle_rad = pi / 2), its tendons slack, a stiff arm (100 x
+    the modulus: a 1.4 mm sag, 0.7 % of L) sags as a cantilever under its weight: the tip moves
+    w L^4 / (8 EI) toward gravity, in the base's x-y plane at the rig's azimuth, and the
+    centre line keeps its length (the tip's z = L to (sag)^2 / L)."""
+    import math
+
+    length, ei, ea, mass, radius = INPUTS
+    ei, ea = 100 * ei, 100 * ea
+    w = mass * 9.81
+    sag = w * length**4 / (8 * ei)
+    assert 1e-3 < sag < 2e-3
+    for azimuth in (0.0, 1.0, -2.5):
+        arm = sa.MountedArmMechanics(length, ei, ea, mass, radius, ANGLES, STIFFNESS,
+                                     math.pi / 2, azimuth)
+        tip = arm.tip(np.zeros((1, 3)))[0]
+        np.testing.assert_allclose(tip[:2], sag * np.array([math.cos(azimuth),
+                                                            math.sin(azimuth)]),
+                                   rtol=0, atol=2e-4 * sag)
+        assert tip[2] == pytest.approx(length, abs=sag**2 / length)
+    assert sa._mounted_table.cache_info().currsize == 1   # one table serves every azimuth
+
+
+def test_a_soft_arm_at_any_angle_sags_as_an_independent_large_deflection_solution(
+        coarse_mounted):
+    """The rig's own soft arm (a 0.14 m small-deflection sag: far outside it) at pi / 2 and at
+    1 rad from hanging: its slack tip is the planar elastica's, solved independently in the
+    test with scipy's solve_bvp (extensible, gravity along and across it); the sag is in the
+    plane of gravity."""
+    length, ei, ea, mass, radius = INPUTS
+    for angle in (np.pi / 2, 1.0):
+        across, along = _planar_sag(length, ei, ea, mass * 9.81, angle)
+        arm = sa.MountedArmMechanics(*INPUTS, ANGLES, STIFFNESS, angle, 0.0)
+        tip = arm.tip(np.zeros((1, 3)))[0]
+        np.testing.assert_allclose(tip, [across, 0.0, along], rtol=0, atol=5e-8)
+    assert across > 0.05 and across > 0.3 * mass * 9.81 * length**4 / (8 * ei)
+
+
+def test_symmetric_pulls_about_the_plane_of_gravity():
+    """Horizontal, gravity toward +y (mounting_azimuth_rad = pi / 2): tendon 1 (90 deg) is at
+    the bottom, 2 and 3 (210, 330 deg) on top, mirror images across the plane of gravity (the
+    y-z plane). Pulling 2 and 3 equally lifts the tip in that plane (x = 0), more with more
+    tension; pulling 1 adds to the sag; 2 alone and 3 alone are mirror images. Every tip is a
+    direct rod solve's with the rig's three tendons under that gravity (the production table,
+    off its nodes, to 0.15 mm)."""
+    from softlab.device.sim import rod
+
+    length, ei, ea, mass, radius = INPUTS
+    gravity = sa.gravity_vector(np.pi / 2, np.pi / 2)
+    np.testing.assert_allclose(gravity, [0.0, 9.81, 0.0], atol=1e-15)
+    arm = sa.MountedArmMechanics(*INPUTS, ANGLES, STIFFNESS, np.pi / 2, np.pi / 2)
+    tau = np.array([[0, 0, 0], [0, 1, 1], [0, 3, 3], [2, 0, 0], [0, 2, 0], [0, 0, 2.0]])
+    tips = arm.tip(tau)
+    beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass)
+    direct = rod.solve(beam, tendons=rod.Tendons(arm.offsets), tensions_n=tau,
+                       gravity_m_per_s2=gravity).tip
+    np.testing.assert_allclose(tips, direct, rtol=0, atol=1.5e-4)
+    np.testing.assert_allclose(tips[:4, 0], 0.0, atol=1e-12)        # in the plane of gravity
+    sags = tips[:4, 1]
+    assert sags[2] < sags[1] < sags[0] < sags[3] and sags[0] > 0.1
+    np.testing.assert_allclose(tips[5], tips[4] * [-1, 1, 1], rtol=0, atol=1e-12)
+    assert tips[4, 0] < -0.01           # tendon 2 (at -x) pulls the tip toward -x

@@ -19,8 +19,8 @@ Chain, per sample (vectorized over the samples of a batch):
    from the batch's own.
 3. **Shape** (:mod:`softlab.device.sim.rod`, the plants' mechanics core). The arm is an
    extensible Kirchhoff rod (Ecoflex 00-30: ``youngs_modulus_pa``, the body diameter,
-   ``mass_per_length_kg_per_m``) under gravity along its axis: hanging (``mounting_angle_rad =
-   0``: base on top) or upright (``pi``: base at the bottom, :func:`axial_gravity`)
+   ``mass_per_length_kg_per_m``) under gravity: hanging (``mounting_angle_rad = 0``: base on
+   top), upright (``pi``: base at the bottom, :func:`axial_gravity`) or at any angle between
    with three straight tendons at ``radius_m`` and ``angle_rad``. Tendon ``i`` is taut with the
    tension ``tau_i = k softplus(L_i(tau) - (L - e_i))`` (``k``: its stiffness; slack below
    zero), where ``L_i`` is its path on the deformed rod. The tensions set the bending moment
@@ -31,7 +31,12 @@ Chain, per sample (vectorized over the samples of a batch):
    ``a`` (a tendon, a stretch sensor) is ``A - r cos(a - phi) B`` (the rod's ``curve_length``
    at that offset: exact for a torsion-free rod, any curvature distribution). Per sample the
    three tensions come from Newton's method on bicubic splines of that table, vectorized over
-   the samples: fast enough for the 500 Hz stream.
+   the samples: fast enough for the 500 Hz stream. Mounted at any other angle
+   (``mounting_angle_rad`` in (0, pi), gravity's part across the arm toward
+   ``mounting_azimuth_rad`` in the base's x-y plane: :func:`gravity_vector`), the arm sags
+   and the statics depend on the moment's direction relative to the plane of gravity: a
+   three-dimensional table over (m along, m across, F) in gravity's frame, computed on first
+   use per rig and angle and kept in memory (:class:`MountedArmMechanics`).
 4. **Stretch sensors** (conductive rubber, thesis ch. 5-6). Strain ``ε = s/L_rest − 1`` (slack
    below 0). The resistance follows a nonlinear curve ``R0(1 + g1 ε + g2 ε²)`` of an *effective*
    strain that carries rate-independent hysteresis (a play operator) and viscoelastic relaxation
@@ -87,6 +92,10 @@ TABLE_MOMENT_NODES = 41  # rod solves over the bending moment |M| ...
 TABLE_FORCE_NODES = 16   # ... and the axial load F (one batch)
 TABLE_MOMENT_MAX_NM = 0.4
 TABLE_FORCE_MAX_N = 60.0
+MOUNTED_ALONG_NODES = 17   # a mounted arm's table (gravity across it): the tendons' moment
+MOUNTED_ACROSS_NODES = 9   # along and across gravity's part across the arm, the axial load
+MOUNTED_FORCE_NODES = 5    # (one batch of 17 x 9 x 5 rod solves, in memory only)
+MOUNTED_MOMENT_MAX_NM = 0.4
 SLACK_WIDTH_M = 5e-5     # softplus width of a tendon going slack
 NEWTON_ITERATIONS = 40
 NEWTON_TOL_N = 1e-7
@@ -294,19 +303,43 @@ def mechanics_inputs(rig: Rig) -> tuple[float, float, float, float, float]:
             float(tendon_radius[0]))
 
 
-def axial_gravity(rig: Rig) -> float:
-    """Gravity along +z of the arm's base frame (m/s^2) for the rig's ``mounting_angle_rad``
-    (the angle between the arm's axis and the downward vertical): 0, hanging (base on top),
-    +g; pi, upright (base at the bottom), -g. Both keep the unloaded arm on its axis, so its
-    statics stay a function of |M| and F (the table's); any other angle is refused."""
-    angle = float(rig.geometry.get("mounting_angle_rad", 0.0))
+def mounting(rig: Rig) -> tuple[float, float]:
+    """The rig's mounting: ``mounting_angle_rad`` (the angle between the arm's axis, base to
+    tip, and the downward vertical: 0 hanging, pi / 2 horizontal, pi upright) and
+    ``mounting_azimuth_rad`` (the direction in the base's x-y plane, an angle from +x as the
+    tendons' and sensors' ``angle_rad``, toward which gravity pulls across the arm; default 0),
+    both in rad; one line for an angle outside [0, pi] or not finite."""
+    g = rig.geometry
+    angle = float(g.get("mounting_angle_rad", 0.0))
+    azimuth = float(g.get("mounting_azimuth_rad", 0.0))
+    if not (math.isfinite(angle) and -1e-12 <= angle <= math.pi + 1e-9
+            and math.isfinite(azimuth)):
+        raise RigError(f"rig '{rig.name}': mounting_angle_rad must be in [0, pi] rad (0 hanging, "
+                       f"pi upright) and mounting_azimuth_rad finite, not {angle:g} and "
+                       f"{azimuth:g}")
+    return angle, azimuth
+
+
+def axial_gravity(rig: Rig) -> float | None:
+    """Gravity along +z of the arm's base frame (m/s^2) when the rig's mounting keeps it along
+    the arm's axis: ``mounting_angle_rad`` 0, hanging (base on top), +g; pi, upright (base at
+    the bottom), -g. Both keep the unloaded arm on its axis, so its statics are a function of
+    |M| and F (the axisymmetric table's). ``None`` for any other angle: gravity has a part
+    across the arm (:func:`gravity_vector`, :class:`MountedArmMechanics`)."""
+    angle, _ = mounting(rig)
     if math.isclose(angle, 0.0, abs_tol=1e-12):
         return GRAVITY_M_PER_S2
     if math.isclose(angle, math.pi, abs_tol=1e-9):
         return -GRAVITY_M_PER_S2
-    raise RigError(f"rig '{rig.name}': the {rig.simulator} simulator models a hanging "
-                   "(mounting_angle_rad = 0) or upright (pi) arm only, not "
-                   f"{angle:g} rad (gravity across the arm is not modelled)")
+    return None
+
+
+def gravity_vector(angle: float, azimuth: float = 0.0) -> np.ndarray:
+    """Gravity (3,), m/s^2, in the arm's base frame (z along the unbent arm) for a mounting
+    angle and azimuth (:func:`mounting`)."""
+    across = GRAVITY_M_PER_S2 * math.sin(angle)
+    return np.array([across * math.cos(azimuth), across * math.sin(azimuth),
+                     GRAVITY_M_PER_S2 * math.cos(angle)])
 
 
 class ArmMechanics:
@@ -409,6 +442,125 @@ class ArmMechanics:
         return np.column_stack([m * rho[:, None], z])
 
 
+def solve_mounted(length, ei, ea, mass_per_length, tendon_radius, gravity, along, across,
+                  forces) -> np.ndarray:
+    """(A, Ix, Iy, T, B, tip x, y, z) at the points (along, across, forces) (same shape): one
+    vectorized batch of rod solves under ``gravity`` (3,), m/s^2, in the frame where its part
+    across the arm is along +x. ``along``, ``across`` (N m): the tendons' moment vector
+    ``m = sum tau_i r_i`` in that frame; ``forces`` (N): the axial load ``F = sum tau_i``.
+    ``A = int v3 ds`` (m), ``Ix``, ``Iy = int u ds`` (rad), ``T = int uz^2 / (2 v3) ds`` (1/m,
+    the torsion's share of a surface curve's length), ``B = int |u| ds`` (rad), the tip (m).
+
+    Three tendons at the radius ``r``, at 0, 120 and 240 deg, carry (m, F):
+    ``tau_k = F / 3 + 2 m . d_k / (3 r)`` (push rods where that is negative: those nodes only
+    complete the grid). With gravity across the arm it twists (torsion ``uz`` up to a few
+    rad/m), which tilts the tendons' tangents: their share of the twisting moment is
+    ``uz sum tau_i |r_i|^2 = uz F r^2`` and of the shear ``uz (-my, mx)``, so any tendons at
+    that radius with the same (m, F) load the rod the same (to O((uz r)^2)).
+    """
+    beam = rod.Rod(length, ei, axial_stiffness_n=ea, mass_per_length_kg_per_m=mass_per_length)
+    mx, my, ff = np.broadcast_arrays(*(np.asarray(a, float) for a in (along, across, forces)))
+    r = tendon_radius
+    dirs = np.array([[math.cos(a), math.sin(a)] for a in (0.0, 2 * math.pi / 3,
+                                                          4 * math.pi / 3)])
+    tensions = ff[..., None] / 3 + (2 / (3 * r)) * (mx[..., None] * dirs[:, 0]
+                                                   + my[..., None] * dirs[:, 1])
+    shape = rod.solve(beam, tendons=rod.Tendons(r * dirs), tensions_n=tensions,
+                      gravity_m_per_s2=np.asarray(gravity, float), pushing=True)
+    if not shape.converged.all():
+        raise RuntimeError("the mounted sperling arm's rod table did not converge")
+    axis = rod.curve_length(shape, [0.0, 0.0])
+    u = shape.curvature                                                     # (..., G, 3)
+    curl = rod._simpson(u[..., :2], shape.s)                                # (..., 2)
+    twist = rod._simpson((u[..., 2] ** 2 / (2 * shape.stretch))[..., None], shape.s)[..., 0]
+    bend = rod._simpson(np.hypot(u[..., 0], u[..., 1])[..., None], shape.s)[..., 0]
+    tip = shape.tip
+    return np.stack([axis, curl[..., 0], curl[..., 1], twist, bend, tip[..., 0], tip[..., 1],
+                     tip[..., 2]])
+
+
+def mounted_grid() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mounted table's nodes: the moment along gravity's part across the arm and across
+    it (N m; across >= 0: the arm is symmetric about the plane of gravity), the axial load (N)."""
+    return (np.linspace(-MOUNTED_MOMENT_MAX_NM, MOUNTED_MOMENT_MAX_NM, MOUNTED_ALONG_NODES),
+            np.linspace(0.0, MOUNTED_MOMENT_MAX_NM, MOUNTED_ACROSS_NODES),
+            np.linspace(0.0, TABLE_FORCE_MAX_N, MOUNTED_FORCE_NODES))
+
+
+@functools.lru_cache(maxsize=4)
+def _mounted_table(length, ei, ea, mass_per_length, tendon_radius, angle):
+    """The mounted arm's statics over (m along, m across, F) (:func:`solve_mounted` on
+    :func:`mounted_grid`), as one tricubic interpolating spline (scipy's ``NdBSpline``), for
+    this rig and mounting angle: computed on first use in the process (765 rod solves, about
+    2 s) and kept in memory only (nothing written to disk); deterministic. It holds for
+    any azimuth (:class:`MountedArmMechanics` turns the moments into gravity's frame)."""
+    from scipy.interpolate import NdBSpline, make_interp_spline
+
+    gravity = gravity_vector(angle, 0.0)
+    nodes = mounted_grid()
+    grids = np.meshgrid(*nodes, indexing="ij")
+    values = solve_mounted(length, ei, ea, mass_per_length, tendon_radius, gravity, *grids)
+    coef = np.moveaxis(values, 0, -1)                                 # (n1, n2, n3, 8)
+    knots = []
+    for axis, x in enumerate(nodes):        # a tensor product: one axis after the other
+        spline = make_interp_spline(x, np.moveaxis(coef, axis, 0), k=3)
+        knots.append(spline.t)
+        coef = np.moveaxis(spline.c, 0, axis)
+    return NdBSpline(tuple(knots), coef, 3, extrapolate=False)
+
+
+class MountedArmMechanics(ArmMechanics):
+    """:class:`ArmMechanics` for an arm with gravity across it (``mounting_angle_rad`` not 0
+    or pi): the statics depend on the tendons' moment's direction relative to the plane of
+    gravity, so they come from a three-dimensional table over (m along, m across, F) in
+    gravity's frame (:func:`_mounted_table`), the surface curves' lengths from the centre
+    line's ``A`` and ``int u ds``: ``A + ry Ix - rx Iy`` at body offset (rx, ry) (exact for a
+    torsion-free rod; the arm's torsion here is second order)."""
+
+    def __init__(self, length, ei, ea, mass_per_length, tendon_radius, tendon_angles,
+                 tendon_stiffness, angle, azimuth=0.0, radii=None, anchor_errors=None):
+        super().__init__(length, ei, ea, mass_per_length, tendon_radius, tendon_angles,
+                         tendon_stiffness, radii=radii, anchor_errors=anchor_errors)
+        self._key = self._key[:5] + (float(angle),)   # the azimuth: a turn, no solve
+        c, s = math.cos(azimuth), math.sin(azimuth)
+        self._turn = np.array([[c, -s], [s, c]])     # gravity's frame -> the base's (x, y)
+
+    @property
+    def table(self):
+        return _mounted_table(*self._key)
+
+    def _statics(self, tau):
+        """(A, Ix, Iy, T, B, tip x, y, z) (8, n), base frame, at tensions (n, 3)."""
+        tau = np.asarray(tau, float)
+        m = (tau @ self.offsets) @ self._turn                  # the moment in gravity's frame
+        mirror = m[:, 1] < 0
+        limit = MOUNTED_MOMENT_MAX_NM
+        points = np.column_stack([np.clip(m[:, 0], -limit, limit),
+                                  np.clip(np.abs(m[:, 1]), 0.0, limit),
+                                  np.clip(tau.sum(-1), 0.0, TABLE_FORCE_MAX_N)])
+        v = self.table(points).T.copy()                        # (8, n)
+        v[1] = np.where(mirror, -v[1], v[1])                   # the mirror image across the
+        v[6] = np.where(mirror, -v[6], v[6])                   # plane of gravity
+        v[1:3] = self._turn @ v[1:3]
+        v[5:7] = self._turn @ v[5:7]
+        return v
+
+    def curve_lengths(self, tau, offsets):
+        """Lengths (n, C) of the surface curves at body offsets (C, 2) for tensions (n, 3):
+        ``A + ry Ix - rx Iy + |r|^2 T`` (the length integral ``int |u x r + v| ds`` to second
+        order in the offset)."""
+        v = self._statics(tau)
+        off = np.asarray(offsets, float)
+        return (v[0][:, None] + v[1][:, None] * off[:, 1] - v[2][:, None] * off[:, 0]
+                + v[3][:, None] * (off ** 2).sum(-1))
+
+    def bend(self, tau):
+        return self._statics(tau)[4]
+
+    def tip(self, tau):
+        return self._statics(tau)[5:8].T
+
+
 #: The unit-to-unit errors of a tendon arm: name -> (the rig's size key, how many, kind). Each
 #: is drawn uniformly in +- its size (a lab's measuring tolerance) from the unit number.
 UNIT_ERRORS = {
@@ -465,7 +617,10 @@ class SperlingArm(Plant):
         # arm's bend it follows).
         self.tube_friction = np.array([a.parameter("tube_friction_ratio") for a in tendons])
         self.tube_wrap = np.array([a.parameter("tube_wrap_angle_rad") for a in tendons])
-        self.gravity = axial_gravity(rig)   # hanging (+g along the arm) or upright (-g)
+        # Hanging (+g along the arm) or upright (-g): the axisymmetric table; any other
+        # mounting has gravity across the arm (None here): the mounted table.
+        self.gravity = axial_gravity(rig)
+        self.mounting = mounting(rig)
         if np.ptp(self.tendon_radius) > 0:
             raise RigError(f"rig '{rig.name}': the sperling-arm simulator needs its tendons at "
                            "one radius")
@@ -476,10 +631,16 @@ class SperlingArm(Plant):
         self.sensor_rest = self.sensor_rest_nominal + e["sensor_rest_length_error_m"]
         true_sensor_angles = self.sensor_angles + e["sensor_angle_error_rad"]
         true_sensor_radius = self.sensor_radius * (1 + e["sensor_radius_error_ratio"])
-        self.mechanics = ArmMechanics(
-            *mechanics_inputs(rig), self.tendon_angles + e["tendon_angle_error_rad"], stiffness,
-            radii=self.tendon_radius * (1 + e["tendon_radius_error_ratio"]),
-            anchor_errors=e["tendon_anchor_error_m"], gravity=self.gravity)
+        unit_tendons = dict(radii=self.tendon_radius * (1 + e["tendon_radius_error_ratio"]),
+                            anchor_errors=e["tendon_anchor_error_m"])
+        if self.gravity is not None:
+            self.mechanics = ArmMechanics(
+                *mechanics_inputs(rig), self.tendon_angles + e["tendon_angle_error_rad"],
+                stiffness, gravity=self.gravity, **unit_tendons)
+        else:
+            self.mechanics = MountedArmMechanics(
+                *mechanics_inputs(rig), self.tendon_angles + e["tendon_angle_error_rad"],
+                stiffness, *self.mounting, **unit_tendons)
         self.mechanics.table   # noqa: B018 -- loaded now (once per process), not mid-stream
         self.sensor_offsets = true_sensor_radius[:, None] * np.column_stack(
             [np.cos(true_sensor_angles), np.sin(true_sensor_angles)])
@@ -802,6 +963,12 @@ class SperlingArm(Plant):
                              "m"),
             "tendon free length": (np.full(self.n_tendons, self.length0), self.length0
                                     + e["tendon_anchor_error_m"], "m"),
+            # the rig's mounting, simulated as it says (0, pi: axisymmetric table; any other
+            # angle: gravity across the arm, the mounted table)
+            "mounting angle": (np.array([self.mounting[0]]), np.array([self.mounting[0]]),
+                               "rad"),
+            "mounting azimuth": (np.array([self.mounting[1]]), np.array([self.mounting[1]]),
+                                 "rad"),
         }
 
     def _effective_strain(self, strain: np.ndarray, dt: np.ndarray) -> np.ndarray:
