@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -158,3 +159,43 @@ def test_the_growing_robots_unit_has_its_own_length_at_count_zero():
     assert pose[0, 3] == pytest.approx(actual[0], abs=1e-12)
     assert make_board(rig, unit=4, noise=0.0).plant.pose(np.zeros((1, 2)))[0, 3] == \
         pytest.approx(nominal[0], abs=1e-12)
+
+
+def test_a_horizontally_mounted_arm_runs_and_says_how_it_is_mounted(cli, tmp_path, monkeypatch):
+    """The built-in arm's rig file held horizontally, gravity toward +y: ``sim describe``
+    reports its mounting; the device opened in virtual time runs the mounted statics: with
+    slack tendons its tip hangs toward +y by the planar elastica's sag (test_sim_arm_table.py's
+    independent solve_bvp solution), not along the axis; an angle outside [0, pi] is one line,
+    exit 2 and no file. (The mounted table on a coarse grid, read at its nodes: cheap.)"""
+    from softlab.device.sim import sperling_arm as sa
+
+    monkeypatch.setattr(sa, "MOUNTED_ALONG_NODES", 5)
+    monkeypatch.setattr(sa, "MOUNTED_ACROSS_NODES", 4)
+    monkeypatch.setattr(sa, "MOUNTED_FORCE_NODES", 4)
+    sa._mounted_table.cache_clear()
+    text = ARM.path.read_text(encoding="utf-8")
+    mounted = re.sub(r"(?m)^mounting_angle_rad = .*$", "mounting_angle_rad = 1.5707963267948966"
+                     "\nmounting_azimuth_rad = 1.5707963267948966", text, count=1)
+    assert mounted != text
+    (tmp_path / "arm.toml").write_text(mounted, encoding="utf-8")
+    (tmp_path / "bad.toml").write_text(mounted.replace("mounting_angle_rad = 1.57", "mounting_"
+                                                       "angle_rad = 3.37"), encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    try:
+        result = cli("sim", "describe", "./arm.toml?unit=1", "--json")
+        assert result.code == 0, result
+        rows = json.loads(result.out)["quantities"]
+        assert rows["mounting angle"]["actual"] == [math.pi / 2]
+        assert rows["mounting azimuth"]["actual"] == [math.pi / 2]
+        with open_device("sim://./arm.toml?clock=virtual&noise=0") as dev:
+            plant = dev.link.transport.board.plant
+            assert isinstance(plant.mechanics, sa.MountedArmMechanics)
+            tip = plant.mechanics.tip(np.zeros((1, 3)))[0]
+        np.testing.assert_allclose(tip[[1, 0]], [0.10698247, 0.0], atol=1e-7)
+        assert tip[2] == pytest.approx(0.16447370, abs=1e-7)
+        bad = cli("record", "-d", "sim://./bad.toml?clock=virtual", "--duration", "1", "-o",
+                  "bad.h5")
+        assert_one_line_error(bad, 2, "mounting_angle_rad must be in [0, pi]")
+        assert not (tmp_path / "bad.h5").exists()
+    finally:
+        sa._mounted_table.cache_clear()
