@@ -469,11 +469,13 @@ def solve_mounted(length, ei, ea, mass_per_length, tendon_radius, gravity, along
                       gravity_m_per_s2=np.asarray(gravity, float), pushing=True)
     if not shape.converged.all():
         raise RuntimeError("the mounted sperling arm's rod table did not converge")
+    from scipy.integrate import simpson  # as rod.curve_length integrates
+
     axis = rod.curve_length(shape, [0.0, 0.0])
-    u = shape.curvature                                                     # (..., G, 3)
-    curl = rod._simpson(u[..., :2], shape.s)                                # (..., 2)
-    twist = rod._simpson((u[..., 2] ** 2 / (2 * shape.stretch))[..., None], shape.s)[..., 0]
-    bend = rod._simpson(np.hypot(u[..., 0], u[..., 1])[..., None], shape.s)[..., 0]
+    u, s = shape.curvature, shape.s                                         # (..., G, 3)
+    curl = simpson(u[..., :2], x=s, axis=-2)                                # (..., 2)
+    twist = simpson(u[..., 2] ** 2 / (2 * shape.stretch), x=s, axis=-1)
+    bend = simpson(np.hypot(u[..., 0], u[..., 1]), x=s, axis=-1)
     tip = shape.tip
     return np.stack([axis, curl[..., 0], curl[..., 1], twist, bend, tip[..., 0], tip[..., 1],
                      tip[..., 2]])
