@@ -516,8 +516,9 @@ class MountedArmMechanics(ArmMechanics):
     or pi): the statics depend on the tendons' moment's direction relative to the plane of
     gravity, so they come from a three-dimensional table over (m along, m across, F) in
     gravity's frame (:func:`_mounted_table`), the surface curves' lengths from the centre
-    line's ``A`` and ``int u ds``: ``A + ry Ix - rx Iy`` at body offset (rx, ry) (exact for a
-    torsion-free rod; the arm's torsion here is second order)."""
+    line's ``A``, ``int u ds`` and the torsion's share ``T``: ``A + ry Ix - rx Iy + |r|^2 T`` at
+    body offset (rx, ry) (second order in the offset; exact without torsion). ``angle``,
+    ``azimuth``: the mounting (:func:`mounting`), rad."""
 
     def __init__(self, length, ei, ea, mass_per_length, tendon_radius, tendon_angles,
                  tendon_stiffness, angle, azimuth=0.0, radii=None, anchor_errors=None):
