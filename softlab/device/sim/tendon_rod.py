@@ -28,7 +28,7 @@ GEOMETRY_KEYS = (
     "length_m",                          # undeformed backbone length
     "diameter_m",                        # body diameter (a solid round section)
     "youngs_modulus_pa",                 # effective modulus of the body with its tubes
-    "mass_per_length_kg_per_m",          # for gravity (the arm hangs, base on top)
+    "mass_per_length_kg_per_m",          # for gravity (hanging unless mounting_angle_rad)
     "sensor_rest_length_m",              # the stretch sensors' unstretched length
     "sensor_resistance_ohm_per_m",       # their material: resistance per length ...
     "sensor_gauge_ratio",                # ... and R = R0 (1 + g1 e + g2 e^2): g1 ...
