@@ -13,6 +13,7 @@ a simulation is deterministic for a given seed and runs as fast as the host can 
 from __future__ import annotations
 
 import binascii
+import itertools
 import math
 import re
 import time
@@ -141,8 +142,9 @@ def encode_sample_lines(seq: np.ndarray, board_us: np.ndarray, values: np.ndarra
     chars = np.concatenate([t[0] for t in texts], axis=1)
     keep = np.concatenate([t[1] for t in texts], axis=1)
     payloads = (b"D" + chars[keep].tobytes()).replace(b"\n", b"\nD").split(b"\n")[:-1]
-    crc = binascii.crc_hqx
-    lines = [b"%s*%04X\n" % (p, crc(p, CRC_INIT)) for p in payloads]
+    # the checks in one map of binascii's CRC, the lines in another (no Python loop)
+    crcs = map(binascii.crc_hqx, payloads, itertools.repeat(CRC_INIT))
+    lines = list(map(b"%s*%04X\n".__mod__, zip(payloads, crcs, strict=True)))
     if not sure.all():
         for i in np.flatnonzero(~sure).tolist():
             lines[i] = encode_samples(seq[i:i + 1], board_us[i:i + 1], values[i:i + 1],
