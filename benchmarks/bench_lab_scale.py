@@ -324,6 +324,56 @@ def motors_row(rows) -> None:
         rate["_motor_travel"] / rate["_motor_travel_stepwise"], "", True)
 
 
+
+def table_row(rows) -> None:
+    """The sperling arm's spline table with its basis cached for a repeated point set
+    (``tables.last_call_cache`` on ``BicubicTable._basis``) against the table as the arm
+    uses it: the ``ev`` calls of a 4 s target move and release (0.25 s blocks, as the
+    calibration reads), captured, then replayed on both, best of 5 each, alternating; the
+    results compared to the bit."""
+    from softlab.device.sim import sperling_arm as sa
+    from softlab.device.sim import tables
+    from softlab.rigs import load_rig
+
+    calls = []
+    ev = sa.BicubicTable.ev
+
+    def capture(self, moment, force, which):
+        calls.append((np.array(moment, float).ravel(), np.array(force, float).ravel(),
+                      tuple(which)))
+        return ev(self, moment, force, which)
+
+    plant = sa.SperlingArm(load_rig("sperling-arm"), np.random.default_rng(0))
+    sa.BicubicTable.ev = capture        # in this process only, to capture the calls
+    try:
+        for target in (120.0, 0.0):
+            plant.targets([target] * 3)
+            for _ in range(16):     # the move, then a hold
+                plant.outputs(plant.t + np.arange(1, 126) / 500.0)
+    finally:
+        sa.BicubicTable.ev = ev
+
+    class Cached(sa.BicubicTable):
+        _basis = tables.last_call_cache(sa.BicubicTable._basis)
+
+    table = plant.mechanics.table
+    both = {"plain": table, "cached": Cached(table.tx[None], table.ty[None], table.c)}
+    repeats = sum(1 for a, b in zip(calls[:-1], calls[1:], strict=True)
+                  if a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes())
+    out, best = {}, {}
+    for _ in range(5):
+        for name, t in both.items():
+            start = time.perf_counter()
+            out[name] = [t.ev(m, f, w) for m, f, w in calls]
+            best[name] = min(best.get(name, np.inf), time.perf_counter() - start)
+    same = all(a.tobytes() == b.tobytes() for a, b in zip(out["plain"], out["cached"],
+                                                         strict=True))
+    row(rows, f"  its spline table, basis cached ({len(calls)} calls, {repeats} repeat the "
+        f"points before; bits {'equal' if same else 'DIFFER'})", len(calls) / best["cached"],
+        "calls/s", f"uncached {len(calls) / best['plain']:,.0f}/s",
+        best["plain"] / best["cached"], "", same)
+
+
 def calibrate_row(rows, folder: Path) -> None:
     out, session = folder / "cal.h5", folder / "cal-session.h5"
     took, _ = child([*SOFTLAB, "calibrate", "-p", "sperling-cycles", "--device",

@@ -107,3 +107,42 @@ def table_command(module: str, description: str, path: Path, compute: Callable[[
         raise SystemExit(f"could not write {args.output}")
     print(args.output)
     return 0
+
+
+def last_call_cache(method: Callable) -> Callable:
+    """A one-entry cache for a method of float arrays: a call whose arguments equal the
+    previous call's bit for bit (dtype, shape and bytes: ``-0.0`` is not ``0.0``, a NaN is
+    its payload) returns the previous result, else the method runs and its result is kept.
+
+    For a computation that is a pure function of its arguments, so every bit is kept (the
+    cached result is the one the method returned). The arrays of a kept result are made
+    read-only: a caller that would write into them raises instead of changing the next
+    call's result. Meant for ``BicubicTable._basis`` (``softlab.device.sim.sperling_arm``),
+    whose statics evaluate the same point set several times in a row (the tip and the
+    sensors' lengths at one set of tensions, the last residual of a solve).
+    """
+    slot = f"_last_call_{method.__name__}"
+
+    def cached(self, *arrays):
+        key = tuple((a.dtype.str, a.shape, a.tobytes())
+                    for a in (np.asarray(x) for x in arrays))
+        last = self.__dict__.get(slot)
+        if last is not None and last[0] == key:
+            return last[1]
+        result = _read_only(method(self, *arrays))
+        self.__dict__[slot] = (key, result)
+        return result
+
+    cached.__name__ = method.__name__
+    cached.__doc__ = method.__doc__
+    cached.uncached = method
+    return cached
+
+
+def _read_only(value):
+    if isinstance(value, np.ndarray):
+        value.setflags(write=False)
+    elif isinstance(value, tuple):
+        for v in value:
+            _read_only(v)
+    return value
