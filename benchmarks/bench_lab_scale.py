@@ -19,8 +19,10 @@ and noisy: the ratio in one run is what counts):
 * ``calibrate -p sperling-cycles`` and ``softlab demo`` on the virtual clock, against real time
   (the protocol's own duration) and the target;
 * beside them, the parts batched for those rows against the loops they replaced, in the same
-  run: the simulated board's block encoder against the codec's printf loop, and the sperling
-  arm's closed-form motor runs against its per-step loop;
+  run: the simulated board's block encoder against the codec's printf loop, the host's block
+  decoder against the per-line decoder on the same bytes, the sperling arm's closed-form
+  motor runs against its per-step loop, and its spline table with the basis cached for a
+  repeated point set against the table without;
 * ``softlab --help`` against ``python -c "import typer, rich"``, and ``record --device
   sim://sperling-arm --duration 0.2`` (real clock) beyond its 0.2 s and the simulated board's
   0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 5 runs,
@@ -389,6 +391,7 @@ def calibrate_row(rows, folder: Path) -> None:
     row(rows, "calibrate -p sperling-cycles, virtual clock", took, "s",
         f"protocol {protocol_s:.0f} s", ratio, ">= 150x real time", ratio >= 150)
     motors_row(rows)
+    table_row(rows)
 
 
 def demo_row(rows, folder: Path) -> None:

@@ -484,17 +484,20 @@ def _parse_plain_decimals(text: bytes, commas: np.ndarray, count: int) -> np.nda
     # Now every field is -?D(.D)* with D a run of digits: one point at most, and few digits.
     fe = np.append(commas, len(u))                           # one past each field's last byte
     width = fe - np.concatenate([[0], commas + 1])
+    digits = text.replace(b".", b"")
     places = np.zeros(count, np.int64)
-    dots = np.flatnonzero(u == 46)
-    if len(dots):
-        field = np.searchsorted(commas, dots)
-        if (np.diff(field) == 0).any():                      # two points in one field
+    if len(digits) < len(text):
+        # each field's points: its width less its width without them (one at most)
+        bare = np.flatnonzero(np.frombuffer(digits, np.uint8) == 44)
+        dotted = width - np.diff(bare, prepend=-1, append=len(digits)) + 1
+        if dotted.max() > 1:
             return None
-        places[field] = fe[field] - dots - 1
-        width[field] -= 1
+        field = np.flatnonzero(dotted)
+        places[field] = fe[field] - np.flatnonzero(u == 46) - 1
+        width -= dotted
     if width.max() > _MAX_DIGITS:                            # (a '-' counted: stricter)
         return None
-    whole = np.fromstring(text.replace(b".", b""), dtype=np.int64, sep=",")
+    whole = np.fromstring(digits, dtype=np.int64, sep=",")
     if whole.size != count:
         return None
     value = whole / _POW10[places]      # exact over exact, rounded once; -x/y == -(x/y)
