@@ -19,8 +19,10 @@ and noisy: the ratio in one run is what counts):
 * ``calibrate -p sperling-cycles`` and ``softlab demo`` on the virtual clock, against real time
   (the protocol's own duration) and the target;
 * beside them, the parts batched for those rows against the loops they replaced, in the same
-  run: the simulated board's block encoder against the codec's printf loop, and the sperling
-  arm's closed-form motor runs against its per-step loop;
+  run: the simulated board's block encoder against the codec's printf loop, the host's block
+  decoder against the per-line decoder on the same bytes, the sperling arm's closed-form
+  motor runs against its per-step loop, and its spline table with the basis cached for a
+  repeated point set against the table without;
 * ``softlab --help`` against ``python -c "import typer, rich"``, and ``record --device
   sim://sperling-arm --duration 0.2`` (real clock) beyond its 0.2 s and the simulated board's
   0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 5 runs,
@@ -222,6 +224,7 @@ def record_rows(rows, folder: Path, seconds: float) -> None:
     row(rows, f"record sim://lvpcc-joint?clock=virtual, 500 Hz, {seconds:g} s", rate,
         "samples/s", "real time 500/s", rate / 500.0, ">= 100,000/s", rate >= 1e5)
     encoder_row(rows)
+    decoder_row(rows)
 
 
 def size_rows(rows, folder: Path, seconds: float) -> None:
@@ -267,6 +270,39 @@ def encoder_row(rows) -> None:
         "lines/s", f"codec loop {per['loop']:,.0f}/s", per["block"] / per["loop"], "", True)
 
 
+
+def decoder_row(rows) -> None:
+    """The host's block decoder (``codec.decode_block``) against the per-line decoder
+    (``codec.decode_lines``) on the same bytes: 20 blocks of the lvpcc joint's sample lines
+    as the link hands them over (500 lines, one second at 500 Hz, split from a bytearray),
+    best of 7 each, alternating."""
+    from softlab.device.codec import decode_block, decode_lines
+    from softlab.device.sim.board import encode_sample_lines
+    from softlab.device.sim.lvpcc_joint import LVPCCJoint
+    from softlab.rigs import load_rig
+
+    plant = LVPCCJoint(load_rig("lvpcc-joint"), np.random.default_rng(3))
+    times = 1.0 + np.arange(10_000) / 500.0
+    values = plant.outputs(times)
+    formats = [c.fmt for c in plant.wire_channels]
+    data = b"".join(encode_sample_lines(np.arange(10_000), np.round(times * 1e6).astype(
+        np.int64), values, formats))
+    lines = bytearray(data).split(b"\n")[:-1]
+    blocks = [lines[i:i + 500] for i in range(0, len(lines), 500)]
+    n = len(formats)
+    best = {}
+    for _ in range(7):
+        for name, decode in (("lines", decode_lines), ("block", decode_block)):
+            start = time.perf_counter()
+            for b in blocks:
+                decode(b, n, True)
+            best[name] = min(best.get(name, np.inf), time.perf_counter() - start)
+    per = {k: len(lines) / v for k, v in best.items()}
+    row(rows, "  its host's decoding of the lines, block decoder (23 channels)", per["block"],
+        "lines/s", f"per-line decoder {per['lines']:,.0f}/s", per["block"] / per["lines"], "",
+        True)
+
+
 def motors_row(rows) -> None:
     """The sperling arm's motors over one target move (the calibration's steps: the on-board
     P loop at 1 kHz, 500 Hz samples, 0.25 s blocks), closed-form runs against the per-step
@@ -290,6 +326,56 @@ def motors_row(rows) -> None:
         rate["_motor_travel"] / rate["_motor_travel_stepwise"], "", True)
 
 
+
+def table_row(rows) -> None:
+    """The sperling arm's spline table with its basis cached for a repeated point set
+    (``tables.last_call_cache`` on ``BicubicTable._basis``) against the table as the arm
+    uses it: the ``ev`` calls of a 4 s target move and release (0.25 s blocks, as the
+    calibration reads), captured, then replayed on both, best of 5 each, alternating; the
+    results compared to the bit."""
+    from softlab.device.sim import sperling_arm as sa
+    from softlab.device.sim import tables
+    from softlab.rigs import load_rig
+
+    calls = []
+    ev = sa.BicubicTable.ev
+
+    def capture(self, moment, force, which):
+        calls.append((np.array(moment, float).ravel(), np.array(force, float).ravel(),
+                      tuple(which)))
+        return ev(self, moment, force, which)
+
+    plant = sa.SperlingArm(load_rig("sperling-arm"), np.random.default_rng(0))
+    sa.BicubicTable.ev = capture        # in this process only, to capture the calls
+    try:
+        for target in (120.0, 0.0):
+            plant.targets([target] * 3)
+            for _ in range(16):     # the move, then a hold
+                plant.outputs(plant.t + np.arange(1, 126) / 500.0)
+    finally:
+        sa.BicubicTable.ev = ev
+
+    class Cached(sa.BicubicTable):
+        _basis = tables.last_call_cache(sa.BicubicTable._basis)
+
+    table = plant.mechanics.table
+    both = {"plain": table, "cached": Cached(table.tx[None], table.ty[None], table.c)}
+    repeats = sum(1 for a, b in zip(calls[:-1], calls[1:], strict=True)
+                  if a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes())
+    out, best = {}, {}
+    for _ in range(5):
+        for name, t in both.items():
+            start = time.perf_counter()
+            out[name] = [t.ev(m, f, w) for m, f, w in calls]
+            best[name] = min(best.get(name, np.inf), time.perf_counter() - start)
+    same = all(a.tobytes() == b.tobytes() for a, b in zip(out["plain"], out["cached"],
+                                                         strict=True))
+    row(rows, f"  its spline table, basis cached ({len(calls)} calls, {repeats} repeat the "
+        f"points before; bits {'equal' if same else 'DIFFER'})", len(calls) / best["cached"],
+        "calls/s", f"uncached {len(calls) / best['plain']:,.0f}/s",
+        best["plain"] / best["cached"], "", same)
+
+
 def calibrate_row(rows, folder: Path) -> None:
     out, session = folder / "cal.h5", folder / "cal-session.h5"
     took, _ = child([*SOFTLAB, "calibrate", "-p", "sperling-cycles", "--device",
@@ -305,6 +391,7 @@ def calibrate_row(rows, folder: Path) -> None:
     row(rows, "calibrate -p sperling-cycles, virtual clock", took, "s",
         f"protocol {protocol_s:.0f} s", ratio, ">= 150x real time", ratio >= 150)
     motors_row(rows)
+    table_row(rows)
 
 
 def demo_row(rows, folder: Path) -> None:
