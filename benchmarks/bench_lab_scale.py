@@ -19,10 +19,9 @@ and noisy: the ratio in one run is what counts):
 * ``calibrate -p sperling-cycles`` and ``softlab demo`` on the virtual clock, against real time
   (the protocol's own duration) and the target;
 * beside them, the parts batched for those rows against the loops they replaced, in the same
-  run: the simulated board's block encoder against the codec's printf loop, the host's block
-  decoder against the per-line decoder on the same bytes, the sperling arm's closed-form
-  motor runs against its per-step loop, and its spline table with the basis cached for a
-  repeated point set against the table without;
+  run: the simulated board's block encoder against the codec's printf loop, the sperling
+  arm's closed-form motor runs against its per-step loop, and its spline table with the
+  basis cached for a repeated point set against the table without;
 * ``softlab --help`` against ``python -c "import typer, rich"``, and ``record --device
   sim://sperling-arm --duration 0.2`` (real clock) beyond its 0.2 s and the simulated board's
   0.5 s boot, against ``python -c "import typer, rich, numpy, h5py"``: medians of 5 runs,
@@ -224,7 +223,6 @@ def record_rows(rows, folder: Path, seconds: float) -> None:
     row(rows, f"record sim://lvpcc-joint?clock=virtual, 500 Hz, {seconds:g} s", rate,
         "samples/s", "real time 500/s", rate / 500.0, ">= 100,000/s", rate >= 1e5)
     encoder_row(rows)
-    decoder_row(rows)
 
 
 def size_rows(rows, folder: Path, seconds: float) -> None:
@@ -268,39 +266,6 @@ def encoder_row(rows) -> None:
     per = {k: 500 / v for k, v in best.items()}
     row(rows, "  its board's sample lines, block encoder (23 channels)", per["block"],
         "lines/s", f"codec loop {per['loop']:,.0f}/s", per["block"] / per["loop"], "", True)
-
-
-
-def decoder_row(rows) -> None:
-    """The host's block decoder (``codec.decode_block``) against the per-line decoder
-    (``codec.decode_lines``) on the same bytes: 20 blocks of the lvpcc joint's sample lines
-    as the link hands them over (500 lines, one second at 500 Hz, split from a bytearray),
-    best of 7 each, alternating."""
-    from softlab.device.codec import decode_block, decode_lines
-    from softlab.device.sim.board import encode_sample_lines
-    from softlab.device.sim.lvpcc_joint import LVPCCJoint
-    from softlab.rigs import load_rig
-
-    plant = LVPCCJoint(load_rig("lvpcc-joint"), np.random.default_rng(3))
-    times = 1.0 + np.arange(10_000) / 500.0
-    values = plant.outputs(times)
-    formats = [c.fmt for c in plant.wire_channels]
-    data = b"".join(encode_sample_lines(np.arange(10_000), np.round(times * 1e6).astype(
-        np.int64), values, formats))
-    lines = bytearray(data).split(b"\n")[:-1]
-    blocks = [lines[i:i + 500] for i in range(0, len(lines), 500)]
-    n = len(formats)
-    best = {}
-    for _ in range(7):
-        for name, decode in (("lines", decode_lines), ("block", decode_block)):
-            start = time.perf_counter()
-            for b in blocks:
-                decode(b, n, True)
-            best[name] = min(best.get(name, np.inf), time.perf_counter() - start)
-    per = {k: len(lines) / v for k, v in best.items()}
-    row(rows, "  its host's decoding of the lines, block decoder (23 channels)", per["block"],
-        "lines/s", f"per-line decoder {per['lines']:,.0f}/s", per["block"] / per["lines"], "",
-        True)
 
 
 def motors_row(rows) -> None:

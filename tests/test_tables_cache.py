@@ -1,5 +1,5 @@
-"""tables.last_call_cache: the sperling arm's spline table with its basis cached for a repeated
-point set gives the uncached table's values to the bit."""
+"""tables.last_call_cache: the sperling arm's spline table, its basis cached for a repeated point
+set, gives the uncached table's values to the bit."""
 
 from __future__ import annotations
 
@@ -11,15 +11,20 @@ from softlab.device.sim import tables
 from softlab.rigs import load_rig
 
 
-class CachedTable(sa.BicubicTable):
-    _basis = tables.last_call_cache(sa.BicubicTable._basis)
+class PlainTable(sa.BicubicTable):
+    """The table without the cache its basis has (``last_call_cache``'s ``uncached``)."""
+    _basis = sa.BicubicTable._basis.uncached
 
 
 def _tables():
     data = tables.read_table(sa.TABLE_PATH, sa.table_key(*sa.mechanics_inputs(
         load_rig("sperling-arm"))))
-    return (sa.BicubicTable(data["tx"], data["ty"], data["c"]),
-            CachedTable(data["tx"], data["ty"], data["c"]))
+    return (PlainTable(data["tx"], data["ty"], data["c"]),
+            sa.BicubicTable(data["tx"], data["ty"], data["c"]))
+
+
+def test_the_arms_table_caches_its_basis():
+    assert sa.BicubicTable._basis.uncached is not sa.BicubicTable._basis
 
 
 def test_cached_basis_gives_the_same_bits_on_a_sequence_with_repeats():

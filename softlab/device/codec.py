@@ -12,8 +12,6 @@ their types and ranges. The simulated boards and the firmware implement the same
 from __future__ import annotations
 
 import binascii
-import itertools
-import operator
 import re
 import warnings
 from dataclasses import dataclass
@@ -264,28 +262,23 @@ def decode_lines(lines: list[bytes], n_channels: int, require_check: bool) -> De
             others.append(payload)
     if corrupt > len(bad_at):
         bad_at.append(len(samples))
-    return _tabulate(samples, n_fields, corrupt, others, bad_at)
-
-
-def _tabulate(samples: list[bytes], n_fields: int, corrupt: int, others: list[bytes],
-              bad_at, parsed: np.ndarray | None = None) -> DecodedStream:
-    """The checked sample payloads (without their ``D``) as a :class:`DecodedStream`;
-    ``bad_at``: for each line rejected so far, how many samples preceded it; ``parsed``: their
-    numbers when already parsed (``(n, n_fields)``), else parsed here."""
-    n_channels = n_fields - 2
     if not samples:
         empty = np.empty(0)
         return DecodedStream(empty.astype(np.int64), empty, np.empty((0, n_channels)),
                              corrupt, others, 0, corrupt)
-    if parsed is not None:  # the block decoder's table (plain decimals): checked per row
-        st = parsed[:, :2]
-        kept = ~(np.any(st < 0, axis=1) | np.any(st != np.floor(st), axis=1)
-                 | np.any(st >= COUNTER_WRAP, axis=1)) & np.all(plausible_values(parsed[:, 2:]),
-                                                                 axis=1)
-        table = parsed if kept.all() else parsed[kept]
-        corrupt += int(np.count_nonzero(~kept))
-    else:
-        table, kept, corrupt = _parse_table(samples, n_fields, corrupt)
+    try:
+        table = _parse_numbers(samples, n_fields)
+        kept = np.ones(len(samples), bool)
+    except ValueError:
+        good = []
+        kept = np.zeros(len(samples), bool)
+        for i, s in enumerate(samples):
+            try:
+                good.append(_parse_numbers([s], n_fields)[0])
+                kept[i] = True
+            except ValueError:
+                corrupt += 1
+        table = np.array(good).reshape(-1, n_fields)
     # Where each rejected line lies relative to the good samples (a malformed number is a
     # rejected line at its own position).
     positions = np.concatenate([np.asarray(bad_at, float), np.flatnonzero(~kept) + 0.5])
@@ -297,25 +290,6 @@ def _tabulate(samples: list[bytes], n_fields: int, corrupt: int, others: list[by
         lead, tail = 0, len(positions)
     return DecodedStream(table[:, 0].astype(np.int64), table[:, 1], table[:, 2:], corrupt, others,
                          lead, tail)
-
-
-
-def _parse_table(samples: list[bytes], n_fields: int, corrupt: int):
-    """The reference parse: all samples in one call, else one by one (a malformed one is
-    counted in ``corrupt`` and left out); returns (table, kept, corrupt)."""
-    try:
-        return _parse_numbers(samples, n_fields), np.ones(len(samples), bool), corrupt
-    except ValueError:
-        pass
-    good = []
-    kept = np.zeros(len(samples), bool)
-    for i, s in enumerate(samples):
-        try:
-            good.append(_parse_numbers([s], n_fields)[0])
-            kept[i] = True
-        except ValueError:
-            corrupt += 1
-    return np.array(good).reshape(-1, n_fields), kept, corrupt
 
 
 def _parse_numbers(samples: list[bytes], n_fields: int) -> np.ndarray:
@@ -363,146 +337,3 @@ def encode_samples(seq: np.ndarray, board_us: np.ndarray, values: np.ndarray,
         payload = (fmt % tuple(row)).encode("ascii")
         out.append(b"%s*%04X\n" % (payload, crc(payload, CRC_INIT)) if check else payload + b"\n")
     return out
-
-
-# --- the block decoder ----------------------------------------------------------------------
-#: Byte classes: 0-15 the value of an upper-case hex digit, else -1.
-_HEX_VALUE = np.full(256, -1, np.int64)
-_HEX_VALUE[np.frombuffer(b"0123456789ABCDEF", np.uint8)] = np.arange(16)
-#: The printable bytes but '*': an unchecked line with any other byte is bad.
-_PRINTABLE_NOT_STAR = bytes(b for b in range(32, 127) if b != ord("*"))
-#: Exact powers of ten (each a float equal to the integer).
-_POW10 = np.array([float(10**k) for k in range(23)])
-#: At most this many digits in a field parsed by the block decoder (< 2**53: exact integers).
-_MAX_DIGITS = 15
-
-
-def decode_block(lines: list[bytes], n_channels: int, require_check: bool) -> DecodedStream:
-    """:func:`decode_lines` for a whole block at once: the same result for every input.
-
-    The lines are joined into one buffer and classified with array operations (a trailing
-    ``\\r``, the ``*hhhh`` check against the lines' CRCs, computed by ``binascii`` in one
-    ``map``, the unchecked lines' characters, the field counts from the commas of the joined
-    samples); the numbers are parsed from the joined fields at once when every field is a
-    plain decimal (:func:`_parse_plain_decimals`), else by :func:`decode_lines`'s own parse.
-    :func:`decode_lines` stays the reference (tested against it on valid, corrupted and
-    random streams).
-    """
-    n = len(lines)
-    n_fields = n_channels + 2
-    lens = np.fromiter(map(len, lines), np.int64, n)
-    if n == 0 or not lens.any():
-        return decode_lines(lines, n_channels, require_check)
-    buf = np.frombuffer(b"".join(lines), np.uint8)
-    ends = np.cumsum(lens)
-    starts = ends - lens
-    has_cr = (lens > 0) & (buf[np.maximum(ends - 1, 0)] == 13)
-    length = lens - has_cr                                   # without the trailing '\r'
-    star = starts + length - 5
-    checked = (length >= 5) & (buf[np.maximum(star, 0)] == 42)
-    plen = np.where(checked, length - 5, length)             # the payload's length
-    ok = np.ones(n, bool)
-    if checked.any():
-        pick = np.flatnonzero(checked)
-        chosen = lines if len(pick) == n else [lines[i] for i in pick.tolist()]
-        payloads = map(operator.getitem, chosen, map(slice, plen[pick].tolist()))
-        crcs = np.fromiter(map(binascii.crc_hqx, payloads, itertools.repeat(CRC_INIT)),
-                           np.int64, len(pick))
-        nibbles = _HEX_VALUE[buf[(star[pick] + 1)[:, None] + np.arange(4)]]
-        ok[pick] = (nibbles >= 0).all(axis=1) & (nibbles @ (4096, 256, 16, 1) == crcs)
-    if not checked.all():
-        plain = ~checked
-        if require_check:
-            ok[plain] = False
-        else:
-            pick = np.flatnonzero(plain)
-            chosen = lines if len(pick) == n else [lines[i] for i in pick.tolist()]
-            left = map(operator.methodcaller("translate", None, _PRINTABLE_NOT_STAR), chosen)
-            # what is left is the bad bytes and a trailing '\r' (stripped before the check)
-            ok[pick] = np.fromiter(map(len, left), np.int64, len(pick)) == has_cr[pick]
-    first = buf[np.minimum(starts, len(buf) - 1)]
-    is_d = ok & (plen > 0) & (first == ord("D"))
-    samples = _payloads(lines, is_d, plen, n)
-    text = b",".join(samples)
-    commas = np.flatnonzero(np.frombuffer(text, np.uint8) == 44)
-    if not _fields_as_expected(commas, samples, n_fields):
-        # a sample with another number of fields (rare): count every line's commas
-        counts = np.fromiter(map(operator.methodcaller("count", b","), lines), np.int64, n)
-        ok &= ~is_d | (counts == n_fields - 1)
-        samples = _payloads(lines, is_d & ok, plen, n)
-        text = b",".join(samples)
-        commas = np.flatnonzero(np.frombuffer(text, np.uint8) == 44)
-    sample = is_d & ok
-    rejected = ~ok
-    other = ok & ~is_d & (plen > 0)
-    others = [lines[i][:p] for i, p in zip(np.flatnonzero(other).tolist(),
-                                            plen[other].tolist(), strict=True)]
-    before = np.cumsum(sample) - sample                      # samples before each line
-    bad_at = before[rejected]
-    corrupt = int(np.count_nonzero(rejected))
-    parsed = _parse_plain_decimals(text, commas, len(samples) * n_fields) if samples else None
-    if parsed is not None:
-        parsed = parsed.reshape(-1, n_fields)
-    return _tabulate(samples, n_fields, corrupt, others, bad_at, parsed)
-
-
-def _payloads(lines, which: np.ndarray, plen: np.ndarray, n: int) -> list:
-    """The payloads without their ``D`` of the lines ``which``."""
-    chosen = lines if which.all() else [lines[i] for i in np.flatnonzero(which).tolist()]
-    return list(map(operator.getitem, chosen, map(slice, itertools.repeat(1),
-                                                  plen[which].tolist())))
-
-
-def _fields_as_expected(commas: np.ndarray, samples: list, n_fields: int) -> bool:
-    """Whether each of the ``samples`` (joined by commas at ``commas``) has ``n_fields``
-    fields: as many commas in all, and the joining ones where they fall."""
-    k = len(samples)
-    if len(commas) != max(k * n_fields - 1, 0):
-        return False
-    if k < 2:
-        return True
-    joins = np.cumsum(np.fromiter(map(len, samples), np.int64, k) + 1)[:-1] - 1
-    return bool((commas[n_fields - 1::n_fields] == joins).all())
-
-
-def _parse_plain_decimals(text: bytes, commas: np.ndarray, count: int) -> np.ndarray | None:
-    """The ``count`` comma-separated fields of ``text`` (its commas at ``commas``) as floats
-    when every one is a plain decimal ``-?[0-9]+(.[0-9]+)?`` of at most :data:`_MAX_DIGITS`
-    digits; else None.
-
-    The digits without the point are parsed as integers (one numpy call), then divided by
-    ``10**places``: two exact floats, so the quotient is the correctly rounded decimal."""
-    if len(commas) != count - 1 or text.translate(None, b"0123456789.,-") or \
-            text[:1] in b",." or text[-1:] in b",.-":
-        return None                  # a byte no plain decimal holds, or one at an end
-    u = np.frombuffer(text, np.uint8)
-    other = u < 48                   # ',' '-' '.' (44, 45, 46); the digits are 48-57
-    pairs = np.flatnonzero(other[:-1] & other[1:])
-    if not ((u[pairs] == 44).all() and (u[pairs + 1] == 45).all()) or \
-            np.count_nonzero(u == 45) != len(pairs) + (u[0] == 45):
-        return None                  # two of them side by side (but ",-"), a '-' inside
-    # Now every field is -?D(.D)* with D a run of digits: one point at most, and few digits.
-    fe = np.append(commas, len(u))                           # one past each field's last byte
-    width = fe - np.concatenate([[0], commas + 1])
-    digits = text.replace(b".", b"")
-    places = np.zeros(count, np.int64)
-    if len(digits) < len(text):
-        # each field's points: its width less its width without them (one at most)
-        bare = np.flatnonzero(np.frombuffer(digits, np.uint8) == 44)
-        dotted = width - np.diff(bare, prepend=-1, append=len(digits)) + 1
-        if dotted.max() > 1:
-            return None
-        field = np.flatnonzero(dotted)
-        places[field] = fe[field] - np.flatnonzero(u == 46) - 1
-        width -= dotted
-    if width.max() > _MAX_DIGITS:                            # (a '-' counted: stricter)
-        return None
-    whole = np.fromstring(digits, dtype=np.int64, sep=",")
-    if whole.size != count:
-        return None
-    value = whole / _POW10[places]      # exact over exact, rounded once; -x/y == -(x/y)
-    zero = whole == 0
-    if b"-0" in text and zero.any():    # "-0.00": -0.0, as strtod reads it
-        fs = np.concatenate([[0], commas + 1])
-        value[zero & (u[fs] == 45)] = -0.0
-    return value

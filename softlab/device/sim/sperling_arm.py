@@ -211,6 +211,10 @@ class BicubicTable:
         self._rows = (px.tolist(), py.tolist())
         self._cl = self.c.tolist()
 
+    # The statics evaluate the same point set several times in a row (the tip and the
+    # sensors' lengths at one set of tensions, a solve's last residual): 79 % of a
+    # calibration's basis calls repeat the previous one (docs/performance.md).
+    @tables.last_call_cache
     def _basis(self, x, y):
         """Cubic B-spline values (2, n, 4) at x and y (n,) and each span's first index (2, n)."""
         arg = np.minimum(np.maximum(np.stack([x, y]), self._lo), self._hi)        # (2, n)
