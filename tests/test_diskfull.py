@@ -59,11 +59,13 @@ def test_the_file_size_limit_ends_the_recording_cleanly(tmp_path):
 
 
 def test_a_full_tmpfs_ends_the_recording_cleanly(tmp_path):
-    """A real ENOSPC on a 3 MB tmpfs (needs mount permission: CI runs as root)."""
+    """A real ENOSPC on a 2 MiB tmpfs (needs mount permission: CI runs as root). The whole
+    recording takes ~3.5 MB uncompressed (its blocks as tmpfs allocates them ~3 MB: a 3 MiB
+    tmpfs let it through once under load, the compressed copy at close then failing quietly)."""
     mnt = tmp_path / "mnt"
     mnt.mkdir()
     try:
-        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)],
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)],
                        check=True, capture_output=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         pytest.skip("mounting a tmpfs is not permitted here")
