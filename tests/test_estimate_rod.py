@@ -1,11 +1,12 @@
 """The ``rod`` estimator on the lvpcc-joint: loads in N from the rig's stiffness against the
 simulator's own loads, gravity from the rig file, bad rigs, and ``softlab estimate --model rod``
 end to end on the shipped replay. The estimator's accuracy tests run on both solvers (the
-numpy path and, where numba imports, the compiled kernel)."""
+numpy path here and, where numba imports, on the compiled kernel in tests/models/test_rod.py:
+``make test`` hands whole files to its workers and each worker that runs a numba case pays the
+kernel's compile, so every numba case lives in that one file)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 
@@ -41,13 +42,14 @@ H, R = G["length_m"], G["sensor_offset_m"]
 P1, P2 = G["sensor1_fraction_ratio"], G["sensor2_fraction_ratio"]
 MARKERS = np.array(G["marker_positions_m"])
 JOINT_REPLAY = REPLAYS / "lvpcc-joint-configs.h5"
-KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
-    importlib.util.find_spec("numba") is None, reason="numba not installed"))]
+#: The numpy path here; the same tests on the compiled kernel: tests/models/test_rod.py
+#: (test_the_estimator_on_the_compiled_kernel), whose worker compiles it once for both files.
+KERNELS = ["numpy"]
 
 
 @pytest.fixture(params=KERNELS)
 def kernel(request, monkeypatch):
-    """The rod solved by the numpy path, or by the compiled kernel (forced: small batches)."""
+    """The rod solved by the numpy path (tests/models/test_rod.py: by the compiled kernel)."""
     monkeypatch.setattr(rod, "KERNEL", request.param)
     return request.param
 

@@ -371,3 +371,17 @@ def test_numba_is_imported_only_for_a_batch_worth_compiling(kernel):
                           timeout=120, env={"SOFTLAB_ROD_KERNEL": "auto", "PATH": ""})
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["False", "False", "False", str(HAS_NUMBA)]
+
+
+@pytest.mark.parametrize("kernel", [KERNELS[1]], indirect=True)
+@pytest.mark.parametrize("case", ["test_the_joint_senses_its_own_tip_force_in_newtons",
+                                  "test_held_configurations_with_the_rigs_noise_model",
+                                  "test_non_finite_readings_are_flagged"])
+def test_the_estimator_on_the_compiled_kernel(kernel, case):
+    """tests/test_estimate_rod.py's accuracy tests (run there on the numpy path) on the
+    compiled kernel, here: each worker of ``make test`` gets whole files, and each that runs a
+    numba case pays the kernel's compile (~7 s of CPU), so every numba case is in this file."""
+    from .. import test_estimate_rod
+
+    assert rod.KERNEL == "numba"
+    getattr(test_estimate_rod, case)()
