@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 
 #: Options the test appends per command (the first word or two), durations only: seconds to
-#: record, settle, hold or babble, and the sizes a duration is made of (cycles, trials, pushes).
+#: record, settle, hold, sweep or babble, and the sizes a duration is made of (cycles, trials,
+#: pushes, poses).
 SHORT: dict[str, list[str]] = {
     "record": ["--duration", "2"],
     "calibrate -p sperling-cycles": ["--cycles", "2", "--steps", "4", "--settle", "1.5",
@@ -41,9 +42,11 @@ SHORT: dict[str, list[str]] = {
                                        "--set", "rest_s=0.5"],
     "record-protocol": ["--configurations", "3", "--hold", "0.3"],
     "generalize": ["--duration", "5", "--repeats", "1"],
-    "record-contact": ["--trials", "1"],
+    "record-contact": ["--trials", "1", "--sweep-duration", "10", "--settle", "0.5",
+                       "--reference", "0.5", "--hold", "1.2", "--after", "0.9"],
     "detect-contact": ["--pushes", "2"],
     "control": ["--duration", "1.5"],
+    "steer": ["--steps", "8", "--dwell", "0.25"],
 }
 
 
