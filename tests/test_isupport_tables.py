@@ -101,8 +101,13 @@ def test_generalization_protocol_scores_both_ways(tmp_path, cli):
     res = cli("generalize", spec, "--material",
               "rig", "-o", tmp_path / "gen", "-d", SIM, "--test-device",
               "sim://isupport?seed=4&clock=virtual", "--repeats", "1", "--duration", "4",
-              "--json")
+              "--set", "isupport-pattern2.rest_s=0.25", "--json")
     assert res.code == 0, res
+    # --set PATTERN.KEY=VALUE wins over the file's [overrides.PATTERN], for that pattern only
+    for name, rest_s in (("test1-pattern1", SHORT_HOLDS["rest_s"]), ("test2-pattern2", 0.25)):
+        with h5py.File(tmp_path / "gen" / f"{name}.h5") as f:
+            params = json.loads(f.attrs["protocol_params"])
+        assert params["rest_s"] == rest_s and params["holds_s"] == SHORT_HOLDS["holds_s"]
     data = json.loads(res.out)
     assert data["calibrate_session"].endswith("calibrate-pattern1.h5")
     own, cross = data["own_calibration"], data["calibrated_on_first"]
@@ -116,3 +121,12 @@ def test_generalization_protocol_scores_both_ways(tmp_path, cli):
                    'test_on = ["isupport-pattern3"]\n')
     assert_one_line_error(cli("generalize", bad, "--material", "rig", "-o", tmp_path / "g2"),
                           2, "not an I-Support pattern")
+    for sets, words in (
+            (["isupport-pattern3.rest_s=1"], "'isupport-pattern3' is not an I-Support pattern"),
+            (["isupport-pattern1.nope=1"], "unknown parameter 'nope' for protocol "
+             "'isupport-pattern1'"),
+            (["test_on=['isupport-pattern1']", "isupport-pattern2.rest_s=1"],
+             "this test records no isupport-pattern2")):
+        assert_one_line_error(cli("generalize", "isupport-generalization", "--material", "rig",
+                                  "-o", tmp_path / "g3", "-d", SIM,
+                                  *[w for s in sets for w in ("--set", s)]), 2, words)

@@ -93,15 +93,31 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Maselli et al. Table III: calibrate on one pattern, test on others (new strips).
 
+        --set PATTERN.KEY=VALUE sets one pattern's parameter in this test (over the file's
+        overrides table of that pattern), e.g. --set isupport-pattern1.holds_s=0.5,1,0.5.
+
         Example: softlab generalize isupport-generalization --material
         material.h5 -o gen/ --test-device "sim://isupport?seed=4"
         """
         from softlab.commands.ui import err, out
+        from softlab.errors import BadInput
+        from softlab.protocols.calibrate import PATTERNS, load_generalization
         from softlab.protocols.calibrate import generalize as run
-        from softlab.protocols.calibrate import load_generalization
 
-        spec = load_generalization(protocol, {**protocol_sets(sets), **(named or {})})
+        given = protocol_sets(sets)
         extra: dict[str, dict] = {}
+        for key in [k for k in given if "." in k]:  # PATTERN.KEY: one pattern's parameter
+            name, _, param = key.partition(".")
+            if name not in PATTERNS:
+                raise BadInput(f"--set {key}: '{name}' is not an I-Support pattern "
+                               f"({', '.join(PATTERNS)})")
+            extra.setdefault(name, {})[param] = given.pop(key)
+        spec = load_generalization(protocol, {**given, **(named or {})})
+        unused = sorted(set(extra) - {spec.calibrate_on, *spec.test_on})
+        if unused:
+            raise BadInput(f"--set {unused[0]}.KEY: this test records no {unused[0]} "
+                           f"(calibrate_on {spec.calibrate_on}, test_on "
+                           f"{', '.join(spec.test_on)})")
         for name in (spec.calibrate_on, *spec.test_on):
             if repeats is not None and name != "isupport-babbling":
                 extra.setdefault(name, {})["repeats"] = repeats
