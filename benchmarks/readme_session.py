@@ -28,8 +28,9 @@ ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 
 #: Options the test appends per command (the first word or two), durations only: seconds to
-#: record, settle, hold, sweep or babble, and the sizes a duration is made of (cycles, trials,
-#: pushes, poses).
+#: record, settle, hold, sweep or babble, and the sizes a duration is made of (cycles, levels,
+#: trials, pushes, poses; the contact campaign at 3 of its 5 pressures, the lowest, middle and
+#: highest).
 SHORT: dict[str, list[str]] = {
     "record": ["--duration", "2"],
     "calibrate -p sperling-cycles": ["--cycles", "2", "--steps", "4", "--settle", "1.5",
@@ -46,8 +47,9 @@ SHORT: dict[str, list[str]] = {
                    "--set", "isupport-pattern1.rest_s=0.5",
                    "--set", "isupport-pattern2.holds_s=[0.5, 1.0, 0.5]",
                    "--set", "isupport-pattern2.rest_s=0.5"],
-    "record-contact": ["--trials", "1", "--sweep-duration", "10", "--settle", "0.5",
-                       "--reference", "0.5", "--hold", "1.2", "--after", "0.9"],
+    "record-contact": ["--trials", "1", "--pressures", "6894.757,13789.514,20684.271",
+                       "--sweep-duration", "10", "--settle", "0.5", "--reference", "0.5",
+                       "--hold", "1.2", "--after", "0.9"],
     "detect-contact": ["--pushes", "2"],
     "control": ["--duration", "1.5"],
     "steer": ["--steps", "8", "--dwell", "0.25"],
