@@ -28,7 +28,9 @@ ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 
 #: Options the test appends per command (the first word or two), durations only: seconds to
-#: record, settle, hold or babble, and the sizes a duration is made of (cycles, trials, pushes).
+#: record, settle, hold, sweep or babble, and the sizes a duration is made of (cycles, levels,
+#: trials, pushes, poses; the contact campaign at 3 of its 5 pressures, the lowest, middle and
+#: highest).
 SHORT: dict[str, list[str]] = {
     "record": ["--duration", "2"],
     "calibrate -p sperling-cycles": ["--cycles", "2", "--steps", "4", "--settle", "1.5",
@@ -40,10 +42,17 @@ SHORT: dict[str, list[str]] = {
     "calibrate -p isupport-pattern2": ["--set", "repeats=1", "--set", "holds_s=[0.5, 1.0, 0.5]",
                                        "--set", "rest_s=0.5"],
     "record-protocol": ["--configurations", "3", "--hold", "0.3"],
-    "generalize": ["--duration", "5", "--repeats", "1"],
-    "record-contact": ["--trials", "1"],
+    "generalize": ["--duration", "5", "--repeats", "1",
+                   "--set", "isupport-pattern1.holds_s=[0.5, 1.0, 0.5]",
+                   "--set", "isupport-pattern1.rest_s=0.5",
+                   "--set", "isupport-pattern2.holds_s=[0.5, 1.0, 0.5]",
+                   "--set", "isupport-pattern2.rest_s=0.5"],
+    "record-contact": ["--trials", "1", "--pressures", "6894.757,13789.514,20684.271",
+                       "--sweep-duration", "10", "--settle", "0.5", "--reference", "0.5",
+                       "--hold", "1.2", "--after", "0.9"],
     "detect-contact": ["--pushes", "2"],
     "control": ["--duration", "1.5"],
+    "steer": ["--steps", "8", "--dwell", "0.25"],
 }
 
 
