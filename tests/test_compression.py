@@ -226,3 +226,22 @@ def test_sigkill_while_compressing_leaves_the_whole_uncompressed_run(tmp_path):
         seq = r.stream(columns=["seq"])["seq"]
         assert r.file["samples/t"].compression is None
     np.testing.assert_array_equal(seq, np.arange(2000))
+
+
+def test_the_console_says_when_a_session_was_kept_uncompressed(tmp_path, monkeypatch, cli):
+    """The record keeps every sample either way; a copy that failed is said in one warning
+    line, and a compressed session gets none."""
+    args = ("record", "-d", "sim://sperling-arm?clock=virtual", "--duration", "0.5")
+    fine = cli(*args, "-o", tmp_path / "fine.h5")
+    assert fine.code == 0 and "uncompressed" not in fine.err
+
+    def broken(src, dst, setting, threads=None):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(store, "compress_copy", broken)
+    kept = cli(*args, "-o", tmp_path / "kept.h5")
+    assert kept.code == 0, kept
+    warning = [line for line in kept.err.splitlines() if "kept uncompressed" in line]
+    assert len(warning) == 1 and warning[0].startswith("warning"), kept.err
+    with SessionReader(tmp_path / "kept.h5") as r:
+        assert r.complete and r.file["samples/t"].compression is None

@@ -675,6 +675,30 @@ def print_result(result, output: Path) -> None:
                   f"time(s), the longest {max(gaps):.2f} s (SIGSTOP, suspend, overload): "
                   "samples around it may be late or lost; the session's events say when",
                   soft_wrap=True)
+    if _kept_uncompressed(output):
+        err.print("[yellow]warning[/yellow]: the session was kept uncompressed (its compressed "
+                  "copy at close could not be made: a full disk?); every sample is in it",
+                  soft_wrap=True)
+
+
+def _kept_uncompressed(output: Path) -> bool:
+    """Whether compression at close was on but the file's samples are stored unfiltered (the
+    store keeps the uncompressed file when its compressed copy fails)."""
+    try:
+        import h5py
+
+        from softlab import store
+
+        if store.COMPRESSION is None:
+            return False
+        with h5py.File(output, "r", locking=False) as f:
+            group = f.get("samples")
+            if group is None or not len(group):
+                return False
+            ds = group[next(iter(group))]
+            return ds.chunks is not None and ds.id.get_create_plist().get_nfilters() == 0
+    except Exception:  # noqa: BLE001 - a summary line never fails a run
+        return False
 
 
 def _gap_alerts(output: Path) -> list[float]:
