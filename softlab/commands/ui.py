@@ -685,18 +685,13 @@ def _kept_uncompressed(output: Path) -> bool:
     """Whether compression at close was on but the file's samples are stored unfiltered (the
     store keeps the uncompressed file when its compressed copy fails)."""
     try:
-        import h5py
-
         from softlab import store
 
         if store.COMPRESSION is None:
             return False
-        with h5py.File(output, "r", locking=False) as f:
-            group = f.get("samples")
-            if group is None or not len(group):
-                return False
-            ds = group[next(iter(group))]
-            return ds.chunks is not None and ds.id.get_create_plist().get_nfilters() == 0
+        with store.SessionReader(output) as reader:
+            t = reader.file["samples"].get("t")
+            return t is not None and t.chunks is not None and t.compression is None
     except Exception:  # noqa: BLE001 - a summary line never fails a run
         return False
 
