@@ -38,6 +38,19 @@ def _cos_sin(x):
 
 
 @njit(**_OPTS)
+def _rk4_stage(st, a, mid, b, fa, fm, fb, dt):
+    """RK4 stage ``st`` of a step from ``a`` to ``b``: (where it is evaluated, the flexibility
+    there, its weight in the step, the step to the next stage's state)."""
+    if st == 0:
+        return a, fa, dt / 6.0, 0.5 * dt
+    if st == 1:
+        return mid, fm, dt / 3.0, 0.5 * dt
+    if st == 2:
+        return mid, fm, dt / 3.0, dt
+    return b, fb, dt / 6.0, 0.0
+
+
+@njit(**_OPTS)
 def _shoot1(k0, fx, fy, qx, qy, grid, slot, flex, sens, psi_out, jac_out):
     """RK4 of (psi, k) and, with ``sens``, d(psi, k)/du of one sample (rod._shoot_block's
     equations); psi at the wanted nodes into ``psi_out`` (W,), J into ``jac_out`` (W, 3).
@@ -91,26 +104,7 @@ def _shoot1(k0, fx, fy, qx, qy, grid, slot, flex, sens, psi_out, jac_out):
         sc1 = c1
         sc2 = c2
         for st in range(4):
-            if st == 0:
-                sig = a
-                f = fa
-                w_acc = dt / 6.0
-                w_next = 0.5 * dt
-            elif st == 1:
-                sig = mid
-                f = fm
-                w_acc = dt / 3.0
-                w_next = 0.5 * dt
-            elif st == 2:
-                sig = mid
-                f = fm
-                w_acc = dt / 3.0
-                w_next = dt
-            else:
-                sig = b
-                f = fb
-                w_acc = dt / 6.0
-                w_next = 0.0
+            sig, f, w_acc, w_next = _rk4_stage(st, a, mid, b, fa, fm, fb, dt)
             cs, sn = _cos_sin(sp)
             rest = 1.0 - sig
             gx = fx + qx * rest
@@ -375,26 +369,7 @@ def backbone(lo, hi, u, q, grid, wanted, flex, out):
             sp = p
             sk = k
             for st in range(4):
-                if st == 0:
-                    sig = a
-                    f = fa
-                    w_acc = dt / 6.0
-                    w_next = 0.5 * dt
-                elif st == 1:
-                    sig = mid
-                    f = fm
-                    w_acc = dt / 3.0
-                    w_next = 0.5 * dt
-                elif st == 2:
-                    sig = mid
-                    f = fm
-                    w_acc = dt / 3.0
-                    w_next = dt
-                else:
-                    sig = b
-                    f = fb
-                    w_acc = dt / 6.0
-                    w_next = 0.0
+                sig, f, w_acc, w_next = _rk4_stage(st, a, mid, b, fa, fm, fb, dt)
                 cs, sn = _cos_sin(sp)
                 rest = 1.0 - sig
                 dp = f * sk
