@@ -29,6 +29,27 @@ SLOW_FILES_FIRST = (
 )
 
 
+def build_firmware() -> str:
+    """Build the firmware and its emulator harness (cached by make) and return the build's
+    output; one build at a time in firmware/build, whatever runs beside (pytest-xdist
+    workers). Skips where the toolchain is missing."""
+    import fcntl
+
+    from softlab.device.avr import BUILD_DIR, missing_toolchain
+
+    missing = missing_toolchain()
+    if missing:
+        pytest.skip(f"firmware toolchain missing: {', '.join(missing)} "
+                    "(install them, or run `make toolchain` as root)")
+    BUILD_DIR.mkdir(parents=True, exist_ok=True)
+    with open(BUILD_DIR / ".build-lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        done = subprocess.run(["make", "-C", str(ROOT / "firmware"), "all"],
+                              capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return done.stdout + done.stderr
+
+
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: else as found

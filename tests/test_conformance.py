@@ -30,7 +30,6 @@ no figure compared here by more than a small part of its tolerance (see each tes
 from __future__ import annotations
 
 import contextlib
-import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -43,6 +42,8 @@ from softlab.protocols import calibrate as pc
 from softlab.protocols import move as mv
 from softlab.protocols import record as rec
 from softlab.store import SessionReader
+
+from .conftest import build_firmware
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="the emulated board needs Linux pseudo-terminals")
@@ -66,20 +67,7 @@ COUNTS = ["count1", "count2", "count3"]
 @pytest.fixture(scope="module")
 def build():
     """The firmware and the harness (cached by make), one build at a time."""
-    import fcntl
-
-    from softlab.device.avr import BUILD_DIR, missing_toolchain
-
-    missing = missing_toolchain()
-    if missing:
-        pytest.skip(f"firmware toolchain missing: {', '.join(missing)} "
-                    "(install them, or run `make toolchain` as root)")
-    BUILD_DIR.mkdir(parents=True, exist_ok=True)
-    with open(BUILD_DIR / ".build-lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        done = subprocess.run(["make", "-C", str(ROOT / "firmware"), "all"],
-                              capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout + done.stderr
+    return build_firmware()
 
 
 @contextlib.contextmanager

@@ -25,6 +25,8 @@ import pytest
 from softlab.device.codec import encode_line
 from softlab.errors import ProtocolError
 
+from .conftest import build_firmware
+
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="the emulated board needs Linux pseudo-terminals")
 
@@ -38,21 +40,7 @@ TRUTH = ["tip_x", "tip_y", "tip_z", "sensor_length1", "sensor_length2", "sensor_
 def build():
     """Build the firmware and the harness (cached by make); the build's output. One build at a
     time in firmware/build, whatever runs beside this module (pytest-xdist workers)."""
-    import fcntl
-
-    from softlab.device.avr import BUILD_DIR, missing_toolchain
-
-    missing = missing_toolchain()
-    if missing:
-        pytest.skip(f"firmware toolchain missing: {', '.join(missing)} "
-                    "(install them, or run `make toolchain` as root)")
-    BUILD_DIR.mkdir(parents=True, exist_ok=True)
-    with open(BUILD_DIR / ".build-lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        done = subprocess.run(["make", "-C", str(ROOT / "firmware"), "all"],
-                              capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout + done.stderr
-    return done.stdout + done.stderr
+    return build_firmware()
 
 
 @pytest.fixture(scope="module")
