@@ -35,8 +35,8 @@ Child processes run with ``PYTHONDONTWRITEBYTECODE`` unset (a user's install cac
 ``--quick``: 100,000 samples and shorter recordings (a smoke run, not the issue's figures);
 ``--only size,startup``: only those rows; ``--before DIR``: the estimate, start-up and demo
 rows also run the softlab tree in DIR (``PYTHONPATH``), taking turns with this one, for a
-before/after in the same run (the estimate: two turns each, and this tree with a block's
-models two at a time, ``SOFTLAB_ESTIMATE_THREADS=2``, a third command in the turns). Those
+before/after in the same run (the estimate: three turns each, and this tree with the models one
+after the other, ``SOFTLAB_ESTIMATE_THREADS=1``, a third command in the turns). Those
 rows also give each command's CPU time (user + system, the children's resource usage): on a
 loaded machine the wall time is mostly the load.
 """
@@ -159,14 +159,14 @@ def estimate_rows(rows, folder: Path, samples: int) -> None:
         child([sys.executable, "-c", "import numpy as np; from softlab.models import rod; "
                "rod.KERNEL = 'numba'; rod.estimate(np.full(40, 0.18), np.full(40, 0.18), "
                "np.zeros(40), 0.25, 0.1, 0.75, 0.75)"], cwd=folder, env=BEFORE)
-    # This tree, the models one after the other (the default) and two at a time, and with
-    # --before the tree before, taking turns (the medians of two each); from the folder, not
+    # This tree, the models on threads (the default) and one after the other, and with
+    # --before the tree before, taking turns (the medians of three each); from the folder, not
     # the checkout (python -m would find the checkout's softlab before PYTHONPATH's).
-    turns = {"after": ({}, ROOT), "two": ({"SOFTLAB_ESTIMATE_THREADS": "2"}, ROOT)}
+    turns = {"after": ({}, ROOT), "serial": ({"SOFTLAB_ESTIMATE_THREADS": "1"}, ROOT)}
     if BEFORE:
         turns["before"] = (BEFORE, folder)
     got: dict[str, list] = {k: [] for k in turns}
-    for _ in range(2 if BEFORE else 1):
+    for _ in range(3):     # medians of three: a 2-core VM moves 20 % between runs
         for key, (env, cwd) in turns.items():
             t, p = child(command, cwd=cwd, env=env)
             got[key].append((t, LAST_CPU["s"], p))
@@ -182,13 +182,13 @@ def estimate_rows(rows, folder: Path, samples: int) -> None:
         True)
     row(rows, "  its peak memory", peak, "MB", "target 500 MB", peak / 500.0, "<= 500 MB",
         peak <= 500.0)
-    two = med("two", 0)
-    row(rows, "  a block's models two at a time (SOFTLAB_ESTIMATE_THREADS=2)", two, "s",
-        f"default {took:.1f} s", two / took, "", True)
-    row(rows, "  its CPU time", med("two", 1), "s", f"default {cpu:.1f} s", med("two", 1) / cpu,
-        "", True)
-    row(rows, "  its peak memory", med("two", 2), "MB", f"default {peak:.0f} MB",
-        med("two", 2) / peak, "", True)
+    one = med("serial", 0)
+    row(rows, "  the models one after the other, no pipeline (SOFTLAB_ESTIMATE_THREADS=1)", one,
+        "s", f"default {took:.1f} s", one / took, "", True)
+    row(rows, "  its CPU time", med("serial", 1), "s", f"default {cpu:.1f} s",
+        med("serial", 1) / cpu, "", True)
+    row(rows, "  its peak memory", med("serial", 2), "MB", f"default {peak:.0f} MB",
+        med("serial", 2) / peak, "", True)
     if BEFORE:
         was, was_cpu, was_peak = med("before", 0), med("before", 1), med("before", 2)
         row(rows, "  the tree before (--before, taking turns)", was, "s", f"this tree {took:.1f} s",

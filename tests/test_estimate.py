@@ -301,7 +301,8 @@ def test_registry_lists_the_new_estimator():
 
 def test_estimate_by_blocks_with_the_models_at_once_is_the_whole_files_figures(monkeypatch):
     # The loaded joint's replay in blocks of 64 samples: the models estimated one after the
-    # other and two at a time (threads) give the same report to the bit; and the block-by-block
+    # other and on threads (the next block's estimates running while one is scored) give the
+    # same report to the bit; and the block-by-block
     # scoring (running sums, the streaming quantiles, the true tip's span) gives the one-block
     # run's figures: the medians, 95th percentiles and maxima exactly, the means, RMSEs and
     # NRMSEs (over the tip's span, by blocks) to the summation order. (The rod is left out of
@@ -311,15 +312,16 @@ def test_estimate_by_blocks_with_the_models_at_once_is_the_whole_files_figures(m
     from .conftest import REPLAYS
 
     replay = REPLAYS / "lvpcc-joint-configs.h5"
-    monkeypatch.setattr(est_mod, "_cores", lambda: 2)
+    monkeypatch.setattr(est_mod, "thread_budget", lambda: 2)
     reports = {}
-    for rows, threads in ((64, 1), (64, 2), (1 << 20, 1)):
+    for rows, threads in ((64, 1), (64, 2), (64, 0), (1 << 20, 1)):   # 0: one per core
         monkeypatch.setattr(est_mod, "BLOCK_ROWS", rows)
         monkeypatch.setattr(est_mod, "MODEL_THREADS", threads)
         reports[rows, threads] = est_mod.estimate_session(replay, "all").to_json()
     blocks, together, whole = reports[64, 1], reports[64, 2], reports[1 << 20, 1]
     assert blocks["samples"] > 4 * 64
-    assert together == blocks
+    assert together == blocks == reports[64, 0]
+    assert [s["model"] for s in blocks["skipped"]] == ["discs"]   # (found on a pool's thread)
     for got, want in zip(blocks["models"], whole["models"], strict=True):
         assert got["model"] == want["model"]
         if got["model"] == "rod":

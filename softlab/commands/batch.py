@@ -93,8 +93,12 @@ def run_files(func: Callable[..., dict], paths: Sequence[Path], *, jobs: int | N
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    from softlab.numerics.threads import limit_threads, usable_cores
+
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    share = max(1, usable_cores() // workers)    # each worker's threads: its share of the cores
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=limit_threads,
+                             initargs=(share,)) as pool:
         futures = {pool.submit(_run_one, func, str(p), kwargs): i for i, p in enumerate(paths)}
         for future in as_completed(futures):
             finished(futures[future], future.result())

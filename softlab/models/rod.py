@@ -118,6 +118,7 @@ from typing import NamedTuple
 import numpy as np
 
 from softlab.models.cc import _cos_sin
+from softlab.numerics.threads import thread_budget
 
 __all__ = [
     "RESIDUAL",
@@ -518,12 +519,9 @@ def expect(total) -> None:
 
 
 def _threads(n):
-    """Threads worth starting for a compiled batch of n samples (the kernel releases the GIL)."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:     # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, n // KERNEL_BLOCK))
+    """Threads worth starting for a compiled batch of n samples (the kernel releases the GIL;
+    one in a thread that runs beside others: :func:`softlab.numerics.threads.thread_budget`)."""
+    return max(1, min(thread_budget(), n // KERNEL_BLOCK))
 
 
 _pool = None              # the threads of compiled batches, started on first use

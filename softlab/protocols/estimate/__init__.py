@@ -37,6 +37,7 @@ from softlab.estimators._rig import tracked_points
 from softlab.estimators._rig import truth_points as rig_truth_points
 from softlab.formats.json_values import json_safe
 from softlab.numerics import metrics
+from softlab.numerics.threads import limit_threads, thread_budget
 from softlab.protocols.estimate.configurations import configuration_errors
 from softlab.protocols.estimate.output import PARAM_UNITS, _OutputWriter
 from softlab.protocols.session import phase_windows
@@ -49,14 +50,15 @@ BLOCK_ROWS = 1 << 14
 READ_BLOCKS = 4
 #: Samples kept per model for the overlay plot of a recording without configurations.
 PLOT_SAMPLES = 6
-#: Threads estimating a block's models at once (at most the cores; 1, the default: one model
-#: after the other). Each model's estimate of a block depends on that block alone, and the
-#: blocks are scored model by model in order once all are in, so the results are the same
-#: either way; the models whose last block took longest start first (the rod, then the others
-#: beside it). Two cost ~10 % more CPU and ~55 MB more memory on a million samples, and gained
-#: no wall time on the shared machine where it was measured (docs/performance.md, round 4).
-#: The environment's ``SOFTLAB_ESTIMATE_THREADS`` sets it for a process.
-MODEL_THREADS = int(os.environ.get("SOFTLAB_ESTIMATE_THREADS", "1"))
+#: Threads estimating the models (0, the default: one per core; 1: one model after the other,
+#: in the calling thread; never more than :func:`softlab.numerics.threads.thread_budget`).
+#: With threads, every model's estimate of the next block runs while
+#: the calling thread scores the block before it (the models whose last block took longest
+#: start first: the rod, then the others beside it). Each model's estimate of a block depends
+#: on that block alone, and the blocks are scored model by model in order, so the report is
+#: the same to the bit either way. The environment's ``SOFTLAB_ESTIMATE_THREADS`` sets it for
+#: a process (docs/performance.md, round 6: a million samples on two cores).
+MODEL_THREADS = int(os.environ.get("SOFTLAB_ESTIMATE_THREADS", "0"))
 
 
 @dataclass
@@ -261,7 +263,10 @@ class _ModelRun:
         self.evaluated = 0
         self.err_max = -np.inf
 
-    def add(self, lo, hi, est: Estimate, truth_block, tip_block, labels_block, evaluate_block):
+    def add(self, lo, hi, est: Estimate, truth_block, tip_block, labels_block, evaluate_block,
+            errors=None):
+        """Score one block's estimate; ``errors``: its tracked points' errors if already
+        computed (``metrics.point_errors`` of the points and ``truth_block``)."""
         _check_estimate(est, hi - lo)
         if self.first is None:
             self.first = est
@@ -299,7 +304,8 @@ class _ModelRun:
             self.tip_sq += np.where(ok, diff * diff, 0.0).sum(axis=0)
             self.tip_count += ok.sum(axis=0)
         if self.scored and est.point_names == self.first.point_names:
-            errors = metrics.point_errors(est.points, truth_block)
+            if errors is None:
+                errors = metrics.point_errors(est.points, truth_block)
             if self.errors is not None:
                 self.errors[lo:hi] = errors
             chosen = errors if every else errors[evaluate_block]
@@ -451,7 +457,6 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
         cal.prepare(samples)
     has_truth = bool(truth_names)
     picks = np.unique(np.linspace(0, n - 1, min(PLOT_SAMPLES, n)).round().astype(np.int64))
-    # Which models apply: each estimator checks the rig (and the channels) on the first block.
     results: dict[str, ModelResult] = {}
     runs: list[_ModelRun] = []
     writer = _OutputWriter(input_path, output, calibration, force) if output is not None else None
@@ -460,23 +465,44 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
     try:
         # The output filter (Maselli et al.'s 0.5 Hz step 3) is zero phase: one block, all samples.
         block_rows = n if output_filter_hz else BLOCK_ROWS
-        first = rows(0, min(n, block_rows))
+        funcs = {}
         for name in names:
             func = get(name)
             if output_filter_hz:
                 from softlab.numerics.isupport import filtered_estimator
 
                 func = filtered_estimator(func, times, output_filter_hz)
+            funcs[name] = func
+        pool = _model_pool(len(names)) if n > block_rows else None
+
+        def estimated(name, block, lo, hi, truth_block=None, point_names=None):
+            """A model's estimate of rows lo:hi and, where it gives the tracked points, their
+            errors against the truth (computed where the estimate ran: on a pool's thread)."""
+            start = time.perf_counter()
+            est = funcs[name](rig, block, cal.view(lo, hi) if cal else None)
+            took[name] = time.perf_counter() - start
+            errors = None
+            if truth_block is not None and est.points is not None \
+                    and est.point_names == point_names and np.shape(est.points) == np.shape(
+                        truth_block):
+                errors = metrics.point_errors(est.points, truth_block)
+            return est, errors
+
+        # Which models apply: each estimator checks the rig (and the channels) on the first
+        # block (at once on the pool's threads, the rod's kernel loading beside the others).
+        first = rows(0, min(n, block_rows))
+        firsts = {name: pool.submit(estimated, name, first, 0, len(first["t"]))
+                  for name in names} if pool is not None else {}
+        for name in names:
             try:
-                start = time.perf_counter()
-                est = func(rig, first, cal.view(0, len(first["t"])) if cal else None)
-                took[name] = time.perf_counter() - start
+                est, _ = (firsts[name].result() if name in firsts else
+                          estimated(name, first, 0, len(first["t"])))
             except BadInput as exc:
                 if model != "all":
                     raise
                 results[name] = ModelResult(name, skipped=str(exc))
                 continue
-            run = _ModelRun(name, func, n, count, has_truth, picks, writer,
+            run = _ModelRun(name, funcs[name], n, count, has_truth, picks, writer,
                             int(np.count_nonzero(evaluate)), keep_errors=plot_dir is not None)
             run.pending = est
             runs.append(run)
@@ -498,50 +524,65 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
         truth_ahead = _ReadAhead(lambda lo, hi: _truth(reader, truth_names, lo, hi), n)
         # the true tip's span over the evaluated samples (per axis), as the blocks go
         tip_max, tip_min, tip_seen = np.full(3, -np.inf), np.full(3, np.inf), False
-        pool = _model_pool(len(runs)) if n > block_rows else None
 
-        def estimated(run, block, lo, hi):
-            start = time.perf_counter()
-            est = run.func(rig, block, cal.view(lo, hi) if cal else None)
-            took[run.name] = time.perf_counter() - start
-            return est
+        def truth_of(lo, hi):
+            """The block's truth (its columns, tracked points and tip), its share of the
+            truth's window sums and picks and of the tip's span taken, in block order."""
+            nonlocal tip_max, tip_min, tip_seen
+            if not has_truth:
+                return None, None, None
+            truth = truth_ahead(lo, hi)
+            tip_block = None
+            if tip_name:
+                tip_block = (tip_truth[lo:hi] if tip_truth is not None else
+                             rig_truth_points(rig, [tip_name], truth, 0, hi - lo)[:, 0])
+                chosen = tip_block[evaluate[lo:hi]]
+                finite = np.isfinite(chosen)
+                if finite.any():
+                    tip_seen = True
+                    tip_max = np.maximum(tip_max, np.where(finite, chosen, -np.inf).max(0))
+                    tip_min = np.minimum(tip_min, np.where(finite, chosen, np.inf).min(0))
+            truth_block = rig_truth_points(rig, point_names, truth, 0, hi - lo)
+            if count:
+                metrics.window_sums(truth_block, labels[lo:hi], count,
+                                    into=(truth_sums, truth_hits))
+            inside = (picks >= lo) & (picks < hi)
+            truth_picked[inside] = truth_block[picks[inside] - lo]
+            return truth, truth_block, tip_block
 
+        def submit(lo):
+            """The block at ``lo``: its truth, and every model's estimate started on the pool's
+            threads (the models whose last block took longest first)."""
+            hi = min(n, lo + block_rows)
+            block = rows(lo, hi)
+            truths = truth_of(lo, hi)
+            jobs = {run.name: pool.submit(estimated, run.name, block, lo, hi, truths[1],
+                                          point_names)
+                    for run in sorted(runs, key=lambda r: -took[r.name])}
+            return truths, jobs
+
+        coming: dict[int, tuple] = {}   # the next block, estimated while one is scored
         for lo in range(0, n, block_rows):  # blocks of samples, every model on each
             hi = min(n, lo + block_rows)
-            block = first if lo == 0 else rows(lo, hi)
-            pending = {}
-            if lo > 0 and pool is not None:   # the models at once, while the truth is read
-                for run in sorted(runs, key=lambda r: -took[r.name]):
-                    pending[run.name] = pool.submit(estimated, run, block, lo, hi)
-            truth_block = tip_block = None
-            if has_truth:
-                truth = truth_ahead(lo, hi)
-                if tip_name:
-                    tip_block = (tip_truth[lo:hi] if tip_truth is not None else
-                                 rig_truth_points(rig, [tip_name], truth, 0, hi - lo)[:, 0])
-                    chosen = tip_block[evaluate[lo:hi]]
-                    finite = np.isfinite(chosen)
-                    if finite.any():
-                        tip_seen = True
-                        tip_max = np.maximum(tip_max, np.where(finite, chosen, -np.inf).max(0))
-                        tip_min = np.minimum(tip_min, np.where(finite, chosen, np.inf).min(0))
-                truth_block = rig_truth_points(rig, point_names, truth, 0, hi - lo)
-                if count:
-                    metrics.window_sums(truth_block, labels[lo:hi], count,
-                                        into=(truth_sums, truth_hits))
-                inside = (picks >= lo) & (picks < hi)
-                truth_picked[inside] = truth_block[picks[inside] - lo]
+            if lo in coming:
+                (truth, truth_block, tip_block), jobs = coming.pop(lo)
+            else:
+                (truth, truth_block, tip_block), jobs = truth_of(lo, hi), {}
+            if pool is not None and hi < n:
+                coming[hi] = submit(hi)
+            block = first if lo == 0 or jobs else rows(lo, hi)
             for run in runs:
+                errors = None
                 if lo == 0:
                     est = run.pending
-                elif run.name in pending:
-                    est = pending[run.name].result()
+                elif run.name in jobs:
+                    est, errors = jobs[run.name].result()
                 else:
-                    est = run.func(rig, block, cal.view(lo, hi) if cal else None)
+                    est, errors = estimated(run.name, block, lo, hi, truth_block, point_names)
                 run.pending = None
                 tb = truth_block if est.point_names == point_names or truth_block is None \
                     else rig_truth_points(rig, est.point_names, truth, 0, hi - lo)
-                run.add(lo, hi, est, tb, tip_block, labels[lo:hi], evaluate[lo:hi])
+                run.add(lo, hi, est, tb, tip_block, labels[lo:hi], evaluate[lo:hi], errors)
         tip_span = tip_max - tip_min if tip_seen else None
         truth_windows = None
         if truth_sums is not None:
@@ -580,19 +621,16 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
     return report
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:      # not on Linux
-        return os.cpu_count() or 1
-
-
 def _model_pool(count: int):
-    """Threads for a block's models (:data:`MODEL_THREADS`, at most the cores and the models),
-    or None for one after the other."""
-    threads = min(MODEL_THREADS, _cores(), count)
-    return ThreadPoolExecutor(threads, thread_name_prefix="softlab-estimate") \
-        if threads > 1 else None
+    """Threads for the models (:data:`MODEL_THREADS`, at most the models and the threads this
+    thread may start: the cores, or a ``--jobs`` worker's share), or None for one after the
+    other."""
+    budget = thread_budget()
+    threads = min(MODEL_THREADS or budget, budget, count)
+    if threads <= 1:
+        return None
+    return ThreadPoolExecutor(threads, thread_name_prefix="softlab-estimate",
+                              initializer=limit_threads)    # each model on its own core
 
 
 def _length_rmse(result, truth) -> dict[str, float]:
