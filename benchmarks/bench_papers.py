@@ -112,6 +112,12 @@ def render(groups) -> str:
 
 
 def main(argv: list[str]) -> int:
+    known = sorted(p.stem for p in PAPERS.glob("seed*.py"))
+    unknown = [a for a in argv if a not in known]
+    if unknown:     # (--help among them) a misspelt paper would print an empty table
+        print(f"usage: python benchmarks/bench_papers.py [{' '.join(known)}]\n"
+              f"not a paper here: {', '.join(unknown)}", file=sys.stderr)
+        return 2
     groups = load_rows(argv)
     print(render(groups))
     print("\n" + ", ".join(f"{name}: {took:.0f} s" for name, _, took in groups))
