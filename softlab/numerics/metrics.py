@@ -33,6 +33,8 @@ import numpy as np
 
 __all__ = [
     "ConfigurationErrors",
+    "add_window_sums",
+    "block_window_sums",
     "configuration_labels",
     "curve_distances",
     "error_summary",
@@ -358,14 +360,27 @@ def window_sums(values, labels, count, into=None):
         With ``into``: those arrays, the block added.
     """
     values = np.asarray(values, dtype=float)
-    labels = np.asarray(labels)
     shape = (count,) + values.shape[1:]
+    part = block_window_sums(values, labels, count)
+    if into is not None:
+        return add_window_sums(into, part)
+    full_sums, full_hits = np.zeros(shape), np.zeros(shape)
+    if part is not None:
+        add_window_sums((full_sums, full_hits), part)
+    return full_sums, full_hits
+
+
+def block_window_sums(values, labels, count):
+    """A block's share of :func:`window_sums`: ``(first, sums, hits)`` over the rows of the
+    configurations ``first`` to ``first + len(sums) - 1`` that the block's labels touch, or
+    None when it has no sample of any (:func:`add_window_sums` adds it to running sums; it can
+    be made where the block's values are, e.g. on another thread)."""
+    values = np.asarray(values, dtype=float)
+    labels = np.asarray(labels)
     width = int(np.prod(values.shape[1:], dtype=int))
     keep = labels >= 0
     if count <= 0 or not keep.any():
-        if into is not None:
-            return into
-        return np.zeros(shape), np.zeros(shape)
+        return None
     flat = values.reshape(len(values), -1)
     lab = labels
     if not keep.all():
@@ -393,14 +408,17 @@ def window_sums(values, labels, count, into=None):
             sums[:, j] += np.bincount(lab, weights=clean[:, j], minlength=span)[:span]
             hits[:, j] += np.bincount(lab, weights=ok[:, j], minlength=span)[:span]
     part = (span,) + values.shape[1:]
-    if into is not None:
-        into[0][first:first + span] += sums.reshape(part)
-        into[1][first:first + span] += hits.reshape(part)
-        return into
-    full_sums, full_hits = np.zeros((count, width)), np.zeros((count, width))
-    full_sums[first:first + span] = sums
-    full_hits[first:first + span] = hits
-    return full_sums.reshape(shape), full_hits.reshape(shape)
+    return first, sums.reshape(part), hits.reshape(part)
+
+
+def add_window_sums(into, part):
+    """Add a block's :func:`block_window_sums` (None: nothing) to ``into`` = (sums, hits), in
+    place; returns ``into``."""
+    if part is not None:
+        first, sums, hits = part
+        into[0][first:first + len(sums)] += sums
+        into[1][first:first + len(hits)] += hits
+    return into
 
 
 def window_average(values, labels, count=None):

@@ -264,9 +264,11 @@ class _ModelRun:
         self.err_max = -np.inf
 
     def add(self, lo, hi, est: Estimate, truth_block, tip_block, labels_block, evaluate_block,
-            errors=None):
-        """Score one block's estimate; ``errors``: its tracked points' errors if already
-        computed (``metrics.point_errors`` of the points and ``truth_block``)."""
+            scored=None):
+        """Score one block's estimate; ``scored``: its tracked points' errors and window sums
+        if already computed (``metrics.point_errors`` of the points and ``truth_block``,
+        ``metrics.block_window_sums`` of the points)."""
+        errors, part = scored if scored is not None else (None, None)
         _check_estimate(est, hi - lo)
         if self.first is None:
             self.first = est
@@ -323,8 +325,9 @@ class _ModelRun:
                 if ok.any():
                     self.err_max = max(self.err_max, float(chosen[ok].max()))
             if self.count:
-                metrics.window_sums(est.points, labels_block, self.count,
-                                    into=(self.sums, self.hits))
+                if scored is None:
+                    part = metrics.block_window_sums(est.points, labels_block, self.count)
+                metrics.add_window_sums((self.sums, self.hits), part)
             inside = (self.picks >= lo) & (self.picks < hi)
             self.picked[inside] = est.points[self.picks[inside] - lo]
         if self.writer is not None:
@@ -477,16 +480,19 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
 
         def estimated(name, block, lo, hi, truth_block=None, point_names=None):
             """A model's estimate of rows lo:hi and, where it gives the tracked points, their
-            errors against the truth (computed where the estimate ran: on a pool's thread)."""
+            errors against the truth and their window sums (computed where the estimate ran:
+            on a pool's thread)."""
             start = time.perf_counter()
             est = funcs[name](rig, block, cal.view(lo, hi) if cal else None)
             took[name] = time.perf_counter() - start
-            errors = None
+            scored = None      # the block's scoring that needs nothing but the block
             if truth_block is not None and est.points is not None \
                     and est.point_names == point_names and np.shape(est.points) == np.shape(
                         truth_block):
-                errors = metrics.point_errors(est.points, truth_block)
-            return est, errors
+                scored = (metrics.point_errors(est.points, truth_block),
+                          metrics.block_window_sums(est.points, labels[lo:hi], count)
+                          if count else None)
+            return est, scored
 
         # Which models apply: each estimator checks the rig (and the channels) on the first
         # block (at once on the pool's threads, the rod's kernel loading beside the others).
@@ -572,17 +578,17 @@ def _estimate(reader, input_path, names, model, output, force, calibration, plot
                 coming[hi] = submit(hi)
             block = first if lo == 0 or jobs else rows(lo, hi)
             for run in runs:
-                errors = None
+                scored = None
                 if lo == 0:
                     est = run.pending
                 elif run.name in jobs:
-                    est, errors = jobs[run.name].result()
+                    est, scored = jobs[run.name].result()
                 else:
-                    est, errors = estimated(run.name, block, lo, hi, truth_block, point_names)
+                    est, scored = estimated(run.name, block, lo, hi, truth_block, point_names)
                 run.pending = None
                 tb = truth_block if est.point_names == point_names or truth_block is None \
                     else rig_truth_points(rig, est.point_names, truth, 0, hi - lo)
-                run.add(lo, hi, est, tb, tip_block, labels[lo:hi], evaluate[lo:hi], errors)
+                run.add(lo, hi, est, tb, tip_block, labels[lo:hi], evaluate[lo:hi], scored)
         tip_span = tip_max - tip_min if tip_seen else None
         truth_windows = None
         if truth_sums is not None:
