@@ -20,10 +20,19 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, PathLike):
         return str(value)
     if hasattr(value, "tolist") and not isinstance(value, str | bytes):  # numpy
+        kind = getattr(getattr(value, "dtype", None), "kind", "")
+        if kind and (kind in "iub" or (kind == "f" and _all_finite(value))):
+            return value.tolist()      # nothing to clean: no walk over every element
         return json_safe(value.tolist())
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def _all_finite(array) -> bool:
+    import numpy as np  # (an array was given: numpy is imported already)
+
+    return bool(np.isfinite(array).all())
 
 
 __all__ = ["json_safe"]
