@@ -224,3 +224,13 @@ def test_a_second_recorder_process_with_force_leaves_the_first_intact(tmp_path, 
         seq = r.stream(columns=["seq"])["seq"]
     assert s["exit_status"] == "interrupted" and s["samples"] == len(seq) > 100
     np.testing.assert_array_equal(np.diff(seq), 1)
+
+
+def test_a_file_name_prints_as_it_is(tmp_path, cli):
+    # rich would turn ":smile:" into an emoji and "[bold]" into a style: the line must name the
+    # file that was written, character for character.
+    name = "run:smile:[bold]x.h5"
+    result = cli("record", "--device", VSIM, "--duration", "0.05", "-o", str(tmp_path / name))
+    assert result.code == 0, result.err
+    assert (tmp_path / name).exists()
+    assert name in (result.out + result.err).replace("\n", "")

@@ -75,8 +75,8 @@ class _Console(Console):
         return super().print(*objects, **kwargs)
 
 
-out = _Console()
-err = _Console(stderr=True)
+out = _Console(emoji=False)   # a name like "run:smile:.h5" prints as it is
+err = _Console(stderr=True, emoji=False)
 
 
 # --- the output streams ---------------------------------------------------------------------
