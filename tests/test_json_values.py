@@ -18,3 +18,7 @@ def test_numpy_and_non_finite_values_become_plain_json():
                    "h": ["x", "y"], "i": [[None], [1.0]]}
     assert type(out["b"][0]) is int and type(out["e"][0][0]) is float
     json.dumps(out, allow_nan=False)      # strict JSON
+    # plain Python lists: kept as they are only where every value is a finite number
+    assert json_safe([1.0, float("inf"), 2]) == [1.0, None, 2]
+    assert json_safe([True, 1, 2.5, -0.0]) == [True, 1, 2.5, -0.0]
+    assert json_safe((1, 2)) == [1, 2] and type(json_safe((1, 2))) is list

@@ -16,6 +16,8 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, dict):
         return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
+        if all(type(v) is int or (type(v) is float and v - v == 0.0) for v in value):
+            return list(value)         # plain finite numbers (a column already cleaned)
         return [json_safe(v) for v in value]
     if isinstance(value, PathLike):
         return str(value)
