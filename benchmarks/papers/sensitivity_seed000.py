@@ -205,20 +205,9 @@ def plant_geometry(end1_mm=0.0, end2_mm=0.0, radius_percent=0.0):
 
 def paper_equations(M1, M2, alpha, h, r, P1, P2):
     """Pt (fraction of h), alpha1, alpha2 by the paper's eqs (1)-(3) as printed, unclipped."""
-    a = alpha
-    A1 = P2 * (M1 - P1 * h + P1 * a * r)
-    B1 = (h - M2 - P1 * h - P2 * h - a * r + M1 * P2 + M2 * P1 + P1 * a * r + P2 * a * r)
-    A2 = (P1 * h**2 - M1 * h + M1 * M2 + P1 * a**2 * r**2 + M1 * P2 * h - M2 * P1 * h
-          + M1 * a * r - P1 * P2 * h**2 + M2 * P1 * a * r - 2 * P1 * a * h * r
-          + P1 * P2 * a * h * r)
-    B2 = (h * r - M2 * r - a * r**2 + M1 * P2 * r + M2 * P1 * r - P1 * h * r - P2 * h * r
-          + P1 * a * r**2 + P2 * a * r**2)
-    A3 = -(P1 * h**2 - M1 * h + a**2 * r**2 + M1 * M2 - P2 * a**2 * r**2 + M1 * P2 * h
-           - M2 * P1 * h + M1 * a * r + M2 * a * r - a * h * r - P1 * P2 * h**2
-           - M1 * P2 * r * a - P1 * a * h * r + P2 * a * h * r + P1 * P2 * a * h * r)
-    B3 = B2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return A1 / B1, A2 / B2, A3 / B3
+    from softlab.models import lvpcc
+
+    return lvpcc.paper_equations(M1, M2, alpha, h, r, P1, P2)
 
 
 def check_paper_equations() -> dict[str, float]:

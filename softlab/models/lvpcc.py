@@ -71,6 +71,7 @@ __all__ = [
     "LVPCCEstimate",
     "sensor_lengths",
     "estimate",
+    "paper_equations",
     "heading",
     "backbone",
 ]
@@ -265,6 +266,30 @@ def estimate(M1, M2, alpha, h, r, P1, P2, singular_tol=1e-9, boundary_tol=1e-9):
     flags |= np.where(finite, 0, INVALID)
     nan = np.where(finite, 0.0, np.nan)
     return LVPCCEstimate(Pt + nan, alpha1 + nan, alpha2 + nan, flags)
+
+
+def paper_equations(M1, M2, alpha, h, r, P1, P2):
+    """``(Pt / h, alpha1, alpha2)`` by Sorensen & Killpack's eqs (1)-(3) as printed, unclipped,
+    with no single-arc fallback: the reference :func:`estimate`'s factored form is checked
+    against (``tests/models/test_lvpcc.py``) and the base-error study's "the paper's equations"
+    rows (``benchmarks/papers/sensitivity_seed000.py``).
+
+    ``P2`` is the equations' symbol: they are exact with it read as M2's attachment point from
+    the base (``1 - P2`` of this module), wrong read as M2's length fraction (the sentence's).
+    """
+    a = alpha
+    A1 = P2 * (M1 - P1 * h + P1 * a * r)
+    B1 = (h - M2 - P1 * h - P2 * h - a * r + M1 * P2 + M2 * P1 + P1 * a * r + P2 * a * r)
+    A2 = (P1 * h**2 - M1 * h + M1 * M2 + P1 * a**2 * r**2 + M1 * P2 * h - M2 * P1 * h
+          + M1 * a * r - P1 * P2 * h**2 + M2 * P1 * a * r - 2 * P1 * a * h * r
+          + P1 * P2 * a * h * r)
+    B2 = (h * r - M2 * r - a * r**2 + M1 * P2 * r + M2 * P1 * r - P1 * h * r - P2 * h * r
+          + P1 * a * r**2 + P2 * a * r**2)
+    A3 = -(P1 * h**2 - M1 * h + a**2 * r**2 + M1 * M2 - P2 * a**2 * r**2 + M1 * P2 * h
+           - M2 * P1 * h + M1 * a * r + M2 * a * r - a * h * r - P1 * P2 * h**2
+           - M1 * P2 * r * a - P1 * a * h * r + P2 * a * h * r + P1 * P2 * a * h * r)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return A1 / B1, A2 / B2, A3 / B2
 
 
 def backbone(Pt, alpha1, alpha2, h, fractions):

@@ -166,33 +166,17 @@ def test_paper_equations_with_reinterpreted_p2_agree():
     P1, P2 = 0.7, 0.6
     Pt, alpha1, alpha2 = _random_joint(rng, 200, (1 - P2) * H * 1.02, P1 * H * 0.98, 1.0)
     M1, M2, a = lvpcc.sensor_lengths(Pt, alpha1, alpha2, H, R, P1, P2)
-    p1, p2, h, r = P1, 1 - P2, H, R  # the paper's P2: M2's attachment point from the base
-    # fmt: off
-    A1 = p2 * (M1 - p1 * h + p1 * a * r)
-    B1 = h - M2 - p1 * h - p2 * h - a * r + M1 * p2 + M2 * p1 + p1 * a * r + p2 * a * r
-    A2 = (p1 * h**2 - M1 * h + M1 * M2 + p1 * a**2 * r**2 + M1 * p2 * h - M2 * p1 * h
-          + M1 * a * r - p1 * p2 * h**2 + M2 * p1 * a * r - 2 * p1 * a * h * r
-          + p1 * p2 * a * h * r)
-    B2 = (h * r - M2 * r - a * r**2 + M1 * p2 * r + M2 * p1 * r - p1 * h * r - p2 * h * r
-          + p1 * a * r**2 + p2 * a * r**2)
-    A3 = -(p1 * h**2 - M1 * h + a**2 * r**2 + M1 * M2 - p2 * a**2 * r**2 + M1 * p2 * h
-           - M2 * p1 * h + M1 * a * r + M2 * a * r - a * h * r - p1 * p2 * h**2
-           - M1 * p2 * r * a - p1 * a * h * r + p2 * a * h * r + p1 * p2 * a * h * r)
-    # fmt: on
+    # the paper's P2: M2's attachment point from the base
+    pt, a1, a2 = lvpcc.paper_equations(M1, M2, a, H, R, P1, 1 - P2)
     est = lvpcc.estimate(M1, M2, a, H, R, P1, P2)
     kink = np.abs(alpha1 / Pt - alpha2 / (H - Pt)) * H
     good = kink > 1e-2
-    np.testing.assert_allclose((A1 / B1 * h)[good], est.Pt[good], atol=1e-10)
-    np.testing.assert_allclose((A2 / B2)[good], est.alpha1[good], atol=1e-9)
-    np.testing.assert_allclose((A3 / B2)[good], est.alpha2[good], atol=1e-9)
+    np.testing.assert_allclose((pt * H)[good], est.Pt[good], atol=1e-10)
+    np.testing.assert_allclose(a1[good], est.alpha1[good], atol=1e-9)
+    np.testing.assert_allclose(a2[good], est.alpha2[good], atol=1e-9)
     # Read literally (P2 = M2's straight-length fraction) the printed equations are wrong.
-    q2 = P2
-    literal = (
-        q2
-        * (M1 - p1 * h + p1 * a * r)
-        / (h - M2 - p1 * h - q2 * h - a * r + M1 * q2 + M2 * p1 + p1 * a * r + q2 * a * r)
-    )
-    assert np.max(np.abs(literal * h - Pt)) > 1e-3
+    literal, _, _ = lvpcc.paper_equations(M1, M2, a, H, R, P1, P2)
+    assert np.max(np.abs(literal * H - Pt)) > 1e-3
 
 
 def test_broadcasting_and_validation():
