@@ -32,6 +32,7 @@ TOP_LEVEL = {
     "plots": "all matplotlib output (PNG figures)",
     "formats": "file formats above the store (calibration files, contact models, CSV/MAT)",
     "store": "the session file (HDF5) and atomic whole-file outputs; the only h5py user",
+    "paths": "the output rule and the inputs a command reads, without HDF5 (store re-exports)",
     "device": "devices: link, codec, serial, simulators, replay, emulated firmware",
     "trackers": "trackers beside the board (sim, NatNet, ...) and tracker files (C3D, CSV)",
     "numerics": "pure computation on arrays (fits, features, classifiers, PI law, metrics)",
