@@ -8,13 +8,13 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.table import Table
 
 from softlab.commands.ui import (
     DeviceOpt,
     LiveDisplay,
     RigOpt,
     SetOption,
+    Table,
     TrackerOpt,
     err,
     finish_run,
@@ -274,8 +274,8 @@ def record(
     Example: softlab record --device sim://sperling-arm --duration 60 --rate 200 -o run1.h5
     """
     from softlab.device import open_device
+    from softlab.paths import check_output
     from softlab.protocols import record as rec
-    from softlab.store import SessionReader, check_output
 
     given = {**protocol_sets(sets), **(named or {})}
     values = rec.parameters(given)
@@ -290,7 +290,10 @@ def record(
         from softlab.formats.calibration import load_calibration
 
         cal = load_calibration(calibration)
-    with open_device(device, rig, wire_log=not no_wire, tracker=tracker) as dev:
+    # The store (h5py) is imported while the board boots: a board that resets on opening
+    # takes its boot delay anyway (the simulated one 0.5 s, an Arduino's bootloader ~1-2 s).
+    with open_device(device, rig, wire_log=not no_wire, tracker=tracker,
+                     while_booting=_import_store) as dev:
         display = LiveDisplay(err, duration, f"recording {dev.rig.name}",
                               channels=dev.info.channels)
         with display:
@@ -298,9 +301,15 @@ def record(
                                 subscribers=[display], calibration=cal)
     print_result(result, output)
     if as_json:
+        from softlab.store import SessionReader
+
         with SessionReader(output) as reader:
             print(json.dumps(reader.summary(), indent=2))
     finish_run(result)
+
+
+def _import_store() -> None:
+    import softlab.store  # noqa: F401
 
 
 def demo(

@@ -22,6 +22,7 @@ the sensor noise, default 1), ``unit`` (which physical arm: fixes the sensors' c
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from urllib.parse import parse_qs, unquote, urlsplit
 
 from softlab.device.base import Device, SampleBatch, WireDevice, rig_has_pusher
@@ -88,11 +89,17 @@ def _options(url: str, query: str, schema: dict[str, Param]) -> dict:
 
 
 def open_device(url: str | None = None, rig: str | Rig | None = None,
-                wire_log: bool = True, tracker: str | None = None) -> Device:
+                wire_log: bool = True, tracker: str | None = None,
+                while_booting: Callable[[], object] | None = None) -> Device:
     """Open the device a URL names, identify it, and check it against ``rig``; with
     ``tracker`` (a tracker URL, :mod:`softlab.trackers`) also open that tracker beside it, for
-    the device's rig (``device.tracker``, closed with the device)."""
-    device = _open_board(url, rig, wire_log)
+    the device's rig (``device.tracker``, closed with the device).
+
+    ``while_booting``: the caller's own preparations (importing what the run needs), called
+    once while a board that resets on opening boots (after the port opens, before its banner
+    is awaited: the wait then hides them), else once the device is open. If it raises, the
+    device is closed and the error goes on."""
+    device = _open_board(url, rig, wire_log, while_booting)
     if tracker:
         from softlab.trackers import open_tracker
 
@@ -112,7 +119,27 @@ def split_url(url: str, what: str):
         raise BadInput(f"{what} URL '{url}' is malformed: {exc}") from None
 
 
-def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Device:
+def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool,
+                while_booting: Callable[[], object] | None = None) -> Device:
+    """The device of ``url``, opened, ``while_booting`` called once (:func:`open_device`)."""
+    called = []
+
+    def hook() -> None:
+        called.append(True)
+        while_booting()
+
+    device = _open_url(url, rig, wire_log, hook if while_booting is not None else None)
+    if while_booting is not None and not called:
+        try:
+            while_booting()     # a device that did not call it (no board booting): now
+        except BaseException:
+            device.close()
+            raise
+    return device
+
+
+def _open_url(url: str | None, rig: str | Rig | None, wire_log: bool,
+              while_booting: Callable[[], object] | None) -> Device:
     url = url or DEFAULT_DEVICE
     rig_obj = load_rig(rig) if isinstance(rig, str | os.PathLike) else rig
     parts = split_url(url, "device")
@@ -135,7 +162,7 @@ def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Devic
                                          opts.get("reset", "banner")))
         transport = SimTransport(board, clock=opts.get("clock", "real"))
         return WireDevice(url, transport, rig_obj or sim_rig, wire_log, kind="sim",
-                          can_push=rig_has_pusher(rig_obj or sim_rig)).open()
+                          can_push=rig_has_pusher(rig_obj or sim_rig)).open(while_booting)
     if scheme == "csv":
         from softlab.device.csvboard import open_csv
 
@@ -158,7 +185,7 @@ def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Devic
             with SessionReader(path) as reader:
                 stored = reader.rig()
             return WireDevice(url, transport, rig_obj or stored, wire_log, kind="replay",
-                              source_file=path).open()
+                              source_file=path).open(while_booting)
         device = ReplayDevice(url, path, opts.get("clock", "real"), opts.get("speed", 1.0))
         if rig_obj is not None and rig_obj.name != device.rig.name:
             raise BadInput(f"--rig '{rig_obj.name}' does not match the recording's rig "
@@ -168,14 +195,14 @@ def _open_board(url: str | None, rig: str | Rig | None, wire_log: bool) -> Devic
         from softlab.device.serial import SerialTransport
 
         transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else DEFAULT_BAUDRATE)
-        return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open()
+        return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open(while_booting)
     if scheme and len(scheme) > 1:
         raise BadInput(f"unknown device URL scheme '{scheme}://' in '{url}' (use sim://RIG, "
                        "replay://FILE.h5, avr://RIG, a serial port path or a pyserial URL)")
     from softlab.device.serial import SerialTransport
 
     transport = SerialTransport(url, rig_obj.serial.baudrate if rig_obj else DEFAULT_BAUDRATE)
-    return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open()
+    return WireDevice(url, transport, rig_obj, wire_log, kind="serial").open(while_booting)
 
 
 __all__ = ["Device", "SampleBatch", "WireDevice", "open_device", "DEFAULT_DEVICE"]

@@ -9,6 +9,7 @@ session file.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -202,10 +203,13 @@ class WireDevice(Device):
         self._held: SampleBatch | None = None     # samples before a reset, not yet handed over
 
     # --- opening ----------------------------------------------------------------------------
-    def open(self) -> WireDevice:
-        """Identify the board and set it up; on any failure the port is closed again."""
+    def open(self, while_booting: Callable[[], object] | None = None) -> WireDevice:
+        """Identify the board and set it up; on any failure the port is closed again.
+
+        ``while_booting``: called once before the board's banner is awaited (a board that
+        resets on opening boots meanwhile), else before it is asked who it is."""
         try:
-            return self._open()
+            return self._open(while_booting)
         except BaseException:
             self._closed = True
             try:
@@ -214,12 +218,14 @@ class WireDevice(Device):
                 pass
             raise
 
-    def _open(self) -> WireDevice:
+    def _open(self, while_booting: Callable[[], object] | None = None) -> WireDevice:
         serial = self._rig.serial if self._rig is not None else None
         banner_timeout = serial.banner_timeout_s if serial else 3.0
         reply_timeout = serial.reply_timeout_s if serial else 0.5
         self.reply_timeout = reply_timeout
         info = None
+        if while_booting is not None:
+            while_booting()
         payload = self.link.wait_reply((b"I",), banner_timeout) if (
             serial is None or serial.reset_on_open) else None
         if payload is None:
