@@ -422,16 +422,20 @@ def compress_copy(src: h5py.File, dst: h5py.File, setting: tuple[str, int | None
     :func:`wire_bytes` rebuilds the bytes. Returns what ``wire/rx_rest``, ``rx_lines_at``
     and ``rx_lines_row`` were written with (for :func:`same_content`), None if not packed.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     kind, level = setting
     lines = WIRE_LINES if lines is None else lines
     threads = threads or max(1, min(4, os.cpu_count() or 1))
-    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    pool = None   # started for the first dataset with chunks enough to share (a short
+    #               run's file has none: no thread is started for it)
 
     def deflate(raws: list[bytes], size: int) -> list[tuple[int, bytes]]:
-        if pool is None or len(raws) < 2 * threads:
+        nonlocal pool
+        if threads < 2 or len(raws) < 2 * threads:
             return _deflate_chunks(raws, size, level)
+        if pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = ThreadPoolExecutor(threads)
         share = -(-len(raws) // threads)
         parts = [raws[i:i + share] for i in range(0, len(raws), share)]
         return [c for part in pool.map(_deflate_chunks, parts, [size] * len(parts),
@@ -455,7 +459,10 @@ def compress_copy(src: h5py.File, dst: h5py.File, setting: tuple[str, int | None
                 if wrote[-1] is not None:
                     continue
             rows = obj.chunks[0]
-            group = _STREAM_GROUPING if stream and rows == STREAM_CHUNK else 1
+            # a stream column longer than one recorded chunk: four of them in each (one that
+            # fits in one keeps it: no chunk of padding to deflate)
+            group = (_STREAM_GROUPING if stream and rows == STREAM_CHUNK
+                     and obj.shape[0] > rows else 1)
             ds = dg.create_dataset(name, shape=obj.shape, maxshape=obj.maxshape,
                                    dtype=obj.dtype, chunks=(rows * group,), compression=kind,
                                    shuffle=True, **opts)

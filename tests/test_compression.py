@@ -73,6 +73,33 @@ def test_a_recording_is_compressed_losslessly(tmp_path, monkeypatch):
     np.testing.assert_array_equal(rows, np.arange(len(rows)))
     assert packed.stat().st_size < 0.6 * plain.stat().st_size
     assert _strays(tmp_path) == []
+    with h5py.File(packed) as f:   # 2,000 rows: a stream column keeps its one recorded chunk
+        assert f["samples/t"].chunks == (store.STREAM_CHUNK,)
+
+
+def test_the_copy_shares_chunks_among_threads_only_when_there_are_enough(tmp_path, monkeypatch):
+    """The deflate threads start for a dataset of several chunks, never for a short run's."""
+    import concurrent.futures
+
+    made = []
+    own = concurrent.futures.ThreadPoolExecutor
+
+    def counted(*args, **kwargs):
+        made.append(args)
+        return own(*args, **kwargs)
+
+    monkeypatch.setattr(concurrent.futures, "ThreadPoolExecutor", counted)
+    for rows, pools in ((4096, 0), (8 * 4096, 1)):
+        src_path, dst_path = tmp_path / f"src{rows}.h5", tmp_path / f"dst{rows}.h5"
+        values = np.random.default_rng(rows).normal(size=rows)
+        with h5py.File(src_path, "w") as f:
+            f.create_dataset("x", data=values, chunks=(4096,), maxshape=(None,))
+        with h5py.File(src_path, "r") as src, h5py.File(dst_path, "w") as dst:
+            store.compress_copy(src, dst, ("gzip", LEVEL), threads=2)
+        with h5py.File(dst_path, "r") as f:
+            np.testing.assert_array_equal(f["x"][()], values)
+            assert f["x"].compression == "gzip"
+        assert len(made) == pools, rows
 
 
 def test_every_value_and_attribute_round_trips_exactly(tmp_path):
@@ -109,6 +136,8 @@ def test_every_value_and_attribute_round_trips_exactly(tmp_path):
 
     with h5py.File(paths[("gzip", LEVEL)]) as a, h5py.File(paths[None]) as b:
         assert a["samples/noise"].compression == "gzip" and b["samples/noise"].compression is None
+        # 10,000 rows: four recorded chunks in each of the copy's (deflate shares more)
+        assert a["samples/noise"].chunks == (4 * store.STREAM_CHUNK,)
         for k, v in cols.items():
             np.testing.assert_array_equal(a["samples"][k][()].view(np.uint8),
                                           np.asarray(v).view(np.uint8), err_msg=k)
