@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from softlab.commands.ui import (
     JobsOpt,
     SchedulerOpt,
+    Table,
     input_argument,
     input_option,
     output_option,

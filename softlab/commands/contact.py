@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.table import Table
 
 from softlab.commands.ui import (
     SetOption,
+    Table,
     TrackerOpt,
     input_argument,
     input_option,

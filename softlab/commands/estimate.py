@@ -13,13 +13,13 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.table import Table
 
 from softlab.commands.ui import (
     JobsOpt,
     SchedulerOpt,
     SetOption,
     StrictOpt,
+    Table,
     TrackerOpt,
     input_argument,
     input_option,

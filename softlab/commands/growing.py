@@ -12,10 +12,10 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.table import Table
 
 from softlab.commands.ui import (
     SetOption,
+    Table,
     TrackerOpt,
     input_argument,
     output_option,

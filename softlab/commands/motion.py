@@ -13,11 +13,11 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.table import Table
 
 from softlab.commands.ui import (
     SetOption,
     StrictOpt,
+    Table,
     TrackerOpt,
     input_option,
     output_option,

@@ -6,9 +6,8 @@ import json
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
-from softlab.commands.ui import out
+from softlab.commands.ui import Table, out
 
 rigs_app = typer.Typer(help="List the rig descriptions, or show one.", invoke_without_command=True,
                        no_args_is_help=False)

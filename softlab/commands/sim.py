@@ -13,9 +13,8 @@ from typing import Annotated
 from urllib.parse import parse_qs, urlsplit
 
 import typer
-from rich.table import Table
 
-from softlab.commands.ui import out
+from softlab.commands.ui import Table, out
 from softlab.errors import BadInput
 
 _SHOWN = {"m": ("mm", 1000.0), "rad": ("deg", 180.0 / math.pi), "ratio": ("", 1.0)}

@@ -10,9 +10,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
-from softlab.commands.ui import input_argument, input_option, output_option
+from softlab.commands.ui import Table, input_argument, input_option, output_option
 
 
 def register(app: typer.Typer) -> None:

@@ -54,14 +54,16 @@ class _Console(Console):
         raise BrokenPipeError
 
     def print(self, *objects, **kwargs):
-        if self.is_terminal and kwargs.get("width") is None:
-            from rich.table import Table
-
+        # No table to size where rich.table was never imported (a short record's lines)
+        tables = sys.modules.get("rich.table")
+        if tables is None or kwargs.get("width") is not None:
+            return super().print(*objects, **kwargs)
+        Table = tables.Table  # noqa: N806
+        if self.is_terminal:
             objects = tuple((_narrowed(self, o, self.width) or o) if isinstance(o, Table)
                             else o for o in objects)
-        if not self.is_terminal and kwargs.get("width") is None:
+        else:
             from rich.measure import Measurement
-            from rich.table import Table
 
             wide = self.options.update_width(10_000)  # measured unclamped
             widths = [Measurement.get(self, wide, o).maximum for o in objects
@@ -73,6 +75,14 @@ class _Console(Console):
                 finally:
                     self.width = width
         return super().print(*objects, **kwargs)
+
+
+def Table(*args, **kwargs):  # noqa: N802 (rich's class, made through this)
+    """A :class:`rich.table.Table`, rich's table module imported with the first one made: a
+    command that prints no table never imports it (a short record's start, issue 23)."""
+    from rich.table import Table as _Table
+
+    return _Table(*args, **kwargs)
 
 
 out = _Console(emoji=False)   # a name like "run:smile:.h5" prints as it is
