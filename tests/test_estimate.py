@@ -217,6 +217,29 @@ def test_cc_and_continuous_on_the_joint_use_the_tip_angle():
     assert cont.params["sharpness"][1] == pytest.approx(2 * 0.6 / H**2)
 
 
+def test_planar_cc_is_the_spatial_models_arc_at_phi_zero_to_the_bit():
+    """The planar cc estimate takes the arc's in-plane offsets straight from the model: the
+    same bits as ``cc.backbone`` at phi = 0, whose (z, x) are the plane's (x, y)."""
+    from softlab.estimators._rig import planar_to_points
+
+    alpha = np.random.default_rng(3).uniform(-2.5, 2.5, 257)
+    alpha[[0, 7]] = 0.0, np.nan
+    samples = _joint_samples(lambda s: np.nan_to_num(alpha) * s / H)
+    samples["tip_angle"] = alpha
+    est = get("cc")(JOINT, samples)
+    kappa = np.nan_to_num(alpha) / H
+    spatial = cc.backbone(kappa, np.zeros_like(kappa), np.full_like(kappa, H),
+                          np.append(MARKERS / H, 1.0))
+    xy = np.stack([spatial[..., 2], spatial[..., 0]], axis=-1)
+    nan = np.where(np.isfinite(alpha), 0.0, np.nan)
+    want = planar_to_points(xy) + nan[:, None, None]
+    np.testing.assert_array_equal(est.points, want[:, :-1])
+    np.testing.assert_array_equal(est.tip, want[:, -1])
+    # planar_to_points of x and y given apart is that of them stacked, unknown points included
+    xy[3, 2, 1] = np.inf
+    np.testing.assert_array_equal(planar_to_points(xy[..., 0], xy[..., 1]), planar_to_points(xy))
+
+
 def test_non_finite_measurements_are_flagged_never_silent():
     samples = _joint_samples(lambda s: np.array([0.2, 0.3]) * s / H)
     samples["tip_angle"] = np.array([np.nan, 0.3])

@@ -137,10 +137,12 @@ def planar_points(rig: Rig, model: str, length: float) -> tuple[list[str], np.nd
     return names, np.clip(fractions, 0.0, 1.0)
 
 
-def planar_to_points(xy: np.ndarray) -> np.ndarray:
-    """(..., 2) planar points to (..., 3) with z = 0 (NaN where the point is unknown)."""
-    out = np.zeros(xy.shape[:-1] + (3,))
-    out[..., :2] = xy[..., :2]
-    if not np.isfinite(np.sum(xy[..., :2])):   # rare: only then find the unknown points
-        out[..., 2] = np.where(np.isfinite(xy[..., 0]) & np.isfinite(xy[..., 1]), 0.0, np.nan)
+def planar_to_points(xy: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
+    """(..., 2) planar points to (..., 3) with z = 0 (NaN where the point is unknown); or,
+    with ``y``, the points of x = ``xy`` and y given apart (no stacked copy of them first)."""
+    x, y = (xy[..., 0], xy[..., 1]) if y is None else (xy, y)
+    out = np.zeros(x.shape + (3,))
+    out[..., 0], out[..., 1] = x, y
+    if not (np.isfinite(x.sum()) and np.isfinite(y.sum())):  # rare: find the unknown points
+        out[..., 2] = np.where(np.isfinite(x) & np.isfinite(y), 0.0, np.nan)
     return out

@@ -44,6 +44,7 @@ from softlab.estimators._rig import (
     tracked_points,
 )
 from softlab.models import cc
+from softlab.models.cc import _arc_in_plane
 
 MODEL = "cc"
 OUT_OF_RANGE = 1
@@ -175,13 +176,12 @@ def _planar(rig, samples, angle, length) -> Estimate:
     finite = np.isfinite(alpha)
     kappa = np.where(finite, alpha, 0.0) / length
     # cc's frame has z along the backbone and bends toward phi in xy: with phi = 0 (and a signed
-    # kappa) its (z, x) are the planar (x, y).
-    spatial = cc.backbone(kappa, np.zeros_like(kappa), np.full_like(kappa, length),
-                          np.append(fractions, 1.0))
-    xy = np.stack([spatial[..., 2], spatial[..., 0]], axis=-1)
+    # kappa) its (z, x) are the planar (x, y): the arc's (axial, radial) offsets, which
+    # cc.backbone gives at phi = 0 (times cos 0 = 1: the same bits) without the turn.
+    radial, axial = _arc_in_plane(kappa[:, None], length * np.append(fractions, 1.0))
     nan = np.where(finite, 0.0, np.nan)
-    points = planar_to_points(xy[:, :-1]) + nan[:, None, None]
-    tip = planar_to_points(xy[:, -1]) + nan[:, None]
+    points = planar_to_points(axial[:, :-1], radial[:, :-1]) + nan[:, None, None]
+    tip = planar_to_points(axial[:, -1], radial[:, -1]) + nan[:, None]
     flags = np.where(finite, 0, INVALID).astype(np.int64)
     out = Estimate(MODEL, {"kappa": kappa + nan, "alpha": alpha}, tip, points, names, flags,
                    dict(FLAG_NAMES))
