@@ -558,6 +558,19 @@ def calibrate_row(rows, folder: Path) -> None:
     ratio = protocol_s / took
     row(rows, "calibrate -p sperling-cycles, virtual clock", took, "s",
         f"protocol {protocol_s:.0f} s", ratio, ">= 150x real time", ratio >= 150)
+    # The same protocol with no plant and no board: replays of the session it just wrote
+    # (the same commands, samples and wire bytes), the host's side alone. With the plant and
+    # the board's encoding at no cost, this is what the calibration could take at best.
+    for level, what in (("&level=wire", "its host's side alone: the same protocol on a wire "
+                         "replay of its session (no plant, no board; the host decodes)"),
+                        ("", "  the same on a sample replay (no decoding either)")):
+        again = folder / f"cal-again{level[7:]}.h5"
+        took_r, _ = child([*SOFTLAB, "calibrate", "-p", "sperling-cycles", "--device",
+                           f"replay://{session}?clock=virtual{level}", "-o", str(again),
+                           "--session", str(folder / f"cal-again-session{level[7:]}.h5"),
+                           "--force", "--json"])
+        row(rows, f"  {what}", took_r, "s", f"protocol {protocol_s:.0f} s",
+            protocol_s / took_r, "", True)
     motors_row(rows)
     table_row(rows)
     ev_row(rows)
@@ -620,6 +633,22 @@ def demo_row(rows, folder: Path) -> None:
         took <= 8.0)
     row(rows, "  its CPU time (user + system)", took_cpu, "CPU s", "target 8 s",
         took_cpu / 8.0, "", True)
+    # The demo's contact step (campaign, training, detections: it needs nothing the other
+    # steps make) alone, in a process of its own: on any number of cores the demo takes at
+    # least this long. And the libraries that step imports, alone.
+    alone = folder / "contact-alone"
+    alone.mkdir(exist_ok=True)
+    step = ("import sys; from pathlib import Path; from rich.console import Console; "
+            "from softlab.commands import DemoContext; "
+            "from softlab.commands.contact import demo_step; "
+            "demo_step(DemoContext(output_dir=Path(sys.argv[1]), clock='virtual', "
+            "console=Console(stderr=True), files={}))")
+    w, c = child_cpu([sys.executable, "-c", step, str(alone)])
+    row(rows, "  its contact step alone, in a process of its own", w, "s", "target 8 s",
+        w / 8.0, "", True)
+    w, c = child_cpu([sys.executable, "-c", "import sklearn.ensemble, skops.io"])
+    row(rows, "    the libraries it imports alone (sklearn.ensemble, skops.io)", w, "s",
+        "target 8 s", w / 8.0, "", True)
     if BEFORE:
         before, before_cpu = statistics.median(wall["before"]), statistics.median(cpu["before"])
         row(rows, "  the tree before (same run, taking turns), wall", before, "s",
@@ -650,8 +679,69 @@ def _interleaved(commands: dict[str, list[str] | tuple[list[str], dict]],
 CPU_MEDIANS: dict[str, float] = {}
 
 
+#: A plain typer app with softlab's top-level commands, their help texts and panels, and its
+#: two options (no command does anything): what typer and rich take to build and draw the
+#: same help, softlab's lazy group and formatter aside. Written by :func:`_plain_help_app`.
+PLAIN_HELP_APP = """from typing import Annotated
+
+import typer
+
+COMMANDS = {commands!r}
+GROUPS = {groups!r}
+app = typer.Typer(name="softlab", help={help!r}, no_args_is_help=True, add_completion=False,
+                  pretty_exceptions_enable=False, rich_markup_mode="rich")
+
+
+@app.callback()
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")] = False,
+    version: Annotated[bool, typer.Option("--version", is_eager=True,
+                                          help="Print the version and exit.")] = False,
+) -> None:
+    pass
+
+
+for name, text, short, hidden, panel in COMMANDS:
+    def command():
+        pass
+    command.__doc__ = text
+    app.command(name, short_help=short, hidden=hidden, rich_help_panel=panel)(command)
+for name, text, short, hidden, panel in GROUPS:
+    app.add_typer(typer.Typer(help=text, short_help=short), name=name, hidden=hidden,
+                  rich_help_panel=panel)
+app(prog_name="softlab")
+"""
+
+
+def _plain_help_app(path: Path) -> Path:
+    """Write :data:`PLAIN_HELP_APP` for this tree's commands (read from ``softlab.cli``'s
+    registrations, in this process: not timed)."""
+    import inspect
+
+    import typer.main
+    from typer.models import DefaultPlaceholder
+
+    import softlab.cli as cli
+
+    def value(x):
+        return x.value if isinstance(x, DefaultPlaceholder) else x
+
+    commands = [(cli._name(i), inspect.cleandoc(i.help) if i.help is not None
+                 else inspect.getdoc(i.callback), value(i.short_help), bool(value(i.hidden)),
+                 value(i.rich_help_panel)) for i in cli.commands.registered_commands]
+    groups = []
+    for info in cli.commands.registered_groups:
+        g = typer.main.solve_typer_info_defaults(info)
+        groups.append((cli._name(info), value(g.help), value(g.short_help),
+                       bool(value(g.hidden)), value(g.rich_help_panel)))
+    path.write_text(PLAIN_HELP_APP.format(commands=commands, groups=groups,
+                                          help=cli.app.info.help))
+    return path
+
+
 def startup_rows(rows, folder: Path, runs: int = 5) -> None:
     out = folder / "short.h5"
+    plain = _plain_help_app(folder / "plain_help.py")
     record = [*SOFTLAB, "record", "--device", "sim://sperling-arm", "--duration", "0.2",
               "-o", str(out), "--force"]
     before = {"help_before": ([*SOFTLAB, "--help"], BEFORE),
@@ -659,6 +749,7 @@ def startup_rows(rows, folder: Path, runs: int = 5) -> None:
     t = _interleaved({
         **before,
         "help": [*SOFTLAB, "--help"],
+        "plain_help": [sys.executable, str(plain), "--help"],
         "floor": [sys.executable, "-c", "import typer, rich"],
         # the rich modules that typer's help renders with (rich_utils' own imports aside):
         # what a help text drawn by rich costs above the floor before anything is drawn
@@ -667,8 +758,8 @@ def startup_rows(rows, folder: Path, runs: int = 5) -> None:
                       "rich.highlighter, rich.theme"],
         "record": record,
         "floor2": [sys.executable, "-c", "import typer, rich, numpy, h5py"],
-        # typer (0.29) checks every option's value with pydantic when a command runs: what
-        # running any command costs beyond the floor above, before softlab does anything
+        # typer (0.29) checks every option's value with pydantic when a command runs; softlab
+        # reads its plain options without it (cli._without_pydantic): what that import costs
         "typer_run": [sys.executable, "-c", "import typer, rich, numpy, h5py, typer._adapters"],
     }, runs, cwd=folder if BEFORE else ROOT)
     row(rows, "softlab --help", t["help"], "s", f"import typer, rich {t['floor']:.3f} s",
@@ -676,11 +767,15 @@ def startup_rows(rows, folder: Path, runs: int = 5) -> None:
     row(rows, "  its floor with rich's help modules (console, table, panel, ...)",
         t["rich_help"], "s", f"import typer, rich {t['floor']:.3f} s",
         t["rich_help"] / t["floor"], "(for scale)", True)
+    row(rows, "  a plain typer app of the same commands and help texts, --help",
+        t["plain_help"], "s", f"import typer, rich {t['floor']:.3f} s",
+        t["plain_help"] / t["floor"], "(for scale)", True)
     beyond = t["record"] - 0.2 - SIM_BOOT_S
     row(rows, "record sim://sperling-arm 0.2 s, beyond 0.2 s + 0.5 s boot", beyond, "s",
         f"import typer, rich, numpy, h5py {t['floor2']:.3f} s", beyond / t["floor2"], "<= 2x",
         beyond / t["floor2"] <= 2.0)
-    row(rows, "  its floor with typer's pydantic (typer._adapters)", t["typer_run"], "s",
+    row(rows, "  typer's pydantic (typer._adapters), which softlab's commands do not import",
+        t["typer_run"], "s",
         f"import typer, rich, numpy, h5py {t['floor2']:.3f} s", t["typer_run"] / t["floor2"],
         "(for scale)", True)
     c = CPU_MEDIANS
