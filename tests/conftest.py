@@ -26,6 +26,7 @@ SLOW_FILES_FIRST = (
     "test_firmware.py", "test_contact.py", "test_record.py", "test_rod.py", "test_readme.py",
     "test_readme_isupport_contact.py", "test_estimate_rod.py", "test_estimate_many.py",
     "test_packaging.py", "test_wire_kernel.py", "test_control.py", "test_signals.py",
+    "test_demo_parallel.py",
     "test_calibration_cli.py", "test_sim_lvpcc.py", "test_contact_features.py",
     "test_sim_arm_table.py", "test_truth_sources.py", "test_figures.py", "test_compression.py",
     "test_tracking.py", "test_conformance.py", "test_streams.py",

@@ -312,6 +312,12 @@ def test_demo_runs_in_virtual_time(tmp_path, cli):
         assert (tmp_path / name).exists()
     assert math.isfinite(pc.load_model(tmp_path / "contact-model.skops")["evaluation"][
         "grouped_accuracy"])
+    # each step's output in the order of the steps (contact's from the demo's second process
+    # where there are two cores, the steps after it held until it is shown)
+    steps = ("--model all", "softlab demo: calibrating", "contact: a simulated campaign",
+             "random forest", "contact at", "move (virtual time)", "control (virtual time)")
+    positions = [text.index(s) for s in steps]
+    assert positions == sorted(positions), positions
 
 
 def test_a_port_that_is_no_softlab_board_is_a_clear_device_error(tmp_path, cli):

@@ -1,7 +1,9 @@
 """CLI commands of each area, one module per area.
 
 Each module defines ``register(app: typer.Typer) -> None`` (adds its commands) and may define
-``demo_step(ctx: DemoContext) -> None`` (its step of ``softlab demo``). ``softlab.cli`` imports
+``demo_step(ctx: DemoContext) -> None`` (its step of ``softlab demo``, run in this order; the
+steps that need nothing before them, ``commands.record.INDEPENDENT_STEPS``, run in a second
+process where there are two cores, their output shown at their turn). ``softlab.cli`` imports
 the modules listed in :data:`COMMAND_MODULES` that exist, in that order, and registers them on
 ``softlab.cli.commands``, from which each command is built only when it is asked for. What
 they share (the consoles, the live display, the run summary) is in :mod:`softlab.commands.ui`;

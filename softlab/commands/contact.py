@@ -426,6 +426,10 @@ def demo_step(ctx) -> None:
         result = pc.record_contact(dev, campaign, params, force=True)
     if result.exit_status != "ok":
         console.print(f"[red]contact campaign {result.exit_status}: {result.reason}[/red]")
+        if result.exit_status == "interrupted":
+            from softlab.commands.ui import finish_run
+
+            finish_run(result)  # a stop signal stops the whole demo (128 + signal)
         return
     trained = pc.train([campaign], "rf", seed=0)
     model_path = pc.save_model(trained.model, folder / "contact-model.skops", force=True)

@@ -3,7 +3,9 @@ files, recording, the whole pipeline on the simulators, a simulated board on a p
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -312,6 +314,127 @@ def _import_store() -> None:
     import softlab.store  # noqa: F401
 
 
+#: The demo's steps that depend on nothing before them (the contact campaign, its training and
+#: detections: the squishy rig): with two cores or more they run in a second process started at
+#: the beginning, their output shown when their turn comes.
+INDEPENDENT_STEPS = ("contact",)
+#: How long a stopped step process may take to close its files before it is killed (s).
+STEP_STOP_S = 10.0
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _step_name(module) -> str:
+    return module.__name__.rsplit(".", 1)[-1]
+
+
+class _StepProcess:
+    """``softlab demo --steps NAMES`` in a child process: its output kept in files until
+    :meth:`finish` shows it; :meth:`stop` (any exit of the demo before that) ends it."""
+
+    def __init__(self, names: tuple[str, ...], output_dir: Path, clock: str):
+        import subprocess
+        import sys
+        import tempfile
+
+        self.names = names
+        self.out = tempfile.TemporaryFile()  # noqa: SIM115 (closed in stop())
+        self.err = tempfile.TemporaryFile()  # noqa: SIM115
+        env = {**os.environ, "PYTHONIOENCODING": "utf-8", "COLUMNS": str(err.width)}
+        if err.is_terminal:
+            env["FORCE_COLOR"] = "1"  # the same styles and table widths as the demo's console
+        # stdin: a pipe only this process holds: the child stops when it closes (this process
+        # ended in any way, SIGKILL included), so no step process outlives the demo.
+        try:
+            self.child = subprocess.Popen(
+                [sys.executable, "-m", "softlab.cli", "demo", "--output-dir", str(output_dir),
+                 "--clock", clock, "--force", "--steps", ",".join(names)],
+                stdin=subprocess.PIPE, stdout=self.out, stderr=self.err, env=env)
+        except OSError:
+            self.out.close()
+            self.err.close()
+            raise
+
+    def finish(self) -> int:
+        """Wait for the child, show its output; its exit status. A child stopped by a stop
+        signal (Ctrl-C reaches the whole process group) stops the demo: KeyboardInterrupt, its
+        own "interrupted" line left for the demo's; one killed otherwise is a SoftlabError."""
+        import sys
+
+        from softlab import signals
+        from softlab.errors import SoftlabError
+
+        code = self.child.wait()
+        stopped = code in {128 + int(s) for s in signals.STOP_SIGNALS} | {
+            -int(s) for s in signals.STOP_SIGNALS}
+        for stream, file in ((sys.stdout, self.out), (sys.stderr, self.err)):
+            file.seek(0)
+            text = file.read().decode("utf-8", errors="replace")
+            if stopped and stream is sys.stderr:
+                text = "".join(line for line in text.splitlines(keepends=True)
+                               if not line.startswith("softlab: interrupted ("))
+            if text:
+                stream.write(text)
+                stream.flush()
+        if stopped:
+            raise KeyboardInterrupt
+        if code < 0:
+            raise SoftlabError(f"the demo's {', '.join(self.names)} step process ended by "
+                               f"{signals.name(-code)}")
+        return code
+
+    def stop(self) -> None:
+        import subprocess
+
+        if self.child.poll() is None:
+            self.child.terminate()  # SIGTERM: the child's files close as interrupted
+            try:
+                self.child.wait(STEP_STOP_S)
+            except subprocess.TimeoutExpired:
+                self.child.kill()
+                self.child.wait()
+        with contextlib.suppress(OSError):
+            self.child.stdin.close()
+        self.out.close()
+        self.err.close()
+
+
+def _stop_with_parent() -> None:
+    """In a step process: stop (as SIGTERM does) when the demo's end of stdin, a pipe, closes."""
+    import signal
+    import stat
+    import threading
+
+    try:
+        if not stat.S_ISFIFO(os.fstat(0).st_mode):
+            return  # run by hand (a terminal, /dev/null): no demo to outlive
+    except OSError:
+        return
+
+    def watch() -> None:
+        with contextlib.suppress(OSError):
+            while os.read(0, 4096):  # the raw descriptor: sys.stdin's lock would hold up exit
+                pass
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, daemon=True, name="softlab-demo-parent").start()
+
+
+def _buffered_console():
+    """A console like the demo's whose output waits in memory (``.file.getvalue()``)."""
+    import io
+
+    from softlab.commands.ui import _Console
+
+    return _Console(file=io.StringIO(), width=err.width, force_terminal=err.is_terminal,
+                    color_system=err.color_system, no_color=err.no_color)
+
+
 def demo(
     output_dir: Annotated[Path, typer.Option("--output-dir", help="Where the demo's files go.")]
     = Path("demo-output"),
@@ -320,6 +443,9 @@ def demo(
     force: Annotated[bool, typer.Option(
         "--force/--no-force", help="Overwrite the files of an earlier demo in --output-dir.")]
     = False,
+    steps: Annotated[str | None, typer.Option(
+        "--steps", hidden=True, help="Only these areas' steps, without the recording (the "
+        "demo's own second process).")] = None,
 ) -> None:
     """The main job on the simulated rigs, end to end: record, calibrate, estimate, move, control.
 
@@ -333,8 +459,35 @@ def demo(
         raise typer.BadParameter("must be 'real' or 'virtual'", param_hint="--clock")
     from softlab.store import check_output_dir
 
+    if steps is not None:  # the second process of a demo: its independent steps alone
+        _stop_with_parent()
+        names = steps.split(",")
+        ctx = DemoContext(output_dir=output_dir, clock=clock, console=err)
+        for module in available_modules():
+            if _step_name(module) in names and hasattr(module, "demo_step"):
+                module.demo_step(ctx)
+        return
     rec.check_parameters(duration, 100.0)  # before anything is made: a bad option writes nothing
     check_output_dir(output_dir, force).mkdir(parents=True, exist_ok=True)
+    modules = [m for m in available_modules() if hasattr(m, "demo_step")]
+    apart = tuple(n for n in INDEPENDENT_STEPS if n in map(_step_name, modules))
+    # One core: the steps in turn, in this process (a second one would only add its start-up);
+    # so too where no process can be started (out of processes or memory).
+    child = None
+    if apart and _cores() >= 2:
+        with contextlib.suppress(OSError):
+            child = _StepProcess(apart, output_dir, clock)
+    try:
+        _demo_steps(output_dir, duration, clock, modules, child, open_device, rec,
+                    DemoContext)
+    finally:
+        if child is not None:
+            child.stop()
+
+
+def _demo_steps(output_dir, duration, clock, modules, child, open_device, rec, DemoContext):
+    """The recording and each area's step in turn; with ``child``, its steps' output shown at
+    their turn, the steps after them run meanwhile with their output held until then."""
     path = output_dir / "record.h5"
     url = f"sim://sperling-arm?seed=1&clock={clock}"
     err.print(f"[bold]softlab demo[/bold]: {duration:g} s from {url} at 100 Hz, pulling and "
@@ -348,10 +501,29 @@ def demo(
     finish_run(result)
     inspect(path, as_json=False)
     ctx = DemoContext(output_dir=output_dir, clock=clock, console=err, files={"record": path})
-    for module in available_modules():
-        step = getattr(module, "demo_step", None)
-        if step is not None:
-            step(ctx)
+    names = [_step_name(m) for m in modules]
+    turn = min((names.index(n) for n in INDEPENDENT_STEPS if n in names), default=len(names))
+    for module in modules[:turn] if child is not None else modules:
+        if child is None or _step_name(module) not in INDEPENDENT_STEPS:
+            module.demo_step(ctx)
+    if child is None:
+        return
+    held = _buffered_console()  # the steps after the child's: run now, shown after its output
+    later = DemoContext(output_dir=output_dir, clock=clock, console=held, files=ctx.files)
+    failure = None
+    try:
+        for module in modules[turn:]:
+            if _step_name(module) not in INDEPENDENT_STEPS:
+                module.demo_step(later)
+    except Exception as exc:  # noqa: BLE001 (raised again below, after the child's output)
+        failure = exc
+    code = child.finish()
+    if code != 0:
+        raise typer.Exit(code)  # the child said why, in one line
+    err.file.write(held.file.getvalue())
+    err.file.flush()
+    if failure is not None:
+        raise failure
 
 
 @sim_app.command("serve")
