@@ -114,6 +114,22 @@ def test_the_step_process_output_comes_at_its_turn(tmp_path, cli, monkeypatch, c
         assert "child contact" in result.err and "step motion" not in result.err
 
 
+def test_the_held_output_prints_names_as_they_are(tmp_path, cli, monkeypatch):
+    # the steps after the child's print into a console held in memory: like the demo's own
+    # consoles it turns no emoji code of a file name into an emoji
+    def motion(ctx):
+        ctx.console.print("wrote run:smile:.h5")
+
+    modules = [types.SimpleNamespace(__name__="softlab.commands.contact", demo_step=None),
+               types.SimpleNamespace(__name__="softlab.commands.motion", demo_step=motion)]
+    monkeypatch.setattr("softlab.commands.available_modules", lambda: modules)
+    monkeypatch.setattr(demo_module, "_cores", lambda: 2)
+    monkeypatch.setattr(demo_module, "_StepProcess", _FakeChild)
+    result = cli("demo", "--output-dir", tmp_path, "--duration", "0.5", "--clock", "virtual")
+    assert result.code == 0, result
+    assert "wrote run:smile:.h5" in result.err
+
+
 def test_a_step_that_fails_beside_the_child_says_so_after_the_childs_output(tmp_path, cli,
                                                                             monkeypatch):
     _fake_steps(monkeypatch, [], fail="motion")

@@ -432,7 +432,7 @@ def _buffered_console():
     from softlab.commands.ui import _Console
 
     return _Console(file=io.StringIO(), width=err.width, force_terminal=err.is_terminal,
-                    color_system=err.color_system, no_color=err.no_color)
+                    color_system=err.color_system, no_color=err.no_color, emoji=False)
 
 
 def demo(
