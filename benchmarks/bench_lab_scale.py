@@ -309,10 +309,12 @@ def rod_rows(rows) -> None:
 
 
 def _record(folder: Path, label: str, seconds: float, setting,
-            lines: bool | None = None) -> tuple[int, float, int]:
+            lines: bool | None = None,
+            url: str = "sim://lvpcc-joint?clock=virtual&seed=3") -> tuple[int, float, int]:
     """(samples, seconds, file bytes) of one recording of the lvpcc-joint at 500 Hz, virtual
     clock, with ``store.COMPRESSION = setting`` (and ``store.WIRE_LINES = lines`` unless
-    None); the seconds include the close (where the compressed copy is made)."""
+    None); the seconds include the close (where the compressed copy is made). ``url``: the
+    device (a ``replay://`` of an earlier recording: the host's side alone)."""
     from softlab import store
     from softlab.device import open_device
     from softlab.protocols.record import record
@@ -323,7 +325,7 @@ def _record(folder: Path, label: str, seconds: float, setting,
         store.WIRE_LINES = lines
     try:
         path = folder / f"rec-{label}.h5"
-        with open_device("sim://lvpcc-joint?clock=virtual&seed=3") as dev:
+        with open_device(url) as dev:
             start = time.perf_counter()
             result = record(dev, path, seconds, 500.0, force=True)
             took = time.perf_counter() - start
@@ -339,6 +341,16 @@ def record_rows(rows, folder: Path, seconds: float) -> None:
     rate = n / took
     row(rows, f"record sim://lvpcc-joint?clock=virtual, 500 Hz, {seconds:g} s", rate,
         "samples/s", "real time 500/s", rate / 500.0, ">= 100,000/s", rate >= 1e5)
+    # The host's side alone: the same recording again from a wire replay of that file (its
+    # bytes decoded as they came; no plant, no board), with the compressed copy at close and
+    # without it
+    replay = f"replay://{folder / 'rec-default.h5'}?clock=virtual&level=wire"
+    for setting, what in ((store.COMPRESSION, "its host's side alone: the same from a wire "
+                           "replay of it (no plant, no board)"),
+                          (None, "  the same, no compressed copy at close")):
+        n2, took2, _ = _record(folder, f"again-{setting is None}", seconds, setting, url=replay)
+        row(rows, f"  {what}", n2 / took2, "samples/s", "real time 500/s", n2 / took2 / 500.0,
+            "", True)
     encoder_row(rows)
     if importlib.util.find_spec("numba") is not None:
         wire_rows(rows, folder, seconds)
