@@ -355,10 +355,9 @@ def main(argv: list[str] | None = None) -> int:
         _help_formatter()
     command = typer.main.get_command(app)
     _without_pydantic()  # typer's option checks without importing pydantic (most options)
-    if "softlab.store" in sys.modules or any("replay://" in a for a in args):
-        from softlab.store import begin_command  # h5py only when a command needs it
+    from softlab import paths  # the output rule's state: no h5py
 
-        begin_command(args)  # this command's replay:// files are inputs: never its outputs
+    paths.begin_command(args)  # this command's replay:// files are inputs: never its outputs
     if argv is None:
         guard_streams()  # the command line's own streams: closed, full, ascii (commands/ui.py)
     try:
@@ -410,8 +409,7 @@ def main(argv: list[str] | None = None) -> int:
               "(run with --debug for the traceback, and please report it)", file=sys.stderr)
         return 1
     finally:
-        if "softlab.store" in sys.modules:  # the declared inputs were this command's only
-            sys.modules["softlab.store"].begin_command()
+        paths.begin_command()  # the declared inputs were this command's only
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -43,16 +43,13 @@ from softlab.errors import (
 )
 
 # The path rules live apart, without HDF5: a command judges its options before h5py is
-# imported. Re-exported here (softlab.store.check_output, ...).
+# imported. Re-exported here (softlab.store.check_output, ...), with the private ones the
+# store's writer uses.
 from softlab.paths import (  # noqa: F401
-    _FILE_KINDS,
-    _INPUTS,
     _NOFOLLOW,
     PART_SUFFIX,
     _in_use_error,
     _kind,
-    _name_max,
-    _regular_output,
     begin_command,
     check_output,
     check_output_dir,

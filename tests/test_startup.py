@@ -32,7 +32,7 @@ print(json.dumps({"built": sorted(built - floor), "helped": sorted(helped - floo
 #: the parameter declarations the commands' options are generated from (softlab.params and its
 #: modules import only the standard library).
 ALLOWED = ("softlab", "softlab.cli", "softlab.errors", "softlab.signals", "softlab.commands",
-           "softlab.params")
+           "softlab.params", "softlab.paths")   # paths: the output rule's state, stdlib only
 HEAVY = ("numpy", "scipy", "h5py", "matplotlib", "sklearn", "skops", "serial", "dask",
          "distributed")
 

@@ -245,7 +245,7 @@ def _declare_inputs(value: Any) -> Any:
     for path in paths:
         _regular(path, "input", follow=True)
     if paths:
-        from softlab.store import declare_inputs
+        from softlab.paths import declare_inputs  # no h5py to parse a command line
 
         declare_inputs(*paths)
     return value
