@@ -251,6 +251,7 @@ class StopOnSignals:
         self.state = state
         self.count = 0
         self.signum: int | None = None
+        self.deferred: int | None = None   # the first stop signal while finalizing
         self._old: dict[int, object] = {}
 
     def __enter__(self) -> StopOnSignals:
@@ -277,10 +278,25 @@ class StopOnSignals:
             (" twice" if twice else "")
 
     def shield(self) -> None:
-        """Ignore further stop signals while finalizing (stop-all, stop record)."""
+        """While finalizing (stop-all, the stop record, the file's close and compressed
+        copy), a stop signal interrupts nothing: the first is kept (:attr:`deferred`) and
+        :meth:`resume` delivers it again once the run is finalized, so the command stops
+        there instead of going on as if it had not come (it used to be ignored)."""
         for signum in self._old:
             with contextlib.suppress(OSError, ValueError):
-                signal.signal(signum, signal.SIG_IGN)
+                _set(signum, self._defer)
+
+    def _defer(self, signum, frame):
+        _handled(signum)
+        if self.deferred is None:
+            self.deferred = signum
+
+    def resume(self) -> None:
+        """After :meth:`__exit__` (the handlers before the run back): a stop signal kept
+        while finalizing is delivered again, to them (the command's: it stops there)."""
+        if self.deferred is not None:
+            signum, self.deferred = self.deferred, None
+            signal.raise_signal(signum)
 
     def __exit__(self, *exc) -> None:
         for signum, handler in self._old.items():

@@ -110,6 +110,29 @@ def test_a_stop_signal_in_any_phase_exits_128_plus_signal_with_one_line(cli, mon
     assert not out.exists()
 
 
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_stop_signal_while_a_run_closes_its_file_stops_the_command_after(cli, monkeypatch,
+                                                                            tmp_path, signum,
+                                                                            code):
+    """A stop while a complete run's file is finalized (its compressed copy made and checked)
+    interrupts nothing there, and is not lost either: the file is published whole, then the
+    command stops in one line (it used to be ignored: the demo went on to its next step)."""
+    from softlab.store import SessionWriter
+
+    out = tmp_path / "out.h5"
+    _signal_self_in(monkeypatch, SessionWriter, "_compress", signum)
+    result = cli("record", "-d", "sim://sperling-arm?clock=virtual", "--duration", "1",
+                 "-o", str(out))
+    assert result.code == code, result
+    lines = [line for line in result.err.splitlines() if line.startswith("softlab:")]
+    said = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+    assert lines == [f"softlab: interrupted ({said})"], result.err
+    with SessionReader(out) as r:   # the run was complete before the signal: all of it kept
+        s = r.summary()
+    assert s["complete"] and s["exit_status"] == "ok" and s["samples"] >= 99
+    assert not out.with_name(out.name + ".part").exists()
+
+
 def _run_and_stop(argv: list[str], ready: str, signum=signal.SIGTERM, wait_s: float = 0.0,
                   **kwargs):
     """Start a child, wait for ``ready`` on its stdout (then ``wait_s``), send ``signum``;

@@ -423,6 +423,8 @@ class Runner:
             finally:
                 interrupts.shield()
                 self._finish(status, reason)
+        if status == "ok":      # a stop signal while a complete run was finalized: the file
+            interrupts.resume()  # is whole and in place; the command stops now
         stats = self.device.stats
         return RunResult(status, reason, self.session.samples, stats.lost, stats.corrupt, error)
 
