@@ -14,7 +14,7 @@ import pytest
 from softlab.commands import record as demo_module
 from softlab.store import SessionReader
 
-from .conftest import spawn, wait_for_file
+from .conftest import spawn
 
 
 def _processes_naming(folder: Path) -> list[int]:
@@ -39,6 +39,27 @@ def _wait_gone(folder: Path, timeout_s: float = 20.0) -> list[int]:
 
 
 needs_proc = pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="needs /proc")
+
+
+def _wait_for_both(folder: Path, timeout_s: float = 60.0) -> None:
+    """Until the demo is past its recording (record.h5 in place: a stop then lands in a step
+    of its own, not in the recording, which would say it in its summary line) and its step
+    process has begun the campaign (its file there)."""
+    deadline = time.monotonic() + timeout_s
+    campaign = folder / "contact-campaign.h5"
+    while not ((folder / "record.h5").exists() and (
+            campaign.exists() or campaign.with_name(campaign.name + ".part").exists())):
+        assert time.monotonic() < deadline, sorted(p.name for p in folder.iterdir())
+        time.sleep(0.05)
+
+
+def _closed(campaign: Path) -> str:
+    """The campaign file's exit status: read whole, as the stop left it ("interrupted" when
+    the stop reached the step process in the campaign; "ok" when that was done already)."""
+    with SessionReader(campaign) as r:
+        summary = r.summary()
+    assert summary["complete"]
+    return summary["exit_status"]
 
 
 def _fake_steps(monkeypatch, calls: list[str], fail: str | None = None):
@@ -166,7 +187,7 @@ def test_a_stop_during_the_parallel_part_leaves_no_process_behind(tmp_path, sign
     # ends, its stdin (a pipe only the demo held) closed
     child = spawn("demo", "--output-dir", tmp_path, "--duration", "10", "--clock", "virtual")
     try:
-        wait_for_file(tmp_path / "contact-campaign.h5", then_s=0.3, timeout_s=60)
+        _wait_for_both(tmp_path)
         assert len(_processes_naming(tmp_path)) >= 2  # the demo and its step process
         child.send_signal(signum)
         _, err = child.communicate(timeout=30)
@@ -183,8 +204,7 @@ def test_a_stop_during_the_parallel_part_leaves_no_process_behind(tmp_path, sign
     else:
         assert child.returncode == -signal.SIGKILL
         assert _wait_gone(tmp_path) == []
-    with SessionReader(tmp_path / "contact-campaign.h5") as r:  # closed as the stop left it
-        assert r.summary()["exit_status"] == "interrupted"
+    assert _closed(tmp_path / "contact-campaign.h5") in ("interrupted", "ok")
 
 
 def test_the_step_process_started_by_hand_runs_its_steps_alone(tmp_path):
@@ -228,7 +248,7 @@ def test_ctrl_c_or_a_stopped_step_process_stops_the_demo_in_one_line(tmp_path, w
     child = spawn("demo", "--output-dir", tmp_path, "--duration", "10", "--clock", "virtual",
                   start_new_session=True)
     try:
-        wait_for_file(tmp_path / "contact-campaign.h5", then_s=0.3, timeout_s=60)
+        _wait_for_both(tmp_path)
         if whom == "the process group":
             os.killpg(child.pid, signal.SIGINT)
         else:
@@ -243,5 +263,4 @@ def test_ctrl_c_or_a_stopped_step_process_stops_the_demo_in_one_line(tmp_path, w
     assert len(lines) == 1 and lines[0].startswith("softlab: interrupted ("), err
     assert "Traceback" not in err
     assert _wait_gone(tmp_path) == []
-    with SessionReader(tmp_path / "contact-campaign.h5") as r:
-        assert r.summary()["exit_status"] == "interrupted"
+    assert _closed(tmp_path / "contact-campaign.h5") in ("interrupted", "ok")
