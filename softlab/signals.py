@@ -4,7 +4,9 @@ Inside a run (:class:`StopOnSignals`, used by the protocol runner) the first sig
 to stop at the end of its current step: the rig is brought to its safe state (stop-all), the
 file is closed as ``interrupted`` and the command exits ``128 + signal`` (130 for SIGINT, 143 for
 SIGTERM, 129 for SIGHUP). A second signal aborts at once, and still stops the rig and closes the
-file. Outside a run (:func:`installed`, around the whole command) every stop signal raises
+file. While a run is finalized (stop-all, the stop record, the file's close and its compressed
+copy) a stop signal interrupts nothing; the first is kept and delivered again once the file is
+in place, so the command stops there. Outside a run (:func:`installed`, around the whole command) every stop signal raises
 :class:`Stopped`, a KeyboardInterrupt, so every ``with`` block (devices, files) cleans up as it
 does for Ctrl-C.
 
