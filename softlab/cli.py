@@ -320,6 +320,21 @@ for _module in available_modules():
     _module.register(commands)
 
 
+def _stopped_inside(exc: BaseException) -> bool:
+    """Whether ``exc`` is a stop signal's KeyboardInterrupt turned into another error by the C
+    code it was raised in (a Cython method of h5py: "SystemError: ... returned a result with an
+    exception set", the interrupt as its cause): the command was stopped, not broken."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        if not isinstance(exc, SystemError):
+            return False
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def _interrupted() -> int:
     """A stop signal (or Ctrl-C) ended the command outside a run: one line, 128 + signal."""
     print(f"softlab: interrupted ({signals.name(signals.last_signal())})", file=sys.stderr)
@@ -385,6 +400,8 @@ def main(argv: list[str] | None = None) -> int:
             return _reader_gone()
         raise
     except Exception as exc:  # noqa: BLE001
+        if _stopped_inside(exc):
+            return _interrupted()
         # typer's command-line errors (its click: Exit, Abort, UsageError and friends) are
         # recognized by shape, so this works whether typer uses click or its own copy of it.
         name = type(exc).__name__

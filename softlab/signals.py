@@ -6,9 +6,9 @@ file is closed as ``interrupted`` and the command exits ``128 + signal`` (130 fo
 SIGTERM, 129 for SIGHUP). A second signal aborts at once, and still stops the rig and closes the
 file. While a run is finalized (stop-all, the stop record, the file's close and its compressed
 copy) a stop signal interrupts nothing; the first is kept and delivered again once the file is
-in place, so the command stops there. Outside a run (:func:`installed`, around the whole command) every stop signal raises
-:class:`Stopped`, a KeyboardInterrupt, so every ``with`` block (devices, files) cleans up as it
-does for Ctrl-C.
+in place, so the command stops there. Outside a run (:func:`installed`, around the whole
+command) every stop signal raises :class:`Stopped`, a KeyboardInterrupt, so every ``with``
+block (devices, files) cleans up as it does for Ctrl-C.
 
 A Python signal handler runs only between bytecodes: a C call that never returns (HDF5 spinning
 on a damaged file holds the GIL, so no Python thread can run either) would leave the process
@@ -222,9 +222,12 @@ def installed(hard_stop: bool = False):
         for signum in STOP_SIGNALS:
             with contextlib.suppress(OSError, ValueError):
                 old[signum] = _set(signum, _raise_stopped)
+    own_hook = sys.unraisablehook
+    sys.unraisablehook = _unraisable
     try:
         yield
     finally:
+        sys.unraisablehook = own_hook
         for signum, handler in old.items():
             with contextlib.suppress(OSError, ValueError, TypeError):
                 signal.signal(signum, handler)
@@ -241,6 +244,34 @@ def installed(hard_stop: bool = False):
 def _raise_stopped(signum, frame):
     _handled(signum)
     raise Stopped(signum)
+
+
+def _unraisable(unraisable) -> None:
+    """A stop that Python could not raise where its handler ran (inside a weakref callback or
+    a ``__del__``, whose exceptions Python ignores): delivered again, so it stops the command
+    at the next point that can raise, not 5 s later by the watchdog. Delivered from another
+    thread a moment later (:data:`AGAIN_S`): the handler then runs in the main thread once
+    this hook and the finalizer are done (raised at once, it would land in this hook and be
+    ignored again; should it land in a finalizer again, this repeats). Anything else goes to
+    Python's own hook."""
+    exc = unraisable.exc_value
+    if isinstance(exc, KeyboardInterrupt):
+        signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+        threading.Thread(target=_again, args=(signum,), daemon=True,
+                         name="softlab-stop-again").start()
+        return
+    sys.__unraisablehook__(unraisable)
+
+
+#: How long after a stop was lost in a finalizer it is delivered again (s).
+AGAIN_S = 0.02
+
+
+def _again(signum: int) -> None:
+    import time
+
+    time.sleep(AGAIN_S)
+    signal.raise_signal(signum)
 
 
 class StopOnSignals:

@@ -133,6 +133,53 @@ def test_a_stop_signal_while_a_run_closes_its_file_stops_the_command_after(cli, 
     assert not out.with_name(out.name + ".part").exists()
 
 
+def test_a_stop_turned_into_another_error_by_c_code_is_still_a_stop(cli, monkeypatch):
+    """A stop raised inside a Cython method (h5py's lock) comes out as "SystemError: ...
+    returned a result with an exception set", the interrupt its cause: one interrupted line,
+    128 + signal, not an internal error with exit 1 (found under load by the demo's tests)."""
+    import os
+
+    from softlab.store import SessionReader
+
+    from .conftest import REPLAYS
+
+    def summary(self):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)   # its handler raises here
+            sum(range(10))
+        except KeyboardInterrupt as stop:
+            raise SystemError("<cyfunction FastRLock.__exit__> returned a result with an "
+                              "exception set") from stop
+
+    monkeypatch.setattr(SessionReader, "summary", summary)
+    result = cli("inspect", str(REPLAYS / "sperling-arm-pull.h5"))
+    assert result.code == 143, result
+    lines = [line for line in result.err.splitlines() if line.startswith("softlab:")]
+    assert lines == ["softlab: interrupted (SIGTERM)"], result.err
+
+
+def test_a_stop_that_lands_in_a_finalizer_is_delivered_again_at_once():
+    """A stop signal whose handler runs inside a ``__del__`` or a weakref callback raises
+    there, where Python ignores exceptions: it is delivered again, so the command stops at
+    once instead of when the watchdog repeats it 5 s later (found under load)."""
+    import subprocess
+    import sys
+
+    code = ("import os, signal, time; from softlab import signals\n"
+            "class Finalized:\n"
+            "    def __del__(self):\n"
+            "        os.kill(os.getpid(), signal.SIGTERM); sum(range(10))\n"
+            "try:\n"
+            "    with signals.installed():\n"
+            "        Finalized(); sum(range(10)); time.sleep(3); print('went on')\n"
+            "except KeyboardInterrupt:\n"
+            "    print('stopped', signals.exit_code())\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=30)
+    assert done.stdout.strip() == "stopped 143", (done.stdout, done.stderr)
+    assert "Exception ignored" not in done.stderr, done.stderr
+
+
 def _run_and_stop(argv: list[str], ready: str, signum=signal.SIGTERM, wait_s: float = 0.0,
                   **kwargs):
     """Start a child, wait for ``ready`` on its stdout (then ``wait_s``), send ``signum``;
