@@ -53,11 +53,19 @@ def _wait_for_both(folder: Path, timeout_s: float = 60.0) -> None:
         time.sleep(0.05)
 
 
-def _closed(campaign: Path) -> str:
-    """The campaign file's exit status: read whole, as the stop left it ("interrupted" when
-    the stop reached the step process in the campaign; "ok" when that was done already)."""
-    with SessionReader(campaign) as r:
+def _closed(campaign: Path) -> str | None:
+    """What the stop left of the campaign: its exit status when the file was closed
+    ("interrupted": the stop reached the step process in the campaign; "ok": the campaign was
+    done), "killed" for a partial file the step process left (killed while slow to stop on a
+    loaded machine: it must read), None for no file at all (stopped while the file was being
+    created, before anything was recorded: removed, as any writer's then)."""
+    part = campaign.with_name(campaign.name + ".part")
+    if not campaign.exists() and not part.exists():
+        return None
+    with SessionReader(campaign) as r:   # the partial file where the run did not close it
         summary = r.summary()
+    if not campaign.exists():
+        return "killed"
     assert summary["complete"]
     return summary["exit_status"]
 
@@ -204,7 +212,7 @@ def test_a_stop_during_the_parallel_part_leaves_no_process_behind(tmp_path, sign
     else:
         assert child.returncode == -signal.SIGKILL
         assert _wait_gone(tmp_path) == []
-    assert _closed(tmp_path / "contact-campaign.h5") in ("interrupted", "ok")
+    assert _closed(tmp_path / "contact-campaign.h5") in ("interrupted", "ok", "killed", None)
 
 
 def test_the_step_process_started_by_hand_runs_its_steps_alone(tmp_path):
@@ -263,4 +271,4 @@ def test_ctrl_c_or_a_stopped_step_process_stops_the_demo_in_one_line(tmp_path, w
     assert len(lines) == 1 and lines[0].startswith("softlab: interrupted ("), err
     assert "Traceback" not in err
     assert _wait_gone(tmp_path) == []
-    assert _closed(tmp_path / "contact-campaign.h5") in ("interrupted", "ok")
+    assert _closed(tmp_path / "contact-campaign.h5") in ("interrupted", "ok", "killed", None)

@@ -318,8 +318,11 @@ def _import_store() -> None:
 #: detections: the squishy rig): with two cores or more they run in a second process started at
 #: the beginning, their output shown when their turn comes.
 INDEPENDENT_STEPS = ("contact",)
-#: How long a stopped step process may take to close its files before it is killed (s).
-STEP_STOP_S = 10.0
+#: How long a stopped step process may take to close its files before it is killed (s): less
+#: than the demo's own stop may take before its watchdog repeats the signal (signals.FINISH_S),
+#: so a step process slow to stop (a loaded machine) is killed, its unfinished file left
+#: readable as NAME.part, and the demo still ends in one line.
+STEP_STOP_S = 3.5
 
 
 def _cores() -> int:
