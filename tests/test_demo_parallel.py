@@ -45,12 +45,16 @@ def _wait_for_both(folder: Path, timeout_s: float = 60.0) -> None:
     """Until the demo is past its recording (record.h5 in place: a stop then lands in a step
     of its own, not in the recording, which would say it in its summary line) and its step
     process has begun the campaign (its file there)."""
-    deadline = time.monotonic() + timeout_s
     campaign = folder / "contact-campaign.h5"
-    while not ((folder / "record.h5").exists() and (
-            campaign.exists() or campaign.with_name(campaign.name + ".part").exists())):
-        assert time.monotonic() < deadline, sorted(p.name for p in folder.iterdir())
+
+    def ready() -> bool:
+        return (folder / "record.h5").exists() and (
+            campaign.exists() or campaign.with_name(campaign.name + ".part").exists())
+
+    deadline = time.monotonic() + timeout_s
+    while not ready() and time.monotonic() < deadline:
         time.sleep(0.05)
+    assert ready(), sorted(p.name for p in folder.iterdir())
 
 
 def _closed(campaign: Path) -> str | None:
