@@ -80,7 +80,7 @@ def _main_thread() -> bool:
 _SA_RESETHAND = 0x80000000
 #: glibc's struct sigaction (x86-64, aarch64): handler (8 bytes), sa_mask (128), sa_flags (int).
 _SIGACTION_SIZE, _FLAGS_AT = 152, 136
-_hard: dict[str, object] = {"libc": None, "ack": None, "proc": None}
+_hard: dict[str, object] = {"libc": None, "ack": None, "proc": None, "unraisable": None}
 
 
 def _libc():
@@ -222,7 +222,7 @@ def installed(hard_stop: bool = False):
         for signum in STOP_SIGNALS:
             with contextlib.suppress(OSError, ValueError):
                 old[signum] = _set(signum, _raise_stopped)
-    own_hook = sys.unraisablehook
+    _hard["unraisable"] = own_hook = sys.unraisablehook
     sys.unraisablehook = _unraisable
     try:
         yield
@@ -253,14 +253,14 @@ def _unraisable(unraisable) -> None:
     thread a moment later (:data:`AGAIN_S`): the handler then runs in the main thread once
     this hook and the finalizer are done (raised at once, it would land in this hook and be
     ignored again; should it land in a finalizer again, this repeats). Anything else goes to
-    Python's own hook."""
+    the hook that was there before (Python's own, or a test runner's)."""
     exc = unraisable.exc_value
     if isinstance(exc, KeyboardInterrupt):
         signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
         threading.Thread(target=_again, args=(signum,), daemon=True,
                          name="softlab-stop-again").start()
         return
-    sys.__unraisablehook__(unraisable)
+    (_hard.get("unraisable") or sys.__unraisablehook__)(unraisable)
 
 
 #: How long after a stop was lost in a finalizer it is delivered again (s).

@@ -180,6 +180,27 @@ def test_a_stop_that_lands_in_a_finalizer_is_delivered_again_at_once():
     assert "Exception ignored" not in done.stderr, done.stderr
 
 
+def test_any_other_error_in_a_finalizer_goes_to_the_hook_that_was_there(monkeypatch):
+    """Only stops are delivered again; the rest reaches the previous hook (a test runner's,
+    Python's own), as it would without softlab's."""
+    import gc
+    import sys
+
+    from softlab import signals
+
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(type(u.exc_value)))
+
+    class Broken:
+        def __del__(self):
+            raise ValueError("a finalizer's own error")
+
+    with signals.installed():
+        Broken()
+        gc.collect()
+    assert seen == [ValueError]
+
+
 def _run_and_stop(argv: list[str], ready: str, signum=signal.SIGTERM, wait_s: float = 0.0,
                   **kwargs):
     """Start a child, wait for ``ready`` on its stdout (then ``wait_s``), send ``signum``;

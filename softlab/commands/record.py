@@ -455,7 +455,6 @@ def demo(
     Records the simulated tendon arm, then runs each area's demo step in turn.
     """
     from softlab.commands import DemoContext, available_modules
-    from softlab.device import open_device
     from softlab.protocols import record as rec
 
     if clock not in ("real", "virtual"):
@@ -481,16 +480,19 @@ def demo(
         with contextlib.suppress(OSError):
             child = _StepProcess(apart, output_dir, clock)
     try:
-        _demo_steps(output_dir, duration, clock, modules, child, open_device, rec,
-                    DemoContext)
+        _demo_steps(output_dir, duration, clock, modules, child)
     finally:
         if child is not None:
             child.stop()
 
 
-def _demo_steps(output_dir, duration, clock, modules, child, open_device, rec, DemoContext):
+def _demo_steps(output_dir, duration, clock, modules, child) -> None:
     """The recording and each area's step in turn; with ``child``, its steps' output shown at
     their turn, the steps after them run meanwhile with their output held until then."""
+    from softlab.commands import DemoContext
+    from softlab.device import open_device
+    from softlab.protocols import record as rec
+
     path = output_dir / "record.h5"
     url = f"sim://sperling-arm?seed=1&clock={clock}"
     err.print(f"[bold]softlab demo[/bold]: {duration:g} s from {url} at 100 Hz, pulling and "
