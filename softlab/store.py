@@ -1000,6 +1000,13 @@ class SessionWriter:
             self._closed = True
             self._out.abort()
             raise SessionFileError(f"cannot create '{self.path}': {exc}") from None
+        except BaseException:  # a stop while HDF5 makes the file (as a SystemError where it
+            if hasattr(self, "file"):   # lands in h5py's Cython): nothing recorded, none left
+                with contextlib.suppress(Exception):
+                    self.file.close()
+            self._closed = True
+            self._out.abort()
+            raise
         try:
             self._create(rig_text, rig_name, device_url, device_info, protocol, params,
                          streams, wire, calibration)

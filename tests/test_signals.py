@@ -180,6 +180,23 @@ def test_a_stop_that_lands_in_a_finalizer_is_delivered_again_at_once():
     assert "Exception ignored" not in done.stderr, done.stderr
 
 
+def test_a_stop_while_the_file_is_made_leaves_no_partial_file(tmp_path, monkeypatch):
+    """A stop while HDF5 makes a session file (nothing recorded yet) removes the partial file,
+    as any failure there does: it used to stay, empty, 'not an HDF5 file' (found under load
+    by the demo's step process, stopped while making its campaign)."""
+    from softlab.store import ColumnSpec, SessionWriter
+
+    def stopped(self, nbytes):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(SessionWriter, "_reserve", stopped)
+    out = tmp_path / "run.h5"
+    with pytest.raises(KeyboardInterrupt):
+        SessionWriter(out, rig_text="", rig_name="r", device_url="sim://x", device_info={},
+                      protocol="p", params={}, streams={"samples": [ColumnSpec("a", "1")]})
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_any_other_error_in_a_finalizer_goes_to_the_hook_that_was_there(monkeypatch):
     """Only stops are delivered again; the rest reaches the previous hook (a test runner's,
     Python's own), as it would without softlab's."""
