@@ -392,12 +392,24 @@ class _StepProcess:
         return code
 
     def stop(self) -> None:
+        import signal
         import subprocess
+        import time
 
+        from softlab import signals
+
+        end = time.monotonic() + STEP_STOP_S
+        try:
+            if signals.last_signal() == signal.SIGINT:
+                # Ctrl-C at a terminal reached the child too (one process group): let it stop
+                # on that, not on a second signal landing in its cleanup
+                self.child.wait(STEP_STOP_S / 2)
+        except subprocess.TimeoutExpired:
+            pass
         if self.child.poll() is None:
             self.child.terminate()  # SIGTERM: the child's files close as interrupted
             try:
-                self.child.wait(STEP_STOP_S)
+                self.child.wait(max(0.0, end - time.monotonic()))
             except subprocess.TimeoutExpired:
                 self.child.kill()
                 self.child.wait()
